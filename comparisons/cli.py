@@ -1,0 +1,48 @@
+"""The ``slam-compare`` command line. Each subcommand lives in ``comparisons/commands/<name>.py``
+with ``add_arguments(parser)`` and ``main(args) -> int``.
+
+Bad input (an :class:`InputError`) is printed as one line on stderr with exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import InputError
+
+# (command, module under comparisons.commands, one-line help)
+COMMANDS: list[tuple[str, str, str]] = [
+    ("run", "run", "run estimators on a log and write metrics, trajectories and a report"),
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="slam-compare",
+        description="Compare 2-D landmark SLAM estimators side by side on the same logs.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, module, help_text in COMMANDS:
+        mod = importlib.import_module(f"comparisons.commands.{module}")
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        mod.add_arguments(p)
+        p.set_defaults(_main=mod.main)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._main(args) or 0)
+    except InputError as exc:
+        print(f"slam-compare: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("slam-compare: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

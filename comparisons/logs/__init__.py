@@ -1,0 +1,50 @@
+"""Logs: the one log type and its readers (format detected from the folder)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from comparisons.errors import LogFormatError
+
+from .log import CLUTTER, UNKNOWN, Log
+
+FORMATS = ("lego", "mrclam", "native")
+
+
+def detect_format(path: Path) -> str:
+    from . import lego, mrclam, native
+
+    if native.is_native_folder(path):
+        return "native"
+    if lego.is_lego_folder(path):
+        return "lego"
+    if mrclam.is_mrclam_folder(path):
+        return "mrclam"
+    raise LogFormatError(path, "not a log folder: found no Lego (robot4_*.txt), MRCLAM "
+                         "(Robot<N>_*.dat) or slam-compare (manifest.toml) files")
+
+
+def read_log(path: str | Path, format: str | None = None, robot: int = 1) -> Log:
+    """Read a log folder; ``format`` forces one of FORMATS instead of detecting it."""
+    path = Path(path)
+    if not path.exists():
+        raise LogFormatError(path, "no such file or folder")
+    if not path.is_dir():
+        raise LogFormatError(path, "a log is a folder, not a file")
+    fmt = format or detect_format(path)
+    if fmt == "lego":
+        from .lego import read_lego
+
+        return read_lego(path)
+    if fmt == "mrclam":
+        from .mrclam import read_mrclam
+
+        return read_mrclam(path, robot=robot)
+    if fmt == "native":
+        from .native import read_native
+
+        return read_native(path)
+    raise LogFormatError(path, f"unknown format {fmt!r}; known: {', '.join(FORMATS)}")
+
+
+__all__ = ["CLUTTER", "FORMATS", "UNKNOWN", "Log", "detect_format", "read_log"]

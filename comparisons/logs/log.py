@@ -1,0 +1,115 @@
+"""The one log type: what every reader produces and every estimator run consumes.
+
+A log is a sequence of T steps. Step k holds a control (applied first: predict) and the
+observations made at the end of the step (then: correct). Observations are stored flat, as N rows
+of (range, bearing) in the sensor frame, with ``obs_start`` (T + 1,) giving each step's slice.
+
+Ground truth is optional and never given to an estimator (except ``truth_ids`` in an oracle run):
+    truth_xy       (T, 2)  position of ``truth_point`` ("sensor" or "centre"), NaN where unknown
+    truth_heading  (T,)    heading (rad), NaN where unknown or not measured
+    landmarks      (L, 2)  true landmark positions, with ``landmark_ids`` (L,)
+    truth_ids      (N,)    true landmark id of each observation; CLUTTER for a false detection,
+                           UNKNOWN where the log cannot tell
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from estimators.models import MotionModel, RangeBearingSensor, sensor_position
+
+CLUTTER = -1
+UNKNOWN = -2
+
+
+@dataclass(frozen=True)
+class Log:
+    name: str
+    length_unit: str
+    timestamps: np.ndarray
+    controls: np.ndarray
+    obs_start: np.ndarray
+    obs_z: np.ndarray
+    motion: MotionModel
+    sensor: RangeBearingSensor
+    start_pose: np.ndarray | None = None
+    start_cov: np.ndarray | None = None
+    truth_xy: np.ndarray | None = None
+    truth_heading: np.ndarray | None = None
+    truth_point: str = "centre"
+    landmarks: np.ndarray | None = None
+    landmark_ids: np.ndarray | None = None
+    truth_ids: np.ndarray | None = None
+    min_likelihood: float | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        T = len(self.timestamps)
+        if self.controls.shape != (T, self.motion.control_dim):
+            raise ValueError(f"controls must be ({T}, {self.motion.control_dim}), got {self.controls.shape}")
+        if self.obs_start.shape != (T + 1,) or self.obs_start[0] != 0:
+            raise ValueError("obs_start must be (T + 1,) offsets starting at 0")
+        if self.obs_start[-1] != len(self.obs_z) or np.any(np.diff(self.obs_start) < 0):
+            raise ValueError("obs_start must be non-decreasing and end at the number of observations")
+        if self.truth_ids is not None and len(self.truth_ids) != len(self.obs_z):
+            raise ValueError("truth_ids must have one entry per observation")
+        if self.truth_point not in ("centre", "sensor"):
+            raise ValueError("truth_point must be 'centre' or 'sensor'")
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.timestamps)
+
+    @property
+    def num_observations(self) -> int:
+        return len(self.obs_z)
+
+    def observations(self, step: int) -> np.ndarray:
+        """The (n_k, 2) range-bearing observations of one step."""
+        return self.obs_z[self.obs_start[step] : self.obs_start[step + 1]]
+
+    def observation_truth(self, step: int) -> np.ndarray | None:
+        """The (n_k,) true landmark ids of one step's observations, or None."""
+        if self.truth_ids is None:
+            return None
+        return self.truth_ids[self.obs_start[step] : self.obs_start[step + 1]]
+
+    @property
+    def obs_step(self) -> np.ndarray:
+        """The step index of every observation, (N,)."""
+        return np.repeat(np.arange(self.num_steps), np.diff(self.obs_start))
+
+    @property
+    def has_truth_heading(self) -> bool:
+        return self.truth_heading is not None and bool(np.any(np.isfinite(self.truth_heading)))
+
+    def truth_point_of(self, poses: np.ndarray) -> np.ndarray:
+        """The point the ground truth measures (sensor or robot centre) for robot-centre poses."""
+        if self.truth_point == "sensor":
+            return sensor_position(poses, self.sensor.offset)
+        return np.asarray(poses, dtype=float)[..., :2]
+
+    def with_observations(self, obs_start: np.ndarray, obs_z: np.ndarray,
+                          truth_ids: np.ndarray | None, **info: Any) -> Log:
+        """A copy with other observations (used by perturbations), info updated."""
+        return replace(self, obs_start=obs_start, obs_z=obs_z, truth_ids=truth_ids,
+                       info={**self.info, **info})
+
+    def summary(self) -> dict[str, Any]:
+        """The ``log`` section of metrics.json."""
+        return {
+            "name": self.name,
+            "steps": self.num_steps,
+            "observations": self.num_observations,
+            "length_unit": self.length_unit,
+            "motion_model": self.motion.to_dict(),
+            "sensor": self.sensor.to_dict(),
+            "truth_point": self.truth_point,
+            "has_truth_heading": self.has_truth_heading,
+            "true_landmarks": None if self.landmarks is None else len(self.landmarks),
+            "has_truth_associations": self.truth_ids is not None,
+            **self.info,
+        }

@@ -1,0 +1,54 @@
+"""The one rigid 2-D alignment of the project (Umeyama 1991 without scale).
+
+Every metric that compares an estimate with ground truth in a common frame uses this.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RigidTransform2D:
+    """p -> R p + t with R a rotation by ``angle``."""
+
+    angle: float
+    t: np.ndarray
+
+    @property
+    def R(self) -> np.ndarray:
+        c, s = np.cos(self.angle), np.sin(self.angle)
+        return np.array([[c, -s], [s, c]])
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """Transform points (..., 2)."""
+        return np.asarray(points, dtype=float) @ self.R.T + self.t
+
+    def apply_covariance(self, covs: np.ndarray) -> np.ndarray:
+        """Rotate 2x2 covariances (..., 2, 2)."""
+        R = self.R
+        return R @ np.asarray(covs, dtype=float) @ R.T
+
+    @classmethod
+    def identity(cls) -> RigidTransform2D:
+        return cls(0.0, np.zeros(2))
+
+
+def align_rigid(source: np.ndarray, target: np.ndarray) -> RigidTransform2D:
+    """The rotation and translation that best map ``source`` (n, 2) onto ``target`` (n, 2) in the
+    least-squares sense. Rows with a NaN in either are ignored."""
+    source = np.asarray(source, dtype=float)
+    target = np.asarray(target, dtype=float)
+    ok = np.all(np.isfinite(source), axis=1) & np.all(np.isfinite(target), axis=1)
+    a, b = source[ok], target[ok]
+    if len(a) < 2:
+        raise ValueError("alignment needs at least two valid point pairs")
+    ma, mb = a.mean(axis=0), b.mean(axis=0)
+    cov = (b - mb).T @ (a - ma)
+    U, _, Vt = np.linalg.svd(cov)
+    D = np.diag([1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    angle = float(np.arctan2(R[1, 0], R[0, 0]))
+    return RigidTransform2D(angle, mb - R @ ma)

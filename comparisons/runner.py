@@ -1,0 +1,121 @@
+"""Run one estimator over one log and record what it did, step by step, as a :class:`Trace`.
+
+This is the only place where an estimator is driven; the harness, the sweeps, the benchmark and
+the validation all go through :func:`run_estimator`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from estimators import Estimate, FinalEstimate, SlamParams, make_estimator
+
+from .logs.log import Log
+
+MAX_RECORDED_SAMPLES = 100
+
+
+@dataclass
+class MapSnapshot:
+    landmark_ids: np.ndarray
+    landmarks: np.ndarray
+    landmark_covs: np.ndarray
+
+
+@dataclass
+class Trace:
+    """Everything recorded while one estimator ran over one log.
+
+    poses (T, 3), pose_covs (T, 3, 3): the online estimate after each step's correction.
+    associations (N,), is_new (N,), nis (N,): per observation, as returned by ``correct``.
+    extras: per-observation diagnostics (name -> (N,)), e.g. FastSLAM's association diversity.
+    maps: per step, the map estimate (only when recorded); samples: per step, up to
+        MAX_RECORDED_SAMPLES poses that represent the belief (particles), or None.
+    step_seconds (T,): wall time of predict + correct per step; runtime_s their sum.
+    final: what ``finish`` returned; finish_seconds the time it took (e.g. a batch solve).
+    """
+
+    estimator: str
+    oracle: bool
+    poses: np.ndarray
+    pose_covs: np.ndarray
+    associations: np.ndarray
+    is_new: np.ndarray
+    nis: np.ndarray
+    extras: dict[str, np.ndarray]
+    step_seconds: np.ndarray
+    final: FinalEstimate
+    finish_seconds: float
+    maps: list[MapSnapshot] | None = None
+    samples: list[np.ndarray | None] | None = None
+    info: dict = field(default_factory=dict)
+
+    @property
+    def runtime_s(self) -> float:
+        return float(self.step_seconds.sum())
+
+    @property
+    def ms_per_step(self) -> float:
+        return 1000.0 * self.runtime_s / max(len(self.step_seconds), 1)
+
+
+def run_estimator(log: Log, name: str, params: SlamParams, rng: np.random.Generator, *,
+                  oracle: bool = False, record_maps: bool = False,
+                  on_step: Callable[[int], None] | None = None) -> Trace:
+    """Drive estimator ``name`` through every step of ``log``.
+
+    oracle: give the estimator the log's true associations (``correct_known``); the log must have
+        them. record_maps: keep a map snapshot and the belief's samples at every step.
+    """
+    if oracle and log.truth_ids is None:
+        raise ValueError(f"log {log.name!r} has no ground-truth associations for an oracle run")
+    est = make_estimator(name, params, rng)
+    T, N = log.num_steps, log.num_observations
+    poses = np.zeros((T, 3))
+    covs = np.zeros((T, 3, 3))
+    assoc = np.full(N, -1, dtype=int)
+    is_new = np.zeros(N, dtype=bool)
+    nis = np.full(N, np.nan)
+    extras: dict[str, np.ndarray] = {}
+    seconds = np.zeros(T)
+    maps: list[MapSnapshot] | None = [] if record_maps else None
+    samples: list[np.ndarray | None] | None = [] if record_maps else None
+
+    for k in range(T):
+        z = log.observations(k)
+        lo, hi = log.obs_start[k], log.obs_start[k + 1]
+        t0 = time.perf_counter()
+        est.predict(log.controls[k])
+        if oracle:
+            result = est.correct_known(z, log.truth_ids[lo:hi])
+        else:
+            result = est.correct(z)
+        snapshot: Estimate = est.estimate()
+        seconds[k] = time.perf_counter() - t0
+
+        poses[k] = snapshot.pose
+        covs[k] = snapshot.pose_cov
+        assoc[lo:hi] = result.landmark_ids
+        is_new[lo:hi] = result.is_new
+        nis[lo:hi] = result.nis
+        for key, values in result.extras.items():
+            if key not in extras:
+                extras[key] = np.full(N, np.nan)
+            extras[key][lo:hi] = values
+        if maps is not None and samples is not None:
+            maps.append(MapSnapshot(snapshot.landmark_ids.copy(), snapshot.landmarks.copy(),
+                                    snapshot.landmark_covs.copy()))
+            s = snapshot.samples
+            samples.append(None if s is None else np.array(s[:MAX_RECORDED_SAMPLES]))
+        if on_step is not None:
+            on_step(k)
+
+    t0 = time.perf_counter()
+    final = est.finish()
+    finish_seconds = time.perf_counter() - t0
+    return Trace(name, oracle, poses, covs, assoc, is_new, nis, extras, seconds, final,
+                 finish_seconds, maps, samples)

@@ -1,0 +1,50 @@
+"""Dead reckoning: the floor of the comparison and the smallest implementation of the interface."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .base import Estimate, Estimator, FinalEstimate, StepAssociations
+from .params import SlamParams
+
+
+class DeadReckoning(Estimator):
+    """Integrates the controls with the shared motion model; the covariance is propagated with
+    the model's Jacobians (P = G P G^T + V M V^T) and no observation is used."""
+
+    name = "deadreckoning"
+
+    def __init__(self, params: SlamParams, rng: np.random.Generator) -> None:
+        super().__init__(params, rng)
+        self.pose = np.array(params.start_pose, dtype=float)
+        self.cov = np.array(params.start_cov, dtype=float)
+        self.history: list[np.ndarray] = []
+        self.cov_history: list[np.ndarray] = []
+        self.num_observations = 0
+
+    def predict(self, control: np.ndarray) -> None:
+        motion = self.params.motion
+        G = motion.jacobian_state(self.pose, control)
+        V = motion.jacobian_control(self.pose, control)
+        M = motion.control_covariance(control)
+        self.pose = motion.move(self.pose, control)
+        self.cov = G @ self.cov @ G.T + V @ M @ V.T
+        self.cov = 0.5 * (self.cov + self.cov.T)
+
+    def correct(self, z: np.ndarray) -> StepAssociations:
+        self.history.append(self.pose.copy())
+        self.cov_history.append(self.cov.copy())
+        self.num_observations += len(z)
+        return StepAssociations.none(len(z))
+
+    def correct_known(self, z: np.ndarray, truth_ids: np.ndarray) -> StepAssociations:
+        return self.correct(z)
+
+    def estimate(self) -> Estimate:
+        return Estimate(self.pose.copy(), self.cov.copy(), np.zeros(0, dtype=int),
+                        np.zeros((0, 2)), np.zeros((0, 2, 2)))
+
+    def finish(self) -> FinalEstimate:
+        return FinalEstimate(np.array(self.history), np.array(self.cov_history),
+                             np.zeros(0, dtype=int), np.zeros((0, 2)), np.zeros((0, 2, 2)),
+                             np.full(self.num_observations, -1, dtype=int))

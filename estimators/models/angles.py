@@ -1,0 +1,22 @@
+"""Angle conventions shared by every model: radians, wrapped to [-pi, pi)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
+    """Wrap angles (any shape) to [-pi, pi)."""
+    return (np.asarray(angle, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def circular_mean(angles: np.ndarray, weights: np.ndarray | None = None, axis: int = -1) -> np.ndarray:
+    """Weighted circular mean of angles along ``axis`` (atan2 of the mean sine and cosine)."""
+    angles = np.asarray(angles, dtype=float)
+    if weights is None:
+        s, c = np.sin(angles).mean(axis=axis), np.cos(angles).mean(axis=axis)
+    else:
+        w = np.asarray(weights, dtype=float)
+        s = (w * np.sin(angles)).sum(axis=axis) / w.sum(axis=axis)
+        c = (w * np.cos(angles)).sum(axis=axis) / w.sum(axis=axis)
+    return wrap_angle(np.arctan2(s, c))

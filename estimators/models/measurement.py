@@ -1,0 +1,139 @@
+"""Range-bearing measurement of a point landmark by a sensor mounted ahead of the robot centre.
+
+The one measurement model of the project. The sensor sits ``offset`` ahead of the robot centre
+along the heading (30 mm for the Lego robot's scanner) and looks along the heading.
+
+Shapes (all functions broadcast over leading dimensions, e.g. particles x landmarks):
+    pose      (..., 3)  robot centre (x, y, theta)
+    landmark  (..., 2)  point landmark (x, y)
+    z         (..., 2)  measurement (range, bearing); bearing in the sensor frame, wrapped
+    H_pose    (..., 2, 3)  dh/dpose
+    H_lm      (..., 2, 2)  dh/dlandmark
+
+Notation (Probabilistic Robotics, ch. 10): with the sensor at s = (x + d cos theta, y + d sin theta),
+delta = m - s and q = |delta|^2::
+
+    h(x, m) = ( sqrt(q),  atan2(delta_y, delta_x) - theta )
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .angles import wrap_angle
+
+
+def sensor_position(pose: np.ndarray, offset: float) -> np.ndarray:
+    """Position of the sensor for robot-centre poses, (..., 2)."""
+    pose = np.asarray(pose, dtype=float)
+    return pose[..., :2] + offset * np.stack([np.cos(pose[..., 2]), np.sin(pose[..., 2])], axis=-1)
+
+
+def _delta(pose: np.ndarray, landmark: np.ndarray, offset: float) -> np.ndarray:
+    return np.asarray(landmark, dtype=float) - sensor_position(pose, offset)
+
+
+def expected_measurement(pose: np.ndarray, landmark: np.ndarray, offset: float) -> np.ndarray:
+    """h(x, m): expected (range, bearing), (..., 2)."""
+    pose = np.asarray(pose, dtype=float)
+    d = _delta(pose, landmark, offset)
+    rng = np.hypot(d[..., 0], d[..., 1])
+    bearing = wrap_angle(np.arctan2(d[..., 1], d[..., 0]) - pose[..., 2])
+    return np.stack([rng, bearing], axis=-1)
+
+
+def jacobian_landmark(pose: np.ndarray, landmark: np.ndarray, offset: float) -> np.ndarray:
+    """H_m = dh/dm, (..., 2, 2)."""
+    d = _delta(pose, landmark, offset)
+    q = d[..., 0] ** 2 + d[..., 1] ** 2
+    sq = np.sqrt(q)
+    H = np.empty((*d.shape[:-1], 2, 2))
+    H[..., 0, 0] = d[..., 0] / sq
+    H[..., 0, 1] = d[..., 1] / sq
+    H[..., 1, 0] = -d[..., 1] / q
+    H[..., 1, 1] = d[..., 0] / q
+    return H
+
+
+def jacobian_pose(pose: np.ndarray, landmark: np.ndarray, offset: float) -> np.ndarray:
+    """H_x = dh/dx, (..., 2, 3). The sensor offset enters through d(s)/d(theta)."""
+    pose = np.asarray(pose, dtype=float)
+    Hm = jacobian_landmark(pose, landmark, offset)
+    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
+    # ds/dtheta = offset * (-sin, cos); dh/ds = -H_m
+    ds_dtheta = offset * np.stack([-s, c], axis=-1)
+    shape = np.broadcast_shapes(Hm.shape[:-2], pose.shape[:-1])
+    H = np.empty((*shape, 2, 3))
+    H[..., :, :2] = -Hm
+    H[..., :, 2] = -np.einsum("...ij,...j->...i", Hm, ds_dtheta)
+    H[..., 1, 2] -= 1.0
+    return H
+
+
+def inverse_measurement(pose: np.ndarray, z: np.ndarray, offset: float) -> np.ndarray:
+    """h^-1(x, z): the landmark position that would produce z from pose x, (..., 2)."""
+    pose = np.asarray(pose, dtype=float)
+    z = np.asarray(z, dtype=float)
+    ang = pose[..., 2] + z[..., 1]
+    s = sensor_position(pose, offset)
+    return s + z[..., 0:1] * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+
+
+def inverse_jacobian_pose(pose: np.ndarray, z: np.ndarray, offset: float) -> np.ndarray:
+    """d h^-1 / dx, (..., 2, 3)."""
+    pose = np.asarray(pose, dtype=float)
+    z = np.asarray(z, dtype=float)
+    th = pose[..., 2]
+    ang = th + z[..., 1]
+    shape = np.broadcast_shapes(pose.shape[:-1], z.shape[:-1])
+    J = np.zeros((*shape, 2, 3))
+    J[..., 0, 0] = 1.0
+    J[..., 1, 1] = 1.0
+    J[..., 0, 2] = -offset * np.sin(th) - z[..., 0] * np.sin(ang)
+    J[..., 1, 2] = offset * np.cos(th) + z[..., 0] * np.cos(ang)
+    return J
+
+
+def inverse_jacobian_measurement(pose: np.ndarray, z: np.ndarray, offset: float) -> np.ndarray:
+    """d h^-1 / dz, (..., 2, 2)."""
+    pose = np.asarray(pose, dtype=float)
+    z = np.asarray(z, dtype=float)
+    ang = pose[..., 2] + z[..., 1]
+    shape = np.broadcast_shapes(pose.shape[:-1], z.shape[:-1])
+    J = np.empty((*shape, 2, 2))
+    J[..., 0, 0] = np.cos(ang)
+    J[..., 1, 0] = np.sin(ang)
+    J[..., 0, 1] = -z[..., 0] * np.sin(ang)
+    J[..., 1, 1] = z[..., 0] * np.cos(ang)
+    return J
+
+
+def measurement_residual(z: np.ndarray, z_hat: np.ndarray) -> np.ndarray:
+    """z - z_hat with the bearing difference wrapped to [-pi, pi), (..., 2)."""
+    dz = np.asarray(z, dtype=float) - np.asarray(z_hat, dtype=float)
+    return np.concatenate([dz[..., :1], wrap_angle(dz[..., 1:2])], axis=-1)
+
+
+def gaussian_likelihood(dz: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """N(dz; 0, S) for 2-vectors: 1 / (2 pi sqrt(det S)) exp(-dz^T S^-1 dz / 2), (...)."""
+    return np.exp(gaussian_log_likelihood(dz, S))
+
+
+def gaussian_log_likelihood(dz: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """log N(dz; 0, S) for 2-vectors, computed with the closed-form 2x2 inverse, (...)."""
+    return -0.5 * mahalanobis_squared(dz, S) - np.log(2.0 * np.pi) - 0.5 * np.log(_det2(S))
+
+
+def mahalanobis_squared(dz: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """dz^T S^-1 dz for 2-vectors and 2x2 covariances, (...)."""
+    S = np.asarray(S, dtype=float)
+    dz = np.asarray(dz, dtype=float)
+    det = _det2(S)
+    a, b, c, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 0], S[..., 1, 1]
+    x, y = dz[..., 0], dz[..., 1]
+    return (d * x * x - (b + c) * x * y + a * y * y) / det
+
+
+def _det2(S: np.ndarray) -> np.ndarray:
+    S = np.asarray(S, dtype=float)
+    return S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
