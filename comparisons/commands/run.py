@@ -1,0 +1,101 @@
+"""``slam-compare run``: estimators side by side on one log; metrics, trajectories, report."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from comparisons.config import load_config
+from comparisons.errors import ConfigError
+from comparisons.harness import compare, parse_estimators, stream_rng
+from comparisons.logs import FORMATS, Log, read_log
+from comparisons.results import write_ground_truth, write_json, write_trajectories
+
+TABLE_COLUMNS = [("ate_rmse", "ATE"), ("ate_rmse_online", "ATE online"), ("landmarks", "lm"),
+                 ("spurious", "spur"), ("map_rmse", "map RMSE"),
+                 ("association_accuracy", "assoc"), ("ms_per_step", "ms/step")]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--log", type=Path, help="log folder (Lego, MRCLAM or slam-compare format); "
+                     "default: the simulated 'arena' scenario")
+    src.add_argument("--scenario", help="simulate this scenario (name or TOML file) instead")
+    p.add_argument("--scenario-seed", type=int, default=1, help="seed of the simulated log")
+    p.add_argument("--format", choices=FORMATS, help="force the log format")
+    p.add_argument("--robot", type=int, default=1, help="MRCLAM robot number (default 1)")
+    p.add_argument("--estimators", help="comma-separated names (default: all available)")
+    p.add_argument("--particles", type=int, help="FastSLAM particle count")
+    p.add_argument("--seed", type=int, default=0, help="seed of the estimators' randomness")
+    p.add_argument("--config", type=Path, help="TOML configuration (see README)")
+    p.add_argument("--out", type=Path, default=Path("slam-compare-out"), help="output folder")
+    p.add_argument("--oracle", action="store_true",
+                   help="give every estimator the ground-truth associations")
+    p.add_argument("--clutter", type=float, help="add Poisson clutter, mean per step")
+    p.add_argument("--detection-probability", type=float, help="keep each detection with this p")
+    p.add_argument("--noise-scale", type=float, help="scale the measurement noise by this factor")
+    p.add_argument("--no-report", action="store_true", help="skip plots and report.html")
+
+
+def load_run_log(args: argparse.Namespace) -> Log:
+    if args.log is not None:
+        return read_log(args.log, format=args.format, robot=args.robot)
+    from comparisons.simulator import load_scenario, simulate
+
+    scenario = load_scenario(args.scenario or "arena")
+    return simulate(scenario, __import__("numpy").random.default_rng(args.scenario_seed))
+
+
+def perturbed(log: Log, args: argparse.Namespace, cfg_perturb: dict, seed: int) -> Log:
+    settings = {**cfg_perturb}
+    for key, value in (("clutter_rate", args.clutter),
+                       ("detection_probability", args.detection_probability),
+                       ("noise_scale", args.noise_scale)):
+        if value is not None:
+            settings[key] = value
+    if not settings:
+        return log
+    from comparisons.perturb import perturb
+
+    return perturb(log, stream_rng(seed, "perturb"), **settings)
+
+
+def format_table(metrics: dict[str, dict], unit: str) -> str:
+    head = ["estimator"] + [f"{label} [{unit}]" if "rmse" in key else label
+                            for key, label in TABLE_COLUMNS]
+    rows = [head]
+    for name, m in metrics.items():
+        row = [name]
+        for key, _ in TABLE_COLUMNS:
+            v = m.get(key)
+            row.append("-" if v is None else f"{v:.3g}" if isinstance(v, float) else str(v))
+        rows.append(row)
+    widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
+    return "\n".join("  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in rows)
+
+
+def main(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config)
+    estimators = parse_estimators(args.estimators)
+    if args.particles is not None and args.particles < 1:
+        raise ConfigError("--particles", "particles", "must be at least 1")
+    log = perturbed(load_run_log(args), args, cfg.perturb, args.seed)
+    result = compare(log, estimators, cfg, args.seed, oracle=args.oracle,
+                     record_maps=not args.no_report, particles=args.particles)
+
+    out: Path = args.out
+    for name, trace in result.traces.items():
+        write_trajectories(out, log, name, trace.final.trajectory, trace.poses)
+    write_ground_truth(out, log)
+    config = {"command": sys.argv[1:], "seed": args.seed, "oracle": args.oracle,
+              "config_file": None if args.config is None else str(args.config),
+              "config": cfg.to_dict(),
+              "params": {n: p.to_dict() for n, p in result.params.items()}}
+    write_json(out / "config.json", config)
+    write_json(out / "metrics.json", {"length_unit": log.length_unit, "log": log.summary(),
+                                      "estimators": result.metrics})
+    print(f"log {log.name}: {log.num_steps} steps, {log.num_observations} observations")
+    print(format_table(result.metrics, log.length_unit))
+    print(f"wrote {out / 'metrics.json'}")
+    return 0

@@ -1,0 +1,85 @@
+"""Result files of a run: metrics.json, config.json and TUM trajectories.
+
+metrics.json  {"length_unit": ..., "log": {...}, "estimators": {"<name>": {<metrics>}}}
+              (metric keys and formulas: comparisons/metrics/evaluate.py)
+config.json   the effective configuration: command line, config file, each estimator's SlamParams
+trajectories/<name>.tum, <name>_online.tum, groundtruth.tum
+              TUM format, one line per step: ``t x y z qx qy qz qw`` with z = 0 and the heading
+              as a rotation about z. Positions are of the point the ground truth measures (the
+              scanner for the Lego log), so evo compares like with like. The Lego ground truth
+              has no heading: its rows carry the identity rotation.
+
+Files are written to a temporary name and renamed, so a run that fails leaves earlier files whole.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .logs.log import Log
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return None if not np.isfinite(value) else float(value)
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def _clean(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    return value
+
+
+def write_json(path: Path, data: Any) -> None:
+    atomic_write_text(path, json.dumps(_clean(data), indent=2, default=_json_default) + "\n")
+
+
+def tum_lines(timestamps: np.ndarray, xy: np.ndarray, heading: np.ndarray | None) -> str:
+    """TUM rows for planar poses; rows with a non-finite position are left out."""
+    yaw = np.zeros(len(xy)) if heading is None else np.nan_to_num(np.asarray(heading), nan=0.0)
+    rows = []
+    for t, (x, y), th in zip(timestamps, xy, yaw, strict=True):
+        if not (math.isfinite(x) and math.isfinite(y)):
+            continue
+        rows.append(f"{t:.6f} {x:.9g} {y:.9g} 0 0 0 {math.sin(th / 2):.9g} {math.cos(th / 2):.9g}")
+    return "\n".join(rows) + "\n"
+
+
+def write_trajectories(out: Path, log: Log, name: str, final: np.ndarray, online: np.ndarray
+                       ) -> None:
+    """Write <name>.tum (final trajectory) and <name>_online.tum (online estimates)."""
+    folder = out / "trajectories"
+    for stem, poses in ((name, final), (f"{name}_online", online)):
+        atomic_write_text(folder / f"{stem}.tum",
+                          tum_lines(log.timestamps, log.truth_point_of(poses), poses[:, 2]))
+
+
+def write_ground_truth(out: Path, log: Log) -> None:
+    if log.truth_xy is None:
+        return
+    atomic_write_text(out / "trajectories" / "groundtruth.tum",
+                      tum_lines(log.timestamps, log.truth_xy, log.truth_heading))
