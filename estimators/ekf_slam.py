@@ -1,0 +1,318 @@
+"""EKF-SLAM on filterpy: one Gaussian over robot pose and map, one sequence of associations.
+
+State and covariance (M landmarks, n = 3 + 2 M)::
+
+    x (n,)   = [x, y, theta, l1x, l1y, ..., lMx, lMy]     robot centre, then landmark positions
+    P (n, n) = joint covariance (pose block P[:3, :3], landmark k at rows/cols 3 + 2k, 4 + 2k)
+
+Prediction (filterpy ``predict``): x_pose <- g(x_pose, u), the shared motion model's ``move``
+(heading wrapped); F (n, n) = blockdiag(G, I), G = dg/dpose (3, 3); Q (n, n) = V M V^T padded with
+zeros, V = dg/du (3, k), M = control covariance (k, k). Landmarks do not move.
+
+Correction (filterpy ``update``), one observation z = (range, bearing) at a time: H (2, n) is zero
+except dh/dpose (2, 3) in columns 0-2 and dh/dlandmark (2, 2) in the landmark's two columns;
+R = sensor.Q (2, 2); the residual wraps the bearing. filterpy updates the covariance in Joseph
+form, P = (I - K H) P (I - K H)^T + K R K^T; it is symmetrised afterwards.
+
+Association (one single sequence): each observation is scored against every landmark that existed
+at the start of the step with S = H P H^T + R (2, 2), which includes the pose uncertainty and the
+pose-landmark correlation, and decided by :func:`estimators.association.choose_landmark`. A new
+landmark is appended to the state (see :meth:`EKFSLAM._add_landmark`). Existence counters as in
+FastSLAM (lecture slam_10_f) prune landmarks, whose rows and columns are then marginalised out.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from .association import NEW_LANDMARK, chi2_gate, choose_landmark
+from .base import Estimate, Estimator, FinalEstimate, StepAssociations
+from .models import (
+    MotionModel,
+    expected_measurement,
+    gaussian_log_likelihood,
+    inverse_jacobian_measurement,
+    inverse_jacobian_pose,
+    inverse_measurement,
+    jacobian_landmark,
+    jacobian_pose,
+    mahalanobis_squared,
+    measurement_residual,
+    wrap_angle,
+)
+from .params import SlamParams
+
+POSE_DIM = 3
+
+
+class SlamEKF(ExtendedKalmanFilter):
+    """filterpy's ExtendedKalmanFilter with the motion model's g as the state transition and a
+    state that grows and shrinks.
+
+    x is kept as a flat (n,) vector (filterpy's update then works in (n,) throughout).
+    """
+
+    def __init__(self, motion: MotionModel, x: np.ndarray, P: np.ndarray) -> None:
+        x = np.asarray(x, dtype=float)
+        super().__init__(dim_x=len(x), dim_z=2)
+        self.motion = motion
+        self.set_state(x, P)
+
+    def predict_x(self, u: Any = 0) -> None:
+        """x_pose <- g(x_pose, u) with the shared model (heading wrapped); landmarks stay."""
+        x = self.x.copy()
+        x[:POSE_DIM] = self.motion.move(self.x[:POSE_DIM], u)
+        self.x = x
+
+    def set_state(self, x: np.ndarray, P: np.ndarray) -> None:
+        """Replace the state (n,) and covariance (n, n), with n free to differ from before.
+
+        THE one place where filterpy's size-dependent members are resized: filterpy fixes dim_x,
+        the identity _I (used by update's Joseph form), F, Q, K and the prior / posterior copies
+        at construction; all of them are rebuilt here for the new n. F and Q are set again by
+        every prediction; the others are outputs that update overwrites.
+        """
+        x = np.array(x, dtype=float).reshape(-1)
+        P = np.array(P, dtype=float)
+        n = len(x)
+        if P.shape != (n, n):
+            raise ValueError(f"P must be ({n}, {n}) for a state of {n}, got {P.shape}")
+        self.dim_x = n
+        self.x = x
+        self.P = P
+        self._I = np.eye(n)
+        self.F = np.eye(n)
+        self.Q = np.zeros((n, n))
+        self.K = np.zeros((n, self.dim_z))
+        self.x_prior, self.P_prior = x.copy(), P.copy()
+        self.x_post, self.P_post = x.copy(), P.copy()
+
+
+class EKFSLAM(Estimator):
+    """EKF-SLAM with maximum-likelihood (or Mahalanobis-gated) association, one hypothesis.
+
+    Parameters used: motion, sensor, start_pose, start_cov, association, min_likelihood,
+    gate_probability, existence_counters.
+    """
+
+    name = "ekf"
+
+    def __init__(self, params: SlamParams, rng: np.random.Generator) -> None:
+        super().__init__(params, rng)
+        self.sensor = params.sensor
+        self.R = params.sensor.Q
+        self.criterion = params.association
+        self.gate = chi2_gate(params.gate_probability, 2)
+        self.ekf = SlamEKF(params.motion, params.start_pose, params.start_cov)
+        self.ids = np.zeros(0, dtype=int)          # (M,) stable landmark ids, by state slot
+        self.counters = np.zeros(0, dtype=int)     # (M,) existence counters, by state slot
+        self.next_id = 0
+        self.removed = 0
+        self._truth_to_id: dict[int, int] = {}       # oracle runs: true id -> landmark id
+        self.history: list[np.ndarray] = []
+        self.cov_history: list[np.ndarray] = []
+        self.assoc_history: list[np.ndarray] = []
+
+    # --- state access ---------------------------------------------------------------------
+    @property
+    def num_landmarks(self) -> int:
+        return len(self.ids)
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.ekf.x[:POSE_DIM]
+
+    def landmark_means(self) -> np.ndarray:
+        """(M, 2) landmark positions."""
+        return self.ekf.x[POSE_DIM:].reshape(-1, 2)
+
+    def landmark_covs(self) -> np.ndarray:
+        """(M, 2, 2) marginal landmark covariances."""
+        idx = POSE_DIM + 2 * np.arange(self.num_landmarks)[:, None] + np.arange(2)
+        return self.ekf.P[idx[:, :, None], idx[:, None, :]]
+
+    # --- measurement model on the full state (filterpy's HJacobian and Hx) -----------------
+    def h_jacobian(self, x: np.ndarray, slot: int) -> np.ndarray:
+        """H (2, n): d h / d state for landmark ``slot``, zero outside pose and that landmark."""
+        off = self.sensor.offset
+        cols = slice(POSE_DIM + 2 * slot, POSE_DIM + 2 * slot + 2)
+        lm = x[cols]
+        H = np.zeros((2, len(x)))
+        H[:, :POSE_DIM] = jacobian_pose(x[:POSE_DIM], lm, off)
+        H[:, cols] = jacobian_landmark(x[:POSE_DIM], lm, off)
+        return H
+
+    def hx(self, x: np.ndarray, slot: int) -> np.ndarray:
+        """h(x) (2,): expected (range, bearing) of landmark ``slot``."""
+        lm = x[POSE_DIM + 2 * slot : POSE_DIM + 2 * slot + 2]
+        return expected_measurement(x[:POSE_DIM], lm, self.sensor.offset)
+
+    def innovations(self, z: np.ndarray, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Innovation dz (K, 2) and its covariance S = H P H^T + R (K, 2, 2) of observation z (2,)
+        against the landmarks in ``slots`` (K,), all at once from the sparse blocks of H."""
+        x, P = self.ekf.x, self.ekf.P
+        pose = x[:POSE_DIM]
+        lm = self.landmark_means()[slots]
+        off = self.sensor.offset
+        Hp = jacobian_pose(pose, lm, off)                        # (K, 2, 3)
+        Hl = jacobian_landmark(pose, lm, off)                    # (K, 2, 2)
+        idx = POSE_DIM + 2 * np.asarray(slots)[:, None] + np.arange(2)   # (K, 2)
+        P_pl = np.moveaxis(P[:POSE_DIM][:, idx], 0, 1)           # (K, 3, 2) pose-landmark
+        P_ll = P[idx[:, :, None], idx[:, None, :]]               # (K, 2, 2)
+        cross = Hp @ P_pl @ np.swapaxes(Hl, -1, -2)
+        S = (Hp @ P[:POSE_DIM, :POSE_DIM] @ np.swapaxes(Hp, -1, -2) + cross
+             + np.swapaxes(cross, -1, -2) + Hl @ P_ll @ np.swapaxes(Hl, -1, -2) + self.R)
+        dz = measurement_residual(z, expected_measurement(pose, lm, off))
+        return dz, S
+
+    # --- the estimator interface ---------------------------------------------------------
+    def predict(self, control: np.ndarray) -> None:
+        control = np.asarray(control, dtype=float)
+        motion = self.params.motion
+        pose = self.pose.copy()
+        n = self.ekf.dim_x
+        F = np.eye(n)
+        F[:POSE_DIM, :POSE_DIM] = motion.jacobian_state(pose, control)
+        V = motion.jacobian_control(pose, control)
+        Q = np.zeros((n, n))
+        Q[:POSE_DIM, :POSE_DIM] = V @ motion.control_covariance(control) @ V.T
+        self.ekf.F, self.ekf.Q = F, Q
+        self.ekf.predict(u=control)
+        self._symmetrise()
+
+    def correct(self, z: np.ndarray) -> StepAssociations:
+        z = np.asarray(z, dtype=float).reshape(-1, 2)
+        n = len(z)
+        out = StepAssociations.none(n)
+        # Diagnostics: the best candidate's log-likelihood and squared Mahalanobis distance, to
+        # see how close true matches come to the threshold as S grows with the pose uncertainty.
+        best_ll, best_d2 = np.full(n, np.nan), np.full(n, np.nan)
+        candidates = np.arange(self.num_landmarks)   # the landmarks at the start of the step
+        if self.params.existence_counters and len(candidates):
+            z_hat = expected_measurement(self.pose, self.landmark_means(), self.sensor.offset)
+            self.counters -= self.sensor.in_field_of_view(z_hat).astype(int)
+        for i in range(n):
+            if len(candidates):
+                dz, S = self.innovations(z[i], candidates)
+                ll, d2 = gaussian_log_likelihood(dz, S), mahalanobis_squared(dz, S)
+                best_ll[i], best_d2[i] = ll.max(), d2.min()
+                choice = int(choose_landmark(ll, d2, self.criterion, self.params.min_likelihood,
+                                             self.gate))
+            else:
+                choice = NEW_LANDMARK
+            if choice == NEW_LANDMARK:
+                out.landmark_ids[i] = self._add_landmark(z[i])
+                out.is_new[i] = True
+            else:
+                slot = int(candidates[choice])
+                out.nis[i] = self._update(z[i], slot)
+                out.landmark_ids[i] = self.ids[slot]
+                self.counters[slot] += 2
+        if self.params.existence_counters:
+            self._prune()
+        out.extras = {"best_log_likelihood": best_ll, "best_mahalanobis2": best_d2}
+        self._record(out)
+        return out
+
+    def correct_known(self, z: np.ndarray, truth_ids: np.ndarray) -> StepAssociations:
+        """Oracle associations: observation i belongs to true landmark truth_ids[i]; the first
+        observation of a true landmark starts it, clutter (< 0) is ignored. No pruning here:
+        with oracle associations there is nothing spurious to prune."""
+        z = np.asarray(z, dtype=float).reshape(-1, 2)
+        truth_ids = np.asarray(truth_ids, dtype=int)
+        out = StepAssociations.none(len(z))
+        for i in range(len(z)):
+            t = int(truth_ids[i])
+            if t < 0:
+                continue
+            lid = self._truth_to_id.get(t)
+            if lid is None:
+                lid = self._add_landmark(z[i])
+                self._truth_to_id[t] = lid
+                out.is_new[i] = True
+            else:
+                slot = int(np.flatnonzero(self.ids == lid)[0])
+                out.nis[i] = self._update(z[i], slot)
+            out.landmark_ids[i] = lid
+        self._record(out)
+        return out
+
+    def estimate(self) -> Estimate:
+        return Estimate(self.pose.copy(), self.ekf.P[:POSE_DIM, :POSE_DIM].copy(), self.ids.copy(),
+                        self.landmark_means().copy(), self.landmark_covs())
+
+    def finish(self) -> FinalEstimate:
+        assoc = (np.concatenate(self.assoc_history) if self.assoc_history
+                 else np.zeros(0, dtype=int))
+        T = len(self.history)
+        return FinalEstimate(
+            np.array(self.history).reshape(T, POSE_DIM),
+            np.array(self.cov_history).reshape(T, POSE_DIM, POSE_DIM),
+            self.ids.copy(), self.landmark_means().copy(), self.landmark_covs(), assoc,
+            info={"association": self.criterion, "landmarks_started": self.next_id,
+                  "landmarks_removed": self.removed, "state_dim": int(self.ekf.dim_x)})
+
+    # --- internals -----------------------------------------------------------------------
+    def _update(self, z: np.ndarray, slot: int) -> float:
+        """filterpy's EKF update with landmark ``slot``; returns the NIS y^T S^-1 y."""
+        self.ekf.update(z, self.h_jacobian, self.hx, R=self.R, args=(slot,), hx_args=(slot,),
+                        residual=measurement_residual)
+        self.ekf.x[2] = wrap_angle(self.ekf.x[2])
+        self._symmetrise()
+        y = self.ekf.y
+        return float(y @ self.ekf.SI @ y)
+
+    def _add_landmark(self, z: np.ndarray) -> int:
+        """Append landmark m = h^-1(pose, z) to the state; returns its new id.
+
+        With Jx = d h^-1 / dpose (2, 3) and Jz = d h^-1 / dz (2, 2)::
+
+            P_mm = Jx P_pp Jx^T + Jz R Jz^T      (2, 2)
+            P_m* = Jx P[:3, :]                  (2, n)   cross-covariance with the old state
+        """
+        x, P = self.ekf.x, self.ekf.P
+        pose = x[:POSE_DIM]
+        off = self.sensor.offset
+        m = inverse_measurement(pose, z, off)
+        Jx = inverse_jacobian_pose(pose, z, off)
+        Jz = inverse_jacobian_measurement(pose, z, off)
+        P_mx = Jx @ P[:POSE_DIM, :]
+        P_mm = Jx @ P[:POSE_DIM, :POSE_DIM] @ Jx.T + Jz @ self.R @ Jz.T
+        n = len(x)
+        P_new = np.empty((n + 2, n + 2))
+        P_new[:n, :n] = P
+        P_new[n:, :n] = P_mx
+        P_new[:n, n:] = P_mx.T
+        P_new[n:, n:] = 0.5 * (P_mm + P_mm.T)
+        self.ekf.set_state(np.concatenate([x, m]), P_new)
+        lid = self.next_id
+        self.next_id += 1
+        self.ids = np.append(self.ids, lid)
+        self.counters = np.append(self.counters, 1)
+        return lid
+
+    def _prune(self) -> None:
+        """Remove landmarks whose existence counter fell below 0 (marginalise their rows/cols)."""
+        drop = self.counters < 0
+        if not np.any(drop):
+            return
+        keep_slot = ~drop
+        keep = np.concatenate([np.ones(POSE_DIM, dtype=bool), np.repeat(keep_slot, 2)])
+        self.ekf.set_state(self.ekf.x[keep], self.ekf.P[np.ix_(keep, keep)])
+        self.ids = self.ids[keep_slot]
+        self.counters = self.counters[keep_slot]
+        self.removed += int(drop.sum())
+
+    def _symmetrise(self) -> None:
+        self.ekf.P = 0.5 * (self.ekf.P + self.ekf.P.T)
+
+    def _record(self, out: StepAssociations) -> None:
+        self.history.append(self.pose.copy())
+        self.cov_history.append(self.ekf.P[:POSE_DIM, :POSE_DIM].copy())
+        self.assoc_history.append(np.asarray(out.landmark_ids, dtype=int).copy())
+
+
+__all__ = ["EKFSLAM", "SlamEKF"]

@@ -1,0 +1,381 @@
+"""EKF-SLAM on filterpy (estimators/ekf_slam.py) and the shared association rule."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from comparisons.logs.log import CLUTTER, Log
+from comparisons.metrics import align_rigid
+from estimators import SlamParams
+from estimators.association import NEW_LANDMARK, chi2_gate, choose_landmark
+from estimators.ekf_slam import EKFSLAM, SlamEKF
+from estimators.models import (
+    DifferentialDrive,
+    RangeBearingSensor,
+    expected_measurement,
+    gaussian_log_likelihood,
+    inverse_measurement,
+    jacobian_landmark,
+    mahalanobis_squared,
+    measurement_residual,
+    wrap_angle,
+)
+
+OFFSET = 30.0
+MOTION = DifferentialDrive(155.0, 0.35, 0.6)
+SENSOR = RangeBearingSensor(OFFSET, 200.0, math.radians(15.0), -2.09, 1.95)
+
+
+def make_params(**overrides) -> SlamParams:
+    base = SlamParams(motion=MOTION, sensor=SENSOR, start_pose=np.array([100.0, -50.0, 0.4]),
+                      start_cov=np.diag([25.0, 16.0, 1e-3]))
+    return base.replace(**overrides)
+
+
+def numeric_jacobian(f, x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    x = np.asarray(x, dtype=float)
+    cols = []
+    for j in range(len(x)):
+        d = np.zeros_like(x)
+        d[j] = eps
+        diff = np.asarray(f(x + d)) - np.asarray(f(x - d))
+        cols.append(diff / (2 * eps))
+    return np.stack(cols, axis=-1)
+
+
+def with_landmarks(est: EKFSLAM, landmarks: np.ndarray) -> EKFSLAM:
+    """Start landmarks at the given positions through the estimator's own augmentation."""
+    for m in landmarks:
+        z = expected_measurement(est.pose, m, OFFSET)
+        est._add_landmark(z)
+    return est
+
+
+# --- association rule -------------------------------------------------------------------
+def test_chi2_gate_matches_closed_form_for_two_dof():
+    for p in (0.5, 0.9, 0.99):
+        assert chi2_gate(p, 2) == pytest.approx(-2.0 * math.log(1.0 - p), rel=1e-12)
+    with pytest.raises(ValueError):
+        chi2_gate(1.0)
+
+
+def test_choose_landmark_reference_numbers_pick_the_larger_variance_landmark():
+    # fastslam_seed_notes: (1500, 0) lies between L1 (1000, 0) and L2 (2000, 0) but is twice as
+    # likely to be L2, whose covariance is larger along the line of sight.
+    pose = np.array([-30.0, 0.0, 0.0])
+    lms = np.array([[500.0, -500.0], [1000.0, 0.0], [2000.0, 0.0]])
+    covs = np.array([np.diag([1e4, 1e4]), np.diag([1e4, 1e4]),
+                     [[4e4, -1e4], [-1e4, 4e4]]])
+    H = jacobian_landmark(pose, lms, OFFSET)
+    S = H @ covs @ np.swapaxes(H, -1, -2) + SENSOR.Q
+    z = np.array([1500.0, 0.0])
+    dz = measurement_residual(z, expected_measurement(pose, lms, OFFSET))
+    ll, d2 = gaussian_log_likelihood(dz, S), mahalanobis_squared(dz, S)
+    assert np.exp(ll[2]) / np.exp(ll[1]) == pytest.approx(4.1909e-4 / 2.0848e-4, rel=1e-3)
+    assert choose_landmark(ll, d2, "likelihood", 1e-4, 9.0) == 2
+    # above the best likelihood: a new landmark
+    assert choose_landmark(ll, d2, "likelihood", 1e-3, 9.0) == NEW_LANDMARK
+    assert choose_landmark(ll, d2, "mahalanobis", 1e-3, chi2_gate(0.99)) == np.argmin(d2)
+    assert choose_landmark(ll, d2, "mahalanobis", 1e-3, d2.min() * 0.99) == NEW_LANDMARK
+
+
+def test_choose_landmark_broadcasts_and_handles_no_candidates():
+    rng = np.random.default_rng(1)
+    ll = rng.normal(-5, 2, size=(7, 4))
+    d2 = rng.uniform(0, 12, size=(7, 4))
+    got = choose_landmark(ll, d2, "likelihood", math.exp(-5.0), 9.0)
+    for p in range(7):
+        expect = int(np.argmax(ll[p])) if ll[p].max() >= -5.0 else NEW_LANDMARK
+        assert got[p] == expect
+    got = choose_landmark(ll, d2, "mahalanobis", 1.0, 4.0)
+    for p in range(7):
+        assert got[p] == (int(np.argmin(d2[p])) if d2[p].min() <= 4.0 else NEW_LANDMARK)
+    assert choose_landmark(np.zeros(0), np.zeros(0), "likelihood", 1e-3, 9.0) == NEW_LANDMARK
+    with pytest.raises(ValueError):
+        choose_landmark(ll, d2, "nearest", 1e-3, 9.0)
+
+
+# --- filter mechanics -------------------------------------------------------------------
+def test_one_correction_equals_the_update_written_out_by_hand():
+    est = with_landmarks(EKFSLAM(make_params(), np.random.default_rng(0)),
+                         np.array([[900.0, 300.0], [400.0, 700.0]]))
+    est.predict(np.array([40.0, 55.0]))
+    x0, P0 = est.ekf.x.copy(), est.ekf.P.copy()
+    # a measurement close to landmark 1 (slot 1)
+    x, y, th = x0[:3]
+    mx, my = x0[5], x0[6]
+    z = np.array([math.hypot(mx - x - OFFSET * math.cos(th), my - y - OFFSET * math.sin(th)) + 20,
+                  0.0])
+    z[1] = math.atan2(my - y - OFFSET * math.sin(th), mx - x - OFFSET * math.cos(th)) - th + 0.05
+    out = est.correct(z[None, :])
+    assert out.landmark_ids[0] == est.ids[1] and not out.is_new[0]
+
+    # by hand: h, H for landmark 1, S, K, Joseph form
+    sx, sy = x + OFFSET * math.cos(th), y + OFFSET * math.sin(th)
+    dx, dy = mx - sx, my - sy
+    q = dx * dx + dy * dy
+    r = math.sqrt(q)
+    h = np.array([r, math.atan2(dy, dx) - th])
+    ds = OFFSET * np.array([-math.sin(th), math.cos(th)])  # d(sensor)/d(theta)
+    H = np.zeros((2, 7))
+    H[0, 0], H[0, 1] = -dx / r, -dy / r
+    H[1, 0], H[1, 1] = dy / q, -dx / q
+    H[0, 2] = -(dx * ds[0] + dy * ds[1]) / r
+    H[1, 2] = -(-dy * ds[0] + dx * ds[1]) / q - 1.0
+    H[0, 5], H[0, 6] = dx / r, dy / r
+    H[1, 5], H[1, 6] = -dy / q, dx / q
+    R = np.diag([200.0**2, math.radians(15.0) ** 2])
+    S = H @ P0 @ H.T + R
+    K = P0 @ H.T @ np.linalg.inv(S)
+    y_ = z - h
+    y_[1] = (y_[1] + math.pi) % (2 * math.pi) - math.pi
+    x1 = x0 + K @ y_
+    A = np.eye(7) - K @ H
+    P1 = A @ P0 @ A.T + K @ R @ K.T
+    np.testing.assert_allclose(est.ekf.x, x1, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(est.ekf.P, P1, rtol=1e-9, atol=1e-9)
+    assert out.nis[0] == pytest.approx(y_ @ np.linalg.solve(S, y_), rel=1e-9)
+
+
+def test_grown_filter_matches_filter_built_at_the_larger_size():
+    est = with_landmarks(EKFSLAM(make_params(), np.random.default_rng(0)),
+                         np.array([[900.0, 300.0], [400.0, 700.0]]))
+    grown = est.ekf
+    built = SlamEKF(MOTION, grown.x.copy(), grown.P.copy())  # constructed with dim_x = 7
+    assert grown.dim_x == built.dim_x == 7
+    for name in ("_I", "F", "Q", "K", "x_prior", "P_prior", "x_post", "P_post"):
+        assert np.shape(getattr(grown, name)) == np.shape(getattr(built, name)), name
+
+    def run(ekf: SlamEKF) -> None:
+        est.ekf = ekf                       # drive both through the same estimator code
+        est.predict(np.array([30.0, 42.0]))
+        est._update(np.array([700.0, 0.3]), 0)
+        est._update(np.array([600.0, 1.1]), 1)
+
+    run(grown)
+    run(built)
+    np.testing.assert_allclose(grown.x, built.x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(grown.P, built.P, rtol=1e-12, atol=1e-12)
+
+
+def test_marginalising_a_landmark_keeps_the_rest_of_the_gaussian():
+    est = with_landmarks(EKFSLAM(make_params(), np.random.default_rng(0)),
+                         np.array([[900.0, 300.0], [400.0, 700.0], [-200.0, 500.0]]))
+    est.predict(np.array([30.0, 42.0]))
+    est._update(np.array([700.0, 0.3]), 0)
+    x, P = est.ekf.x.copy(), est.ekf.P.copy()
+    ids = est.ids.copy()
+    est.counters[:] = [3, -1, 2]
+    est._prune()
+    keep = np.r_[0:5, 7:9]
+    np.testing.assert_array_equal(est.ids, ids[[0, 2]])
+    np.testing.assert_array_equal(est.ekf.x, x[keep])
+    np.testing.assert_array_equal(est.ekf.P, P[np.ix_(keep, keep)])
+    assert est.ekf._I.shape == (7, 7) and est.ekf.dim_x == 7
+    est.predict(np.array([10.0, 10.0]))
+    est._update(np.array([650.0, -0.2]), 1)  # still runs at the new size
+    assert est.ekf.P.shape == (7, 7)
+
+
+def test_augmentation_covariance_is_the_linearised_inverse_measurement():
+    est = with_landmarks(EKFSLAM(make_params(), np.random.default_rng(0)),
+                         np.array([[900.0, 300.0]]))
+    est.predict(np.array([30.0, 42.0]))
+    est._update(np.array([800.0, 0.1]), 0)
+    x0, P0 = est.ekf.x.copy(), est.ekf.P.copy()
+    z = np.array([1200.0, -0.7])
+    est._add_landmark(z)
+    n = len(x0)
+
+    def augmented(v: np.ndarray) -> np.ndarray:
+        return np.concatenate([v[:n], inverse_measurement(v[:3], v[n:], OFFSET)])
+
+    J = numeric_jacobian(augmented, np.concatenate([x0, z]))  # (n+2, n+2) by finite differences
+    C = np.zeros((n + 2, n + 2))
+    C[:n, :n] = P0
+    C[n:, n:] = SENSOR.Q
+    expect = J @ C @ J.T
+    np.testing.assert_allclose(est.ekf.P, expect, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(est.ekf.x[n:], inverse_measurement(x0[:3], z, OFFSET))
+
+
+def test_full_state_jacobians_match_finite_differences():
+    est = with_landmarks(EKFSLAM(make_params(), np.random.default_rng(0)),
+                         np.array([[900.0, 300.0], [400.0, 700.0]]))
+    x = est.ekf.x.copy()
+    for slot in (0, 1):
+        num = numeric_jacobian(lambda v, s=slot: est.hx(v, s), x)
+        np.testing.assert_allclose(est.h_jacobian(x, slot), num, rtol=1e-6, atol=1e-9)
+    # F set by predict is the Jacobian of the full-state transition
+    u = np.array([35.0, 60.0])
+
+    def transition(v: np.ndarray) -> np.ndarray:
+        out = v.copy()
+        out[:3] = MOTION.move(v[:3], u)
+        return out
+
+    est.predict(u)
+    np.testing.assert_allclose(est.ekf.F, numeric_jacobian(transition, x), rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(est.ekf.x, transition(x), rtol=0, atol=1e-12)
+
+
+def test_vectorised_innovation_covariance_equals_h_p_ht_plus_r():
+    est = with_landmarks(EKFSLAM(make_params(), np.random.default_rng(0)),
+                         np.array([[900.0, 300.0], [400.0, 700.0], [-300.0, 200.0]]))
+    est.predict(np.array([30.0, 42.0]))
+    est._update(np.array([800.0, 0.1]), 0)  # correlate everything
+    z = np.array([700.0, 0.5])
+    dz, S = est.innovations(z, np.arange(3))
+    for k in range(3):
+        H = est.h_jacobian(est.ekf.x, k)
+        np.testing.assert_allclose(S[k], H @ est.ekf.P @ H.T + SENSOR.Q, rtol=1e-12)
+        np.testing.assert_allclose(dz[k], measurement_residual(z, est.hx(est.ekf.x, k)))
+
+
+def test_heading_stays_wrapped_across_pi():
+    est = EKFSLAM(make_params(start_pose=np.array([0.0, 0.0, math.pi - 0.01])),
+                  np.random.default_rng(0))
+    est.predict(np.array([-10.0, 10.0]))  # turns left by 20/155 rad
+    assert -math.pi <= est.pose[2] < math.pi
+    assert est.pose[2] == pytest.approx(wrap_angle(math.pi - 0.01 + 20.0 / 155.0))
+
+
+# --- existence counters -----------------------------------------------------------------
+def test_existence_counters_prune_unseen_landmarks_in_view_and_ids_are_not_reused():
+    est = EKFSLAM(make_params(start_pose=np.zeros(3), start_cov=np.diag([1e-6, 1e-6, 1e-9])),
+                  np.random.default_rng(0))
+    ahead, behind = np.array([1000.0, 0.0]), np.array([-1000.0, 0.0])  # behind: out of view
+    z = expected_measurement(est.pose, np.stack([ahead, behind]), OFFSET)
+    first = est.correct(z)
+    assert first.is_new.all() and list(first.landmark_ids) == [0, 1]
+    assert list(est.counters) == [1, 1]
+    est.correct(np.zeros((0, 2)))          # ahead: 1 - 1 = 0, kept; behind not in view
+    assert list(est.ids) == [0, 1] and list(est.counters) == [0, 1]
+    est.correct(np.zeros((0, 2)))          # ahead: -1, removed
+    assert list(est.ids) == [1]
+    again = est.correct(expected_measurement(est.pose, ahead, OFFSET)[None, :])
+    assert again.is_new[0] and again.landmark_ids[0] == 2   # a new id, never 0 again
+    seen = est.correct(expected_measurement(est.pose, ahead, OFFSET)[None, :])
+    assert seen.landmark_ids[0] == 2 and est.counters[list(est.ids).index(2)] == 1 - 1 + 2
+
+    off = EKFSLAM(make_params(start_pose=np.zeros(3), existence_counters=False),
+                  np.random.default_rng(0))
+    off.correct(z)
+    for _ in range(3):
+        off.correct(np.zeros((0, 2)))
+    assert list(off.ids) == [0, 1]
+
+
+# --- simulated runs: oracle and own association -----------------------------------------
+def simulated_log(seed: int = 3, steps: int = 120, clutter: float = 0.3) -> Log:
+    """A small noisy run around six landmarks, with true associations and some clutter."""
+    rng = np.random.default_rng(seed)
+    landmarks = np.array([[0.0, 1500.0], [1500.0, 0.0], [0.0, -1500.0], [-1500.0, 0.0],
+                          [900.0, 900.0], [-900.0, -900.0]])
+    sensor = RangeBearingSensor(OFFSET, 40.0, math.radians(2.0), -2.0, 2.0, max_range=2500.0)
+    motion = DifferentialDrive(155.0, 0.05, 0.1)
+    pose = np.array([0.0, -700.0, 0.0])
+    true_controls = np.tile([53.4, 66.6], (steps, 1))  # a circle of radius 700 about 0, 1.6 times
+    controls, poses, obs, ids, starts = [], [], [], [], [0]
+    for u in true_controls:
+        pose = motion.move(pose, u)
+        poses.append(pose)
+        controls.append(motion.sample_controls(u, 1, rng)[0])
+        z_hat = expected_measurement(pose, landmarks, OFFSET)
+        vis = np.flatnonzero(sensor.in_field_of_view(z_hat))
+        z = z_hat[vis] + rng.standard_normal((len(vis), 2)) * [40.0, math.radians(2.0)]
+        t = list(vis)
+        if rng.random() < clutter:
+            z = np.vstack([z, [rng.uniform(300, 2000), rng.uniform(-2, 2)]])
+            t.append(CLUTTER)
+        z[:, 1] = wrap_angle(z[:, 1])
+        obs.append(z)
+        ids.extend(t)
+        starts.append(starts[-1] + len(z))
+    poses_arr = np.array(poses)
+    return Log(name="sim", length_unit="mm", timestamps=np.arange(steps, dtype=float),
+               controls=np.array(controls), obs_start=np.array(starts), obs_z=np.vstack(obs),
+               motion=motion, sensor=sensor, start_pose=np.array([0.0, -700.0, 0.0]),
+               start_cov=np.diag([1e-6, 1e-6, 1e-9]), truth_xy=poses_arr[:, :2],
+               truth_heading=poses_arr[:, 2], truth_point="centre", landmarks=landmarks,
+               landmark_ids=np.arange(len(landmarks)), truth_ids=np.array(ids))
+
+
+def test_oracle_uses_exactly_the_true_associations():
+    from comparisons.runner import run_estimator
+
+    log = simulated_log()
+    trace = run_estimator(log, "ekf", SlamParams.from_log(log), np.random.default_rng(0),
+                          oracle=True)
+    truth = log.truth_ids
+    assert np.all(trace.associations[truth == CLUTTER] == -1)
+    real = truth >= 0
+    # one estimator id per true landmark and vice versa
+    pairs = set(zip(truth[real].tolist(), trace.associations[real].tolist(), strict=True))
+    assert len(pairs) == len({t for t, _ in pairs}) == len({a for _, a in pairs})
+    assert np.all(np.isnan(trace.nis[trace.is_new | ~real]))
+    assert np.all(np.isfinite(trace.nis[real & ~trace.is_new]))
+    final = trace.final
+    assert len(final.landmarks) == len(np.unique(truth[real]))
+    # The map is right up to the gauge (the heading drifts a few degrees before the first
+    # landmarks pin it): compare after the trajectory's rigid alignment.
+    tf = align_rigid(final.trajectory[:, :2], log.truth_xy)
+    for t, lid in dict(pairs).items():
+        k = list(final.landmark_ids).index(lid)
+        assert np.linalg.norm(tf.apply(final.landmarks[k]) - log.landmarks[t]) < 50.0
+    np.testing.assert_array_equal(final.associations, trace.associations)
+
+
+def test_own_association_recovers_the_true_associations_on_a_clean_simulation():
+    from comparisons.runner import run_estimator
+
+    # The Mahalanobis gate, wide enough that no true match falls outside it by chance. (The
+    # likelihood threshold equivalent to the lecture's 0.001 rejects true matches here, as S
+    # includes the pose uncertainty, and starts duplicates.)
+    log = simulated_log(clutter=0.0)
+    for criterion in ("mahalanobis",):
+        params = SlamParams.from_log(log, association=criterion, gate_probability=0.9999)
+        trace = run_estimator(log, "ekf", params, np.random.default_rng(0))
+        truth = log.truth_ids
+        pairs = set(zip(truth.tolist(), trace.associations.tolist(), strict=True))
+        assert len(pairs) == len(np.unique(truth)) == len({a for _, a in pairs}), criterion
+        err = np.linalg.norm(trace.final.trajectory[:, :2] - log.truth_xy, axis=1)
+        assert err.max() < 200.0, criterion
+
+
+# --- the real Lego log --------------------------------------------------------------------
+def test_covariance_stays_symmetric_positive_definite_over_the_lego_run(lego_log):
+    est = EKFSLAM(SlamParams.from_log(lego_log), np.random.default_rng(0))
+    for k in range(lego_log.num_steps):
+        est.predict(lego_log.controls[k])
+        est.correct(lego_log.observations(k))
+        P = est.ekf.P
+        np.testing.assert_array_equal(P, P.T)
+        assert np.linalg.eigvalsh(P).min() > 0.0, k
+        assert -math.pi <= est.pose[2] < math.pi
+
+
+@pytest.mark.slow
+def test_lego_must_show(lego_log):
+    """The lecture's noise (600 mm, 45 deg) with the Mahalanobis gate and no pruning: the issue's
+    must-show (ATE <= 70 mm, 6 landmarks, 0 spurious); the shared defaults (200 mm, 15 deg,
+    likelihood 0.001, existence counters) also find the six cylinders and nothing spurious."""
+    import dataclasses
+
+    from comparisons.metrics.evaluate import evaluate
+    from comparisons.runner import run_estimator
+
+    lecture = dataclasses.replace(lego_log.sensor, sigma_range=600.0,
+                                  sigma_bearing=math.radians(45.0))
+    runs = {
+        "lecture": SlamParams.from_log(lego_log, sensor=lecture, association="mahalanobis",
+                                       existence_counters=False),
+        "defaults": SlamParams.from_log(lego_log),
+    }
+    for label, params in runs.items():
+        m = evaluate(lego_log, run_estimator(lego_log, "ekf", params, np.random.default_rng(0)))
+        assert m["landmarks"] == 6 and m["spurious"] == 0 and m["duplicates"] == 0, (label, m)
+        assert m["ate_rmse"] <= (70.0 if label == "lecture" else 80.0), (label, m)
