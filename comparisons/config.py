@@ -147,7 +147,11 @@ def build_params(log: Any, cfg: RunConfig, estimator: str, **cli: Any) -> SlamPa
                  **{k: v for k, v in cli.items() if v is not None}}
     if "robust_kernel" in overrides and overrides["robust_kernel"] is not None:
         overrides["robust_kernel"] = float(overrides["robust_kernel"])
-    # the log's likelihood threshold stays unless [params] min_likelihood overrides it
-    params = SlamParams.from_log(dataclasses.replace(log, sensor=sensor, motion=motion)
-                                 if (cfg.sensor or cfg.motion) else log)
+    params = SlamParams.from_log(log).replace(sensor=sensor, motion=motion)
+    if sensor != log.sensor:
+        # A density threshold means a Mahalanobis radius only together with its noise: keep the
+        # log's radius when the noise changes (the peak density scales with 1 / sqrt(det Q)).
+        scale = (log.sensor.sigma_range * log.sensor.sigma_bearing
+                 / (sensor.sigma_range * sensor.sigma_bearing))
+        params = params.replace(min_likelihood=params.min_likelihood * scale)
     return params.replace(**overrides)

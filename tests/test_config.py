@@ -32,7 +32,9 @@ particles = 10
     assert p.sensor.sigma_range == 600.0 and p.sensor.offset == 30.0
     assert build_params(lego_log, cfg, "ekf").particles == 50
     assert build_params(lego_log, cfg, "ekf", particles=7).particles == 7
-    assert p.min_likelihood == 0.001
+    # the threshold keeps its Mahalanobis radius when the noise changes: 0.001 at 200 mm
+    assert p.min_likelihood == pytest.approx(0.001 / 3)
+    assert build_params(lego_log, load_config(None), "ekf").min_likelihood == 0.001
 
 
 @pytest.mark.parametrize("text, key", [
