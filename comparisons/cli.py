@@ -15,6 +15,11 @@ from .errors import InputError
 # (command, module under comparisons.commands, one-line help)
 COMMANDS: list[tuple[str, str, str]] = [
     ("run", "run", "run estimators on a log and write metrics, trajectories and a report"),
+    ("validate-ekf", "validate_ekf", "replay FastSLAM's landmark EKF updates through filterpy"),
+    ("bench", "bench", "FastSLAM milliseconds per step at 25 to 10000 particles"),
+    ("simulate", "simulate", "generate a simulated log of a scenario (data/scenarios)"),
+    ("report", "report", "rebuild report.html and summary.md from saved results"),
+    ("sweep", "sweep", "run a resumable Monte Carlo sweep (local processes or Dask) and report"),
 ]
 
 

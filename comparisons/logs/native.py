@@ -1,0 +1,511 @@
+"""The project's own log format: a folder with ``manifest.toml`` and plain-text tables.
+
+The format is documented exactly in ``data/README.md``. In short::
+
+    manifest.toml      format, version, name, length unit, motion model, sensor, start, counts, files
+    steps.txt          step t u_1 ... u_k            (one row per step, steps 0..T-1 in order)
+    observations.txt   step range bearing [truth_id] (grouped by step, steps non-decreasing)
+    truth.txt          step x y theta                (optional; one row per step, nan = unknown)
+    landmarks.txt      id x y                        (optional; true landmarks)
+
+Floats are written with ``repr(float)`` (the shortest text that reads back as the same double), so
+:func:`write_native` followed by :func:`read_native` reproduces every array bit for bit. Every
+problem in a table is a :class:`LogFormatError` naming the file and line; a bad manifest value is a
+:class:`ConfigError` naming the key (a TOML syntax error is a LogFormatError with its line).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from comparisons.errors import ConfigError, LogFormatError
+from estimators.models import MotionModel, RangeBearingSensor, motion_model_from_dict
+from estimators.models.motion import MOTION_MODELS
+
+from .log import CLUTTER, UNKNOWN, Log
+from .textio import read_lines
+
+FORMAT_NAME = "slam-compare-log"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.toml"
+DEFAULT_FILES = {"steps": "steps.txt", "observations": "observations.txt",
+                 "truth": "truth.txt", "landmarks": "landmarks.txt"}
+CONTROL_NAMES = {"differential_drive": ("l", "r"), "odometry_increment": ("dx", "dy", "dtheta")}
+# Keys of ``info`` that describe where a log was read from; the reader sets them itself.
+READER_INFO_KEYS = ("format", "path")
+
+
+def is_native_folder(folder: Path) -> bool:
+    return (Path(folder) / MANIFEST).is_file()
+
+
+# --------------------------------------------------------------------------------------- writing
+
+def _f(value: float) -> str:
+    """repr of a double: shortest text that parses back to the same bits ('nan', 'inf' too)."""
+    return repr(float(value))
+
+
+def _toml_key(key: str) -> str:
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key, ensure_ascii=False)
+
+
+def _toml_value(value: Any) -> str | None:
+    """A TOML literal for value, or None for a value TOML cannot hold (None is skipped)."""
+    if value is None:
+        return None
+    if isinstance(value, bool | np.bool_):
+        return "true" if value else "false"
+    if isinstance(value, int | np.integer):
+        return str(int(value))
+    if isinstance(value, float | np.floating):
+        return _f(value)
+    if isinstance(value, str):
+        return json.dumps(value, ensure_ascii=False)  # JSON string escapes are valid TOML
+    if isinstance(value, Path):
+        return json.dumps(str(value), ensure_ascii=False)
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if isinstance(value, list | tuple):
+        items = [_toml_value(v) for v in value]
+        return "[" + ", ".join(i for i in items if i is not None) + "]"
+    if isinstance(value, dict):
+        items = [(k, _toml_value(v)) for k, v in value.items()]
+        return "{" + ", ".join(f"{_toml_key(str(k))} = {v}" for k, v in items if v is not None) + "}"
+    return json.dumps(str(value), ensure_ascii=False)
+
+
+def _toml_table(name: str | None, entries: dict[str, Any]) -> list[str]:
+    lines = [] if name is None else ["", f"[{name}]"]
+    for key, value in entries.items():
+        text = _toml_value(value)
+        if text is not None:
+            lines.append(f"{_toml_key(key)} = {text}")
+    return lines
+
+
+def _write_table(path: Path, header: str, columns: list[list[str]]) -> None:
+    rows = [" ".join(cells) for cells in zip(*columns, strict=True)] if columns else []
+    path.write_text("\n".join([f"# {header}", *rows]) + "\n", encoding="utf-8")
+
+
+def _floats(values: np.ndarray) -> list[str]:
+    return [repr(v) for v in np.asarray(values, dtype=float).tolist()]
+
+
+def _ints(values: np.ndarray) -> list[str]:
+    return [str(v) for v in np.asarray(values).astype(np.int64).tolist()]
+
+
+def write_native(log: Log, folder: str | Path) -> Path:
+    """Write ``log`` as a native log folder (created if needed; our files are overwritten).
+
+    Arrays are written with repr-exact floats, so ``read_native`` gives back identical arrays.
+    ``info`` goes to the manifest's ``[info]`` table (TOML has no null: None values are left out).
+    """
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise LogFormatError(folder, "exists and is not a folder")
+    folder.mkdir(parents=True, exist_ok=True)
+    T = log.num_steps
+    steps = np.arange(T)
+    has_xy = log.truth_xy is not None
+    has_heading = log.truth_heading is not None
+    files = {"steps": DEFAULT_FILES["steps"], "observations": DEFAULT_FILES["observations"]}
+    if has_xy or has_heading:
+        files["truth"] = DEFAULT_FILES["truth"]
+    if log.landmarks is not None:
+        files["landmarks"] = DEFAULT_FILES["landmarks"]
+
+    names = CONTROL_NAMES.get(log.motion.name,
+                              tuple(f"u{i}" for i in range(log.motion.control_dim)))
+    _write_table(folder / files["steps"], "step t " + " ".join(names),
+                 [_ints(steps), _floats(log.timestamps)]
+                 + [_floats(log.controls[:, j]) for j in range(log.motion.control_dim)])
+
+    obs_cols = [_ints(log.obs_step), _floats(log.obs_z[:, 0]), _floats(log.obs_z[:, 1])]
+    header = "step range bearing"
+    if log.truth_ids is not None:
+        obs_cols.append(_ints(log.truth_ids))
+        header += f" truth_id  (truth_id {CLUTTER} = clutter, {UNKNOWN} = unknown)"
+    _write_table(folder / files["observations"], header, obs_cols)
+
+    if "truth" in files:
+        xy = log.truth_xy if has_xy else np.full((T, 2), np.nan)
+        th = log.truth_heading if has_heading else np.full(T, np.nan)
+        _write_table(folder / files["truth"], f"step x y theta  (truth point: {log.truth_point})",
+                     [_ints(steps), _floats(xy[:, 0]), _floats(xy[:, 1]), _floats(th)])
+    num_landmarks = 0
+    if log.landmarks is not None:
+        num_landmarks = len(log.landmarks)
+        ids = log.landmark_ids if log.landmark_ids is not None else np.arange(num_landmarks)
+        _write_table(folder / files["landmarks"], "id x y",
+                     [_ints(ids), _floats(log.landmarks[:, 0]), _floats(log.landmarks[:, 1])])
+
+    top: dict[str, Any] = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "name": log.name,
+                           "length_unit": log.length_unit, "truth_point": log.truth_point}
+    if log.min_likelihood is not None:
+        top["min_likelihood"] = float(log.min_likelihood)
+    start: dict[str, Any] = {}
+    if log.start_pose is not None:
+        start["pose"] = np.asarray(log.start_pose, dtype=float).tolist()
+    if log.start_cov is not None:
+        start["cov"] = np.asarray(log.start_cov, dtype=float).tolist()
+    lines = ["# slam-compare log manifest (format described in data/README.md)"]
+    lines += _toml_table(None, top)
+    lines += _toml_table("counts", {"steps": T, "observations": log.num_observations,
+                                    **({"landmarks": num_landmarks} if "landmarks" in files
+                                       else {})})
+    lines += _toml_table("files", files)
+    lines += _toml_table("truth", {"position": has_xy, "heading": has_heading,
+                                   "associations": log.truth_ids is not None})
+    lines += _toml_table("motion", log.motion.to_dict())
+    lines += _toml_table("sensor", log.sensor.to_dict())
+    if start:
+        lines += _toml_table("start", start)
+    info = {k: v for k, v in log.info.items() if k not in READER_INFO_KEYS}
+    if info:
+        lines += _toml_table("info", info)
+    (folder / MANIFEST).write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return folder
+
+
+# --------------------------------------------------------------------------------------- reading
+
+class _Manifest:
+    """Typed access to the manifest's keys; every problem is a ConfigError naming the key."""
+
+    def __init__(self, path: Path, data: dict[str, Any]) -> None:
+        self.path = path
+        self.data = data
+
+    def fail(self, key: str, message: str) -> ConfigError:
+        return ConfigError(self.path, key, message)
+
+    def section(self, name: str, allowed: tuple[str, ...] | None, required: bool) -> dict:
+        if name not in self.data:
+            if required:
+                raise self.fail(name, "missing table")
+            return {}
+        sec = self.data[name]
+        if not isinstance(sec, dict):
+            raise self.fail(name, "must be a table")
+        if allowed is not None:
+            for key in sec:
+                if key not in allowed:
+                    raise self.fail(f"{name}.{key}", f"unknown key; known: {', '.join(allowed)}")
+        return sec
+
+    def get(self, table: dict, prefix: str, key: str, kind: str, default: Any = ...) -> Any:
+        name = f"{prefix}.{key}" if prefix else key
+        if key not in table:
+            if default is ...:
+                raise self.fail(name, "missing key")
+            return default
+        value = table[key]
+        if kind == "str":
+            if not isinstance(value, str) or not value:
+                raise self.fail(name, f"must be a non-empty string, got {value!r}")
+        elif kind == "bool":
+            if not isinstance(value, bool):
+                raise self.fail(name, f"must be true or false, got {value!r}")
+        elif kind == "int":
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise self.fail(name, f"must be an integer, got {value!r}")
+        elif kind == "float":
+            value = self.number(name, value)
+        elif kind == "finite":
+            value = self.number(name, value)
+            if not math.isfinite(value):
+                raise self.fail(name, f"must be finite, got {value!r}")
+        return value
+
+    def number(self, name: str, value: Any) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.fail(name, f"must be a number, got {value!r}")
+        if isinstance(value, float) and math.isnan(value):
+            raise self.fail(name, "must not be nan")
+        return value
+
+    def matrix(self, table: dict, prefix: str, key: str, shape: tuple[int, ...]) -> np.ndarray:
+        name = f"{prefix}.{key}"
+        try:
+            arr = np.array(table[key], dtype=float)
+        except (TypeError, ValueError):
+            raise self.fail(name, f"must be a numeric array of shape {shape}") from None
+        if arr.shape != shape:
+            raise self.fail(name, f"must have shape {shape}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise self.fail(name, "values must be finite")
+        return arr
+
+
+def _load_manifest(path: Path) -> _Manifest:
+    if not path.is_file():
+        raise LogFormatError(path, "file not found")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise LogFormatError(path, f"not a text file ({exc.reason})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        msg = str(exc)
+        m = re.search(r"\(at line (\d+), column \d+\)", msg)
+        line = int(m.group(1)) if m else None
+        raise LogFormatError(path, f"invalid TOML: {msg}", line) from None
+    return _Manifest(path, data)
+
+
+def _parse_table(path: Path, kinds: str) -> tuple[list[np.ndarray], list[int]]:
+    """Rows of a table whose columns have the kinds in ``kinds``: 'i' integer, 'f' finite float,
+    'n' finite float or nan, 'r' finite float >= 0. Returns one array per column and line numbers."""
+    columns: list[list[Any]] = [[] for _ in kinds]
+    numbers: list[int] = []
+    n = len(kinds)
+    for line_no, line in read_lines(path):
+        if line.startswith("#"):
+            continue
+        tokens = line.split()
+        if len(tokens) != n:
+            raise LogFormatError(
+                path, f"expected {n} fields, got {len(tokens)} (truncated line?)", line_no)
+        for col, kind, tok in zip(columns, kinds, tokens, strict=True):
+            if kind == "i":
+                try:
+                    col.append(int(tok))
+                except ValueError:
+                    raise LogFormatError(path, f"not an integer: {tok!r}", line_no) from None
+                continue
+            try:
+                v = float(tok)
+            except ValueError:
+                raise LogFormatError(path, f"not a number: {tok!r}", line_no) from None
+            if math.isinf(v) or (math.isnan(v) and kind != "n"):
+                allowed = "finite or nan" if kind == "n" else "finite"
+                raise LogFormatError(path, f"value must be {allowed}, got {tok!r}", line_no)
+            if kind == "r" and v < 0:
+                raise LogFormatError(path, f"range must be >= 0, got {tok!r}", line_no)
+            col.append(v)
+        numbers.append(line_no)
+    arrays = [np.array(c, dtype=np.int64 if k == "i" else float) for c, k in zip(columns, kinds,
+                                                                               strict=True)]
+    return arrays, numbers
+
+
+def _check_step_rows(path: Path, steps: np.ndarray, lines: list[int], T: int) -> None:
+    """A per-step table: exactly steps 0..T-1, in order."""
+    for i, (s, line_no) in enumerate(zip(steps.tolist(), lines, strict=True)):
+        if not 0 <= s < T:
+            raise LogFormatError(path, f"unknown step index {s}: the log has steps 0..{T - 1}",
+                                 line_no)
+        if s != i:
+            raise LogFormatError(path, f"expected step {i} (one row per step, in order), "
+                                 f"got {s}", line_no)
+    if len(steps) != T:
+        raise LogFormatError(path, f"{len(steps)} rows, but the manifest's counts.steps is {T}")
+
+
+def _wrap_outside(angles: np.ndarray) -> np.ndarray:
+    """Wrap only angles outside [-pi, pi): wrapped values stay bit-identical."""
+    out = angles.copy()
+    bad = ~((out >= -math.pi) & (out < math.pi)) & np.isfinite(out)
+    out[bad] = (out[bad] + math.pi) % (2.0 * math.pi) - math.pi
+    return out
+
+
+def _file(m: _Manifest, folder: Path, files: dict, key: str, required: bool) -> Path | None:
+    name = m.get(files, "files", key, "str", None if not required else ...)
+    if name is None:
+        return None
+    if Path(name).is_absolute() or ".." in Path(name).parts:
+        raise m.fail(f"files.{key}", f"must be a file name inside the log folder, got {name!r}")
+    return folder / name
+
+
+def read_native(folder: str | Path) -> Log:
+    """Read a native log folder (see ``data/README.md``)."""
+    folder = Path(folder)
+    m = _load_manifest(folder / MANIFEST)
+    top_keys = ("format", "version", "name", "length_unit", "truth_point", "min_likelihood",
+                "counts", "files", "truth", "motion", "sensor", "start", "info")
+    for key in m.data:
+        if key not in top_keys:
+            raise m.fail(key, f"unknown key; known: {', '.join(top_keys)}")
+    fmt = m.get(m.data, "", "format", "str")
+    if fmt != FORMAT_NAME:
+        raise m.fail("format", f"must be {FORMAT_NAME!r}, got {fmt!r}")
+    version = m.get(m.data, "", "version", "int")
+    if version != FORMAT_VERSION:
+        raise m.fail("version", f"unsupported version {version}; this reader reads version "
+                     f"{FORMAT_VERSION}")
+    name = m.get(m.data, "", "name", "str")
+    length_unit = m.get(m.data, "", "length_unit", "str")
+    truth_point = m.get(m.data, "", "truth_point", "str", "centre")
+    if truth_point not in ("centre", "sensor"):
+        raise m.fail("truth_point", f"must be 'centre' or 'sensor', got {truth_point!r}")
+    min_likelihood = m.get(m.data, "", "min_likelihood", "finite", None)
+    if min_likelihood is not None:
+        min_likelihood = float(min_likelihood)
+        if min_likelihood <= 0:
+            raise m.fail("min_likelihood", f"must be > 0, got {min_likelihood!r}")
+
+    counts = m.section("counts", ("steps", "observations", "landmarks"), True)
+    files = m.section("files", tuple(DEFAULT_FILES), True)
+    truth = m.section("truth", ("position", "heading", "associations"), False)
+    T = m.get(counts, "counts", "steps", "int")
+    if T < 1:
+        raise m.fail("counts.steps", f"an empty log: must be >= 1, got {T}")
+    N = m.get(counts, "counts", "observations", "int")
+    if N < 0:
+        raise m.fail("counts.observations", f"must be >= 0, got {N}")
+    has_xy = m.get(truth, "truth", "position", "bool", False)
+    has_heading = m.get(truth, "truth", "heading", "bool", False)
+    has_assoc = m.get(truth, "truth", "associations", "bool", False)
+
+    motion = _read_motion(m)
+    sensor = _read_sensor(m)
+    start = m.section("start", ("pose", "cov"), False)
+    start_pose = m.matrix(start, "start", "pose", (3,)) if "pose" in start else None
+    start_cov = m.matrix(start, "start", "cov", (3, 3)) if "cov" in start else None
+    if start_cov is not None and (not np.allclose(start_cov, start_cov.T)
+                                  or np.any(np.linalg.eigvalsh(start_cov) <= 0)):
+        raise m.fail("start.cov", "must be symmetric positive definite")
+    info_raw = m.data.get("info", {})
+    if not isinstance(info_raw, dict):
+        raise m.fail("info", "must be a table")
+
+    # steps
+    steps_path = _file(m, folder, files, "steps", True)
+    k = motion.control_dim
+    cols, lines = _parse_table(steps_path, "if" + "f" * k)
+    if not lines:
+        raise LogFormatError(steps_path, "an empty log: no steps")
+    _check_step_rows(steps_path, cols[0], lines, T)
+    timestamps = cols[1]
+    controls = np.stack(cols[2:], axis=1) if k else np.zeros((T, 0))
+
+    # landmarks (before observations: truth ids are checked against them)
+    landmarks = landmark_ids = None
+    lm_path = _file(m, folder, files, "landmarks", False)
+    if lm_path is not None:
+        L = m.get(counts, "counts", "landmarks", "int")
+        (ids, lx, ly), lm_lines = _parse_table(lm_path, "iff")
+        if len(ids) != L:
+            raise LogFormatError(lm_path, f"{len(ids)} landmarks, but the manifest's "
+                                 f"counts.landmarks is {L}")
+        seen: set[int] = set()
+        for i, line_no in zip(ids.tolist(), lm_lines, strict=True):
+            if i < 0:
+                raise LogFormatError(lm_path, f"landmark id must be >= 0, got {i}", line_no)
+            if i in seen:
+                raise LogFormatError(lm_path, f"duplicate landmark id {i}", line_no)
+            seen.add(i)
+        landmarks, landmark_ids = np.stack([lx, ly], axis=1).reshape(-1, 2), ids
+    elif "landmarks" in counts:
+        raise m.fail("counts.landmarks", "given, but files.landmarks names no file")
+
+    # observations
+    obs_path = _file(m, folder, files, "observations", True)
+    cols, obs_lines = _parse_table(obs_path, "irf" + ("i" if has_assoc else ""))
+    obs_step = cols[0]
+    for i in range(len(obs_step)):
+        s = int(obs_step[i])
+        if not 0 <= s < T:
+            raise LogFormatError(obs_path, f"unknown step index {s}: the log has steps "
+                                 f"0..{T - 1}", obs_lines[i])
+        if i and s < obs_step[i - 1]:
+            raise LogFormatError(obs_path, f"step {s} after step {obs_step[i - 1]}: rows must be "
+                                 "grouped by step in order", obs_lines[i])
+    if len(obs_step) != N:
+        raise LogFormatError(obs_path, f"{len(obs_step)} observations, but the manifest's "
+                             f"counts.observations is {N}")
+    obs_z = np.stack([cols[1], _wrap_outside(cols[2])], axis=1).reshape(-1, 2)
+    obs_start = np.concatenate([[0], np.cumsum(np.bincount(obs_step, minlength=T))]).astype(
+        np.int64)
+    truth_ids = None
+    if has_assoc:
+        truth_ids = cols[3]
+        known = None if landmark_ids is None else set(landmark_ids.tolist())
+        for t, line_no in zip(truth_ids.tolist(), obs_lines, strict=True):
+            if t < UNKNOWN or (t >= 0 and known is not None and t not in known):
+                raise LogFormatError(obs_path, f"truth id {t} is no landmark id, {CLUTTER} "
+                                     f"(clutter) or {UNKNOWN} (unknown)", line_no)
+
+    # ground truth
+    truth_xy = truth_heading = None
+    truth_path = _file(m, folder, files, "truth", has_xy or has_heading)
+    if truth_path is not None:
+        (ts, tx, ty, tth), t_lines = _parse_table(truth_path, "innn")
+        _check_step_rows(truth_path, ts, t_lines, T)
+        for flag, key, arrays in ((has_xy, "position", (tx, ty)), (has_heading, "heading", (tth,))):
+            if not flag and any(np.any(np.isfinite(a)) for a in arrays):
+                bad = int(np.flatnonzero(np.any([np.isfinite(a) for a in arrays], axis=0))[0])
+                raise LogFormatError(truth_path, f"truth.{key} is false in the manifest, so "
+                                     "this column must be nan", t_lines[bad])
+        if has_xy:
+            truth_xy = np.stack([tx, ty], axis=1)
+        if has_heading:
+            truth_heading = _wrap_outside(tth)
+
+    info = {**info_raw, "format": "native", "path": str(folder)}
+    try:
+        return Log(name=name, length_unit=length_unit, timestamps=timestamps, controls=controls,
+                   obs_start=obs_start, obs_z=obs_z, motion=motion, sensor=sensor,
+                   start_pose=start_pose, start_cov=start_cov, truth_xy=truth_xy,
+                   truth_heading=truth_heading, truth_point=truth_point, landmarks=landmarks,
+                   landmark_ids=landmark_ids, truth_ids=truth_ids, min_likelihood=min_likelihood,
+                   info=info)
+    except ValueError as exc:  # the tables passed their own checks, so this is a bug or a gap
+        raise LogFormatError(folder, str(exc)) from None
+
+
+def _read_motion(m: _Manifest) -> MotionModel:
+    spec = m.section("motion", None, True)
+    model = m.get(spec, "motion", "model", "str")
+    if model not in MOTION_MODELS:
+        raise m.fail("motion.model", f"unknown motion model {model!r}; known: "
+                     f"{', '.join(sorted(MOTION_MODELS))}")
+    allowed = tuple(MOTION_MODELS[model].__dataclass_fields__)  # type: ignore[attr-defined]
+    for key, value in spec.items():
+        if key == "model":
+            continue
+        if key not in allowed:
+            raise m.fail(f"motion.{key}", f"unknown constant of {model}; known: "
+                         f"{', '.join(allowed)}")
+        v = m.get(spec, "motion", key, "finite")
+        if v < 0 or (key == "wheel_gauge" and v <= 0):
+            raise m.fail(f"motion.{key}", f"must be {'> 0' if key == 'wheel_gauge' else '>= 0'},"
+                         f" got {value!r}")
+    try:
+        return motion_model_from_dict(spec)
+    except TypeError as exc:
+        raise m.fail("motion", str(exc)) from None
+
+
+def _read_sensor(m: _Manifest) -> RangeBearingSensor:
+    keys = ("offset", "sigma_range", "sigma_bearing", "fov_min", "fov_max", "max_range")
+    sec = m.section("sensor", keys, True)
+    offset = m.get(sec, "sensor", "offset", "finite")
+    values = {"offset": offset}
+    for key in ("sigma_range", "sigma_bearing"):
+        v = m.get(sec, "sensor", key, "finite")
+        if v <= 0:
+            raise m.fail(f"sensor.{key}", f"must be > 0, got {v!r}")
+        values[key] = v
+    fov_min = m.get(sec, "sensor", "fov_min", "finite", -math.pi)
+    fov_max = m.get(sec, "sensor", "fov_max", "finite", math.pi)
+    if not -math.pi <= fov_min < fov_max <= math.pi:
+        raise m.fail("sensor.fov_min", "need -pi <= fov_min < fov_max <= pi, got "
+                     f"{fov_min!r}, {fov_max!r}")
+    max_range = m.get(sec, "sensor", "max_range", "float", math.inf)
+    if max_range <= 0:
+        raise m.fail("sensor.max_range", f"must be > 0, got {max_range!r}")
+    return RangeBearingSensor(**values, fov_min=fov_min, fov_max=fov_max, max_range=max_range)
