@@ -97,12 +97,20 @@ def test_association_scores():
     truth = np.array([5, 5, 7, 7, 5, CLUTTER, 7, UNKNOWN, 5])
     assoc = np.array([0, 0, 1, 1, 2, 3, 0, 0, 0])
     s = association_scores(assoc, truth, final_ids=np.array([0, 1, 2, 3]))
-    # labels: 0 -> 5, 1 -> 7, 2 -> 5, 3 -> clutter; of the 8 known: obs 0,1,2,3,4,5,8 correct
-    assert s["association_accuracy"] == pytest.approx(7 / 8)
+    # labels: 0 -> 5, 1 -> 7, 2 -> 5 (a duplicate: 0 is 5's primary), 3 -> clutter;
+    # of the 8 known: obs 0, 1, 2, 3, 5, 8 correct
+    assert s["association_accuracy"] == pytest.approx(6 / 8)
     assert s["false_new"] == 1          # landmark 2 started for true 5, which had landmark 0
     assert s["wrong_merges"] == 1       # obs 6 (true 7) put into landmark 0 (label 5)
     assert s["clutter_merged"] == 0
     assert s["clutter_landmarks"] == 1
+
+
+def test_one_landmark_per_observation_is_not_accurate():
+    truth = np.array([5, 5, 5, 7, 7, 7])
+    s = association_scores(np.arange(6), truth, final_ids=np.arange(6))
+    assert s["association_accuracy"] == pytest.approx(2 / 6)
+    assert s["false_new"] == 4
 
 
 def test_nees_of_consistent_samples_is_near_three():

@@ -1,11 +1,13 @@
 """Association accuracy against ground-truth correspondences.
 
 Each landmark id an estimator used is labelled with the true id seen most often among the
-observations associated with it (majority vote; CLUTTER counts as a label). Over the observations
-whose truth is known:
+observations associated with it (majority vote; CLUTTER counts as a label). Each true landmark's
+primary estimate is the estimated landmark holding most of its observations. Over the
+observations whose truth is known:
     association_accuracy  share of observations handled correctly: a landmark observation
-                          associated with an estimated landmark labelled with its true id; a clutter
-                          observation left unused or put into a landmark labelled CLUTTER
+                          associated with its true landmark's primary estimate (so observations
+                          that went into duplicates count as wrong); a clutter observation left
+                          unused or put into a landmark labelled CLUTTER
     false_new             observations that started a new estimated landmark although their true
                           landmark already had one (a duplicate was born)
     wrong_merges          landmark observations associated with an estimated landmark labelled with
@@ -33,6 +35,16 @@ def majority_labels(assoc: np.ndarray, truth: np.ndarray) -> dict[int, int]:
     return labels
 
 
+def primary_estimates(assoc: np.ndarray, truth: np.ndarray) -> dict[int, int]:
+    """True id -> the estimated id holding most of its observations (landmarks only)."""
+    out: dict[int, int] = {}
+    used = (assoc >= 0) & (truth >= 0)
+    for true_id in np.unique(truth[used]):
+        ids, counts = np.unique(assoc[used & (truth == true_id)], return_counts=True)
+        out[int(true_id)] = int(ids[np.argmax(counts)])
+    return out
+
+
 def association_scores(assoc: np.ndarray, truth: np.ndarray,
                        final_ids: np.ndarray) -> dict[str, float | int | None]:
     """Scores of an association sequence (N,) against the true ids (N,); see the module docstring."""
@@ -46,7 +58,10 @@ def association_scores(assoc: np.ndarray, truth: np.ndarray,
     labels = majority_labels(a, t)
     label = np.array([labels.get(int(i), UNKNOWN) if i >= 0 else UNKNOWN for i in a], dtype=int)
     is_clutter = t == CLUTTER
-    correct = np.where(is_clutter, (a < 0) | (label == CLUTTER), (a >= 0) & (label == t))
+    primary = primary_estimates(a, t)
+    is_primary = np.array([primary.get(int(tt)) == int(aa) for aa, tt in zip(a, t, strict=True)],
+                          dtype=bool)
+    correct = np.where(is_clutter, (a < 0) | (label == CLUTTER), (a >= 0) & is_primary)
 
     _, first = np.unique(a, return_index=True)
     starts = np.zeros(len(a), dtype=bool)
