@@ -1,0 +1,599 @@
+"""GTSAM full-SLAM smoother: iSAM2 online, batch Levenberg-Marquardt at the end, its own
+maximum-likelihood data association.
+
+Graph (plain statements, as in GTSAM's PlanarSLAMExample)::
+
+    X(0)            start pose, PriorFactorPose2 from params.start_pose / start_cov
+    X(k), k = 1..T  the pose after step k-1's control (one per step)
+    L(j)            landmark j (Point2), j the estimator's stable landmark id
+    BetweenFactorPose2(X(k-1), X(k))        odometry of step k-1
+    BearingRangeFactor2D(X(k), L(j))        observation of step k-1 (error [bearing, range])
+
+Sensor offset, exactly (option (a) of issue 5): the pose variables are **sensor poses**
+S = X * M, with X the robot-centre pose and M = Pose2(offset, 0, 0) the fixed mounting, so that
+GTSAM's own bearing-range factor (which measures from the pose's origin along its heading) is
+the shared measurement model with the offset. The odometry of the robot centre, dX, becomes
+dS = M^-1 dX M for the sensor, and its covariance is mapped with the adjoint of M^-1. Poses are
+converted back to robot centres in :meth:`estimate` and :meth:`finish`.
+
+Frames of the covariances. GTSAM expresses a Pose2's uncertainty (marginals, noise of a
+BetweenFactorPose2) in the pose's own tangent space: P Exp(xi), xi = (x_body, y_body, theta)
+(3,); the shared models use world-frame perturbations (x, y, theta) + delta. To first order
+``delta = W(theta) xi`` with ``W(theta) = blockdiag(R(theta), 1)`` (:func:`body_to_world`). The
+odometry noise (3, 3) in the Between factor's frame (the measured increment's tangent space) is
+``J M J^T`` with ``J = Ad(M^-1) W(dtheta)^T V`` (:func:`odometry_jacobian`), V = dg/du (3, k) of
+the motion model at the zero pose and M(u) (k, k) its control covariance, plus a small floor.
+
+Odometry floor. The differential-drive covariance V M V^T has rank 2 (two wheel controls for
+three pose dimensions) and is zero for a step without ticks (76 such steps in the Lego log):
+a singular Between noise makes the system indeterminate. ``diag(f_xy^2, f_xy^2, f_th^2)`` is
+added with f_xy = ODOMETRY_FLOOR * sigma_range, f_th = ODOMETRY_FLOOR * sigma_bearing (sensor
+sigmas so that the floor means the same in any length unit; 0.2 mm and 0.015 deg for the Lego
+robot); ``options["odometry_floor"] = (f_xy, f_th)`` sets it in absolute units. Much smaller
+floors make the odometry covariance so ill-conditioned that GTSAM reports an indeterminate
+system. The start-pose prior gets the same floor (so that a zero start covariance works).
+
+Association (per step, one iSAM2 update per step). ``predict`` only stores the odometry. In
+``correct``: the new pose is predicted as the current iSAM2 estimate of the last pose composed
+with the odometry mean (this is also its initial value), and its joint covariance with the
+candidate landmarks is the iSAM2 joint marginal of (last pose, landmarks)
+(``ISAM2.jointMarginalCovariance``) pushed through the odometry factor -- the joint marginal that
+iSAM2 would report after adding the odometry factor alone, without a second update. For each
+observation z and candidate landmark m, with H = [dh/dpose, dh/dm] (2, 5) of the shared model at
+the predicted sensor pose (offset 0) and Sigma (5, 5) the world-frame joint covariance::
+
+    S = H Sigma H^T + Q   (2, 2),   dz = z - h(pose, m) (bearing wrapped)
+
+and :func:`estimators.association.choose_landmark` (the EKF-SLAM's chooser) decides: most
+likely above ``min_likelihood`` ("likelihood") or nearest inside the chi-square gate
+("mahalanobis"); otherwise a new landmark is started at h^-1(pose, z). Candidates are the
+landmarks that existed (and were not pruned) at the step's start. Before the joint marginal, a
+cheap conservative pre-gate uses the marginals cached after the previous update:
+``S_bound = 2 (Hx Px Hx^T + Hm Pm Hm^T) + Q >= S`` (the cross-covariance can at most double the
+blocks), so ``dz^T S_bound^-1 dz <= dz^T S^-1 dz`` and no landmark that could pass the final rule
+is dropped (for "likelihood" the bound uses det S >= det Q). ``options["prefilter"] = False``
+turns it off.
+
+Existence counters (params.existence_counters, the EKF-SLAM's rule): a new landmark starts at 1,
+each step every landmark whose expected measurement is in the field of view loses 1, each match
+adds 2. A smoother cannot cheaply delete a variable, so a landmark whose counter falls below 0
+stays in the graph with its factors but is *pruned*: no longer a candidate, never reported in a
+map. Oracle runs (``correct_known``) do not prune.
+
+Robust kernel: params.robust_kernel (in sigmas of the whitened error) wraps the observation
+noise in a Huber m-estimator.
+
+Failures. GTSAM errors (RuntimeError from an indeterminate system, etc.) are caught and
+recorded with the step in ``info["failures"]``. A failed update is retried without that step's
+observation factors on a rebuilt iSAM2; if that fails too the run continues by dead reckoning
+and ``finish`` reports ``status = "failed at step k: ..."``. A failed batch solve falls back to
+the iSAM2 estimate with a status saying so.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L, X
+
+from .association import NEW_LANDMARK, chi2_gate, choose_landmark
+from .base import NO_LANDMARK, Estimate, Estimator, FinalEstimate, StepAssociations
+from .models import (
+    MotionModel,
+    expected_measurement,
+    gaussian_log_likelihood,
+    inverse_measurement,
+    jacobian_landmark,
+    jacobian_pose,
+    mahalanobis_squared,
+    measurement_residual,
+    wrap_angle,
+)
+from .params import SlamParams
+
+ODOMETRY_FLOOR = 1e-3  # odometry sigma floor, as a fraction of the sensor's sigmas (see above)
+RELINEARIZE_THRESHOLD = 0.01  # iSAM2 relinearises a variable whose update exceeds this many sigmas
+RELINEARIZE_SKIP = 10         # ... checked every this many updates (GTSAM's default)
+# Errors GTSAM raises through its Python bindings (indeterminate system -> RuntimeError, a key
+# missing from the Bayes tree -> IndexError, a bad value type -> ValueError).
+GTSAM_ERRORS = (RuntimeError, ValueError, IndexError)
+
+
+# --- frames ---------------------------------------------------------------------------------
+def body_to_world(theta: float) -> np.ndarray:
+    """W (3, 3) = blockdiag(R(theta), 1): a pose's tangent perturbation xi (body x, y, theta)
+    as a world-frame perturbation delta = W xi of (x, y, theta), to first order."""
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def mount(offset: float) -> gtsam.Pose2:
+    """M: the sensor's pose in the robot frame (offset ahead along the heading)."""
+    return gtsam.Pose2(offset, 0.0, 0.0)
+
+
+def sensor_pose(pose: np.ndarray, offset: float) -> gtsam.Pose2:
+    """S = X * M for a robot-centre pose (3,)."""
+    return gtsam.Pose2(float(pose[0]), float(pose[1]), float(pose[2])).compose(mount(offset))
+
+
+def robot_pose(S: gtsam.Pose2, offset: float) -> np.ndarray:
+    """The robot-centre pose (3,) of a sensor pose, X = S * M^-1, heading wrapped."""
+    x = S.compose(mount(offset).inverse())
+    return np.array([x.x(), x.y(), float(wrap_angle(x.theta()))])
+
+
+def robot_world_to_sensor_tangent(theta: float, offset: float) -> np.ndarray:
+    """J (3, 3): a world-frame perturbation delta of the robot-centre pose (heading theta) as the
+    tangent perturbation xi of the sensor pose, xi = J delta (S' = S Exp(xi))."""
+    return mount(offset).inverse().AdjointMap() @ body_to_world(theta).T
+
+
+def sensor_tangent_to_robot_world(theta: float, offset: float) -> np.ndarray:
+    """J (3, 3): a tangent perturbation eta of the sensor pose (heading theta) as the world-frame
+    perturbation delta = J eta of the robot-centre pose."""
+    return body_to_world(theta) @ mount(offset).AdjointMap()
+
+
+def odometry_jacobian(motion: MotionModel, control: np.ndarray, offset: float) -> np.ndarray:
+    """J (3, k): d xi / d u, the control's effect on the sensor-pose increment dS = M^-1 dX M in
+    the tangent space of the measured increment (the frame of GTSAM's Between noise)."""
+    d = motion.relative_motion(control)
+    V = motion.jacobian_control(np.zeros(3), control)
+    return mount(offset).inverse().AdjointMap() @ body_to_world(float(d[2])).T @ V
+
+
+def odometry_factor_terms(motion: MotionModel, control: np.ndarray, offset: float,
+                          floor: tuple[float, float]) -> tuple[gtsam.Pose2, np.ndarray]:
+    """The sensor-pose increment dS (Pose2) of one control and its covariance (3, 3) in dS's
+    tangent space: J M(u) J^T + diag(f_xy^2, f_xy^2, f_th^2)."""
+    control = np.asarray(control, dtype=float)
+    d = motion.relative_motion(control)
+    M = mount(offset)
+    dS = M.inverse().compose(gtsam.Pose2(*map(float, d))).compose(M)
+    J = odometry_jacobian(motion, control, offset)
+    cov = J @ motion.control_covariance(control) @ J.T
+    cov = 0.5 * (cov + cov.T) + np.diag([floor[0] ** 2, floor[0] ** 2, floor[1] ** 2])
+    return dS, cov
+
+
+def observation_factor(pose_key: int, landmark_key: int, z: np.ndarray,
+                       noise: gtsam.noiseModel.Base) -> gtsam.BearingRangeFactor2D:
+    """BearingRangeFactor2D for z = (range, bearing) (the shared order) from a sensor pose."""
+    return gtsam.BearingRangeFactor2D(pose_key, landmark_key, gtsam.Rot2(float(z[1])),
+                                      float(z[0]), noise)
+
+
+def observation_noise(sigma_range: float, sigma_bearing: float,
+                      huber: float | None = None) -> gtsam.noiseModel.Base:
+    """Noise of a bearing-range factor: sigmas ordered [bearing, range] like its error vector;
+    wrapped in a Huber kernel (threshold ``huber`` in sigmas) when given."""
+    base = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_bearing, sigma_range]))
+    if huber is None:
+        return base
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber), base)
+
+
+def _sym(A: np.ndarray) -> np.ndarray:
+    return 0.5 * (A + np.swapaxes(A, -1, -2))
+
+
+# --- the estimator ----------------------------------------------------------------------------
+class GtsamSmoother(Estimator):
+    """Factor-graph SLAM on GTSAM (see the module docstring for the graph and the frames).
+
+    options: "odometry_floor" (f_xy, f_th) in absolute units; "prefilter" (bool, default True);
+        "relinearize_threshold" (in sensor sigmas, default 0.01), "relinearize_skip" (default 10)
+        for iSAM2; "final_covariances" (bool, default True): Marginals of the smoothed poses.
+    """
+
+    name = "gtsam"
+
+    def __init__(self, params: SlamParams, rng: np.random.Generator) -> None:
+        super().__init__(params, rng)
+        opts = params.options
+        sensor = params.sensor
+        self.offset = float(sensor.offset)
+        self.Q = sensor.Q                      # (2, 2) in the shared (range, bearing) order
+        self.floor = tuple(opts.get("odometry_floor", (ODOMETRY_FLOOR * sensor.sigma_range,
+                                                       ODOMETRY_FLOOR * sensor.sigma_bearing)))
+        self.prefilter = bool(opts.get("prefilter", True))
+        self.final_covariances = bool(opts.get("final_covariances", True))
+        self.criterion = params.association
+        self.gate = chi2_gate(params.gate_probability)
+        # Squared-distance bound of the pre-gate (module docstring).
+        if self.criterion == "likelihood":
+            self.pregate = (-2.0 * math.log(params.min_likelihood) - 2.0 * math.log(2.0 * math.pi)
+                            - math.log(float(np.linalg.det(self.Q))))
+        else:
+            self.pregate = self.gate
+        self.obs_noise = observation_noise(sensor.sigma_range, sensor.sigma_bearing,
+                                           params.robust_kernel)
+
+        # Relinearisation thresholds per variable type, in sensor sigmas so that they mean the
+        # same in any length unit (pose: body x, y and heading; landmark: x, y).
+        t = float(opts.get("relinearize_threshold", RELINEARIZE_THRESHOLD))
+        thresholds = gtsam.ISAM2ThresholdMap()
+        sr, sb = sensor.sigma_range, sensor.sigma_bearing
+        thresholds.insert(("x", np.array([t * sr, t * sr, t * sb])))
+        thresholds.insert(("l", np.array([t * sr, t * sr])))
+        isam_params = gtsam.ISAM2Params()
+        isam_params.setRelinearizeThreshold(thresholds)
+        isam_params.relinearizeSkip = int(opts.get("relinearize_skip", RELINEARIZE_SKIP))
+        self.isam_params = isam_params
+        self.isam = gtsam.ISAM2(isam_params)
+        self.graph = gtsam.NonlinearFactorGraph()  # every accepted factor (for rebuilds, finish)
+
+        # Landmarks by id (ids are 0, 1, 2, ... = index).
+        self.counters = np.zeros(0, dtype=int)   # (M,) existence counters, by landmark id
+        self.pruned = np.zeros(0, dtype=bool)     # (M,) no longer a candidate nor reported
+        self._truth_to_id: dict[int, int] = {}
+        self.lm_mean = np.zeros((0, 2))        # (M, 2) after the last update
+        self.lm_cov = np.zeros((0, 2, 2))      # (M, 2, 2) marginals after the last update
+
+        self.k = 0                             # pose index of the latest pose X(k)
+        self._pending: tuple[gtsam.Pose2, np.ndarray] | None = None
+        self.assoc_history: list[np.ndarray] = []
+        self.failures: list[str] = []
+        self.failed: str | None = None
+        self.online: list[np.ndarray] = []     # robot-centre online poses (dead-reckoning fallback)
+
+        S0 = sensor_pose(params.start_pose, self.offset)
+        J0 = robot_world_to_sensor_tangent(float(params.start_pose[2]), self.offset)
+        # floored like the odometry, so that an exactly known start (zero covariance) works
+        cov0 = _sym(J0 @ np.asarray(params.start_cov, dtype=float) @ J0.T) + self._floor_cov()
+        try:
+            graph = gtsam.NonlinearFactorGraph()
+            graph.add(gtsam.PriorFactorPose2(X(0), S0,
+                                             gtsam.noiseModel.Gaussian.Covariance(cov0)))
+            values = gtsam.Values()
+            values.insert(X(0), S0)
+            self.isam.update(graph, values)
+            self.graph.push_back(graph)
+        except GTSAM_ERRORS as e:     # e.g. a start covariance that is not positive definite
+            self.failed = f"failed at the start pose prior: {_one_line(e)}"
+            self.failures.append(self.failed)
+        self.S = S0                            # latest sensor pose estimate
+        self.S_cov = cov0                      # (3, 3) its marginal, tangent frame
+
+    # --- interface -----------------------------------------------------------------------
+    def predict(self, control: np.ndarray) -> None:
+        dS, cov = odometry_factor_terms(self.params.motion, control, self.offset, self.floor)
+        if self._pending is not None:           # two predicts without a correction: compose
+            dS0, cov0 = self._pending
+            A = dS.inverse().AdjointMap()
+            dS, cov = dS0.compose(dS), _sym(A @ cov0 @ A.T + cov)
+        self._pending = (dS, cov)
+
+    def correct(self, z: np.ndarray) -> StepAssociations:
+        z = np.asarray(z, dtype=float).reshape(-1, 2)
+        n = len(z)
+        out = StepAssociations.none(n)
+        out.extras["candidates"] = np.zeros(n)
+        dS, odo_cov = self._take_pending()
+        S_pred = self.S.compose(dS)
+        if self.failed is not None:
+            return self._dead_reckon(S_pred, dS, odo_cov, out)
+
+        active = np.flatnonzero(~self.pruned)
+        pose = np.array([S_pred.x(), S_pred.y(), S_pred.theta()])
+        if len(active):
+            z_hat_all = expected_measurement(pose, self.lm_mean[active], 0.0)
+            if self.params.existence_counters:
+                self.counters[active] -= self.params.sensor.in_field_of_view(z_hat_all)
+        if n and len(active):
+            cand = active
+            if self.prefilter:
+                d2 = self._pregate_distances(z, pose, dS, odo_cov, active)   # (n, A)
+                passed = d2 <= self.pregate
+                out.extras["candidates"] = passed.sum(axis=1).astype(float)
+                cand = active[np.any(passed, axis=0)]
+            else:
+                out.extras["candidates"] = np.full(n, float(len(active)))
+            if len(cand):
+                dz, S = self._innovations(z, pose, dS, odo_cov, cand)      # (n, C, 2), (C, 2, 2)
+                d2 = mahalanobis_squared(dz, S)
+                choice = choose_landmark(gaussian_log_likelihood(dz, S), d2, self.criterion,
+                                         self.params.min_likelihood, self.gate)
+                for i in range(n):
+                    if choice[i] != NEW_LANDMARK:
+                        out.landmark_ids[i] = int(cand[choice[i]])
+                        out.nis[i] = float(d2[i, choice[i]])
+        matched = out.landmark_ids >= 0
+        if self.params.existence_counters:
+            np.add.at(self.counters, out.landmark_ids[matched], 2)
+        # Every observation that matched none starts its own landmark.
+        new = np.flatnonzero(~matched)
+        out.landmark_ids[new] = len(self.counters) + np.arange(len(new))
+        out.is_new[new] = True
+        self._commit(z, out, S_pred, dS, odo_cov)
+        if self.params.existence_counters:
+            self.pruned[active] |= self.counters[active] < 0
+        return out
+
+    def correct_known(self, z: np.ndarray, truth_ids: np.ndarray) -> StepAssociations:
+        z = np.asarray(z, dtype=float).reshape(-1, 2)
+        truth_ids = np.asarray(truth_ids, dtype=int).reshape(-1)
+        n = len(z)
+        out = StepAssociations.none(n)
+        dS, odo_cov = self._take_pending()
+        S_pred = self.S.compose(dS)
+        if self.failed is not None:
+            return self._dead_reckon(S_pred, dS, odo_cov, out)
+        next_id = len(self.counters)
+        for i in range(n):
+            t = int(truth_ids[i])
+            if t < 0:
+                continue
+            lid = self._truth_to_id.get(t)
+            if lid is None:
+                lid = next_id
+                next_id += 1
+                self._truth_to_id[t] = lid
+                out.is_new[i] = True
+            out.landmark_ids[i] = lid
+        # NIS against the landmarks that existed at the step's start (not a second observation
+        # of a landmark started in this step)
+        old = (out.landmark_ids >= 0) & (out.landmark_ids < len(self.counters))
+        if np.any(old):
+            pose = np.array([S_pred.x(), S_pred.y(), S_pred.theta()])
+            cand = np.unique(out.landmark_ids[old])
+            dz, S = self._innovations(z, pose, dS, odo_cov, cand)
+            d2 = mahalanobis_squared(dz, S)
+            for i in np.flatnonzero(old):
+                out.nis[i] = float(d2[i, np.searchsorted(cand, out.landmark_ids[i])])
+        self._commit(z, out, S_pred, dS, odo_cov)
+        # A failed update drops the step's new landmarks: forget their truth ids too.
+        self._truth_to_id = {t: j for t, j in self._truth_to_id.items() if j < len(self.counters)}
+        return out
+
+    def estimate(self) -> Estimate:
+        theta = self.S.theta()
+        J = sensor_tangent_to_robot_world(theta, self.offset)
+        keep = self._reported()
+        return Estimate(robot_pose(self.S, self.offset), _sym(J @ self.S_cov @ J.T),
+                        keep.copy(), self.lm_mean[keep].copy(), self.lm_cov[keep].copy())
+
+    def finish(self) -> FinalEstimate:
+        assoc = (np.concatenate(self.assoc_history) if self.assoc_history
+                 else np.zeros(0, dtype=int))
+        keep = self._reported()
+        info: dict[str, Any] = {
+            "association": self.criterion, "landmarks_started": len(self.counters),
+            "landmarks_pruned": int(np.sum(self.pruned)), "failures": list(self.failures),
+            "factors": int(self.graph.size()),
+        }
+        if self.failed is None:
+            try:
+                initial = self.isam.calculateEstimate()
+            except GTSAM_ERRORS as e:
+                self.failed = f"failed at the end: {_one_line(e)}"
+        if self.failed is not None:      # the online (partly dead-reckoned) estimate
+            return FinalEstimate(np.array(self.online).reshape(-1, 3), None, keep,
+                                 self.lm_mean[keep], self.lm_cov[keep], assoc,
+                                 status=self.failed, info=info)
+        status = "ok"
+        t0 = time.perf_counter()
+        try:
+            lm_params = gtsam.LevenbergMarquardtParams()
+            optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, initial, lm_params)
+            result = optimizer.optimize()
+            info["batch_iterations"] = int(optimizer.iterations())
+            info["batch_error_before"] = float(self.graph.error(initial))
+            info["batch_error_after"] = float(self.graph.error(result))
+        except GTSAM_ERRORS as e:
+            result = initial
+            status = f"batch solve failed, iSAM2 estimate kept: {_one_line(e)}"
+        info["batch_seconds"] = time.perf_counter() - t0
+
+        T = self.k
+        traj = np.array([robot_pose(result.atPose2(X(k)), self.offset) for k in range(1, T + 1)])
+        lms = np.array([result.atPoint2(L(int(j))) for j in keep]).reshape(-1, 2)
+        traj_cov: np.ndarray | None = None
+        lm_cov = self.lm_cov[keep]
+        if self.final_covariances:
+            t1 = time.perf_counter()
+            try:
+                marg = gtsam.Marginals(self.graph, result)
+                traj_cov = np.empty((T, 3, 3))
+                for k in range(1, T + 1):
+                    J = sensor_tangent_to_robot_world(result.atPose2(X(k)).theta(), self.offset)
+                    traj_cov[k - 1] = _sym(J @ marg.marginalCovariance(X(k)) @ J.T)
+                lm_cov = np.array([marg.marginalCovariance(L(int(j))) for j in keep]
+                                  ).reshape(-1, 2, 2)
+            except GTSAM_ERRORS as e:
+                traj_cov = None
+                if status == "ok":
+                    status = f"final marginals failed: {_one_line(e)}"
+            info["marginals_seconds"] = time.perf_counter() - t1
+        return FinalEstimate(traj.reshape(-1, 3), traj_cov, keep, lms, lm_cov, assoc,
+                             status=status, info=info)
+
+    # --- internals -------------------------------------------------------------------------
+    def _floor_cov(self) -> np.ndarray:
+        """diag(f_xy^2, f_xy^2, f_th^2) (3, 3), the odometry floor (module docstring)."""
+        f = self.floor
+        return np.diag([f[0] ** 2, f[0] ** 2, f[1] ** 2])
+
+    def _take_pending(self) -> tuple[gtsam.Pose2, np.ndarray]:
+        if self._pending is None:      # a correction without a prediction: no motion
+            return gtsam.Pose2(), self._floor_cov()
+        dS, cov = self._pending
+        self._pending = None
+        return dS, cov
+
+    def _reported(self) -> np.ndarray:
+        return np.flatnonzero(~self.pruned)
+
+    def _predicted_pose_cov(self, dS: gtsam.Pose2, odo_cov: np.ndarray) -> tuple[np.ndarray,
+                                                                                 np.ndarray]:
+        """A = Ad(dS^-1) (3, 3), which carries the last pose's tangent into the new pose's, and
+        the new pose's marginal in its tangent frame: A P A^T + odo_cov (3, 3)."""
+        A = dS.inverse().AdjointMap()
+        return A, _sym(A @ self.S_cov @ A.T + odo_cov)
+
+    def _pregate_distances(self, z: np.ndarray, pose: np.ndarray, dS: gtsam.Pose2,
+                           odo_cov: np.ndarray, lms: np.ndarray) -> np.ndarray:
+        """dz^T S_bound^-1 dz (n, A) with S_bound = 2 (Hx Px Hx^T + Hm Pm Hm^T) + Q from the
+        marginals only (module docstring): a lower bound of the exact squared distance."""
+        _, P = self._predicted_pose_cov(dS, odo_cov)
+        W = body_to_world(float(pose[2]))
+        Px = W @ P @ W.T                                   # (3, 3) world frame
+        m = self.lm_mean[lms]
+        Hx = jacobian_pose(pose, m, 0.0)                   # (A, 2, 3)
+        Hm = jacobian_landmark(pose, m, 0.0)               # (A, 2, 2)
+        S = 2.0 * (Hx @ Px @ np.swapaxes(Hx, 1, 2)
+                   + Hm @ self.lm_cov[lms] @ np.swapaxes(Hm, 1, 2)) + self.Q
+        dz = measurement_residual(z[:, None, :], expected_measurement(pose, m, 0.0)[None])
+        return mahalanobis_squared(dz, S[None])
+
+    def _innovations(self, z: np.ndarray, pose: np.ndarray, dS: gtsam.Pose2,
+                     odo_cov: np.ndarray, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """dz (n, C, 2) and S (C, 2, 2) of the observations against landmarks ``cand`` (C,),
+        with the exact joint covariance of (new pose, landmark) (module docstring)."""
+        C = len(cand)
+        keys = [X(self.k), *[L(int(j)) for j in cand]]
+        joint = self.isam.jointMarginalCovariance(keys).fullMatrix()   # (3 + 2C, 3 + 2C)
+        A, P_new = self._predicted_pose_cov(dS, odo_cov)
+        W = body_to_world(float(pose[2]))
+        Pxx = W @ P_new @ W.T                                           # (3, 3)
+        Pxl = (W @ A @ joint[:3, 3:]).reshape(3, C, 2).transpose(1, 0, 2)  # (C, 3, 2)
+        idx = 3 + 2 * np.arange(C)
+        Pll = np.stack([joint[i:i + 2, i:i + 2] for i in idx]) if C else np.zeros((0, 2, 2))
+        m = self.lm_mean[cand]
+        Hx = jacobian_pose(pose, m, 0.0)
+        Hm = jacobian_landmark(pose, m, 0.0)
+        HmT = np.swapaxes(Hm, 1, 2)
+        cross = Hx @ Pxl @ HmT
+        S = (Hx @ Pxx @ np.swapaxes(Hx, 1, 2) + cross + np.swapaxes(cross, 1, 2)
+             + Hm @ Pll @ HmT + self.Q)
+        dz = measurement_residual(z[:, None, :], expected_measurement(pose, m, 0.0)[None])
+        return dz, _sym(S)
+
+    def _commit(self, z: np.ndarray, out: StepAssociations, S_pred: gtsam.Pose2,
+                dS: gtsam.Pose2, odo_cov: np.ndarray) -> None:
+        """Add the odometry factor, the observation factors and new landmarks; one iSAM2 update;
+        refresh the cached estimate and marginals. Recovers from GTSAM errors (docstring).
+
+        out.landmark_ids: the landmark of each observation (-1: none); ids from
+        ``len(self.counters)`` on are new and start at h^-1 of their first observation."""
+        k = self.k + 1
+        odo = gtsam.BetweenFactorPose2(X(k - 1), X(k), dS,
+                                       gtsam.noiseModel.Gaussian.Covariance(odo_cov))
+        pose = np.array([S_pred.x(), S_pred.y(), S_pred.theta()])
+        obs_graph = gtsam.NonlinearFactorGraph()
+        new_lms = gtsam.Values()
+        new_ids: list[int] = []
+        first = len(self.counters)
+        for i in np.flatnonzero(out.landmark_ids >= 0):
+            lid = int(out.landmark_ids[i])
+            if lid >= first and not new_lms.exists(L(lid)):
+                new_lms.insert(L(lid), inverse_measurement(pose, z[i], 0.0))
+                new_ids.append(lid)
+            obs_graph.add(observation_factor(X(k), L(lid), z[i], self.obs_noise))
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(odo)
+        graph.push_back(obs_graph)
+        values = gtsam.Values()
+        values.insert(X(k), S_pred)
+        values.insert(new_lms)
+        try:
+            self.isam.update(graph, values)
+        except GTSAM_ERRORS as e:
+            self.failures.append(f"step {k - 1}: {_one_line(e)} (its observations dropped)")
+            out.landmark_ids[:] = NO_LANDMARK
+            out.is_new[:] = False
+            out.nis[:] = np.nan
+            new_ids = []
+            graph = gtsam.NonlinearFactorGraph()
+            graph.add(odo)
+            values = gtsam.Values()
+            values.insert(X(k), S_pred)
+            if not self._rebuild(graph, values):
+                self.failed = f"failed at step {k - 1}: {_one_line(e)}"
+                self.k = k
+                self._dead_reckon_state(S_pred, dS, odo_cov)
+                self.assoc_history.append(out.landmark_ids.copy())
+                return
+        else:
+            self.graph.push_back(graph)
+        self.counters = np.append(self.counters, np.ones(len(new_ids), dtype=int))
+        self.pruned = np.append(self.pruned, np.zeros(len(new_ids), dtype=bool))
+        self.k = k
+        self.assoc_history.append(out.landmark_ids.copy())
+        self._refresh(S_pred, dS, odo_cov)
+
+    def _rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> bool:
+        """A fresh iSAM2 over every accepted factor plus ``graph``; False when that fails too."""
+        try:
+            isam = gtsam.ISAM2(self.isam_params)
+            full = gtsam.NonlinearFactorGraph()
+            full.push_back(self.graph)
+            full.push_back(graph)
+            init = self._accepted_values()
+            init.insert(values)
+            isam.update(full, init)
+        except GTSAM_ERRORS as e:
+            self.failures.append(f"rebuild failed: {_one_line(e)}")
+            return False
+        self.isam = isam
+        self.graph = full
+        return True
+
+    def _accepted_values(self) -> gtsam.Values:
+        """The current estimate of the variables of accepted factors: poses X(0..k), landmarks
+        L(0..M-1). A failed iSAM2 update may already hold the step's new variables."""
+        try:
+            current = self.isam.calculateEstimate()
+        except GTSAM_ERRORS:
+            current = self.isam.getLinearizationPoint()
+        out = gtsam.Values()
+        for i in range(self.k + 1):
+            out.insert(X(i), current.atPose2(X(i)))
+        for j in range(len(self.counters)):
+            out.insert(L(j), current.atPoint2(L(j)))
+        return out
+
+    def _refresh(self, S_pred: gtsam.Pose2, dS: gtsam.Pose2, odo_cov: np.ndarray) -> None:
+        """Cache the iSAM2 estimate and the marginals of the newest pose and active landmarks."""
+        try:
+            # Only the newest pose and the landmarks: calculateEstimate() would cost O(T).
+            self.S = self.isam.calculateEstimatePose2(X(self.k))
+            self.S_cov = _sym(self.isam.marginalCovariance(X(self.k)))
+            M = len(self.counters)
+            mean = np.zeros((M, 2))
+            cov = np.zeros((M, 2, 2))
+            for j in range(M):
+                mean[j] = self.isam.calculateEstimatePoint2(L(j))
+                if not self.pruned[j]:
+                    cov[j] = _sym(self.isam.marginalCovariance(L(j)))
+            self.lm_mean, self.lm_cov = mean, cov
+        except GTSAM_ERRORS as e:
+            self.failed = f"failed at step {self.k - 1}: {_one_line(e)}"
+            self.failures.append(self.failed)
+            self.S, self.S_cov = S_pred, self._predicted_pose_cov(dS, odo_cov)[1]
+        self.online.append(robot_pose(self.S, self.offset))
+
+    def _dead_reckon_state(self, S_pred: gtsam.Pose2, dS: gtsam.Pose2,
+                           odo_cov: np.ndarray) -> None:
+        self.S_cov = self._predicted_pose_cov(dS, odo_cov)[1]
+        self.S = S_pred
+        self.online.append(robot_pose(self.S, self.offset))
+
+    def _dead_reckon(self, S_pred: gtsam.Pose2, dS: gtsam.Pose2, odo_cov: np.ndarray,
+                     out: StepAssociations) -> StepAssociations:
+        """After a failure that could not be recovered: integrate the odometry only."""
+        self.k += 1
+        self._dead_reckon_state(S_pred, dS, odo_cov)
+        self.assoc_history.append(out.landmark_ids.copy())
+        return out
+
+
+def _one_line(e: BaseException) -> str:
+    """A GTSAM message on one line, without its generic explanation."""
+    text = " ".join(str(e).split()).split(" Thrown when")[0]
+    return text[:200] or type(e).__name__
