@@ -1,0 +1,23 @@
+"""``slam-compare report DIR``: rebuild report.html and summary.md from the results saved in DIR
+(no estimator is re-run)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..report import build_report, load_run_data
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("results", metavar="DIR", type=Path,
+                        help="results folder written by `slam-compare run --out DIR`")
+    parser.add_argument("--out", type=Path, default=None, metavar="OUT",
+                        help="write the report here instead of into DIR")
+
+
+def main(args: argparse.Namespace) -> int:
+    context = load_run_data(args.results)
+    path = build_report(args.out or args.results, context)
+    print(path)
+    return 0

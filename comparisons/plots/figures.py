@@ -1,0 +1,368 @@
+"""The comparison's figures. Each function takes the log and the traces (name -> Trace) and returns
+a :class:`matplotlib.figure.Figure`; none reads or writes files (see :func:`save_figure`).
+
+Everything drawn over the reference is in the ground truth's frame (:mod:`.aligned`): the final
+trajectory and map with the final trajectory's alignment, online estimates with the online one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+from matplotlib.collections import EllipseCollection
+from matplotlib.figure import Figure
+from matplotlib.patches import Patch
+
+from ..logs.log import CLUTTER, UNKNOWN, Log
+from ..metrics.alignment import RigidTransform2D
+from ..metrics.association import majority_labels, primary_estimates
+from ..metrics.trajectory import position_errors
+from ..runner import Trace
+from .aligned import align_trace, has_truth_positions
+from .style import TRUTH_COLOR, ellipse_axes, estimator_colors, message_figure
+
+# Association outcome per observation (see association_outcomes).
+NO_ID = -(2**31)
+CORRECT, WRONG, NOT_USED, TRUTH_UNKNOWN = 0, 1, 2, 3
+OUTCOME_STYLE = {
+    CORRECT: ("correct", "#2ca02c"),
+    WRONG: ("wrong", "#d62728"),
+    NOT_USED: ("not used", "#9e9e9e"),
+    TRUTH_UNKNOWN: ("truth unknown", "#1f77b4"),
+}
+
+
+def _unit(log: Log) -> str:
+    return log.length_unit or "length unit"
+
+
+def _colors(traces: Mapping[str, Trace], colors: Mapping[str, str] | None) -> dict[str, str]:
+    return dict(colors) if colors is not None else estimator_colors(traces)
+
+
+def _draw_truth(ax, log: Log, *, path: bool = True, alpha: float = 1.0) -> None:
+    if path and has_truth_positions(log):
+        ax.plot(log.truth_xy[:, 0], log.truth_xy[:, 1], color=TRUTH_COLOR, lw=1.6, alpha=alpha,
+                label=f"ground truth ({log.truth_point})", zorder=2)
+    if log.landmarks is not None and len(log.landmarks):
+        ax.scatter(log.landmarks[:, 0], log.landmarks[:, 1], marker="*", s=140,
+                   facecolor="none", edgecolor=TRUTH_COLOR, linewidth=1.2,
+                   label="true landmarks", zorder=5)
+
+
+def _ellipses(ax, centres: np.ndarray, covs: np.ndarray, color: str, **kw) -> None:
+    """2-sigma ellipses of covs (M, 2, 2) at centres (M, 2), in data units."""
+    if len(centres) == 0:
+        return
+    major, minor, angle = ellipse_axes(covs, 2.0)
+    ax.add_collection(EllipseCollection(
+        2.0 * major, 2.0 * minor, np.degrees(angle), units="xy", offsets=centres,
+        offset_transform=ax.transData, facecolors="none", edgecolors=color, **kw))
+
+
+def _xy_axes(ax, log: Log, aligned: bool, adjustable: str = "datalim") -> None:
+    ax.set_aspect("equal", adjustable=adjustable)
+    ax.set_xlabel(f"x [{_unit(log)}]")
+    ax.set_ylabel(f"y [{_unit(log)}]")
+    ax.grid(True, alpha=0.3)
+    if not aligned:
+        ax.text(0.01, 0.01, "no ground truth: estimates drawn unaligned", transform=ax.transAxes,
+                fontsize=8, color="#555555")
+
+
+def plot_trajectories(log: Log, traces: Mapping[str, Trace],
+                      colors: Mapping[str, str] | None = None) -> Figure:
+    """Each estimator's final trajectory (solid) and online estimates (dashed, where they differ)
+    over the ground truth and the true landmarks, all aligned to the ground truth."""
+    colors = _colors(traces, colors)
+    fig = Figure(figsize=(8.0, 6.5), layout="constrained")
+    ax = fig.add_subplot()
+    _draw_truth(ax, log)
+    for name, trace in traces.items():
+        view = align_trace(log, trace)
+        c = colors[name]
+        ax.plot(view.final_xy[:, 0], view.final_xy[:, 1], color=c, lw=1.3, label=f"{name} (final)",
+                zorder=3)
+        same = (view.final_xy.shape == view.online_xy.shape
+                and np.allclose(view.final_xy, view.online_xy, equal_nan=True))
+        if not same:
+            ax.plot(view.online_xy[:, 0], view.online_xy[:, 1], color=c, lw=0.8, ls="--",
+                    alpha=0.7, label=f"{name} (online)", zorder=3)
+    if has_truth_positions(log):
+        first = np.flatnonzero(np.all(np.isfinite(log.truth_xy), axis=1))[0]
+        ax.plot(*log.truth_xy[first], marker="o", color=TRUTH_COLOR, ms=6, ls="none",
+                label="start", zorder=6)
+    _xy_axes(ax, log, has_truth_positions(log))
+    ax.set_title(f"Trajectories of the {log.truth_point} over the reference ({log.name})")
+    ax.legend(fontsize=8, loc="best", framealpha=0.85)
+    return fig
+
+
+def plot_map(log: Log, traces: Mapping[str, Trace],
+             colors: Mapping[str, str] | None = None) -> Figure:
+    """Each estimator's final map (one panel per estimator that has one): landmarks with their
+    2-sigma ellipses, aligned like the final trajectory, over the true landmarks."""
+    colors = _colors(traces, colors)
+    with_map = {n: t for n, t in traces.items() if len(t.final.landmarks) > 0}
+    if not with_map:
+        return message_figure("Maps", "no estimator produced a map")
+    n = len(with_map)
+    cols = 1 if n == 1 else 2
+    rows = (n + cols - 1) // cols
+    fig = Figure(figsize=(6.0 * cols, 5.0 * rows), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False, sharex=True, sharey=True)
+    for ax, (name, trace) in zip(axes.flat, with_map.items(), strict=False):
+        view = align_trace(log, trace)
+        c = colors[name]
+        _draw_truth(ax, log, alpha=0.25)
+        ax.plot(view.final_xy[:, 0], view.final_xy[:, 1], color=c, lw=0.8, alpha=0.5,
+                label=f"{name} path")
+        lm = view.final_tf.apply(np.asarray(trace.final.landmarks, dtype=float).reshape(-1, 2))
+        covs = view.final_tf.apply_covariance(
+            np.asarray(trace.final.landmark_covs, dtype=float).reshape(-1, 2, 2))
+        _ellipses(ax, lm, covs, c, linewidths=1.0)
+        ax.scatter(lm[:, 0], lm[:, 1], s=14, color=c, label=f"{len(lm)} landmarks (2σ)", zorder=4)
+        _xy_axes(ax, log, view.aligned, "box" if n > 1 else "datalim")
+        status = "" if trace.final.status == "ok" else f" [{trace.final.status}]"
+        ax.set_title(f"{name}: final map{status}")
+        ax.legend(fontsize=7, loc="best", framealpha=0.85)
+    for ax in list(axes.flat)[n:]:
+        ax.set_axis_off()
+    return fig
+
+
+def plot_position_error(log: Log, traces: Mapping[str, Trace],
+                        colors: Mapping[str, str] | None = None) -> Figure:
+    """Position error of the truth point per step after alignment: final (solid) and online
+    (dashed, where they differ from the final) estimates; the legend gives each curve's RMSE."""
+    if not has_truth_positions(log):
+        return message_figure("Position error", "the log has no ground-truth positions")
+    colors = _colors(traces, colors)
+    fig = Figure(figsize=(9.0, 4.5), layout="constrained")
+    ax = fig.add_subplot()
+    T = len(log.truth_xy)
+    for name, trace in traces.items():
+        view = align_trace(log, trace)
+        curves = [(view.final_xy, "final", "-")]
+        if not (view.online_xy.shape == view.final_xy.shape
+                and np.allclose(view.online_xy, view.final_xy, equal_nan=True)):
+            curves.append((view.online_xy, "online", "--"))
+        for xy, tf_label, ls in curves:
+            n = min(len(xy), T)
+            err = position_errors(xy[:n], log.truth_xy[:n], RigidTransform2D.identity())
+            rmse = float(np.sqrt(np.nanmean(err**2))) if np.any(np.isfinite(err)) else float("nan")
+            ax.plot(np.arange(n), err, color=colors[name], ls=ls, lw=1.1 if ls == "-" else 0.8,
+                    label=f"{name} {tf_label} (RMSE {rmse:.4g} {_unit(log)})")
+    ax.set_xlabel("step")
+    ax.set_ylabel(f"position error [{_unit(log)}]")
+    ax.set_ylim(bottom=0.0)
+    ax.grid(True, alpha=0.3)
+    ax.set_title(f"Position error of the {log.truth_point} (aligned to the ground truth)")
+    ax.legend(fontsize=8, loc="upper left", ncol=2, framealpha=0.85)
+    return fig
+
+
+def association_outcomes(associations: np.ndarray, truth_ids: np.ndarray | None) -> np.ndarray:
+    """Outcome of each observation's association, (N,) of CORRECT, WRONG, NOT_USED, TRUTH_UNKNOWN.
+
+    The rule of the association metric (:mod:`comparisons.metrics.association`), over the
+    observations whose truth is known: each true landmark's primary estimate is the estimated
+    landmark holding most of its observations; each estimated id is labelled with the true id
+    (CLUTTER counts) most often associated with it. A real landmark's observation is CORRECT when
+    it went into its true landmark's primary estimate, WRONG when into another landmark (a
+    duplicate or a wrong merge), NOT_USED when into none; clutter is CORRECT when unused or put
+    into a landmark labelled CLUTTER, else WRONG. TRUTH_UNKNOWN where the log cannot tell. The
+    share of CORRECT among the known observations is the metric's ``association_accuracy``.
+    """
+    assoc = np.asarray(associations, dtype=int)
+    out = np.full(assoc.shape, TRUTH_UNKNOWN, dtype=int)
+    if truth_ids is None:
+        return out
+    truth = np.asarray(truth_ids, dtype=int)
+    known = truth != UNKNOWN
+    labels = majority_labels(assoc[known], truth[known])
+    label = np.full(assoc.shape, UNKNOWN, dtype=int)
+    if labels:
+        ids = np.array(sorted(labels), dtype=int)
+        vals = np.array([labels[i] for i in ids], dtype=int)
+        idx = np.clip(np.searchsorted(ids, assoc), 0, len(ids) - 1)
+        hit = (assoc >= 0) & (ids[idx] == assoc)
+        label[hit] = vals[idx[hit]]
+    used = assoc >= 0
+    real = known & (truth != CLUTTER)
+    clutter = truth == CLUTTER
+    primary = primary_estimates(assoc[known], truth[known])
+    own = np.full(assoc.shape, NO_ID, dtype=int)  # the primary estimate of each true id
+    if primary:
+        tids = np.array(sorted(primary), dtype=int)
+        pids = np.array([primary[i] for i in tids], dtype=int)
+        idx = np.clip(np.searchsorted(tids, truth), 0, len(tids) - 1)
+        hit = real & (tids[idx] == truth)
+        own[hit] = pids[idx[hit]]
+    out[real & used] = np.where(assoc[real & used] == own[real & used], CORRECT, WRONG)
+    out[real & ~used] = NOT_USED
+    out[clutter] = np.where(~used[clutter] | (label[clutter] == CLUTTER), CORRECT, WRONG)
+    return out
+
+
+def association_sequence(log: Log, trace: Trace) -> tuple[np.ndarray, np.ndarray]:
+    """The association sequence scored by the metrics (the one that goes with the final estimate,
+    ``FinalEstimate.associations``; the online one if that has the wrong length) and its
+    new-landmark events (the first observation of each id in it), both (N,)."""
+    final = np.asarray(trace.final.associations, dtype=int)
+    assoc = final if len(final) == log.num_observations else np.asarray(trace.associations, int)
+    new = np.zeros(len(assoc), dtype=bool)
+    _, first = np.unique(assoc, return_index=True)
+    new[first] = True
+    new &= assoc >= 0
+    return assoc, new
+
+
+def plot_association_timeline(log: Log, traces: Mapping[str, Trace],
+                              colors: Mapping[str, str] | None = None) -> Figure:
+    """Per estimator that associates, each observation's chosen landmark id over the steps (the
+    sequence the metrics score, :func:`association_sequence`), coloured by outcome where the log
+    has true associations; new-landmark events ringed."""
+    seqs = {n: association_sequence(log, t) for n, t in traces.items()}
+    associating = {n: t for n, t in traces.items() if np.any(seqs[n][0] >= 0)}
+    if not associating:
+        return message_figure("Association timeline", "no estimator associated observations")
+    colors = _colors(traces, colors)
+    n = len(associating)
+    fig = Figure(figsize=(9.0, 2.6 * n + 0.8), layout="constrained")
+    axes = fig.subplots(n, 1, squeeze=False, sharex=True)[:, 0]
+    steps = log.obs_step
+    for ax, name in zip(axes, associating, strict=True):
+        assoc, new = seqs[name]
+        outcome = association_outcomes(assoc, log.truth_ids)
+        known = outcome != TRUTH_UNKNOWN
+        # Ids drawn densely in order (ids only grow, so: order of creation), labelled with the id.
+        ids = np.unique(assoc[assoc >= 0])
+        row = np.where(assoc >= 0, np.searchsorted(ids, assoc), -1)
+        for code, (label, c) in OUTCOME_STYLE.items():
+            sel = outcome == code
+            if not np.any(sel):
+                continue
+            if code == TRUTH_UNKNOWN:
+                c = colors[name]
+            ax.scatter(steps[sel], row[sel], s=9, color=c, label=f"{label} ({int(sel.sum())})",
+                       zorder=3, linewidths=0)
+        if np.any(new):
+            ax.scatter(steps[new], row[new], s=46, facecolor="none", edgecolor="#000000",
+                       linewidth=0.9, label=f"new landmark ({int(new.sum())})", zorder=4)
+        title = f"{name}: chosen landmark per observation"
+        if np.any(known):
+            share = float(np.mean(outcome[known] == CORRECT))
+            title += f" (correct {100.0 * share:.1f} % of {int(known.sum())} with known truth)"
+        ax.set_title(title, fontsize=10)
+        ax.set_ylabel("landmark (by id)")
+        if len(ids) <= 24:
+            ax.set_yticks(np.arange(-1, len(ids)), ["none", *(str(i) for i in ids)])
+        else:
+            ax.set_ylabel("landmark (id rank; -1: none)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), framealpha=0.85)
+    axes[-1].set_xlabel("step")
+    return fig
+
+
+def _per_step_mean(values: np.ndarray, steps: np.ndarray, T: int) -> np.ndarray:
+    """Mean of the finite values of each step, (T,), NaN for steps without any."""
+    values = np.asarray(values, dtype=float)
+    ok = np.isfinite(values)
+    total = np.bincount(steps[ok], weights=values[ok], minlength=T)
+    count = np.bincount(steps[ok], minlength=T)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+
+DIVERSITY_KEYS = (
+    ("choices", "distinct choices across particles"),
+    ("top_share", "share of the most common choice"),
+)
+
+
+def plot_association_diversity(log: Log, traces: Mapping[str, Trace],
+                               colors: Mapping[str, str] | None = None) -> Figure | None:
+    """Association diversity over time of every trace that recorded it (extras ``choices``: how
+    many different landmarks the particles chose for an observation; ``top_share``: the share of
+    particles behind the most common choice), as the mean per step. None when no trace has them."""
+    keys = [(k, label) for k, label in DIVERSITY_KEYS
+            if any(k in t.extras for t in traces.values())]
+    if not keys:
+        return None
+    colors = _colors(traces, colors)
+    fig = Figure(figsize=(9.0, 2.6 * len(keys) + 0.6), layout="constrained")
+    axes = fig.subplots(len(keys), 1, squeeze=False, sharex=True)[:, 0]
+    steps, T = log.obs_step, log.num_steps
+    for ax, (key, label) in zip(axes, keys, strict=True):
+        for name, trace in traces.items():
+            if key not in trace.extras:
+                continue
+            mean = _per_step_mean(trace.extras[key], steps, T)
+            ax.plot(np.arange(T), mean, color=colors[name], lw=1.0, marker=".", ms=3,
+                    label=name)
+        ax.set_ylabel(label, fontsize=9)
+        if key == "top_share":
+            ax.set_ylim(0.0, 1.05)
+        else:
+            ax.set_ylim(bottom=0.0)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8, loc="best")
+    axes[0].set_title("Association diversity (mean over each step's observations)")
+    axes[-1].set_xlabel("step")
+    return fig
+
+
+def plot_runtime(traces: Mapping[str, Trace], colors: Mapping[str, str] | None = None) -> Figure:
+    """Run time per estimator: the steps (predict + correct) and the final solve stacked, with the
+    milliseconds per step written on each bar."""
+    colors = _colors(traces, colors)
+    names = list(traces)
+    steps = np.array([traces[n].runtime_s for n in names])
+    finish = np.array([traces[n].finish_seconds for n in names])
+    fig = Figure(figsize=(max(4.5, 1.5 * len(names) + 2.0), 4.0), layout="constrained")
+    ax = fig.add_subplot()
+    x = np.arange(len(names))
+    ax.bar(x, steps, color=[colors[n] for n in names])
+    ax.bar(x, finish, bottom=steps, color=[colors[n] for n in names], alpha=0.45, hatch="//")
+    for i, n in enumerate(names):
+        ax.annotate(f"{traces[n].ms_per_step:.3g} ms/step", (x[i], steps[i] + finish[i]),
+                    ha="center", va="bottom", fontsize=8, xytext=(0, 2),
+                    textcoords="offset points")
+    ax.set_xticks(x, names)
+    ax.set_ylabel("run time [s]")
+    ax.set_ylim(0.0, max(float(np.max(steps + finish, initial=0.0)) * 1.18, 1e-6))
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.set_title("Run time per estimator")
+    ax.legend(handles=[Patch(facecolor="#bbbbbb", label="steps (predict + correct)"),
+                       Patch(facecolor="#dddddd", hatch="//", label="finish (final solve)")],
+              fontsize=8, loc="upper left")
+    return fig
+
+
+# (stem, caption) of every figure, in report order.
+FIGURES: tuple[tuple[str, str], ...] = (
+    ("trajectories", "Trajectories over the reference (aligned to the ground truth)"),
+    ("map", "Final maps with 2-sigma ellipses and the true landmarks"),
+    ("position_error", "Position error over time"),
+    ("associations", "Association timeline"),
+    ("association_diversity", "Association diversity over time"),
+    ("runtime", "Run time per estimator"),
+)
+
+
+def make_figures(log: Log, traces: Mapping[str, Trace],
+                 colors: Mapping[str, str] | None = None) -> dict[str, Figure]:
+    """All figures by stem (see FIGURES), skipping the ones with nothing to show (diversity)."""
+    colors = _colors(traces, colors)
+    figs: dict[str, Figure | None] = {
+        "trajectories": plot_trajectories(log, traces, colors),
+        "map": plot_map(log, traces, colors),
+        "position_error": plot_position_error(log, traces, colors),
+        "associations": plot_association_timeline(log, traces, colors),
+        "association_diversity": plot_association_diversity(log, traces, colors),
+        "runtime": plot_runtime(traces, colors),
+    }
+    return {k: v for k, v in figs.items() if v is not None}

@@ -1,0 +1,309 @@
+"""Building ``report.html`` (one self-contained page) and ``summary.md`` from a ReportContext.
+
+The page embeds every figure as a base64 PNG (the SVG versions are written beside it in
+``figures/``), and carries its stylesheet, script and the step-through view's data inline: it
+opens offline and references nothing outside itself.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from ..plots import FIGURES, estimator_colors, make_figures, save_figure
+from .assets import CSS, JS
+from .data import ReportContext, software_versions, to_jsonable
+from .stepview import step_view_data
+
+REPORT_HTML = "report.html"
+SUMMARY_MD = "summary.md"
+FIGURES_DIR = "figures"
+
+# (key, header, whether the value is a length in the log's unit), in table order.
+METRIC_COLUMNS: tuple[tuple[str, str, bool], ...] = (
+    ("ate_rmse", "ATE", True),
+    ("ate_rmse_online", "ATE online", True),
+    ("rpe_rmse", "RPE", True),
+    ("ate_rmse_unaligned", "ATE unaligned", True),
+    ("landmarks", "landmarks", False),
+    ("spurious", "spurious", False),
+    ("missed", "missed", False),
+    ("duplicates", "duplicates", False),
+    ("map_rmse", "map RMSE", True),
+    ("association_accuracy", "assoc. accuracy", False),
+    ("nees_mean", "NEES mean", False),
+    ("nis_mean", "NIS mean", False),
+    ("runtime_s", "run time [s]", False),
+    ("ms_per_step", "ms / step", False),
+)
+MISSING = "–"
+# Headers of further metrics the harness writes (any other key is shown under its own name).
+EXTRA_LABELS: dict[str, str] = {
+    "nees_bounds": "NEES bounds", "nis_bounds": "NIS bounds", "finish_s": "finish [s]",
+    "false_new": "false new landmarks", "wrong_merges": "wrong merges",
+    "clutter_merged": "clutter merged", "clutter_landmarks": "clutter landmarks",
+}
+
+
+def per_estimator_metrics(metrics: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """name -> metrics, from a metrics.json dict (under "estimators") or a plain mapping."""
+    if isinstance(metrics.get("estimators"), dict):
+        return {k: v for k, v in metrics["estimators"].items() if isinstance(v, dict)}
+    return {k: v for k, v in metrics.items() if isinstance(v, dict) and k != "log"}
+
+
+def format_value(value: Any) -> str:
+    """A metric value as table text: 4 significant digits, MISSING for null / NaN."""
+    if value is None:
+        return MISSING
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return MISSING if not math.isfinite(value) else f"{value:.4g}"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(format_value(v) for v in value) + "]"
+    return str(value)
+
+
+def _is_shown(value: Any) -> bool:
+    scalar = (int, float, str)
+    return value is None or isinstance(value, scalar) or (
+        isinstance(value, list | tuple) and all(isinstance(v, scalar) for v in value))
+
+
+def metrics_table(context: ReportContext) -> tuple[list[str], list[list[str]], list[str]]:
+    """(headers, rows, row names) of the metrics table: the known columns, then any other scalar
+    metric the results carry, then the estimator's status where one did not finish "ok"."""
+    per = per_estimator_metrics(context.metrics)
+    names = list(context.traces) + [n for n in per if n not in context.traces]
+    unit = context.metrics.get("length_unit") or context.log.length_unit
+    keys = [k for k, _, _ in METRIC_COLUMNS]
+    extra: list[str] = []
+    for n in names:
+        for k, v in per.get(n, {}).items():
+            if k not in keys and k not in extra and _is_shown(v):
+                extra.append(k)
+    headers = ["estimator"] + [f"{h} [{unit}]" if is_len else h for _, h, is_len in METRIC_COLUMNS]
+    headers += [EXTRA_LABELS.get(k, k) for k in extra]
+    statuses = {n: t.final.status for n, t in context.traces.items()}
+    show_status = "status" not in extra and any(s != "ok" for s in statuses.values())
+    if show_status:
+        headers.append("status")
+    rows = []
+    for n in names:
+        m = per.get(n, {})
+        row = [n] + [format_value(m.get(k)) for k in keys + extra]
+        if show_status:
+            row.append(statuses.get(n, MISSING))
+        rows.append(row)
+    return headers, rows, names
+
+
+def _esc(value: Any) -> str:
+    return html.escape(str(value), quote=True)
+
+
+def _kv_table(rows: list[tuple[str, Any]], cls: str = "kv") -> str:
+    body = "".join(f"<tr><th>{_esc(k)}</th><td>{_esc(format_value(v))}</td></tr>"
+                   for k, v in rows)
+    return f'<table class="{cls}">{body}</table>'
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    out: list[tuple[str, Any]] = []
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.extend(_flatten(v, key + "."))
+        elif isinstance(v, list):
+            out.append((key, json.dumps(v)))
+        else:
+            out.append((key, v))
+    return out
+
+
+def run_rows(context: ReportContext) -> list[tuple[str, Any]]:
+    """The "what was run" summary rows."""
+    log, cfg = context.log, context.config
+    scenario = cfg.get("scenario") or log.info.get("scenario")
+    rows: list[tuple[str, Any]] = [
+        ("log", log.name),
+        ("source", log.info.get("path") or log.info.get("format")),
+        ("scenario", scenario),
+        ("steps", log.num_steps),
+        ("observations", log.num_observations),
+        ("length unit", log.length_unit),
+        ("ground truth point", log.truth_point),
+        ("true landmarks", None if log.landmarks is None else len(log.landmarks)),
+        ("true associations", log.truth_ids is not None),
+        ("estimators", ", ".join(context.traces)),
+        ("oracle associations", any(t.oracle for t in context.traces.values())),
+        ("seed", cfg.get("seed")),
+        ("motion model", json.dumps(log.motion.to_dict())),
+        ("sensor", json.dumps(to_jsonable(log.sensor.to_dict()))),
+    ]
+    return [(k, v) for k, v in rows if v is not None]
+
+
+def validation_status(validation: dict[str, Any] | None) -> tuple[str, str]:
+    """(css class, text) of the filterpy validation badge."""
+    if validation is None:
+        return "none", "not run"
+    ok = validation.get("ok")
+    if ok is None:
+        return "none", "no verdict"
+    return ("ok", "passed") if ok else ("fail", "FAILED")
+
+
+def _table_html(headers: list[str], rows: list[list[str]], names: list[str],
+                colors: dict[str, str]) -> str:
+    """The metrics table transposed for the page: one row per metric, one column per estimator
+    (a score of metrics stays readable without scrolling sideways)."""
+    head = "<th>metric</th>" + "".join(
+        f'<th scope="col"><span class="swatch" style="background:{colors.get(n, "#555")}">'
+        f"</span>{_esc(n)}</th>" for n in names)
+    body = []
+    for j, h in enumerate(headers[1:], start=1):
+        cells = "".join(f'<td class="num">{_esc(row[j])}</td>' for row in rows)
+        body.append(f'<tr><th scope="row">{_esc(h)}</th>{cells}</tr>')
+    return (f'<table class="metrics" id="metrics-table"><thead><tr>{head}</tr></thead>'
+            f"<tbody>{''.join(body)}</tbody></table>")
+
+
+def _json_for_script(value: Any) -> str:
+    # Inside <script>, "</" would end the element early.
+    return json.dumps(value, separators=(",", ":"), allow_nan=False).replace("</", "<\\/")
+
+
+def build_report(out_dir: str | Path, context: ReportContext) -> Path:
+    """Write ``out_dir/report.html``, ``out_dir/summary.md`` and the figures (PNG + SVG in
+    ``out_dir/figures``) for ``context``; returns the path of report.html."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    log, traces = context.log, context.traces
+    per = per_estimator_metrics(context.metrics)
+    colors = estimator_colors(list(traces) + list(per))
+    versions = context.versions or software_versions()
+    view = context.step_view if context.step_view is not None else step_view_data(log, traces)
+
+    captions = dict(FIGURES)
+    figure_html = []
+    figs = make_figures(log, traces, colors)
+    for stem, fig in figs.items():
+        png, _ = save_figure(fig, out / FIGURES_DIR, stem)
+        b64 = base64.b64encode(png.read_bytes()).decode("ascii")
+        caption = captions.get(stem, stem)
+        figure_html.append(
+            f'<figure id="fig-{stem}"><img src="data:image/png;base64,{b64}" '
+            f'alt="{_esc(caption)}"><figcaption>{_esc(caption)} '
+            f"(SVG: {FIGURES_DIR}/{stem}.svg)</figcaption></figure>")
+    if "association_diversity" not in figs:
+        figure_html.append('<p class="muted">Association diversity: no estimator recorded '
+                           "per-observation choices (only FastSLAM does).</p>")
+
+    headers, rows, names = metrics_table(context)
+    v_cls, v_text = validation_status(context.validation)
+    v_rows = [] if context.validation is None else [
+        (k, v) for k, v in _flatten(context.validation) if k != "ok"]
+    view_notes = []
+    if not any(e["has_maps"] for e in view["estimators"]):
+        view_notes.append("maps were not recorded in this run: poses only")
+    if len(view["steps"]) < view["num_steps"]:
+        view_notes.append(f"{len(view['steps'])} of {view['num_steps']} steps shown")
+    unit = _esc(log.length_unit)
+    title = f"slam-compare report: {log.name}"
+
+    page = f"""<!DOCTYPE html>
+<html lang="en">
+<head>
+<meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<title>{_esc(title)}</title>
+<style>{CSS}</style>
+</head>
+<body>
+<h1>{_esc(title)}</h1>
+<p class="muted">{_esc(len(traces))} estimators on {_esc(log.num_steps)} steps,
+lengths in {unit}. Everything drawn over the reference is aligned to the ground truth with the
+same rigid alignment as the metrics.</p>
+<nav><a href="#run">Run</a><a href="#metrics">Metrics</a><a href="#validation">Validation</a>
+<a href="#step-view">Step through</a><a href="#figures">Figures</a></nav>
+
+<section id="run">
+<h2>What was run</h2>
+{_kv_table(run_rows(context))}
+<details><summary>Effective configuration</summary>
+<pre id="config">{_esc(json.dumps(context.config, indent=2, sort_keys=True))}</pre></details>
+<h3>Software</h3>
+{_kv_table(list(versions.items()), "kv versions")}
+</section>
+
+<section id="metrics">
+<h2>Metrics</h2>
+{_table_html(headers, rows, names, colors)}
+<p class="muted">Lengths in {unit}; {MISSING} where a metric is not defined for an estimator or
+log. ATE after a rigid 2-D alignment; "online" uses each step's filtered estimate.</p>
+</section>
+
+<section id="validation">
+<h2>Landmark EKF against filterpy</h2>
+<p>Validation: <span class="badge {v_cls}" id="validation-status">{v_text}</span></p>
+{_kv_table(v_rows) if v_rows else ""}
+</section>
+
+<section id="step-view">
+<h2>Step through</h2>
+<p class="muted">Online estimates at each step: pose (triangle, dashed 2σ ellipse), particles
+(dots), landmarks with 2σ ellipses; ground truth in black (stars: true landmarks).
+{_esc("; ".join(view_notes))}</p>
+<div id="step-controls"><button type="button" id="step-play">Play</button>
+<input type="range" id="step-slider" min="0" max="0" value="0" step="1"
+aria-label="step"><span id="step-label"></span></div>
+<div id="step-legend"></div>
+<canvas id="step-canvas" width="960" height="640"></canvas>
+<script type="application/json" id="step-data">{_json_for_script({"view": view, "colors": colors})}</script>
+<script>{JS}</script>
+</section>
+
+<section id="figures">
+<h2>Figures</h2>
+{"".join(figure_html)}
+</section>
+</body>
+</html>
+"""
+    report = out / REPORT_HTML
+    report.write_text(page, encoding="utf-8")
+    (out / SUMMARY_MD).write_text(summary_markdown(context, versions), encoding="utf-8")
+    return report
+
+
+def summary_markdown(context: ReportContext, versions: dict[str, str] | None = None) -> str:
+    """The metrics table (and what was run) in Markdown."""
+    log = context.log
+    versions = versions or context.versions or software_versions()
+    headers, rows, _ = metrics_table(context)
+
+    def cell(s: str) -> str:
+        return s.replace("|", "\\|")
+
+    lines = [f"# slam-compare summary: {log.name}", ""]
+    scenario = context.config.get("scenario") or log.info.get("scenario")
+    what = f"Log `{log.name}`: {log.num_steps} steps, {log.num_observations} observations, " \
+           f"lengths in {log.length_unit}"
+    if scenario:
+        what += f"; scenario `{scenario}`"
+    lines += [what + ".", ""]
+    lines.append("| " + " | ".join(cell(h) for h in headers) + " |")
+    lines.append("|---" + "|---:" * (len(headers) - 1) + "|")
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
+    _, v_text = validation_status(context.validation)
+    lines += ["", f"Landmark EKF against filterpy: {v_text}.", "",
+              "Versions: " + ", ".join(f"{k} {v}" for k, v in versions.items()) + ".", ""]
+    return "\n".join(lines)
