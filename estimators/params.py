@@ -10,21 +10,22 @@ import numpy as np
 
 from .models import MotionModel, RangeBearingSensor
 
-# The lecture's minimum correspondence likelihood 0.001 for its constants (range sigma 200 mm,
-# bearing sigma 15 deg) is the density of N(0, Q) at this squared Mahalanobis distance. Logs
-# without a likelihood threshold of their own get the threshold at the same distance, so that the
-# rule means the same in any length unit and at any noise level.
+# The lecture's minimum correspondence likelihood (IKG Lego log; range sigma 200 mm, bearing sigma
+# 15 deg). It is the density of N(0, Q) at a squared Mahalanobis distance of 2.2, i.e. on the 67 %
+# contour: it rejects a third of the true matches when the noise model is accurate, and works on the
+# Lego log because the real noise there is far below the assumed one.
 LECTURE_MIN_LIKELIHOOD = 0.001
-_LECTURE_SQRT_DET_Q = 200.0 * math.radians(15.0)
-MIN_LIKELIHOOD_MAHALANOBIS2 = -2.0 * math.log(
-    LECTURE_MIN_LIKELIHOOD * 2.0 * math.pi * _LECTURE_SQRT_DET_Q
-)
+DEFAULT_GATE_PROBABILITY = 0.99
 
 
-def equivalent_min_likelihood(sensor: RangeBearingSensor) -> float:
-    """The density of N(0, Q) at squared Mahalanobis distance MIN_LIKELIHOOD_MAHALANOBIS2."""
-    sqrt_det_q = sensor.sigma_range * sensor.sigma_bearing
-    return math.exp(-0.5 * MIN_LIKELIHOOD_MAHALANOBIS2) / (2.0 * math.pi * sqrt_det_q)
+def equivalent_min_likelihood(sensor: RangeBearingSensor,
+                              probability: float = DEFAULT_GATE_PROBABILITY) -> float:
+    """The minimum correspondence likelihood for logs that bring none: the density of N(0, Q) on
+    its ``probability`` contour. For 2 degrees of freedom exp(-d^2 / 2) = 1 - p on that contour,
+    so the threshold is (1 - p) / (2 pi sigma_r sigma_b), in 1 / (length unit * rad) whatever the
+    unit; with p = 0.99 a measurement is taken as a new landmark only where the chi-square gate of
+    the same probability would reject it (for S = Q)."""
+    return (1.0 - probability) / (2.0 * math.pi * sensor.sigma_range * sensor.sigma_bearing)
 
 
 @dataclass(frozen=True)
@@ -49,7 +50,7 @@ class SlamParams:
     start_cov: np.ndarray
     association: str = "likelihood"
     min_likelihood: float = LECTURE_MIN_LIKELIHOOD
-    gate_probability: float = 0.99
+    gate_probability: float = DEFAULT_GATE_PROBABILITY
     existence_counters: bool = True
     particles: int = 25
     resampling: str = "systematic"

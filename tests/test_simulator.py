@@ -96,7 +96,7 @@ def test_written_log_reads_back_as_simulated(tmp_path: Path) -> None:
 
 def test_default_log_is_the_arena() -> None:
     a, b = default_log(seed=4), simulate_seeded("arena", 4)
-    assert a.name == "arena" and a.length_unit == "mm" and a.min_likelihood == 0.001
+    assert a.name == "arena" and a.length_unit == "mm" and a.min_likelihood is None
     assert a.obs_z.tobytes() == b.obs_z.tobytes()
     assert a.obs_z.shape != default_log(seed=5).obs_z.shape or not np.array_equal(
         a.obs_z, default_log(seed=5).obs_z)
@@ -221,8 +221,9 @@ def test_shipped_scenarios() -> None:
     assert {"arena", "dense", "clutter", "large"} <= set(scenario_names())
     arena = load_scenario("arena")
     assert arena.length_unit == "mm" and len(arena.landmarks) == 6 and arena.layout is None
-    assert 250 <= arena.steps <= 350 and arena.min_likelihood == 0.001
-    assert arena.motion == DifferentialDrive(155.0, 0.35, 0.6)
+    assert 250 <= arena.steps <= 350 and arena.min_likelihood is None
+    # the Lego model and geometry, with the real robot's noise level (see arena.toml)
+    assert arena.motion == DifferentialDrive(155.0, 0.05, 0.1)
     assert arena.sensor.sigma_range == 200.0
     assert arena.sensor.sigma_bearing == pytest.approx(math.radians(15.0))
     assert np.ptp(arena.landmarks, axis=0).max() <= 2000.0

@@ -36,6 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--detection-probability", type=float, help="keep each detection with this p")
     p.add_argument("--noise-scale", type=float, help="scale the measurement noise by this factor")
     p.add_argument("--no-report", action="store_true", help="skip plots and report.html")
+    p.add_argument("--no-validate", action="store_true",
+                   help="skip the landmark-EKF validation against filterpy shown in the report")
 
 
 def load_run_log(args: argparse.Namespace) -> Log:
@@ -89,13 +91,32 @@ def main(args: argparse.Namespace) -> int:
         write_trajectories(out, log, name, trace.final.trajectory, trace.poses)
     write_ground_truth(out, log)
     config = {"command": sys.argv[1:], "seed": args.seed, "oracle": args.oracle,
+              "log": str(args.log) if args.log else None,
+              "scenario": None if args.log else (args.scenario or "arena"),
+              "scenario_seed": None if args.log else args.scenario_seed,
               "config_file": None if args.config is None else str(args.config),
               "config": cfg.to_dict(),
               "params": {n: p.to_dict() for n, p in result.params.items()}}
     write_json(out / "config.json", config)
-    write_json(out / "metrics.json", {"length_unit": log.length_unit, "log": log.summary(),
-                                      "estimators": result.metrics})
+    metrics = {"length_unit": log.length_unit, "log": log.summary(), "estimators": result.metrics}
+    write_json(out / "metrics.json", metrics)
     print(f"log {log.name}: {log.num_steps} steps, {log.num_observations} observations")
     print(format_table(result.metrics, log.length_unit))
     print(f"wrote {out / 'metrics.json'}")
+    if not args.no_report:
+        from comparisons.report import write_report
+
+        validation = None if args.no_validate else landmark_ekf_validation(log, args)
+        report = write_report(out, log, result.traces, metrics, config, validation=validation)
+        print(f"wrote {report}")
     return 0
+
+
+def landmark_ekf_validation(log: Log, args: argparse.Namespace) -> dict:
+    """FastSLAM's landmark EKF updates on this log replayed through filterpy (for the report)."""
+    from fastslam.validate import validate_on_log
+
+    v = validate_on_log(log, particles=args.particles or 25, seed=args.seed)
+    return {"ok": v.ok, "updates": v.updates, "max_abs_mean": v.max_abs_mean,
+            "max_rel_mean": v.max_rel_mean, "max_abs_cov": v.max_abs_cov,
+            "max_rel_cov": v.max_rel_cov, "tolerance_relative": 1e-9}
