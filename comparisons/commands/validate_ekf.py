@@ -1,0 +1,40 @@
+"""``slam-compare validate-ekf``: replay FastSLAM's landmark EKF updates through filterpy.
+
+Runs FastSLAM on a log with every landmark EKF update recorded, repeats each update with
+``filterpy.kalman.ExtendedKalmanFilter`` (same prior, H, R = Q, bearing-wrapping residual) and
+prints how many were compared and the largest absolute and relative deviations of the updated
+means and covariances. Exit status 0 when the largest relative deviation is at most 1e-9, else 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from comparisons.logs import FORMATS, Log, read_log
+
+# Until the simulated default log is wired in, the default is the Lego log beside the checkout
+# (relative to the working directory).
+DEFAULT_LOG = Path("../shared/data/lego_robot")
+
+
+def load_log(path: Path | None, format: str | None = None, default: Path = DEFAULT_LOG) -> Log:
+    """The log at ``path``, or the default log when no path is given."""
+    return read_log(path if path is not None else default, format=format)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--log", type=Path, help=f"log folder (default: {DEFAULT_LOG})")
+    p.add_argument("--format", choices=FORMATS, help="force the log format")
+    p.add_argument("--particles", type=int, default=25, help="FastSLAM particles (default 25)")
+    p.add_argument("--seed", type=int, default=1, help="seed of FastSLAM's randomness")
+
+
+def main(args: argparse.Namespace) -> int:
+    from fastslam.validate import validate_on_log
+
+    log = load_log(args.log, args.format)
+    result = validate_on_log(log, particles=args.particles, seed=args.seed)
+    print(f"log {log.name}: {log.num_steps} steps, {args.particles} particles, seed {args.seed}")
+    print(result.summary())
+    return 0 if result.ok else 1

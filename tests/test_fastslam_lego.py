@@ -1,0 +1,121 @@
+"""FastSLAM on the real Lego log (read from ../shared/data beside the checkout; skipped without)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from comparisons import cli
+from comparisons.harness import stream_rng
+from comparisons.logs import read_log
+from comparisons.logs.log import Log
+from comparisons.metrics.evaluate import evaluate, map_gate, trajectory_alignment
+from comparisons.metrics.mapping import match_map
+from comparisons.runner import run_estimator
+from estimators import SlamParams
+from fastslam.validate import compare_updates, validate_on_log
+
+LEGO = Path(__file__).resolve().parents[2] / "shared" / "data" / "lego_robot"
+SEEDS = (1, 2, 3, 4, 5)
+
+
+@pytest.fixture(scope="module")
+def lego() -> Log:
+    if not LEGO.is_dir():
+        pytest.skip(f"Lego log not found at {LEGO}")
+    return read_log(LEGO, format="lego")
+
+
+def head(log: Log, steps: int) -> Log:
+    """The first ``steps`` steps of a log."""
+    n = int(log.obs_start[steps])
+    return replace(log, timestamps=log.timestamps[:steps], controls=log.controls[:steps],
+                   obs_start=log.obs_start[: steps + 1], obs_z=log.obs_z[:n],
+                   truth_xy=log.truth_xy[:steps])
+
+
+@pytest.fixture(scope="module")
+def lecture_runs(lego: Log) -> list[tuple[dict, float]]:
+    """evaluate() of the lecture set-up (25 particles, lecture constants) for seeds 1..5, with
+    the random stream of ``slam-compare run --seed S``, and the map RMSE after the alignment of
+    the online (weighted-mean) trajectory."""
+    out = []
+    for seed in SEEDS:
+        params = SlamParams.from_log(lego, particles=25)
+        trace = run_estimator(lego, "fastslam", params, stream_rng(seed, "fastslam"))
+        m = evaluate(lego, trace)
+        online = match_map(trace.final.landmarks, lego.landmarks, map_gate(lego),
+                           trajectory_alignment(lego, trace.poses))
+        out.append((m, online.rmse))
+    return out
+
+
+@pytest.mark.slow
+def test_lecture_figures(lecture_runs: list[tuple[dict, float]]) -> None:
+    metrics = [m for m, _ in lecture_runs]
+    # The lecture's program: ATE 80.1 mm mean (76-88), 6 landmarks, 0 spurious, map RMSE 46 mm.
+    assert np.mean([m["ate_rmse_online"] for m in metrics]) <= 85.0
+    assert all(m["landmarks"] == 6 for m in metrics)
+    assert all(m["spurious"] == 0 for m in metrics)
+    assert all(m["missed"] == 0 for m in metrics)
+    # evaluate() aligns the map with the best particle's path (one sample of the smoothing
+    # distribution); the spread over seeds is large (about 42-60 mm per seed).
+    assert np.mean([m["map_rmse"] for m in metrics]) <= 50.0
+    # The lecture's program writes only its mean trajectory: its map after that alignment.
+    assert np.mean([rmse for _, rmse in lecture_runs]) <= 50.0
+    assert np.mean([m["ate_rmse"] for m in metrics]) <= 90.0
+    for m in metrics:
+        assert m["status"] == "ok" and m["ms_per_step"] > 0
+
+
+def test_validate_ekf_on_a_short_log(lego: Log) -> None:
+    result = validate_on_log(head(lego, 60), particles=10, seed=3)
+    assert result.updates > 100
+    assert result.ok and result.max_rel <= 1e-9
+
+
+def test_validation_detects_a_wrong_update(lego: Log) -> None:
+    from comparisons.runner import run_estimator as run
+
+    short = head(lego, 40)
+    params = SlamParams.from_log(short, particles=5, options={"record_updates": True})
+    updates = run(short, "fastslam", params, np.random.default_rng(0)).final.info["updates"]
+    assert compare_updates(updates, params.sensor.Q, params.sensor.offset).ok
+    bad = {k: v.copy() for k, v in updates.items()}
+    bad["cov"][len(bad["cov"]) // 2] *= 1.0 + 1e-6
+    result = compare_updates(bad, params.sensor.Q, params.sensor.offset)
+    assert not result.ok and result.max_rel_cov == pytest.approx(1e-6, rel=1e-3)
+
+
+def test_updates_are_recorded_only_on_request(lego: Log) -> None:
+    short = head(lego, 10)
+    trace = run_estimator(short, "fastslam", SlamParams.from_log(short, particles=3),
+                          np.random.default_rng(0))
+    assert "updates" not in trace.final.info
+
+
+@pytest.mark.slow
+def test_validate_ekf_command_exits_0_on_the_lego_log(capsys: pytest.CaptureFixture[str]) -> None:
+    if not LEGO.is_dir():
+        pytest.skip(f"Lego log not found at {LEGO}")
+    code = cli.main(["validate-ekf", "--log", str(LEGO), "--particles", "5", "--seed", "2"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "updates compared with filterpy" in out and "OK" in out
+
+
+def test_bench_command_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    if not LEGO.is_dir():
+        pytest.skip(f"Lego log not found at {LEGO}")
+    out = tmp_path / "bench.json"
+    assert cli.main(["bench", "--log", str(LEGO), "--particles", "5", "20",
+                     "--json", str(out)]) == 0
+    import json
+
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["particles"] for r in rows] == [5, 20]
+    assert all(r["ms_per_step"] > 0 for r in rows)
+    assert "ms/step" in capsys.readouterr().out
