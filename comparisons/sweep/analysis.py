@@ -1,0 +1,209 @@
+"""From the records of ``results.jsonl`` to robustness curves: means with 95 % t-intervals.
+
+For each log (``label``) and each grid axis that takes more than one value there, the curve of a
+metric against that axis holds the other axes at their easiest value (least clutter, least
+noise, detection probability and landmark spacing highest, see EASIEST), so a one-axis-at-a-time
+study reads directly and a full product still gives clean one-factor curves. Each point is the
+mean over the seeds of the trials that ran (status "ok") and have the metric defined, with the
+95 % confidence interval of the mean: mean +- t(0.975, n - 1) s / sqrt(n) (no band for n = 1).
+
+A run counts as diverged when its ATE exceeds the log's ``diverged_ate`` threshold or is not
+finite although the log has ground truth positions.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+# Which end of an axis is easy: "min" (the smallest value) or "max".
+EASIEST: dict[str, str] = {"clutter_rate": "min", "noise_scale": "min",
+                           "detection_probability": "max", "landmark_spacing": "max",
+                           "landmark_count": "min"}
+CURVE_METRICS: tuple[tuple[str, str], ...] = (
+    ("association_accuracy", "association accuracy"),
+    ("ate_rmse", "ATE"),
+    ("spurious", "spurious landmarks"),
+    ("duplicates", "duplicate landmarks"),
+    ("choices_mean", "association diversity (distinct choices per observation)"),
+    ("diverged", "share of diverged runs"),
+)
+AXIS_NAMES = {"clutter_rate": "clutter rate (false detections per step)",
+              "noise_scale": "noise scale (x the sensor sigmas)",
+              "detection_probability": "detection probability",
+              "landmark_spacing": "landmark spacing (minimum)",
+              "landmark_count": "landmark count"}
+
+
+@dataclass(frozen=True)
+class Stat:
+    """Mean of n values with the half-width of its 95 % t-interval (NaN for n < 2)."""
+
+    mean: float
+    half_width: float
+    n: int
+
+    def text(self, digits: int = 3) -> str:
+        if self.n == 0:
+            return "–"
+        if not math.isfinite(self.half_width):
+            return f"{self.mean:.{digits}g}"
+        return f"{self.mean:.{digits}g} ± {self.half_width:.2g}"
+
+
+def mean_ci(values: list[float], level: float = 0.95) -> Stat:
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
+    n = len(v)
+    if n == 0:
+        return Stat(math.nan, math.nan, 0)
+    if n == 1:
+        return Stat(float(v[0]), math.nan, 1)
+    sem = float(v.std(ddof=1)) / math.sqrt(n)
+    return Stat(float(v.mean()), float(stats.t.ppf(0.5 + level / 2, n - 1)) * sem, n)
+
+
+def metric_value(record: dict[str, Any], key: str) -> float | None:
+    """One metric of a finished trial (None where not defined); ``diverged`` is 0 or 1."""
+    if record.get("status") != "ok":
+        return None
+    metrics = record.get("metrics") or {}
+    if key == "diverged":
+        threshold = record.get("diverged_ate")
+        if threshold is None or not (record.get("log") or {}).get("has_truth_positions"):
+            return None
+        ate = metrics.get("ate_rmse")
+        if ate is None:  # the log has truth positions: no ATE means a non-finite estimate
+            return 1.0
+        return float(ate > threshold)
+    if key in metrics:
+        v = metrics[key]
+    else:
+        v = (record.get("extras") or {}).get(key)
+    return None if v is None else float(v)
+
+
+def line_order(lines: list[str]) -> list[str]:
+    """Estimators in the usual order, FastSLAM lines by particle count."""
+    rank = {"deadreckoning": 0, "fastslam": 1, "ekf": 2, "gtsam": 3}
+
+    def key(line: str) -> tuple:
+        base, _, count = line.partition("-")
+        return (rank.get(base, 9), base, int(count) if count.isdigit() else 0, line)
+
+    return sorted(set(lines), key=key)
+
+
+def axes_of(records: list[dict[str, Any]]) -> dict[str, list[Any]]:
+    """Grid axes that take more than one value in ``records``, their values sorted."""
+    values: dict[str, set] = defaultdict(set)
+    for r in records:
+        for k, v in (r.get("grid") or {}).items():
+            values[k].add(v)
+    return {k: sorted(v) for k, v in values.items() if len(v) > 1}
+
+
+def easiest(axis: str, values: list[Any]) -> Any:
+    return max(values) if EASIEST.get(axis, "min") == "max" else min(values)
+
+
+@dataclass
+class Curve:
+    label: str
+    axis: str
+    xs: list[Any]
+    # line -> metric -> [Stat per x]
+    stats: dict[str, dict[str, list[Stat]]]
+
+
+def curves(records: list[dict[str, Any]]) -> list[Curve]:
+    """Every (log, axis) curve set of the records (see the module docstring)."""
+    by_label: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for r in records:
+        by_label[r["label"]].append(r)
+    out: list[Curve] = []
+    for label, recs in by_label.items():
+        axes = axes_of(recs)
+        all_values: dict[str, set] = defaultdict(set)
+        for r in recs:
+            for k, v in (r.get("grid") or {}).items():
+                all_values[k].add(v)
+        for axis, xs in axes.items():
+            fixed = {k: easiest(k, sorted(v)) for k, v in all_values.items() if k != axis}
+            chosen = [r for r in recs
+                      if all((r.get("grid") or {}).get(k) == v for k, v in fixed.items())]
+            lines = line_order([r["line"] for r in chosen])
+            table: dict[str, dict[str, list[Stat]]] = {}
+            for line in lines:
+                table[line] = {}
+                for metric, _ in CURVE_METRICS:
+                    row = []
+                    for x in xs:
+                        vals = [metric_value(r, metric) for r in chosen
+                                if r["line"] == line and r["grid"].get(axis) == x]
+                        row.append(mean_ci([v for v in vals if v is not None]))
+                    table[line][metric] = row
+            out.append(Curve(label, axis, xs, table))
+    return out
+
+
+@dataclass
+class Overview:
+    """Per log and line over every cell: trials, failed, and the main metrics' means."""
+
+    label: str
+    line: str
+    trials: int
+    failed: int
+    estimator_failed: int
+    stats: dict[str, Stat]
+
+
+def overview(records: list[dict[str, Any]]) -> list[Overview]:
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in records:
+        groups[(r["label"], r["line"])].append(r)
+    labels = list(dict.fromkeys(r["label"] for r in records))
+    out = []
+    for label in labels:
+        for line in line_order([ln for (lb, ln) in groups if lb == label]):
+            recs = groups[(label, line)]
+            st = {}
+            for metric, _ in CURVE_METRICS:
+                vals = [metric_value(r, metric) for r in recs]
+                st[metric] = mean_ci([v for v in vals if v is not None])
+            out.append(Overview(label, line, len(recs),
+                                sum(r.get("status") != "ok" for r in recs),
+                                sum(r.get("status") == "ok"
+                                    and (r.get("metrics") or {}).get("status") != "ok"
+                                    for r in recs), st))
+    return out
+
+
+def findings(curve_list: list[Curve]) -> list[str]:
+    """One sentence per (log, axis): association accuracy and ATE from the easiest to the
+    hardest value for each line, best line at the hardest value first."""
+    out = []
+    for c in curve_list:
+        order = c.xs if EASIEST.get(c.axis, "min") == "min" else list(reversed(c.xs))
+        i_easy, i_hard = c.xs.index(order[0]), c.xs.index(order[-1])
+        parts = []
+        for metric, name in (("association_accuracy", "association accuracy"), ("ate_rmse", "ATE")):
+            entries = []
+            for line, table in c.stats.items():
+                a, b = table[metric][i_easy], table[metric][i_hard]
+                if a.n and b.n:
+                    entries.append((b.mean, line, a.mean))
+            if not entries:
+                continue
+            reverse = metric == "association_accuracy"  # higher is better there
+            entries.sort(reverse=reverse)
+            text = ", ".join(f"{line} {a:.3g} → {b:.3g}" for b, line, a in entries)
+            parts.append(f"{name}: {text}")
+        if parts:
+            out.append(f"{c.label}, {c.axis} {order[0]} → {order[-1]}: " + "; ".join(parts))
+    return out

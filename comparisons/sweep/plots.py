@@ -1,0 +1,135 @@
+"""Robustness figures of a sweep (matplotlib ``Figure`` objects, never pyplot; PNG + SVG).
+
+* ``<label>_<axis>``: for one log and one grid axis, six panels against the axis: association
+  accuracy, ATE, spurious and duplicate landmarks, FastSLAM's association diversity (mean number
+  of distinct association choices among the particles per observation) and the share of
+  diverged runs; one line per estimator (FastSLAM per particle count), the mean over seeds with
+  its 95 % t-interval as a band.
+* ``diverged``: the share of diverged runs per log and estimator line, over all cells.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+from matplotlib import colormaps
+from matplotlib.figure import Figure
+
+from comparisons.plots import estimator_colors, save_figure
+
+from .analysis import AXIS_NAMES, CURVE_METRICS, Curve, Overview
+
+
+def line_colors(lines: list[str]) -> dict[str, str]:
+    """Estimator colours of the run report; FastSLAM lines in shades of its blue, darker for more
+    particles."""
+    base = estimator_colors([ln.partition("-")[0] for ln in lines])
+    counts = sorted({int(ln.partition("-")[2]) for ln in lines
+                     if ln.partition("-")[2].isdigit()})
+    out = {}
+    blues = colormaps["Blues"]
+    for ln in lines:
+        name, _, count = ln.partition("-")
+        if count.isdigit() and len(counts) > 1:
+            out[ln] = blues(0.4 + 0.55 * counts.index(int(count)) / (len(counts) - 1))
+        else:
+            out[ln] = base[name]
+    return out
+
+
+def safe_stem(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "x"
+
+
+def curve_figure(curve: Curve, unit: str | None = None) -> Figure:
+    metrics = list(CURVE_METRICS)
+    fig = Figure(figsize=(13.0, 7.2), layout="constrained")
+    axes = fig.subplots(2, 3).ravel()
+    colors = line_colors(list(curve.stats))
+    xs = np.asarray(curve.xs, dtype=float)
+    for ax, (metric, title) in zip(axes, metrics, strict=True):
+        drawn = False
+        for line, table in curve.stats.items():
+            row = table[metric]
+            mean = np.array([s.mean for s in row])
+            half = np.array([s.half_width if s.n > 1 else math.nan for s in row])
+            if not np.any(np.isfinite(mean)):
+                continue
+            drawn = True
+            ax.plot(xs, mean, marker="o", ms=4, lw=1.6, color=colors[line], label=line)
+            ok = np.isfinite(half) & (metric != "diverged")  # a share: no t-band
+            if ok.any():
+                ax.fill_between(xs, np.where(ok, mean - half, np.nan),
+                                np.where(ok, mean + half, np.nan), color=colors[line],
+                                alpha=0.18, lw=0)
+        label = title if metric != "ate_rmse" or not unit else f"{title} [{unit}]"
+        ax.set_title(label, fontsize=10)
+        ax.set_xlabel(AXIS_NAMES.get(curve.axis, curve.axis), fontsize=9)
+        ax.grid(True, alpha=0.3)
+        if metric in ("association_accuracy", "diverged"):
+            ax.set_ylim(-0.03, 1.03)
+        if not drawn:
+            ax.text(0.5, 0.5, "not defined for this log\n(or no estimator reports it)",
+                    ha="center", va="center", transform=ax.transAxes, color="#777777",
+                    fontsize=9)
+    handles, labels = axes[0].get_legend_handles_labels()
+    for ax in axes[1:]:
+        h, lab = ax.get_legend_handles_labels()
+        for hh, ll in zip(h, lab, strict=True):
+            if ll not in labels:
+                handles.append(hh)
+                labels.append(ll)
+    if handles:
+        fig.legend(handles, labels, loc="outside right center", fontsize=9)
+    fig.suptitle(f"{curve.label}: robustness against {curve.axis} "
+                 "(mean over seeds, 95 % t-interval)", fontsize=12)
+    return fig
+
+
+def diverged_figure(rows: list[Overview]) -> Figure | None:
+    rows = [r for r in rows if r.stats["diverged"].n > 0]
+    if not rows:
+        return None
+    labels = list(dict.fromkeys(r.label for r in rows))
+    lines = list(dict.fromkeys(r.line for r in rows))
+    colors = line_colors(lines)
+    fig = Figure(figsize=(max(6.0, 1.6 * len(labels) + 3), 3.8), layout="constrained")
+    ax = fig.add_subplot()
+    width = 0.8 / max(len(lines), 1)
+    for j, line in enumerate(lines):
+        xs, ys = [], []
+        for i, label in enumerate(labels):
+            match = [r for r in rows if r.label == label and r.line == line]
+            if match:
+                xs.append(i + (j - (len(lines) - 1) / 2) * width)
+                ys.append(match[0].stats["diverged"].mean)
+        ax.bar(xs, ys, width=width * 0.95, color=colors[line], label=line)
+    ax.set_xticks(range(len(labels)), labels)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("share of runs with ATE above the threshold")
+    ax.set_title("Diverged runs per log and estimator (all cells and seeds)", fontsize=11)
+    ax.grid(True, axis="y", alpha=0.3)
+    fig.legend(loc="outside right upper", fontsize=9)
+    return fig
+
+
+def write_figures(curves: list[Curve], rows: list[Overview], out_dir: str | Path,
+                  units: dict[str, str] | None = None) -> list[tuple[str, Path, str]]:
+    """Write every figure (PNG + SVG) into ``out_dir``; returns (stem, png path, caption)."""
+    units = units or {}
+    written = []
+    for c in curves:
+        stem = safe_stem(f"{c.label}_{c.axis}")
+        fig = curve_figure(c, units.get(c.label))
+        png, _ = save_figure(fig, out_dir, stem)
+        written.append((stem, png, f"{c.label}: metrics against {c.axis}; other axes at their "
+                        "easiest value; mean over seeds with 95 % t-interval bands."))
+    fig = diverged_figure(rows)
+    if fig is not None:
+        png, _ = save_figure(fig, out_dir, "diverged")
+        written.append(("diverged", png, "Share of diverged runs (ATE above the log's "
+                        "threshold, or no finite ATE) per estimator."))
+    return written

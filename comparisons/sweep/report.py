@@ -1,0 +1,207 @@
+"""The sweep report: ``DIR/report.html`` (one self-contained page: figures embedded as base64 PNG,
+inline stylesheet, no scripts) and ``DIR/summary.md``, both rebuilt from ``DIR/results.jsonl``
+alone (``DIR/sweep.json``, when present, only adds the sweep's name and source)."""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from pathlib import Path
+from typing import Any
+
+from comparisons.results import atomic_write_text
+
+from .analysis import AXIS_NAMES, CURVE_METRICS, Curve, Overview, curves, findings, overview
+from .plots import write_figures
+from .store import RESULTS, read_results
+
+REPORT_HTML = "report.html"
+SUMMARY_MD = "summary.md"
+FIGURES_DIR = "figures"
+SWEEP_JSON = "sweep.json"
+MAX_FAILED_LISTED = 50
+TABLE_METRICS = ("association_accuracy", "ate_rmse", "spurious", "duplicates", "choices_mean",
+                 "diverged")
+SHORT = {"association_accuracy": "assoc. accuracy", "ate_rmse": "ATE", "spurious": "spurious",
+         "duplicates": "duplicates", "choices_mean": "diversity", "diverged": "diverged"}
+
+
+def is_sweep_folder(folder: str | Path) -> bool:
+    """True if ``folder`` holds a sweep's results (``results.jsonl``)."""
+    return (Path(folder) / RESULTS).is_file()
+
+
+def _meta(folder: Path) -> dict[str, Any]:
+    try:
+        return json.loads((folder / SWEEP_JSON).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+
+
+def _units(records: list[dict[str, Any]]) -> dict[str, str]:
+    out = {}
+    for r in records:
+        unit = (r.get("log") or {}).get("length_unit")
+        if unit:
+            out.setdefault(r["label"], unit)
+    return out
+
+
+def _esc(v: Any) -> str:
+    return html.escape(str(v))
+
+
+def _cell(metric: str, stat: Any) -> str:
+    if metric == "diverged" and stat.n:  # a share: k of n runs, no t-interval
+        return f"{stat.mean:.2f} ({round(stat.mean * stat.n)}/{stat.n})"
+    return stat.text()
+
+
+def curve_table(c: Curve) -> tuple[list[str], list[list[str]]]:
+    head = [c.axis, "estimator"] + [SHORT[m] for m in TABLE_METRICS] + ["n"]
+    rows = []
+    for i, x in enumerate(c.xs):
+        for line, table in c.stats.items():
+            n = max(table[m][i].n for m in TABLE_METRICS)
+            if n == 0:
+                continue
+            rows.append([f"{x:g}", line] + [_cell(m, table[m][i]) for m in TABLE_METRICS] + [str(n)])
+    return head, rows
+
+
+def overview_table(rows: list[Overview], units: dict[str, str]
+                   ) -> tuple[list[str], list[list[str]]]:
+    head = ["log", "estimator", "trials", "failed", "estimator status not ok"] + [
+        SHORT[m] for m in TABLE_METRICS]
+    out = []
+    for r in rows:
+        out.append([r.label, r.line, str(r.trials), str(r.failed), str(r.estimator_failed)]
+                   + [_cell(m, r.stats[m]) for m in TABLE_METRICS])
+    return head, out
+
+
+def _md_table(head: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(c.replace("|", "\\|") for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _html_table(head: list[str], rows: list[list[str]]) -> str:
+    h = "".join(f"<th>{_esc(c)}</th>" for c in head)
+    body = "".join("<tr>" + "".join(f"<td>{_esc(c)}</td>" for c in row) + "</tr>" for row in rows)
+    return f'<table class="metrics"><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>'
+
+
+def _failed(records: list[dict[str, Any]]) -> list[list[str]]:
+    rows = []
+    for r in records:
+        if r.get("status") == "ok":
+            continue
+        grid = ", ".join(f"{k}={v}" for k, v in (r.get("grid") or {}).items())
+        rows.append([r["trial_id"], r["label"], r["line"], str(r.get("seed")), grid,
+                     str(r.get("error"))])
+    return rows
+
+
+def _legend_text() -> str:
+    return ("Each value is the mean over seeds (± the half-width of the 95 % t-interval of the "
+            "mean) of the trials that ran and where the metric is defined. 'diversity' is "
+            "FastSLAM's mean number of distinct association choices among its particles per "
+            "observation; 'diverged' the share of runs with ATE above the log's threshold. ATE is "
+            "in the log's length unit. Curves hold the other grid axes at their easiest value.")
+
+
+def build_sweep_report(folder: str | Path) -> dict[str, Path]:
+    """Write ``report.html``, ``summary.md`` and ``figures/`` of the sweep in ``folder`` from its
+    ``results.jsonl``; returns the paths ({"html", "summary"})."""
+    folder = Path(folder)
+    if not is_sweep_folder(folder):
+        from comparisons.errors import InputError
+
+        raise InputError(f"{folder}: not a sweep folder (no {RESULTS})")
+    records = read_results(folder)
+    meta = _meta(folder)
+    name = meta.get("name", folder.name)
+    units = _units(records)
+    curve_list = curves(records)
+    rows = overview(records)
+    figs = write_figures(curve_list, rows, folder / FIGURES_DIR, units)
+    found = findings(curve_list)
+    failed = _failed(records)
+    n_ok = sum(r.get("status") == "ok" for r in records)
+    counts = (f"{len(records)} trials recorded ({n_ok} ran, {len(failed)} failed)"
+              + (f" of {meta['trials']} in the sweep" if "trials" in meta else ""))
+    head, orow = overview_table(rows, units)
+
+    # ---- summary.md
+    md = [f"# Sweep {name}", "", counts + ".", ""]
+    if meta.get("source"):
+        md += [f"Configuration: `{meta['source']}`.", ""]
+    md += [_legend_text(), "", "## Overview (all cells)", "", _md_table(head, orow), ""]
+    if found:
+        md += ["## Findings (easiest → hardest value)", ""] + [f"- {f}" for f in found] + [""]
+    for c in curve_list:
+        h, r = curve_table(c)
+        unit = units.get(c.label, "")
+        md += [f"## {c.label}: against {c.axis}" + (f" (lengths in {unit})" if unit else ""), "",
+               _md_table(h, r), ""]
+    if failed:
+        md += ["## Failed trials", "", _md_table(["trial", "log", "estimator", "seed", "grid",
+                                                   "error"], failed[:MAX_FAILED_LISTED]), ""]
+        if len(failed) > MAX_FAILED_LISTED:
+            md += [f"... and {len(failed) - MAX_FAILED_LISTED} more.", ""]
+    atomic_write_text(folder / SUMMARY_MD, "\n".join(md))
+
+    # ---- report.html
+    try:
+        from comparisons.report.assets import CSS
+    except ImportError:  # the run report's stylesheet, when it is there
+        CSS = "body { font-family: sans-serif; max-width: 1100px; margin: auto; }"
+    try:
+        from comparisons.report.data import software_versions
+
+        versions = software_versions()
+    except ImportError:
+        versions = {}
+    parts = [f"<h1>Sweep {_esc(name)}</h1>", f'<p class="muted">{_esc(counts)}.'
+             + (f" Configuration: <code>{_esc(meta['source'])}</code>." if meta.get("source")
+                else "") + "</p>"]
+    if meta.get("logs"):
+        parts.append("<h2>Logs and grids</h2><ul>" + "".join(
+            f"<li><b>{_esc(lg.get('label'))}</b>: "
+            f"{_esc(lg.get('scenario') or lg.get('path'))}; grid "
+            + _esc(", ".join(f"{k} = {v}" for k, v in (lg.get("grid") or {}).items()) or "none")
+            + (f"; diverged above ATE {lg['diverged_ate']:g}" if lg.get("diverged_ate") else "")
+            + "</li>" for lg in meta["logs"]) + "</ul>"
+            + f"<p>Seeds {_esc(meta.get('seeds'))}; estimators {_esc(meta.get('estimators'))}; "
+              f"FastSLAM particles {_esc(meta.get('particles'))}.</p>")
+    parts += [f"<p>{_esc(_legend_text())}</p>", "<h2>Overview (all cells)</h2>",
+              _html_table(head, orow)]
+    if found:
+        parts.append("<h2>Findings (easiest → hardest value)</h2><ul>"
+                     + "".join(f"<li>{_esc(f)}</li>" for f in found) + "</ul>")
+    parts.append("<h2>Robustness curves</h2>")
+    for stem, png, caption in figs:
+        data = base64.b64encode(png.read_bytes()).decode("ascii")
+        parts.append(f'<figure id="fig-{_esc(stem)}"><img alt="{_esc(stem)}" '
+                     f'src="data:image/png;base64,{data}"><figcaption>{_esc(caption)} '
+                     f"(SVG: {FIGURES_DIR}/{_esc(stem)}.svg)</figcaption></figure>")
+    for c in curve_list:
+        h, r = curve_table(c)
+        parts.append(f"<h2>{_esc(c.label)}: against {_esc(AXIS_NAMES.get(c.axis, c.axis))}</h2>"
+                     + _html_table(h, r))
+    if failed:
+        parts.append("<h2>Failed trials</h2>" + _html_table(
+            ["trial", "log", "estimator", "seed", "grid", "error"], failed[:MAX_FAILED_LISTED]))
+    if versions:
+        parts.append("<h2>Software</h2>" + _html_table(["package", "version"],
+                                                       [[k, v] for k, v in versions.items()]))
+    page = ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>Sweep {_esc(name)}</title><style>{CSS}</style></head><body>"
+            + "\n".join(parts) + "</body></html>\n")
+    atomic_write_text(folder / REPORT_HTML, page)
+    return {"html": folder / REPORT_HTML, "summary": folder / SUMMARY_MD}
+
+
+__all__ = ["CURVE_METRICS", "build_sweep_report", "is_sweep_folder"]

@@ -1,0 +1,169 @@
+"""Running one trial: build its log from its parameters and seed, run one estimator, score it.
+
+:func:`run_trial` is what every worker executes (a local process or a Dask worker). It depends
+only on the trial's parameters (and the files they name), never on global state, and it never
+raises: an exception becomes a record with status "failed" and the error message.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+import socket
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from comparisons.config import PERTURB_KEYS, RunConfig
+from comparisons.logs.log import Log
+
+from .config import SCENARIO_PREFIX
+
+# Metrics that measure the machine, not the estimate: they differ between runs of one trial.
+TIMING_KEYS = ("runtime_s", "ms_per_step", "finish_s")
+
+
+def job_of(trial: Any, cwd: str | Path | None = None) -> dict[str, Any]:
+    """What a worker needs to run ``trial`` (a :class:`Trial`): plain data, picklable.
+
+    ``cwd`` is the folder relative log paths are read from (the sweep's working directory, so
+    that a Dask worker started elsewhere reads the same files)."""
+    return {"trial_id": trial.trial_id, "params": trial.params, "label": trial.label,
+            "line": trial.line, "diverged_ate": trial.diverged_ate,
+            "scenario_file": trial.scenario_file,
+            "cwd": str(Path(cwd or os.getcwd()).resolve())}
+
+
+def _resolve(path: str, cwd: str) -> Path:
+    p = Path(path)
+    return p if p.is_absolute() else Path(cwd) / p
+
+
+@functools.lru_cache(maxsize=4)
+def _read_cached(path: str, fmt: str | None, robot: int) -> Log:
+    # Logs are frozen and never modified in place, so one read serves every trial of a worker.
+    from comparisons.logs import read_log
+
+    return read_log(path, format=fmt, robot=robot)
+
+
+def _scenario_with(scenario: Any, cell: dict[str, Any]) -> Any:
+    """The scenario with the grid cell's scenario parameters applied."""
+    changes: dict[str, Any] = {}
+    layout_changes: dict[str, Any] = {}
+    for key, value in cell.items():
+        if key == "landmark_spacing":
+            layout_changes["min_spacing"] = float(value)
+        elif key == "landmark_count":
+            layout_changes["count"] = int(value)
+        elif key.startswith(SCENARIO_PREFIX):
+            name = key[len(SCENARIO_PREFIX):]
+            current = getattr(scenario, name)
+            changes[name] = type(current)(value) if current is not None else value
+    if layout_changes:
+        if scenario.layout is None:
+            raise ValueError(f"scenario {scenario.name!r} has no random layout to change "
+                             f"({', '.join(layout_changes)})")
+        changes["layout"] = dataclasses.replace(scenario.layout, **layout_changes)
+    return dataclasses.replace(scenario, **changes) if changes else scenario
+
+
+def build_log(params: dict[str, Any], cwd: str, run_config: RunConfig,
+              scenario_file: str | None = None) -> tuple[Log, dict]:
+    """The trial's log: simulated (scenario_seed = seed) or read, then perturbed.
+    ``scenario_file``: where the scenario was found when the sweep was loaded."""
+    from comparisons.harness import stream_rng
+
+    spec, cell, seed = params["log"], params["grid"], int(params["seed"])
+    info: dict[str, Any] = {}
+    if "scenario" in spec:
+        from comparisons.simulator import load_scenario, simulate
+
+        name = scenario_file or spec["scenario"]
+        if name.endswith(".toml") or "/" in name:
+            name = str(_resolve(name, cwd))
+        scenario = _scenario_with(load_scenario(name), cell)
+        log = simulate(scenario, np.random.default_rng(seed))
+        info["scenario_seed"] = seed
+    else:
+        path = _resolve(spec["path"], cwd)
+        log = _read_cached(str(path), spec.get("format"), int(spec.get("robot", 1)))
+    settings = {**run_config.perturb, **{k: cell[k] for k in PERTURB_KEYS if k in cell}}
+    if settings:
+        from comparisons.perturb import perturb
+
+        log = perturb(log, stream_rng(seed, "perturb"), **settings)
+    return log, info
+
+
+def _finite(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_finite(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _finite(v.tolist())
+    if isinstance(v, np.bool_ | bool):
+        return bool(v)
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, float | np.floating):
+        return float(v) if math.isfinite(v) else None
+    return v
+
+
+def extras_summary(extras: dict[str, np.ndarray]) -> dict[str, float | None]:
+    """Mean over the observations of every per-observation extra (e.g. FastSLAM's ``choices``,
+    the number of distinct associations among the particles): ``<name>_mean``."""
+    out: dict[str, float | None] = {}
+    for key, values in sorted(extras.items()):
+        v = np.asarray(values, dtype=float)
+        v = v[np.isfinite(v)]
+        out[f"{key}_mean"] = float(v.mean()) if len(v) else None
+    return out
+
+
+def run_trial(job: dict[str, Any]) -> dict[str, Any]:
+    """Run one trial (a :func:`job_of` dict); the results.jsonl record. Never raises."""
+    from comparisons.harness import compare
+
+    t0 = time.perf_counter()
+    params = job["params"]
+    record: dict[str, Any] = {
+        "trial_id": job["trial_id"], "status": "ok", "error": None, "label": job["label"],
+        "line": job["line"], "estimator": params["estimator"], "particles": params.get("particles"),
+        "seed": params["seed"], "grid": params["grid"], "diverged_ate": job["diverged_ate"],
+        "params": params, "log": None, "metrics": None, "extras": None,
+    }
+    try:
+        cfg = RunConfig(**params.get("config", {}), source="<sweep>")
+        log, info = build_log(params, job["cwd"], cfg, job.get("scenario_file"))
+        record["log"] = {"name": log.name, "steps": log.num_steps,
+                         "observations": log.num_observations, "length_unit": log.length_unit,
+                         "has_truth_associations": log.truth_ids is not None,
+                         "has_truth_positions": log.truth_xy is not None, **info}
+        name = params["estimator"]
+        result = compare(log, [name], cfg, int(params["seed"]), oracle=bool(params.get("oracle")),
+                         progress=False, particles=params.get("particles"))
+        record["metrics"] = _finite(result.metrics[name])
+        record["extras"] = extras_summary(result.traces[name].extras)
+    except Exception as exc:  # a failing trial is a result, not the end of the sweep
+        record["status"] = "failed"
+        record["error"] = f"{type(exc).__name__}: {exc}"
+    record["wall_s"] = time.perf_counter() - t0
+    record["worker"] = f"{socket.gethostname()}:{os.getpid()}"
+    return _finite(record)
+
+
+def comparable(record: dict[str, Any]) -> dict[str, Any]:
+    """The part of a record that must not depend on where or how fast the trial ran."""
+    metrics = record.get("metrics")
+    if metrics is not None:
+        metrics = {k: v for k, v in metrics.items() if k not in TIMING_KEYS}
+    return {"trial_id": record["trial_id"], "status": record["status"],
+            "error": record.get("error"), "metrics": metrics, "extras": record.get("extras"),
+            "log": record.get("log")}

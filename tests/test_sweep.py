@@ -1,0 +1,340 @@
+"""Sweeps: configuration checks, trial expansion and ids, the crash-safe store, statistics,
+progress, an in-process sweep with a failing trial, resume, and the report."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from comparisons.errors import ConfigError, InputError
+from comparisons.sweep import (
+    ResultStore,
+    build_sweep_report,
+    is_sweep_folder,
+    load_sweep,
+    parse_sweep,
+    read_results,
+    run_sweep,
+)
+from comparisons.sweep.analysis import curves, mean_ci, metric_value, overview
+from comparisons.sweep.progress import Progress
+from comparisons.sweep.trial import extras_summary
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "data" / "experiments"
+
+SHORT_SCENARIO = 'base = "arena"\nname = "short"\nsteps = 40\n'
+
+
+def write_sweep(tmp_path: Path, body: str) -> Path:
+    (tmp_path / "short.toml").write_text(SHORT_SCENARIO)
+    path = tmp_path / "sweep.toml"
+    path.write_text(body)
+    return path
+
+
+TINY = """
+[sweep]
+name = "tiny"
+seeds = 2
+estimators = ["deadreckoning", "ekf"]
+diverged_ate = 300.0
+[sweep.grid]
+clutter_rate = [0.0, 2.0]
+[[sweep.logs]]
+scenario = "short.toml"
+label = "short"
+[[sweep.logs]]
+path = "no/such/log/folder"
+label = "missing"
+estimators = ["deadreckoning"]
+[sweep.logs.grid]
+detection_probability = [1.0]
+"""
+
+
+def minimal(**sweep: object) -> dict:
+    base = {"name": "t", "seeds": 1, "estimators": ["deadreckoning"],
+            "logs": [{"scenario": "arena"}]}
+    base.update(sweep)
+    return {"sweep": base}
+
+
+# ------------------------------------------------------------------ configuration
+
+
+@pytest.mark.parametrize(("data", "key"), [
+    ({"sweep": {"name": "t", "logs": [{"scenario": "arena"}], "colour": 1}}, "sweep.colour"),
+    ({"other": {}}, "other"),
+    (minimal(name=""), "sweep.name"),
+    (minimal(seeds=0), "sweep.seeds"),
+    (minimal(seeds=[1, 1]), "sweep.seeds"),
+    (minimal(estimators=["nope"]), "sweep.estimators"),
+    (minimal(particles=[0]), "sweep.particles"),
+    (minimal(diverged_ate=-1), "sweep.diverged_ate"),
+    (minimal(oracle="yes"), "sweep.oracle"),
+    (minimal(logs=[]), "sweep.logs"),
+    (minimal(logs=[{"scenario": "arena", "path": "x"}]), "sweep.logs[0]"),
+    (minimal(logs=[{"scenario": "no-such-scenario"}]), "sweep.logs[0].scenario"),
+    (minimal(logs=[{"scenario": "arena", "robot": 2}]), "sweep.logs[0].robot"),
+    (minimal(logs=[{"path": "x", "format": "csv"}]), "sweep.logs[0].format"),
+    (minimal(logs=[{"path": "x", "grid": {"landmark_spacing": [1.0]}}]),
+     "sweep.logs[0].grid.landmark_spacing"),
+    (minimal(logs=[{"scenario": "arena", "grid": {"landmark_spacing": [1.0]}}]),
+     "sweep.logs[0].grid"),
+    (minimal(grid={"clutter": [1]}), "sweep.grid.clutter"),
+    (minimal(grid={"noise_scale": [0.5]}), "sweep.grid.noise_scale"),
+    (minimal(grid={"detection_probability": [1.5]}), "sweep.grid.detection_probability"),
+    (minimal(grid={"clutter_rate": ["a"]}), "sweep.grid.clutter_rate"),
+    (minimal(grid={"clutter_rate": [1, 1]}), "sweep.grid.clutter_rate"),
+    (minimal(grid={"scenario.nonsense": [1]}), "sweep.grid.scenario.nonsense"),
+    (minimal(logs=[{"scenario": "arena"}, {"scenario": "arena"}]), "sweep.logs[1].label"),
+])
+def test_bad_config_names_the_key(data, key):
+    with pytest.raises(ConfigError) as err:
+        parse_sweep(data, source="s.toml")
+    assert err.value.key == key, str(err.value)
+    assert str(err.value).startswith("s.toml: ")
+
+
+def test_bad_file_and_run_config(tmp_path):
+    with pytest.raises(ConfigError, match="no such file"):
+        load_sweep(tmp_path / "none.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sweep\n")
+    with pytest.raises(ConfigError) as err:
+        load_sweep(bad)
+    assert err.value.key == "<syntax>"
+    (tmp_path / "run.toml").write_text("[params]\nparticles = 0\n")
+    path = write_sweep(tmp_path, '[sweep]\nname = "t"\nconfig = "run.toml"\n'
+                       '[[sweep.logs]]\nscenario = "arena"\n')
+    with pytest.raises(ConfigError) as err:
+        load_sweep(path)
+    assert err.value.key == "params.particles"
+
+
+def test_expansion_ids_and_paired_logs(tmp_path):
+    sweep = load_sweep(write_sweep(tmp_path, TINY.replace('["deadreckoning", "ekf"]',
+                                                          '["fastslam", "ekf"]')
+                                   .replace("[sweep.grid]", "particles = [5, 7]\n[sweep.grid]")))
+    trials = sweep.trials()
+    # short: 2 clutter x 2 seeds x (fastslam 5, fastslam 7, ekf); missing: 1 x 2 x deadreckoning
+    assert len(trials) == 2 * 2 * 3 + 2
+    ids = [t.trial_id for t in trials]
+    assert len(set(ids)) == len(ids)
+    assert {t.line for t in trials} == {"fastslam-5", "fastslam-7", "ekf", "deadreckoning"}
+    # stable: the same file gives the same ids; a relabel does not change them
+    again = load_sweep(write_sweep(tmp_path, (tmp_path / "sweep.toml").read_text()
+                                   .replace('label = "short"', 'label = "renamed"')))
+    assert [t.trial_id for t in again.trials()] == ids
+    # a different seed list changes exactly the new seed's trials
+    more = load_sweep(write_sweep(tmp_path, (tmp_path / "sweep.toml").read_text()
+                                  .replace("seeds = 2", "seeds = [0, 1, 5]")))
+    new_ids = {t.trial_id for t in more.trials()}
+    assert set(ids) < new_ids
+    assert all(t.params["seed"] == 5 for t in more.trials() if t.trial_id not in set(ids))
+    # key order inside a table does not matter (canonical JSON)
+    p = trials[0].params
+    from comparisons.sweep.config import trial_id
+
+    assert trial_id(dict(reversed(list(p.items())))) == trials[0].trial_id
+    assert trial_id({**p, "seed": p["seed"] + 1}) != trials[0].trial_id
+
+
+def test_shipped_experiments_load():
+    smoke = load_sweep(EXPERIMENTS / "smoke.toml")
+    trials = smoke.trials()
+    assert len(trials) >= 8
+    study = load_sweep(EXPERIMENTS / "association_robustness.toml")
+    labels = {t.label for t in study.trials()}
+    assert len(labels) >= 4
+    axes = {k for t in study.trials() for k in t.params["grid"]}
+    assert {"clutter_rate", "landmark_spacing", "noise_scale"} <= axes
+    lines = {t.line for t in study.trials()}
+    assert sum(ln.startswith("fastslam-") for ln in lines) >= 3
+
+
+# ------------------------------------------------------------------ store
+
+
+def test_store_lines_torn_tail_and_lock(tmp_path):
+    with ResultStore(tmp_path) as store:
+        store.append({"trial_id": "a", "status": "ok", "x": 1.5})
+        store.append({"trial_id": "b", "status": "failed", "error": "line\nbreak"})
+        with pytest.raises(InputError, match="another sweep"), ResultStore(tmp_path):
+            pass
+    data = (tmp_path / "results.jsonl").read_bytes()
+    assert data.count(b"\n") == 2 and data.endswith(b"\n")
+    # a kill during a write: half a line without its newline
+    with open(tmp_path / "results.jsonl", "ab") as f:
+        f.write(b'{"trial_id": "c", "sta')
+    assert [r["trial_id"] for r in read_results(tmp_path)] == ["a", "b"]
+    with ResultStore(tmp_path) as store:  # reopening cuts the torn tail off
+        store.append({"trial_id": "d", "status": "ok"})
+    lines = (tmp_path / "results.jsonl").read_text().splitlines()
+    assert [json.loads(x)["trial_id"] for x in lines] == ["a", "b", "d"]
+    assert read_results(tmp_path)[1]["error"] == "line\nbreak"
+    with ResultStore(tmp_path) as store, pytest.raises(ValueError):
+        store.append({"trial_id": "e", "v": math.nan})  # NaN is not JSON
+
+
+def test_store_append_is_one_write_on_an_append_fd(tmp_path, monkeypatch):
+    calls = []
+    real_write = os.write
+
+    def spy(fd, data):
+        calls.append((os.get_blocking(fd), bytes(data)))
+        return real_write(fd, data)
+
+    with ResultStore(tmp_path) as store:
+        monkeypatch.setattr(os, "write", spy)
+        store.append({"trial_id": "a", "payload": "x" * 10000})
+        monkeypatch.setattr(os, "write", real_write)
+        import fcntl
+
+        assert fcntl.fcntl(store._fd, fcntl.F_GETFL) & os.O_APPEND
+    assert len(calls) == 1 and calls[0][1].endswith(b"\n") and calls[0][1].count(b"\n") == 1
+
+
+# ------------------------------------------------------------------ statistics
+
+
+@pytest.mark.parametrize("n", [2, 3, 7])
+def test_mean_ci_is_the_t_interval(n):
+    values = list(np.random.default_rng(n).normal(3.0, 2.0, n))
+    s = mean_ci(values)
+    lo, hi = stats.t.interval(0.95, n - 1, loc=np.mean(values), scale=stats.sem(values))
+    assert s.n == n
+    assert s.mean == pytest.approx(np.mean(values))
+    assert s.mean - s.half_width == pytest.approx(lo)
+    assert s.mean + s.half_width == pytest.approx(hi)
+
+
+def test_mean_ci_edge_cases():
+    assert mean_ci([]).n == 0
+    one = mean_ci([2.0])
+    assert one.mean == 2.0 and math.isnan(one.half_width)
+    assert mean_ci([1.0, None, math.inf, 3.0]).n == 2
+
+
+def _record(label, line, seed, grid, **metrics):
+    return {"trial_id": f"{label}{line}{seed}{grid}", "status": "ok", "label": label,
+            "line": line, "seed": seed, "grid": grid, "diverged_ate": 10.0,
+            "log": {"name": label, "has_truth_positions": True, "length_unit": "m"},
+            "metrics": {"status": "ok", **metrics}, "extras": {}}
+
+
+def test_curves_fix_other_axes_at_the_easiest_value():
+    recs = []
+    for seed in range(3):
+        for c in (0.0, 1.0, 2.0):
+            for p in (1.0, 0.5):
+                # accuracy falls with clutter and with missed detections
+                recs.append(_record("L", "ekf", seed, {"clutter_rate": c,
+                                                        "detection_probability": p},
+                                    association_accuracy=1 - 0.1 * c - (1 - p) - 0.01 * seed,
+                                    ate_rmse=5.0 + c * 4, spurious=seed, duplicates=0))
+    recs.append({**recs[0], "trial_id": "failed", "status": "failed", "metrics": None})
+    by_axis = {c.axis: c for c in curves(recs)}
+    assert set(by_axis) == {"clutter_rate", "detection_probability"}
+    acc = by_axis["clutter_rate"].stats["ekf"]["association_accuracy"]
+    assert [s.n for s in acc] == [3, 3, 3]  # detection probability held at 1.0, failed left out
+    assert [s.mean for s in acc] == pytest.approx([0.99, 0.89, 0.79])
+    det = by_axis["detection_probability"]
+    assert det.xs == [0.5, 1.0]
+    assert [s.mean for s in det.stats["ekf"]["association_accuracy"]] == pytest.approx(
+        [0.49, 0.99])  # clutter held at 0
+    div = by_axis["clutter_rate"].stats["ekf"]["diverged"]
+    assert [s.mean for s in div] == pytest.approx([0.0, 0.0, 1.0])  # ATE 5, 9, 13 vs 10
+    ov = overview(recs)
+    assert len(ov) == 1 and ov[0].trials == 19 and ov[0].failed == 1
+
+
+def test_diverged_needs_truth_and_threshold():
+    r = _record("L", "ekf", 0, {}, ate_rmse=None)
+    assert metric_value(r, "diverged") == 1.0  # truth positions but no finite ATE
+    assert metric_value({**r, "log": {"has_truth_positions": False}}, "diverged") is None
+    assert metric_value({**r, "diverged_ate": None}, "diverged") is None
+
+
+def test_extras_summary_means_finite_values():
+    out = extras_summary({"choices": np.array([1.0, 3.0, np.nan]), "empty": np.array([np.nan])})
+    assert out == {"choices_mean": 2.0, "empty_mean": None}
+
+
+def test_progress_plain_lines():
+    buf = io.StringIO()
+    p = Progress(5, done=1, failed=0, stream=buf, tty=False, interval=0.0)
+    p.update({"status": "ok"})
+    p.update({"status": "failed"})
+    p.close()
+    lines = buf.getvalue().splitlines()
+    assert lines[0].startswith("sweep: 2/5 done, 0 failed, 3 remaining")
+    assert lines[-1].startswith("sweep: 3/5 done, 1 failed, 2 remaining")
+    assert "ETA" in lines[-1] and "ETA ?" not in lines[-1]
+
+
+# ------------------------------------------------------------------ running
+
+
+def test_in_process_sweep_failure_resume_and_report(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    sweep = load_sweep(write_sweep(tmp_path, TINY))
+    out = tmp_path / "S"
+    buf = io.StringIO()
+    first = run_sweep(sweep, out, workers=1, stream=buf, tty=False)
+    assert first.total == 10 and first.ran == 10 and first.failed == 2
+    records = read_results(out)
+    assert len(records) == 10 and len({r["trial_id"] for r in records}) == 10
+    failed = [r for r in records if r["status"] == "failed"]
+    assert {r["label"] for r in failed} == {"missing"}
+    assert all("no/such/log/folder" in r["error"] for r in failed)
+    ok = [r for r in records if r["status"] == "ok"]
+    assert all(r["metrics"]["association_accuracy"] is not None for r in ok)
+    assert {r["grid"]["clutter_rate"] for r in ok} == {0.0, 2.0}
+    # the same seed and cell give every estimator the same log
+    obs = {(r["seed"], r["grid"]["clutter_rate"], r["log"]["observations"]) for r in ok}
+    assert len(obs) == 4
+    # clutter was really injected: more observations at clutter 2 than at 0 for each seed
+    for seed in (0, 1):
+        n = {c: o for s, c, o in obs if s == seed}
+        assert n[2.0] > n[0.0]
+    # resume: nothing is run twice
+    again = run_sweep(sweep, out, workers=1, stream=io.StringIO(), tty=False)
+    assert again.ran == 0 and again.skipped == 10
+    assert len((out / "results.jsonl").read_text().splitlines()) == 10
+    # another sweep may not write into this folder
+    other = parse_sweep(minimal(name="other"))
+    with pytest.raises(InputError, match="holds results of sweep 'tiny'"):
+        run_sweep(other, out, workers=1, stream=io.StringIO(), tty=False)
+
+    assert is_sweep_folder(out) and not is_sweep_folder(tmp_path)
+    paths = build_sweep_report(out)
+    page = paths["html"].read_text()
+    assert page.count("data:image/png;base64,") >= 2
+    assert "src=\"http" not in page and "<script src" not in page and "<link" not in page
+    md = paths["summary"].read_text()
+    assert "| short | ekf |" in md and "## Failed trials" in md and "no/such/log/folder" in md
+    assert (out / "figures" / "short_clutter_rate.svg").is_file()
+    # rebuilt from results.jsonl alone
+    for name in ("report.html", "summary.md", "sweep.json"):
+        (out / name).unlink()
+    build_sweep_report(out)
+    assert (out / "report.html").is_file() and "| short | ekf |" in (out / "summary.md").read_text()
+
+
+def test_trial_ids_do_not_depend_on_the_working_directory(tmp_path, monkeypatch):
+    path = write_sweep(tmp_path, TINY)
+    monkeypatch.chdir(tmp_path)
+    here = [t.trial_id for t in load_sweep("sweep.toml").trials()]
+    monkeypatch.chdir(tmp_path.parent)
+    there = load_sweep(path).trials()
+    assert [t.trial_id for t in there] == here
+    assert there[0].params["log"] == {"scenario": "short.toml"}
+    assert Path(there[0].scenario_file) == (tmp_path / "short.toml").resolve()
