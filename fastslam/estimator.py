@@ -20,9 +20,9 @@ Step k:
      the chi-square gate chi2.ppf(gate_probability, 2); else a new landmark (weight
      min_likelihood). An update weighs with the landmark's likelihood.
    min_likelihood is a density (1 / (length unit * rad)); for logs without their own value
-   ``SlamParams.from_log`` uses ``estimators.params.equivalent_min_likelihood``: the density of
-   N(0, Q) at the squared Mahalanobis distance at which the lecture's 0.001 sits for its constants
-   (about 2.2), so the threshold means the same in any unit and at any noise level.
+   ``SlamParams.from_log`` uses ``estimators.params.equivalent_min_likelihood`` (the density of
+   N(0, Q) on a fixed probability contour), so the threshold means the same in any unit and at
+   any noise level; the Lego log keeps the lecture's 0.001.
    After the observations, landmarks with a counter below 0 are removed.
 3. weights are kept in log space and normalised with log-sum-exp; the particles are resampled
    (``params.resampling``) when N_eff / N < ``params.resample_threshold`` (1.0: every step).

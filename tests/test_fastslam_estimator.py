@@ -74,9 +74,9 @@ def log() -> Log:
 
 
 def mapping_params(log: Log, **overrides: object) -> SlamParams:
-    """Parameters with the minimum likelihood at a squared Mahalanobis distance of 9 (a 99 %
-    gate): the lecture's 2.2 suits the Lego log, whose noise constants are generous, but with
-    the noise as modelled it starts a duplicate for about one correct observation in ten."""
+    """Parameters with the minimum likelihood pinned at a squared Mahalanobis distance of 9
+    (about the 99 % contour), whatever the default rule: the lecture's 2.2 suits the Lego log,
+    whose noise constants are generous, but here it starts many duplicate landmarks."""
     sensor = log.sensor
     min_lik = math.exp(-4.5) / (2 * math.pi * sensor.sigma_range * sensor.sigma_bearing)
     return SlamParams.from_log(log, min_likelihood=min_lik, **overrides)
