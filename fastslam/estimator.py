@@ -91,7 +91,11 @@ class FastSLAM(Estimator):
             self._gate = float(chi2.ppf(params.gate_probability, df=2))
         self._record = bool(params.options.get("record_updates", False))
         self._recorded: list[dict[str, np.ndarray]] = []
-        self._next_id = 0
+        # A landmark's id is the log-wide index of the observation that started it: unique within
+        # a particle, never reused, and the same in every particle that started a landmark from
+        # that observation -- so ids compare association hypotheses across particles.
+        self._obs_seen = 0
+        self._created = 0
         # History, one entry per correction (see finish()).
         self._pose_hist: list[np.ndarray] = []
         self._parent_hist: list[np.ndarray] = []
@@ -152,7 +156,7 @@ class FastSLAM(Estimator):
                     nis[i, upd] = d2.ravel()[f]
                     chosen[i, upd] = ps.ids.ravel()[upd * ps.capacity + slots]
             fresh = rows[is_new]
-            chosen[i, fresh] = self._apply_new(fresh, z[i])
+            chosen[i, fresh] = self._apply_new(fresh, z[i], i)
             new[i] = is_new
         return self._finish_step(z, chosen, new, nis)
 
@@ -187,7 +191,7 @@ class FastSLAM(Estimator):
                 nis[i, upd] = mm.mahalanobis_squared(dz, Ql)
             chosen[i, upd] = lid[upd]
             fresh = np.flatnonzero(~has)
-            ids = self._apply_new(fresh, z[i])
+            ids = self._apply_new(fresh, z[i], i)
             self._oracle[fresh, col] = ids
             chosen[i, fresh] = ids
             new[i] = ~has
@@ -238,17 +242,17 @@ class FastSLAM(Estimator):
                                    "mean": new_mu, "cov": new_cov})
         return new_mu, new_cov
 
-    def _apply_new(self, rows: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Start a landmark from z (2,) in each particle of ``rows`` (K,); weight min_likelihood.
-        Returns the new landmark ids (K,)."""
+    def _apply_new(self, rows: np.ndarray, z: np.ndarray, obs: int) -> np.ndarray:
+        """Start a landmark from the step's observation ``obs``, z (2,), in each particle of
+        ``rows`` (K,); weight min_likelihood. Returns the new landmark ids (K,)."""
         ps = self.ps
         if len(rows) == 0:
             return np.zeros(0, dtype=np.int64)
         slots = ps.free_slots(rows)
         f = rows * ps.capacity + slots
         mean, cov = new_landmark(ps.poses[rows], z, self._Q, self._offset)
-        ids = self._next_id + np.arange(len(rows), dtype=np.int64)
-        self._next_id += len(rows)
+        ids = np.full(len(rows), self._obs_seen + obs, dtype=np.int64)
+        self._created += len(rows)
         ps.means.reshape(-1, 2)[f] = mean
         ps.covs.reshape(-1, 2, 2)[f] = cov
         ps.counters.reshape(-1)[f] = 1
@@ -261,6 +265,7 @@ class FastSLAM(Estimator):
                      ) -> StepAssociations:
         ps = self.ps
         P, n = ps.num_particles, len(z)
+        self._obs_seen += n
         if self.params.existence_counters and ps.used:
             U = ps.used
             gone = ps.active[:, :U] & (ps.counters[:, :U] < 0)
@@ -343,7 +348,7 @@ class FastSLAM(Estimator):
         info: dict[str, Any] = {
             "particles": self.ps.num_particles,
             "resampled_steps": self._resampled_steps,
-            "landmarks_created": self._next_id,
+            "landmarks_created": self._created,
             "landmark_slots": self.ps.capacity,
         }
         if self._record:

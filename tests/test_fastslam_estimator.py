@@ -391,3 +391,27 @@ def test_empty_slots_never_win_even_on_the_sensor(log: Log) -> None:
     assert not res.is_new[0]
     assert np.all(est.ps.active.sum(axis=1) == 1)
     assert np.all(np.isfinite(est.ps.means[:, 0]))
+
+
+def test_landmark_ids_name_the_observation_that_started_them():
+    """Particles that start a landmark from the same observation share its id, so a landmark
+    seen again by every particle is one association choice, not one per particle."""
+    import estimators.models as models
+    from estimators import SlamParams
+    from fastslam import FastSLAM
+
+    sensor = models.RangeBearingSensor(offset=0.0, sigma_range=0.1, sigma_bearing=0.02)
+    params = SlamParams(motion=models.OdometryIncrement(), sensor=sensor,
+                        start_pose=np.zeros(3), start_cov=np.diag([1e-6, 1e-6, 1e-8]), particles=30,
+                        min_likelihood=1e-3, existence_counters=False)
+    est = FastSLAM(params, np.random.default_rng(0))
+    z = np.array([[3.0, 0.2], [4.0, -0.5]])
+    est.predict(np.zeros(3))
+    first = est.correct(z)
+    assert list(first.landmark_ids) == [0, 1] and first.is_new.all()
+    assert np.all(first.extras["choices"] == 1)
+    est.predict(np.zeros(3))
+    again = est.correct(z)
+    assert list(again.landmark_ids) == [0, 1] and not again.is_new.any()
+    assert np.all(again.extras["choices"] == 1)
+    assert np.allclose(again.extras["top_share"], 1.0)
