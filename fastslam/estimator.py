@@ -165,7 +165,9 @@ class FastSLAM(Estimator):
         truth_ids = np.asarray(truth_ids, dtype=int).reshape(-1)
         ps = self.ps
         P, n = ps.num_particles, len(z)
-        self._decrement_visible()
+        # No existence counters here: with the true associations nothing spurious can arise, and
+        # pruning a real landmark that went undetected would only cut its history (as in the
+        # EKF-SLAM and the smoother, which do not prune in oracle runs either).
         chosen = np.full((n, P), -1, dtype=np.int64)
         new = np.zeros((n, P), dtype=bool)
         nis = np.full((n, P), np.nan)
