@@ -30,7 +30,7 @@ from estimators.models import MotionModel, RangeBearingSensor, motion_model_from
 from estimators.models.motion import MOTION_MODELS
 
 from .log import CLUTTER, UNKNOWN, Log
-from .textio import read_lines
+from .textio import read_lines, read_text
 
 FORMAT_NAME = "slam-compare-log"
 FORMAT_VERSION = 1
@@ -248,12 +248,7 @@ class _Manifest:
 
 
 def _load_manifest(path: Path) -> _Manifest:
-    if not path.is_file():
-        raise LogFormatError(path, "file not found")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise LogFormatError(path, f"not a text file ({exc.reason})") from None
+    text = read_text(path)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -15,14 +15,19 @@ import numpy as np
 from comparisons.errors import LogFormatError
 
 
-def read_lines(path: Path) -> list[tuple[int, str]]:
-    """(line number, stripped text) for every non-empty line. Raises LogFormatError if missing."""
+def read_text(path: Path) -> str:
+    """The whole file as text. Raises LogFormatError if it is missing or not UTF-8 text."""
     if not path.is_file():
         raise LogFormatError(path, "file not found")
     try:
-        text = path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
         raise LogFormatError(path, f"not a text file ({exc.reason})") from None
+
+
+def read_lines(path: Path) -> list[tuple[int, str]]:
+    """(line number, stripped text) for every non-empty line. Raises LogFormatError if missing."""
+    text = read_text(path)
     return [(i, line.strip()) for i, line in enumerate(text.splitlines(), start=1) if line.strip()]
 
 
