@@ -45,11 +45,10 @@ name = "tiny"
 seeds = 2
 estimators = ["deadreckoning", "ekf"]
 diverged_ate = 300.0
-[sweep.grid]
-clutter_rate = [0.0, 2.0]
 [[sweep.logs]]
 scenario = "short.toml"
 label = "short"
+grid = [{ clutter_rate = [0.0, 2.0] }]
 [[sweep.logs]]
 path = "no/such/log/folder"
 label = "missing"
@@ -120,9 +119,9 @@ def test_bad_file_and_run_config(tmp_path):
 
 
 def test_expansion_ids_and_paired_logs(tmp_path):
-    sweep = load_sweep(write_sweep(tmp_path, TINY.replace('["deadreckoning", "ekf"]',
-                                                          '["fastslam", "ekf"]')
-                                   .replace("[sweep.grid]", "particles = [5, 7]\n[sweep.grid]")))
+    text = TINY.replace('["deadreckoning", "ekf"]', '["fastslam", "ekf"]').replace(
+        "diverged_ate = 300.0", "diverged_ate = 300.0\nparticles = [5, 7]")
+    sweep = load_sweep(write_sweep(tmp_path, text))
     trials = sweep.trials()
     # short: 2 clutter x 2 seeds x (fastslam 5, fastslam 7, ekf); missing: 1 x 2 x deadreckoning
     assert len(trials) == 2 * 2 * 3 + 2

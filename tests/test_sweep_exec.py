@@ -70,6 +70,26 @@ def test_one_worker_two_workers_and_dask_give_identical_records(tmp_path, monkey
     assert len(accs) > 4
 
 
+def children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
 def _cli(*args: str, cwd: Path, **kw) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(ROOT), "MPLBACKEND": "Agg"}
     return subprocess.Popen([sys.executable, "-m", "comparisons.cli", *args], cwd=cwd, env=env,
@@ -84,16 +104,22 @@ def test_sigkill_half_way_then_resume_runs_every_trial_exactly_once(tmp_path):
     out = tmp_path / "S"
     results = out / "results.jsonl"
     proc = _cli("sweep", str(config), "--out", str(out), "--workers", "2", "--no-report",
-                cwd=tmp_path, start_new_session=True)
+                cwd=tmp_path)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         if results.exists() and results.read_bytes().count(b"\n") >= 3:
             break
         assert proc.poll() is None, proc.communicate()
         time.sleep(0.01)
-    os.killpg(proc.pid, signal.SIGKILL)  # the driver and its workers, at once
+    workers = children(proc.pid)
+    assert len(workers) >= 2  # the pool workers (and multiprocessing's resource tracker)
+    os.kill(proc.pid, signal.SIGKILL)  # the sweep process only: its workers must not linger
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
+    deadline = time.monotonic() + 20
+    while any(alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(alive(p) for p in workers), "worker processes outlived the killed sweep"
     data = results.read_bytes()
     lines = data.split(b"\n")
     complete = [json.loads(x) for x in lines[:-1]]

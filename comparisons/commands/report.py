@@ -11,12 +11,17 @@ from ..report import build_report, load_run_data
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("results", metavar="DIR", type=Path,
-                        help="results folder written by `slam-compare run --out DIR`")
+                        help="results folder written by `slam-compare run` or `slam-compare sweep`")
     parser.add_argument("--out", type=Path, default=None, metavar="OUT",
-                        help="write the report here instead of into DIR")
+                        help="write a run's report here instead of into DIR (sweeps: always DIR)")
 
 
 def main(args: argparse.Namespace) -> int:
+    from ..sweep import build_sweep_report, is_sweep_folder
+
+    if is_sweep_folder(args.results):  # a sweep folder: rebuilt from results.jsonl, in place
+        print(build_sweep_report(args.results)["html"])
+        return 0
     context = load_run_data(args.results)
     path = build_report(args.out or args.results, context)
     print(path)

@@ -14,7 +14,9 @@ observations whose truth is known:
                           another true landmark
     clutter_merged        clutter observations put into a landmark labelled with a real landmark
     clutter_landmarks     estimated landmarks labelled CLUTTER that survive in the final map
-The association sequence is the one that goes with the final estimate (FastSLAM: the best
+An estimator that associates no observation at all (dead reckoning) gets null scores. Note that
+rejected clutter counts as correct, so injected clutter can raise the accuracy of a cautious
+estimator. The association sequence is the one that goes with the final estimate (FastSLAM: the best
 particle's own sequence), so "new" is the first observation of each estimated id in it.
 """
 
@@ -55,6 +57,9 @@ def association_scores(assoc: np.ndarray, truth: np.ndarray,
         return {"association_accuracy": None, "false_new": None, "wrong_merges": None,
                 "clutter_merged": None, "clutter_landmarks": None}
     a, t = assoc[known], truth[known]
+    if not np.any(a >= 0):  # an estimator that associates nothing (dead reckoning) is not scored
+        return {"association_accuracy": None, "false_new": None, "wrong_merges": None,
+                "clutter_merged": None, "clutter_landmarks": None}
     labels = majority_labels(a, t)
     label = np.array([labels.get(int(i), UNKNOWN) if i >= 0 else UNKNOWN for i in a], dtype=int)
     is_clutter = t == CLUTTER

@@ -5,7 +5,8 @@ records (except timings and the worker's name), because a trial depends on its p
 
 * ``workers == 1``: in this process, one trial after the other;
 * ``workers > 1``: a ``concurrent.futures.ProcessPoolExecutor`` (spawned workers, BLAS limited to
-  one thread each so that N workers use N cores). If a worker process dies (a crash in native
+  one thread each so that N workers use N cores; a worker ends itself when the sweep process
+  dies, so a ``kill -9`` leaves no orphans). If a worker process dies (a crash in native
   code), the pool is restarted and the trials that were in flight are tried again; a trial in
   flight at two such deaths is recorded as failed;
 * ``dask``: ``"local"`` starts a ``distributed.LocalCluster`` (``workers`` processes, one thread
@@ -19,7 +20,10 @@ import concurrent.futures as cf
 import multiprocessing
 import os
 import sys
+import threading
+import time
 from collections.abc import Callable, Iterator
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -61,13 +65,26 @@ def _run_serial(jobs: list[dict[str, Any]]) -> Iterator[dict[str, Any]]:
         yield run_trial(job)
 
 
+def _exit_with_parent(parent: int) -> None:
+    """Worker initializer: end this worker when the sweep process is gone (even by kill -9),
+    instead of waiting forever for trials that will never come."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _spawn_pool(workers: int) -> cf.ProcessPoolExecutor:
     saved = {k: os.environ.get(k) for k in SINGLE_THREAD_ENV}
     try:
         for k in SINGLE_THREAD_ENV:  # inherited by the spawned workers (unless the user set it)
             os.environ.setdefault(k, "1")
         pool = cf.ProcessPoolExecutor(max_workers=workers,
-                                      mp_context=multiprocessing.get_context("spawn"))
+                                      mp_context=multiprocessing.get_context("spawn"),
+                                      initializer=_exit_with_parent, initargs=(os.getpid(),))
         # start every worker now, while the environment is set
         for f in [pool.submit(os.getpid) for _ in range(workers)]:
             f.result()
@@ -97,7 +114,7 @@ def _run_pool(jobs: list[dict[str, Any]], workers: int) -> Iterator[dict[str, An
                 job = in_flight.pop(fut)
                 try:
                     yield fut.result()
-                except cf.process.BrokenProcessPool:
+                except BrokenProcessPool:
                     broken = True
                     in_flight[fut] = job  # handled with the rest below
                 except Exception as exc:  # e.g. a record that cannot be pickled back

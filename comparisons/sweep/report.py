@@ -14,7 +14,7 @@ from comparisons.results import atomic_write_text
 
 from .analysis import AXIS_NAMES, CURVE_METRICS, Curve, Overview, curves, findings, overview
 from .plots import write_figures
-from .store import RESULTS, read_results
+from .store import RESULTS, is_sweep_folder, read_results
 
 REPORT_HTML = "report.html"
 SUMMARY_MD = "summary.md"
@@ -25,11 +25,6 @@ TABLE_METRICS = ("association_accuracy", "ate_rmse", "spurious", "duplicates", "
                  "diverged")
 SHORT = {"association_accuracy": "assoc. accuracy", "ate_rmse": "ATE", "spurious": "spurious",
          "duplicates": "duplicates", "choices_mean": "diversity", "diverged": "diverged"}
-
-
-def is_sweep_folder(folder: str | Path) -> bool:
-    """True if ``folder`` holds a sweep's results (``results.jsonl``)."""
-    return (Path(folder) / RESULTS).is_file()
 
 
 def _meta(folder: Path) -> dict[str, Any]:
@@ -104,6 +99,13 @@ def _failed(records: list[dict[str, Any]]) -> list[list[str]]:
     return rows
 
 
+def _grid_text(grid: Any) -> str:
+    """A grid as written in the config: a table, or a list of tables whose cells are united."""
+    tables = grid if isinstance(grid, list) else [grid or {}]
+    text = " ∪ ".join(", ".join(f"{k} = {v}" for k, v in t.items()) or "one cell" for t in tables)
+    return text or "one cell"
+
+
 def _legend_text() -> str:
     return ("Each value is the mean over seeds (± the half-width of the 95 % t-interval of the "
             "mean) of the trials that ran and where the metric is defined. 'diversity' is "
@@ -171,7 +173,7 @@ def build_sweep_report(folder: str | Path) -> dict[str, Path]:
         parts.append("<h2>Logs and grids</h2><ul>" + "".join(
             f"<li><b>{_esc(lg.get('label'))}</b>: "
             f"{_esc(lg.get('scenario') or lg.get('path'))}; grid "
-            + _esc(", ".join(f"{k} = {v}" for k, v in (lg.get("grid") or {}).items()) or "none")
+            + _esc(_grid_text(lg.get("grid")))
             + (f"; diverged above ATE {lg['diverged_ate']:g}" if lg.get("diverged_ate") else "")
             + "</li>" for lg in meta["logs"]) + "</ul>"
             + f"<p>Seeds {_esc(meta.get('seeds'))}; estimators {_esc(meta.get('estimators'))}; "

@@ -22,6 +22,11 @@ RESULTS = "results.jsonl"
 LOCK = ".lock"
 
 
+def is_sweep_folder(folder: str | Path) -> bool:
+    """True if ``folder`` holds a sweep's results (``results.jsonl``)."""
+    return (Path(folder) / RESULTS).is_file()
+
+
 def read_results(path: str | Path) -> list[dict[str, Any]]:
     """Every complete record of a results file (or of ``DIR/results.jsonl``), in file order.
 
