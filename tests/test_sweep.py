@@ -295,7 +295,9 @@ def test_in_process_sweep_failure_resume_and_report(tmp_path, monkeypatch):
     assert {r["label"] for r in failed} == {"missing"}
     assert all("no/such/log/folder" in r["error"] for r in failed)
     ok = [r for r in records if r["status"] == "ok"]
-    assert all(r["metrics"]["association_accuracy"] is not None for r in ok)
+    # every estimator that associates is scored; dead reckoning associates nothing
+    assert all((r["metrics"]["association_accuracy"] is None) == (r["estimator"] == "deadreckoning")
+               for r in ok)
     assert {r["grid"]["clutter_rate"] for r in ok} == {0.0, 2.0}
     # the same seed and cell give every estimator the same log
     obs = {(r["seed"], r["grid"]["clutter_rate"], r["log"]["observations"]) for r in ok}
