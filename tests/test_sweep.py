@@ -328,6 +328,12 @@ def test_in_process_sweep_failure_resume_and_report(tmp_path, monkeypatch):
         (out / name).unlink()
     build_sweep_report(out)
     assert (out / "report.html").is_file() and "| short | ekf |" in (out / "summary.md").read_text()
+    # and by the command line's `slam-compare report DIR`
+    from comparisons.cli import main as cli_main
+
+    (out / "report.html").unlink()
+    assert cli_main(["report", str(out)]) == 0
+    assert (out / "report.html").is_file()
 
 
 def test_trial_ids_do_not_depend_on_the_working_directory(tmp_path, monkeypatch):
