@@ -14,9 +14,9 @@ from .params import SlamParams
 
 ESTIMATORS: dict[str, str] = {
     "deadreckoning": "estimators.deadreckoning:DeadReckoning",
-    "gtsam": "estimators.gtsam_smoother:GtsamSmoother",
     "fastslam": "fastslam.estimator:FastSLAM",
     "ekf": "estimators.ekf_slam:EKFSLAM",
+    "gtsam": "estimators.gtsam_smoother:GtsamSmoother",
 }
 
 

@@ -15,8 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from comparisons.commands.validate_ekf import DEFAULT_LOG, load_log
-from comparisons.logs import FORMATS, Log
+from comparisons.logs import FORMATS, Log, read_log
+
+# The benchmark log: the real Lego log beside the checkout (relative to the working folder).
+DEFAULT_LOG = Path("../shared/data/lego_robot")
 
 DEFAULT_PARTICLES = (25, 100, 1000, 10000)
 PLAIN_MS_PER_PARTICLE_STEP = 0.4
@@ -61,7 +63,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    log = load_log(args.log, args.format)
+    log = read_log(args.log or DEFAULT_LOG, format=args.format)
     rows = bench(log, args.particles, repeat=args.repeat, seed=args.seed)
     print(f"FastSLAM on {log.name}: {log.num_steps} steps, {log.num_observations} observations")
     print(format_table(rows))

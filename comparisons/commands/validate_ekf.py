@@ -13,18 +13,19 @@ from pathlib import Path
 
 from comparisons.logs import FORMATS, Log, read_log
 
-# Until the simulated default log is wired in, the default is the Lego log beside the checkout
-# (relative to the working directory).
-DEFAULT_LOG = Path("../shared/data/lego_robot")
 
+def load_log(path: Path | None, format: str | None = None) -> Log:
+    """The log at ``path``, or the embedded default (the simulated arena) when none is given."""
+    if path is None:
+        from comparisons.simulator import default_log
 
-def load_log(path: Path | None, format: str | None = None, default: Path = DEFAULT_LOG) -> Log:
-    """The log at ``path``, or the default log when no path is given."""
-    return read_log(path if path is not None else default, format=format)
+        return default_log()
+    return read_log(path, format=format)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--log", type=Path, help=f"log folder (default: {DEFAULT_LOG})")
+    p.add_argument("--log", type=Path,
+                   help="log folder (default: the simulated arena scenario)")
     p.add_argument("--format", choices=FORMATS, help="force the log format")
     p.add_argument("--particles", type=int, default=25, help="FastSLAM particles (default 25)")
     p.add_argument("--seed", type=int, default=1, help="seed of FastSLAM's randomness")
