@@ -106,6 +106,14 @@ def test_association_scores():
     assert s["clutter_landmarks"] == 1
 
 
+def test_merged_landmarks_are_not_accurate():
+    truth = np.array([5, 5, 5, 7, 7])
+    s = association_scores(np.zeros(5, dtype=int), truth, final_ids=np.array([0]))
+    # one estimate for both: it is labelled 5, so 7's observations are wrong merges
+    assert s["association_accuracy"] == pytest.approx(3 / 5)
+    assert s["wrong_merges"] == 2
+
+
 def test_one_landmark_per_observation_is_not_accurate():
     truth = np.array([5, 5, 5, 7, 7, 7])
     s = association_scores(np.arange(6), truth, final_ids=np.arange(6))

@@ -412,5 +412,26 @@ def test_noise_constants_rederive(mrclam_path):
     assert pytest.approx(max(d["s_xy"], S_XY_FLOOR), rel=0.25) == S_XY
     # The field of view covers every kept bearing, the max range every kept range.
     assert d["fov_min"] >= FOV_MIN and d["fov_max"] <= FOV_MAX and d["max_range"] <= MAX_RANGE
-    # The plain std is inflated by outliers, the robust spread is not.
-    assert d["std_range"] > d["sigma_range"] and d["std_bearing"] > d["sigma_bearing"]
+    # The RMS (the defaults' rule) is inflated by the outliers and the bias, the robust spread is
+    # not; only the RMS keeps the 99 % gate honest (the robust spread leaves ~20 % outside it).
+    assert d["robust_range"] < d["std_range"] <= d["sigma_range"]
+    assert d["robust_bearing"] < d["std_bearing"] <= d["sigma_bearing"]
+    assert d["outside_gate_99"] < 0.06
+
+
+def test_real_default_sigmas_cover_the_residuals(real_log):
+    """With the default Q, the true observations (at the Vicon pose) mostly pass the 99 %
+    chi-square gate: the sigmas describe the whole error distribution, outliers included."""
+    from scipy.stats import chi2
+
+    pose = np.column_stack([real_log.truth_xy, real_log.truth_heading])[real_log.obs_step]
+    index = {int(i): j for j, i in enumerate(real_log.landmark_ids)}
+    lm = real_log.landmarks[[index[int(i)] for i in real_log.truth_ids]]
+    z_hat = expected_measurement(pose, lm, real_log.sensor.offset)
+    res = real_log.obs_z - z_hat
+    res[:, 1] = wrap_angle(res[:, 1])
+    d2 = (res[:, 0] / SIGMA_RANGE) ** 2 + (res[:, 1] / SIGMA_BEARING) ** 2
+    assert (real_log.sensor.sigma_range, real_log.sensor.sigma_bearing) == (SIGMA_RANGE,
+                                                                              SIGMA_BEARING)
+    outside = np.mean(d2 > chi2.ppf(0.99, 2))
+    assert 0.01 < outside < 0.06  # ~0.04 measured; robust-spread sigmas give ~0.20

@@ -49,7 +49,9 @@ Ground truth
 
 Constants
     MRCLAM publishes no noise constants. The defaults below were derived from the data by
-    :func:`derive_noise_constants` (run on dataset 6, robot 1); the camera is taken to sit at
+    :func:`derive_noise_constants` (run on dataset 6, robot 1). The sensor sigmas are the RMS
+    of the residuals against Vicon (rule and reason at SIGMA_RANGE), so that Q describes the
+    whole error distribution the estimators meet, outliers included; the camera is taken to sit at
     the robot centre (offset 0: MRCLAM's measurements are given relative to the robot). The
     log has no likelihood threshold of its own (``min_likelihood = None``): SlamParams derives
     an equivalent one from the sensor noise.
@@ -63,6 +65,7 @@ from typing import Any
 
 import numpy as np
 from scipy.optimize import nnls
+from scipy.stats import chi2
 
 from comparisons.errors import LogFormatError
 from estimators.models import (
@@ -85,17 +88,22 @@ MAX_STEP_S = 1.0
 GT_MAX_GAP_S = 1.0
 
 # Derived by derive_noise_constants(shared/data/mrclam_dataset6, robot=1) and rounded.
-# Sensor: robust spread (1.4826 * MAD) of the range and bearing residuals against the
-# interpolated Vicon pose and the true landmarks (derived 0.079 m, 0.0109 rad; the plain std,
-# inflated by outliers, is 0.122 m and 0.0194 rad; median range bias +0.038 m, left in the data);
-# field of view and max range: the extremes of the kept bearings (-0.575, +0.478 rad) and
-# ranges (8.63 m), rounded outward. Motion: the OdometryIncrement k_* and s_* fitted by
-# non-negative least squares on the squared per-step errors of the odometry increments against
-# the Vicon increments (derived k_along 0.206, k_across 0.061, k_turn 0.168,
-# k_yaw_per_travel 0.420, s_theta 0.0173; s_xy came out 0, so S_XY is the floor S_XY_FLOOR that
-# keeps the covariance of a step without motion positive definite).
-SIGMA_RANGE = 0.08
-SIGMA_BEARING = 0.011
+# Sensor: the RMS (about zero, bias and outliers included) of the range and bearing residuals
+# against the interpolated Vicon pose and the true landmarks (derived 0.1227 m, 0.0194 rad;
+# median range bias +0.038 m, left in the data). The estimators take the noise as zero-mean
+# Gaussian with these sigmas, so the sigmas must cover what the residuals really do: with the
+# robust spread (1.4826 * MAD: 0.079 m, 0.0109 rad, the earlier default) 20 % of the true
+# observations fall outside the 99 % chi-square gate (4 % with the RMS), so outliers start new
+# landmarks or pull the estimates too hard (benchmarks/mrclam_study.py measures the effect; the
+# tuned inflation for estimation lives in data/configs/mrclam.toml, not here).
+# Field of view and max range: the extremes of the kept bearings (-0.575, +0.478 rad) and ranges
+# (8.63 m), rounded outward.
+# Motion: the OdometryIncrement k_* and s_* fitted by non-negative least squares on the squared
+# per-step errors of the odometry increments against the Vicon increments (derived k_along 0.206,
+# k_across 0.061, k_turn 0.168, k_yaw_per_travel 0.420, s_theta 0.0173; s_xy came out 0, so S_XY
+# is the floor S_XY_FLOOR that keeps the covariance of a step without motion positive definite).
+SIGMA_RANGE = 0.12
+SIGMA_BEARING = 0.019
 FOV_MIN = -0.60
 FOV_MAX = 0.50
 MAX_RANGE = 9.0
@@ -427,9 +435,12 @@ def derive_noise_constants(folder: str | Path, robot: int = 1) -> dict[str, floa
     """Noise constants of one MRCLAM robot derived from its data against the Vicon ground truth.
 
     Sensor: residuals z - h(x_true, m_true) of every observation of a known landmark at a step
-    with ground truth; ``sigma_*`` = 1.4826 * MAD (robust to the outliers), ``std_*`` the plain
-    standard deviations, ``bias_*`` the medians; ``fov_*`` and ``max_range`` the extremes of the
-    kept bearings and ranges.
+    with ground truth; ``sigma_*`` = their RMS about zero (the default constants' rule: bias and
+    outliers included), ``std_*`` the plain standard deviations, ``robust_*`` = 1.4826 * MAD
+    (the spread of the core, blind to the outliers), ``bias_*`` the medians;
+    ``outside_gate_99`` the fraction of observations whose residual lies outside the 99 %
+    chi-square gate of Q = diag(sigma_range^2, sigma_bearing^2); ``fov_*`` and ``max_range``
+    the extremes of the kept bearings and ranges.
 
     Motion: per step with ground truth at both ends, e = u_odometry - u_true (dtheta wrapped);
     the OdometryIncrement variances are fitted by non-negative least squares on the squared
@@ -454,9 +465,12 @@ def derive_noise_constants(folder: str | Path, robot: int = 1) -> dict[str, floa
     res = measurement_residual(log.obs_z[ok], z_hat)
     out["observations_used"] = int(ok.sum())
     for j, name in enumerate(("range", "bearing")):
-        out[f"sigma_{name}"] = _robust_std(res[:, j])
+        out[f"sigma_{name}"] = float(np.sqrt(np.mean(res[:, j] ** 2)))
         out[f"std_{name}"] = float(np.std(res[:, j]))
+        out[f"robust_{name}"] = _robust_std(res[:, j])
         out[f"bias_{name}"] = float(np.median(res[:, j]))
+    d2 = (res[:, 0] / out["sigma_range"]) ** 2 + (res[:, 1] / out["sigma_bearing"]) ** 2
+    out["outside_gate_99"] = float(np.mean(d2 > chi2.ppf(0.99, 2)))
     out["fov_min"] = float(log.obs_z[:, 1].min())
     out["fov_max"] = float(log.obs_z[:, 1].max())
     out["max_range"] = float(log.obs_z[:, 0].max())

@@ -5,8 +5,9 @@ observations associated with it (majority vote; CLUTTER counts as a label). Each
 primary estimate is the estimated landmark holding most of its observations. Over the
 observations whose truth is known:
     association_accuracy  share of observations handled correctly: a landmark observation
-                          associated with its true landmark's primary estimate (so observations
-                          that went into duplicates count as wrong); a clutter observation left
+                          associated with its true landmark's primary estimate, which is also
+                          labelled with it (so observations that went into duplicates, or into a
+                          landmark merged with another, count as wrong); a clutter observation left
                           unused or put into a landmark labelled CLUTTER
     false_new             observations that started a new estimated landmark although their true
                           landmark already had one (a duplicate was born)
@@ -66,7 +67,7 @@ def association_scores(assoc: np.ndarray, truth: np.ndarray,
     primary = primary_estimates(a, t)
     is_primary = np.array([primary.get(int(tt)) == int(aa) for aa, tt in zip(a, t, strict=True)],
                           dtype=bool)
-    correct = np.where(is_clutter, (a < 0) | (label == CLUTTER), (a >= 0) & is_primary)
+    correct = np.where(is_clutter, (a < 0) | (label == CLUTTER), (a >= 0) & is_primary & (label == t))
 
     _, first = np.unique(a, return_index=True)
     starts = np.zeros(len(a), dtype=bool)
