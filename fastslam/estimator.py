@@ -48,11 +48,11 @@ from estimators.models import measurement as mm
 from estimators.params import SlamParams
 
 from .landmark_ekf import (
-    ekf_update,
-    expected_measurement,
+    _mm,
+    _mm_t,
+    ekf_update_stacked,
     jacobian_and_measurement_covariance,
-    measurement_covariance_entries,
-    new_landmark,
+    new_landmark_entries,
 )
 from .particles import ParticleSet
 from .resampling import effective_sample_size, resampler
@@ -82,7 +82,9 @@ class FastSLAM(Estimator):
         capacity = int(params.options.get("initial_capacity", 8))
         self.ps = ParticleSet.create(poses, capacity=max(capacity, 1))
         self._Q = params.sensor.Q
+        self._Qm = np.asarray(self._Q, dtype=float).reshape(2, 2, 1)  # Q against (2, 2, K)
         self._offset = float(params.sensor.offset)
+        self._rows = np.arange(P)
         self._log_min_lik = float(np.log(params.min_likelihood))
         self._gate = np.inf
         if params.association == "mahalanobis":
@@ -126,39 +128,70 @@ class FastSLAM(Estimator):
         chosen = np.full((n, P), -1, dtype=np.int64)
         new = np.zeros((n, P), dtype=bool)
         nis = np.full((n, P), np.nan)
-        rows = np.arange(P)
         U = cache.size
+        row_start = self._rows * U  # flat index of (particle, slot 0) in the cache
+        likelihood = self.params.association == "likelihood"
         for i in range(n):
+            lid = self._obs_seen + i  # the id of a landmark started from this observation
             if U == 0:  # no landmark anywhere yet
                 is_new = np.ones(P, dtype=bool)
+                factor = self._log_min_lik
+                ids = lid
             else:
-                dr, db, d2, loglik = cache.score(z[i])
-                if self.params.association == "likelihood":
+                _, _, d2, loglik = cache.score(z[i])
+                if likelihood:
                     best = np.argmax(loglik, axis=1)  # non-candidates are -inf
-                    flat = rows * U + best
+                    flat = row_start + best
                     best_ll = loglik.ravel()[flat]
                     is_new = best_ll < self._log_min_lik
                 else:
                     best = np.argmin(np.where(cache.candidates, d2, np.inf), axis=1)
-                    flat = rows * U + best
+                    flat = row_start + best
                     best_ll = loglik.ravel()[flat]
                     # d2 of a non-candidate never passes: its log likelihood is -inf
                     is_new = ~((d2.ravel()[flat] <= self._gate) & np.isfinite(best_ll))
-                keep = ~is_new
-                upd = rows[keep]
+                # every particle weighs the observation once: min_likelihood or the update's
+                factor = np.where(is_new, self._log_min_lik, best_ll)
+                ids = np.where(is_new, lid, ps.ids.reshape(-1)[self._rows * ps.capacity + best])
+                upd = np.flatnonzero(~is_new)
                 if len(upd):
-                    slots, f = best[keep], flat[keep]
-                    dz = np.stack([dr.ravel()[f], db.ravel()[f]], axis=-1)
-                    new_mu, new_cov = self._ekf_rows(upd, slots, z[i], dz)
+                    f = flat[upd]
+                    # residual (dr, db), d2 and log likelihood of the chosen slots, (4, K)
+                    scores = cache.scores_at(f)
+                    post = self._update_slots(upd, best[upd], z[i], scores[0:2],
+                                              cache.jacobian_and_covariance_at(f))
                     if i + 1 < n:  # the cache is not needed after the last observation
-                        cache.refresh(f, ps.poses[upd], new_mu, new_cov)
-                    ps.log_weights[upd] += best_ll[keep]
-                    nis[i, upd] = d2.ravel()[f]
-                    chosen[i, upd] = ps.ids.ravel()[upd * ps.capacity + slots]
-            fresh = rows[is_new]
-            chosen[i, fresh] = self._apply_new(fresh, z[i], i)
+                        cache.refresh(f, upd, post)
+                    nis[i, upd] = scores[2]
+            ps.log_weights += factor
+            chosen[i] = ids
             new[i] = is_new
+        self._start_landmarks(z, new, cache.sensor)
         return self._finish_step(z, chosen, new, nis)
+
+    def _start_landmarks(self, z: np.ndarray, new: np.ndarray, sensor: np.ndarray) -> None:
+        """Start the step's new landmarks all at once: observation i (of z (n, 2)) starts one in
+        particle p where new[i, p] (n, P). A landmark started in a step is no candidate for the
+        step's other observations, so this equals starting each one as its observation is
+        taken: a particle's new landmarks take its first free slots in observation order.
+        sensor (3, P): sensor x, y and heading of each particle. The weights are not touched."""
+        obs, rows = np.nonzero(new)  # observation-major, as taken in the loop
+        if len(rows) == 0:
+            return
+        ps = self.ps
+        rank = (np.cumsum(new, axis=0) - 1)[obs, rows]  # the particle's how-many-th this step
+        slots = ps.nth_free_slots(rows, rank)
+        f = rows * ps.capacity + slots
+        e = np.empty((6, len(rows)))
+        zs = z[obs]
+        for row, value in zip(e, new_landmark_entries(*sensor[:, rows], zs[:, 0], zs[:, 1],
+                                                      self._Q), strict=True):
+            row[...] = value
+        ps.set_entries(f, e)
+        self._created += len(rows)
+        ps.counters.reshape(-1)[f] = 1
+        ps.active.reshape(-1)[f] = True
+        ps.ids.reshape(-1)[f] = self._obs_seen + obs
 
     def correct_known(self, z: np.ndarray, truth_ids: np.ndarray) -> StepAssociations:
         z = np.asarray(z, dtype=float).reshape(-1, 2)
@@ -226,42 +259,61 @@ class FastSLAM(Estimator):
     def _ekf_rows(self, rows: np.ndarray, slots: np.ndarray, z: np.ndarray, dz: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray]:
         """EKF-update landmark ``slots`` (K,) of particles ``rows`` (K,) with z (2,) and +2 on
-        their counters; dz (K, 2) = z - z_hat (bearing wrapped). Returns the posterior means
-        (K, 2) and covariances (K, 2, 2)."""
+        their counters; dz (K, 2) = z - z_hat (bearing wrapped). H and Ql are evaluated here.
+        Returns the posterior means (K, 2) and covariances (K, 2, 2)."""
+        ps = self.ps
+        prior = ps.entries_at(rows * ps.capacity + slots)
+        sensor = _sensor_planes(ps.poses[rows], self._offset)
+        e = _score_entries(sensor, prior, self._Q)
+        post = self._update_slots(rows, slots, z, dz.T, e[H00:Q11 + 1])
+        return post[0:2].T.copy(), post[2:6].T.reshape(-1, 2, 2)
+
+    def _update_slots(self, rows: np.ndarray, slots: np.ndarray, z: np.ndarray,
+                      dz: np.ndarray, hq: np.ndarray) -> np.ndarray:
+        """EKF-update landmark ``slots`` (K,) of particles ``rows`` (K,) with z (2,), residual
+        dz (2, K) (range, bearing), and +2 on their counters. hq (8, K): the entries of H (4) and of
+        Ql = H Sigma H^T + Q (4) at the prior. Returns the posterior entries (6, K) (mean x,
+        mean y, Sigma00, Sigma01, Sigma10, Sigma11), already stored."""
         ps = self.ps
         f = rows * ps.capacity + slots  # flat (particle, slot) index: one fancy index, not two
-        means, covs = ps.means.reshape(-1, 2), ps.covs.reshape(-1, 2, 2)
-        mu, cov = np.take(means, f, axis=0), np.take(covs, f, axis=0)
-        pose = ps.poses[rows]
-        H, Ql = jacobian_and_measurement_covariance(pose, mu, cov, self._Q, self._offset)
-        new_mu, new_cov = ekf_update(mu, cov, H, Ql, self._Q, dz)
-        means[f] = new_mu
-        covs[f] = new_cov
+        prior = ps.entries_at(f)
+        post = np.empty_like(prior)
+        K = len(rows)
+        ekf_update_stacked(prior[0:2], prior[2:6].reshape(2, 2, K), hq[0:4].reshape(2, 2, K),
+                           hq[4:8].reshape(2, 2, K), self._Qm, dz, out=post)
+        ps.set_entries(f, post)
         ps.counters.reshape(-1)[f] += 2
         if self._record:
-            self._recorded.append({"pose": pose, "prior_mean": mu, "prior_cov": cov,
-                                   "z": np.broadcast_to(z, mu.shape).copy(),
-                                   "mean": new_mu, "cov": new_cov})
-        return new_mu, new_cov
+            self._recorded.append({"pose": ps.poses[rows], "prior_mean": prior[0:2].T.copy(),
+                                   "prior_cov": prior[2:6].T.reshape(-1, 2, 2).copy(),
+                                   "z": np.broadcast_to(z, (len(rows), 2)).copy(),
+                                   "mean": post[0:2].T.copy(),
+                                   "cov": post[2:6].T.reshape(-1, 2, 2).copy()})
+        return post
 
-    def _apply_new(self, rows: np.ndarray, z: np.ndarray, obs: int) -> np.ndarray:
+    def _apply_new(self, rows: np.ndarray, z: np.ndarray, obs: int,
+                   sensor: np.ndarray | None = None) -> np.ndarray:
         """Start a landmark from the step's observation ``obs``, z (2,), in each particle of
-        ``rows`` (K,); weight min_likelihood. Returns the new landmark ids (K,)."""
+        ``rows`` (K,); weight min_likelihood. ``sensor`` (3, P): sensor x, y and robot heading
+        of every particle, if already computed. Returns the new landmark ids (K,)."""
         ps = self.ps
         if len(rows) == 0:
             return np.zeros(0, dtype=np.int64)
         slots = ps.free_slots(rows)
         f = rows * ps.capacity + slots
-        mean, cov = new_landmark(ps.poses[rows], z, self._Q, self._offset)
-        ids = np.full(len(rows), self._obs_seen + obs, dtype=np.int64)
+        s = sensor[:, rows] if sensor is not None else _sensor_planes(ps.poses[rows],
+                                                                      self._offset)
+        e = np.empty((6, len(rows)))
+        for row, value in zip(e, new_landmark_entries(*s, z[0], z[1], self._Q), strict=True):
+            row[...] = value
+        ps.set_entries(f, e)
+        lid = self._obs_seen + obs
         self._created += len(rows)
-        ps.means.reshape(-1, 2)[f] = mean
-        ps.covs.reshape(-1, 2, 2)[f] = cov
         ps.counters.reshape(-1)[f] = 1
         ps.active.reshape(-1)[f] = True
-        ps.ids.reshape(-1)[f] = ids
+        ps.ids.reshape(-1)[f] = lid
         ps.log_weights[rows] += self._log_min_lik
-        return ids
+        return np.full(len(rows), lid, dtype=np.int64)
 
     def _finish_step(self, z: np.ndarray, chosen: np.ndarray, new: np.ndarray, nis: np.ndarray
                      ) -> StepAssociations:
@@ -270,11 +322,13 @@ class FastSLAM(Estimator):
         self._obs_seen += n
         if self.params.existence_counters and ps.used:
             U = ps.used
-            gone = ps.active[:, :U] & (ps.counters[:, :U] < 0)
-            ps.active[:, :U] &= ~gone
-            ps.ids[:, :U][gone] = -1
+            active = ps.active[:, :U]
+            gone = active & (ps.counters[:, :U] < 0)
+            if gone.any():  # most steps remove nothing
+                active &= ~gone
+                ps.ids[:, :U][gone] = -1
             # New landmarks take the first free slot, so the used columns stay compact.
-            cols = np.flatnonzero(ps.active[:, :U].any(axis=0))
+            cols = np.flatnonzero(active.any(axis=0))
             ps.used = int(cols[-1]) + 1 if len(cols) else 0
         ps.normalise()
         lw = ps.log_weights
@@ -283,16 +337,7 @@ class FastSLAM(Estimator):
         self._last_best = best
         self._map = ps.landmarks_of(best)
         w = ps.weights()
-
-        choices = np.zeros(n)
-        top_share = np.zeros(n)
-        for i in range(n):
-            # All "new" choices count as one; the share is of the normalised posterior weight.
-            vals = np.where(new[i], NEW, chosen[i])
-            _, inverse = np.unique(vals, return_inverse=True)
-            share = np.bincount(inverse.reshape(-1), weights=w)
-            choices[i] = len(share)
-            top_share[i] = share.max()
+        choices, top_share = _diversity(np.where(new, NEW, chosen), w)
 
         self._pose_hist.append(ps.poses.copy())
         self._parent_hist.append(self._pending_parent)
@@ -371,62 +416,145 @@ class FastSLAM(Estimator):
         return {k: np.concatenate([r[k] for r in self._recorded]) for k in keys}
 
 
+def _sensor_planes(poses: np.ndarray, offset: float) -> np.ndarray:
+    """Sensor x, y (``measurement.sensor_position``) and robot heading of poses (K, 3): (3, K)."""
+    out = np.empty((3, len(poses)))
+    out[0:2] = mm.sensor_position(poses, offset).T
+    out[2] = poses[:, 2]
+    return out
+
+
+# Planes of the step cache (see _StepCache).
+ZR, ZB, H00, H01, H10, H11, Q00, Q01, Q10, Q11, I00, I01X2, I11, LOG_NORM = range(14)
+N_PLANES = 14
+
+
+def _score_entries(sensor: np.ndarray, lm: np.ndarray, Q: np.ndarray,
+                   out: np.ndarray | None = None) -> np.ndarray:
+    """Everything the correction needs of (pose, landmark) pairs, as the N_PLANES planes of
+    _StepCache: expected range and bearing, the entries of H = dh/dlandmark, of Ql = H Sigma H^T
+    + Q and of Ql^-1 (00, 2 x 01, 11; Ql symmetrised), and log_norm = -log(2 pi) - log(det Ql)
+    / 2. sensor (3, ...): sensor x, y and robot heading; lm (6, ...): landmark entries (mean x,
+    mean y, Sigma00, Sigma01, Sigma10, Sigma11); Q (2, 2). Returns (N_PLANES, ...), written
+    into ``out`` if given."""
+    if out is None:
+        out = np.empty((N_PLANES, *np.broadcast_shapes(sensor.shape[1:], lm.shape[1:])))
+    rest = out.shape[1:]
+    mm.measurement_entries(*sensor, lm[0], lm[1], out=out[ZR:H11 + 1])
+    H = out[H00:H11 + 1].reshape(2, 2, *rest)
+    S = lm[2:6].reshape(2, 2, *lm.shape[1:])
+    Qm = np.asarray(Q, dtype=float).reshape(2, 2, *(1,) * len(rest))
+    np.add(_mm_t(_mm(H, S), H), Qm, out=out[Q00:Q11 + 1].reshape(2, 2, *rest))
+    q00, q01, q10, q11 = out[Q00:Q11 + 1]
+    b = 0.5 * (q01 + q10)  # Ql is symmetric; average away round-off
+    det = q00 * q11 - b * b
+    np.divide(q11, det, out=out[I00])
+    np.multiply(-b / det, 2.0, out=out[I01X2])
+    np.divide(q00, det, out=out[I11])
+    ln = out[LOG_NORM]
+    np.log(det, out=ln)
+    ln *= 0.5
+    np.subtract(-np.log(2.0 * np.pi), ln, out=ln)
+    return out
+
+
 class _StepCache:
     """Per-step quantities of every (particle, landmark slot) that existed at the start of the
     step: the correction's poses do not change, so they are computed once per step and
     refreshed only where an update changed a landmark.
 
-    z_hat (P, U, 2); candidates (P, U) bool; for the scores, each (P, U): the expected range and
-    bearing, the entries of Ql^-1 (inv00, inv01, inv11) and log_norm = -log(2 pi) - log(det Ql)
-    / 2, -inf where the slot is no candidate. The flat index of (particle p, slot s) is p U + s.
+    e (N_PLANES, P, U): for each (particle, slot) the planes listed in ``_score_entries`` (ZR,
+    ZB, H00..H11, Q00..Q11, I00, I01X2, I11, LOG_NORM); for a slot that is no candidate the
+    entries of Ql^-1 are 0 and LOG_NORM is -inf. The flat index of (particle p, slot s) is
+    p U + s. candidates (P, U) bool; sensor (3, P): sensor x, y and heading of each particle;
+    z_hat (P, U, 2): a view of the expected measurements.
     """
 
     def __init__(self, ps: ParticleSet, Q: np.ndarray, offset: float) -> None:
-        self.Q, self.offset = Q, offset
-        U = ps.used
+        self.Q = np.asarray(Q, dtype=float)
+        P, U = ps.num_particles, ps.used
         self.size = U
         self.candidates = ps.active[:, :U].copy()
-        pose = ps.poses[:, None, :]
-        # Empty slots hold stale or initial values; one that happens to sit on the sensor would
-        # give inf / NaN here, which the masking below turns into a score of -inf.
-        with np.errstate(divide="ignore", invalid="ignore"):
-            self.z_hat = expected_measurement(pose, ps.means[:, :U], offset)
-            H = mm.jacobian_landmark(pose, ps.means[:, :U], offset)
-            ql = measurement_covariance_entries(H, ps.covs[:, :U], Q)
-            self.inv00, self.inv01, self.inv11, self.log_norm = self._gaussian(*ql)
-        self.z_range = np.ascontiguousarray(self.z_hat[..., 0])
-        self.z_bearing = np.ascontiguousarray(self.z_hat[..., 1])
-        off = ~self.candidates
-        for a in (self.inv00, self.inv01, self.inv11):
-            a[off] = 0.0
-        self.log_norm[off] = -np.inf
+        self.sensor = _sensor_planes(ps.poses, offset)
+        self.e = np.empty((N_PLANES, P, U))
+        self._work = np.empty((4, P, U))  # dr, db, d2, log likelihood of the last score
+        if U:
+            # Contiguous (P, U) inputs: numpy's elementwise loops then run over all P U entries
+            # at once instead of P rows of U (several times faster for few slots).
+            sensor = np.repeat(self.sensor, U, axis=1).reshape(3, P, U)
+            lm = np.ascontiguousarray(ps.lm[:, :, :U])
+            # Empty slots hold stale or initial values; one that happens to sit on the sensor
+            # would give inf / NaN here, which the masking below turns into a score of -inf.
+            with np.errstate(divide="ignore", invalid="ignore"):
+                _score_entries(sensor, lm, self.Q, out=self.e)
+            off = np.flatnonzero(~self.candidates)  # flat indices: faster than boolean masks
+            if len(off):
+                flat = self.e.reshape(N_PLANES, -1)
+                for k in (I00, I01X2, I11):
+                    flat[k, off] = 0.0
+                flat[LOG_NORM, off] = -np.inf
+        self._plane = (np.arange(N_PLANES) * (P * U))[:, None]
 
-    @staticmethod
-    def _gaussian(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        b = 0.5 * (b + c)  # Ql is symmetric; average away round-off
-        det = a * d - b * b
-        return d / det, -b / det, a / det, -np.log(2.0 * np.pi) - 0.5 * np.log(det)
+    @property
+    def z_hat(self) -> np.ndarray:
+        return self.e[ZR:ZB + 1].transpose(1, 2, 0)
 
     def score(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """For one observation z (2,) against every slot, each (P, U): the residual z - z_hat
         (range, bearing wrapped as in ``measurement_residual``), the squared Mahalanobis distance
-        and the log likelihood (-inf for non-candidates)."""
-        dr = z[0] - self.z_range
-        db = wrap_angle(z[1] - self.z_bearing)
-        d2 = (self.inv00 * dr + 2.0 * self.inv01 * db) * dr + self.inv11 * db * db
-        return dr, db, d2, self.log_norm - 0.5 * d2
+        and the log likelihood (-inf for non-candidates). The arrays are overwritten by the next
+        call."""
+        e = self.e
+        dr, db, d2, ll = self._work
+        np.subtract(z[0], e[ZR], out=dr)
+        db[...] = wrap_angle(z[1] - e[ZB])
+        # d2 = (inv00 dr + 2 inv01 db) dr + inv11 db db, in this order
+        np.multiply(e[I00], dr, out=d2)
+        np.multiply(e[I01X2], db, out=ll)
+        d2 += ll
+        d2 *= dr
+        np.multiply(e[I11], db, out=ll)
+        ll *= db
+        d2 += ll
+        np.multiply(d2, 0.5, out=ll)
+        np.subtract(e[LOG_NORM], ll, out=ll)
+        return dr, db, d2, ll
 
-    def refresh(self, flat: np.ndarray, pose: np.ndarray, mean: np.ndarray, cov: np.ndarray
-                ) -> None:
-        """Recompute the cached entries ``flat`` (K,) after their landmarks' update: robot poses
-        (K, 3), landmark means (K, 2) and covariances (K, 2, 2)."""
-        z_hat = expected_measurement(pose, mean, self.offset)
-        H = mm.jacobian_landmark(pose, mean, self.offset)
-        i00, i01, i11, log_norm = self._gaussian(*measurement_covariance_entries(H, cov, self.Q))
-        self.z_range.reshape(-1)[flat] = z_hat[:, 0]
-        self.z_bearing.reshape(-1)[flat] = z_hat[:, 1]
-        self.inv00.reshape(-1)[flat] = i00
-        self.inv01.reshape(-1)[flat] = i01
-        self.inv11.reshape(-1)[flat] = i11
-        self.log_norm.reshape(-1)[flat] = log_norm  # these slots are candidates
+    def scores_at(self, flat: np.ndarray) -> np.ndarray:
+        """The last score's (dr, db, d2, log likelihood) at the flat indices (K,): (4, K)."""
+        return self._work.reshape(-1).take(flat + self._plane[:4])
+
+    def jacobian_and_covariance_at(self, flat: np.ndarray) -> np.ndarray:
+        """The entries of H (4) and Ql (4) at the flat indices (K,): (8, K)."""
+        return self.e.reshape(-1).take(flat + self._plane[H00:Q11 + 1])
+
+    def refresh(self, flat: np.ndarray, rows: np.ndarray, post: np.ndarray) -> None:
+        """Recompute the cached entries ``flat`` (K,) of particles ``rows`` (K,) after their
+        landmarks' update; post (6, K): the updated landmark entries (mean x, mean y,
+        Sigma00, Sigma01, Sigma10, Sigma11). These slots are candidates: no masking."""
+        self.e.reshape(-1)[flat + self._plane] = _score_entries(self.sensor[:, rows], post,
+                                                                self.Q)
+
+
+def _diversity(values: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Association diversity of a step: values (n, P) the choice of every particle for each
+    observation (NEW for "new"), w (P,) the normalised weights. Returns, each (n,), the number
+    of distinct choices and the weight share of the most common one (summed per choice in
+    particle order, as np.bincount does)."""
+    n, P = values.shape
+    if n == 0:
+        return np.zeros(0), np.zeros(0)
+    lo = values.min(axis=1)
+    R = int((values.max(axis=1) - lo).max()) + 1
+    if R > 4 * P:  # choices spread over a wide id range: per observation, sort-based
+        choices, top = np.zeros(n), np.zeros(n)
+        for i in range(n):
+            _, inverse = np.unique(values[i], return_inverse=True)
+            share = np.bincount(inverse.reshape(-1), weights=w)
+            choices[i], top[i] = len(share), share.max()
+        return choices, top
+    # ids are small ints: one bin per id in a window of R per observation, all in one bincount
+    label = (values - (lo - np.arange(n) * R)[:, None]).ravel()
+    share = np.bincount(label, weights=np.tile(w, n), minlength=n * R).reshape(n, R)
+    count = np.bincount(label, minlength=n * R).reshape(n, R)
+    return np.count_nonzero(count, axis=1).astype(float), share.max(axis=1)

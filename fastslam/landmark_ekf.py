@@ -113,29 +113,77 @@ def ekf_update(mean: np.ndarray, cov: np.ndarray, H: np.ndarray, Ql: np.ndarray,
     mu + K dz and the Joseph form (I - K H) Sigma (I - K H)^T + K Q K^T (the same as filterpy's
     ExtendedKalmanFilter; it equals (I - K H) Sigma in exact arithmetic but stays symmetric PD).
     """
-    s = _entries(cov)
-    h00, h01, h10, h11 = _entries(H)
-    q00, q01, q10, q11 = _entries(Ql)
-    det = q00 * q11 - q01 * q10
-    pht = _mul(*s, h00, h10, h01, h11)  # Sigma H^T
-    k00, k01, k10, k11 = _mul(*pht, q11 / det, -q01 / det, -q10 / det, q00 / det)
-    dz = np.asarray(dz, dtype=float)
-    dz0, dz1 = dz[..., 0], dz[..., 1]
-    new_mean = np.asarray(mean, dtype=float) + np.stack(
-        [k00 * dz0 + k01 * dz1, k10 * dz0 + k11 * dz1], axis=-1)
-    m00, m01, m10, m11 = _mul(k00, k01, k10, k11, h00, h01, h10, h11)
-    c = _sandwich(1.0 - m00, -m01, -m10, 1.0 - m11, *s)
-    Qe = np.asarray(Q, dtype=float)
-    n = _sandwich(k00, k01, k10, k11, Qe[..., 0, 0], Qe[..., 0, 1], Qe[..., 1, 0], Qe[..., 1, 1])
-    off = 0.5 * (c[1] + n[1] + c[2] + n[2])  # symmetric by construction
-    return new_mean, _pack(c[0] + n[0], off, off, c[3] + n[3])
+    arrays = [np.asarray(a, dtype=float) for a in (mean, cov, H, Ql, Q, dz)]
+    lead = np.broadcast_shapes(arrays[0].shape[:-1], arrays[5].shape[:-1],
+                               *(a.shape[:-2] for a in arrays[1:5]))
+    # entries first: vectors (2, ...), matrices (2, 2, ...)
+    m, d = (np.moveaxis(np.broadcast_to(a, (*lead, 2)), -1, 0) for a in (arrays[0], arrays[5]))
+    S, Hm, Qlm, Qm = (np.moveaxis(np.broadcast_to(a, (*lead, 2, 2)), (-2, -1), (0, 1))
+                      for a in arrays[1:5])
+    new_mean, new_cov = ekf_update_stacked(m, S, Hm, Qlm, Qm, d)
+    return (np.ascontiguousarray(np.moveaxis(new_mean, 0, -1)),
+            np.ascontiguousarray(np.moveaxis(new_cov, (0, 1), (-2, -1))))
+
+
+# 2x2 matrix products on "entries first" stacks (2, 2, ...): each is two broadcast products and
+# a sum, elementwise the same arithmetic as _mul (a e + b g, ...), in 3 numpy calls instead of 12.
+def _mm(A: np.ndarray, B: np.ndarray) -> np.ndarray:  # A @ B
+    return A[:, 0:1] * B[0:1] + A[:, 1:2] * B[1:2]
+
+
+def _mm_t(A: np.ndarray, B: np.ndarray) -> np.ndarray:  # A @ B^T
+    return A[:, 0:1] * B[None, :, 0] + A[:, 1:2] * B[None, :, 1]
+
+
+_ADJUGATE_SIGN = np.array([[1.0, -1.0], [-1.0, 1.0]])
+
+
+def ekf_update_stacked(mean: np.ndarray, cov: np.ndarray, H: np.ndarray, Ql: np.ndarray,
+                       Q: np.ndarray, dz: np.ndarray, out: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`ekf_update` on "entries first" stacks (the filter's hot path: few numpy calls).
+
+    mean (2, ...), cov (2, 2, ...), H (2, 2, ...), Ql (2, 2, ...), Q (2, 2, ...) (trailing
+    dimensions broadcast, e.g. Q (2, 2, 1)), dz (2, ...). Returns the posterior (mean (2, ...),
+    cov (2, 2, ...)); with ``out`` (6, ...) the posterior is written into its rows (mean x,
+    mean y, Sigma00, Sigma01, Sigma10, Sigma11) and returned as views of it.
+    """
+    det = Ql[0, 0] * Ql[1, 1] - Ql[0, 1] * Ql[1, 0]
+    sign = _ADJUGATE_SIGN.reshape(2, 2, *(1,) * (Ql.ndim - 2))
+    inv = Ql[::-1, ::-1].swapaxes(0, 1) * sign / det  # [[q11, -q01], [-q10, q00]] / det
+    K = _mm(_mm_t(cov, H), inv)  # Sigma H^T Ql^-1
+    if out is None:
+        out = np.empty((6, *np.broadcast_shapes(mean.shape[1:], K.shape[2:])))
+    np.add(mean, K[:, 0] * dz[0] + K[:, 1] * dz[1], out=out[0:2])
+    B = -_mm(K, H)  # I - K H (-a + 1 is 1 - a exactly)
+    B[0, 0] += 1.0
+    B[1, 1] += 1.0
+    c = _mm_t(_mm(B, cov), B)
+    n = _mm_t(_mm(K, Q), K)
+    np.add(c[0, 0], n[0, 0], out=out[2, ...])
+    np.multiply(c[0, 1] + n[0, 1] + c[1, 0] + n[1, 0], 0.5, out=out[3, ...])  # symmetric
+    out[4, ...] = out[3, ...]
+    np.add(c[1, 1], n[1, 1], out=out[5, ...])
+    return out[0:2], out[2:6].reshape(2, 2, *out.shape[1:])
 
 
 def new_landmark(pose: np.ndarray, z: np.ndarray, Q: np.ndarray, sensor_offset: float
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Initialise landmarks from measurements: mean h^-1(pose, z) (..., 2) and covariance
     Hinv Q Hinv^T (..., 2, 2), where Hinv = dh^-1/dz = (dh/dlandmark)^-1 at the new landmark."""
-    mean = mm.inverse_measurement(pose, z, sensor_offset)
-    Hinv = mm.inverse_jacobian_measurement(pose, z, sensor_offset)
-    cov = sandwich(Hinv, Q)
-    return mean, 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    pose = np.asarray(pose, dtype=float)
+    z = np.asarray(z, dtype=float)
+    s = mm.sensor_position(pose, sensor_offset)
+    e = new_landmark_entries(s[..., 0], s[..., 1], pose[..., 2], z[..., 0], z[..., 1], Q)
+    parts = np.broadcast_arrays(*e)
+    return np.stack(parts[:2], axis=-1), _pack(*parts[2:])
+
+
+def new_landmark_entries(sensor_x, sensor_y, theta, z_range, z_bearing, Q: np.ndarray
+                         ) -> tuple[np.ndarray, ...]:
+    """:func:`new_landmark` on unpacked entries, each (...): sensor position (sensor_x,
+    sensor_y) (``measurement.sensor_position``), robot heading, measurement (range, bearing).
+    Returns the mean and covariance entries (m0, m1, c00, c01, c10, c11)."""
+    m0, m1, *J = mm.inverse_measurement_entries(sensor_x, sensor_y, theta, z_range, z_bearing)
+    c00, c01, c10, c11 = _sandwich(*J, *_entries(Q))
+    return m0, m1, 0.5 * (c00 + c00), 0.5 * (c01 + c10), 0.5 * (c10 + c01), 0.5 * (c11 + c11)

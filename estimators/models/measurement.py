@@ -55,6 +55,47 @@ def jacobian_landmark(pose: np.ndarray, landmark: np.ndarray, offset: float) -> 
     return H
 
 
+def measurement_entries(sensor_x: np.ndarray, sensor_y: np.ndarray, theta: np.ndarray,
+                        landmark_x: np.ndarray, landmark_y: np.ndarray,
+                        out: np.ndarray | None = None) -> np.ndarray:
+    """h(x, m) and H_m = dh/dm unpacked, from a sensor position computed once.
+
+    The arithmetic of :func:`expected_measurement` and :func:`jacobian_landmark` (bitwise the same
+    results) for callers that evaluate many (pose, landmark) pairs and use the entries, not stacked
+    (..., 2) / (..., 2, 2) arrays (FastSLAM: particles x landmarks). Inputs broadcast: sensor
+    position (sensor_x, sensor_y) from :func:`sensor_position`, robot heading theta, landmark
+    (landmark_x, landmark_y). Returns (6, ...): range, bearing, H00, H01, H10, H11, written into
+    ``out`` if given.
+    """
+    dx = np.subtract(landmark_x, sensor_x)
+    dy = np.subtract(landmark_y, sensor_y)
+    if out is None:
+        out = np.empty((6, *np.broadcast_shapes(dx.shape, dy.shape, np.shape(theta))))
+    q = dx * dx + dy * dy
+    sq = np.sqrt(q)
+    np.hypot(dx, dy, out=out[0, ...])
+    out[1, ...] = wrap_angle(np.arctan2(dy, dx) - theta)
+    np.divide(dx, sq, out=out[2, ...])
+    np.divide(dy, sq, out=out[3, ...])
+    np.divide(-dy, q, out=out[4, ...])
+    np.divide(dx, q, out=out[5, ...])
+    return out
+
+
+def inverse_measurement_entries(sensor_x: np.ndarray, sensor_y: np.ndarray, theta: np.ndarray,
+                                z_range: np.ndarray, z_bearing: np.ndarray
+                                ) -> tuple[np.ndarray, ...]:
+    """h^-1(x, z) and J = dh^-1/dz unpacked, from a sensor position computed once.
+
+    The arithmetic of :func:`inverse_measurement` and :func:`inverse_jacobian_measurement`
+    (bitwise the same results); inputs broadcast as in :func:`measurement_entries`.
+    Returns (landmark_x, landmark_y, J00, J01, J10, J11), each (...).
+    """
+    ang = theta + z_bearing
+    c, s = np.cos(ang), np.sin(ang)
+    return (sensor_x + z_range * c, sensor_y + z_range * s, c, -z_range * s, s, z_range * c)
+
+
 def jacobian_pose(pose: np.ndarray, landmark: np.ndarray, offset: float) -> np.ndarray:
     """H_x = dh/dx, (..., 2, 3). The sensor offset enters through d(s)/d(theta)."""
     pose = np.asarray(pose, dtype=float)
