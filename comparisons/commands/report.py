@@ -6,8 +6,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..report import build_report, load_run_data
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("results", metavar="DIR", type=Path,
@@ -17,6 +15,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from ..report import build_report, load_run_data
     from ..sweep import build_sweep_report, is_sweep_folder
 
     if is_sweep_folder(args.results):  # a sweep folder: rebuilt from results.jsonl, in place

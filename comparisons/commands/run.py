@@ -6,11 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from comparisons.config import load_config
 from comparisons.errors import ConfigError
-from comparisons.harness import compare, parse_estimators, stream_rng
 from comparisons.logs import FORMATS, Log, read_log
-from comparisons.results import write_ground_truth, write_json, write_trajectories
 
 TABLE_COLUMNS = [("ate_rmse", "ATE"), ("ate_rmse_online", "ATE online"), ("landmarks", "lm"),
                  ("spurious", "spur"), ("map_rmse", "map RMSE"),
@@ -58,6 +55,7 @@ def perturbed(log: Log, args: argparse.Namespace, cfg_perturb: dict, seed: int) 
             settings[key] = value
     if not settings:
         return log
+    from comparisons.harness import stream_rng
     from comparisons.perturb import perturb
 
     return perturb(log, stream_rng(seed, "perturb"), **settings)
@@ -78,6 +76,11 @@ def format_table(metrics: dict[str, dict], unit: str) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
+    # imported here: the CLI starts fast for every other command
+    from comparisons.config import load_config
+    from comparisons.harness import compare, parse_estimators
+    from comparisons.results import write_ground_truth, write_json, write_trajectories
+
     cfg = load_config(args.config)
     estimators = parse_estimators(args.estimators)
     if args.particles is not None and args.particles < 1:
