@@ -184,3 +184,28 @@ def test_residual_wraps_bearing():
     dz = measurement_residual(np.array([10.0, 3.1]), np.array([9.0, -3.1]))
     assert dz[0] == pytest.approx(1.0)
     assert dz[1] == pytest.approx(6.2 - 2 * np.pi)
+
+
+@pytest.mark.parametrize(("spec", "key"), [
+    ({"wheel_gauge": 155.0}, "motion.model"),
+    ({"model": "hover"}, "motion.model"),
+    ({"model": "differential_drive", "wheel_gage": 155.0}, "motion.wheel_gage"),
+    ({"model": "differential_drive"}, "motion.wheel_gauge"),
+    ({"model": "differential_drive", "wheel_gauge": 0.0}, "motion.wheel_gauge"),
+    ({"model": "odometry_increment", "k_along": -0.1}, "motion.k_along"),
+    ({"model": "odometry_increment", "k_along": float("nan")}, "motion.k_along"),
+])
+def test_motion_spec_problem_names_the_key(spec, key):
+    from estimators.models.motion import motion_spec_problem
+
+    problem = motion_spec_problem(spec)
+    assert problem is not None and problem[0] == key
+
+
+def test_motion_spec_of_a_model_builds():
+    from estimators.models import motion_model_from_dict
+    from estimators.models.motion import motion_spec_problem
+
+    for model in (DifferentialDrive(155.0), OdometryIncrement()):
+        assert motion_spec_problem(model.to_dict()) is None
+        assert motion_model_from_dict(model.to_dict()) == model

@@ -27,7 +27,7 @@ import numpy as np
 
 from comparisons.errors import ConfigError, LogFormatError
 from estimators.models import MotionModel, RangeBearingSensor, motion_model_from_dict
-from estimators.models.motion import MOTION_MODELS
+from estimators.models.motion import motion_spec_problem
 
 from .log import CLUTTER, UNKNOWN, Log
 from .textio import read_lines, read_text
@@ -464,25 +464,13 @@ def read_native(folder: str | Path) -> Log:
 
 def _read_motion(m: _Manifest) -> MotionModel:
     spec = m.section("motion", None, True)
-    model = m.get(spec, "motion", "model", "str")
-    if model not in MOTION_MODELS:
-        raise m.fail("motion.model", f"unknown motion model {model!r}; known: "
-                     f"{', '.join(sorted(MOTION_MODELS))}")
-    allowed = tuple(MOTION_MODELS[model].__dataclass_fields__)  # type: ignore[attr-defined]
-    for key, value in spec.items():
-        if key == "model":
-            continue
-        if key not in allowed:
-            raise m.fail(f"motion.{key}", f"unknown constant of {model}; known: "
-                         f"{', '.join(allowed)}")
-        v = m.get(spec, "motion", key, "finite")
-        if v < 0 or (key == "wheel_gauge" and v <= 0):
-            raise m.fail(f"motion.{key}", f"must be {'> 0' if key == 'wheel_gauge' else '>= 0'},"
-                         f" got {value!r}")
-    try:
-        return motion_model_from_dict(spec)
-    except TypeError as exc:
-        raise m.fail("motion", str(exc)) from None
+    for key in spec:
+        if key != "model":
+            m.get(spec, "motion", key, "finite")  # a type error names the key here
+    problem = motion_spec_problem(spec)
+    if problem is not None:
+        raise m.fail(*problem)
+    return motion_model_from_dict(spec)
 
 
 def _read_sensor(m: _Manifest) -> RangeBearingSensor:

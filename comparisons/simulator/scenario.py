@@ -22,7 +22,7 @@ import numpy as np
 
 from comparisons.errors import ConfigError
 from estimators.models import MotionModel, RangeBearingSensor, motion_model_from_dict
-from estimators.models.motion import MOTION_MODELS
+from estimators.models.motion import motion_spec_problem
 
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "data" / "scenarios"
 
@@ -240,30 +240,14 @@ class _Checker:
 def _motion(c: _Checker, spec: Any) -> MotionModel:
     if not isinstance(spec, dict):
         raise c.fail("motion", "must be a table")
-    if "model" not in spec:
-        raise c.fail("motion.model", f"missing key; one of {', '.join(sorted(MOTION_MODELS))}")
-    model = c.value("motion.model", spec["model"], "str")
-    if model not in MOTION_MODELS:
-        raise c.fail("motion.model", f"unknown motion model {model!r}; known: "
-                     f"{', '.join(sorted(MOTION_MODELS))}")
-    fields = MOTION_MODELS[model].__dataclass_fields__  # type: ignore[attr-defined]
-    values: dict[str, Any] = {"model": model}
+    values = dict(spec)
     for key, value in spec.items():
-        if key == "model":
-            continue
-        if key not in fields:
-            raise c.fail(f"motion.{key}", f"unknown constant of {model}; known: "
-                         f"{', '.join(fields)}")
-        v = c.value(f"motion.{key}", value, "float")
-        c.require(math.isfinite(v) and v >= 0, f"motion.{key}", f"must be >= 0, got {value!r}")
-        values[key] = v
-    try:
-        motion = motion_model_from_dict(values)
-    except TypeError as exc:  # a required constant is missing
-        raise c.fail("motion", str(exc)) from None
-    if model == "differential_drive":
-        c.require(motion.wheel_gauge > 0, "motion.wheel_gauge", "must be > 0")  # type: ignore
-    return motion
+        if key != "model":
+            values[key] = c.value(f"motion.{key}", value, "float")  # a type error names the key
+    problem = motion_spec_problem(values)
+    if problem is not None:
+        raise c.fail(*problem)
+    return motion_model_from_dict(values)
 
 
 def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario:

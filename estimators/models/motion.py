@@ -24,6 +24,8 @@ Two models are provided:
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import asdict, dataclass
 from typing import Any, ClassVar
 
@@ -236,3 +238,32 @@ def motion_model_from_dict(spec: dict[str, Any]) -> MotionModel:
     if name not in MOTION_MODELS:
         raise KeyError(f"unknown motion model {name!r}; known: {sorted(MOTION_MODELS)}")
     return MOTION_MODELS[name](**spec)
+
+
+def motion_spec_problem(spec: dict[str, Any]) -> tuple[str, str] | None:
+    """The first problem of a motion-model dict (as ``to_dict`` writes it) as (key, message),
+    keys prefixed "motion.", or None when ``motion_model_from_dict`` can build it. Readers and
+    scenario files raise their own error type with it."""
+    known_models = ", ".join(sorted(MOTION_MODELS))
+    if "model" not in spec:
+        return "motion.model", f"missing key; one of {known_models}"
+    model = spec["model"]
+    if not isinstance(model, str) or model not in MOTION_MODELS:
+        return "motion.model", f"unknown motion model {model!r}; known: {known_models}"
+    fields = dataclasses.fields(MOTION_MODELS[model])  # type: ignore[arg-type]
+    known = [f.name for f in fields]
+    for key, value in spec.items():
+        if key == "model":
+            continue
+        if key not in known:
+            return f"motion.{key}", f"unknown constant of {model}; known: {', '.join(known)}"
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            return f"motion.{key}", f"must be a finite number, got {value!r}"
+        if value < 0:
+            return f"motion.{key}", f"must be >= 0, got {value!r}"
+    for f in fields:
+        if f.default is dataclasses.MISSING and f.name not in spec:
+            return f"motion.{f.name}", f"missing constant of {model}"
+    if model == DifferentialDrive.name and spec["wheel_gauge"] <= 0:
+        return "motion.wheel_gauge", f"must be > 0, got {spec['wheel_gauge']!r}"
+    return None
