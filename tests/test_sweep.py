@@ -345,3 +345,18 @@ def test_trial_ids_do_not_depend_on_the_working_directory(tmp_path, monkeypatch)
     assert [t.trial_id for t in there] == here
     assert there[0].params["log"] == {"scenario": "short.toml"}
     assert Path(there[0].scenario_file) == (tmp_path / "short.toml").resolve()
+
+
+def test_a_log_can_bring_its_own_run_config(tmp_path):
+    (tmp_path / "strict.toml").write_text('[params]\nassociation = "mahalanobis"\n')
+    text = ('[sweep]\nname = "own"\nseeds = 1\nestimators = ["ekf"]\n'
+            '[[sweep.logs]]\nscenario = "arena"\nlabel = "plain"\n'
+            '[[sweep.logs]]\nscenario = "arena"\nlabel = "strict"\nconfig = "strict.toml"\n')
+    sweep = load_sweep(write_sweep(tmp_path, text))
+    plain, strict = sweep.trials()
+    assert "config" not in plain.params
+    assert strict.params["config"]["params"] == {"association": "mahalanobis"}
+    assert plain.trial_id != strict.trial_id
+    with pytest.raises(ConfigError) as info:
+        load_sweep(write_sweep(tmp_path, text.replace('"strict.toml"', "3")))
+    assert info.value.key == "sweep.logs[1].config"

@@ -22,6 +22,7 @@ Schema (every key is checked; an unknown key or a bad value is a ConfigError nam
     # format = "lego"                 # path only: force the log format
     # robot = 1                       # path only: MRCLAM robot number
     label = "arena"                   # name in plots and tables (default: scenario / folder)
+    config = "run.toml"               # this log's own run configuration (instead of the sweep's)
     diverged_ate = 400.0              # overrides [sweep] diverged_ate for this log
     estimators = ["ekf"]              # overrides [sweep] estimators for this log
     seeds = 5                         # overrides [sweep] seeds for this log
@@ -72,7 +73,7 @@ from comparisons.errors import ConfigError
 SWEEP_KEYS = ("name", "seeds", "estimators", "particles", "config", "oracle", "diverged_ate",
               "grid", "logs")
 LOG_KEYS = ("scenario", "path", "format", "robot", "label", "diverged_ate", "estimators", "seeds",
-            "grid")
+            "grid", "config")
 SCENARIO_GRID_KEYS = ("landmark_spacing", "landmark_count")
 SCENARIO_PREFIX = "scenario."
 PARTICLE_ESTIMATORS = ("fastslam",)
@@ -94,6 +95,7 @@ class LogSpec:
     seeds: tuple[int, ...] = (0,)
     cells: tuple[dict[str, Any], ...] = ({},)
     grid: Any = field(default_factory=dict)  # as written (a table or a list of tables)
+    run_config: RunConfig | None = None  # this log's own run configuration, else the sweep's
 
     def identity(self) -> dict[str, Any]:
         """What of the log determines a trial's result (labels and thresholds do not)."""
@@ -137,6 +139,19 @@ class SweepConfig:
 
 def _fail(source: str, key: str, message: str) -> ConfigError:
     return ConfigError(source, key, message)
+
+
+def _run_config(source: str, where: str, table: dict[str, Any], base_dir: Path | None
+                ) -> RunConfig | None:
+    """The run configuration named by ``table["config"]`` (relative to the sweep file)."""
+    if "config" not in table:
+        return None
+    if not isinstance(table["config"], str):
+        raise _fail(source, where, "must be the path of a run configuration file")
+    path = Path(table["config"])
+    if not path.is_absolute() and base_dir is not None:
+        path = base_dir / path
+    return load_config(path)
 
 
 def _is_number(v: Any) -> bool:
@@ -284,14 +299,7 @@ def parse_sweep(data: dict[str, Any], source: str = "<sweep>",
     estimators = _estimators(source, "sweep.estimators",
                              sw.get("estimators", ["deadreckoning", "fastslam", "ekf", "gtsam"]))
 
-    run_config = RunConfig()
-    if "config" in sw:
-        if not isinstance(sw["config"], str):
-            raise _fail(source, "sweep.config", "must be the path of a run configuration file")
-        path = Path(sw["config"])
-        if not path.is_absolute() and base_dir is not None:
-            path = base_dir / path
-        run_config = load_config(path)
+    run_config = _run_config(source, "sweep.config", sw, base_dir) or RunConfig()
     default_particles = run_config.params.get("particles", 25)
     particles = _int_list(source, "sweep.particles", sw.get("particles", [default_particles]), 1)
 
@@ -378,7 +386,8 @@ def parse_sweep(data: dict[str, Any], source: str = "<sweep>",
                             diverged_ate=log_diverged, estimators=log_estimators,
                             seeds=_seeds(source, f"{where}.seeds", entry["seeds"])
                             if "seeds" in entry else seeds,
-                            cells=tuple(cells), grid=grid_raw))
+                            cells=tuple(cells), grid=grid_raw,
+                            run_config=_run_config(source, f"{where}.config", entry, base_dir)))
     return SweepConfig(name=name.strip(), source=source, seeds=seeds, estimators=estimators,
                        particles=particles, oracle=oracle, diverged_ate=diverged,
                        run_config=run_config, logs=tuple(logs))
@@ -421,7 +430,7 @@ def trial_params(sweep: SweepConfig, log: LogSpec, estimator: str, particles: in
         params["particles"] = particles
     if sweep.oracle:
         params["oracle"] = True
-    run = sweep.run_config.to_dict()
+    run = (log.run_config or sweep.run_config).to_dict()
     if any(run.values()):
         params["config"] = run
     return params
