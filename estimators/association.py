@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.stats import chi2
 
 CRITERIA = ("likelihood", "mahalanobis")
 NEW_LANDMARK = -1
@@ -26,6 +25,8 @@ def chi2_gate(probability: float, dof: int = 2) -> float:
     given probability (scipy's chi2.ppf)."""
     if not 0.0 < probability < 1.0:
         raise ValueError(f"gate probability must be in (0, 1), got {probability}")
+    from scipy.stats import chi2  # scipy.stats takes a second or more to import: only when used
+
     return float(chi2.ppf(probability, dof))
 
 

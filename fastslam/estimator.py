@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from estimators.association import NEW_LANDMARK, chi2_gate, choose_landmark
 from estimators.base import Estimate, Estimator, FinalEstimate, StepAssociations
 from estimators.models import circular_mean, wrap_angle
 from estimators.models import measurement as mm
@@ -88,9 +89,7 @@ class FastSLAM(Estimator):
         self._log_min_lik = float(np.log(params.min_likelihood))
         self._gate = np.inf
         if params.association == "mahalanobis":
-            from scipy.stats import chi2  # scipy.stats takes seconds to import: only when used
-
-            self._gate = float(chi2.ppf(params.gate_probability, df=2))
+            self._gate = chi2_gate(params.gate_probability)
         self._record = bool(params.options.get("record_updates", False))
         self._recorded: list[dict[str, np.ndarray]] = []
         # A landmark's id is the log-wide index of the observation that started it: unique within
@@ -139,17 +138,15 @@ class FastSLAM(Estimator):
                 ids = lid
             else:
                 _, _, d2, loglik = cache.score(z[i])
-                if likelihood:
-                    best = np.argmax(loglik, axis=1)  # non-candidates are -inf
-                    flat = row_start + best
-                    best_ll = loglik.ravel()[flat]
-                    is_new = best_ll < self._log_min_lik
-                else:
-                    best = np.argmin(np.where(cache.candidates, d2, np.inf), axis=1)
-                    flat = row_start + best
-                    best_ll = loglik.ravel()[flat]
-                    # d2 of a non-candidate never passes: its log likelihood is -inf
-                    is_new = ~((d2.ravel()[flat] <= self._gate) & np.isfinite(best_ll))
+                # the shared rule (estimators/association.py); non-candidates have a log
+                # likelihood of -inf, and their distance is masked to +inf
+                choice = choose_landmark(
+                    loglik, d2 if likelihood else np.where(cache.candidates, d2, np.inf),
+                    self.params.association, self.params.min_likelihood, self._gate)
+                is_new = choice == NEW_LANDMARK
+                best = np.where(is_new, 0, choice)
+                flat = row_start + best
+                best_ll = loglik.ravel()[flat]
                 # every particle weighs the observation once: min_likelihood or the update's
                 factor = np.where(is_new, self._log_min_lik, best_ll)
                 ids = np.where(is_new, lid, ps.ids.reshape(-1)[self._rows * ps.capacity + best])
