@@ -14,9 +14,11 @@ Files are written to a temporary name and renamed, so a run that fails leaves ea
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -32,30 +34,45 @@ def atomic_write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def _json_default(value: Any) -> Any:
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.floating):
-        return None if not np.isfinite(value) else float(value)
+def to_jsonable(value: Any) -> Any:
+    """``value`` as plain JSON types: numpy arrays and scalars, dataclasses, paths, model objects
+    (``to_dict``) converted; anything else unknown becomes its ``str``. NaN stays a float."""
+    if value is None or isinstance(value, bool | int | str):
+        return value
+    if isinstance(value, float):
+        return value
+    if isinstance(value, np.generic):
+        return to_jsonable(value.item())
     if isinstance(value, np.ndarray):
-        return value.tolist()
+        return to_jsonable(value.tolist())
+    if isinstance(value, Mapping):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple | set):
+        return [to_jsonable(v) for v in value]
     if isinstance(value, Path):
         return str(value)
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+    if hasattr(value, "to_dict"):
+        return to_jsonable(value.to_dict())
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return to_jsonable(dataclasses.asdict(value))
+    return str(value)
 
 
-def _clean(value: Any) -> Any:
+
+def _finite_or_null(value: Any) -> Any:
+    """NaN and infinities as null (metrics.json is strict JSON)."""
     if isinstance(value, float) and not math.isfinite(value):
         return None
     if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_clean(v) for v in value]
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite_or_null(v) for v in value]
     return value
 
 
 def write_json(path: Path, data: Any) -> None:
-    atomic_write_text(path, json.dumps(_clean(data), indent=2, default=_json_default) + "\n")
+    atomic_write_text(path, json.dumps(_finite_or_null(to_jsonable(data)), indent=2,
+                                       allow_nan=False) + "\n")
 
 
 def tum_lines(timestamps: np.ndarray, xy: np.ndarray, heading: np.ndarray | None) -> str:

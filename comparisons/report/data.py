@@ -31,6 +31,7 @@ from estimators.models import RangeBearingSensor, motion_model_from_dict
 
 from ..errors import InputError
 from ..logs.log import Log
+from ..results import atomic_write_text, to_jsonable
 from ..runner import Trace
 from .stepview import step_view_data
 
@@ -79,30 +80,6 @@ def software_versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             out[pkg] = "not installed"
     return out
-
-
-def to_jsonable(value: Any) -> Any:
-    """``value`` as plain JSON types: numpy arrays and scalars, dataclasses, paths, model objects
-    (``to_dict``) converted; anything else unknown becomes its ``str``. NaN stays a float."""
-    if value is None or isinstance(value, bool | int | str):
-        return value
-    if isinstance(value, float):
-        return value
-    if isinstance(value, np.generic):
-        return to_jsonable(value.item())
-    if isinstance(value, np.ndarray):
-        return to_jsonable(value.tolist())
-    if isinstance(value, Mapping):
-        return {str(k): to_jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple | set):
-        return [to_jsonable(v) for v in value]
-    if isinstance(value, Path):
-        return str(value)
-    if hasattr(value, "to_dict"):
-        return to_jsonable(value.to_dict())
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return to_jsonable(dataclasses.asdict(value))
-    return str(value)
 
 
 def save_run_data(out_dir: str | Path, log: Log, traces: Mapping[str, Trace],
@@ -163,7 +140,7 @@ def save_run_data(out_dir: str | Path, log: Log, traces: Mapping[str, Trace],
     }
     np.savez_compressed(out / DATA_NPZ, **arrays)
     # Written last: its presence means the pair is complete.
-    (out / DATA_JSON).write_text(json.dumps(doc, separators=(",", ":")), encoding="utf-8")
+    atomic_write_text(out / DATA_JSON, json.dumps(doc, separators=(",", ":")))
     return context
 
 

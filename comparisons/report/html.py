@@ -15,8 +15,9 @@ from pathlib import Path
 from typing import Any
 
 from ..plots import FIGURES, estimator_colors, make_figures, save_figure
+from ..results import to_jsonable
 from .assets import CSS, JS
-from .data import ReportContext, software_versions, to_jsonable
+from .data import ReportContext, software_versions
 from .stepview import step_view_data
 
 REPORT_HTML = "report.html"
