@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -79,25 +79,17 @@ class SlamParams:
         return replace(self, **overrides)
 
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-ready view (for the effective configuration written with results)."""
-        out = {}
+        """A plain view (models as their dicts, arrays as lists) for the effective configuration
+        written with results; the result writer converts whatever ``options`` hold."""
+        out: dict[str, Any] = {}
         for f in fields(self):
             v = getattr(self, f.name)
             if hasattr(v, "to_dict"):
                 v = v.to_dict()
             elif isinstance(v, np.ndarray):
                 v = v.tolist()
-            elif f.name == "options":
-                v = asdict_safe(v)
+            elif isinstance(v, dict):
+                v = dict(v)
             out[f.name] = v
         return out
 
-
-def asdict_safe(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: asdict_safe(v) for k, v in value.items()}
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if hasattr(value, "__dataclass_fields__"):
-        return asdict(value)
-    return value
