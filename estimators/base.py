@@ -91,6 +91,8 @@ class Estimator:
     """Base class of every estimator (scikit-learn style: parameters once, in the constructor)."""
 
     name: ClassVar[str]
+    # whether ``params.particles`` matters to the estimator (sweeps then run one line per count)
+    uses_particles: ClassVar[bool] = False
 
     def __init__(self, params: SlamParams, rng: np.random.Generator) -> None:
         self.params = params

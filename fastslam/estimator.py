@@ -66,6 +66,7 @@ class FastSLAM(Estimator):
     """FastSLAM 1.0 over ``params.particles`` particles (see the module docstring)."""
 
     name = "fastslam"
+    uses_particles = True
 
     def __init__(self, params: SlamParams, rng: np.random.Generator) -> None:
         super().__init__(params, rng)

@@ -21,6 +21,8 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from estimators import ESTIMATORS
+
 # Which end of an axis is easy: "min" (the smallest value) or "max".
 EASIEST: dict[str, str] = {"clutter_rate": "min", "noise_scale": "min",
                            "detection_probability": "max", "landmark_spacing": "max",
@@ -88,8 +90,8 @@ def metric_value(record: dict[str, Any], key: str) -> float | None:
 
 
 def line_order(lines: list[str]) -> list[str]:
-    """Estimators in the usual order, FastSLAM lines by particle count."""
-    rank = {"deadreckoning": 0, "fastslam": 1, "ekf": 2, "gtsam": 3}
+    """Estimators in the registry's order, particle-count lines by count."""
+    rank = {name: i for i, name in enumerate(ESTIMATORS)}
 
     def key(line: str) -> tuple:
         base, _, count = line.partition("-")

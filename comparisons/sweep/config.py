@@ -69,6 +69,8 @@ from typing import Any
 
 from comparisons.config import PERTURB_KEYS, RunConfig, load_config
 from comparisons.errors import ConfigError
+from comparisons.harness import DEFAULT_ESTIMATORS
+from estimators import estimator_class
 
 SWEEP_KEYS = ("name", "seeds", "estimators", "particles", "config", "oracle", "diverged_ate",
               "grid", "logs")
@@ -76,7 +78,6 @@ LOG_KEYS = ("scenario", "path", "format", "robot", "label", "diverged_ate", "est
             "grid", "config")
 SCENARIO_GRID_KEYS = ("landmark_spacing", "landmark_count")
 SCENARIO_PREFIX = "scenario."
-PARTICLE_ESTIMATORS = ("fastslam",)
 DEFAULT_DIVERGED_ATE = None  # no threshold: the report then shows no divergence share
 
 
@@ -297,7 +298,7 @@ def parse_sweep(data: dict[str, Any], source: str = "<sweep>",
         raise _fail(source, "sweep.name", f"must be a non-empty name without '/', got {name!r}")
     seeds = _seeds(source, "sweep.seeds", sw.get("seeds", 3))
     estimators = _estimators(source, "sweep.estimators",
-                             sw.get("estimators", ["deadreckoning", "fastslam", "ekf", "gtsam"]))
+                             sw.get("estimators", list(DEFAULT_ESTIMATORS)))
 
     run_config = _run_config(source, "sweep.config", sw, base_dir) or RunConfig()
     default_particles = run_config.params.get("particles", 25)
@@ -444,7 +445,8 @@ def expand_trials(sweep: SweepConfig) -> list[Trial]:
         for cell in log.cells:
             for seed in log.seeds:
                 for estimator in log.estimators:
-                    counts = sweep.particles if estimator in PARTICLE_ESTIMATORS else (None,)
+                    counts = (sweep.particles if estimator_class(estimator).uses_particles
+                              else (None,))
                     for p in counts:
                         params = trial_params(sweep, log, estimator, p, cell, seed)
                         tid = trial_id(params)
