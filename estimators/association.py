@@ -49,15 +49,21 @@ def choose_landmark(log_likelihood: np.ndarray, mahalanobis2: np.ndarray, criter
     score = log_likelihood if criterion == "likelihood" else mahalanobis2
     if score.shape[-1] == 0:
         return np.full(score.shape[:-1], NEW_LANDMARK, dtype=int)
-    if criterion == "likelihood":
-        # NaN (degenerate S) must never win: treat it as impossible.
-        score = np.where(np.isnan(score), -np.inf, score)
-        best = np.argmax(score, axis=-1)
-        best_score = np.take_along_axis(score, best[..., None], axis=-1)[..., 0]
+    likelihood = criterion == "likelihood"
+    flat = score.reshape(-1, score.shape[-1])
+    rows = np.arange(len(flat))
+    # argmax / argmin stop at the first NaN, so a NaN best flags the rows that hold one; only
+    # those rows are decided again with NaN (degenerate S) as impossible
+    best = np.argmax(flat, axis=-1) if likelihood else np.argmin(flat, axis=-1)
+    best_score = flat[rows, best]
+    bad = np.flatnonzero(np.isnan(best_score))
+    if len(bad):
+        fixed = np.where(np.isnan(flat[bad]), -np.inf if likelihood else np.inf, flat[bad])
+        best[bad] = np.argmax(fixed, axis=-1) if likelihood else np.argmin(fixed, axis=-1)
+        best_score[bad] = fixed[np.arange(len(bad)), best[bad]]
+    if likelihood:
         accept = best_score >= math.log(min_likelihood)
     else:
-        score = np.where(np.isnan(score), np.inf, score)
-        best = np.argmin(score, axis=-1)
-        best_score = np.take_along_axis(score, best[..., None], axis=-1)[..., 0]
         accept = best_score <= gate
+    best, accept = best.reshape(score.shape[:-1]), accept.reshape(score.shape[:-1])
     return np.where(accept, best, NEW_LANDMARK)

@@ -49,10 +49,9 @@ from estimators.models import measurement as mm
 from estimators.params import SlamParams
 
 from .landmark_ekf import (
-    _mm,
-    _mm_t,
     ekf_update_stacked,
     jacobian_and_measurement_covariance,
+    measurement_covariance_entries,
     new_landmark_entries,
 )
 from .particles import ParticleSet
@@ -84,7 +83,6 @@ class FastSLAM(Estimator):
         capacity = int(params.options.get("initial_capacity", 8))
         self.ps = ParticleSet.create(poses, capacity=max(capacity, 1))
         self._Q = params.sensor.Q
-        self._Qm = np.asarray(self._Q, dtype=float).reshape(2, 2, 1)  # Q against (2, 2, K)
         self._offset = float(params.sensor.offset)
         self._rows = np.arange(P)
         self._log_min_lik = float(np.log(params.min_likelihood))
@@ -278,7 +276,7 @@ class FastSLAM(Estimator):
         post = np.empty_like(prior)
         K = len(rows)
         ekf_update_stacked(prior[0:2], prior[2:6].reshape(2, 2, K), hq[0:4].reshape(2, 2, K),
-                           hq[4:8].reshape(2, 2, K), self._Qm, dz, out=post)
+                           hq[4:8].reshape(2, 2, K), dz, out=post)
         ps.set_entries(f, post)
         ps.counters.reshape(-1)[f] += 2
         if self._record:
@@ -437,12 +435,11 @@ def _score_entries(sensor: np.ndarray, lm: np.ndarray, Q: np.ndarray,
     into ``out`` if given."""
     if out is None:
         out = np.empty((N_PLANES, *np.broadcast_shapes(sensor.shape[1:], lm.shape[1:])))
-    rest = out.shape[1:]
     mm.measurement_entries(*sensor, lm[0], lm[1], out=out[ZR:H11 + 1])
-    H = out[H00:H11 + 1].reshape(2, 2, *rest)
-    S = lm[2:6].reshape(2, 2, *lm.shape[1:])
-    Qm = np.asarray(Q, dtype=float).reshape(2, 2, *(1,) * len(rest))
-    np.add(_mm_t(_mm(H, S), H), Qm, out=out[Q00:Q11 + 1].reshape(2, 2, *rest))
+    # entry by entry: (2, 2, P, U) temporaries would be several times slower
+    for k, q in zip(range(Q00, Q11 + 1),
+                    measurement_covariance_entries(out[H00:H11 + 1], lm[2:6], Q), strict=True):
+        out[k] = q
     q00, q01, q10, q11 = out[Q00:Q11 + 1]
     b = 0.5 * (q01 + q10)  # Ql is symmetric; average away round-off
     det = q00 * q11 - b * b

@@ -79,11 +79,12 @@ def _sandwich(a, b, c, d, s00, s01, s10, s11):  # A S A^T
 
 def measurement_covariance_entries(H: np.ndarray, landmark_cov: np.ndarray, Q: np.ndarray
                                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The entries (q00, q01, q10, q11), each (...), of Ql = H Sigma H^T + Q, unpacked: the
-    filter's per-step scores need only these, not a stacked (..., 2, 2) array."""
+    """The entries (q00, q01, q10, q11), each (...), of Ql = H Sigma H^T + Q from unpacked
+    entries: H (4, ...) (H00, H01, H10, H11) and landmark_cov (4, ...) (Sigma00, Sigma01,
+    Sigma10, Sigma11), e.g. planes of FastSLAM's landmark arrays; Q (2, 2)."""
     Q = np.asarray(Q, dtype=float)
-    e = _sandwich(*_entries(H), *_entries(landmark_cov))
-    return e[0] + Q[..., 0, 0], e[1] + Q[..., 0, 1], e[2] + Q[..., 1, 0], e[3] + Q[..., 1, 1]
+    e = _sandwich(*H, *landmark_cov)
+    return e[0] + Q[0, 0], e[1] + Q[0, 1], e[2] + Q[1, 0], e[3] + Q[1, 1]
 
 
 def matmul_2x2(A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -104,66 +105,58 @@ def inverse_2x2(S: np.ndarray) -> np.ndarray:
 
 
 def ekf_update(mean: np.ndarray, cov: np.ndarray, H: np.ndarray, Ql: np.ndarray,
-               Q: np.ndarray, dz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+               dz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One EKF update of landmarks, batched.
 
-    mean (..., 2), cov (..., 2, 2): prior mu and Sigma; H (..., 2, 2); Ql (..., 2, 2) = H Sigma H^T
-    + Q; Q (2, 2); dz (..., 2) = z - h(mu) with the bearing wrapped.
-    Returns the posterior (mean (..., 2), cov (..., 2, 2)) with K = Sigma H^T Ql^-1,
-    mu + K dz and the Joseph form (I - K H) Sigma (I - K H)^T + K Q K^T (the same as filterpy's
-    ExtendedKalmanFilter; it equals (I - K H) Sigma in exact arithmetic but stays symmetric PD).
+    mean (..., 2), cov (..., 2, 2): prior mu and Sigma (symmetric); H (..., 2, 2); Ql (..., 2, 2)
+    = H Sigma H^T + Q; dz (..., 2) = z - h(mu) with the bearing wrapped.
+    Returns the posterior (mean (..., 2), cov (..., 2, 2)) with K = Sigma H^T Ql^-1: mu + K dz
+    and the reference's (I - K H) Sigma, symmetrised. filterpy's ExtendedKalmanFilter uses the
+    Joseph form, equal in exact arithmetic; ``slam-compare validate-ekf`` measures the
+    difference (about 1e-15 relative on the Lego log).
     """
-    arrays = [np.asarray(a, dtype=float) for a in (mean, cov, H, Ql, Q, dz)]
-    lead = np.broadcast_shapes(arrays[0].shape[:-1], arrays[5].shape[:-1],
-                               *(a.shape[:-2] for a in arrays[1:5]))
+    arrays = [np.asarray(a, dtype=float) for a in (mean, cov, H, Ql, dz)]
+    lead = np.broadcast_shapes(arrays[0].shape[:-1], arrays[4].shape[:-1],
+                               *(a.shape[:-2] for a in arrays[1:4]))
     # entries first: vectors (2, ...), matrices (2, 2, ...)
-    m, d = (np.moveaxis(np.broadcast_to(a, (*lead, 2)), -1, 0) for a in (arrays[0], arrays[5]))
-    S, Hm, Qlm, Qm = (np.moveaxis(np.broadcast_to(a, (*lead, 2, 2)), (-2, -1), (0, 1))
-                      for a in arrays[1:5])
-    new_mean, new_cov = ekf_update_stacked(m, S, Hm, Qlm, Qm, d)
+    m, d = (np.moveaxis(np.broadcast_to(a, (*lead, 2)), -1, 0) for a in (arrays[0], arrays[4]))
+    S, Hm, Qlm = (np.moveaxis(np.broadcast_to(a, (*lead, 2, 2)), (-2, -1), (0, 1))
+                  for a in arrays[1:4])
+    new_mean, new_cov = ekf_update_stacked(m, S, Hm, Qlm, d)
     return (np.ascontiguousarray(np.moveaxis(new_mean, 0, -1)),
             np.ascontiguousarray(np.moveaxis(new_cov, (0, 1), (-2, -1))))
 
 
-# 2x2 matrix products on "entries first" stacks (2, 2, ...): each is two broadcast products and
-# a sum, elementwise the same arithmetic as _mul (a e + b g, ...), in 3 numpy calls instead of 12.
-def _mm(A: np.ndarray, B: np.ndarray) -> np.ndarray:  # A @ B
-    return A[:, 0:1] * B[0:1] + A[:, 1:2] * B[1:2]
-
-
-def _mm_t(A: np.ndarray, B: np.ndarray) -> np.ndarray:  # A @ B^T
-    return A[:, 0:1] * B[None, :, 0] + A[:, 1:2] * B[None, :, 1]
-
-
-_ADJUGATE_SIGN = np.array([[1.0, -1.0], [-1.0, 1.0]])
-
-
 def ekf_update_stacked(mean: np.ndarray, cov: np.ndarray, H: np.ndarray, Ql: np.ndarray,
-                       Q: np.ndarray, dz: np.ndarray, out: np.ndarray | None = None
+                       dz: np.ndarray, out: np.ndarray | None = None
                        ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`ekf_update` on "entries first" stacks (the filter's hot path: few numpy calls).
+    """:func:`ekf_update` on "entries first" stacks (the filter's hot path).
 
-    mean (2, ...), cov (2, 2, ...), H (2, 2, ...), Ql (2, 2, ...), Q (2, 2, ...) (trailing
-    dimensions broadcast, e.g. Q (2, 2, 1)), dz (2, ...). Returns the posterior (mean (2, ...),
-    cov (2, 2, ...)); with ``out`` (6, ...) the posterior is written into its rows (mean x,
-    mean y, Sigma00, Sigma01, Sigma10, Sigma11) and returned as views of it.
+    mean (2, ...), cov (2, 2, ...), H (2, 2, ...), Ql (2, 2, ...), dz (2, ...) (trailing
+    dimensions broadcast). Returns the posterior (mean (2, ...), cov (2, 2, ...)); with ``out``
+    (6, ...) the posterior is written into its rows (mean x, mean y, Sigma00, Sigma01, Sigma10,
+    Sigma11) and returned as views of it.
+
+    The arithmetic runs on the entries one by one (``_mul``): on the filter's 1-D rows that is
+    faster than broadcasting (2, 2, ...) stacks.
     """
-    det = Ql[0, 0] * Ql[1, 1] - Ql[0, 1] * Ql[1, 0]
-    sign = _ADJUGATE_SIGN.reshape(2, 2, *(1,) * (Ql.ndim - 2))
-    inv = Ql[::-1, ::-1].swapaxes(0, 1) * sign / det  # [[q11, -q01], [-q10, q00]] / det
-    K = _mm(_mm_t(cov, H), inv)  # Sigma H^T Ql^-1
+    q00, q01, q10, q11 = Ql[0, 0], Ql[0, 1], Ql[1, 0], Ql[1, 1]
+    det = q00 * q11 - q01 * q10
+    h = (H[0, 0], H[0, 1], H[1, 0], H[1, 1])
+    s = (cov[0, 0], cov[0, 1], cov[1, 0], cov[1, 1])
+    # K = Sigma H^T Ql^-1
+    sht = _mul(*s, h[0], h[2], h[1], h[3])
+    k = _mul(*sht, q11 / det, -q01 / det, -q10 / det, q00 / det)
     if out is None:
-        out = np.empty((6, *np.broadcast_shapes(mean.shape[1:], K.shape[2:])))
-    np.add(mean, K[:, 0] * dz[0] + K[:, 1] * dz[1], out=out[0:2])
-    B = -_mm(K, H)  # I - K H (-a + 1 is 1 - a exactly)
-    B[0, 0] += 1.0
-    B[1, 1] += 1.0
-    c = _mm_t(_mm(B, cov), B)
-    n = _mm_t(_mm(K, Q), K)
-    np.add(c[0, 0], n[0, 0], out=out[2, ...])
-    np.multiply(c[0, 1] + n[0, 1] + c[1, 0] + n[1, 0], 0.5, out=out[3, ...])  # symmetric
+        out = np.empty((6, *np.broadcast_shapes(mean.shape[1:], k[0].shape)))
+    np.add(mean[0], k[0] * dz[0] + k[1] * dz[1], out=out[0, ...])
+    np.add(mean[1], k[2] * dz[0] + k[3] * dz[1], out=out[1, ...])
+    # (I - K H) Sigma = Sigma - K (Sigma H^T)^T, Sigma symmetric; symmetrised
+    np.subtract(s[0], k[0] * sht[0] + k[1] * sht[1], out=out[2, ...])
+    off = (s[1] - (k[0] * sht[2] + k[1] * sht[3])) + (s[2] - (k[2] * sht[0] + k[3] * sht[1]))
+    np.multiply(off, 0.5, out=out[3, ...])
     out[4, ...] = out[3, ...]
-    np.add(c[1, 1], n[1, 1], out=out[5, ...])
+    np.subtract(s[3], k[2] * sht[2] + k[3] * sht[3], out=out[5, ...])
     return out[0:2], out[2:6].reshape(2, 2, *out.shape[1:])
 
 

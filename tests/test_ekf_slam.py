@@ -98,6 +98,19 @@ def test_choose_landmark_broadcasts_and_handles_no_candidates():
         choose_landmark(ll, d2, "nearest", 1e-3, 9.0)
 
 
+def test_choose_landmark_never_picks_nan():
+    nan = np.nan
+    ll = np.array([[nan, -1.0, -3.0], [-2.0, nan, -0.5], [nan, nan, nan], [-1.0, -4.0, -2.0]])
+    d2 = np.array([[nan, 2.0, 1.0], [3.0, nan, 0.5], [nan, nan, nan], [1.0, 6.0, 2.0]])
+    np.testing.assert_array_equal(choose_landmark(ll, d2, "likelihood", math.exp(-3.5), 9.0),
+                                  [1, 2, NEW_LANDMARK, 0])
+    np.testing.assert_array_equal(choose_landmark(ll, d2, "mahalanobis", 1.0, 5.0),
+                                  [2, 2, NEW_LANDMARK, 0])
+    # leading dimensions keep their shape
+    assert choose_landmark(ll.reshape(2, 2, 3), d2.reshape(2, 2, 3), "likelihood",
+                           math.exp(-3.5), 9.0).shape == (2, 2)
+
+
 # --- filter mechanics -------------------------------------------------------------------
 def test_one_correction_equals_the_update_written_out_by_hand():
     est = with_landmarks(EKFSLAM(make_params(), np.random.default_rng(0)),

@@ -169,7 +169,7 @@ def test_ekf_update_matches_filterpy_and_stays_pd(x: float, y: float, th: float,
     z_hat = expected_measurement(pose, mu, OFFSET)
     z = np.array([max(z_hat[0] + dr, 1.0), mm.wrap_angle(z_hat[1] + db)])
     H, Ql = jacobian_and_measurement_covariance(pose, mu, cov, Q, OFFSET)
-    new_mu, new_cov = ekf_update(mu, cov, H, Ql, Q, mm.measurement_residual(z, z_hat))
+    new_mu, new_cov = ekf_update(mu, cov, H, Ql, mm.measurement_residual(z, z_hat))
     ref_mu, ref_cov = _filterpy_update(pose, mu, cov, z)
     np.testing.assert_allclose(new_mu, ref_mu, rtol=1e-9, atol=1e-9 * np.abs(ref_mu).max())
     np.testing.assert_allclose(new_cov, ref_cov, rtol=1e-7, atol=1e-9 * np.abs(ref_cov).max())

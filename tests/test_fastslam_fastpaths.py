@@ -122,50 +122,43 @@ def test_new_landmark_entries_equal_new_landmark_bitwise() -> None:
     np.testing.assert_array_equal(np.stack(e[2:], -1).reshape(cov.shape), cov)
 
 
-def _reference_ekf(mu, cov, H, Ql, Qm, dz):
-    """The landmark EKF written out entry by entry (the arithmetic before the fast path)."""
-    s00, s01, s10, s11 = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 0], cov[..., 1, 1]
-    h00, h01, h10, h11 = H[..., 0, 0], H[..., 0, 1], H[..., 1, 0], H[..., 1, 1]
-    q00, q01, q10, q11 = Ql[..., 0, 0], Ql[..., 0, 1], Ql[..., 1, 0], Ql[..., 1, 1]
-
-    def mul(a, b, c, d, e, f, g, h):
-        return a * e + b * g, a * f + b * h, c * e + d * g, c * f + d * h
-
-    def sandwich(a, b, c, d, *s):
-        t00, t01, t10, t11 = mul(a, b, c, d, *s)
-        return t00 * a + t01 * b, t00 * c + t01 * d, t10 * a + t11 * b, t10 * c + t11 * d
-
-    det = q00 * q11 - q01 * q10
-    p = mul(s00, s01, s10, s11, h00, h10, h01, h11)
-    k00, k01, k10, k11 = mul(*p, q11 / det, -q01 / det, -q10 / det, q00 / det)
-    m0 = mu[..., 0] + (k00 * dz[..., 0] + k01 * dz[..., 1])
-    m1 = mu[..., 1] + (k10 * dz[..., 0] + k11 * dz[..., 1])
-    a = mul(k00, k01, k10, k11, h00, h01, h10, h11)
-    c = sandwich(1.0 - a[0], -a[1], -a[2], 1.0 - a[3], s00, s01, s10, s11)
-    n = sandwich(k00, k01, k10, k11, Qm[0, 0], Qm[0, 1], Qm[1, 0], Qm[1, 1])
-    off = 0.5 * (c[1] + n[1] + c[2] + n[2])
-    return np.stack([m0, m1], -1), np.stack([c[0] + n[0], off, off, c[3] + n[3]], -1)
+def _textbook_ekf(mu, cov, H, Ql, dz):
+    """The reference's landmark EKF in plain numpy: K = Sigma H^T Ql^-1, mu + K dz,
+    (I - K H) Sigma."""
+    K = cov @ np.swapaxes(H, -1, -2) @ np.linalg.inv(Ql)
+    new_cov = (np.eye(2) - K @ H) @ cov
+    return mu + (K @ dz[..., None])[..., 0], new_cov
 
 
-def test_stacked_ekf_update_is_the_entrywise_arithmetic_bitwise() -> None:
+def _joseph(cov, H, K, Q):
+    A = np.eye(2) - K @ H
+    return A @ cov @ np.swapaxes(A, -1, -2) + K @ Q @ np.swapaxes(K, -1, -2)
+
+
+def test_stacked_ekf_update_is_the_textbook_update() -> None:
     rng = np.random.default_rng(4)
     poses, lms, covs = random_scene(rng, P=6, U=4)
     H, Ql = jacobian_and_measurement_covariance(poses[:, None, :], lms, covs, Q, OFFSET)
     dz = rng.normal(0, 1, (6, 4, 2)) * [150.0, 0.2]
-    ref_mu, ref_cov = _reference_ekf(lms, covs, H, Ql, Q, dz)
-    mu, cov = ekf_update(lms, covs, H, Ql, Q, dz)
-    np.testing.assert_array_equal(mu, ref_mu)
-    np.testing.assert_array_equal(cov.reshape(6, 4, 4), ref_cov)
+    ref_mu, ref_cov = _textbook_ekf(lms, covs, H, Ql, dz)
+    mu, cov = ekf_update(lms, covs, H, Ql, dz)
+    np.testing.assert_allclose(mu, ref_mu, rtol=1e-12)
+    np.testing.assert_allclose(cov, ref_cov, rtol=1e-12, atol=1e-12 * np.abs(ref_cov).max())
+    np.testing.assert_array_equal(cov, np.swapaxes(cov, -1, -2))  # exactly symmetric
+    assert (np.linalg.eigvalsh(cov) > 0).all()
+    # filterpy's Joseph form is the same update in exact arithmetic
+    K = covs @ np.swapaxes(H, -1, -2) @ np.linalg.inv(Ql)
+    np.testing.assert_allclose(cov, _joseph(covs, H, K, Q), rtol=1e-9,
+                               atol=1e-12 * np.abs(ref_cov).max())
     # the hot path's layout: entries first, written into a (6, K) buffer
     K = 24
     prior = np.concatenate([lms.reshape(K, 2).T, covs.reshape(K, 4).T])
     out = np.empty((6, K))
     ekf_update_stacked(prior[0:2], prior[2:6].reshape(2, 2, K),
                        np.moveaxis(H.reshape(K, 2, 2), 0, -1),
-                       np.moveaxis(Ql.reshape(K, 2, 2), 0, -1), Q.reshape(2, 2, 1),
-                       dz.reshape(K, 2).T, out=out)
-    np.testing.assert_array_equal(out[0:2].T, ref_mu.reshape(K, 2))
-    np.testing.assert_array_equal(out[2:6].T, ref_cov.reshape(K, 4))
+                       np.moveaxis(Ql.reshape(K, 2, 2), 0, -1), dz.reshape(K, 2).T, out=out)
+    np.testing.assert_array_equal(out[0:2].T, mu.reshape(K, 2))
+    np.testing.assert_array_equal(out[2:6].T, cov.reshape(K, 4))
 
 
 def test_score_planes_equal_the_public_functions() -> None:

@@ -37,7 +37,8 @@ def expected_measurement(pose: np.ndarray, landmark: np.ndarray, offset: float) 
     """h(x, m): expected (range, bearing), (..., 2)."""
     pose = np.asarray(pose, dtype=float)
     d = _delta(pose, landmark, offset)
-    rng = np.hypot(d[..., 0], d[..., 1])
+    # sqrt(dx^2 + dy^2) rather than np.hypot: the same to an ulp, and several times faster
+    rng = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
     bearing = wrap_angle(np.arctan2(d[..., 1], d[..., 0]) - pose[..., 2])
     return np.stack([rng, bearing], axis=-1)
 
@@ -72,8 +73,7 @@ def measurement_entries(sensor_x: np.ndarray, sensor_y: np.ndarray, theta: np.nd
     if out is None:
         out = np.empty((6, *np.broadcast_shapes(dx.shape, dy.shape, np.shape(theta))))
     q = dx * dx + dy * dy
-    sq = np.sqrt(q)
-    np.hypot(dx, dy, out=out[0, ...])
+    sq = np.sqrt(q, out=out[0, ...])
     out[1, ...] = wrap_angle(np.arctan2(dy, dx) - theta)
     np.divide(dx, sq, out=out[2, ...])
     np.divide(dy, sq, out=out[3, ...])

@@ -34,10 +34,14 @@ import numpy as np
 from .angles import wrap_angle
 
 
-def _sinc_half(alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """f(alpha) = sin(alpha/2) / (alpha/2) and its derivative df/dalpha, stable at alpha = 0."""
+def _sinc_half(alpha: np.ndarray, derivative: bool = True
+               ) -> tuple[np.ndarray, np.ndarray | None]:
+    """f(alpha) = sin(alpha/2) / (alpha/2) and its derivative df/dalpha (None unless
+    ``derivative``), stable at alpha = 0."""
     half = 0.5 * alpha
     f = np.sinc(half / np.pi)
+    if not derivative:
+        return f, None
     small = np.abs(half) < 1e-4
     safe = np.where(small, 1.0, half)
     df_exact = (np.cos(safe) * safe - np.sin(safe)) / (safe * safe) * 0.5
@@ -76,7 +80,8 @@ class MotionModel:
         control = np.asarray(control, dtype=float)
         cov = self.control_covariance(control)
         std = np.sqrt(np.diagonal(cov))
-        if np.allclose(cov, np.diag(np.diagonal(cov))):
+        # the models' covariances are diagonal by construction (exact zeros off the diagonal)
+        if not (cov - np.diag(np.diagonal(cov))).any():
             return control + rng.standard_normal((n, control.shape[-1])) * std
         return rng.multivariate_normal(control, cov, size=n)
 
@@ -99,20 +104,20 @@ class DifferentialDrive(MotionModel):
     name: ClassVar[str] = "differential_drive"
     control_dim: ClassVar[int] = 2
 
-    def _parts(self, pose: np.ndarray, control: np.ndarray):
+    def _parts(self, pose: np.ndarray, control: np.ndarray, derivative: bool = True):
         pose = np.asarray(pose, dtype=float)
         control = np.asarray(control, dtype=float)
         l, r = control[..., 0], control[..., 1]
         travel = 0.5 * (l + r)
         alpha = (r - l) / self.wheel_gauge
-        f, df = _sinc_half(alpha)
+        f, df = _sinc_half(alpha, derivative)
         phi = pose[..., 2] + 0.5 * alpha
         return pose, l, r, travel, alpha, f, df, phi
 
     def move(self, pose: np.ndarray, control: np.ndarray) -> np.ndarray:
         # The lecture's arc model, (rad + w/2)(sin(theta + alpha) - sin(theta)) etc., rewritten with
         # sin(alpha/2)/(alpha/2) so that straight motion (l == r) needs no special case.
-        pose, _, _, travel, alpha, f, _, phi = self._parts(pose, control)
+        pose, _, _, travel, alpha, f, _, phi = self._parts(pose, control, derivative=False)
         chord = travel * f
         x = pose[..., 0] + chord * np.cos(phi)
         y = pose[..., 1] + chord * np.sin(phi)
@@ -120,7 +125,7 @@ class DifferentialDrive(MotionModel):
         return np.stack(np.broadcast_arrays(x, y, theta), axis=-1)
 
     def jacobian_state(self, pose: np.ndarray, control: np.ndarray) -> np.ndarray:
-        pose, _, _, travel, _, f, _, phi = self._parts(pose, control)
+        pose, _, _, travel, _, f, _, phi = self._parts(pose, control, derivative=False)
         chord = travel * f
         shape = np.broadcast_shapes(pose.shape[:-1], np.shape(chord))
         G = np.zeros((*shape, 3, 3))
