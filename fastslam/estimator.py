@@ -128,6 +128,7 @@ class FastSLAM(Estimator):
         nis = np.full((n, P), np.nan)
         U = cache.size
         row_start = self._rows * U  # flat index of (particle, slot 0) in the cache
+        id_start = self._rows * ps.capacity  # and in the particle set
         likelihood = self.params.association == "likelihood"
         for i in range(n):
             lid = self._obs_seen + i  # the id of a landmark started from this observation
@@ -148,20 +149,19 @@ class FastSLAM(Estimator):
                 best_ll = loglik.ravel()[flat]
                 # every particle weighs the observation once: min_likelihood or the update's
                 factor = np.where(is_new, self._log_min_lik, best_ll)
-                ids = np.where(is_new, lid, ps.ids.reshape(-1)[self._rows * ps.capacity + best])
+                ids = np.where(is_new, lid, ps.ids.reshape(-1)[id_start + best])
                 upd = np.flatnonzero(~is_new)
                 if len(upd):
                     f = flat[upd]
-                    # residual (dr, db), d2 and log likelihood of the chosen slots, (4, K)
-                    scores = cache.scores_at(f)
-                    post = self._update_slots(upd, best[upd], z[i], scores[0:2],
-                                              cache.jacobian_and_covariance_at(f))
-                    if i + 1 < n:  # the cache is not needed after the last observation
-                        cache.refresh(f, upd, post)
-                    nis[i, upd] = scores[2]
+                    g = cache.update_inputs(f)
+                    post = self._update_slots(upd, best[upd], z[i], g[U_DZ], g[U_HQ], g[U_LM])
+                    # the cache is not scored again after the last observation
+                    cache.store(f, upd, post, refresh=i + 1 < n)
+                    nis[i, upd] = g[U_D2]
             ps.log_weights += factor
             chosen[i] = ids
             new[i] = is_new
+        cache.write_back(ps)
         self._start_landmarks(z, new, cache.sensor)
         return self._finish_step(z, chosen, new, nis)
 
@@ -253,31 +253,30 @@ class FastSLAM(Estimator):
         ps.counters[:, :U] -= visible
 
     def _ekf_rows(self, rows: np.ndarray, slots: np.ndarray, z: np.ndarray, dz: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray]:
-        """EKF-update landmark ``slots`` (K,) of particles ``rows`` (K,) with z (2,) and +2 on
-        their counters; dz (K, 2) = z - z_hat (bearing wrapped). H and Ql are evaluated here.
-        Returns the posterior means (K, 2) and covariances (K, 2, 2)."""
+                  ) -> None:
+        """EKF-update (and store) landmark ``slots`` (K,) of particles ``rows`` (K,) with z (2,)
+        and +2 on their counters; dz (K, 2) = z - z_hat (bearing wrapped). H and Ql are
+        evaluated here."""
         ps = self.ps
-        prior = ps.entries_at(rows * ps.capacity + slots)
+        f = rows * ps.capacity + slots
+        prior = ps.entries_at(f)
         sensor = _sensor_planes(ps.poses[rows], self._offset)
         e = _score_entries(sensor, prior, self._Q)
-        post = self._update_slots(rows, slots, z, dz.T, e[H00:Q11 + 1])
-        return post[0:2].T.copy(), post[2:6].T.reshape(-1, 2, 2)
+        ps.set_entries(f, self._update_slots(rows, slots, z, dz.T, e[H00:Q11 + 1], prior))
 
     def _update_slots(self, rows: np.ndarray, slots: np.ndarray, z: np.ndarray,
-                      dz: np.ndarray, hq: np.ndarray) -> np.ndarray:
+                      dz: np.ndarray, hq: np.ndarray, prior: np.ndarray) -> np.ndarray:
         """EKF-update landmark ``slots`` (K,) of particles ``rows`` (K,) with z (2,), residual
-        dz (2, K) (range, bearing), and +2 on their counters. hq (8, K): the entries of H (4) and of
-        Ql = H Sigma H^T + Q (4) at the prior. Returns the posterior entries (6, K) (mean x,
-        mean y, Sigma00, Sigma01, Sigma10, Sigma11), already stored."""
+        dz (2, K) (range, bearing), and +2 on their counters. hq (8, K): the entries of H (4) and
+        of Ql = H Sigma H^T + Q (4) at the prior; prior (6, K): the landmark entries (mean x,
+        mean y, Sigma00, Sigma01, Sigma10, Sigma11). Returns the posterior entries (6, K); the
+        caller stores them."""
         ps = self.ps
         f = rows * ps.capacity + slots  # flat (particle, slot) index: one fancy index, not two
-        prior = ps.entries_at(f)
         post = np.empty_like(prior)
         K = len(rows)
         ekf_update_stacked(prior[0:2], prior[2:6].reshape(2, 2, K), hq[0:4].reshape(2, 2, K),
                            hq[4:8].reshape(2, 2, K), dz, out=post)
-        ps.set_entries(f, post)
         ps.counters.reshape(-1)[f] += 2
         if self._record:
             self._recorded.append({"pose": ps.poses[rows], "prior_mean": prior[0:2].T.copy(),
@@ -420,9 +419,17 @@ def _sensor_planes(poses: np.ndarray, offset: float) -> np.ndarray:
     return out
 
 
-# Planes of the step cache (see _StepCache).
+# Planes of the step cache (see _StepCache): first those of _score_entries ...
 ZR, ZB, H00, H01, H10, H11, Q00, Q01, Q10, Q11, I00, I01X2, I11, LOG_NORM = range(14)
 N_PLANES = 14
+# ... then the landmark entries (mean x, mean y, Sigma00, Sigma01, Sigma10, Sigma11) ...
+LM = 14
+# ... and the last score: residual (range, bearing), squared distance, log likelihood.
+DR, DB, D2, LL = 20, 21, 22, 23
+N_CACHE = 24
+# What an update reads (_StepCache.update_inputs), and where in the result.
+_UPDATE_PLANES = np.r_[H00:Q11 + 1, LM:LM + 6, DR:D2 + 1]
+U_HQ, U_LM, U_DZ, U_D2 = slice(0, 8), slice(8, 14), slice(14, 16), 16
 
 
 def _score_entries(sensor: np.ndarray, lm: np.ndarray, Q: np.ndarray,
@@ -458,11 +465,12 @@ class _StepCache:
     step: the correction's poses do not change, so they are computed once per step and
     refreshed only where an update changed a landmark.
 
-    e (N_PLANES, P, U): for each (particle, slot) the planes listed in ``_score_entries`` (ZR,
-    ZB, H00..H11, Q00..Q11, I00, I01X2, I11, LOG_NORM); for a slot that is no candidate the
-    entries of Ql^-1 are 0 and LOG_NORM is -inf. The flat index of (particle p, slot s) is
-    p U + s. candidates (P, U) bool; sensor (3, P): sensor x, y and heading of each particle;
-    z_hat (P, U, 2): a view of the expected measurements.
+    e (N_CACHE, P, U): for each (particle, slot) the planes listed in ``_score_entries`` (ZR,
+    ZB, H00..H11, Q00..Q11, I00, I01X2, I11, LOG_NORM), the landmark's entries (LM..LM+5; the
+    step's updates land here and ``write_back`` stores them in the particle set) and the last
+    score (DR, DB, D2, LL). For a slot that is no candidate LOG_NORM is -inf. The flat index of
+    (particle p, slot s) is p U + s. candidates (P, U) bool; sensor (3, P): sensor x, y and
+    heading of each particle; z_hat (P, U, 2): a view of the expected measurements.
     """
 
     def __init__(self, ps: ParticleSet, Q: np.ndarray, offset: float) -> None:
@@ -471,24 +479,21 @@ class _StepCache:
         self.size = U
         self.candidates = ps.active[:, :U].copy()
         self.sensor = _sensor_planes(ps.poses, offset)
-        self.e = np.empty((N_PLANES, P, U))
-        self._work = np.empty((4, P, U))  # dr, db, d2, log likelihood of the last score
+        self.e = np.empty((N_CACHE, P, U))
         if U:
             # Contiguous (P, U) inputs: numpy's elementwise loops then run over all P U entries
             # at once instead of P rows of U (several times faster for few slots).
             sensor = np.repeat(self.sensor, U, axis=1).reshape(3, P, U)
-            lm = np.ascontiguousarray(ps.lm[:, :, :U])
+            lm = self.e[LM:LM + 6]
+            lm[...] = ps.lm[:, :, :U]
             # Empty slots hold stale or initial values; one that happens to sit on the sensor
-            # would give inf / NaN here, which the masking below turns into a score of -inf.
+            # would give inf / NaN here. Their log norm of -inf makes every score -inf (or NaN,
+            # which the association treats as impossible).
             with np.errstate(divide="ignore", invalid="ignore"):
-                _score_entries(sensor, lm, self.Q, out=self.e)
+                _score_entries(sensor, lm, self.Q, out=self.e[:N_PLANES])
             off = np.flatnonzero(~self.candidates)  # flat indices: faster than boolean masks
-            if len(off):
-                flat = self.e.reshape(N_PLANES, -1)
-                for k in (I00, I01X2, I11):
-                    flat[k, off] = 0.0
-                flat[LOG_NORM, off] = -np.inf
-        self._plane = (np.arange(N_PLANES) * (P * U))[:, None]
+            self.e[LOG_NORM].reshape(-1)[off] = -np.inf
+        self._plane = (np.arange(N_CACHE) * (P * U))[:, None]
 
     @property
     def z_hat(self) -> np.ndarray:
@@ -497,10 +502,10 @@ class _StepCache:
     def score(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """For one observation z (2,) against every slot, each (P, U): the residual z - z_hat
         (range, bearing wrapped as in ``measurement_residual``), the squared Mahalanobis distance
-        and the log likelihood (-inf for non-candidates). The arrays are overwritten by the next
-        call."""
+        and the log likelihood (-inf for non-candidates). The arrays are the planes DR, DB, D2,
+        LL, overwritten by the next call."""
         e = self.e
-        dr, db, d2, ll = self._work
+        dr, db, d2, ll = e[DR], e[DB], e[D2], e[LL]
         np.subtract(z[0], e[ZR], out=dr)
         db[...] = wrap_angle(z[1] - e[ZB])
         # d2 = (inv00 dr + 2 inv01 db) dr + inv11 db db, in this order
@@ -515,20 +520,29 @@ class _StepCache:
         np.subtract(e[LOG_NORM], ll, out=ll)
         return dr, db, d2, ll
 
-    def scores_at(self, flat: np.ndarray) -> np.ndarray:
-        """The last score's (dr, db, d2, log likelihood) at the flat indices (K,): (4, K)."""
-        return self._work.reshape(-1).take(flat + self._plane[:4])
+    def update_inputs(self, flat: np.ndarray) -> np.ndarray:
+        """What an update of the slots at the flat indices (K,) needs, in one gather: (17, K),
+        rows U_HQ (H and Ql entries), U_LM (landmark entries), U_DZ (the last score's residual)
+        and U_D2 (its squared distance)."""
+        return self.e.reshape(-1).take(flat + self._plane[_UPDATE_PLANES])
 
-    def jacobian_and_covariance_at(self, flat: np.ndarray) -> np.ndarray:
-        """The entries of H (4) and Ql (4) at the flat indices (K,): (8, K)."""
-        return self.e.reshape(-1).take(flat + self._plane[H00:Q11 + 1])
+    def store(self, flat: np.ndarray, rows: np.ndarray, post: np.ndarray, refresh: bool = True
+              ) -> None:
+        """Store the updated landmark entries post (6, K) (mean x, mean y, Sigma00, Sigma01,
+        Sigma10, Sigma11) of the slots ``flat`` (K,) of particles ``rows`` (K,) and, with
+        ``refresh``, recompute their score planes. These slots are candidates: no masking."""
+        if not refresh:
+            self.e.reshape(-1)[flat + self._plane[LM:LM + 6]] = post
+            return
+        new = np.empty((LM + 6, len(flat)))
+        _score_entries(self.sensor[:, rows], post, self.Q, out=new[:N_PLANES])
+        new[LM:] = post
+        self.e.reshape(-1)[flat + self._plane[:LM + 6]] = new
 
-    def refresh(self, flat: np.ndarray, rows: np.ndarray, post: np.ndarray) -> None:
-        """Recompute the cached entries ``flat`` (K,) of particles ``rows`` (K,) after their
-        landmarks' update; post (6, K): the updated landmark entries (mean x, mean y,
-        Sigma00, Sigma01, Sigma10, Sigma11). These slots are candidates: no masking."""
-        self.e.reshape(-1)[flat + self._plane] = _score_entries(self.sensor[:, rows], post,
-                                                                self.Q)
+    def write_back(self, ps: ParticleSet) -> None:
+        """Store the step's updated landmarks in the particle set."""
+        if self.size:
+            ps.lm[:, :, :self.size] = self.e[LM:LM + 6]
 
 
 def _diversity(values: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

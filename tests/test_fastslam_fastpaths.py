@@ -20,10 +20,15 @@ from fastslam.estimator import (
     I00,
     I01X2,
     I11,
+    LM,
     LOG_NORM,
     N_PLANES,
     Q00,
     Q11,
+    U_D2,
+    U_DZ,
+    U_HQ,
+    U_LM,
     ZB,
     ZR,
     FastSLAM,
@@ -269,9 +274,13 @@ def test_refreshed_cache_equals_a_fresh_one() -> None:
     rows = np.arange(9)
     slots = np.zeros(9, dtype=int)
     f = rows * cache.size + slots
-    _, _, _, _ = cache.score(np.array([1010.0, 0.21]))
-    post = est._update_slots(rows, slots, np.array([1010.0, 0.21]), cache.scores_at(f)[0:2],
-                             cache.jacobian_and_covariance_at(f))
-    cache.refresh(f, rows, post)
+    z = np.array([1010.0, 0.21])
+    _, _, d2, _ = cache.score(z)
+    g = cache.update_inputs(f)
+    np.testing.assert_array_equal(g[U_D2], d2.ravel()[f])
+    post = est._update_slots(rows, slots, z, g[U_DZ], g[U_HQ], g[U_LM])
+    cache.store(f, rows, post)
+    cache.write_back(ps)
+    np.testing.assert_array_equal(ps.lm[:, rows, slots], post)
     fresh = _StepCache(ps, sensor.Q, OFFSET)
-    np.testing.assert_array_equal(cache.e, fresh.e)
+    np.testing.assert_array_equal(cache.e[:LM + 6], fresh.e[:LM + 6])
