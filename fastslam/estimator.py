@@ -507,7 +507,7 @@ class _StepCache:
         e = self.e
         dr, db, d2, ll = e[DR], e[DB], e[D2], e[LL]
         np.subtract(z[0], e[ZR], out=dr)
-        db[...] = wrap_angle(z[1] - e[ZB])
+        wrap_angle(np.subtract(z[1], e[ZB], out=db), out=db)
         # d2 = (inv00 dr + 2 inv01 db) dr + inv11 db db, in this order
         np.multiply(e[I00], dr, out=d2)
         np.multiply(e[I01X2], db, out=ll)

@@ -5,11 +5,17 @@ from __future__ import annotations
 import numpy as np
 
 
-def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
-    """Wrap angles (any shape) to [-pi, pi)."""
+def wrap_angle(angle: np.ndarray | float, out: np.ndarray | None = None) -> np.ndarray:
+    """Wrap angles (any shape) to [-pi, pi); into ``out`` if given (may be ``angle`` itself)."""
     a = np.asarray(angle, dtype=float)
     # floor instead of %: several times faster on large arrays (FastSLAM's hot path)
-    return a - 2.0 * np.pi * np.floor((a + np.pi) / (2.0 * np.pi))
+    if a.ndim == 0 and out is None:
+        return a - 2.0 * np.pi * np.floor((a + np.pi) / (2.0 * np.pi))
+    turns = a + np.pi
+    turns /= 2.0 * np.pi
+    np.floor(turns, out=turns)
+    turns *= 2.0 * np.pi
+    return np.subtract(a, turns, out=out)
 
 
 def circular_mean(angles: np.ndarray, weights: np.ndarray | None = None, axis: int = -1) -> np.ndarray:

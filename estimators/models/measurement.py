@@ -74,7 +74,8 @@ def measurement_entries(sensor_x: np.ndarray, sensor_y: np.ndarray, theta: np.nd
         out = np.empty((6, *np.broadcast_shapes(dx.shape, dy.shape, np.shape(theta))))
     q = dx * dx + dy * dy
     sq = np.sqrt(q, out=out[0, ...])
-    out[1, ...] = wrap_angle(np.arctan2(dy, dx) - theta)
+    b = np.arctan2(dy, dx, out=out[1, ...])
+    wrap_angle(np.subtract(b, theta, out=b), out=b)
     np.divide(dx, sq, out=out[2, ...])
     np.divide(dy, sq, out=out[3, ...])
     np.divide(-dy, q, out=out[4, ...])
