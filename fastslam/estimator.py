@@ -51,7 +51,6 @@ from estimators.params import SlamParams
 from .landmark_ekf import (
     ekf_update_stacked,
     jacobian_and_measurement_covariance,
-    measurement_covariance_entries,
     new_landmark_entries,
 )
 from .particles import ParticleSet
@@ -122,7 +121,7 @@ class FastSLAM(Estimator):
         ps = self.ps
         P, n = ps.num_particles, len(z)
         cache = _StepCache(ps, self._Q, self._offset)
-        self._decrement_visible(cache.z_hat)
+        self._decrement_visible(cache)
         chosen = np.full((n, P), -1, dtype=np.int64)
         new = np.zeros((n, P), dtype=bool)
         nis = np.full((n, P), np.nan)
@@ -238,18 +237,14 @@ class FastSLAM(Estimator):
                 self._oracle = grown
         return self._truth_cols[t]
 
-    def _decrement_visible(self, z_hat: np.ndarray | None = None) -> None:
-        """Existence counters: -1 for every landmark expected inside the field of view.
-        z_hat (P, used, 2): the expected measurements, if already computed."""
-        if not self.params.existence_counters:
+    def _decrement_visible(self, cache: _StepCache) -> None:
+        """Existence counters: -1 for every landmark expected inside the field of view (the
+        expected measurements come from the step cache)."""
+        U = cache.size
+        if not self.params.existence_counters or U == 0:
             return
         ps = self.ps
-        U = ps.used
-        if U == 0:
-            return
-        if z_hat is None:
-            z_hat = mm.expected_measurement(ps.poses[:, None, :], ps.means[:, :U], self._offset)
-        visible = self.params.sensor.in_field_of_view(z_hat) & ps.active[:, :U]
+        visible = self.params.sensor.sees(cache.e[ZR], cache.e[ZB]) & cache.candidates
         ps.counters[:, :U] -= visible
 
     def _ekf_rows(self, rows: np.ndarray, slots: np.ndarray, z: np.ndarray, dz: np.ndarray
@@ -436,19 +431,19 @@ def _score_entries(sensor: np.ndarray, lm: np.ndarray, Q: np.ndarray,
                    out: np.ndarray | None = None) -> np.ndarray:
     """Everything the correction needs of (pose, landmark) pairs, as the N_PLANES planes of
     _StepCache: expected range and bearing, the entries of H = dh/dlandmark, of Ql = H Sigma H^T
-    + Q and of Ql^-1 (00, 2 x 01, 11; Ql symmetrised), and log_norm = -log(2 pi) - log(det Ql)
+    + Q (symmetric: Q10 = Q01) and of Ql^-1 (00, 2 x 01, 11), and log_norm = -log(2 pi) - log(det Ql)
     / 2. sensor (3, ...): sensor x, y and robot heading; lm (6, ...): landmark entries (mean x,
     mean y, Sigma00, Sigma01, Sigma10, Sigma11); Q (2, 2). Returns (N_PLANES, ...), written
     into ``out`` if given."""
     if out is None:
         out = np.empty((N_PLANES, *np.broadcast_shapes(sensor.shape[1:], lm.shape[1:])))
     mm.measurement_entries(*sensor, lm[0], lm[1], out=out[ZR:H11 + 1])
-    # entry by entry: (2, 2, P, U) temporaries would be several times slower
-    for k, q in zip(range(Q00, Q11 + 1),
-                    measurement_covariance_entries(out[H00:H11 + 1], lm[2:6], Q), strict=True):
-        out[k] = q
     q00, q01, q10, q11 = out[Q00:Q11 + 1]
-    b = 0.5 * (q01 + q10)  # Ql is symmetric; average away round-off
+    # Sigma is symmetric (every update and every new landmark symmetrises it)
+    mm.landmark_covariance_entries(out[ZR], out[H00], out[H01], lm[2], lm[3], lm[5], Q,
+                                   out=(q00, q01, q11))
+    q10[...] = q01
+    b = q01
     det = q00 * q11 - b * b
     np.divide(q11, det, out=out[I00])
     np.multiply(-b / det, 2.0, out=out[I01X2])
@@ -470,7 +465,7 @@ class _StepCache:
     step's updates land here and ``write_back`` stores them in the particle set) and the last
     score (DR, DB, D2, LL). For a slot that is no candidate LOG_NORM is -inf. The flat index of
     (particle p, slot s) is p U + s. candidates (P, U) bool; sensor (3, P): sensor x, y and
-    heading of each particle; z_hat (P, U, 2): a view of the expected measurements.
+    heading of each particle.
     """
 
     def __init__(self, ps: ParticleSet, Q: np.ndarray, offset: float) -> None:
@@ -494,10 +489,6 @@ class _StepCache:
             off = np.flatnonzero(~self.candidates)  # flat indices: faster than boolean masks
             self.e[LOG_NORM].reshape(-1)[off] = -np.inf
         self._plane = (np.arange(N_CACHE) * (P * U))[:, None]
-
-    @property
-    def z_hat(self) -> np.ndarray:
-        return self.e[ZR:ZB + 1].transpose(1, 2, 0)
 
     def score(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """For one observation z (2,) against every slot, each (P, U): the residual z - z_hat

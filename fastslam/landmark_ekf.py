@@ -77,16 +77,6 @@ def _sandwich(a, b, c, d, s00, s01, s10, s11):  # A S A^T
     return t00 * a + t01 * b, t00 * c + t01 * d, t10 * a + t11 * b, t10 * c + t11 * d
 
 
-def measurement_covariance_entries(H: np.ndarray, landmark_cov: np.ndarray, Q: np.ndarray
-                                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The entries (q00, q01, q10, q11), each (...), of Ql = H Sigma H^T + Q from unpacked
-    entries: H (4, ...) (H00, H01, H10, H11) and landmark_cov (4, ...) (Sigma00, Sigma01,
-    Sigma10, Sigma11), e.g. planes of FastSLAM's landmark arrays; Q (2, 2)."""
-    Q = np.asarray(Q, dtype=float)
-    e = _sandwich(*H, *landmark_cov)
-    return e[0] + Q[0, 0], e[1] + Q[0, 1], e[2] + Q[1, 0], e[3] + Q[1, 1]
-
-
 def matmul_2x2(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """A @ B for 2x2 matrices (..., 2, 2), broadcasting."""
     return _pack(*_mul(*_entries(A), *_entries(B)))

@@ -108,7 +108,10 @@ class ParticleSet:
         while np.any(free.sum(axis=1) <= rank):
             self.grow()
             free = np.concatenate([free, np.ones_like(free)], axis=1)
-        slots = np.argmax(np.cumsum(free, axis=1) > rank[:, None], axis=1)
+        if not rank.any():  # the usual step: one new landmark per particle, the first free slot
+            slots = np.argmax(free, axis=1)
+        else:
+            slots = np.argmax(np.cumsum(free, axis=1) > rank[:, None], axis=1)
         if len(slots):
             self.used = max(self.used, int(slots.max()) + 1)
         return slots

@@ -79,6 +79,25 @@ def test_measurement_entries_equal_the_model_bitwise() -> None:
     np.testing.assert_array_equal(out, e)
 
 
+def test_landmark_covariance_entries_equal_the_general_product() -> None:
+    rng = np.random.default_rng(10)
+    poses, lms, covs = random_scene(rng)
+    H = mm.jacobian_landmark(poses[:, None, :], lms, OFFSET)
+    r = mm.expected_measurement(poses[:, None, :], lms, OFFSET)[..., 0]
+    Qf = np.array([[200.0**2, 3.0], [3.0, 0.26**2]])  # off-diagonal terms too
+    ref = H @ covs @ np.swapaxes(H, -1, -2) + Qf
+    q00, q01, q11 = mm.landmark_covariance_entries(r, H[..., 0, 0], H[..., 0, 1], covs[..., 0, 0],
+                                                   covs[..., 0, 1], covs[..., 1, 1], Qf)
+    scale = np.abs(ref).max(axis=(-1, -2))
+    for got, want in ((q00, ref[..., 0, 0]), (q01, ref[..., 0, 1]), (q11, ref[..., 1, 1])):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-13 * scale.max())
+    out = (np.empty_like(r), np.empty_like(r), np.empty_like(r))
+    got = mm.landmark_covariance_entries(r, H[..., 0, 0], H[..., 0, 1], covs[..., 0, 0],
+                                         covs[..., 0, 1], covs[..., 1, 1], Qf, out=out)
+    assert all(a is b for a, b in zip(got, out, strict=True))
+    np.testing.assert_array_equal(out[1], q01)
+
+
 def test_measurement_entries_jacobian_matches_finite_differences() -> None:
     rng = np.random.default_rng(1)
     poses, lms, _ = random_scene(rng, P=5, U=3)
@@ -178,7 +197,10 @@ def test_score_planes_equal_the_public_functions() -> None:
     H, Ql = jacobian_and_measurement_covariance(poses[:, None, :], lms, covs, Q, OFFSET)
     np.testing.assert_array_equal(np.moveaxis(e[ZR:ZB + 1], 0, -1), z_hat)
     np.testing.assert_array_equal(np.moveaxis(e[H00:H00 + 4], 0, -1), H.reshape(P, U, 4))
-    np.testing.assert_array_equal(np.moveaxis(e[Q00:Q11 + 1], 0, -1), Ql.reshape(P, U, 4))
+    # Ql from the model's H structure (measurement.landmark_covariance_entries): round-off apart
+    np.testing.assert_allclose(np.moveaxis(e[Q00:Q11 + 1], 0, -1), Ql.reshape(P, U, 4),
+                               rtol=1e-12, atol=1e-12 * np.abs(Ql).max())
+    np.testing.assert_array_equal(e[Q00 + 1], e[Q00 + 2])  # exactly symmetric
     sym = 0.5 * (Ql + np.swapaxes(Ql, -1, -2))
     inv = np.linalg.inv(sym)
     np.testing.assert_allclose(e[I00], inv[..., 0, 0], rtol=1e-10)

@@ -83,6 +83,49 @@ def measurement_entries(sensor_x: np.ndarray, sensor_y: np.ndarray, theta: np.nd
     return out
 
 
+def landmark_covariance_entries(z_range: np.ndarray, H00: np.ndarray, H01: np.ndarray,
+                                s00: np.ndarray, s01: np.ndarray, s11: np.ndarray,
+                                Q: np.ndarray, out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """H_m Sigma H_m^T + Q from entries, for a symmetric landmark covariance Sigma.
+
+    H_m has the structure of this model: with c, s = delta / sqrt(q) (= H00, H01) and
+    r = sqrt(q) (the expected range), H_m = [[c, s], [-s / r, c / r]], so
+
+        (H Sigma H^T)00 = c^2 s00 + 2 c s s01 + s^2 s11
+        (H Sigma H^T)01 = (c s (s11 - s00) + (c^2 - s^2) s01) / r
+        (H Sigma H^T)11 = (s^2 s00 - 2 c s s01 + c^2 s11) / r^2
+
+    which takes about half the arithmetic of the general product (FastSLAM evaluates it for every
+    particle and landmark each step); equal to it up to round-off. Inputs broadcast; Q (2, 2) is
+    the measurement noise. Returns the entries 00, 01 (= 10) and 11, each (...), written into
+    the three arrays ``out`` if given.
+    """
+    Q = np.asarray(Q, dtype=float)
+    cc, ss, cs = H00 * H00, H01 * H01, H00 * H01
+    if out is None:
+        shape = np.broadcast_shapes(cc.shape, np.shape(s00))
+        out = (np.empty(shape), np.empty(shape), np.empty(shape))
+    t = cs * s01
+    t += t  # 2 c s s01
+    q00, q01, q11 = out
+    np.multiply(cc, s00, out=q00)
+    q00 += ss * s11
+    q00 += t
+    q00 += Q[0, 0]
+    np.multiply(ss, s00, out=q11)
+    q11 += cc * s11
+    q11 -= t
+    q11 /= z_range * z_range
+    q11 += Q[1, 1]
+    np.subtract(s11, s00, out=q01)
+    q01 *= cs
+    q01 += (cc - ss) * s01
+    q01 /= z_range
+    q01 += 0.5 * (Q[0, 1] + Q[1, 0])
+    return q00, q01, q11
+
+
 def inverse_measurement_entries(sensor_x: np.ndarray, sensor_y: np.ndarray, theta: np.ndarray,
                                 z_range: np.ndarray, z_bearing: np.ndarray
                                 ) -> tuple[np.ndarray, ...]:

@@ -36,8 +36,12 @@ class RangeBearingSensor:
     def in_field_of_view(self, z_hat: np.ndarray) -> np.ndarray:
         """Whether expected measurements (..., 2) fall inside the field of view and range."""
         z_hat = np.asarray(z_hat, dtype=float)
-        b = wrap_angle(z_hat[..., 1])
-        return (b >= self.fov_min) & (b <= self.fov_max) & (z_hat[..., 0] <= self.max_range)
+        return self.sees(z_hat[..., 0], z_hat[..., 1])
+
+    def sees(self, z_range: np.ndarray, z_bearing: np.ndarray) -> np.ndarray:
+        """:meth:`in_field_of_view` for ranges and bearings given apart, each (...)."""
+        b = wrap_angle(z_bearing)
+        return (b >= self.fov_min) & (b <= self.fov_max) & (np.asarray(z_range) <= self.max_range)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
