@@ -50,12 +50,12 @@ def choose_landmark(log_likelihood: np.ndarray, mahalanobis2: np.ndarray, criter
     if score.shape[-1] == 0:
         return np.full(score.shape[:-1], NEW_LANDMARK, dtype=int)
     likelihood = criterion == "likelihood"
-    flat = score.reshape(-1, score.shape[-1])
-    rows = np.arange(len(flat))
+    K = score.shape[-1]
+    flat = score.reshape(-1, K)
     # argmax / argmin stop at the first NaN, so a NaN best flags the rows that hold one; only
     # those rows are decided again with NaN (degenerate S) as impossible
     best = np.argmax(flat, axis=-1) if likelihood else np.argmin(flat, axis=-1)
-    best_score = flat[rows, best]
+    best_score = flat.ravel().take(np.arange(0, flat.size, K) + best)
     bad = np.flatnonzero(np.isnan(best_score))
     if len(bad):
         fixed = np.where(np.isnan(flat[bad]), -np.inf if likelihood else np.inf, flat[bad])

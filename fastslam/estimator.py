@@ -143,7 +143,7 @@ class FastSLAM(Estimator):
                     loglik, d2 if likelihood else np.where(cache.candidates, d2, np.inf),
                     self.params.association, self.params.min_likelihood, self._gate)
                 is_new = choice == NEW_LANDMARK
-                best = np.where(is_new, 0, choice)
+                best = np.maximum(choice, 0)  # any slot for a new one: its values go unused
                 flat = row_start + best
                 best_ll = loglik.ravel()[flat]
                 # every particle weighs the observation once: min_likelihood or the update's
