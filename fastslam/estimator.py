@@ -431,8 +431,8 @@ def _score_entries(sensor: np.ndarray, lm: np.ndarray, Q: np.ndarray,
                    out: np.ndarray | None = None) -> np.ndarray:
     """Everything the correction needs of (pose, landmark) pairs, as the N_PLANES planes of
     _StepCache: expected range and bearing, the entries of H = dh/dlandmark, of Ql = H Sigma H^T
-    + Q (symmetric: Q10 = Q01) and of Ql^-1 (00, 2 x 01, 11), and log_norm = -log(2 pi) - log(det Ql)
-    / 2. sensor (3, ...): sensor x, y and robot heading; lm (6, ...): landmark entries (mean x,
+    + Q (symmetric: Q10 = Q01) and of Ql^-1 (00, 2 x 01, 11), and log_norm = -log(2 pi)
+    - log(det Ql) / 2. sensor (3, ...): sensor x, y and robot heading; lm (6, ...): landmark entries (mean x,
     mean y, Sigma00, Sigma01, Sigma10, Sigma11); Q (2, 2). Returns (N_PLANES, ...), written
     into ``out`` if given."""
     if out is None:

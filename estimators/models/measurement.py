@@ -83,10 +83,10 @@ def measurement_entries(sensor_x: np.ndarray, sensor_y: np.ndarray, theta: np.nd
     return out
 
 
-def landmark_covariance_entries(z_range: np.ndarray, H00: np.ndarray, H01: np.ndarray,
-                                s00: np.ndarray, s01: np.ndarray, s11: np.ndarray,
-                                Q: np.ndarray, out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def landmark_covariance_entries(
+        z_range: np.ndarray, H00: np.ndarray, H01: np.ndarray, s00: np.ndarray, s01: np.ndarray,
+        s11: np.ndarray, Q: np.ndarray, out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """H_m Sigma H_m^T + Q from entries, for a symmetric landmark covariance Sigma.
 
     H_m has the structure of this model: with c, s = delta / sqrt(q) (= H00, H01) and
