@@ -36,7 +36,22 @@ def test_alignment_ignores_rows_without_truth():
     assert ate(est, truth_gappy) == pytest.approx(0.0, abs=1e-9)
 
 
-def evo_ape(est_xy, est_yaw, ref_xy, t):
+def test_scaled_alignment_recovers_scale_and_leaves_no_error():
+    rng = np.random.default_rng(12)
+    truth = rng.normal(size=(40, 2)) * 500
+    est = rotate(truth * 0.9, -0.7, np.array([30.0, 12.0]))
+    tf = align_rigid(est, truth, with_scale=True)
+    assert tf.scale == pytest.approx(1 / 0.9, rel=1e-12)
+    assert ate(est, truth, tf) == pytest.approx(0.0, abs=1e-9)
+    assert ate(est, truth) > 10  # the rigid alignment keeps the scale error
+    assert align_rigid(est, truth).scale == 1.0
+    cov = np.eye(2) * 4.0
+    np.testing.assert_allclose(tf.apply_covariance(cov), cov / 0.81, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError):
+        align_rigid(np.zeros((5, 2)), truth[:5], with_scale=True)
+
+
+def evo_ape(est_xy, est_yaw, ref_xy, t, correct_scale=False):
     from evo.core import metrics
     from evo.core.trajectory import PoseTrajectory3D
 
@@ -46,7 +61,7 @@ def evo_ape(est_xy, est_yaw, ref_xy, t):
         return PoseTrajectory3D(positions_xyz=xyz, orientations_quat_wxyz=quat, timestamps=t)
 
     ref, est = traj(ref_xy, np.zeros(len(ref_xy))), traj(est_xy, est_yaw)
-    est.align(ref, correct_scale=False)
+    est.align(ref, correct_scale=correct_scale)
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((ref, est))
     return ape.get_statistic(metrics.StatisticsType.rmse)
@@ -61,6 +76,17 @@ def test_ate_matches_evo_on_a_noisy_trajectory():
     ours = ate(est, truth)
     assert ours > 10
     assert ours == pytest.approx(evo_ape(est, np.zeros(len(t)), truth, t), rel=1e-9)
+
+
+def test_scaled_ate_matches_evo_correct_scale():
+    rng = np.random.default_rng(13)
+    t = np.arange(150.0)
+    truth = np.column_stack([np.cos(t / 25) * 900, np.sin(t / 15) * 600])
+    est = rotate(0.93 * truth + rng.normal(size=truth.shape) * 30, 1.1, np.array([-80.0, 40.0]))
+    ours = ate(est, truth, align_rigid(est, truth, with_scale=True))
+    assert ours < ate(est, truth)
+    assert ours == pytest.approx(evo_ape(est, np.zeros(len(t)), truth, t, correct_scale=True),
+                                 rel=1e-9)
 
 
 def test_ate_matches_evo_on_lego_dead_reckoning(lego_log):

@@ -1,6 +1,8 @@
-"""The one rigid 2-D alignment of the project (Umeyama 1991 without scale).
+"""The one 2-D alignment of the project (Umeyama 1991): rigid, or with a scale as a diagnostic.
 
-Every metric that compares an estimate with ground truth in a common frame uses this.
+Every metric that compares an estimate with ground truth in a common frame uses the rigid
+alignment. ``with_scale=True`` also fits a uniform scale (evo's ``--correct_scale``); the scaled
+ATE it gives says how much of an error is a scale mismatch (calibration) rather than shape.
 """
 
 from __future__ import annotations
@@ -12,10 +14,11 @@ import numpy as np
 
 @dataclass(frozen=True)
 class RigidTransform2D:
-    """p -> R p + t with R a rotation by ``angle``."""
+    """p -> scale R p + t with R a rotation by ``angle`` (scale 1: a rigid transform)."""
 
     angle: float
     t: np.ndarray
+    scale: float = 1.0
 
     @property
     def R(self) -> np.ndarray:
@@ -24,21 +27,23 @@ class RigidTransform2D:
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         """Transform points (..., 2)."""
-        return np.asarray(points, dtype=float) @ self.R.T + self.t
+        return self.scale * (np.asarray(points, dtype=float) @ self.R.T) + self.t
 
     def apply_covariance(self, covs: np.ndarray) -> np.ndarray:
-        """Rotate 2x2 covariances (..., 2, 2)."""
+        """Transform 2x2 covariances (..., 2, 2)."""
         R = self.R
-        return R @ np.asarray(covs, dtype=float) @ R.T
+        return self.scale**2 * (R @ np.asarray(covs, dtype=float) @ R.T)
 
     @classmethod
     def identity(cls) -> RigidTransform2D:
         return cls(0.0, np.zeros(2))
 
 
-def align_rigid(source: np.ndarray, target: np.ndarray) -> RigidTransform2D:
-    """The rotation and translation that best map ``source`` (n, 2) onto ``target`` (n, 2) in the
-    least-squares sense. Rows with a NaN in either are ignored."""
+def align_rigid(source: np.ndarray, target: np.ndarray, with_scale: bool = False
+                ) -> RigidTransform2D:
+    """The rotation and translation (and with ``with_scale`` a uniform scale) that best map
+    ``source`` (n, 2) onto ``target`` (n, 2) in the least-squares sense. Rows with a NaN in
+    either are ignored."""
     source = np.asarray(source, dtype=float)
     target = np.asarray(target, dtype=float)
     ok = np.all(np.isfinite(source), axis=1) & np.all(np.isfinite(target), axis=1)
@@ -47,8 +52,14 @@ def align_rigid(source: np.ndarray, target: np.ndarray) -> RigidTransform2D:
         raise ValueError("alignment needs at least two valid point pairs")
     ma, mb = a.mean(axis=0), b.mean(axis=0)
     cov = (b - mb).T @ (a - ma)
-    U, _, Vt = np.linalg.svd(cov)
+    U, sv, Vt = np.linalg.svd(cov)
     D = np.diag([1.0, np.sign(np.linalg.det(U @ Vt))])
     R = U @ D @ Vt
     angle = float(np.arctan2(R[1, 0], R[0, 0]))
-    return RigidTransform2D(angle, mb - R @ ma)
+    scale = 1.0
+    if with_scale:
+        spread = float(np.sum((a - ma) ** 2))
+        if spread == 0.0:
+            raise ValueError("a scaled alignment needs source points that are not all equal")
+        scale = float(np.sum(sv * np.diag(D)) / spread)
+    return RigidTransform2D(angle, mb - scale * (R @ ma), scale)

@@ -5,6 +5,9 @@ Keys (null where not defined; lengths in the log's unit):
     ate_rmse_online     ATE of the online estimates (what the estimator knew at each step), aligned
     ate_rmse_unaligned  ATE of the final trajectory without alignment (runs start at the log's
                         known start pose, in the ground truth's frame; null without one)
+    ate_rmse_scaled, ate_scale   ATE of the final trajectory after an alignment that also fits a
+                        uniform scale, and that scale: a diagnostic of scale (calibration)
+                        mismatch; every other metric uses the rigid alignment
     rpe_rmse            RPE over RPE_STEPS steps of the final trajectory
     landmarks           landmarks in the final map
     spurious, duplicates, missed, map_rmse   see metrics/mapping.py (after the final alignment)
@@ -71,9 +74,18 @@ def evaluate(log: Log, trace: Trace, gate: float | None = None) -> dict[str, Any
         if log.start_pose is not None:
             unaligned = ate(pts_final, log.truth_xy, RigidTransform2D.identity())
         out["ate_rmse_unaligned"] = _finite(unaligned)
+        out["ate_rmse_scaled"], out["ate_scale"] = None, None
+        try:
+            tf_scaled = align_rigid(pts_final, log.truth_xy, with_scale=True)
+        except ValueError:  # e.g. a trajectory that never moved: no scale to fit
+            pass
+        else:
+            out["ate_rmse_scaled"] = _finite(ate(pts_final, log.truth_xy, tf_scaled))
+            out["ate_scale"] = _finite(tf_scaled.scale)
         out["rpe_rmse"] = _finite(rpe(pts_final, log.truth_xy, RPE_STEPS, tf_final))
     else:
-        out.update(ate_rmse=None, ate_rmse_online=None, ate_rmse_unaligned=None, rpe_rmse=None)
+        out.update(ate_rmse=None, ate_rmse_online=None, ate_rmse_unaligned=None,
+                   ate_rmse_scaled=None, ate_scale=None, rpe_rmse=None)
 
     out["landmarks"] = len(final.landmarks)
     if log.landmarks is not None and tf_final is not None:

@@ -30,6 +30,7 @@ METRIC_COLUMNS: tuple[tuple[str, str, bool], ...] = (
     ("ate_rmse_online", "ATE online", True),
     ("rpe_rmse", "RPE", True),
     ("ate_rmse_unaligned", "ATE unaligned", True),
+    ("ate_rmse_scaled", "ATE scale-aligned", True),
     ("landmarks", "landmarks", False),
     ("spurious", "spurious", False),
     ("missed", "missed", False),
@@ -45,6 +46,7 @@ MISSING = "–"
 # Headers of further metrics the harness writes (any other key is shown under its own name).
 EXTRA_LABELS: dict[str, str] = {
     "nees_bounds": "NEES bounds", "nis_bounds": "NIS bounds", "finish_s": "finish [s]",
+    "ate_scale": "scale of the scale-aligned ATE",
     "false_new": "false new landmarks", "wrong_merges": "wrong merges",
     "clutter_merged": "clutter merged", "clutter_landmarks": "clutter landmarks",
 }
