@@ -111,7 +111,7 @@ def test_bench_command_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture
     if not LEGO.is_dir():
         pytest.skip(f"Lego log not found at {LEGO}")
     out = tmp_path / "bench.json"
-    assert cli.main(["bench", "--log", str(LEGO), "--particles", "5", "20",
+    assert cli.main(["bench", "--log", str(LEGO), "--particles", "5", "20", "--repeat", "1",
                      "--json", str(out)]) == 0
     import json
 

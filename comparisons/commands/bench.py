@@ -57,7 +57,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", choices=FORMATS, help="force the log format")
     p.add_argument("--particles", type=int, nargs="+", default=list(DEFAULT_PARTICLES),
                    help="particle counts (default: 25 100 1000 10000)")
-    p.add_argument("--repeat", type=int, default=1, help="runs per count; the fastest counts")
+    p.add_argument("--repeat", type=int, default=3,
+                   help="runs per count; the fastest counts (default 3: machines vary run to run)")
     p.add_argument("--seed", type=int, default=1, help="seed of FastSLAM's randomness")
     p.add_argument("--json", type=Path, help="also write the table as JSON to this file")
 
