@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from finite_differences import numeric_jacobian
 
 from comparisons.logs.log import CLUTTER, Log
 from comparisons.metrics import align_rigid
@@ -33,17 +34,6 @@ def make_params(**overrides) -> SlamParams:
     base = SlamParams(motion=MOTION, sensor=SENSOR, start_pose=np.array([100.0, -50.0, 0.4]),
                       start_cov=np.diag([25.0, 16.0, 1e-3]))
     return base.replace(**overrides)
-
-
-def numeric_jacobian(f, x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
-    x = np.asarray(x, dtype=float)
-    cols = []
-    for j in range(len(x)):
-        d = np.zeros_like(x)
-        d[j] = eps
-        diff = np.asarray(f(x + d)) - np.asarray(f(x - d))
-        cols.append(diff / (2 * eps))
-    return np.stack(cols, axis=-1)
 
 
 def with_landmarks(est: EKFSLAM, landmarks: np.ndarray) -> EKFSLAM:

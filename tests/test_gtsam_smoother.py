@@ -13,6 +13,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 import pytest
+from finite_differences import numeric_jacobian
 from gtsam.symbol_shorthand import L, X
 
 import estimators.gtsam_smoother as gs
@@ -33,17 +34,6 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 OFFSET = 30.0
 
 
-def numerical_jacobian(f, x0: np.ndarray, eps: float = 1e-6) -> np.ndarray:
-    """Central differences of a vector function f at x0."""
-    x0 = np.asarray(x0, dtype=float)
-    cols = []
-    for i in range(len(x0)):
-        d = np.zeros_like(x0)
-        d[i] = eps
-        cols.append((np.asarray(f(x0 + d)) - np.asarray(f(x0 - d))) / (2 * eps))
-    return np.stack(cols, axis=-1)
-
-
 def pose2(p: np.ndarray) -> gtsam.Pose2:
     return gtsam.Pose2(float(p[0]), float(p[1]), float(p[2]))
 
@@ -56,7 +46,7 @@ def pose_vec(P: gtsam.Pose2) -> np.ndarray:
 @pytest.mark.parametrize("theta", [0.0, 0.7, -2.5, 3.1])
 def test_body_to_world_matches_retract(theta):
     P = gtsam.Pose2(1.0, -2.0, theta)
-    J = numerical_jacobian(lambda xi: pose_vec(P.retract(xi)), np.zeros(3))
+    J = numeric_jacobian(lambda xi: pose_vec(P.retract(xi)), np.zeros(3))
     np.testing.assert_allclose(gs.body_to_world(theta), J, atol=1e-8)
 
 
@@ -68,7 +58,7 @@ def test_robot_world_to_sensor_tangent(pose):
     def xi(delta):
         return gtsam.Pose2.Logmap(S0.between(gs.sensor_pose(pose + delta, OFFSET)))
 
-    J = numerical_jacobian(xi, np.zeros(3))
+    J = numeric_jacobian(xi, np.zeros(3))
     np.testing.assert_allclose(gs.robot_world_to_sensor_tangent(pose[2], OFFSET), J, atol=1e-6)
 
 
@@ -82,7 +72,7 @@ def test_sensor_tangent_to_robot_world(pose):
         d = gs.robot_pose(S.retract(eta), OFFSET) - pose
         return np.concatenate([d[:2], wrap_angle(d[2:])])
 
-    J = numerical_jacobian(delta, np.zeros(3))
+    J = numeric_jacobian(delta, np.zeros(3))
     np.testing.assert_allclose(gs.sensor_tangent_to_robot_world(pose[2], OFFSET), J, atol=1e-6)
 
 
@@ -103,7 +93,7 @@ def test_odometry_jacobian_is_dxi_du(motion, u):
         dS_v, _ = gs.odometry_factor_terms(motion, v, OFFSET, (0.0, 0.0))
         return gtsam.Pose2.Logmap(dS.between(dS_v))
 
-    J = numerical_jacobian(xi, u, eps=1e-5)
+    J = numeric_jacobian(xi, u, eps=1e-5)
     np.testing.assert_allclose(gs.odometry_jacobian(motion, u, OFFSET), J, atol=1e-7)
 
 
@@ -146,7 +136,7 @@ def test_pose_propagation_adjoint():
     S = gtsam.Pose2(1.0, 2.0, 0.3)
     dS = gtsam.Pose2(0.5, -0.2, 0.9)
     new = S.compose(dS)
-    J = numerical_jacobian(lambda xi: gtsam.Pose2.Logmap(new.between(S.retract(xi).compose(dS))),
+    J = numeric_jacobian(lambda xi: gtsam.Pose2.Logmap(new.between(S.retract(xi).compose(dS))),
                            np.zeros(3))
     np.testing.assert_allclose(dS.inverse().AdjointMap(), J, atol=1e-7)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from finite_differences import numeric_jacobian
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -20,21 +21,6 @@ from estimators.models import (
     measurement_residual,
     wrap_angle,
 )
-
-
-def numeric_jacobian(f, x, eps=1e-6, wrap_rows=()):
-    x = np.asarray(x, dtype=float)
-    f0 = np.asarray(f(x))
-    J = np.zeros((f0.size, x.size))
-    for i in range(x.size):
-        d = np.zeros_like(x)
-        d[i] = eps
-        diff = np.asarray(f(x + d)) - np.asarray(f(x - d))
-        for r in wrap_rows:
-            diff[r] = wrap_angle(diff[r])
-        J[:, i] = diff / (2 * eps)
-    return J
-
 
 floats = st.floats(-2000, 2000, allow_nan=False)
 angles = st.floats(-np.pi, np.pi, allow_nan=False)
