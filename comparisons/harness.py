@@ -1,29 +1,40 @@
-"""The comparison harness: the same log, the same configuration, every estimator.
+"""The pipeline from inputs to traces and metrics: the one path every command takes.
 
-``compare`` is the one entry point used by ``slam-compare run`` and by every sweep trial: it
-builds each estimator's parameters from one configuration, gives each its own random generator
-derived from (seed, estimator name) -- so adding an estimator never changes another's numbers --
-runs it over the log and evaluates it.
+    LogSpec --build_log--> Log --build_params (per estimator)--> run_estimator --> Trace
+                                                                           --evaluate--> metrics
+
+``slam-compare run``, every sweep trial, ``bench`` and ``validate-ekf`` build their logs with
+:func:`build_log` and their estimators' parameters with :func:`comparisons.config.build_params`;
+:func:`compare` runs the estimators of one comparison. Each estimator gets its own random
+generator derived from (seed, estimator name), so adding an estimator never changes another's
+numbers; the perturbation has its own stream (seed, "perturb").
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import sys
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from estimators import ESTIMATORS, SlamParams
+from estimators import ESTIMATORS, EstimatorParams
 
 from .config import RunConfig, build_params
 from .errors import ConfigError
 from .logs.log import Log
 from .metrics.evaluate import evaluate
-from .runner import Trace, run_estimator
+from .runner import run_estimator
+from .trace import Trace
 
 DEFAULT_ESTIMATORS = ("deadreckoning", "fastslam", "ekf", "gtsam")
+DEFAULT_SCENARIO = "arena"
+# A sweep grid key that changes a field of the scenario: "scenario.<field>".
+SCENARIO_PREFIX = "scenario."
 
 
 def stream_rng(seed: int, stream: str) -> np.random.Generator:
@@ -47,26 +58,128 @@ def parse_estimators(text: str | None) -> list[str]:
     return names
 
 
+@dataclass(frozen=True)
+class LogSpec:
+    """Where a comparison's log comes from: a log folder (``path``, with an optional ``format``
+    and MRCLAM ``robot``) or a simulated scenario (``scenario``, a shipped name or a TOML file,
+    simulated with ``scenario_seed``; ``scenario_changes`` are sweep-grid changes of its fields),
+    then ``perturb`` (``comparisons.perturb.PerturbSettings`` fields)."""
+
+    path: str | None = None
+    format: str | None = None
+    robot: int = 1
+    scenario: str | None = None
+    scenario_seed: int = 1
+    scenario_changes: dict[str, Any] = field(default_factory=dict)
+    perturb: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.path is not None and self.scenario is not None:
+            raise ConfigError("<log>", "log", "give a log folder or a scenario, not both")
+
+
+@functools.lru_cache(maxsize=4)
+def _read_cached(path: str, fmt: str | None, robot: int) -> Log:
+    # Logs are frozen and never modified in place, so one read serves every trial of a worker.
+    from .logs import read_log
+
+    return read_log(path, format=fmt, robot=robot)
+
+
+def _scenario_with(scenario: Any, changes: dict[str, Any]) -> Any:
+    """The scenario with a sweep grid cell's scenario parameters applied: ``landmark_spacing``
+    and ``landmark_count`` change the random layout, ``scenario.<field>`` any numeric field."""
+    fields: dict[str, Any] = {}
+    layout: dict[str, Any] = {}
+    for key, value in changes.items():
+        if key == "landmark_spacing":
+            layout["min_spacing"] = float(value)
+        elif key == "landmark_count":
+            layout["count"] = int(value)
+        elif key.startswith(SCENARIO_PREFIX):
+            name = key[len(SCENARIO_PREFIX):]
+            current = getattr(scenario, name)
+            fields[name] = type(current)(value) if current is not None else value
+    if layout:
+        if scenario.layout is None:
+            raise ValueError(f"scenario {scenario.name!r} has no random layout to change "
+                             f"({', '.join(layout)})")
+        fields["layout"] = dataclasses.replace(scenario.layout, **layout)
+    return dataclasses.replace(scenario, **fields) if fields else scenario
+
+
+def build_log(spec: LogSpec, seed: int) -> Log:
+    """The log of a comparison: read (cached per worker) or simulated, then perturbed with the
+    stream (seed, "perturb")."""
+    if spec.path is not None:
+        log = _read_cached(str(spec.path), spec.format, int(spec.robot))
+    else:
+        from .simulator import load_scenario, simulate_seeded
+
+        scenario = _scenario_with(load_scenario(spec.scenario or DEFAULT_SCENARIO),
+                                  spec.scenario_changes)
+        log = simulate_seeded(scenario, spec.scenario_seed)
+    if spec.perturb:
+        from .perturb import perturb
+
+        log = perturb(log, stream_rng(seed, "perturb"), **spec.perturb)
+    return log
+
+
 @dataclass
 class Comparison:
+    """One comparison: the log, each estimator's parameters, trace and metrics (by name, in the
+    order they ran)."""
+
     log: Log
-    params: dict[str, SlamParams]
+    params: dict[str, EstimatorParams]
     traces: dict[str, Trace]
     metrics: dict[str, dict[str, Any]]
+    config: RunConfig = field(default_factory=RunConfig)
+    seed: int = 0
+
+    def table(self) -> Any:
+        """The metrics as a pandas DataFrame, one row per estimator (index: its name)."""
+        import pandas as pd
+
+        return pd.DataFrame.from_dict(self.metrics, orient="index")
+
+    def write(self, out: str | Path, *, report: bool = True,
+              validation: dict | None = None, command: list[str] | None = None) -> Path:
+        """Write ``metrics.json``, ``config.json``, the TUM trajectories and (``report``) the
+        figures and ``report.html`` into ``out``; returns the folder."""
+        from .results import write_run
+
+        return write_run(Path(out), self, report=report, validation=validation,
+                         command=command or [])
 
 
-def compare(log: Log, estimators: list[str], cfg: RunConfig, seed: int, *,
+def compare(log: Log | str | Path | LogSpec, estimators: list[str] | None = None,
+            config: RunConfig | str | Path | dict | None = None, seed: int = 0, *,
             oracle: bool = False, record_maps: bool = False, progress: bool | None = None,
-            **cli_params: Any) -> Comparison:
-    """Run each estimator on ``log`` and evaluate it. ``cli_params`` are SlamParams overrides."""
+            **params: Any) -> Comparison:
+    """Run each estimator on one log and evaluate it: the public entry point.
+
+    log: a :class:`Log`, a log folder, a shipped scenario's name, or a :class:`LogSpec`.
+    estimators: registry names (default: all). config: a :class:`RunConfig`, a TOML file, or its
+    plain dict form. params: command-line style overrides of estimator fields (for example
+    ``particles=100``; a field applies to the estimators whose parameter type has it).
+    """
+    cfg = _as_config(config)
+    if not isinstance(log, Log):
+        log = build_log(_as_spec(log, cfg), seed)
+    names = list(estimators) if estimators is not None else available_estimators()
+    for n in names:
+        if n not in ESTIMATORS:
+            raise ConfigError("estimators", n, f"unknown estimator; known: {', '.join(ESTIMATORS)}")
     if oracle and log.truth_ids is None:
         raise ConfigError("--oracle", "oracle", f"log {log.name!r} has no ground-truth associations")
     if progress is None:
         progress = sys.stderr.isatty()
-    params = {name: build_params(log, cfg, name, **cli_params) for name in estimators}
+    built = {name: build_params(log, cfg, name, **params) for name in names}
     traces: dict[str, Trace] = {}
     metrics: dict[str, dict[str, Any]] = {}
-    for name in estimators:
+    for name in names:
         bar = None
         if progress:
             from tqdm import tqdm
@@ -74,7 +187,7 @@ def compare(log: Log, estimators: list[str], cfg: RunConfig, seed: int, *,
             bar = tqdm(total=log.num_steps, desc=f"{name:>13}", unit="step", leave=True,
                        file=sys.stderr)
         try:
-            trace = run_estimator(log, name, params[name], stream_rng(seed, name), oracle=oracle,
+            trace = run_estimator(log, name, built[name], stream_rng(seed, name), oracle=oracle,
                                   record_maps=record_maps,
                                   on_step=(lambda _k, b=bar: b.update()) if bar else None)
         finally:
@@ -82,4 +195,33 @@ def compare(log: Log, estimators: list[str], cfg: RunConfig, seed: int, *,
                 bar.close()
         traces[name] = trace
         metrics[name] = evaluate(log, trace, gate=cfg.metrics.get("map_gate"))
-    return Comparison(log, params, traces, metrics)
+    return Comparison(log, built, traces, metrics, cfg, seed)
+
+
+def _as_config(config: RunConfig | str | Path | dict | None) -> RunConfig:
+    from .config import load_config, parse_config
+
+    if config is None or isinstance(config, RunConfig):
+        return config or RunConfig()
+    if isinstance(config, dict):
+        return parse_config(config, "<config>")
+    return load_config(config)
+
+
+def _as_spec(source: str | Path | LogSpec, cfg: RunConfig) -> LogSpec:
+    if isinstance(source, LogSpec):
+        return source
+    path = Path(source)
+    if path.exists():
+        return LogSpec(path=str(path), perturb=dict(cfg.perturb))
+    return LogSpec(scenario=str(source), perturb=dict(cfg.perturb))
+
+
+def validate_landmark_ekf(log: Log, particles: int = 25, seed: int = 1) -> Any:
+    """FastSLAM over ``log`` with every landmark EKF update recorded, each replayed through
+    filterpy (``fastslam.validate``): the validation ``validate-ekf`` and the report show."""
+    from fastslam.validate import compare_updates
+
+    params = build_params(log, RunConfig(), "fastslam", particles=particles, record_updates=True)
+    trace = run_estimator(log, "fastslam", params, np.random.default_rng(seed))
+    return compare_updates(trace.final.info["updates"], params.sensor.Q, params.sensor.offset)

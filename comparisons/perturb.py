@@ -27,23 +27,39 @@ import math
 from typing import Any
 
 import numpy as np
+from pydantic import BaseModel, Field
 
 from comparisons.errors import ConfigError
 from comparisons.logs.log import CLUTTER, Log
+from comparisons.schema import check
+from estimators.fields import STRICT, NonNegative, Number, Probability
 from estimators.models import wrap_angle
 
 SOURCE = "perturbation"
+# Bounds that keep a perturbed log within memory and floating point: 10^4 false detections per
+# step already make a 300-step log of 3 million observations; a noise factor of 10^6 turns any
+# sensor into noise.
+MAX_CLUTTER_RATE = 1e4
+MAX_NOISE_SCALE = 1e6
+
+
+class PerturbSettings(BaseModel):
+    """The perturbation of a log (module docstring), as ``[perturb]`` in a run configuration, a
+    sweep grid's axes and the ``run`` command's options. One rule for each value everywhere."""
+
+    model_config = STRICT
+    clutter_rate: NonNegative = Field(default=0.0, le=MAX_CLUTTER_RATE,
+                                      description="false detections per step (Poisson mean)")
+    detection_probability: Probability = Field(default=1.0,
+                                               description="chance each detection is kept")
+    noise_scale: Number = Field(default=1.0, ge=1.0, le=MAX_NOISE_SCALE,
+                                description="factor on the measurement noise (>= 1)")
 
 
 def _check(clutter_rate: float, detection_probability: float, noise_scale: float) -> None:
-    if not (math.isfinite(clutter_rate) and clutter_rate >= 0):
-        raise ConfigError(SOURCE, "clutter_rate", f"must be >= 0, got {clutter_rate}")
-    if not 0.0 <= detection_probability <= 1.0:
-        raise ConfigError(SOURCE, "detection_probability",
-                          f"must be in [0, 1], got {detection_probability}")
-    if not (math.isfinite(noise_scale) and noise_scale >= 1.0):
-        raise ConfigError(SOURCE, "noise_scale", f"must be >= 1 (noise can only be added), "
-                          f"got {noise_scale}")
+    check(PerturbSettings, {"clutter_rate": clutter_rate,
+                            "detection_probability": detection_probability,
+                            "noise_scale": noise_scale}, SOURCE)
 
 
 def clutter_range_limits(log: Log, range_limits: tuple[float, float] | None = None

@@ -1,18 +1,39 @@
 """Estimators behind one interface, and the models they share."""
 
 from .base import NO_LANDMARK, Estimate, Estimator, FinalEstimate, StepAssociations
-from .params import SlamParams, equivalent_min_likelihood
-from .registry import ESTIMATORS, estimator_class, make_estimator
+from .params import (
+    DeadReckoningParams,
+    EKFParams,
+    EstimatorParams,
+    FastSLAMParams,
+    GtsamParams,
+    equivalent_min_likelihood,
+)
+from .registry import (
+    ESTIMATORS,
+    REGISTRY,
+    estimator_class,
+    make_estimator,
+    params_class,
+    uses_particles,
+)
 
 __all__ = [
     "ESTIMATORS",
     "NO_LANDMARK",
+    "REGISTRY",
+    "DeadReckoningParams",
+    "EKFParams",
     "Estimate",
     "Estimator",
+    "EstimatorParams",
+    "FastSLAMParams",
     "FinalEstimate",
-    "SlamParams",
+    "GtsamParams",
     "StepAssociations",
     "equivalent_min_likelihood",
     "estimator_class",
     "make_estimator",
+    "params_class",
+    "uses_particles",
 ]

@@ -2,6 +2,7 @@
 
 A run is::
 
+    params = params_class("fastslam").from_log(log, particles=100)   # typed, checked
     est = make_estimator("fastslam", params, rng)      # parameters given once
     for k in range(T):
         est.predict(control_k)
@@ -20,7 +21,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .params import SlamParams
+from .params import EstimatorParams
 
 NO_LANDMARK = -1
 
@@ -91,10 +92,8 @@ class Estimator:
     """Base class of every estimator (scikit-learn style: parameters once, in the constructor)."""
 
     name: ClassVar[str]
-    # whether ``params.particles`` matters to the estimator (sweeps then run one line per count)
-    uses_particles: ClassVar[bool] = False
 
-    def __init__(self, params: SlamParams, rng: np.random.Generator) -> None:
+    def __init__(self, params: EstimatorParams, rng: np.random.Generator) -> None:
         self.params = params
         self.rng = rng
 

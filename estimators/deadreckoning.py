@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .base import Estimate, Estimator, FinalEstimate, StepAssociations
-from .params import SlamParams
+from .params import DeadReckoningParams
 
 
 class DeadReckoning(Estimator):
@@ -14,7 +14,7 @@ class DeadReckoning(Estimator):
 
     name = "deadreckoning"
 
-    def __init__(self, params: SlamParams, rng: np.random.Generator) -> None:
+    def __init__(self, params: DeadReckoningParams, rng: np.random.Generator) -> None:
         super().__init__(params, rng)
         self.pose = np.array(params.start_pose, dtype=float)
         self.cov = np.array(params.start_cov, dtype=float)

@@ -43,7 +43,7 @@ from .models import (
     measurement_residual,
     wrap_angle,
 )
-from .params import SlamParams
+from .params import EKFParams
 
 POSE_DIM = 3
 
@@ -100,7 +100,7 @@ class EKFSLAM(Estimator):
 
     name = "ekf"
 
-    def __init__(self, params: SlamParams, rng: np.random.Generator) -> None:
+    def __init__(self, params: EKFParams, rng: np.random.Generator) -> None:
         super().__init__(params, rng)
         self.sensor = params.sensor
         self.R = params.sensor.Q

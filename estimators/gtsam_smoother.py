@@ -29,7 +29,7 @@ three pose dimensions) and is zero for a step without ticks (76 such steps in th
 a singular Between noise makes the system indeterminate. ``diag(f_xy^2, f_xy^2, f_th^2)`` is
 added with f_xy = ODOMETRY_FLOOR * sigma_range, f_th = ODOMETRY_FLOOR * sigma_bearing (sensor
 sigmas so that the floor means the same in any length unit; 0.2 mm and 0.015 deg for the Lego
-robot); ``options["odometry_floor"] = (f_xy, f_th)`` sets it in absolute units. Much smaller
+robot); ``odometry_floor = (f_xy, f_th)`` sets it in absolute units. Much smaller
 floors make the odometry covariance so ill-conditioned that GTSAM reports an indeterminate
 system. The start-pose prior gets the same floor (so that a zero start covariance works).
 
@@ -51,7 +51,7 @@ landmarks that existed (and were not pruned) at the step's start. Before the joi
 cheap conservative pre-gate uses the marginals cached after the previous update:
 ``S_bound = 2 (Hx Px Hx^T + Hm Pm Hm^T) + Q >= S`` (the cross-covariance can at most double the
 blocks), so ``dz^T S_bound^-1 dz <= dz^T S^-1 dz`` and no landmark that could pass the final rule
-is dropped (for "likelihood" the bound uses det S >= det Q). ``options["prefilter"] = False``
+is dropped (for "likelihood" the bound uses det S >= det Q). ``prefilter = false``
 turns it off.
 
 Existence counters (params.existence_counters, the EKF-SLAM's rule): a new landmark starts at 1,
@@ -93,11 +93,9 @@ from .models import (
     measurement_residual,
     wrap_angle,
 )
-from .params import SlamParams
+from .params import GtsamParams
 
 ODOMETRY_FLOOR = 1e-3  # odometry sigma floor, as a fraction of the sensor's sigmas (see above)
-RELINEARIZE_THRESHOLD = 0.01  # iSAM2 relinearises a variable whose update exceeds this many sigmas
-RELINEARIZE_SKIP = 10         # ... checked every this many updates (GTSAM's default)
 # Errors GTSAM raises through its Python bindings (indeterminate system -> RuntimeError, a key
 # missing from the Bayes tree -> IndexError, a bad value type -> ValueError).
 GTSAM_ERRORS = (RuntimeError, ValueError, IndexError)
@@ -186,23 +184,20 @@ def _sym(A: np.ndarray) -> np.ndarray:
 class GtsamSmoother(Estimator):
     """Factor-graph SLAM on GTSAM (see the module docstring for the graph and the frames).
 
-    options: "odometry_floor" (f_xy, f_th) in absolute units; "prefilter" (bool, default True);
-        "relinearize_threshold" (in sensor sigmas, default 0.01), "relinearize_skip" (default 10)
-        for iSAM2; "final_covariances" (bool, default True): Marginals of the smoothed poses.
+    Parameters: :class:`estimators.params.GtsamParams`.
     """
 
     name = "gtsam"
 
-    def __init__(self, params: SlamParams, rng: np.random.Generator) -> None:
+    def __init__(self, params: GtsamParams, rng: np.random.Generator) -> None:
         super().__init__(params, rng)
-        opts = params.options
         sensor = params.sensor
         self.offset = float(sensor.offset)
         self.Q = sensor.Q                      # (2, 2) in the shared (range, bearing) order
-        self.floor = tuple(opts.get("odometry_floor", (ODOMETRY_FLOOR * sensor.sigma_range,
-                                                       ODOMETRY_FLOOR * sensor.sigma_bearing)))
-        self.prefilter = bool(opts.get("prefilter", True))
-        self.final_covariances = bool(opts.get("final_covariances", True))
+        self.floor = params.odometry_floor or (ODOMETRY_FLOOR * sensor.sigma_range,
+                                               ODOMETRY_FLOOR * sensor.sigma_bearing)
+        self.prefilter = params.prefilter
+        self.final_covariances = params.final_covariances
         self.criterion = params.association
         self.gate = chi2_gate(params.gate_probability)
         # Squared-distance bound of the pre-gate (module docstring).
@@ -216,14 +211,14 @@ class GtsamSmoother(Estimator):
 
         # Relinearisation thresholds per variable type, in sensor sigmas so that they mean the
         # same in any length unit (pose: body x, y and heading; landmark: x, y).
-        t = float(opts.get("relinearize_threshold", RELINEARIZE_THRESHOLD))
+        t = params.relinearize_threshold
         thresholds = gtsam.ISAM2ThresholdMap()
         sr, sb = sensor.sigma_range, sensor.sigma_bearing
         thresholds.insert(("x", np.array([t * sr, t * sr, t * sb])))
         thresholds.insert(("l", np.array([t * sr, t * sr])))
         isam_params = gtsam.ISAM2Params()
         isam_params.setRelinearizeThreshold(thresholds)
-        isam_params.relinearizeSkip = int(opts.get("relinearize_skip", RELINEARIZE_SKIP))
+        isam_params.relinearizeSkip = params.relinearize_skip
         self.isam_params = isam_params
         self.isam = gtsam.ISAM2(isam_params)
         self.graph = gtsam.NonlinearFactorGraph()  # every accepted factor (for rebuilds, finish)

@@ -1,13 +1,26 @@
-"""One parameter object for every estimator, built from a log's constants plus overrides."""
+"""Typed parameters, one type per estimator, built from a log's constants plus overrides.
+
+Every estimator takes one parameter object (scikit-learn style: given once, in the constructor).
+The common fields live in :class:`EstimatorParams`; each estimator's own fields live in its
+subclass (:class:`FastSLAMParams`, :class:`GtsamParams`, ...), which the registry names next to
+the estimator class. The same types are the schema of a run configuration's ``[params]`` (the
+common fields) and ``[estimators.<name>]`` tables: each field's type carries its allowed range
+(``estimators/fields.py``), unknown keys are errors.
+
+The log-derived fields (``motion``, ``sensor``, ``start_pose``, ``start_cov``) are filled by
+:meth:`EstimatorParams.from_log`; a configuration table never sets them (``[sensor]`` and
+``[motion]`` override the log's constants for every estimator instead).
+"""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
-from typing import Any
+from typing import Any, ClassVar, Literal
 
 import numpy as np
+from pydantic import BaseModel, Field, model_validator
 
+from .fields import STRICT, Count, NonNegative, OpenProbability, Positive, Probability
 from .models import MotionModel, RangeBearingSensor
 
 # The lecture's minimum correspondence likelihood (IKG Lego log; range sigma 200 mm, bearing sigma
@@ -16,6 +29,12 @@ from .models import MotionModel, RangeBearingSensor
 # Lego log because the real noise there is far below the assumed one.
 LECTURE_MIN_LIKELIHOOD = 0.001
 DEFAULT_GATE_PROBABILITY = 0.99
+# A particle set of more than this many particles is a typo, not an experiment: 10^6 particles
+# with a handful of landmarks already need gigabytes.
+MAX_PARTICLES = 1_000_000
+
+Association = Literal["likelihood", "mahalanobis"]
+Resampling = Literal["systematic", "multinomial", "stratified", "residual"]
 
 
 def equivalent_min_likelihood(sensor: RangeBearingSensor,
@@ -28,68 +47,126 @@ def equivalent_min_likelihood(sensor: RangeBearingSensor,
     return (1.0 - probability) / (2.0 * math.pi * sensor.sigma_range * sensor.sigma_bearing)
 
 
-@dataclass(frozen=True)
-class SlamParams:
-    """Everything an estimator is configured with. Built once (``from_log``), never mutated.
+class EstimatorParams(BaseModel):
+    """The fields every estimator has. Frozen: built once (:meth:`from_log`), never mutated.
 
     motion, sensor: the shared models with the noise constants the estimator assumes.
     start_pose (3,), start_cov (3, 3): the prior on the first pose (robot centre).
     association: "likelihood" (maximum likelihood above ``min_likelihood``) or "mahalanobis"
         (nearest landmark in Mahalanobis distance inside the chi-square gate ``gate_probability``).
-    min_likelihood: minimum correspondence likelihood (density, in 1 / (length unit * rad)).
-    existence_counters: prune landmarks whose existence counter falls below 0.
-    particles, resampling, resample_threshold: FastSLAM's particle set (threshold on N_eff / N;
-        1.0 means resample every step).
-    robust_kernel: Huber threshold (in sigmas) for GTSAM's observation factors, None for none.
-    options: estimator-specific extras, by key.
+    min_likelihood: minimum correspondence likelihood (density, in 1 / (length unit * rad));
+        None in a configuration means the log's own value, else the 99 % contour rule
+        (:func:`equivalent_min_likelihood`).
+    existence_counters: the lecture's landmark management (``estimators/landmarks.py``): prune
+        landmarks whose existence counter falls below 0.
     """
 
-    motion: MotionModel
-    sensor: RangeBearingSensor
-    start_pose: np.ndarray
-    start_cov: np.ndarray
-    association: str = "likelihood"
-    min_likelihood: float = LECTURE_MIN_LIKELIHOOD
-    gate_probability: float = DEFAULT_GATE_PROBABILITY
-    existence_counters: bool = True
-    particles: int = 25
-    resampling: str = "systematic"
-    resample_threshold: float = 1.0
-    robust_kernel: float | None = None
-    options: dict[str, Any] = field(default_factory=dict)
+    model_config = STRICT
+    # fields a log provides, never a configuration table
+    LOG_FIELDS: ClassVar[tuple[str, ...]] = ("motion", "sensor", "start_pose", "start_cov")
+
+    motion: MotionModel | None = Field(default=None, description="motion model (from the log)")
+    sensor: RangeBearingSensor | None = Field(default=None, description="sensor (from the log)")
+    start_pose: np.ndarray | None = Field(default=None, description="(3,) start pose (from the log)")
+    start_cov: np.ndarray | None = Field(default=None, description="(3, 3) its covariance")
+    association: Association = Field(default="likelihood", description="association criterion")
+    min_likelihood: Positive | None = Field(
+        default=None, description="minimum correspondence likelihood, 1 / (length unit * rad)")
+    gate_probability: OpenProbability = Field(
+        default=DEFAULT_GATE_PROBABILITY, description="chi-square gate probability, in (0, 1)")
+    existence_counters: bool = Field(default=True, description="prune by existence counters")
+
+    @model_validator(mode="after")
+    def _threshold_from_the_sensor(self) -> EstimatorParams:
+        # Built without a log's threshold: the 99 % contour rule of the sensor's noise.
+        if self.min_likelihood is None and self.sensor is not None:
+            object.__setattr__(self, "min_likelihood", equivalent_min_likelihood(self.sensor))
+        return self
 
     @classmethod
-    def from_log(cls, log: Any, **overrides: Any) -> SlamParams:
+    def config_fields(cls) -> list[str]:
+        """The fields a configuration table may set (all but the log-derived ones)."""
+        return [f for f in cls.model_fields if f not in cls.LOG_FIELDS]
+
+    @classmethod
+    def uses_particles(cls) -> bool:
+        return "particles" in cls.model_fields
+
+    @classmethod
+    def from_log(cls, log: Any, **overrides: Any) -> EstimatorParams:
         """Parameters from a :class:`comparisons.logs.Log`'s constants, then ``overrides``."""
         start_pose = log.start_pose if log.start_pose is not None else np.zeros(3)
         start_cov = log.start_cov if log.start_cov is not None else np.diag([1e-9, 1e-9, 1e-12])
         min_lik = log.min_likelihood
         if min_lik is None:
             min_lik = equivalent_min_likelihood(log.sensor)
-        base = cls(motion=log.motion, sensor=log.sensor,
-                   start_pose=np.asarray(start_pose, dtype=float),
-                   start_cov=np.asarray(start_cov, dtype=float), min_likelihood=min_lik)
-        return base.replace(**overrides)
+        values = {"motion": log.motion, "sensor": log.sensor,
+                  "start_pose": np.asarray(start_pose, dtype=float),
+                  "start_cov": np.asarray(start_cov, dtype=float), "min_likelihood": min_lik}
+        return cls.model_validate({**values, **overrides})
 
-    def replace(self, **overrides: Any) -> SlamParams:
-        known = {f.name for f in fields(self)}
-        unknown = set(overrides) - known
-        if unknown:
-            raise KeyError(f"unknown estimator parameter(s): {sorted(unknown)}")
-        return replace(self, **overrides)
+    def replace(self, **overrides: Any) -> EstimatorParams:
+        """A copy with ``overrides``, validated like any input (unknown names are errors)."""
+        return type(self).model_validate({**self.__dict__, **overrides})
 
     def to_dict(self) -> dict[str, Any]:
         """A plain view (models as their dicts, arrays as lists) for the effective configuration
-        written with results; the result writer converts whatever ``options`` hold."""
+        written with results."""
         out: dict[str, Any] = {}
-        for f in fields(self):
-            v = getattr(self, f.name)
+        for name in type(self).model_fields:
+            v = getattr(self, name)
             if hasattr(v, "to_dict"):
                 v = v.to_dict()
             elif isinstance(v, np.ndarray):
                 v = v.tolist()
-            elif isinstance(v, dict):
-                v = dict(v)
-            out[f.name] = v
+            elif isinstance(v, tuple):
+                v = list(v)
+            out[name] = v
         return out
 
+
+class DeadReckoningParams(EstimatorParams):
+    """Dead reckoning integrates the controls: it reads only motion, start_pose and start_cov."""
+
+
+class EKFParams(EstimatorParams):
+    """EKF-SLAM (filterpy): the common fields only."""
+
+
+class FastSLAMParams(EstimatorParams):
+    """FastSLAM's particle set.
+
+    particles: number of particles P.
+    resampling: "systematic", "stratified", "multinomial" or "residual".
+    resample_threshold: resample when N_eff / P falls below it (1.0: every step; 0: never).
+    initial_capacity: landmark slots per particle allocated at the start (the arrays grow).
+    record_updates: keep every landmark EKF update, for the replay through filterpy.
+    """
+
+    particles: Count = Field(default=25, le=MAX_PARTICLES, description="number of particles")
+    resampling: Resampling = Field(default="systematic", description="resampling scheme")
+    resample_threshold: Probability = Field(default=1.0, description="N_eff / P threshold")
+    initial_capacity: Count = Field(default=8, le=100_000, description="landmark slots at start")
+    record_updates: bool = Field(default=False, description="keep every landmark EKF update")
+
+
+class GtsamParams(EstimatorParams):
+    """The GTSAM smoother (``estimators/gtsam_smoother.py`` explains each setting).
+
+    robust_kernel: Huber threshold, in sigmas of the whitened error, on the observation factors
+        (None: plain Gaussian factors).
+    odometry_floor: (f_xy, f_theta) added to the odometry sigmas, in the log's length unit and
+        radians (None: a small fraction of the sensor sigmas).
+    prefilter: skip landmarks that a cheap lower bound of the distance already rules out.
+    relinearize_threshold: iSAM2's relinearisation threshold, in sensor sigmas.
+    relinearize_skip: iSAM2 relinearises every this many updates.
+    final_covariances: compute the smoothed poses' marginals at the end.
+    """
+
+    robust_kernel: Positive | None = Field(default=None, description="Huber threshold (sigmas)")
+    odometry_floor: tuple[Positive, Positive] | None = Field(
+        default=None, description="(f_xy, f_theta) odometry sigma floor")
+    prefilter: bool = Field(default=True, description="cheap candidate pre-gate")
+    relinearize_threshold: NonNegative = Field(default=0.01, description="iSAM2, in sensor sigmas")
+    relinearize_skip: Count = Field(default=10, description="iSAM2 relinearisation period")
+    final_covariances: bool = Field(default=True, description="marginals of the smoothed poses")

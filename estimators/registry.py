@@ -1,32 +1,75 @@
-"""Estimators by name. The harness builds every estimator through ``make_estimator``.
+"""Estimators by name: each name maps to its class and its own parameter type.
 
-Entries are import paths so that an estimator's heavy dependencies (gtsam) load only when used.
+The harness builds every estimator through ``make_estimator`` and every parameter object through
+``params_class(name)``; no other module names a concrete estimator. Entries are import paths so
+that an estimator's heavy dependencies (gtsam) load only when it is used; the parameter types are
+light and importable without them.
 """
 
 from __future__ import annotations
 
 import importlib
+from dataclasses import dataclass
 
 import numpy as np
 
 from .base import Estimator
-from .params import SlamParams
+from .params import (
+    DeadReckoningParams,
+    EKFParams,
+    EstimatorParams,
+    FastSLAMParams,
+    GtsamParams,
+)
 
-ESTIMATORS: dict[str, str] = {
-    "deadreckoning": "estimators.deadreckoning:DeadReckoning",
-    "fastslam": "fastslam.estimator:FastSLAM",
-    "ekf": "estimators.ekf_slam:EKFSLAM",
-    "gtsam": "estimators.gtsam_smoother:GtsamSmoother",
+
+@dataclass(frozen=True)
+class Entry:
+    """An estimator of the registry: where its class lives and the type of its parameters."""
+
+    path: str
+    params: type[EstimatorParams]
+    summary: str
+
+
+# In comparison order: the floor first, then the particle filter, the filter, the smoother.
+REGISTRY: dict[str, Entry] = {
+    "deadreckoning": Entry("estimators.deadreckoning:DeadReckoning", DeadReckoningParams,
+                           "odometry only, the floor"),
+    "fastslam": Entry("fastslam.estimator:FastSLAM", FastSLAMParams,
+                      "FastSLAM 1.0, per-particle association"),
+    "ekf": Entry("estimators.ekf_slam:EKFSLAM", EKFParams, "EKF-SLAM on filterpy"),
+    "gtsam": Entry("estimators.gtsam_smoother:GtsamSmoother", GtsamParams,
+                   "GTSAM smoother: iSAM2 online, batch at the end"),
 }
+ESTIMATORS: tuple[str, ...] = tuple(REGISTRY)
+
+
+def _entry(name: str) -> Entry:
+    if name not in REGISTRY:
+        raise KeyError(f"unknown estimator {name!r}; known: {', '.join(REGISTRY)}")
+    return REGISTRY[name]
 
 
 def estimator_class(name: str) -> type[Estimator]:
-    if name not in ESTIMATORS:
-        raise KeyError(f"unknown estimator {name!r}; known: {', '.join(ESTIMATORS)}")
-    module, cls = ESTIMATORS[name].split(":")
+    module, cls = _entry(name).path.split(":")
     return getattr(importlib.import_module(module), cls)
 
 
-def make_estimator(name: str, params: SlamParams, rng: np.random.Generator) -> Estimator:
-    """A fresh estimator of the given name with the given parameters and random generator."""
+def params_class(name: str) -> type[EstimatorParams]:
+    """The parameter type of estimator ``name`` (its schema in configuration files)."""
+    return _entry(name).params
+
+
+def uses_particles(name: str) -> bool:
+    """Whether the estimator draws particles (sweeps then run one line per particle count)."""
+    return params_class(name).uses_particles()
+
+
+def make_estimator(name: str, params: EstimatorParams, rng: np.random.Generator) -> Estimator:
+    """A fresh estimator of the given name with its parameters and random generator."""
+    expected = params_class(name)
+    if not isinstance(params, expected):
+        raise TypeError(f"estimator {name!r} takes {expected.__name__}, "
+                        f"got {type(params).__name__}")
     return estimator_class(name)(params, rng)

@@ -31,7 +31,7 @@ History: per step the particles' poses before resampling, the resampling ancesto
 landmark ids each particle chose, so that :meth:`FastSLAM.finish` recovers the best particle's
 whole path and association sequence by walking back its ancestry (no path copying per step).
 
-Options (``params.options``): ``record_updates`` (bool, default False) keeps every landmark EKF
+``params.record_updates`` (default False) keeps every landmark EKF
 update (prior, pose, z, posterior) for :mod:`fastslam.validate` (``finish().info["updates"]``);
 ``initial_capacity`` (int, default 8) landmark slots per particle before the first doubling.
 """
@@ -46,7 +46,7 @@ from estimators.association import NEW_LANDMARK, chi2_gate, choose_landmark
 from estimators.base import Estimate, Estimator, FinalEstimate, StepAssociations
 from estimators.models import circular_mean, wrap_angle
 from estimators.models import measurement as mm
-from estimators.params import SlamParams
+from estimators.params import FastSLAMParams
 
 from .landmark_ekf import (
     ekf_update_stacked,
@@ -64,9 +64,8 @@ class FastSLAM(Estimator):
     """FastSLAM 1.0 over ``params.particles`` particles (see the module docstring)."""
 
     name = "fastslam"
-    uses_particles = True
 
-    def __init__(self, params: SlamParams, rng: np.random.Generator) -> None:
+    def __init__(self, params: FastSLAMParams, rng: np.random.Generator) -> None:
         super().__init__(params, rng)
         P = int(params.particles)
         if P < 1:
@@ -79,7 +78,7 @@ class FastSLAM(Estimator):
         L = np.linalg.cholesky(np.asarray(params.start_cov, dtype=float))
         poses = start + rng.standard_normal((P, 3)) @ L.T
         poses[:, 2] = wrap_angle(poses[:, 2])
-        capacity = int(params.options.get("initial_capacity", 8))
+        capacity = params.initial_capacity
         self.ps = ParticleSet.create(poses, capacity=max(capacity, 1))
         self._Q = params.sensor.Q
         self._offset = float(params.sensor.offset)
@@ -88,7 +87,7 @@ class FastSLAM(Estimator):
         self._gate = np.inf
         if params.association == "mahalanobis":
             self._gate = chi2_gate(params.gate_probability)
-        self._record = bool(params.options.get("record_updates", False))
+        self._record = params.record_updates
         self._recorded: list[dict[str, np.ndarray]] = []
         # A landmark's id is the log-wide index of the observation that started it: unique within
         # a particle, never reused, and the same in every particle that started a landmark from
@@ -394,10 +393,10 @@ class FastSLAM(Estimator):
                              info=info)
 
     def recorded_updates(self) -> dict[str, np.ndarray]:
-        """Every landmark EKF update made (needs ``options={"record_updates": True}``):
+        """Every landmark EKF update made (needs ``record_updates=True``):
         pose (U, 3), z (U, 2), prior_mean (U, 2), prior_cov (U, 2, 2), mean (U, 2), cov (U, 2, 2)."""
         if not self._record:
-            raise RuntimeError("updates were not recorded: use options={'record_updates': True}")
+            raise RuntimeError("updates were not recorded: use record_updates=True")
         keys = ("pose", "z", "prior_mean", "prior_cov", "mean", "cov")
         if not self._recorded:
             shapes = {"pose": (0, 3), "z": (0, 2), "prior_mean": (0, 2), "prior_cov": (0, 2, 2),

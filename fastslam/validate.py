@@ -1,6 +1,6 @@
 """Replay FastSLAM's landmark EKF updates through filterpy's ExtendedKalmanFilter.
 
-Each update recorded by :class:`fastslam.estimator.FastSLAM` (``options={"record_updates": True}``)
+Each update recorded by :class:`fastslam.estimator.FastSLAM` (``record_updates=True``)
 is repeated with ``filterpy.kalman.ExtendedKalmanFilter`` (dim_x = 2: the landmark; dim_z = 2):
 the same prior mean and covariance, H = dh/dlandmark and h from the shared measurement model at
 the filter's state (the robot pose fixed), R = Q and a residual that wraps the bearing. The
@@ -18,9 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from comparisons.logs.log import Log
 from estimators.models import measurement as mm
-from estimators.params import SlamParams
 
 RELATIVE_TOLERANCE = 1e-9
 
@@ -94,16 +92,3 @@ def compare_updates(updates: dict[str, np.ndarray], Q: np.ndarray, offset: float
     am, rm = _deviation(updates["mean"], means)
     ac, rc = _deviation(updates["cov"], covs)
     return EkfValidation(len(means), am, rm, ac, rc)
-
-
-def validate_on_log(log: Log, particles: int = 25, seed: int = 1,
-                    params: SlamParams | None = None) -> EkfValidation:
-    """Run FastSLAM over ``log`` recording every landmark EKF update (returned by ``finish`` in
-    ``info["updates"]``), then replay them through filterpy."""
-    from comparisons.runner import run_estimator
-
-    if params is None:
-        params = SlamParams.from_log(log, particles=particles)
-    params = params.replace(options={**params.options, "record_updates": True})
-    trace = run_estimator(log, "fastslam", params, np.random.default_rng(seed))
-    return compare_updates(trace.final.info["updates"], params.sensor.Q, params.sensor.offset)

@@ -10,7 +10,7 @@ from finite_differences import numeric_jacobian
 
 from comparisons.logs.log import CLUTTER, Log
 from comparisons.metrics import align_rigid
-from estimators import SlamParams
+from estimators import EKFParams
 from estimators.association import NEW_LANDMARK, chi2_gate, choose_landmark
 from estimators.ekf_slam import EKFSLAM, SlamEKF
 from estimators.models import (
@@ -30,8 +30,8 @@ MOTION = DifferentialDrive(155.0, 0.35, 0.6)
 SENSOR = RangeBearingSensor(OFFSET, 200.0, math.radians(15.0), -2.09, 1.95)
 
 
-def make_params(**overrides) -> SlamParams:
-    base = SlamParams(motion=MOTION, sensor=SENSOR, start_pose=np.array([100.0, -50.0, 0.4]),
+def make_params(**overrides) -> EKFParams:
+    base = EKFParams(motion=MOTION, sensor=SENSOR, start_pose=np.array([100.0, -50.0, 0.4]),
                       start_cov=np.diag([25.0, 16.0, 1e-3]))
     return base.replace(**overrides)
 
@@ -311,7 +311,7 @@ def test_oracle_uses_exactly_the_true_associations():
     from comparisons.runner import run_estimator
 
     log = simulated_log()
-    trace = run_estimator(log, "ekf", SlamParams.from_log(log), np.random.default_rng(0),
+    trace = run_estimator(log, "ekf", EKFParams.from_log(log), np.random.default_rng(0),
                           oracle=True)
     truth = log.truth_ids
     assert np.all(trace.associations[truth == CLUTTER] == -1)
@@ -340,7 +340,7 @@ def test_own_association_recovers_the_true_associations_on_a_clean_simulation():
     # includes the pose uncertainty, and starts duplicates.)
     log = simulated_log(clutter=0.0)
     for criterion in ("mahalanobis",):
-        params = SlamParams.from_log(log, association=criterion, gate_probability=0.9999)
+        params = EKFParams.from_log(log, association=criterion, gate_probability=0.9999)
         trace = run_estimator(log, "ekf", params, np.random.default_rng(0))
         truth = log.truth_ids
         pairs = set(zip(truth.tolist(), trace.associations.tolist(), strict=True))
@@ -351,7 +351,7 @@ def test_own_association_recovers_the_true_associations_on_a_clean_simulation():
 
 # --- the real Lego log --------------------------------------------------------------------
 def test_covariance_stays_symmetric_positive_definite_over_the_lego_run(lego_log):
-    est = EKFSLAM(SlamParams.from_log(lego_log), np.random.default_rng(0))
+    est = EKFSLAM(EKFParams.from_log(lego_log), np.random.default_rng(0))
     for k in range(lego_log.num_steps):
         est.predict(lego_log.controls[k])
         est.correct(lego_log.observations(k))
@@ -374,9 +374,9 @@ def test_lego_must_show(lego_log):
     lecture = dataclasses.replace(lego_log.sensor, sigma_range=600.0,
                                   sigma_bearing=math.radians(45.0))
     runs = {
-        "lecture": SlamParams.from_log(lego_log, sensor=lecture, association="mahalanobis",
+        "lecture": EKFParams.from_log(lego_log, sensor=lecture, association="mahalanobis",
                                        existence_counters=False),
-        "defaults": SlamParams.from_log(lego_log),
+        "defaults": EKFParams.from_log(lego_log),
     }
     for label, params in runs.items():
         m = evaluate(lego_log, run_estimator(lego_log, "ekf", params, np.random.default_rng(0)))

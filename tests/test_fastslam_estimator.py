@@ -10,7 +10,7 @@ import pytest
 from comparisons.logs.log import CLUTTER, Log
 from comparisons.metrics import ate
 from comparisons.runner import run_estimator
-from estimators import SlamParams, make_estimator
+from estimators import FastSLAMParams, make_estimator
 from estimators.models import DifferentialDrive, RangeBearingSensor, circular_mean
 from estimators.models import measurement as mm
 from fastslam import (
@@ -73,13 +73,13 @@ def log() -> Log:
     return synthetic_log()
 
 
-def mapping_params(log: Log, **overrides: object) -> SlamParams:
+def mapping_params(log: Log, **overrides: object) -> FastSLAMParams:
     """Parameters with the minimum likelihood pinned at a squared Mahalanobis distance of 9
     (about the 99 % contour), whatever the default rule: the lecture's 2.2 suits the Lego log,
     whose noise constants are generous, but here it starts many duplicate landmarks."""
     sensor = log.sensor
     min_lik = math.exp(-4.5) / (2 * math.pi * sensor.sigma_range * sensor.sigma_bearing)
-    return SlamParams.from_log(log, min_likelihood=min_lik, **overrides)
+    return FastSLAMParams.from_log(log, min_likelihood=min_lik, **overrides)
 
 
 def nearest_errors(estimated: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -130,7 +130,7 @@ def test_log_weights_survive_likelihoods_that_underflow(log: Log) -> None:
     # With a tiny minimum likelihood, observations 1500 mm too long still update landmarks, each
     # with a likelihood around exp(-300) or less; never resampled, the linear weights would underflow
     # to 0 within a few steps and normalising them would give NaN.
-    params = SlamParams.from_log(log, particles=20, min_likelihood=1e-300,
+    params = FastSLAMParams.from_log(log, particles=20, min_likelihood=1e-300,
                                  resample_threshold=0.0)
     est = make_estimator("fastslam", params, np.random.default_rng(0))
     est.predict(log.controls[0])
@@ -150,7 +150,7 @@ def test_log_weights_survive_likelihoods_that_underflow(log: Log) -> None:
 
 def test_candidates_are_the_landmarks_of_the_step_start() -> None:
     log = synthetic_log(steps=3)
-    params = SlamParams.from_log(log, particles=5)
+    params = FastSLAMParams.from_log(log, particles=5)
     est = make_estimator("fastslam", params, np.random.default_rng(0))
     z = np.array([[800.0, 0.1], [800.0, 0.1]])
     est.predict(np.zeros(2))
@@ -167,7 +167,7 @@ def test_candidates_are_the_landmarks_of_the_step_start() -> None:
 def _counter_run(existence_counters: bool, z_steps: list[np.ndarray], heading: float = 0.0
                  ) -> list[int]:
     log = synthetic_log(steps=3)
-    params = SlamParams.from_log(log, particles=1, existence_counters=existence_counters,
+    params = FastSLAMParams.from_log(log, particles=1, existence_counters=existence_counters,
                                  start_pose=np.array([0.0, 0.0, heading]))
     est = make_estimator("fastslam", params, np.random.default_rng(0))
     counts = []
@@ -190,7 +190,7 @@ def test_existence_counters_prune_unconfirmed_landmarks() -> None:
 
 def test_existence_counters_spare_landmarks_out_of_view() -> None:
     log = synthetic_log(steps=3)
-    params = SlamParams.from_log(log, particles=1, start_pose=np.zeros(3))
+    params = FastSLAMParams.from_log(log, particles=1, start_pose=np.zeros(3))
     est = make_estimator("fastslam", params, np.random.default_rng(0))
     est.predict(np.zeros(2))
     est.correct(np.array([[800.0, 1.5]]))  # inside the +-90 deg view
@@ -210,7 +210,7 @@ def test_existence_counters_spare_landmarks_out_of_view() -> None:
 
 def test_oracle_associations(log: Log) -> None:
     noisy = synthetic_log(clutter=2.0, seed=3)
-    params = SlamParams.from_log(noisy, particles=50)
+    params = FastSLAMParams.from_log(noisy, particles=50)
     trace = run_estimator(noisy, "fastslam", params, np.random.default_rng(0), oracle=True)
     truth = noisy.truth_ids
     assoc = trace.final.associations
@@ -226,8 +226,8 @@ def test_oracle_associations(log: Log) -> None:
 def test_growth_by_doubling_changes_nothing(log: Log) -> None:
     runs = []
     for capacity in (1, 8):
-        params = SlamParams.from_log(log, particles=15,
-                                     options={"initial_capacity": capacity})
+        params = FastSLAMParams.from_log(log, particles=15,
+                                     initial_capacity=capacity)
         est = FastSLAM(params, np.random.default_rng(4))
         for k in range(log.num_steps):
             est.predict(log.controls[k])
@@ -241,7 +241,7 @@ def test_growth_by_doubling_changes_nothing(log: Log) -> None:
 
 
 def test_finish_recovers_the_best_lineage(log: Log) -> None:
-    params = SlamParams.from_log(log, particles=12)
+    params = FastSLAMParams.from_log(log, particles=12)
     est = FastSLAM(params, np.random.default_rng(5))
     P = params.particles
     paths = np.zeros((P, 0, 3))
@@ -263,7 +263,7 @@ def test_finish_recovers_the_best_lineage(log: Log) -> None:
 
 
 def test_single_particle_online_and_final_agree(log: Log) -> None:
-    params = SlamParams.from_log(log, particles=1)
+    params = FastSLAMParams.from_log(log, particles=1)
     trace = run_estimator(log, "fastslam", params, np.random.default_rng(0))
     np.testing.assert_allclose(trace.final.trajectory, trace.poses)
     np.testing.assert_array_equal(trace.final.associations, trace.associations)
@@ -272,7 +272,7 @@ def test_single_particle_online_and_final_agree(log: Log) -> None:
 
 
 def test_association_diversity_extras(log: Log) -> None:
-    params = SlamParams.from_log(log, particles=40)
+    params = FastSLAMParams.from_log(log, particles=40)
     trace = run_estimator(log, "fastslam", params, np.random.default_rng(2))
     choices, share = trace.extras["choices"], trace.extras["top_share"]
     assert choices.shape == share.shape == (log.num_observations,)
@@ -284,14 +284,14 @@ def test_association_diversity_extras(log: Log) -> None:
 
 @pytest.mark.parametrize(("threshold", "expected"), [(0.0, 0), (1.0, None)])
 def test_resample_threshold(log: Log, threshold: float, expected: int | None) -> None:
-    params = SlamParams.from_log(log, particles=10, resample_threshold=threshold)
+    params = FastSLAMParams.from_log(log, particles=10, resample_threshold=threshold)
     trace = run_estimator(log, "fastslam", params, np.random.default_rng(0))
     n = trace.final.info["resampled_steps"]
     assert n == (log.num_steps if expected is None else expected)
 
 
 def test_estimate_is_the_weighted_particle_mean(log: Log) -> None:
-    params = SlamParams.from_log(log, particles=30, resample_threshold=0.0)
+    params = FastSLAMParams.from_log(log, particles=30, resample_threshold=0.0)
     est = FastSLAM(params, np.random.default_rng(1))
     for k in range(20):
         est.predict(log.controls[k])
@@ -312,7 +312,7 @@ def test_estimate_is_the_weighted_particle_mean(log: Log) -> None:
 
 
 def test_ids_are_stable_along_lineages_and_never_reused(log: Log) -> None:
-    params = SlamParams.from_log(log, particles=20)
+    params = FastSLAMParams.from_log(log, particles=20)
     est = FastSLAM(params, np.random.default_rng(3))
     seen_max = -1
     positions: dict[int, np.ndarray] = {}
@@ -333,7 +333,7 @@ def test_ids_are_stable_along_lineages_and_never_reused(log: Log) -> None:
 
 
 def test_cached_scores_equal_the_public_likelihood(log: Log) -> None:
-    params = SlamParams.from_log(log, particles=7)
+    params = FastSLAMParams.from_log(log, particles=7)
     est = FastSLAM(params, np.random.default_rng(0))
     for k in range(10):
         est.predict(log.controls[k])
@@ -356,7 +356,7 @@ def test_cached_scores_equal_the_public_likelihood(log: Log) -> None:
 
 
 def test_randomness_comes_only_from_the_generator(log: Log) -> None:
-    params = SlamParams.from_log(log, particles=10)
+    params = FastSLAMParams.from_log(log, particles=10)
     finals = []
     for global_seed in (1, 2):
         np.random.seed(global_seed)  # noqa: NPY002 - must not matter
@@ -368,17 +368,17 @@ def test_randomness_comes_only_from_the_generator(log: Log) -> None:
 
 def test_bad_parameters_are_rejected(log: Log) -> None:
     with pytest.raises(ValueError, match="association"):
-        FastSLAM(SlamParams.from_log(log, association="nearest"), np.random.default_rng(0))
+        FastSLAM(FastSLAMParams.from_log(log, association="nearest"), np.random.default_rng(0))
     with pytest.raises(ValueError, match="resampling"):
-        FastSLAM(SlamParams.from_log(log, resampling="wheel"), np.random.default_rng(0))
+        FastSLAM(FastSLAMParams.from_log(log, resampling="wheel"), np.random.default_rng(0))
     with pytest.raises(ValueError, match="particle"):
-        FastSLAM(SlamParams.from_log(log, particles=0), np.random.default_rng(0))
+        FastSLAM(FastSLAMParams.from_log(log, particles=0), np.random.default_rng(0))
 
 
 def test_empty_slots_never_win_even_on_the_sensor(log: Log) -> None:
     import warnings
 
-    params = SlamParams.from_log(log, particles=3)
+    params = FastSLAMParams.from_log(log, particles=3)
     est = FastSLAM(params, np.random.default_rng(0))
     est.predict(np.zeros(2))
     est.correct(np.array([[800.0, 0.1]]))  # one landmark in slot 0 of every particle
@@ -397,11 +397,11 @@ def test_landmark_ids_name_the_observation_that_started_them():
     """Particles that start a landmark from the same observation share its id, so a landmark
     seen again by every particle is one association choice, not one per particle."""
     import estimators.models as models
-    from estimators import SlamParams
+    from estimators import FastSLAMParams
     from fastslam import FastSLAM
 
     sensor = models.RangeBearingSensor(offset=0.0, sigma_range=0.1, sigma_bearing=0.02)
-    params = SlamParams(motion=models.OdometryIncrement(), sensor=sensor,
+    params = FastSLAMParams(motion=models.OdometryIncrement(), sensor=sensor,
                         start_pose=np.zeros(3), start_cov=np.diag([1e-6, 1e-6, 1e-8]), particles=30,
                         min_likelihood=1e-3, existence_counters=False)
     est = FastSLAM(params, np.random.default_rng(0))

@@ -281,11 +281,11 @@ def test_diversity_equals_unique_and_bincount(spread: int) -> None:
 
 def test_refreshed_cache_equals_a_fresh_one() -> None:
     """After an update, the refreshed cache entries are the ones a new cache would compute."""
-    from estimators import SlamParams
+    from estimators import FastSLAMParams
     from estimators.models import OdometryIncrement, RangeBearingSensor
 
     sensor = RangeBearingSensor(offset=OFFSET, sigma_range=200.0, sigma_bearing=0.26)
-    params = SlamParams(motion=OdometryIncrement(), sensor=sensor, start_pose=np.zeros(3),
+    params = FastSLAMParams(motion=OdometryIncrement(), sensor=sensor, start_pose=np.zeros(3),
                         start_cov=np.diag([100.0, 100.0, 1e-3]), particles=9,
                         min_likelihood=1e-3)
     est = FastSLAM(params, np.random.default_rng(9))

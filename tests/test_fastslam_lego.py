@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 
 from comparisons import cli
-from comparisons.harness import stream_rng
+from comparisons.harness import stream_rng, validate_landmark_ekf
 from comparisons.logs import read_log
 from comparisons.logs.log import Log
 from comparisons.metrics.evaluate import evaluate, map_gate, trajectory_alignment
 from comparisons.metrics.mapping import match_map
 from comparisons.runner import run_estimator
-from estimators import SlamParams
-from fastslam.validate import compare_updates, validate_on_log
+from estimators import FastSLAMParams
+from fastslam.validate import compare_updates
 
 LEGO = Path(__file__).resolve().parents[2] / "shared" / "data" / "lego_robot"
 SEEDS = (1, 2, 3, 4, 5)
@@ -44,7 +44,7 @@ def lecture_runs(lego: Log) -> list[tuple[dict, float]]:
     the online (weighted-mean) trajectory."""
     out = []
     for seed in SEEDS:
-        params = SlamParams.from_log(lego, particles=25)
+        params = FastSLAMParams.from_log(lego, particles=25)
         trace = run_estimator(lego, "fastslam", params, stream_rng(seed, "fastslam"))
         m = evaluate(lego, trace)
         online = match_map(trace.final.landmarks, lego.landmarks, map_gate(lego),
@@ -72,7 +72,7 @@ def test_lecture_figures(lecture_runs: list[tuple[dict, float]]) -> None:
 
 
 def test_validate_ekf_on_a_short_log(lego: Log) -> None:
-    result = validate_on_log(head(lego, 60), particles=10, seed=3)
+    result = validate_landmark_ekf(head(lego, 60), particles=10, seed=3)
     assert result.updates > 100
     assert result.ok and result.max_rel <= 1e-9
 
@@ -81,7 +81,7 @@ def test_validation_detects_a_wrong_update(lego: Log) -> None:
     from comparisons.runner import run_estimator as run
 
     short = head(lego, 40)
-    params = SlamParams.from_log(short, particles=5, options={"record_updates": True})
+    params = FastSLAMParams.from_log(short, particles=5, record_updates=True)
     updates = run(short, "fastslam", params, np.random.default_rng(0)).final.info["updates"]
     assert compare_updates(updates, params.sensor.Q, params.sensor.offset).ok
     bad = {k: v.copy() for k, v in updates.items()}
@@ -92,7 +92,7 @@ def test_validation_detects_a_wrong_update(lego: Log) -> None:
 
 def test_updates_are_recorded_only_on_request(lego: Log) -> None:
     short = head(lego, 10)
-    trace = run_estimator(short, "fastslam", SlamParams.from_log(short, particles=3),
+    trace = run_estimator(short, "fastslam", FastSLAMParams.from_log(short, particles=3),
                           np.random.default_rng(0))
     assert "updates" not in trace.final.info
 

@@ -19,7 +19,7 @@ from gtsam.symbol_shorthand import L, X
 import estimators.gtsam_smoother as gs
 from comparisons.logs.log import CLUTTER, Log
 from comparisons.runner import run_estimator
-from estimators import SlamParams
+from estimators import GtsamParams
 from estimators.association import chi2_gate
 from estimators.models import (
     DifferentialDrive,
@@ -234,13 +234,13 @@ def log() -> Log:
     return synthetic_log(clutter_every=7)
 
 
-def synthetic_params(log: Log, **overrides) -> SlamParams:
+def synthetic_params(log: Log, **overrides) -> GtsamParams:
     """Parameters for the synthetic log. Its noise is exactly the assumed one, and the project's
     default minimum likelihood (the density at squared distance 2.2 for S = Q) would then reject
     a third of the true matches: the threshold is put at the chi-square 0.999 distance instead."""
     Q = log.sensor.Q
     min_lik = math.exp(-0.5 * chi2_gate(0.999)) / (2 * math.pi * math.sqrt(np.linalg.det(Q)))
-    return SlamParams.from_log(log, min_likelihood=min_lik, **overrides)
+    return GtsamParams.from_log(log, min_likelihood=min_lik, **overrides)
 
 
 def test_oracle_uses_exactly_the_given_associations(log):
@@ -312,7 +312,7 @@ def test_prefilter_loses_no_candidate(log):
     """The cheap pre-gate is conservative: the same associations with and without it."""
     runs = []
     for prefilter in (True, False):
-        params = synthetic_params(log, options={"prefilter": prefilter})
+        params = synthetic_params(log, prefilter=prefilter)
         est = gs.GtsamSmoother(params, np.random.default_rng(0))
         runs.append(np.concatenate([r.landmark_ids for r in drive(est, log, steps=40)]))
     np.testing.assert_array_equal(runs[0], runs[1])
@@ -335,8 +335,8 @@ def test_clutter_is_pruned_not_reported(log):
 def test_innovation_covariance_matches_gtsam_linearisation(log):
     """S from the propagated iSAM2 joint marginal equals H Sigma H^T + Q with H the factor's own
     Jacobian and Sigma the batch joint marginal after adding the odometry factor."""
-    params = synthetic_params(log, options={"relinearize_threshold": 0.0,
-                                            "relinearize_skip": 1})
+    params = synthetic_params(log, relinearize_threshold=0.0,
+                              relinearize_skip=1)
     est = gs.GtsamSmoother(params, np.random.default_rng(0))
     drive(est, log, steps=30)
     for _ in range(5):      # converge, so that the estimate is iSAM2's linearisation point
@@ -388,7 +388,7 @@ def test_without_observations_it_is_dead_reckoning(motion):
     sensor = RangeBearingSensor(OFFSET, 200.0, 0.25)
     start = np.array([100.0, -30.0, 2.2])
     start_cov = np.array([[4.0, 1.0, 0.01], [1.0, 9.0, -0.02], [0.01, -0.02, 0.003]])
-    params = SlamParams(motion=motion, sensor=sensor, start_pose=start, start_cov=start_cov)
+    params = GtsamParams(motion=motion, sensor=sensor, start_pose=start, start_cov=start_cov)
     est = gs.GtsamSmoother(params, np.random.default_rng(0))
     f_xy, f_th = est.floor
     floor = np.diag([f_xy**2, f_xy**2, f_th**2])
@@ -418,7 +418,7 @@ def test_two_predictions_compose():
     """predict twice, then correct: the same pose and covariance as two steps."""
     motion = DifferentialDrive(155.0, 0.35, 0.6)
     sensor = RangeBearingSensor(OFFSET, 200.0, 0.25)
-    params = SlamParams(motion=motion, sensor=sensor, start_pose=np.array([0.0, 0.0, 0.3]),
+    params = GtsamParams(motion=motion, sensor=sensor, start_pose=np.array([0.0, 0.0, 0.3]),
                         start_cov=np.diag([1.0, 1.0, 1e-3]))
     u1, u2 = np.array([20.0, 45.0]), np.array([50.0, 10.0])
     one = gs.GtsamSmoother(params, np.random.default_rng(0))
@@ -540,7 +540,7 @@ def test_lego_log():
     from comparisons.metrics.evaluate import evaluate
 
     lego = read_lego(DATA / "lego_robot")
-    params = SlamParams.from_log(lego)
+    params = GtsamParams.from_log(lego)
     trace = run_estimator(lego, "gtsam", params, np.random.default_rng(0))
     m = evaluate(lego, trace)
     assert m["status"] == "ok"

@@ -15,7 +15,7 @@ from comparisons.logs.cylinders import CylinderDetector, beam_angle
 from comparisons.logs.lego import read_lego
 from comparisons.metrics import ate
 from comparisons.runner import run_estimator
-from estimators import SlamParams
+from estimators import DeadReckoningParams
 from estimators.models import inverse_measurement
 
 
@@ -32,7 +32,7 @@ def test_lego_log_reads_278_steps(lego_log):
 
 
 def test_dead_reckoning_ate_matches_lecture(lego_log):
-    trace = run_estimator(lego_log, "deadreckoning", SlamParams.from_log(lego_log),
+    trace = run_estimator(lego_log, "deadreckoning", DeadReckoningParams.from_log(lego_log),
                           np.random.default_rng(0))
     err = ate(lego_log.truth_point_of(trace.final.trajectory), lego_log.truth_xy)
     assert err == pytest.approx(428.0, abs=10.0)

@@ -10,7 +10,7 @@ from comparisons.metrics import align_rigid, ate, match_map, rpe
 from comparisons.metrics.association import association_scores
 from comparisons.metrics.consistency import chi2_mean_bounds, pose_nees
 from comparisons.runner import run_estimator
-from estimators import SlamParams
+from estimators import DeadReckoningParams
 
 
 def rotate(points, angle, t):
@@ -90,7 +90,7 @@ def test_scaled_ate_matches_evo_correct_scale():
 
 
 def test_ate_matches_evo_on_lego_dead_reckoning(lego_log):
-    trace = run_estimator(lego_log, "deadreckoning", SlamParams.from_log(lego_log),
+    trace = run_estimator(lego_log, "deadreckoning", DeadReckoningParams.from_log(lego_log),
                           np.random.default_rng(0))
     pts = lego_log.truth_point_of(trace.final.trajectory)
     ours = ate(pts, lego_log.truth_xy)

@@ -392,9 +392,9 @@ def test_real_association_sanity(real_log):
 def test_real_dead_reckoning_ate(real_log):
     from comparisons.metrics import ate
     from comparisons.runner import run_estimator
-    from estimators import SlamParams
+    from estimators import DeadReckoningParams
 
-    trace = run_estimator(real_log, "deadreckoning", SlamParams.from_log(real_log),
+    trace = run_estimator(real_log, "deadreckoning", DeadReckoningParams.from_log(real_log),
                           np.random.default_rng(0))
     ok = np.all(np.isfinite(real_log.truth_xy), axis=1)
     err = ate(trace.poses[ok, :2], real_log.truth_xy[ok])

@@ -36,8 +36,9 @@ from comparisons.plots import (
     save_figure,
     transform_poses,
 )
-from comparisons.runner import MapSnapshot, Trace, run_estimator
-from estimators import FinalEstimate, SlamParams
+from comparisons.runner import run_estimator
+from comparisons.trace import MapSnapshot, Trace
+from estimators import DeadReckoningParams, FinalEstimate
 from estimators.models import (
     DifferentialDrive,
     RangeBearingSensor,
@@ -147,7 +148,7 @@ def fake_slam_trace(log: Log, seed: int = 1, angle: float = 0.4,
 def small_run(seed: int = 0) -> tuple[Log, dict[str, Trace]]:
     """The synthetic log with a real dead-reckoning run and a fake SLAM trace."""
     log = synthetic_log()
-    params = SlamParams.from_log(log)
+    params = DeadReckoningParams.from_log(log)
     dr = run_estimator(log, "deadreckoning", params, np.random.default_rng(seed), record_maps=True)
     return log, {"deadreckoning": dr, "fastslam": fake_slam_trace(log)}
 

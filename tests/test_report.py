@@ -28,8 +28,9 @@ from comparisons.report import (
     step_view_data,
     write_report,
 )
-from comparisons.runner import Trace, run_estimator
-from estimators import SlamParams
+from comparisons.runner import run_estimator
+from comparisons.trace import Trace
+from estimators import DeadReckoningParams
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 EXTERNAL = re.compile(r"""(?:src|href|action|data)\s*=\s*["']?\s*(?:https?:)?//""", re.I)
@@ -270,7 +271,7 @@ def test_report_on_the_lego_log(tmp_path):
     from comparisons.logs.lego import read_lego
 
     log = read_lego(DATA / "lego_robot")
-    dr = run_estimator(log, "deadreckoning", SlamParams.from_log(log), np.random.default_rng(0),
+    dr = run_estimator(log, "deadreckoning", DeadReckoningParams.from_log(log), np.random.default_rng(0),
                        record_maps=True)
     traces = {"deadreckoning": dr}
     ctx = save_run_data(tmp_path, log, traces, metrics_for(traces), {"log": str(DATA)})

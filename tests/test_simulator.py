@@ -28,7 +28,7 @@ from comparisons.simulator import (
     simulate_seeded,
 )
 from comparisons.simulator.world import distance_to_segments, path_segments
-from estimators import SlamParams
+from estimators import DeadReckoningParams
 from estimators.models import (
     DifferentialDrive,
     expected_measurement,
@@ -328,7 +328,7 @@ def test_bad_scenario_file(tmp_path: Path) -> None:
 
 def test_dead_reckoning_runs_on_the_arena() -> None:
     log = default_log(seed=1)
-    trace = run_estimator(log, "deadreckoning", SlamParams.from_log(log), np.random.default_rng(0))
+    trace = run_estimator(log, "deadreckoning", DeadReckoningParams.from_log(log), np.random.default_rng(0))
     assert trace.poses.shape == (log.num_steps, 3)
     assert trace.final.trajectory.shape == (log.num_steps, 3)
     assert np.all(np.isfinite(trace.poses))
@@ -340,6 +340,6 @@ def test_without_motion_noise_dead_reckoning_is_the_truth() -> None:
     """Checks the step convention: truth[k] is the pose after control k, from the start pose."""
     sc = variant("arena", motion={"motion_factor": 0.0, "turn_factor": 0.0})
     log = simulate(sc, np.random.default_rng(3))
-    trace = run_estimator(log, "deadreckoning", SlamParams.from_log(log), np.random.default_rng(0))
+    trace = run_estimator(log, "deadreckoning", DeadReckoningParams.from_log(log), np.random.default_rng(0))
     assert np.allclose(trace.poses[:, :2], log.truth_xy, atol=1e-9)
     assert np.allclose(wrap_angle(trace.poses[:, 2] - log.truth_heading), 0.0, atol=1e-12)

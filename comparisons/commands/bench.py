@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from comparisons.logs import FORMATS, Log, read_log
+from comparisons.logs import FORMATS, Log
 
 # The issue's benchmark log: the real Lego log beside the checkout (relative to the working folder).
 DEFAULT_LOG = Path("../shared/data/lego_robot")
@@ -27,12 +27,12 @@ PLAIN_MS_PER_PARTICLE_STEP = 0.4
 def bench(log: Log, particles: list[int], repeat: int = 1, seed: int = 1) -> list[dict]:
     """One row per particle count: particles, ms_per_step, log_seconds, us_per_particle_step,
     speedup (against PLAIN_MS_PER_PARTICLE_STEP)."""
+    from comparisons.config import RunConfig, build_params
     from comparisons.runner import run_estimator
-    from estimators import SlamParams
 
     rows = []
     for P in particles:
-        params = SlamParams.from_log(log, particles=int(P))
+        params = build_params(log, RunConfig(), "fastslam", particles=int(P))
         best = min(run_estimator(log, "fastslam", params, np.random.default_rng(seed)).runtime_s
                    for _ in range(max(repeat, 1)))
         ms = 1000.0 * best / log.num_steps
@@ -64,7 +64,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    log = read_log(args.log or DEFAULT_LOG, format=args.format)
+    from comparisons.harness import LogSpec, build_log
+
+    log = build_log(LogSpec(path=str(args.log or DEFAULT_LOG), format=args.format), args.seed)
     rows = bench(log, args.particles, repeat=args.repeat, seed=args.seed)
     print(f"FastSLAM on {log.name}: {log.num_steps} steps, {log.num_observations} observations")
     print(format_table(rows))

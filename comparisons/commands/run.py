@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Annotated, Any
 
-from comparisons.errors import ConfigError
-from comparisons.logs import FORMATS, Log, read_log
+from comparisons.logs import FORMATS, Log
 
 TABLE_COLUMNS = [("ate_rmse", "ATE"), ("ate_rmse_online", "ATE online"), ("landmarks", "lm"),
                  ("spurious", "spur"), ("map_rmse", "map RMSE"),
@@ -37,28 +37,49 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="skip the landmark-EKF validation against filterpy shown in the report")
 
 
-def load_run_log(args: argparse.Namespace) -> Log:
-    if args.log is not None:
-        return read_log(args.log, format=args.format, robot=args.robot)
-    from comparisons.simulator import load_scenario, simulate
+# The numeric options and the schema type that checks each (one rule with the config files).
+def option_types() -> dict[str, Any]:
+    from comparisons.perturb import PerturbSettings
+    from estimators import FastSLAMParams
+    from estimators.fields import Seed
 
-    scenario = load_scenario(args.scenario or "arena")
-    return simulate(scenario, __import__("numpy").random.default_rng(args.scenario_seed))
+    perturb = PerturbSettings.model_fields
+    return {"seed": Seed, "scenario_seed": Seed, "robot": Seed,
+            "particles": FastSLAMParams.model_fields["particles"],
+            "clutter": perturb["clutter_rate"],
+            "detection_probability": perturb["detection_probability"],
+            "noise_scale": perturb["noise_scale"]}
 
 
-def perturbed(log: Log, args: argparse.Namespace, cfg_perturb: dict, seed: int) -> Log:
+def check_options(args: argparse.Namespace) -> None:
+    """Every numeric option against its schema type: one line naming the option, exit 2."""
+    from pydantic.fields import FieldInfo
+
+    from comparisons.schema import check_value
+
+    for name, kind in option_types().items():
+        value = getattr(args, name, None)
+        if value is None:
+            continue
+        if isinstance(kind, FieldInfo):
+            kind = Annotated[kind.annotation, *kind.metadata]
+        check_value(kind, value, "command line", "--" + name.replace("_", "-"))
+
+
+def log_spec(args: argparse.Namespace, cfg_perturb: dict) -> Any:
+    """The run's log source and perturbation (``[perturb]``, then the command line)."""
+    from comparisons.harness import LogSpec
+
     settings = {**cfg_perturb}
     for key, value in (("clutter_rate", args.clutter),
                        ("detection_probability", args.detection_probability),
                        ("noise_scale", args.noise_scale)):
         if value is not None:
             settings[key] = value
-    if not settings:
-        return log
-    from comparisons.harness import stream_rng
-    from comparisons.perturb import perturb
-
-    return perturb(log, stream_rng(seed, "perturb"), **settings)
+    if args.log is not None:
+        return LogSpec(path=str(args.log), format=args.format, robot=args.robot, perturb=settings)
+    return LogSpec(scenario=args.scenario or "arena", scenario_seed=args.scenario_seed,
+                   perturb=settings)
 
 
 def format_table(metrics: dict[str, dict], unit: str) -> str:
@@ -78,48 +99,37 @@ def format_table(metrics: dict[str, dict], unit: str) -> str:
 def main(args: argparse.Namespace) -> int:
     # imported here: the CLI starts fast for every other command
     from comparisons.config import load_config
-    from comparisons.harness import compare, parse_estimators
-    from comparisons.results import write_ground_truth, write_json, write_trajectories
+    from comparisons.harness import build_log, compare, parse_estimators
+    from comparisons.run_output import write_run
 
+    check_options(args)
     cfg = load_config(args.config)
     estimators = parse_estimators(args.estimators)
-    if args.particles is not None and args.particles < 1:
-        raise ConfigError("--particles", "particles", "must be at least 1")
-    log = perturbed(load_run_log(args), args, cfg.perturb, args.seed)
+    log = build_log(log_spec(args, cfg.perturb), args.seed)
     result = compare(log, estimators, cfg, args.seed, oracle=args.oracle,
                      record_maps=not args.no_report, particles=args.particles)
-
-    out: Path = args.out
-    for name, trace in result.traces.items():
-        write_trajectories(out, log, name, trace.final.trajectory, trace.poses)
-    write_ground_truth(out, log)
-    config = {"command": sys.argv[1:], "seed": args.seed, "oracle": args.oracle,
-              "log": str(args.log) if args.log else None,
-              "scenario": None if args.log else (args.scenario or "arena"),
-              "scenario_seed": None if args.log else args.scenario_seed,
-              "config_file": None if args.config is None else str(args.config),
-              "config": cfg.to_dict(),
-              "params": {n: p.to_dict() for n, p in result.params.items()}}
-    write_json(out / "config.json", config)
-    metrics = {"length_unit": log.length_unit, "log": log.summary(), "estimators": result.metrics}
-    write_json(out / "metrics.json", metrics)
     print(f"log {log.name}: {log.num_steps} steps, {log.num_observations} observations")
     print(format_table(result.metrics, log.length_unit))
+    validation = None
+    if not args.no_report and not args.no_validate:
+        validation = landmark_ekf_validation(log, args)
+    out: Path = args.out
+    write_run(out, result, report=not args.no_report, validation=validation,
+              command=sys.argv[1:], oracle=args.oracle,
+              log=str(args.log) if args.log else None,
+              scenario=None if args.log else (args.scenario or "arena"),
+              scenario_seed=None if args.log else args.scenario_seed)
     print(f"wrote {out / 'metrics.json'}")
     if not args.no_report:
-        from comparisons.report import write_report
-
-        validation = None if args.no_validate else landmark_ekf_validation(log, args)
-        report = write_report(out, log, result.traces, metrics, config, validation=validation)
-        print(f"wrote {report}")
+        print(f"wrote {out / 'report.html'}")
     return 0
 
 
 def landmark_ekf_validation(log: Log, args: argparse.Namespace) -> dict:
     """FastSLAM's landmark EKF updates on this log replayed through filterpy (for the report)."""
-    from fastslam.validate import validate_on_log
+    from comparisons.harness import validate_landmark_ekf
 
-    v = validate_on_log(log, particles=args.particles or 25, seed=args.seed)
+    v = validate_landmark_ekf(log, particles=args.particles or 25, seed=args.seed)
     return {"ok": v.ok, "updates": v.updates, "max_abs_mean": v.max_abs_mean,
             "max_rel_mean": v.max_rel_mean, "max_abs_cov": v.max_abs_cov,
             "max_rel_cov": v.max_rel_cov, "tolerance_relative": 1e-9}

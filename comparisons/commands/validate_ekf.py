@@ -11,16 +11,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from comparisons.logs import FORMATS, Log, read_log
+from comparisons.logs import FORMATS, Log
 
 
 def load_log(path: Path | None, format: str | None = None) -> Log:
     """The log at ``path``, or the embedded default (the simulated arena) when none is given."""
-    if path is None:
-        from comparisons.simulator import default_log
+    from comparisons.harness import LogSpec, build_log
 
-        return default_log()
-    return read_log(path, format=format)
+    if path is None:
+        return build_log(LogSpec(scenario="arena", scenario_seed=1), seed=0)
+    return build_log(LogSpec(path=str(path), format=format), seed=0)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,10 +32,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from fastslam.validate import validate_on_log
+    from comparisons.harness import validate_landmark_ekf
 
     log = load_log(args.log, args.format)
-    result = validate_on_log(log, particles=args.particles, seed=args.seed)
+    result = validate_landmark_ekf(log, particles=args.particles, seed=args.seed)
     print(f"log {log.name}: {log.num_steps} steps, {args.particles} particles, seed {args.seed}")
     print(result.summary())
     return 0 if result.ok else 1

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from comparisons.logs.log import Log
-from comparisons.runner import Trace
+from comparisons.trace import Trace
 
 from .alignment import RigidTransform2D, align_rigid
 from .association import association_scores

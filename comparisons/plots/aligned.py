@@ -18,7 +18,7 @@ from estimators.models import wrap_angle
 
 from ..logs.log import Log
 from ..metrics.alignment import RigidTransform2D, align_rigid
-from ..runner import Trace
+from ..trace import Trace
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ from ..logs.log import CLUTTER, UNKNOWN, Log
 from ..metrics.alignment import RigidTransform2D
 from ..metrics.association import majority_labels, primary_estimates
 from ..metrics.trajectory import position_errors
-from ..runner import Trace
+from ..trace import Trace
 from .aligned import align_trace, has_truth_positions
 from .style import TRUTH_COLOR, ellipse_axes, estimator_colors, message_figure
 

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from ..logs.log import Log
-from ..runner import Trace
+from ..trace import Trace
 from .data import (
     DATA_JSON,
     DATA_NPZ,

@@ -32,7 +32,7 @@ from estimators.models import RangeBearingSensor, motion_model_from_dict
 from ..errors import InputError
 from ..logs.log import Log
 from ..results import atomic_write_text, to_jsonable
-from ..runner import Trace
+from ..trace import Trace
 from .stepview import step_view_data
 
 DATA_JSON = "report_data.json"

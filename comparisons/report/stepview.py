@@ -25,7 +25,7 @@ import numpy as np
 from ..logs.log import Log
 from ..plots.aligned import align_trace, transform_poses
 from ..plots.style import ellipse_axes
-from ..runner import Trace
+from ..trace import Trace
 
 MAX_FRAMES = 300
 MAX_PARTICLES = 50

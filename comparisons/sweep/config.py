@@ -69,15 +69,14 @@ from typing import Any
 
 from comparisons.config import PERTURB_KEYS, RunConfig, load_config
 from comparisons.errors import ConfigError
-from comparisons.harness import DEFAULT_ESTIMATORS
-from estimators import estimator_class
+from comparisons.harness import DEFAULT_ESTIMATORS, SCENARIO_PREFIX
+from estimators import uses_particles
 
 SWEEP_KEYS = ("name", "seeds", "estimators", "particles", "config", "oracle", "diverged_ate",
               "grid", "logs")
 LOG_KEYS = ("scenario", "path", "format", "robot", "label", "diverged_ate", "estimators", "seeds",
             "grid", "config")
 SCENARIO_GRID_KEYS = ("landmark_spacing", "landmark_count")
-SCENARIO_PREFIX = "scenario."
 DEFAULT_DIVERGED_ATE = None  # no threshold: the report then shows no divergence share
 
 
@@ -445,7 +444,7 @@ def expand_trials(sweep: SweepConfig) -> list[Trial]:
         for cell in log.cells:
             for seed in log.seeds:
                 for estimator in log.estimators:
-                    counts = (sweep.particles if estimator_class(estimator).uses_particles
+                    counts = (sweep.particles if uses_particles(estimator)
                               else (None,))
                     for p in counts:
                         params = trial_params(sweep, log, estimator, p, cell, seed)

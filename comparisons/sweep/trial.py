@@ -7,8 +7,6 @@ raises: an exception becomes a record with status "failed" and the error message
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import math
 import os
 import socket
@@ -18,10 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from comparisons.config import PERTURB_KEYS, RunConfig
-from comparisons.logs.log import Log
-
-from .config import SCENARIO_PREFIX
+from comparisons.config import PERTURB_KEYS, RunConfig, parse_config
+from comparisons.harness import LogSpec, build_log, compare
 
 # Metrics that measure the machine, not the estimate: they differ between runs of one trial.
 TIMING_KEYS = ("runtime_s", "ms_per_step", "finish_s")
@@ -43,61 +39,22 @@ def _resolve(path: str, cwd: str) -> Path:
     return p if p.is_absolute() else Path(cwd) / p
 
 
-@functools.lru_cache(maxsize=4)
-def _read_cached(path: str, fmt: str | None, robot: int) -> Log:
-    # Logs are frozen and never modified in place, so one read serves every trial of a worker.
-    from comparisons.logs import read_log
-
-    return read_log(path, format=fmt, robot=robot)
-
-
-def _scenario_with(scenario: Any, cell: dict[str, Any]) -> Any:
-    """The scenario with the grid cell's scenario parameters applied."""
-    changes: dict[str, Any] = {}
-    layout_changes: dict[str, Any] = {}
-    for key, value in cell.items():
-        if key == "landmark_spacing":
-            layout_changes["min_spacing"] = float(value)
-        elif key == "landmark_count":
-            layout_changes["count"] = int(value)
-        elif key.startswith(SCENARIO_PREFIX):
-            name = key[len(SCENARIO_PREFIX):]
-            current = getattr(scenario, name)
-            changes[name] = type(current)(value) if current is not None else value
-    if layout_changes:
-        if scenario.layout is None:
-            raise ValueError(f"scenario {scenario.name!r} has no random layout to change "
-                             f"({', '.join(layout_changes)})")
-        changes["layout"] = dataclasses.replace(scenario.layout, **layout_changes)
-    return dataclasses.replace(scenario, **changes) if changes else scenario
-
-
-def build_log(params: dict[str, Any], cwd: str, run_config: RunConfig,
-              scenario_file: str | None = None) -> tuple[Log, dict]:
-    """The trial's log: simulated (scenario_seed = seed) or read, then perturbed.
+def log_spec(params: dict[str, Any], cwd: str, run_config: RunConfig,
+             scenario_file: str | None = None) -> LogSpec:
+    """The trial's log source: its log table, grid cell and seed (a scenario log is simulated
+    with scenario_seed = seed), and the perturbation of the run config and the cell.
     ``scenario_file``: where the scenario was found when the sweep was loaded."""
-    from comparisons.harness import stream_rng
-
     spec, cell, seed = params["log"], params["grid"], int(params["seed"])
-    info: dict[str, Any] = {}
+    perturb = {**run_config.perturb, **{k: cell[k] for k in PERTURB_KEYS if k in cell}}
     if "scenario" in spec:
-        from comparisons.simulator import load_scenario, simulate
-
         name = scenario_file or spec["scenario"]
         if name.endswith(".toml") or "/" in name:
             name = str(_resolve(name, cwd))
-        scenario = _scenario_with(load_scenario(name), cell)
-        log = simulate(scenario, np.random.default_rng(seed))
-        info["scenario_seed"] = seed
-    else:
-        path = _resolve(spec["path"], cwd)
-        log = _read_cached(str(path), spec.get("format"), int(spec.get("robot", 1)))
-    settings = {**run_config.perturb, **{k: cell[k] for k in PERTURB_KEYS if k in cell}}
-    if settings:
-        from comparisons.perturb import perturb
-
-        log = perturb(log, stream_rng(seed, "perturb"), **settings)
-    return log, info
+        changes = {k: v for k, v in cell.items() if k not in PERTURB_KEYS}
+        return LogSpec(scenario=name, scenario_seed=seed, scenario_changes=changes,
+                       perturb=perturb)
+    return LogSpec(path=str(_resolve(spec["path"], cwd)), format=spec.get("format"),
+                   robot=int(spec.get("robot", 1)), perturb=perturb)
 
 
 def _finite(v: Any) -> Any:
@@ -129,8 +86,6 @@ def extras_summary(extras: dict[str, np.ndarray]) -> dict[str, float | None]:
 
 def run_trial(job: dict[str, Any]) -> dict[str, Any]:
     """Run one trial (a :func:`job_of` dict); the results.jsonl record. Never raises."""
-    from comparisons.harness import compare
-
     t0 = time.perf_counter()
     params = job["params"]
     record: dict[str, Any] = {
@@ -140,8 +95,10 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
         "params": params, "log": None, "metrics": None, "extras": None,
     }
     try:
-        cfg = RunConfig(**params.get("config", {}), source="<sweep>")
-        log, info = build_log(params, job["cwd"], cfg, job.get("scenario_file"))
+        cfg = parse_config(params.get("config", {}), "<sweep>")
+        spec = log_spec(params, job["cwd"], cfg, job.get("scenario_file"))
+        log = build_log(spec, int(params["seed"]))
+        info = {} if spec.scenario is None else {"scenario_seed": spec.scenario_seed}
         record["log"] = {"name": log.name, "steps": log.num_steps,
                          "observations": log.num_observations, "length_unit": log.length_unit,
                          "has_truth_associations": log.truth_ids is not None,

@@ -1,0 +1,59 @@
+"""What one estimator did over one log, step by step: the :class:`Trace` the runner records.
+
+The trace type sits below the runner, the metrics, the plots and the reports, which all read it;
+it depends on nothing but the estimator interface's result types.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from estimators import FinalEstimate
+
+MAX_RECORDED_SAMPLES = 100
+
+
+@dataclass
+class MapSnapshot:
+    landmark_ids: np.ndarray
+    landmarks: np.ndarray
+    landmark_covs: np.ndarray
+
+
+@dataclass
+class Trace:
+    """Everything recorded while one estimator ran over one log.
+
+    poses (T, 3), pose_covs (T, 3, 3): the online estimate after each step's correction.
+    associations (N,), is_new (N,), nis (N,): per observation, as returned by ``correct``.
+    extras: per-observation diagnostics (name -> (N,)), e.g. FastSLAM's association diversity.
+    maps: per step, the map estimate (only when recorded); samples: per step, up to
+        MAX_RECORDED_SAMPLES poses that represent the belief (particles), or None.
+    step_seconds (T,): wall time of predict + correct per step; runtime_s their sum.
+    final: what ``finish`` returned; finish_seconds the time it took (e.g. a batch solve).
+    """
+
+    estimator: str
+    oracle: bool
+    poses: np.ndarray
+    pose_covs: np.ndarray
+    associations: np.ndarray
+    is_new: np.ndarray
+    nis: np.ndarray
+    extras: dict[str, np.ndarray]
+    step_seconds: np.ndarray
+    final: FinalEstimate
+    finish_seconds: float
+    maps: list[MapSnapshot] | None = None
+    samples: list[np.ndarray | None] | None = None
+    info: dict = field(default_factory=dict)
+
+    @property
+    def runtime_s(self) -> float:
+        return float(self.step_seconds.sum())
+
+    @property
+    def ms_per_step(self) -> float:
+        return 1000.0 * self.runtime_s / max(len(self.step_seconds), 1)
