@@ -148,7 +148,7 @@ class Comparison:
               validation: dict | None = None, command: list[str] | None = None) -> Path:
         """Write ``metrics.json``, ``config.json``, the TUM trajectories and (``report``) the
         figures and ``report.html`` into ``out``; returns the folder."""
-        from .results import write_run
+        from .run_output import write_run
 
         return write_run(Path(out), self, report=report, validation=validation,
                          command=command or [])

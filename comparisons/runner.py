@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
@@ -71,5 +72,10 @@ def run_estimator(log: Log, name: str, params: EstimatorParams, rng: np.random.G
     t0 = time.perf_counter()
     final = est.finish()
     finish_seconds = time.perf_counter() - t0
+    # What the estimator leaves to the record: a filter's history, the returned associations.
+    if final.trajectory is None:
+        final = replace(final, trajectory=poses.copy(), trajectory_cov=covs.copy())
+    if final.associations is None:
+        final = replace(final, associations=assoc.copy())
     return Trace(name, oracle, poses, covs, assoc, is_new, nis, extras, seconds, final,
                  finish_seconds, maps, samples)

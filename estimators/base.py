@@ -70,20 +70,22 @@ class FinalEstimate:
     """What the estimator settles on at the end of the log.
 
     trajectory (T, 3): the smoothed path where the method has one (GTSAM), the best particle's
-        path (FastSLAM) or the filtered history (EKF-SLAM, dead reckoning).
-    trajectory_cov (T, 3, 3) or None.
+        path (FastSLAM); None for a filter, whose final trajectory is its filtered history: the
+        runner then fills in the online estimates it recorded (EKF-SLAM, dead reckoning).
+    trajectory_cov (T, 3, 3) or None (with trajectory None: the recorded online covariances).
     landmark_ids, landmarks, landmark_covs: the final map, as in :class:`Estimate`.
     associations: the association sequence that goes with the trajectory, (N,) landmark ids for
-        all observations of the log in order (FastSLAM: the best particle's own sequence).
+        all observations of the log in order (FastSLAM: the best particle's own sequence); None
+        when it is the sequence ``correct`` returned, which the runner recorded.
     status: "ok", or a short failure description; info: extra method-specific figures.
     """
 
-    trajectory: np.ndarray
+    trajectory: np.ndarray | None
     trajectory_cov: np.ndarray | None
     landmark_ids: np.ndarray
     landmarks: np.ndarray
     landmark_covs: np.ndarray
-    associations: np.ndarray
+    associations: np.ndarray | None
     status: str = "ok"
     info: dict[str, Any] = field(default_factory=dict)
 

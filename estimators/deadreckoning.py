@@ -18,9 +18,6 @@ class DeadReckoning(Estimator):
         super().__init__(params, rng)
         self.pose = np.array(params.start_pose, dtype=float)
         self.cov = np.array(params.start_cov, dtype=float)
-        self.history: list[np.ndarray] = []
-        self.cov_history: list[np.ndarray] = []
-        self.num_observations = 0
 
     def predict(self, control: np.ndarray) -> None:
         motion = self.params.motion
@@ -32,9 +29,6 @@ class DeadReckoning(Estimator):
         self.cov = 0.5 * (self.cov + self.cov.T)
 
     def correct(self, z: np.ndarray) -> StepAssociations:
-        self.history.append(self.pose.copy())
-        self.cov_history.append(self.cov.copy())
-        self.num_observations += len(z)
         return StepAssociations.none(len(z))
 
     def correct_known(self, z: np.ndarray, truth_ids: np.ndarray) -> StepAssociations:
@@ -45,6 +39,6 @@ class DeadReckoning(Estimator):
                         np.zeros((0, 2)), np.zeros((0, 2, 2)))
 
     def finish(self) -> FinalEstimate:
-        return FinalEstimate(np.array(self.history), np.array(self.cov_history),
-                             np.zeros(0, dtype=int), np.zeros((0, 2)), np.zeros((0, 2, 2)),
-                             np.full(self.num_observations, -1, dtype=int))
+        # the integrated path and "no landmark" for every observation, as the runner recorded
+        return FinalEstimate(None, None, np.zeros(0, dtype=int), np.zeros((0, 2)),
+                             np.zeros((0, 2, 2)), None)

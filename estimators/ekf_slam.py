@@ -30,6 +30,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from .association import NEW_LANDMARK, chi2_gate, choose_landmark
 from .base import Estimate, Estimator, FinalEstimate, StepAssociations
+from .landmarks import ExistenceCounters, OracleLandmarks
 from .models import (
     MotionModel,
     expected_measurement,
@@ -107,14 +108,12 @@ class EKFSLAM(Estimator):
         self.criterion = params.association
         self.gate = chi2_gate(params.gate_probability, 2)
         self.ekf = SlamEKF(params.motion, params.start_pose, params.start_cov)
+        self.policy = ExistenceCounters(params.existence_counters)
         self.ids = np.zeros(0, dtype=int)          # (M,) stable landmark ids, by state slot
-        self.counters = np.zeros(0, dtype=int)     # (M,) existence counters, by state slot
+        self.counters = self.policy.started(0)     # (M,) existence counters, by state slot
         self.next_id = 0
         self.removed = 0
-        self._truth_to_id: dict[int, int] = {}       # oracle runs: true id -> landmark id
-        self.history: list[np.ndarray] = []
-        self.cov_history: list[np.ndarray] = []
-        self.assoc_history: list[np.ndarray] = []
+        self.oracle = OracleLandmarks()
 
     # --- state access ---------------------------------------------------------------------
     @property
@@ -191,9 +190,9 @@ class EKFSLAM(Estimator):
         # see how close true matches come to the threshold as S grows with the pose uncertainty.
         best_ll, best_d2 = np.full(n, np.nan), np.full(n, np.nan)
         candidates = np.arange(self.num_landmarks)   # the landmarks at the start of the step
-        if self.params.existence_counters and len(candidates):
+        if self.policy.enabled and len(candidates):
             z_hat = expected_measurement(self.pose, self.landmark_means(), self.sensor.offset)
-            self.counters -= self.sensor.in_field_of_view(z_hat).astype(int)
+            self.policy.expected(self.counters, self.sensor.in_field_of_view(z_hat))
         for i in range(n):
             if len(candidates):
                 dz, S = self.innovations(z[i], candidates)
@@ -210,11 +209,9 @@ class EKFSLAM(Estimator):
                 slot = int(candidates[choice])
                 out.nis[i] = self._update(z[i], slot)
                 out.landmark_ids[i] = self.ids[slot]
-                self.counters[slot] += 2
-        if self.params.existence_counters:
-            self._prune()
+                self.policy.observed(self.counters, slot)
+        self._prune()
         out.extras = {"best_log_likelihood": best_ll, "best_mahalanobis2": best_d2}
-        self._record(out)
         return out
 
     def correct_known(self, z: np.ndarray, truth_ids: np.ndarray) -> StepAssociations:
@@ -228,16 +225,15 @@ class EKFSLAM(Estimator):
             t = int(truth_ids[i])
             if t < 0:
                 continue
-            lid = self._truth_to_id.get(t)
+            lid = self.oracle.get(t)
             if lid is None:
                 lid = self._add_landmark(z[i])
-                self._truth_to_id[t] = lid
+                self.oracle.add(t, lid)
                 out.is_new[i] = True
             else:
                 slot = int(np.flatnonzero(self.ids == lid)[0])
                 out.nis[i] = self._update(z[i], slot)
             out.landmark_ids[i] = lid
-        self._record(out)
         return out
 
     def estimate(self) -> Estimate:
@@ -245,13 +241,10 @@ class EKFSLAM(Estimator):
                         self.landmark_means().copy(), self.landmark_covs())
 
     def finish(self) -> FinalEstimate:
-        assoc = (np.concatenate(self.assoc_history) if self.assoc_history
-                 else np.zeros(0, dtype=int))
-        T = len(self.history)
+        # A filter's final trajectory is its filtered history and its association sequence the
+        # one it returned step by step: both as the runner recorded them (None here).
         return FinalEstimate(
-            np.array(self.history).reshape(T, POSE_DIM),
-            np.array(self.cov_history).reshape(T, POSE_DIM, POSE_DIM),
-            self.ids.copy(), self.landmark_means().copy(), self.landmark_covs(), assoc,
+            None, None, self.ids.copy(), self.landmark_means().copy(), self.landmark_covs(), None,
             info={"association": self.criterion, "landmarks_started": self.next_id,
                   "landmarks_removed": self.removed, "state_dim": int(self.ekf.dim_x)})
 
@@ -291,12 +284,12 @@ class EKFSLAM(Estimator):
         lid = self.next_id
         self.next_id += 1
         self.ids = np.append(self.ids, lid)
-        self.counters = np.append(self.counters, 1)
+        self.counters = np.append(self.counters, self.policy.started(1))
         return lid
 
     def _prune(self) -> None:
         """Remove landmarks whose existence counter fell below 0 (marginalise their rows/cols)."""
-        drop = self.counters < 0
+        drop = self.policy.removed(self.counters)
         if not np.any(drop):
             return
         keep_slot = ~drop
@@ -308,11 +301,6 @@ class EKFSLAM(Estimator):
 
     def _symmetrise(self) -> None:
         self.ekf.P = 0.5 * (self.ekf.P + self.ekf.P.T)
-
-    def _record(self, out: StepAssociations) -> None:
-        self.history.append(self.pose.copy())
-        self.cov_history.append(self.ekf.P[:POSE_DIM, :POSE_DIM].copy())
-        self.assoc_history.append(np.asarray(out.landmark_ids, dtype=int).copy())
 
 
 __all__ = ["EKFSLAM", "SlamEKF"]

@@ -82,6 +82,7 @@ from gtsam.symbol_shorthand import L, X
 
 from .association import NEW_LANDMARK, chi2_gate, choose_landmark
 from .base import NO_LANDMARK, Estimate, Estimator, FinalEstimate, StepAssociations
+from .landmarks import ExistenceCounters, OracleLandmarks
 from .models import (
     MotionModel,
     expected_measurement,
@@ -224,9 +225,10 @@ class GtsamSmoother(Estimator):
         self.graph = gtsam.NonlinearFactorGraph()  # every accepted factor (for rebuilds, finish)
 
         # Landmarks by id (ids are 0, 1, 2, ... = index).
-        self.counters = np.zeros(0, dtype=int)   # (M,) existence counters, by landmark id
+        self.policy = ExistenceCounters(params.existence_counters)
+        self.counters = self.policy.started(0)   # (M,) existence counters, by landmark id
         self.pruned = np.zeros(0, dtype=bool)     # (M,) no longer a candidate nor reported
-        self._truth_to_id: dict[int, int] = {}
+        self.oracle = OracleLandmarks()
         self.lm_mean = np.zeros((0, 2))        # (M, 2) after the last update
         self.lm_cov = np.zeros((0, 2, 2))      # (M, 2, 2) marginals after the last update
 
@@ -276,10 +278,10 @@ class GtsamSmoother(Estimator):
 
         active = np.flatnonzero(~self.pruned)
         pose = np.array([S_pred.x(), S_pred.y(), S_pred.theta()])
-        if len(active):
+        if len(active) and self.policy.enabled:
             z_hat_all = expected_measurement(pose, self.lm_mean[active], 0.0)
-            if self.params.existence_counters:
-                self.counters[active] -= self.params.sensor.in_field_of_view(z_hat_all)
+            self.policy.expected(self.counters, self.params.sensor.in_field_of_view(z_hat_all),
+                                 where=active)
         if n and len(active):
             cand = active
             if self.prefilter:
@@ -299,15 +301,13 @@ class GtsamSmoother(Estimator):
                         out.landmark_ids[i] = int(cand[choice[i]])
                         out.nis[i] = float(d2[i, choice[i]])
         matched = out.landmark_ids >= 0
-        if self.params.existence_counters:
-            np.add.at(self.counters, out.landmark_ids[matched], 2)
+        self.policy.observed(self.counters, out.landmark_ids[matched])
         # Every observation that matched none starts its own landmark.
         new = np.flatnonzero(~matched)
         out.landmark_ids[new] = len(self.counters) + np.arange(len(new))
         out.is_new[new] = True
         self._commit(z, out, S_pred, dS, odo_cov)
-        if self.params.existence_counters:
-            self.pruned[active] |= self.counters[active] < 0
+        self.pruned[active] |= self.policy.removed(self.counters[active])
         return out
 
     def correct_known(self, z: np.ndarray, truth_ids: np.ndarray) -> StepAssociations:
@@ -324,11 +324,11 @@ class GtsamSmoother(Estimator):
             t = int(truth_ids[i])
             if t < 0:
                 continue
-            lid = self._truth_to_id.get(t)
+            lid = self.oracle.get(t)
             if lid is None:
                 lid = next_id
                 next_id += 1
-                self._truth_to_id[t] = lid
+                self.oracle.add(t, lid)
                 out.is_new[i] = True
             out.landmark_ids[i] = lid
         # NIS against the landmarks that existed at the step's start (not a second observation
@@ -343,7 +343,7 @@ class GtsamSmoother(Estimator):
                 out.nis[i] = float(d2[i, np.searchsorted(cand, out.landmark_ids[i])])
         self._commit(z, out, S_pred, dS, odo_cov)
         # A failed update drops the step's new landmarks: forget their truth ids too.
-        self._truth_to_id = {t: j for t, j in self._truth_to_id.items() if j < len(self.counters)}
+        self.oracle.keep_only(below=len(self.counters))
         return out
 
     def estimate(self) -> Estimate:
@@ -516,7 +516,7 @@ class GtsamSmoother(Estimator):
                 return
         else:
             self.graph.push_back(graph)
-        self.counters = np.append(self.counters, np.ones(len(new_ids), dtype=int))
+        self.counters = np.append(self.counters, self.policy.started(len(new_ids)))
         self.pruned = np.append(self.pruned, np.zeros(len(new_ids), dtype=bool))
         self.k = k
         self.assoc_history.append(out.landmark_ids.copy())

@@ -44,6 +44,7 @@ import numpy as np
 
 from estimators.association import NEW_LANDMARK, chi2_gate, choose_landmark
 from estimators.base import Estimate, Estimator, FinalEstimate, StepAssociations
+from estimators.landmarks import ExistenceCounters
 from estimators.models import circular_mean, wrap_angle
 from estimators.models import measurement as mm
 from estimators.params import FastSLAMParams
@@ -73,6 +74,7 @@ class FastSLAM(Estimator):
         if params.association not in ASSOCIATIONS:
             raise ValueError(f"unknown association {params.association!r}; known: {ASSOCIATIONS}")
         self._resample = resampler(params.resampling)
+        self.policy = ExistenceCounters(params.existence_counters)
         start = np.asarray(params.start_pose, dtype=float)
         # Particles start spread by the start covariance (the Lego log's is tiny).
         L = np.linalg.cholesky(np.asarray(params.start_cov, dtype=float))
@@ -183,7 +185,7 @@ class FastSLAM(Estimator):
             row[...] = value
         ps.set_entries(f, e)
         self._created += len(rows)
-        ps.counters.reshape(-1)[f] = 1
+        ps.counters.reshape(-1)[f] = self.policy.START
         ps.active.reshape(-1)[f] = True
         ps.ids.reshape(-1)[f] = self._obs_seen + obs
 
@@ -240,11 +242,10 @@ class FastSLAM(Estimator):
         """Existence counters: -1 for every landmark expected inside the field of view (the
         expected measurements come from the step cache)."""
         U = cache.size
-        if not self.params.existence_counters or U == 0:
+        if not self.policy.enabled or U == 0:
             return
-        ps = self.ps
         visible = self.params.sensor.sees(cache.e[ZR], cache.e[ZB]) & cache.candidates
-        ps.counters[:, :U] -= visible
+        self.policy.expected(self.ps.counters, visible, where=(slice(None), slice(0, U)))
 
     def _ekf_rows(self, rows: np.ndarray, slots: np.ndarray, z: np.ndarray, dz: np.ndarray
                   ) -> None:
@@ -271,7 +272,7 @@ class FastSLAM(Estimator):
         K = len(rows)
         ekf_update_stacked(prior[0:2], prior[2:6].reshape(2, 2, K), hq[0:4].reshape(2, 2, K),
                            hq[4:8].reshape(2, 2, K), dz, out=post)
-        ps.counters.reshape(-1)[f] += 2
+        self.policy.observed(ps.counters, f, unique=True)
         if self._record:
             self._recorded.append({"pose": ps.poses[rows], "prior_mean": prior[0:2].T.copy(),
                                    "prior_cov": prior[2:6].T.reshape(-1, 2, 2).copy(),
@@ -298,7 +299,7 @@ class FastSLAM(Estimator):
         ps.set_entries(f, e)
         lid = self._obs_seen + obs
         self._created += len(rows)
-        ps.counters.reshape(-1)[f] = 1
+        ps.counters.reshape(-1)[f] = self.policy.START
         ps.active.reshape(-1)[f] = True
         ps.ids.reshape(-1)[f] = lid
         ps.log_weights[rows] += self._log_min_lik
@@ -309,10 +310,10 @@ class FastSLAM(Estimator):
         ps = self.ps
         P, n = ps.num_particles, len(z)
         self._obs_seen += n
-        if self.params.existence_counters and ps.used:
+        if self.policy.enabled and ps.used:
             U = ps.used
             active = ps.active[:, :U]
-            gone = active & (ps.counters[:, :U] < 0)
+            gone = active & self.policy.removed(ps.counters[:, :U])
             if gone.any():  # most steps remove nothing
                 active &= ~gone
                 ps.ids[:, :U][gone] = -1

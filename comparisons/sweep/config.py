@@ -6,8 +6,8 @@ Schema (every key is checked; an unknown key or a bad value is a ConfigError nam
     name = "association_robustness"   # required; a results folder holds one sweep name
     seeds = 3                         # n (seeds 0 .. n-1) or an explicit list of ints
     estimators = ["deadreckoning", "fastslam", "ekf", "gtsam"]
-    particles = [10, 25, 100]         # FastSLAM particle counts, each its own line (default: the
-                                      # run config's particles, else SlamParams' default)
+    particles = [10, 25, 100]         # particle counts, each its own line (default: the count
+                                      # each particle estimator's run configuration gives it)
     config = "run.toml"               # optional run configuration (comparisons/config.py),
                                       # relative to this file: noise constants, association...
     oracle = false                    # true: every estimator gets the true associations
@@ -70,7 +70,7 @@ from typing import Any
 from comparisons.config import PERTURB_KEYS, RunConfig, load_config
 from comparisons.errors import ConfigError
 from comparisons.harness import DEFAULT_ESTIMATORS, SCENARIO_PREFIX
-from estimators import uses_particles
+from estimators import params_class, uses_particles
 
 SWEEP_KEYS = ("name", "seeds", "estimators", "particles", "config", "oracle", "diverged_ate",
               "grid", "logs")
@@ -300,8 +300,9 @@ def parse_sweep(data: dict[str, Any], source: str = "<sweep>",
                              sw.get("estimators", list(DEFAULT_ESTIMATORS)))
 
     run_config = _run_config(source, "sweep.config", sw, base_dir) or RunConfig()
-    default_particles = run_config.params.get("particles", 25)
-    particles = _int_list(source, "sweep.particles", sw.get("particles", [default_particles]), 1)
+    # Without a list, each particle estimator runs at the count its run configuration gives it.
+    particles = (_int_list(source, "sweep.particles", sw["particles"], 1)
+                 if "particles" in sw else ())
 
     oracle = sw.get("oracle", False)
     if not isinstance(oracle, bool):
@@ -436,6 +437,12 @@ def trial_params(sweep: SweepConfig, log: LogSpec, estimator: str, particles: in
     return params
 
 
+def effective_particles(run_config: RunConfig, estimator: str) -> int:
+    """The particle count a run configuration gives a particle estimator."""
+    own = run_config.estimators.get(estimator, {})
+    return int(own.get("particles", params_class(estimator).model_fields["particles"].default))
+
+
 def expand_trials(sweep: SweepConfig) -> list[Trial]:
     """Every trial of the sweep, in a fixed order (log, grid cell, seed, estimator line)."""
     trials: list[Trial] = []
@@ -444,8 +451,10 @@ def expand_trials(sweep: SweepConfig) -> list[Trial]:
         for cell in log.cells:
             for seed in log.seeds:
                 for estimator in log.estimators:
-                    counts = (sweep.particles if uses_particles(estimator)
-                              else (None,))
+                    counts: tuple[int | None, ...] = (None,)
+                    if uses_particles(estimator):
+                        counts = sweep.particles or (effective_particles(
+                            log.run_config or sweep.run_config, estimator),)
                     for p in counts:
                         params = trial_params(sweep, log, estimator, p, cell, seed)
                         tid = trial_id(params)

@@ -1,0 +1,107 @@
+"""The pipeline and its layers: one path from inputs to metrics for run, sweep and the Python
+API; the estimator packages never import the harness."""
+
+from __future__ import annotations
+
+import ast
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from comparisons.cli import main as cli_main
+
+ROOT = Path(__file__).resolve().parents[1]
+TIMING = {"runtime_s", "ms_per_step", "finish_s"}
+
+
+def test_estimator_packages_import_nothing_of_comparisons():
+    code = ("import pkgutil, importlib, sys, estimators, fastslam\n"
+            "for pkg in (estimators, fastslam):\n"
+            "    for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + '.'):\n"
+            "        importlib.import_module(m.name)\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'comparisons'))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=ROOT, timeout=120, check=True).stdout
+    assert out.strip() == "[]"
+
+
+CONCRETE = {"estimators.deadreckoning", "estimators.ekf_slam", "estimators.gtsam_smoother",
+            "fastslam.estimator", "fastslam.particles", "fastslam.landmark_ekf"}
+
+
+def _imports(path: Path) -> set[str]:
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+        elif isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+    return names
+
+
+def test_harness_reaches_concrete_estimators_only_through_the_registry():
+    for path in (ROOT / "comparisons").rglob("*.py"):
+        bad = _imports(path) & CONCRETE
+        assert not bad, f"{path.relative_to(ROOT)} imports {bad}"
+
+
+def test_metrics_import_the_trace_type_not_the_runner():
+    for path in (ROOT / "comparisons" / "metrics").rglob("*.py"):
+        assert "comparisons.runner" not in _imports(path)
+        assert "comparisons.harness" not in _imports(path)
+
+
+def _metrics(path: Path) -> dict:
+    data = json.loads(path.read_text())["estimators"]
+    return {n: {k: v for k, v in m.items() if k not in TIMING} for n, m in data.items()}
+
+
+def test_sweep_trial_and_run_give_identical_metrics(tmp_path):
+    """A sweep trial is a run configuration plus a seed: the same cell run with
+    ``slam-compare run`` gives the same numbers."""
+    from comparisons.sweep.config import parse_sweep
+    from comparisons.sweep.trial import job_of, run_trial
+
+    cfg = tmp_path / "run.toml"
+    cfg.write_text("[params]\nassociation = 'mahalanobis'\n[estimators.fastslam]\nparticles = 8\n")
+    sweep = parse_sweep({"sweep": {"name": "t", "seeds": [2], "estimators": ["fastslam", "ekf"],
+                                   "config": "run.toml", "grid": {"clutter_rate": [1.0]},
+                                   "logs": [{"scenario": "arena"}]}},
+                        source=str(tmp_path / "s.toml"), base_dir=tmp_path)
+    records = {}
+    for trial in sweep.trials():
+        rec = run_trial(job_of(trial, cwd=tmp_path))
+        assert rec["status"] == "ok", rec["error"]
+        records[rec["estimator"]] = {k: v for k, v in rec["metrics"].items() if k not in TIMING}
+    assert set(records) == {"fastslam", "ekf"}
+    out = tmp_path / "run"
+    assert cli_main(["run", "--scenario", "arena", "--scenario-seed", "2", "--seed", "2",
+                     "--estimators", "fastslam,ekf", "--clutter", "1", "--config", str(cfg),
+                     "--no-report", "--out", str(out)]) == 0
+    assert _metrics(out / "metrics.json") == records
+
+
+def test_python_api_as_in_the_readme(tmp_path):
+    from comparisons import compare
+
+    result = compare("arena", estimators=["deadreckoning", "ekf"], seed=0)
+    table = result.table()
+    assert list(table.index) == ["deadreckoning", "ekf"]
+    assert table.loc["ekf", "ate_rmse"] < table.loc["deadreckoning", "ate_rmse"]
+    assert result.traces["ekf"].poses.shape == (result.log.num_steps, 3)
+    result.write(tmp_path / "out", report=False)
+    assert _metrics(tmp_path / "out" / "metrics.json")["ekf"]["ate_rmse"] == pytest.approx(
+        table.loc["ekf", "ate_rmse"])
+
+
+def test_python_api_checks_its_configuration():
+    from comparisons import compare
+    from comparisons.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="estimators.gtsam.robust_kernel"):
+        compare("arena", estimators=["gtsam"], config={"estimators": {"gtsam": {"robust_kernel": -1}}})
+    with pytest.raises(ConfigError, match="unknown estimator"):
+        compare("arena", estimators=["magic"])
