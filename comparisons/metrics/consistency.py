@@ -20,16 +20,47 @@ def pose_nees(poses: np.ndarray, covs: np.ndarray, truth_xy: np.ndarray,
     """Per-step NEES (T,), NaN where the truth or a positive-definite covariance is missing."""
     err = np.concatenate([poses[:, :2] - truth_xy,
                           wrap_angle(poses[:, 2] - truth_heading)[:, None]], axis=1)
-    out = np.full(len(poses), np.nan)
-    ok = np.all(np.isfinite(err), axis=1)
-    for k in np.flatnonzero(ok):
-        try:
-            L = np.linalg.cholesky(covs[k])
-        except np.linalg.LinAlgError:
-            continue
-        y = np.linalg.solve(L, err[k])
-        out[k] = float(y @ y)
-    return out
+    return normalised_error_squared(err, covs)
+
+
+def normalised_error_squared(errors: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    """epsilon = e^T P^-1 e for errors e (..., d) and covariances P (..., d, d); (...).
+
+    The one definition of NEES (e a state error) and NIS (e an innovation, P its covariance S).
+    Solved with the Cholesky factor, P = L L^T and epsilon = |y|^2 with L y = e, never by forming
+    P^-1. NaN where e is not finite or P is not symmetric positive definite (singular,
+    indefinite or non-finite): such a covariance claims a certainty no error can be measured
+    against. P is symmetrised, (P + P^T) / 2, against round-off. Inputs broadcast.
+    """
+    e = np.asarray(errors, dtype=float)
+    P = np.asarray(covs, dtype=float)
+    d = e.shape[-1]
+    if P.shape[-2:] != (d, d):
+        raise ValueError(f"covariances must be (..., {d}, {d}) for errors (..., {d}), got {P.shape}")
+    shape = np.broadcast_shapes(e.shape[:-1], P.shape[:-2])
+    e = np.broadcast_to(e, (*shape, d)).reshape(-1, d)
+    P = np.broadcast_to(P, (*shape, d, d)).reshape(-1, d, d)
+    P = 0.5 * (P + np.swapaxes(P, -1, -2))
+    out = np.full(len(e), np.nan)
+    ok = np.flatnonzero(np.all(np.isfinite(e), axis=1) & np.all(np.isfinite(P), axis=(1, 2)))
+    try:
+        L = np.linalg.cholesky(P[ok])
+        good = ok
+    except np.linalg.LinAlgError:
+        # numpy refuses the whole batch when one matrix is not positive definite: find which
+        good = []
+        for i in ok:
+            try:
+                np.linalg.cholesky(P[i])
+            except np.linalg.LinAlgError:
+                continue
+            good.append(i)
+        good = np.asarray(good, dtype=int)
+        L = np.linalg.cholesky(P[good]) if len(good) else np.zeros((0, d, d))
+    if len(good):
+        y = np.linalg.solve(L, e[good][..., None])[..., 0]
+        out[good] = np.sum(y * y, axis=-1)
+    return out.reshape(shape)
 
 
 def chi2_mean_bounds(dof: int, count: int, probability: float = 0.95) -> tuple[float, float]:
