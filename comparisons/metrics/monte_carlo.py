@@ -3,7 +3,8 @@
 Bar-Shalom, Li, Kirubarajan (2001), "Estimation with Applications to Tracking and Navigation",
 sec. 5.4; Bailey, Nieto, Guivant, Stevens, Nebot (2006), "Consistency of the EKF-SLAM algorithm".
 
-One definition of the normalised squared error of a d-vector e with covariance P (d, d)::
+One definition of the normalised squared error of a d-vector e with covariance P (d, d)
+(``normalised_error_squared`` in consistency.py)::
 
     epsilon = e^T P^-1 e
 
@@ -202,7 +203,8 @@ def particle_pose_moments(poses: np.ndarray, log_weights: np.ndarray
         mu_xy = sum_i w_i (x_i, y_i),  mu_theta = atan2(sum_i w_i sin theta_i, sum_i w_i cos theta_i)
         Sigma = sum_i w_i d_i d_i^T,   d_i = (x_i - mu_x, y_i - mu_y, wrap(theta_i - mu_theta))
 
-    (the particle set's own moments, without a small-sample correction).
+    (the particle set's own moments, without a small-sample correction). Identical particles
+    give a singular covariance (NEES NaN: outside); a set whose weights are all zero, NaN.
     """
     poses = np.asarray(poses, dtype=float)
     log_w = np.asarray(log_weights, dtype=float)
