@@ -55,10 +55,11 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(ROOT))
 
-from comparisons.config import RunConfig, load_config  # noqa: E402
+from comparisons.config import RunConfig, load_config, parse_config  # noqa: E402
 from comparisons.harness import compare  # noqa: E402
 from comparisons.logs import read_log  # noqa: E402
 from comparisons.metrics.association import majority_labels, primary_estimates  # noqa: E402
+from estimators import EstimatorParams  # noqa: E402
 
 DEFAULT_LOG = ROOT.parent / "shared" / "data" / "mrclam_dataset6"
 RECOMMENDED = ROOT / "data" / "configs" / "mrclam.toml"
@@ -98,9 +99,13 @@ class Experiment:
             motion = {"k_turn": m.k_turn * self.motion_scale,
                       "k_yaw_per_travel": m.k_yaw_per_travel * self.motion_scale,
                       "s_theta": m.s_theta * self.motion_scale}
-        return RunConfig(params=dict(self.params), sensor=dict(SENSORS[self.sensor]),
-                         motion=motion, metrics={"map_gate": MAP_GATE},
-                         source=f"study:{self.label}")
+        common = set(EstimatorParams.config_fields())
+        shared = {k: v for k, v in self.params.items() if k in common}
+        own = {k: v for k, v in self.params.items() if k not in common}
+        return parse_config({"params": shared, "sensor": dict(SENSORS[self.sensor]),
+                             "motion": motion, "metrics": {"map_gate": MAP_GATE},
+                             "estimators": {self.estimator: own} if own else {}},
+                            f"study:{self.label}")
 
     def seeds(self) -> tuple[int, ...]:
         return SEEDS if self.estimator == "fastslam" else SEEDS[:1]

@@ -101,7 +101,7 @@ def test_python_api_checks_its_configuration():
     from comparisons import compare
     from comparisons.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="estimators.gtsam.robust_kernel"):
+    with pytest.raises(ConfigError, match=r"estimators\.gtsam\.robust_kernel"):
         compare("arena", estimators=["gtsam"], config={"estimators": {"gtsam": {"robust_kernel": -1}}})
     with pytest.raises(ConfigError, match="unknown estimator"):
         compare("arena", estimators=["magic"])

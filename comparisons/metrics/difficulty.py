@@ -46,7 +46,7 @@ from estimators.models import (
     mahalanobis_squared,
     measurement_residual,
 )
-from estimators.params import SlamParams
+from estimators.params import EstimatorParams
 
 _BLOCK = 4096  # observations per block: bounds the (block, L, 2) arrays on large maps
 
@@ -179,13 +179,13 @@ def log_association_ceiling(log: Log, gate_probability: float = 0.99,
     """:func:`association_ceiling` of a log with true poses, landmarks and associations, with
     the log's sensor.
 
-    min_likelihood: default the one the estimators get from this log (SlamParams.from_log: the
+    min_likelihood: default the one the estimators get from this log (EstimatorParams.from_log: the
     log's own, else the density of N(0, Q) on its 99 % contour).
     """
     if log.landmarks is None or log.landmark_ids is None or log.truth_ids is None:
         raise ValueError(f"log {log.name!r} has no true landmarks or associations")
     if min_likelihood is None:
-        min_likelihood = SlamParams.from_log(log).min_likelihood
+        min_likelihood = EstimatorParams.from_log(log).min_likelihood
     poses = true_centre_poses(log)[log.obs_step]
     return association_ceiling(poses, log.landmarks, log.landmark_ids, log.obs_z, log.truth_ids,
                                log.sensor, min_likelihood, gate_probability)
