@@ -40,6 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        from .commands.options import check_options
+
+        check_options(args)
         return int(args._main(args) or 0)
     except InputError as exc:
         print(f"slam-compare: error: {exc}", file=sys.stderr)

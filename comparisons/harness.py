@@ -29,7 +29,7 @@ from .errors import ConfigError
 from .logs.log import Log
 from .metrics.evaluate import evaluate
 from .runner import run_estimator
-from .trace import Trace
+from .trace import Trace, failure_status
 
 DEFAULT_ESTIMATORS = ("deadreckoning", "fastslam", "ekf", "gtsam")
 DEFAULT_SCENARIO = "arena"
@@ -138,6 +138,12 @@ class Comparison:
     config: RunConfig = field(default_factory=RunConfig)
     seed: int = 0
 
+    @property
+    def failures(self) -> dict[str, str]:
+        """The estimators that failed, with their status line."""
+        return {n: m["status"] for n, m in self.metrics.items()
+                if str(m.get("status", "")).startswith("failed")}
+
     def table(self) -> Any:
         """The metrics as a pandas DataFrame, one row per estimator (index: its name)."""
         import pandas as pd
@@ -194,8 +200,21 @@ def compare(log: Log | str | Path | LogSpec, estimators: list[str] | None = None
             if bar is not None:
                 bar.close()
         traces[name] = trace
-        metrics[name] = evaluate(log, trace, gate=cfg.metrics.get("map_gate"))
+        metrics[name] = score(log, trace, cfg.metrics.get("map_gate"))
     return Comparison(log, built, traces, metrics, cfg, seed)
+
+
+def score(log: Log, trace: Trace, gate: float | None = None) -> dict[str, Any]:
+    """The metrics of one trace; a failed estimator gets its status and timings only, and a
+    metric that cannot be computed marks the run failed instead of ending the comparison."""
+    timings = {"runtime_s": trace.runtime_s, "ms_per_step": trace.ms_per_step,
+               "finish_s": trace.finish_seconds}
+    if trace.failed:
+        return {"status": trace.final.status, **timings}
+    try:
+        return evaluate(log, trace, gate=gate)
+    except Exception as exc:  # a metric's bug must not cost the other estimators' results
+        return {"status": failure_status("in the metrics", exc), **timings}
 
 
 def _as_config(config: RunConfig | str | Path | dict | None) -> RunConfig:

@@ -26,7 +26,9 @@ def write_run(out: Path, result: Any, *, report: bool = True, validation: dict |
     """Write ``result`` (a Comparison) into ``out``; ``source`` (log, scenario, scenario_seed,
     oracle) goes into ``config.json``. Returns ``out``."""
     log = result.log
-    for name, trace in result.traces.items():
+    # A failed estimator is in metrics.json with its status; it has no trajectory to plot.
+    traces = {n: t for n, t in result.traces.items() if n not in result.failures}
+    for name, trace in traces.items():
         write_trajectories(out, log, name, trace.final.trajectory, trace.poses)
     write_ground_truth(out, log)
     config = run_config(result, command or [], **source)
@@ -36,5 +38,5 @@ def write_run(out: Path, result: Any, *, report: bool = True, validation: dict |
     if report:
         from .report import write_report
 
-        write_report(out, log, result.traces, metrics, config, validation=validation)
+        write_report(out, log, traces, metrics, config, validation=validation)
     return out

@@ -13,6 +13,14 @@ import numpy as np
 from estimators import FinalEstimate
 
 MAX_RECORDED_SAMPLES = 100
+# The status of an estimator that raised or produced a non-finite estimate: "failed: <one line>".
+FAILED = "failed"
+
+
+def failure_status(where: str, error: BaseException | str) -> str:
+    """``failed: <where>: <the error on one line>``, as recorded in ``metrics.json``."""
+    text = error if isinstance(error, str) else f"{type(error).__name__}: {error}"
+    return f"{FAILED}: {where}: {' '.join(str(text).split())[:300]}"
 
 
 @dataclass
@@ -49,6 +57,11 @@ class Trace:
     maps: list[MapSnapshot] | None = None
     samples: list[np.ndarray | None] | None = None
     info: dict = field(default_factory=dict)
+
+    @property
+    def failed(self) -> bool:
+        """Whether the estimator failed (raised, or produced a non-finite estimate)."""
+        return self.final.status.startswith(FAILED)
 
     @property
     def runtime_s(self) -> float:

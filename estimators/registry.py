@@ -42,7 +42,8 @@ REGISTRY: dict[str, Entry] = {
     "gtsam": Entry("estimators.gtsam_smoother:GtsamSmoother", GtsamParams,
                    "GTSAM smoother: iSAM2 online, batch at the end"),
 }
-ESTIMATORS: tuple[str, ...] = tuple(REGISTRY)
+# The names, in comparison order (the registry itself: ``name in ESTIMATORS`` and iteration).
+ESTIMATORS = REGISTRY
 
 
 def _entry(name: str) -> Entry:

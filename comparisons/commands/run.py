@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 from comparisons.logs import FORMATS, Log
 
@@ -35,35 +35,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-report", action="store_true", help="skip plots and report.html")
     p.add_argument("--no-validate", action="store_true",
                    help="skip the landmark-EKF validation against filterpy shown in the report")
-
-
-# The numeric options and the schema type that checks each (one rule with the config files).
-def option_types() -> dict[str, Any]:
-    from comparisons.perturb import PerturbSettings
-    from estimators import FastSLAMParams
-    from estimators.fields import Seed
-
-    perturb = PerturbSettings.model_fields
-    return {"seed": Seed, "scenario_seed": Seed, "robot": Seed,
-            "particles": FastSLAMParams.model_fields["particles"],
-            "clutter": perturb["clutter_rate"],
-            "detection_probability": perturb["detection_probability"],
-            "noise_scale": perturb["noise_scale"]}
-
-
-def check_options(args: argparse.Namespace) -> None:
-    """Every numeric option against its schema type: one line naming the option, exit 2."""
-    from pydantic.fields import FieldInfo
-
-    from comparisons.schema import check_value
-
-    for name, kind in option_types().items():
-        value = getattr(args, name, None)
-        if value is None:
-            continue
-        if isinstance(kind, FieldInfo):
-            kind = Annotated[kind.annotation, *kind.metadata]
-        check_value(kind, value, "command line", "--" + name.replace("_", "-"))
 
 
 def log_spec(args: argparse.Namespace, cfg_perturb: dict) -> Any:
@@ -102,7 +73,6 @@ def main(args: argparse.Namespace) -> int:
     from comparisons.harness import build_log, compare, parse_estimators
     from comparisons.run_output import write_run
 
-    check_options(args)
     cfg = load_config(args.config)
     estimators = parse_estimators(args.estimators)
     log = build_log(log_spec(args, cfg.perturb), args.seed)
@@ -122,7 +92,10 @@ def main(args: argparse.Namespace) -> int:
     print(f"wrote {out / 'metrics.json'}")
     if not args.no_report:
         print(f"wrote {out / 'report.html'}")
-    return 0
+    for name, status in result.failures.items():
+        print(f"slam-compare: {name} {status}", file=sys.stderr)
+    # Exit 0 when at least one estimator finished: the others' results are there to read.
+    return 1 if len(result.failures) == len(result.metrics) else 0
 
 
 def landmark_ekf_validation(log: Log, args: argparse.Namespace) -> dict:

@@ -107,6 +107,9 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
         result = compare(log, [name], cfg, int(params["seed"]), oracle=bool(params.get("oracle")),
                          progress=False, particles=params.get("particles"))
         record["metrics"] = _finite(result.metrics[name])
+        if name in result.failures:
+            record["status"] = "failed"
+            record["error"] = result.failures[name]
         record["extras"] = extras_summary(result.traces[name].extras)
     except Exception as exc:  # a failing trial is a result, not the end of the sweep
         record["status"] = "failed"

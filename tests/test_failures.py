@@ -1,0 +1,83 @@
+"""An estimator that fails is recorded as failed; the other estimators go on."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from comparisons.cli import main
+from comparisons.harness import compare
+from estimators import REGISTRY, DeadReckoningParams
+from estimators.deadreckoning import DeadReckoning
+from estimators.registry import Entry
+
+
+class Exploding(DeadReckoning):
+    """Dead reckoning that raises at step 5."""
+
+    def predict(self, control: np.ndarray) -> None:
+        self.steps = getattr(self, "steps", 0) + 1
+        if self.steps > 5:
+            raise RuntimeError("boom\non two lines")
+        super().predict(control)
+
+
+class Diverging(DeadReckoning):
+    """Dead reckoning whose estimate turns NaN at step 3."""
+
+    def predict(self, control: np.ndarray) -> None:
+        super().predict(control)
+        self.steps = getattr(self, "steps", 0) + 1
+        if self.steps > 3:
+            self.pose = self.pose * np.nan
+
+
+@pytest.fixture
+def broken(monkeypatch):
+    monkeypatch.setitem(REGISTRY, "exploding",
+                        Entry(f"{__name__}:Exploding", DeadReckoningParams, "test"))
+    monkeypatch.setitem(REGISTRY, "diverging",
+                        Entry(f"{__name__}:Diverging", DeadReckoningParams, "test"))
+
+
+def test_failing_estimators_are_recorded_and_the_others_go_on(broken):
+    result = compare("arena", estimators=["exploding", "deadreckoning", "diverging"], seed=0)
+    assert result.failures == {
+        "exploding": "failed: at step 5: RuntimeError: boom on two lines",
+        "diverging": "failed: at step 3: FloatingPointError: non-finite pose estimate"}
+    ok = result.metrics["deadreckoning"]
+    assert ok["status"] == "ok" and ok["ate_rmse"] > 0
+    assert set(result.metrics["exploding"]) == {"status", "runtime_s", "ms_per_step", "finish_s"}
+
+
+def test_cli_records_a_failed_smoother_and_exits_0(tmp_path, capsys):
+    """The case of the issue: GTSAM under a 10^5 noise scale (an IndexError inside it)."""
+    out = tmp_path / "o"
+    code = main(["run", "--estimators", "deadreckoning,gtsam", "--noise-scale", "100000",
+                 "--out", str(out)])
+    assert code == 0
+    metrics = json.loads((out / "metrics.json").read_text())["estimators"]
+    assert metrics["gtsam"]["status"].startswith("failed: ")
+    assert metrics["deadreckoning"]["ate_rmse"] is not None
+    assert "gtsam failed: " in capsys.readouterr().err
+    report = (out / "report.html").read_text()
+    assert "failed: " in report
+
+
+def test_cli_exits_1_when_every_estimator_failed(tmp_path, broken):
+    assert main(["run", "--estimators", "exploding", "--no-report",
+                 "--out", str(tmp_path / "o")]) == 1
+
+
+def test_sweep_trial_records_the_failure(broken, tmp_path):
+    from comparisons.sweep.config import parse_sweep
+    from comparisons.sweep.trial import job_of, run_trial
+
+    sweep = parse_sweep({"sweep": {"name": "f", "seeds": 1, "estimators": ["exploding"],
+                                   "logs": [{"scenario": "arena"}]}}, source="s.toml",
+                        base_dir=tmp_path)
+    (trial,) = sweep.trials()
+    rec = run_trial(job_of(trial, cwd=tmp_path))
+    assert rec["status"] == "failed" and rec["error"].startswith("failed: at step 5")
