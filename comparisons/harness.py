@@ -28,6 +28,7 @@ from .config import RunConfig, build_params
 from .errors import ConfigError
 from .logs.log import Log
 from .metrics.evaluate import evaluate
+from .resources import check_memory
 from .runner import run_estimator
 from .trace import Trace, failure_status
 
@@ -183,6 +184,7 @@ def compare(log: Log | str | Path | LogSpec, estimators: list[str] | None = None
     if progress is None:
         progress = sys.stderr.isatty()
     built = {name: build_params(log, cfg, name, **params) for name in names}
+    check_memory(log, built)
     traces: dict[str, Trace] = {}
     metrics: dict[str, dict[str, Any]] = {}
     for name in names:

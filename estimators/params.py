@@ -105,6 +105,15 @@ class EstimatorParams(BaseModel):
                   "start_cov": np.asarray(start_cov, dtype=float), "min_likelihood": min_lik}
         return cls.model_validate({**values, **overrides})
 
+    def memory_bytes(self, steps: int, observations: int, landmarks: int) -> int:
+        """A generous estimate of the memory the estimator needs on a log of ``steps`` steps,
+        ``observations`` observations and about ``landmarks`` landmarks (what it stores per
+        step, per observation and per landmark). Checked before a run starts."""
+        # a pose and its covariance per step, a few numbers per observation, and a dense
+        # covariance over the whole map (the EKF's), whichever estimator this is
+        state = 3 + 2 * landmarks
+        return 8 * (12 * steps + 8 * observations + state * state)
+
     def replace(self, **overrides: Any) -> EstimatorParams:
         """A copy with ``overrides``, validated like any input (unknown names are errors)."""
         return type(self).model_validate({**self.__dict__, **overrides})
@@ -148,6 +157,14 @@ class FastSLAMParams(EstimatorParams):
     resample_threshold: Probability = Field(default=1.0, description="N_eff / P threshold")
     initial_capacity: Count = Field(default=8, le=100_000, description="landmark slots at start")
     record_updates: bool = Field(default=False, description="keep every landmark EKF update")
+
+    def memory_bytes(self, steps: int, observations: int, landmarks: int) -> int:
+        # Per particle: ~25 numbers per landmark slot (mean, covariance, counters, ids and the
+        # step cache's planes), with slots doubling as the map grows; per step its pose and
+        # ancestor (the ancestry history); per observation its chosen landmark.
+        slots = 2 * max(self.initial_capacity, landmarks)
+        per_particle = 8 * (25 * slots + 4 * steps) + 4 * observations
+        return self.particles * per_particle + super().memory_bytes(steps, observations, 0)
 
 
 class GtsamParams(EstimatorParams):
