@@ -15,67 +15,51 @@ from typing import Any, TypeVar
 
 from pydantic import BaseModel, TypeAdapter, ValidationError
 
+from estimators.fields import AT_KEY, UNKNOWN_KEY, describe
+
 from .errors import ConfigError
 
 M = TypeVar("M", bound=BaseModel)
+__all__ = ["as_config_error", "check", "check_value", "describe", "dotted", "known_keys",
+           "read_toml", "replaced"]
 
 
-def _plain(value: Any) -> str:
-    if isinstance(value, float):
-        return repr(float(value))
-    if isinstance(value, dict):
-        return "a table"
-    return repr(value)
-
-
-def describe(error: dict[str, Any]) -> str:
-    """A short sentence for one of pydantic's error entries."""
-    kind, ctx, value = error["type"], error.get("ctx") or {}, error.get("input")
-    got = f", got {_plain(value)}"
-    bounds = {"greater_than": ("> ", "gt"), "greater_than_equal": (">= ", "ge"),
-              "less_than": ("< ", "lt"), "less_than_equal": ("<= ", "le")}
-    if kind in bounds:
-        word, key = bounds[kind]
-        return f"must be {word}{ctx[key]}{got}"
-    if kind == "extra_forbidden":
-        return "unknown key"
-    if kind == "missing":
-        return "required key is missing"
-    if kind == "literal_error":
-        return f"must be one of {ctx.get('expected')}{got}"
-    if kind in ("float_type", "float_parsing", "int_type", "int_parsing", "int_from_float"):
-        what = "an integer" if kind.startswith("int") else "a number"
-        return f"expected {what}{got}"
-    if kind in ("bool_type", "bool_parsing"):
-        return f"expected true or false{got}"
-    if kind in ("string_type",):
-        return f"expected a string{got}"
-    if kind in ("dict_type", "model_type", "model_attributes_type", "dataclass_type"):
-        return f"must be a table{got}"
-    if kind in ("list_type", "tuple_type"):
-        return f"must be a list{got}"
-    if kind == "finite_number":
-        return f"must be finite{got}"
-    message = str(error.get("msg", kind))
-    for prefix in ("Value error, ", "Assertion failed, "):
-        if message.startswith(prefix):
-            message = message[len(prefix):]
-    return message
+def location(error: dict[str, Any]) -> tuple[Any, ...]:
+    """An error's location, including the key a validator of the enclosing object named."""
+    loc = tuple(error["loc"])
+    if error["type"] == AT_KEY:
+        loc += tuple((error.get("ctx") or {}).get("at", ()))
+    return loc
 
 
 def dotted(loc: Sequence[Any], prefix: Sequence[str] = ()) -> str:
-    parts = [*prefix, *(str(p) for p in loc if not str(p).startswith("function-"))]
-    return ".".join(parts) if parts else "<top>"
+    """``a.b[2].c`` for pydantic's location ("a", "b", 2, "c"), after ``prefix``."""
+    text = ".".join(str(p) for p in prefix)
+    for part in loc:
+        if str(part).startswith("function-"):
+            continue
+        if isinstance(part, int):
+            text += f"[{part}]"
+        else:
+            text += f".{part}" if text else str(part)
+    return text or "<top>"
+
+
+def first_error(exc: ValidationError) -> dict[str, Any]:
+    """The error to report: an unknown key first (a misspelt key usually explains the other
+    problems, such as a required key that then seems missing), else the first in field order."""
+    errors = exc.errors()
+    return next((e for e in errors if e["type"] in UNKNOWN_KEY), errors[0])
 
 
 def as_config_error(exc: ValidationError, source: str | Path, prefix: Sequence[str] = (),
                     known: Sequence[str] | None = None) -> ConfigError:
     """The first problem of a validation error as the project's one-line error."""
-    error = exc.errors()[0]
+    error = first_error(exc)
     message = describe(error)
-    if error["type"] == "extra_forbidden" and known:
+    if error["type"] in UNKNOWN_KEY and known:
         message += f"; known: {', '.join(known)}"
-    return ConfigError(source, dotted(error["loc"], prefix), message)
+    return ConfigError(source, dotted(location(error), prefix), message)
 
 
 def check(model: type[M], data: Any, source: str | Path, prefix: Sequence[str] = ()) -> M:
@@ -85,8 +69,9 @@ def check(model: type[M], data: Any, source: str | Path, prefix: Sequence[str] =
         return model.model_validate(data)
     except ValidationError as exc:
         known = None
-        if exc.errors()[0]["type"] == "extra_forbidden":
-            known = known_keys(model, exc.errors()[0]["loc"][:-1])
+        error = first_error(exc)
+        if error["type"] in UNKNOWN_KEY:
+            known = known_keys(model, error["loc"][:-1])
         raise as_config_error(exc, source, prefix, known) from None
 
 
@@ -95,18 +80,43 @@ def check_value(kind: Any, value: Any, source: str, key: str) -> Any:
     try:
         return TypeAdapter(kind).validate_python(value)
     except ValidationError as exc:
-        raise ConfigError(source, key, describe(exc.errors()[0])) from None
+        error = first_error(exc)
+        raise ConfigError(source, dotted(location(error), [key]), describe(error)) from None
+
+
+def replaced(obj: Any, changes: dict[str, Any], source: str | Path, prefix: Sequence[str] = ()
+             ) -> Any:
+    """``dataclasses.replace(obj, **changes)`` for a validating dataclass (the sensor, a motion
+    model), a bad or unknown value a ConfigError naming ``source`` and ``prefix.key``."""
+    import dataclasses
+
+    known = [f.name for f in dataclasses.fields(obj)]
+    unknown = [k for k in changes if k not in known]
+    if unknown:
+        raise ConfigError(source, dotted([unknown[0]], prefix),
+                          f"unknown key; known: {', '.join(known)}")
+    try:
+        return dataclasses.replace(obj, **changes)
+    except ValidationError as exc:
+        raise as_config_error(exc, source, prefix) from None
+
+
+def _fields_of(kind: Any) -> dict[str, Any] | None:
+    fields = getattr(kind, "model_fields", None)
+    if fields is None:
+        fields = getattr(kind, "__pydantic_fields__", None)  # a pydantic dataclass
+    return fields
 
 
 def known_keys(model: type[BaseModel], loc: Sequence[Any]) -> list[str] | None:
     """The field names of the (nested) model at ``loc``, for an unknown-key message."""
     current: Any = model
     for part in loc:
-        fields = getattr(current, "model_fields", None)
+        fields = _fields_of(current)
         if fields is None or part not in fields:
             return None
         current = fields[part].annotation
-    fields = getattr(current, "model_fields", None)
+    fields = _fields_of(current)
     return list(fields) if fields else None
 
 

@@ -24,13 +24,15 @@ Two models are provided:
 
 from __future__ import annotations
 
-import dataclasses
-import math
-from dataclasses import asdict, dataclass
-from typing import Any, ClassVar
+from dataclasses import asdict, fields
+from typing import Annotated, Any, ClassVar
 
 import numpy as np
+from pydantic import PlainValidator, TypeAdapter, ValidationError
+from pydantic.dataclasses import dataclass
+from pydantic_core import PydanticKnownError
 
+from ..fields import STRICT_DATACLASS, UNKNOWN_KEY, Length, NonNegative, describe, error_at
 from .angles import wrap_angle
 
 
@@ -89,17 +91,20 @@ class MotionModel:
         return {"model": self.name, **asdict(self)}  # type: ignore[call-overload]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=STRICT_DATACLASS)
 class DifferentialDrive(MotionModel):
     """Differential drive with wheel travel control (l, r).
 
-    wheel_gauge: distance between the wheels (155 mm for the Lego robot).
-    motion_factor a, turn_factor b: control noise factors (0.35 and 0.6 in the lecture).
+    wheel_gauge: distance between the wheels (155 mm for the Lego robot), in (0, 1e9].
+    motion_factor a, turn_factor b: control noise factors (0.35 and 0.6 in the lecture), finite
+        and >= 0.
+
+    Every construction (``dataclasses.replace`` too) validates the constants (pydantic).
     """
 
-    wheel_gauge: float
-    motion_factor: float = 0.35
-    turn_factor: float = 0.6
+    wheel_gauge: Length
+    motion_factor: NonNegative = 0.35
+    turn_factor: NonNegative = 0.6
 
     name: ClassVar[str] = "differential_drive"
     control_dim: ClassVar[int] = 2
@@ -165,20 +170,21 @@ class DifferentialDrive(MotionModel):
         return M
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=STRICT_DATACLASS)
 class OdometryIncrement(MotionModel):
     """Pose-increment odometry: control (dx, dy, dtheta) in the frame of the step's start pose.
 
     The noise constants are standard deviations: ``k_*`` per unit of travel or turn, ``s_*`` a
-    floor per step so that a step without motion still has a positive-definite covariance.
+    floor per step so that a step without motion still has a positive-definite covariance. All
+    are finite and >= 0 (validated at every construction).
     """
 
-    k_along: float = 0.05
-    k_across: float = 0.02
-    k_turn: float = 0.1
-    k_yaw_per_travel: float = 0.05
-    s_xy: float = 1e-3
-    s_theta: float = 1e-3
+    k_along: NonNegative = 0.05
+    k_across: NonNegative = 0.02
+    k_turn: NonNegative = 0.1
+    k_yaw_per_travel: NonNegative = 0.05
+    s_xy: NonNegative = 1e-3
+    s_theta: NonNegative = 1e-3
 
     name: ClassVar[str] = "odometry_increment"
     control_dim: ClassVar[int] = 3
@@ -236,39 +242,45 @@ MOTION_MODELS: dict[str, type[MotionModel]] = {
 }
 
 
-def motion_model_from_dict(spec: dict[str, Any]) -> MotionModel:
-    """Build a motion model from ``{"model": name, **constants}`` (as written by ``to_dict``)."""
-    spec = dict(spec)
-    name = spec.pop("model")
-    if name not in MOTION_MODELS:
-        raise KeyError(f"unknown motion model {name!r}; known: {sorted(MOTION_MODELS)}")
-    return MOTION_MODELS[name](**spec)
+_ADAPTERS = {name: TypeAdapter(cls) for name, cls in MOTION_MODELS.items()}
 
 
-def motion_spec_problem(spec: dict[str, Any]) -> tuple[str, str] | None:
-    """The first problem of a motion-model dict (as ``to_dict`` writes it) as (key, message),
-    keys prefixed "motion.", or None when ``motion_model_from_dict`` can build it. Readers and
-    scenario files raise their own error type with it."""
+def _motion_spec(value: Any) -> MotionModel:
+    """A motion model from itself or from ``{"model": name, **constants}``; a problem is an error
+    located at its key (``model`` or the constant)."""
+    if isinstance(value, MotionModel):
+        return value
+    if not isinstance(value, dict):
+        raise PydanticKnownError("dict_type")
     known_models = ", ".join(sorted(MOTION_MODELS))
-    if "model" not in spec:
-        return "motion.model", f"missing key; one of {known_models}"
-    model = spec["model"]
-    if not isinstance(model, str) or model not in MOTION_MODELS:
-        return "motion.model", f"unknown motion model {model!r}; known: {known_models}"
-    fields = dataclasses.fields(MOTION_MODELS[model])  # type: ignore[arg-type]
-    known = [f.name for f in fields]
-    for key, value in spec.items():
-        if key == "model":
-            continue
-        if key not in known:
-            return f"motion.{key}", f"unknown constant of {model}; known: {', '.join(known)}"
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-            return f"motion.{key}", f"must be a finite number, got {value!r}"
-        if value < 0:
-            return f"motion.{key}", f"must be >= 0, got {value!r}"
-    for f in fields:
-        if f.default is dataclasses.MISSING and f.name not in spec:
-            return f"motion.{f.name}", f"missing constant of {model}"
-    if model == DifferentialDrive.name and spec["wheel_gauge"] <= 0:
-        return "motion.wheel_gauge", f"must be > 0, got {spec['wheel_gauge']!r}"
-    return None
+    if "model" not in value:
+        raise error_at("model", f"required key is missing; one of {known_models}")
+    name = value["model"]
+    if not isinstance(name, str) or name not in MOTION_MODELS:
+        raise error_at("model", f"unknown motion model {name!r}; known: {known_models}")
+    constants = {k: v for k, v in value.items() if k != "model"}
+    try:
+        return _ADAPTERS[name].validate_python(constants)
+    except ValidationError as exc:
+        errors = exc.errors()
+        error = next((e for e in errors if e["type"] in UNKNOWN_KEY), errors[0])
+        reason = describe(error)
+        if error["type"] in UNKNOWN_KEY:
+            known = ", ".join(f.name for f in fields(MOTION_MODELS[name]))  # type: ignore[arg-type]
+            reason = f"unknown constant of {name}; known: {known}"
+        elif error["type"] in ("missing", "missing_argument"):
+            reason = f"missing constant of {name}"
+        raise error_at([str(p) for p in error["loc"]], reason) from None
+
+
+MotionSpec = Annotated[MotionModel, PlainValidator(_motion_spec)]
+"""A schema field holding a motion model, given as one or as the dict ``to_dict`` writes."""
+
+_SPEC = TypeAdapter(MotionSpec)
+
+
+def motion_model_from_dict(spec: dict[str, Any]) -> MotionModel:
+    """Build a motion model from ``{"model": name, **constants}`` (as written by ``to_dict``).
+
+    A bad spec raises a pydantic ``ValidationError`` whose location names the key."""
+    return _SPEC.validate_python(spec)

@@ -3,30 +3,44 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
+from pydantic import model_validator
+from pydantic.dataclasses import dataclass
 
+from ..fields import STRICT_DATACLASS, Angle, Magnitude, MaxRange, Sigma, ordered
 from .angles import wrap_angle
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=STRICT_DATACLASS)
 class RangeBearingSensor:
     """A range-bearing sensor mounted ``offset`` ahead of the robot centre, looking forward.
 
-    sigma_range: range noise standard deviation (log's length unit).
-    sigma_bearing: bearing noise standard deviation (rad).
-    fov_min, fov_max: bearings of the field of view's edges (rad, sensor frame).
-    max_range: largest range the sensor reports (inf when unknown).
+    offset: distance of the sensor ahead of the robot centre (log's length unit, |offset| <= 1e9).
+    sigma_range: range noise standard deviation (log's length unit, in [1e-9, 1e9]).
+    sigma_bearing: bearing noise standard deviation (rad, in [1e-9, 1e9]).
+    fov_min, fov_max: bearings of the field of view's edges (rad, sensor frame),
+        -pi <= fov_min < fov_max <= pi.
+    max_range: largest range the sensor reports (> 0; inf when unknown).
+
+    Every construction (including ``dataclasses.replace``) validates the constants; a bad one is
+    a pydantic ``ValidationError`` located at its field, which ``comparisons.schema`` reports as
+    ``source: sensor.<field>: message``.
     """
 
-    offset: float
-    sigma_range: float
-    sigma_bearing: float
-    fov_min: float = -math.pi
-    fov_max: float = math.pi
-    max_range: float = math.inf
+    offset: Magnitude
+    sigma_range: Sigma
+    sigma_bearing: Sigma
+    fov_min: Angle = -math.pi
+    fov_max: Angle = math.pi
+    max_range: MaxRange = math.inf
+
+    @model_validator(mode="after")
+    def _field_of_view(self) -> RangeBearingSensor:
+        ordered("fov_min", self.fov_min, "fov_max", self.fov_max)
+        return self
 
     @property
     def Q(self) -> np.ndarray:
