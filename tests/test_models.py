@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import numpy as np
 import pytest
 from finite_differences import numeric_jacobian
@@ -11,6 +14,7 @@ from hypothesis import strategies as st
 from estimators.models import (
     DifferentialDrive,
     OdometryIncrement,
+    RangeBearingSensor,
     circular_mean,
     expected_measurement,
     inverse_jacobian_measurement,
@@ -181,17 +185,93 @@ def test_residual_wraps_bearing():
     ({"model": "odometry_increment", "k_along": -0.1}, "motion.k_along"),
     ({"model": "odometry_increment", "k_along": float("nan")}, "motion.k_along"),
 ])
-def test_motion_spec_problem_names_the_key(spec, key):
-    from estimators.models.motion import motion_spec_problem
+def test_motion_spec_names_the_key(spec, key):
+    from comparisons.errors import ConfigError
+    from comparisons.schema import check_value
+    from estimators.models.motion import MotionSpec
 
-    problem = motion_spec_problem(spec)
-    assert problem is not None and problem[0] == key
+    with pytest.raises(ConfigError) as info:
+        check_value(MotionSpec, spec, "f.toml", "motion")
+    assert info.value.key == key
+    assert str(info.value).startswith(f"f.toml: {key}: ")
 
 
 def test_motion_spec_of_a_model_builds():
     from estimators.models import motion_model_from_dict
-    from estimators.models.motion import motion_spec_problem
 
     for model in (DifferentialDrive(155.0), OdometryIncrement()):
-        assert motion_spec_problem(model.to_dict()) is None
         assert motion_model_from_dict(model.to_dict()) == model
+
+
+# ------------------------------------------------------------------ validated constants
+
+SENSOR = {"offset": 30.0, "sigma_range": 200.0, "sigma_bearing": 0.26}
+
+
+@pytest.mark.parametrize("value", [float("nan"), 0.0, 1e-300, 1e300, -1.0, float("inf")])
+@pytest.mark.parametrize("key", ["sigma_range", "sigma_bearing"])
+def test_sensor_sigma_out_of_range_is_rejected(key, value):
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError) as info:
+        RangeBearingSensor(**{**SENSOR, key: value})
+    assert info.value.errors()[0]["loc"] == (key,)
+
+
+@pytest.mark.parametrize(("fov_min", "fov_max"), [(1.0, 0.5), (0.5, 0.5), (-4.0, 1.0),
+                                                  (-1.0, 4.0)])
+def test_sensor_field_of_view_must_be_ordered_within_pi(fov_min, fov_max):
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError):
+        RangeBearingSensor(**SENSOR, fov_min=fov_min, fov_max=fov_max)
+    good = RangeBearingSensor(**SENSOR)
+    with pytest.raises(ValidationError):  # every construction path checks, replace too
+        dataclasses.replace(good, fov_min=fov_min, fov_max=fov_max)
+
+
+def test_inverted_field_of_view_names_fov_min():
+    from comparisons.errors import ConfigError
+    from comparisons.schema import check_value, replaced
+
+    with pytest.raises(ConfigError) as info:
+        check_value(RangeBearingSensor, {**SENSOR, "fov_min": 1.0, "fov_max": -1.0}, "x", "sensor")
+    assert info.value.key == "sensor.fov_min"
+    with pytest.raises(ConfigError) as info:
+        replaced(RangeBearingSensor(**SENSOR), {"sigma_range": 0.0}, "run.toml", ["sensor"])
+    assert str(info.value).startswith("run.toml: sensor.sigma_range: must be >= 1e-09")
+    with pytest.raises(ConfigError) as info:
+        replaced(RangeBearingSensor(**SENSOR), {"sigma": 1.0}, "run.toml", ["sensor"])
+    assert info.value.key == "sensor.sigma"
+
+
+def test_validated_constants_stay_plain_frozen_dataclasses():
+    import pickle
+
+    s = RangeBearingSensor(30, 200, 0.26, max_range=1800)
+    assert s == RangeBearingSensor(30.0, 200.0, 0.26, max_range=1800.0)
+    assert hash(s) == hash(RangeBearingSensor(30.0, 200.0, 0.26, max_range=1800.0))
+    assert type(s.offset) is float and s.max_range == 1800.0
+    assert RangeBearingSensor(**SENSOR).max_range == math.inf
+    assert pickle.loads(pickle.dumps(s)) == s
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.offset = 1.0  # type: ignore[misc]
+    d = DifferentialDrive(155.0)
+    assert dataclasses.replace(d, motion_factor=0.1) == DifferentialDrive(155.0, 0.1)
+    assert {d, DifferentialDrive(155.0)} == {d}
+
+
+@pytest.mark.parametrize(("make", "key"), [
+    (lambda: DifferentialDrive(wheel_gauge=0.0), "wheel_gauge"),
+    (lambda: DifferentialDrive(wheel_gauge=155.0, motion_factor=-0.1), "motion_factor"),
+    (lambda: DifferentialDrive(wheel_gauge=155.0, turn_factor=float("inf")), "turn_factor"),
+    (lambda: OdometryIncrement(s_xy=float("nan")), "s_xy"),
+    (lambda: OdometryIncrement(k_turn=True), "k_turn"),
+    (lambda: OdometryIncrement(k_turn="0.1"), "k_turn"),
+])
+def test_motion_constants_are_checked_on_construction(make, key):
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError) as info:
+        make()
+    assert info.value.errors()[0]["loc"] == (key,)
