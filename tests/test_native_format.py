@@ -182,7 +182,7 @@ def test_extra_field(folder: Path, file: str) -> None:
     ("steps.txt", 3, "inf", "finite"),
     ("steps.txt", 0, "1.5", "not an integer"),
     ("observations.txt", 1, "nan", "finite"),
-    ("observations.txt", 1, "-1.0", "range must be >= 0"),
+    ("observations.txt", 1, "-1.0", r"range must be in \[0, "),
     ("observations.txt", 2, "-inf", "finite"),
     ("observations.txt", 3, "x", "not an integer"),
     ("truth.txt", 1, "inf", "finite or nan"),
@@ -309,7 +309,7 @@ def test_manifest_missing_key(folder: Path) -> None:
     m = folder / "manifest.toml"
     m.write_text("\n".join(line for line in m.read_text().splitlines()
                            if not line.startswith("sigma_bearing")) + "\n")
-    with pytest.raises(ConfigError, match=r"sensor\.sigma_bearing: missing key"):
+    with pytest.raises(ConfigError, match=r"sensor\.sigma_bearing: required key is missing"):
         read_native(folder)
 
 

@@ -21,13 +21,27 @@ import math
 import re
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
+from pydantic import AfterValidator, BaseModel, field_validator, model_validator
 
 from comparisons.errors import ConfigError, LogFormatError
-from estimators.models import MotionModel, RangeBearingSensor, motion_model_from_dict
-from estimators.models.motion import motion_spec_problem
+from comparisons.schema import check
+from estimators.fields import (
+    MAGNITUDE_MAX,
+    STRICT,
+    Count,
+    Flag,
+    FloatArray,
+    Integer,
+    Name,
+    NonNegativeInt,
+    Positive,
+    error_at,
+)
+from estimators.models import RangeBearingSensor
+from estimators.models.motion import MotionSpec
 
 from .log import CLUTTER, UNKNOWN, Log
 from .textio import read_lines, read_text
@@ -179,75 +193,94 @@ def write_native(log: Log, folder: str | Path) -> Path:
 
 # --------------------------------------------------------------------------------------- reading
 
-class _Manifest:
-    """Typed access to the manifest's keys; every problem is a ConfigError naming the key."""
+class Counts(BaseModel):
+    """``[counts]``: the number of rows of each table, checked against the tables."""
 
-    def __init__(self, path: Path, data: dict[str, Any]) -> None:
-        self.path = path
-        self.data = data
-
-    def fail(self, key: str, message: str) -> ConfigError:
-        return ConfigError(self.path, key, message)
-
-    def section(self, name: str, allowed: tuple[str, ...] | None, required: bool) -> dict:
-        if name not in self.data:
-            if required:
-                raise self.fail(name, "missing table")
-            return {}
-        sec = self.data[name]
-        if not isinstance(sec, dict):
-            raise self.fail(name, "must be a table")
-        if allowed is not None:
-            for key in sec:
-                if key not in allowed:
-                    raise self.fail(f"{name}.{key}", f"unknown key; known: {', '.join(allowed)}")
-        return sec
-
-    def get(self, table: dict, prefix: str, key: str, kind: str, default: Any = ...) -> Any:
-        name = f"{prefix}.{key}" if prefix else key
-        if key not in table:
-            if default is ...:
-                raise self.fail(name, "missing key")
-            return default
-        value = table[key]
-        if kind == "str":
-            if not isinstance(value, str) or not value:
-                raise self.fail(name, f"must be a non-empty string, got {value!r}")
-        elif kind == "bool":
-            if not isinstance(value, bool):
-                raise self.fail(name, f"must be true or false, got {value!r}")
-        elif kind == "int":
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise self.fail(name, f"must be an integer, got {value!r}")
-        elif kind == "float":
-            value = self.number(name, value)
-        elif kind == "finite":
-            value = self.number(name, value)
-            if not math.isfinite(value):
-                raise self.fail(name, f"must be finite, got {value!r}")
-        return value
-
-    def number(self, name: str, value: Any) -> float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.fail(name, f"must be a number, got {value!r}")
-        if isinstance(value, float) and math.isnan(value):
-            raise self.fail(name, "must not be nan")
-        return value
-
-    def matrix(self, table: dict, prefix: str, key: str, shape: tuple[int, ...]) -> np.ndarray:
-        name = f"{prefix}.{key}"
-        try:
-            arr = np.array(table[key], dtype=float)
-        except (TypeError, ValueError):
-            raise self.fail(name, f"must be a numeric array of shape {shape}") from None
-        if arr.shape != shape:
-            raise self.fail(name, f"must have shape {shape}, got {arr.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise self.fail(name, "values must be finite")
-        return arr
+    model_config = STRICT
+    steps: Count
+    observations: NonNegativeInt
+    landmarks: NonNegativeInt | None = None
 
 
-def _load_manifest(path: Path) -> _Manifest:
+def _inside_folder(name: str) -> str:
+    if Path(name).is_absolute() or ".." in Path(name).parts:
+        raise ValueError(f"must be a file name inside the log folder, got {name!r}")
+    return name
+
+
+FileName = Annotated[Name, AfterValidator(_inside_folder)]
+
+
+class Files(BaseModel):
+    """``[files]``: the tables' file names, inside the log folder."""
+
+    model_config = STRICT
+    steps: FileName
+    observations: FileName
+    truth: FileName | None = None
+    landmarks: FileName | None = None
+
+
+class Truth(BaseModel):
+    """``[truth]``: which ground truth the tables hold."""
+
+    model_config = STRICT
+    position: Flag = False
+    heading: Flag = False
+    associations: Flag = False
+
+
+def _spd(cov: np.ndarray) -> np.ndarray:
+    if not np.allclose(cov, cov.T) or np.any(np.linalg.eigvalsh(cov) <= 0):
+        raise ValueError("must be symmetric positive definite")
+    return cov
+
+
+class Start(BaseModel):
+    """``[start]``: the prior on the first pose (robot centre)."""
+
+    model_config = STRICT
+    pose: FloatArray(3) | None = None
+    cov: Annotated[FloatArray(3, 3), AfterValidator(_spd)] | None = None
+
+
+class Manifest(BaseModel):
+    """``manifest.toml`` (the schema in ``data/README.md``)."""
+
+    model_config = STRICT
+    format: Literal["slam-compare-log"]
+    version: Integer
+    name: Name
+    length_unit: Name
+    truth_point: Literal["centre", "sensor"] = "centre"
+    min_likelihood: Positive | None = None
+    counts: Counts
+    files: Files
+    truth: Truth = Truth()
+    motion: MotionSpec
+    sensor: RangeBearingSensor
+    start: Start = Start()
+    info: dict[str, Any] = {}
+
+    @field_validator("version")
+    @classmethod
+    def _version(cls, version: int) -> int:
+        if version != FORMAT_VERSION:
+            raise ValueError(f"unsupported version {version}; this reader reads version "
+                             f"{FORMAT_VERSION}")
+        return version
+
+    @model_validator(mode="after")
+    def _landmark_count(self) -> Manifest:
+        if self.counts.landmarks is not None and self.files.landmarks is None:
+            raise error_at(("counts", "landmarks"), "given, but files.landmarks names no file")
+        if self.files.landmarks is not None and self.counts.landmarks is None:
+            raise error_at(("counts", "landmarks"), "required key is missing (files.landmarks "
+                           "names a file)")
+        return self
+
+
+def _load_manifest(path: Path) -> Manifest:
     text = read_text(path)
     try:
         data = tomllib.loads(text)
@@ -256,12 +289,18 @@ def _load_manifest(path: Path) -> _Manifest:
         m = re.search(r"\(at line (\d+), column \d+\)", msg)
         line = int(m.group(1)) if m else None
         raise LogFormatError(path, f"invalid TOML: {msg}", line) from None
-    return _Manifest(path, data)
+    return check(Manifest, data, path)
+
+
+# The largest magnitude of a table value (range, coordinate, control, bearing before wrapping)
+# in the log's unit: beyond it a value is a unit mix-up or garbage, not a measurement.
+VALUE_MAX = MAGNITUDE_MAX
 
 
 def _parse_table(path: Path, kinds: str) -> tuple[list[np.ndarray], list[int]]:
-    """Rows of a table whose columns have the kinds in ``kinds``: 'i' integer, 'f' finite float,
-    'n' finite float or nan, 'r' finite float >= 0. Returns one array per column and line numbers."""
+    """Rows of a table whose columns have the kinds in ``kinds``: 'i' integer, 't' finite float
+    (a timestamp), 'f' finite float with |v| <= VALUE_MAX, 'n' the same or nan, 'r' a range in
+    [0, VALUE_MAX]. Returns one array per column and the line numbers."""
     columns: list[list[Any]] = [[] for _ in kinds]
     numbers: list[int] = []
     n = len(kinds)
@@ -286,8 +325,12 @@ def _parse_table(path: Path, kinds: str) -> tuple[list[np.ndarray], list[int]]:
             if math.isinf(v) or (math.isnan(v) and kind != "n"):
                 allowed = "finite or nan" if kind == "n" else "finite"
                 raise LogFormatError(path, f"value must be {allowed}, got {tok!r}", line_no)
-            if kind == "r" and v < 0:
-                raise LogFormatError(path, f"range must be >= 0, got {tok!r}", line_no)
+            if kind == "r" and not 0 <= v <= VALUE_MAX:
+                raise LogFormatError(path, f"range must be in [0, {VALUE_MAX:g}], got {tok!r}",
+                                     line_no)
+            if kind in "fn" and abs(v) > VALUE_MAX:
+                raise LogFormatError(path, f"|value| must be <= {VALUE_MAX:g}, got {tok!r}",
+                                     line_no)
             col.append(v)
         numbers.append(line_no)
     arrays = [np.array(c, dtype=np.int64 if k == "i" else float) for c, k in zip(columns, kinds,
@@ -316,71 +359,24 @@ def _wrap_outside(angles: np.ndarray) -> np.ndarray:
     return out
 
 
-def _file(m: _Manifest, folder: Path, files: dict, key: str, required: bool) -> Path | None:
-    name = m.get(files, "files", key, "str", None if not required else ...)
-    if name is None:
-        return None
-    if Path(name).is_absolute() or ".." in Path(name).parts:
-        raise m.fail(f"files.{key}", f"must be a file name inside the log folder, got {name!r}")
-    return folder / name
+def _file(folder: Path, name: str | None) -> Path | None:
+    return None if name is None else folder / name
 
 
 def read_native(folder: str | Path) -> Log:
     """Read a native log folder (see ``data/README.md``)."""
     folder = Path(folder)
     m = _load_manifest(folder / MANIFEST)
-    top_keys = ("format", "version", "name", "length_unit", "truth_point", "min_likelihood",
-                "counts", "files", "truth", "motion", "sensor", "start", "info")
-    for key in m.data:
-        if key not in top_keys:
-            raise m.fail(key, f"unknown key; known: {', '.join(top_keys)}")
-    fmt = m.get(m.data, "", "format", "str")
-    if fmt != FORMAT_NAME:
-        raise m.fail("format", f"must be {FORMAT_NAME!r}, got {fmt!r}")
-    version = m.get(m.data, "", "version", "int")
-    if version != FORMAT_VERSION:
-        raise m.fail("version", f"unsupported version {version}; this reader reads version "
-                     f"{FORMAT_VERSION}")
-    name = m.get(m.data, "", "name", "str")
-    length_unit = m.get(m.data, "", "length_unit", "str")
-    truth_point = m.get(m.data, "", "truth_point", "str", "centre")
-    if truth_point not in ("centre", "sensor"):
-        raise m.fail("truth_point", f"must be 'centre' or 'sensor', got {truth_point!r}")
-    min_likelihood = m.get(m.data, "", "min_likelihood", "finite", None)
-    if min_likelihood is not None:
-        min_likelihood = float(min_likelihood)
-        if min_likelihood <= 0:
-            raise m.fail("min_likelihood", f"must be > 0, got {min_likelihood!r}")
-
-    counts = m.section("counts", ("steps", "observations", "landmarks"), True)
-    files = m.section("files", tuple(DEFAULT_FILES), True)
-    truth = m.section("truth", ("position", "heading", "associations"), False)
-    T = m.get(counts, "counts", "steps", "int")
-    if T < 1:
-        raise m.fail("counts.steps", f"an empty log: must be >= 1, got {T}")
-    N = m.get(counts, "counts", "observations", "int")
-    if N < 0:
-        raise m.fail("counts.observations", f"must be >= 0, got {N}")
-    has_xy = m.get(truth, "truth", "position", "bool", False)
-    has_heading = m.get(truth, "truth", "heading", "bool", False)
-    has_assoc = m.get(truth, "truth", "associations", "bool", False)
-
-    motion = _read_motion(m)
-    sensor = _read_sensor(m)
-    start = m.section("start", ("pose", "cov"), False)
-    start_pose = m.matrix(start, "start", "pose", (3,)) if "pose" in start else None
-    start_cov = m.matrix(start, "start", "cov", (3, 3)) if "cov" in start else None
-    if start_cov is not None and (not np.allclose(start_cov, start_cov.T)
-                                  or np.any(np.linalg.eigvalsh(start_cov) <= 0)):
-        raise m.fail("start.cov", "must be symmetric positive definite")
-    info_raw = m.data.get("info", {})
-    if not isinstance(info_raw, dict):
-        raise m.fail("info", "must be a table")
+    T, N = m.counts.steps, m.counts.observations
+    has_xy, has_heading = m.truth.position, m.truth.heading
+    has_assoc = m.truth.associations
+    motion, sensor = m.motion, m.sensor
+    start_pose, start_cov = m.start.pose, m.start.cov
 
     # steps
-    steps_path = _file(m, folder, files, "steps", True)
+    steps_path = folder / m.files.steps
     k = motion.control_dim
-    cols, lines = _parse_table(steps_path, "if" + "f" * k)
+    cols, lines = _parse_table(steps_path, "it" + "f" * k)
     if not lines:
         raise LogFormatError(steps_path, "an empty log: no steps")
     _check_step_rows(steps_path, cols[0], lines, T)
@@ -389,9 +385,9 @@ def read_native(folder: str | Path) -> Log:
 
     # landmarks (before observations: truth ids are checked against them)
     landmarks = landmark_ids = None
-    lm_path = _file(m, folder, files, "landmarks", False)
+    lm_path = _file(folder, m.files.landmarks)
     if lm_path is not None:
-        L = m.get(counts, "counts", "landmarks", "int")
+        L = m.counts.landmarks
         (ids, lx, ly), lm_lines = _parse_table(lm_path, "iff")
         if len(ids) != L:
             raise LogFormatError(lm_path, f"{len(ids)} landmarks, but the manifest's "
@@ -404,11 +400,9 @@ def read_native(folder: str | Path) -> Log:
                 raise LogFormatError(lm_path, f"duplicate landmark id {i}", line_no)
             seen.add(i)
         landmarks, landmark_ids = np.stack([lx, ly], axis=1).reshape(-1, 2), ids
-    elif "landmarks" in counts:
-        raise m.fail("counts.landmarks", "given, but files.landmarks names no file")
 
     # observations
-    obs_path = _file(m, folder, files, "observations", True)
+    obs_path = folder / m.files.observations
     cols, obs_lines = _parse_table(obs_path, "irf" + ("i" if has_assoc else ""))
     obs_step = cols[0]
     for i in range(len(obs_step)):
@@ -436,7 +430,10 @@ def read_native(folder: str | Path) -> Log:
 
     # ground truth
     truth_xy = truth_heading = None
-    truth_path = _file(m, folder, files, "truth", has_xy or has_heading)
+    truth_path = _file(folder, m.files.truth)
+    if truth_path is None and (has_xy or has_heading):
+        raise ConfigError(folder / MANIFEST, "files.truth", "required key is missing (truth."
+                          f"{'position' if has_xy else 'heading'} is true)")
     if truth_path is not None:
         (ts, tx, ty, tth), t_lines = _parse_table(truth_path, "innn")
         _check_step_rows(truth_path, ts, t_lines, T)
@@ -450,45 +447,13 @@ def read_native(folder: str | Path) -> Log:
         if has_heading:
             truth_heading = _wrap_outside(tth)
 
-    info = {**info_raw, "format": "native", "path": str(folder)}
+    info = {**m.info, "format": "native", "path": str(folder)}
     try:
-        return Log(name=name, length_unit=length_unit, timestamps=timestamps, controls=controls,
+        return Log(name=m.name, length_unit=m.length_unit, timestamps=timestamps, controls=controls,
                    obs_start=obs_start, obs_z=obs_z, motion=motion, sensor=sensor,
                    start_pose=start_pose, start_cov=start_cov, truth_xy=truth_xy,
-                   truth_heading=truth_heading, truth_point=truth_point, landmarks=landmarks,
-                   landmark_ids=landmark_ids, truth_ids=truth_ids, min_likelihood=min_likelihood,
+                   truth_heading=truth_heading, truth_point=m.truth_point, landmarks=landmarks,
+                   landmark_ids=landmark_ids, truth_ids=truth_ids, min_likelihood=m.min_likelihood,
                    info=info)
     except ValueError as exc:  # the tables passed their own checks, so this is a bug or a gap
         raise LogFormatError(folder, str(exc)) from None
-
-
-def _read_motion(m: _Manifest) -> MotionModel:
-    spec = m.section("motion", None, True)
-    for key in spec:
-        if key != "model":
-            m.get(spec, "motion", key, "finite")  # a type error names the key here
-    problem = motion_spec_problem(spec)
-    if problem is not None:
-        raise m.fail(*problem)
-    return motion_model_from_dict(spec)
-
-
-def _read_sensor(m: _Manifest) -> RangeBearingSensor:
-    keys = ("offset", "sigma_range", "sigma_bearing", "fov_min", "fov_max", "max_range")
-    sec = m.section("sensor", keys, True)
-    offset = m.get(sec, "sensor", "offset", "finite")
-    values = {"offset": offset}
-    for key in ("sigma_range", "sigma_bearing"):
-        v = m.get(sec, "sensor", key, "finite")
-        if v <= 0:
-            raise m.fail(f"sensor.{key}", f"must be > 0, got {v!r}")
-        values[key] = v
-    fov_min = m.get(sec, "sensor", "fov_min", "finite", -math.pi)
-    fov_max = m.get(sec, "sensor", "fov_max", "finite", math.pi)
-    if not -math.pi <= fov_min < fov_max <= math.pi:
-        raise m.fail("sensor.fov_min", "need -pi <= fov_min < fov_max <= pi, got "
-                     f"{fov_min!r}, {fov_max!r}")
-    max_range = m.get(sec, "sensor", "max_range", "float", math.inf)
-    if max_range <= 0:
-        raise m.fail("sensor.max_range", f"must be > 0, got {max_range!r}")
-    return RangeBearingSensor(**values, fov_min=fov_min, fov_max=fov_max, max_range=max_range)

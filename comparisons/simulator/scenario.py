@@ -16,36 +16,150 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import BaseModel, BeforeValidator, Field, model_validator
 
 from comparisons.errors import ConfigError
-from estimators.models import MotionModel, RangeBearingSensor, motion_model_from_dict
-from estimators.models.motion import motion_spec_problem
+from comparisons.schema import check
+from estimators.fields import (
+    STRICT,
+    Count,
+    Flag,
+    FloatArray,
+    Length,
+    Magnitude,
+    Name,
+    NonNegative,
+    Number,
+    Positive,
+    Sigma,
+    error_at,
+    ordered,
+)
+from estimators.models import MotionModel, RangeBearingSensor
+from estimators.models.motion import MotionSpec
 
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "data" / "scenarios"
-
-# The schema: section -> key -> (kind, required). Kinds are checked by _Checker.value.
-SCHEMA: dict[str, dict[str, tuple[str, bool]]] = {
-    "": {"base": ("str", False), "name": ("str", True), "description": ("str", False),
-         "length_unit": ("str", True), "steps": ("int", True), "dt": ("float", False),
-         "min_likelihood": ("float", False)},
-    "sensor": {"offset": ("float", True), "sigma_range": ("float", True),
-               "sigma_bearing_deg": ("float", True), "fov_min_deg": ("float", False),
-               "fov_max_deg": ("float", False), "min_range": ("float", False),
-               "max_range": ("float", True), "detection_probability": ("float", True),
-               "clutter_rate": ("float", True)},
-    "robot": {"start": ("point", True), "start_heading_deg": ("float", True),
-              "speed": ("float", True), "max_turn_deg": ("float", True),
-              "turn_gain": ("float", False), "waypoint_radius": ("float", True)},
-    "path": {"waypoints": ("points", True), "loop": ("bool", False)},
-    "world": {"landmarks": ("points", False), "random": ("table", False)},
-    "world.random": {"count": ("int", True), "bounds": ("bounds", True),
-                     "min_spacing": ("float", True), "clearance": ("float", False)},
-}
-SECTIONS = ("motion", "sensor", "robot", "path", "world")
 MAX_BASE_DEPTH = 8
+# Bounds of the simulator's own clutter: beyond 1e4 false detections per step a run is a
+# benchmark of the association, not a scenario.
+CLUTTER_RATE_MAX = 1e4
+
+
+def _number(value: object) -> object:
+    if isinstance(value, bool | str):
+        raise ValueError(f"must be a number, got {value!r}")
+    return value
+
+
+# Angles in the file are in degrees.
+Degrees = Annotated[float, BeforeValidator(_number), Field(ge=-180.0, le=180.0)]
+DetectionProbability = Annotated[float, BeforeValidator(_number), Field(gt=0.0, le=1.0)]
+ClutterRate = Annotated[NonNegative, Field(le=CLUTTER_RATE_MAX)]
+
+
+class SensorTable(BaseModel):
+    """``[sensor]``: the sensor's constants (angles in degrees) and the simulator's detection
+    model."""
+
+    model_config = STRICT
+    offset: Magnitude
+    sigma_range: Sigma
+    sigma_bearing_deg: Annotated[Sigma, Field(le=180.0)]
+    fov_min_deg: Degrees = -180.0
+    fov_max_deg: Degrees = 180.0
+    min_range: NonNegative = 0.0
+    max_range: Length
+    detection_probability: DetectionProbability
+    clutter_rate: ClutterRate
+
+    @model_validator(mode="after")
+    def _limits(self) -> SensorTable:
+        ordered("fov_min_deg", self.fov_min_deg, "fov_max_deg", self.fov_max_deg)
+        if not self.max_range > self.min_range:
+            raise error_at("max_range", f"must be > min_range ({self.min_range!r}), "
+                           f"got {self.max_range!r}")
+        return self
+
+    def sensor(self) -> RangeBearingSensor:
+        return RangeBearingSensor(offset=self.offset, sigma_range=self.sigma_range,
+                                  sigma_bearing=math.radians(self.sigma_bearing_deg),
+                                  fov_min=math.radians(self.fov_min_deg),
+                                  fov_max=math.radians(self.fov_max_deg),
+                                  max_range=self.max_range)
+
+
+class RobotTable(BaseModel):
+    """``[robot]``: start and the path controller's settings."""
+
+    model_config = STRICT
+    start: FloatArray(2)
+    start_heading_deg: Number
+    speed: Length
+    max_turn_deg: Annotated[float, BeforeValidator(_number), Field(gt=0.0, le=180.0)]
+    turn_gain: Positive = 1.0
+    waypoint_radius: Length
+
+
+class PathTable(BaseModel):
+    """``[path]``: the waypoints, driven in order."""
+
+    model_config = STRICT
+    waypoints: FloatArray(None, 2, min_rows=1)
+    loop: Flag = True
+
+
+class RandomTable(BaseModel):
+    """``[world.random]``: a random landmark layout."""
+
+    model_config = STRICT
+    count: Count
+    bounds: FloatArray(4)
+    min_spacing: NonNegative
+    clearance: NonNegative = 0.0
+
+    @model_validator(mode="after")
+    def _bounds(self) -> RandomTable:
+        b = self.bounds
+        if not (b[0] < b[2] and b[1] < b[3]):
+            raise error_at("bounds", "must be [xmin, ymin, xmax, ymax] with xmin < xmax and "
+                           "ymin < ymax")
+        return self
+
+
+class WorldTable(BaseModel):
+    """``[world]``: listed landmarks, a random layout, or both."""
+
+    model_config = STRICT
+    landmarks: FloatArray(None, 2, min_rows=1) | None = None
+    random: RandomTable | None = None
+
+    @model_validator(mode="after")
+    def _some_landmarks(self) -> WorldTable:
+        if self.landmarks is None and self.random is None:
+            raise error_at("landmarks", "missing key: give landmarks = [[x, y], ...] or a "
+                           "[world.random] table")
+        return self
+
+
+class ScenarioFile(BaseModel):
+    """A scenario file after ``base`` merging (the schema in ``data/README.md``)."""
+
+    model_config = STRICT
+    base: Name | None = None
+    name: Name
+    description: str = ""
+    length_unit: Name
+    steps: Count
+    dt: Positive = 1.0
+    min_likelihood: Positive | None = None
+    motion: MotionSpec
+    sensor: SensorTable
+    robot: RobotTable
+    path: PathTable
+    world: WorldTable
 
 
 @dataclass(frozen=True)
@@ -158,173 +272,23 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     return parse_scenario(_load_raw(path), source=str(path))
 
 
-class _Checker:
-    def __init__(self, source: str) -> None:
-        self.source = source
-
-    def fail(self, key: str, message: str) -> ConfigError:
-        return ConfigError(self.source, key, message)
-
-    def table(self, data: dict[str, Any], section: str) -> dict[str, Any]:
-        """The keys of one section, checked against SCHEMA (unknown, missing, type)."""
-        schema = SCHEMA[section]
-        prefix = f"{section}." if section else ""
-        for key in data:
-            if key not in schema and not (section == "" and key in SECTIONS):
-                known = list(schema) + (list(SECTIONS) if section == "" else [])
-                raise self.fail(prefix + key, f"unknown key; known: {', '.join(known)}")
-        out = {}
-        for key, (kind, required) in schema.items():
-            if key not in data:
-                if required:
-                    raise self.fail(prefix + key, "missing key")
-                continue
-            out[key] = self.value(prefix + key, data[key], kind)
-        return out
-
-    def value(self, key: str, value: Any, kind: str) -> Any:
-        if kind == "str":
-            if not isinstance(value, str) or not value:
-                raise self.fail(key, f"must be a non-empty string, got {value!r}")
-            return value
-        if kind == "bool":
-            if not isinstance(value, bool):
-                raise self.fail(key, f"must be true or false, got {value!r}")
-            return value
-        if kind == "int":
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise self.fail(key, f"must be an integer, got {value!r}")
-            return value
-        if kind == "float":
-            if isinstance(value, bool) or not isinstance(value, int | float) or math.isnan(value):
-                raise self.fail(key, f"must be a number, got {value!r}")
-            return float(value)
-        if kind == "table":
-            if not isinstance(value, dict):
-                raise self.fail(key, f"must be a table, got {value!r}")
-            return value
-        if kind in ("point", "bounds"):
-            n = 2 if kind == "point" else 4
-            arr = self.numbers(key, value)
-            if arr.shape != (n,):
-                raise self.fail(key, f"must be a list of {n} numbers, got {value!r}")
-            return arr
-        if kind == "points":
-            arr = self.numbers(key, value)
-            if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) == 0:
-                raise self.fail(key, "must be a non-empty list of [x, y] pairs")
-            return arr
-        raise AssertionError(kind)
-
-    def numbers(self, key: str, value: Any) -> np.ndarray:
-        def ok(v: Any) -> bool:
-            if isinstance(v, list):
-                return all(ok(x) for x in v)
-            return isinstance(v, int | float) and not isinstance(v, bool)
-
-        if not isinstance(value, list) or not ok(value):
-            raise self.fail(key, f"must be a list of numbers, got {value!r}")
-        try:
-            arr = np.array(value, dtype=float)
-        except ValueError:
-            raise self.fail(key, "rows must all have the same length") from None
-        if not np.all(np.isfinite(arr)):
-            raise self.fail(key, "values must be finite")
-        return arr
-
-    def require(self, condition: bool, key: str, message: str) -> None:
-        if not condition:
-            raise self.fail(key, message)
-
-
-def _motion(c: _Checker, spec: Any) -> MotionModel:
-    if not isinstance(spec, dict):
-        raise c.fail("motion", "must be a table")
-    values = dict(spec)
-    for key, value in spec.items():
-        if key != "model":
-            values[key] = c.value(f"motion.{key}", value, "float")  # a type error names the key
-    problem = motion_spec_problem(values)
-    if problem is not None:
-        raise c.fail(*problem)
-    return motion_model_from_dict(values)
-
-
 def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
     """Validate a scenario's TOML data (after ``base`` merging) into a :class:`Scenario`."""
-    c = _Checker(source)
-    top = c.table(data, "")
-    for section in SECTIONS:
-        if section not in data:
-            raise c.fail(section, "missing table")
-        if not isinstance(data[section], dict):
-            raise c.fail(section, "must be a table")
-    sen = c.table(data["sensor"], "sensor")
-    rob = c.table(data["robot"], "robot")
-    path = c.table(data["path"], "path")
-    world = c.table(data["world"], "world")
-    motion = _motion(c, data["motion"])
-
-    c.require(top["steps"] >= 1, "steps", f"must be >= 1, got {top['steps']}")
-    dt = top.get("dt", 1.0)
-    c.require(math.isfinite(dt) and dt > 0, "dt", f"must be > 0, got {dt}")
-    min_lik = top.get("min_likelihood")
-    if min_lik is not None:
-        c.require(math.isfinite(min_lik) and min_lik > 0, "min_likelihood", "must be > 0")
-
-    for key in ("sigma_range", "sigma_bearing_deg"):
-        c.require(math.isfinite(sen[key]) and sen[key] > 0, f"sensor.{key}",
-                  f"must be > 0, got {sen[key]}")
-    c.require(math.isfinite(sen["offset"]), "sensor.offset", "must be finite")
-    fov_min = sen.get("fov_min_deg", -180.0)
-    fov_max = sen.get("fov_max_deg", 180.0)
-    c.require(-180.0 <= fov_min < fov_max <= 180.0, "sensor.fov_min_deg",
-              f"need -180 <= fov_min_deg < fov_max_deg <= 180, got {fov_min}, {fov_max}")
-    min_range = sen.get("min_range", 0.0)
-    c.require(math.isfinite(min_range) and min_range >= 0, "sensor.min_range", "must be >= 0")
-    c.require(math.isfinite(sen["max_range"]) and sen["max_range"] > min_range,
-              "sensor.max_range", f"must be finite and > min_range, got {sen['max_range']}")
-    p_d = sen["detection_probability"]
-    c.require(0.0 < p_d <= 1.0, "sensor.detection_probability", f"must be in (0, 1], got {p_d}")
-    rate = sen["clutter_rate"]
-    c.require(math.isfinite(rate) and rate >= 0, "sensor.clutter_rate", f"must be >= 0, got {rate}")
-
-    c.require(rob["speed"] > 0 and math.isfinite(rob["speed"]), "robot.speed", "must be > 0")
-    c.require(0 < rob["max_turn_deg"] <= 180, "robot.max_turn_deg", "must be in (0, 180]")
-    gain = rob.get("turn_gain", 1.0)
-    c.require(math.isfinite(gain) and gain > 0, "robot.turn_gain", "must be > 0")
-    c.require(math.isfinite(rob["waypoint_radius"]) and rob["waypoint_radius"] > 0,
-              "robot.waypoint_radius", "must be > 0")
-    c.require(math.isfinite(rob["start_heading_deg"]), "robot.start_heading_deg",
-              "must be finite")
-
+    f = check(ScenarioFile, data, source)
+    sen, rob, world = f.sensor, f.robot, f.world
     layout = None
-    if "random" in world:
-        r = c.table(world["random"], "world.random")
-        bounds = r["bounds"]
-        c.require(bounds[0] < bounds[2] and bounds[1] < bounds[3], "world.random.bounds",
-                  "must be [xmin, ymin, xmax, ymax] with xmin < xmax and ymin < ymax")
-        c.require(r["count"] >= 1, "world.random.count", "must be >= 1")
-        c.require(r["min_spacing"] >= 0, "world.random.min_spacing", "must be >= 0")
-        clearance = r.get("clearance", 0.0)
-        c.require(clearance >= 0, "world.random.clearance", "must be >= 0")
-        layout = RandomLayout(r["count"], tuple(float(b) for b in bounds),  # type: ignore[arg-type]
-                              r["min_spacing"], clearance)
-    landmarks = world.get("landmarks", np.zeros((0, 2)))
-    c.require(len(landmarks) > 0 or layout is not None, "world.landmarks",
-              "missing key: give landmarks = [[x, y], ...] or a [world.random] table")
-
-    sensor = RangeBearingSensor(offset=sen["offset"], sigma_range=sen["sigma_range"],
-                                sigma_bearing=math.radians(sen["sigma_bearing_deg"]),
-                                fov_min=math.radians(fov_min), fov_max=math.radians(fov_max),
-                                max_range=sen["max_range"])
-    start = np.array([*rob["start"], math.radians(rob["start_heading_deg"])])
+    if world.random is not None:
+        r = world.random
+        layout = RandomLayout(r.count, tuple(float(b) for b in r.bounds),  # type: ignore[arg-type]
+                              r.min_spacing, r.clearance)
+    landmarks = world.landmarks if world.landmarks is not None else np.zeros((0, 2))
+    start = np.array([*rob.start, math.radians(rob.start_heading_deg)])
     start[2] = (start[2] + math.pi) % (2 * math.pi) - math.pi
     return Scenario(
-        name=top["name"], description=top.get("description", ""),
-        length_unit=top["length_unit"], steps=top["steps"], dt=dt, min_likelihood=min_lik,
-        motion=motion, sensor=sensor, min_range=min_range, detection_probability=p_d,
-        clutter_rate=rate, start=start, speed=rob["speed"],
-        max_turn=math.radians(rob["max_turn_deg"]), turn_gain=gain,
-        waypoint_radius=rob["waypoint_radius"], waypoints=path["waypoints"],
-        loop=path.get("loop", True), landmarks=landmarks, layout=layout, source=source)
+        name=f.name, description=f.description, length_unit=f.length_unit, steps=f.steps,
+        dt=f.dt, min_likelihood=f.min_likelihood, motion=f.motion, sensor=sen.sensor(),
+        min_range=sen.min_range, detection_probability=sen.detection_probability,
+        clutter_rate=sen.clutter_rate, start=start, speed=rob.speed,
+        max_turn=math.radians(rob.max_turn_deg), turn_gain=rob.turn_gain,
+        waypoint_radius=rob.waypoint_radius, waypoints=f.path.waypoints, loop=f.path.loop,
+        landmarks=landmarks, layout=layout, source=source)
