@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+import tomllib
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+import tomli_w
 
 from comparisons.errors import ConfigError, LogFormatError
 from comparisons.logs.log import CLUTTER, UNKNOWN, Log
@@ -341,11 +343,16 @@ def test_read_log_detects_the_native_format(folder: Path) -> None:
     ("cov = ", "[[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]]", "start.cov"),
 ])
 def test_bad_manifest_number(folder: Path, prefix: str, value: str, key: str) -> None:
+    # the manifest is edited as data (tomli-w writes arrays over several lines)
     m = folder / "manifest.toml"
-    lines = m.read_text().splitlines()
-    idx = next(i for i, line in enumerate(lines) if line.startswith(prefix))
-    lines[idx] = prefix + value
-    m.write_text("\n".join(lines) + "\n")
+    data = tomllib.loads(m.read_text())
+    *tables, name = key.split(".")
+    table = data
+    for t in tables:
+        table = table[t]
+    assert prefix == f"{name} = " and name in table
+    table[name] = tomllib.loads(f"v = {value}")["v"]
+    m.write_text(tomli_w.dumps(data))
     with pytest.raises(ConfigError) as info:
         read_native(folder)
     assert info.value.key == key

@@ -16,7 +16,6 @@ problem in a table is a :class:`LogFormatError` naming the file and line; a bad 
 
 from __future__ import annotations
 
-import json
 import math
 import re
 import tomllib
@@ -24,6 +23,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
+import tomli_w
 from pydantic import AfterValidator, BaseModel, field_validator, model_validator
 
 from comparisons.errors import ConfigError, LogFormatError
@@ -49,6 +49,7 @@ from .textio import read_lines, read_text
 FORMAT_NAME = "slam-compare-log"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.toml"
+MANIFEST_HEADER = "# slam-compare log manifest (format described in data/README.md)\n"
 DEFAULT_FILES = {"steps": "steps.txt", "observations": "observations.txt",
                  "truth": "truth.txt", "landmarks": "landmarks.txt"}
 CONTROL_NAMES = {"differential_drive": ("l", "r"), "odometry_increment": ("dx", "dy", "dtheta")}
@@ -67,42 +68,24 @@ def _f(value: float) -> str:
     return repr(float(value))
 
 
-def _toml_key(key: str) -> str:
-    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key, ensure_ascii=False)
-
-
-def _toml_value(value: Any) -> str | None:
-    """A TOML literal for value, or None for a value TOML cannot hold (None is skipped)."""
-    if value is None:
-        return None
+def _toml_plain(value: Any) -> Any:
+    """``value`` as the plain types tomli-w writes: None (TOML has no null) dropped, numpy
+    scalars and arrays as Python numbers and lists, paths and other objects as text."""
     if isinstance(value, bool | np.bool_):
-        return "true" if value else "false"
+        return bool(value)
     if isinstance(value, int | np.integer):
-        return str(int(value))
+        return int(value)
     if isinstance(value, float | np.floating):
-        return _f(value)
+        return float(value)  # tomli-w writes str(float): the shortest exact text, nan, inf
     if isinstance(value, str):
-        return json.dumps(value, ensure_ascii=False)  # JSON string escapes are valid TOML
-    if isinstance(value, Path):
-        return json.dumps(str(value), ensure_ascii=False)
+        return value
     if isinstance(value, np.ndarray):
         value = value.tolist()
     if isinstance(value, list | tuple):
-        items = [_toml_value(v) for v in value]
-        return "[" + ", ".join(i for i in items if i is not None) + "]"
+        return [_toml_plain(v) for v in value if v is not None]
     if isinstance(value, dict):
-        items = [(k, _toml_value(v)) for k, v in value.items()]
-        return "{" + ", ".join(f"{_toml_key(str(k))} = {v}" for k, v in items if v is not None) + "}"
-    return json.dumps(str(value), ensure_ascii=False)
-
-
-def _toml_table(name: str | None, entries: dict[str, Any]) -> list[str]:
-    lines = [] if name is None else ["", f"[{name}]"]
-    for key, value in entries.items():
-        text = _toml_value(value)
-        if text is not None:
-            lines.append(f"{_toml_key(key)} = {text}")
-    return lines
+        return {str(k): _toml_plain(v) for k, v in value.items() if v is not None}
+    return str(value)
 
 
 def _write_table(path: Path, header: str, columns: list[list[str]]) -> None:
@@ -172,22 +155,23 @@ def write_native(log: Log, folder: str | Path) -> Path:
         start["pose"] = np.asarray(log.start_pose, dtype=float).tolist()
     if log.start_cov is not None:
         start["cov"] = np.asarray(log.start_cov, dtype=float).tolist()
-    lines = ["# slam-compare log manifest (format described in data/README.md)"]
-    lines += _toml_table(None, top)
-    lines += _toml_table("counts", {"steps": T, "observations": log.num_observations,
-                                    **({"landmarks": num_landmarks} if "landmarks" in files
-                                       else {})})
-    lines += _toml_table("files", files)
-    lines += _toml_table("truth", {"position": has_xy, "heading": has_heading,
-                                   "associations": log.truth_ids is not None})
-    lines += _toml_table("motion", log.motion.to_dict())
-    lines += _toml_table("sensor", log.sensor.to_dict())
+    manifest: dict[str, Any] = {
+        **top,
+        "counts": {"steps": T, "observations": log.num_observations,
+                   **({"landmarks": num_landmarks} if "landmarks" in files else {})},
+        "files": files,
+        "truth": {"position": has_xy, "heading": has_heading,
+                  "associations": log.truth_ids is not None},
+        "motion": log.motion.to_dict(),
+        "sensor": log.sensor.to_dict(),
+    }
     if start:
-        lines += _toml_table("start", start)
+        manifest["start"] = start
     info = {k: v for k, v in log.info.items() if k not in READER_INFO_KEYS}
     if info:
-        lines += _toml_table("info", info)
-    (folder / MANIFEST).write_text("\n".join(lines) + "\n", encoding="utf-8")
+        manifest["info"] = info
+    text = tomli_w.dumps(_toml_plain(manifest))
+    (folder / MANIFEST).write_text(MANIFEST_HEADER + text, encoding="utf-8")
     return folder
 
 
