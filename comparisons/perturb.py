@@ -18,32 +18,47 @@ three mechanisms are applied in this order, with all randomness from ``rng``:
    random places among the step's observations. Where the log has ground-truth associations
    they are marked CLUTTER; a log without them (Lego) stays without.
 
-What was done is recorded in ``log.info["perturbations"]`` (a list, one entry per call).
+What was done is recorded in ``log.info["perturbations"]`` (a list, one entry per call). The
+settings' allowed values are :class:`PerturbSettings`, shared by the run configuration and sweeps.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import BaseModel, Field
 
 from comparisons.errors import ConfigError
 from comparisons.logs.log import CLUTTER, Log
+from comparisons.schema import check
+from estimators.fields import STRICT, NonNegative, Number, Probability
 from estimators.models import wrap_angle
 
 SOURCE = "perturbation"
+# Above 1e4 false detections per step a run measures the association's cost, not its robustness;
+# above a noise factor of 1e6 the measurements carry no information.
+CLUTTER_RATE_MAX = 1e4
+NOISE_SCALE_MAX = 1e6
 
 
-def _check(clutter_rate: float, detection_probability: float, noise_scale: float) -> None:
-    if not (math.isfinite(clutter_rate) and clutter_rate >= 0):
-        raise ConfigError(SOURCE, "clutter_rate", f"must be >= 0, got {clutter_rate}")
-    if not 0.0 <= detection_probability <= 1.0:
-        raise ConfigError(SOURCE, "detection_probability",
-                          f"must be in [0, 1], got {detection_probability}")
-    if not (math.isfinite(noise_scale) and noise_scale >= 1.0):
-        raise ConfigError(SOURCE, "noise_scale", f"must be >= 1 (noise can only be added), "
-                          f"got {noise_scale}")
+class PerturbSettings(BaseModel):
+    """The three perturbations (module docstring), as ``[perturb]`` of a run configuration and
+    the perturbation keys of a sweep grid give them.
+
+    clutter_rate: mean false detections per step, in [0, 1e4].
+    detection_probability: chance that each observation is kept, in [0, 1].
+    noise_scale: factor k on the measurement noise, in [1, 1e6] (noise can only be added).
+    """
+
+    model_config = STRICT
+    clutter_rate: Annotated[NonNegative, Field(le=CLUTTER_RATE_MAX)] = 0.0
+    detection_probability: Probability = 1.0
+    noise_scale: Annotated[Number, Field(ge=1.0, le=NOISE_SCALE_MAX)] = 1.0
+
+
+PERTURB_KEYS = tuple(PerturbSettings.model_fields)
 
 
 def clutter_range_limits(log: Log, range_limits: tuple[float, float] | None = None
@@ -69,7 +84,11 @@ def perturb(log: Log, rng: np.random.Generator, clutter_rate: float = 0.0,
             detection_probability: float = 1.0, noise_scale: float = 1.0, *,
             range_limits: tuple[float, float] | None = None) -> Log:
     """A copy of ``log`` with scaled noise, dropped detections and added clutter (module doc)."""
-    _check(clutter_rate, detection_probability, noise_scale)
+    settings = check(PerturbSettings, {"clutter_rate": clutter_rate,
+                                       "detection_probability": detection_probability,
+                                       "noise_scale": noise_scale}, SOURCE)
+    clutter_rate, detection_probability = settings.clutter_rate, settings.detection_probability
+    noise_scale = settings.noise_scale
     if clutter_rate == 0 and detection_probability == 1 and noise_scale == 1:
         return log
     T = log.num_steps

@@ -61,24 +61,237 @@ import dataclasses
 import hashlib
 import itertools
 import json
-import numbers
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
-from comparisons.config import PERTURB_KEYS, RunConfig, load_config
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    Field,
+    PlainValidator,
+    TypeAdapter,
+    ValidationError,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
+
+from comparisons.config import RunConfig, load_config
 from comparisons.errors import ConfigError
 from comparisons.harness import DEFAULT_ESTIMATORS
+from comparisons.perturb import PERTURB_KEYS, PerturbSettings
+from comparisons.schema import check, read_toml
 from estimators import estimator_class
+from estimators.fields import (
+    STRICT,
+    Count,
+    Flag,
+    Name,
+    NonNegative,
+    Number,
+    Positive,
+    Seed,
+    describe,
+    error_at,
+)
 
-SWEEP_KEYS = ("name", "seeds", "estimators", "particles", "config", "oracle", "diverged_ate",
-              "grid", "logs")
-LOG_KEYS = ("scenario", "path", "format", "robot", "label", "diverged_ate", "estimators", "seeds",
-            "grid", "config")
 SCENARIO_GRID_KEYS = ("landmark_spacing", "landmark_count")
 SCENARIO_PREFIX = "scenario."
 DEFAULT_DIVERGED_ATE = None  # no threshold: the report then shows no divergence share
+DEFAULT_SEEDS = 3
+
+
+def _distinct(kind: Any, what: str, scalar: bool = False) -> Any:
+    """A non-empty list of distinct values of ``kind`` (a single value too, when ``scalar``), as
+    a tuple."""
+    adapter = TypeAdapter(list[kind])
+
+    def validate(value: Any) -> tuple[Any, ...]:
+        if scalar and not isinstance(value, list):
+            value = [value]
+        if not isinstance(value, list | tuple) or not value:
+            raise ValueError(f"must be a non-empty list of {what}, got {value!r}")
+        try:
+            items = adapter.validate_python(list(value))
+        except ValidationError as exc:
+            error = exc.errors()[0]
+            raise ValueError(f"{describe(error)} (item {error['loc'][0] + 1})") from None
+        if len(set(items)) != len(items):
+            raise ValueError(f"values must be distinct, got {value!r}")
+        return tuple(items)
+
+    return PlainValidator(validate)
+
+
+def _seeds(value: Any) -> tuple[int, ...]:
+    """n (seeds 0 .. n-1) or an explicit list of distinct seeds."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        return tuple(range(TypeAdapter(Count).validate_python(value)))
+    return _SEED_LIST.func(value)  # type: ignore[attr-defined]
+
+
+_SEED_LIST = _distinct(Seed, "seeds")
+Seeds = Annotated[tuple[int, ...], PlainValidator(_seeds)]
+Particles = Annotated[tuple[int, ...], _distinct(Count, "particle counts", scalar=True)]
+
+
+def _known_estimators(names: tuple[str, ...]) -> tuple[str, ...]:
+    from estimators import ESTIMATORS
+
+    for name in names:
+        if name not in ESTIMATORS:
+            raise ValueError(f"unknown estimator {name!r}; known: {', '.join(ESTIMATORS)}")
+    return names
+
+
+Estimators = Annotated[tuple[str, ...], _distinct(Name, "estimator names"),
+                       AfterValidator(_known_estimators)]
+
+
+def _label(text: str) -> str:
+    if not text.strip() or "/" in text:
+        raise ValueError(f"must be a non-empty name without '/', got {text!r}")
+    return text
+
+
+Label = Annotated[str, AfterValidator(_label)]
+
+
+def _scenario_fields() -> dict[str, Any]:
+    from comparisons.simulator.scenario import Scenario
+
+    return {f.name: f for f in dataclasses.fields(Scenario)}
+
+
+def _numeric_scenario_fields() -> list[str]:
+    return [n for n, f in _scenario_fields().items() if f.type in ("int", "float")]
+
+
+# The values a grid key takes: perturbations those of PerturbSettings' fields (so that a sweep
+# accepts exactly what a run configuration does), scenario parameters their own.
+_PERTURB_VALUES = {k: _distinct(Annotated[f.annotation, *f.metadata], "numbers", scalar=True)
+                   for k, f in PerturbSettings.model_fields.items()}
+_SCENARIO_VALUES = {"landmark_spacing": _distinct(NonNegative, "numbers", scalar=True),
+                    "landmark_count": _distinct(Count, "integers", scalar=True)}
+_ANY_NUMBERS = _distinct(Number, "numbers", scalar=True)
+
+
+def _grid_table(table: Any) -> dict[str, tuple[Any, ...]]:
+    """One grid: key -> its distinct values. Perturbation values become floats; scenario values
+    keep their kind (400 stays an integer), as trial ids hash them."""
+    if not isinstance(table, dict):
+        raise ValueError(f"must be a table of lists, got {table!r}")
+    out: dict[str, tuple[Any, ...]] = {}
+    for key, values in table.items():
+        if key in _PERTURB_VALUES:
+            rule = _PERTURB_VALUES[key]
+        elif key in _SCENARIO_VALUES:
+            rule = _SCENARIO_VALUES[key]
+        elif key.startswith(SCENARIO_PREFIX):
+            numeric = _numeric_scenario_fields()
+            if key[len(SCENARIO_PREFIX):] not in numeric:
+                raise error_at(key, f"not a numeric Scenario field; known: "
+                               f"{', '.join(SCENARIO_PREFIX + n for n in numeric)}")
+            rule = _ANY_NUMBERS
+        else:
+            known = [*PERTURB_KEYS, *SCENARIO_GRID_KEYS, SCENARIO_PREFIX + "<field>"]
+            raise error_at(key, f"unknown grid key; known: {', '.join(known)}")
+        try:
+            checked = rule.func(values)
+        except ValueError as exc:
+            raise error_at(key, str(exc)) from None
+        out[key] = checked if key in _PERTURB_VALUES else tuple(
+            values if isinstance(values, list) else [values])
+    return out
+
+
+def _grids(value: Any) -> tuple[dict[str, tuple[Any, ...]], ...]:
+    """A grid table, or a list of them whose cells are united."""
+    if not isinstance(value, list):
+        return (_grid_table(value),)
+    if not value:
+        raise ValueError("an empty list of grids")
+    out = []
+    for j, table in enumerate(value):
+        try:
+            out.append(_grid_table(table))
+        except PydanticCustomError as exc:  # the key within grid j
+            raise error_at((j, *exc.context["at"]), exc.context["reason"]) from None
+        except ValueError as exc:
+            raise error_at((j,), str(exc)) from None
+    return tuple(out)
+
+
+Grids = Annotated[tuple[dict[str, tuple[Any, ...]], ...], PlainValidator(_grids)]
+
+
+class LogEntry(BaseModel):
+    """One ``[[sweep.logs]]`` table (module docstring)."""
+
+    model_config = STRICT
+    scenario: Name | None = None
+    path: Name | None = None
+    format: Name | None = None
+    robot: Count = 1
+    label: Label | None = None
+    diverged_ate: Positive | None = None
+    estimators: Estimators | None = None
+    seeds: Seeds | None = None
+    grid: Grids | None = None
+    config: Name | None = None
+
+    @model_validator(mode="after")
+    def _one_source(self) -> LogEntry:
+        if (self.scenario is None) == (self.path is None):
+            raise ValueError("give exactly one of 'scenario' or 'path'")
+        if self.scenario is not None:
+            for key in ("format", "robot"):
+                if key in self.model_fields_set:
+                    raise error_at(key, "only for logs given by 'path'")
+        if self.format is not None:
+            from comparisons.logs import FORMATS
+
+            if self.format not in FORMATS:
+                raise error_at("format", f"must be one of {', '.join(FORMATS)}, "
+                               f"got {self.format!r}")
+        return self
+
+    @property
+    def source(self) -> str:
+        return self.scenario if self.scenario is not None else self.path  # type: ignore[return-value]
+
+
+class SweepTable(BaseModel):
+    """The ``[sweep]`` table (module docstring)."""
+
+    model_config = STRICT
+    name: Label
+    seeds: Seeds = DEFAULT_SEEDS  # type: ignore[assignment]
+    estimators: Estimators = DEFAULT_ESTIMATORS
+    particles: Particles | None = None
+    config: Name | None = None
+    oracle: Flag = False
+    diverged_ate: Positive | None = DEFAULT_DIVERGED_ATE
+    grid: Grids = {}  # type: ignore[assignment]
+    logs: Annotated[list[LogEntry], Field(min_length=1)]
+
+    @model_validator(mode="after")
+    def _distinct_labels(self) -> SweepTable:
+        labels: set[str] = set()
+        for i, entry in enumerate(self.logs):
+            label = entry.label if entry.label is not None else Path(entry.source).stem
+            if label in labels:
+                raise error_at(("logs", i, "label"), f"label {label!r} used twice; give each "
+                               "log its own label")
+            labels.add(label)
+        return self
+
+
+class SweepFile(BaseModel):
+    """A sweep file: one ``[sweep]`` table."""
+
+    model_config = STRICT
+    sweep: SweepTable
 
 
 @dataclass(frozen=True)
@@ -138,119 +351,18 @@ class SweepConfig:
         return expand_trials(self)
 
 
-def _fail(source: str, key: str, message: str) -> ConfigError:
-    return ConfigError(source, key, message)
-
-
-def _run_config(source: str, where: str, table: dict[str, Any], base_dir: Path | None
-                ) -> RunConfig | None:
-    """The run configuration named by ``table["config"]`` (relative to the sweep file)."""
-    if "config" not in table:
+def _run_config(path: str | None, base_dir: Path | None) -> RunConfig | None:
+    """The run configuration at ``path`` (relative to the sweep file)."""
+    if path is None:
         return None
-    if not isinstance(table["config"], str):
-        raise _fail(source, where, "must be the path of a run configuration file")
-    path = Path(table["config"])
-    if not path.is_absolute() and base_dir is not None:
-        path = base_dir / path
-    return load_config(path)
+    file = Path(path)
+    if not file.is_absolute() and base_dir is not None:
+        file = base_dir / file
+    return load_config(file)
 
 
-def _is_number(v: Any) -> bool:
-    return isinstance(v, numbers.Real) and not isinstance(v, bool)
-
-
-def _int_list(source: str, key: str, value: Any, minimum: int) -> tuple[int, ...]:
-    if isinstance(value, int) and not isinstance(value, bool):
-        value = [value]
-    if (not isinstance(value, list) or not value
-            or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
-        raise _fail(source, key, f"must be an integer or a non-empty list of integers, got {value!r}")
-    if any(v < minimum for v in value):
-        raise _fail(source, key, f"values must be >= {minimum}, got {value!r}")
-    if len(set(value)) != len(value):
-        raise _fail(source, key, f"values must be distinct, got {value!r}")
-    return tuple(value)
-
-
-def _seeds(source: str, key: str, value: Any) -> tuple[int, ...]:
-    if isinstance(value, int) and not isinstance(value, bool):
-        if value < 1:
-            raise _fail(source, key, f"must be >= 1, got {value}")
-        return tuple(range(value))
-    return _int_list(source, key, value, 0)
-
-
-def _estimators(source: str, key: str, value: Any) -> tuple[str, ...]:
-    from estimators import ESTIMATORS
-
-    if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
-        raise _fail(source, key, f"must be a non-empty list of estimator names, got {value!r}")
-    for name in value:
-        if name not in ESTIMATORS:
-            raise _fail(source, key, f"unknown estimator {name!r}; known: {', '.join(ESTIMATORS)}")
-    if len(set(value)) != len(value):
-        raise _fail(source, key, "names must be distinct")
-    return tuple(value)
-
-
-def _threshold(source: str, key: str, value: Any) -> float:
-    if not _is_number(value) or not value > 0:
-        raise _fail(source, key, f"must be a positive number, got {value!r}")
-    return float(value)
-
-
-def _scenario_fields() -> dict[str, Any]:
-    from comparisons.simulator.scenario import Scenario
-
-    return {f.name: f for f in dataclasses.fields(Scenario)}
-
-
-def _grid(source: str, prefix: str, table: Any, scenario: bool) -> dict[str, list[Any]]:
-    if not isinstance(table, dict):
-        raise _fail(source, prefix, "must be a table of lists")
-    out: dict[str, list[Any]] = {}
-    for key, values in table.items():
-        where = f"{prefix}.{key}"
-        if key in PERTURB_KEYS:
-            kind = "perturb"
-        elif key in SCENARIO_GRID_KEYS or key.startswith(SCENARIO_PREFIX):
-            if not scenario:
-                raise _fail(source, where, "a scenario parameter: only for logs given by "
-                            "'scenario', not by 'path'")
-            kind = "scenario"
-            if key.startswith(SCENARIO_PREFIX):
-                name = key[len(SCENARIO_PREFIX):]
-                numeric = [n for n, f in _scenario_fields().items() if f.type in ("int", "float")]
-                if name not in numeric:
-                    raise _fail(source, where, f"not a numeric Scenario field; known: "
-                                f"{', '.join(SCENARIO_PREFIX + n for n in numeric)}")
-        else:
-            known = [*PERTURB_KEYS, *SCENARIO_GRID_KEYS, SCENARIO_PREFIX + "<field>"]
-            raise _fail(source, where, f"unknown grid key; known: {', '.join(known)}")
-        if not isinstance(values, list):
-            values = [values]
-        if not values or not all(_is_number(v) for v in values):
-            raise _fail(source, where, f"must be a non-empty list of numbers, got {values!r}")
-        if len(set(values)) != len(values):
-            raise _fail(source, where, f"values must be distinct, got {values!r}")
-        if kind == "perturb":
-            values = [float(v) for v in values]
-            if key == "clutter_rate" and min(values) < 0:
-                raise _fail(source, where, "must be >= 0")
-            if key == "detection_probability" and not all(0 < v <= 1 for v in values):
-                raise _fail(source, where, "must be in (0, 1]")
-            if key == "noise_scale" and min(values) < 1:
-                raise _fail(source, where, "must be >= 1 (noise can only be added)")
-        elif key == "landmark_count":
-            if not all(isinstance(v, int) and v >= 1 for v in values):
-                raise _fail(source, where, "must be integers >= 1")
-        elif key == "landmark_spacing" and min(values) < 0:
-            raise _fail(source, where, "must be >= 0")
-        out[key] = list(values)
-    return out
-
-
-NEUTRAL = {"clutter_rate": 0.0, "detection_probability": 1.0, "noise_scale": 1.0}
+# Where a grid does not name a perturbation: none (PerturbSettings' defaults).
+NEUTRAL = {k: f.default for k, f in PerturbSettings.model_fields.items()}
 
 
 def _neutral(key: str, scenario: Any) -> Any:
@@ -284,57 +396,18 @@ def _cells(grids: list[dict[str, list[Any]]], keys: list[str], neutral: dict[str
 def parse_sweep(data: dict[str, Any], source: str = "<sweep>",
                 base_dir: Path | None = None) -> SweepConfig:
     """Check a sweep's TOML data (see the module docstring) into a :class:`SweepConfig`."""
-    for key in data:
-        if key != "sweep":
-            raise _fail(source, key, "unknown section; a sweep file has one [sweep] table")
-    sw = data.get("sweep")
-    if not isinstance(sw, dict):
-        raise _fail(source, "sweep", "missing [sweep] table")
-    for key in sw:
-        if key not in SWEEP_KEYS:
-            raise _fail(source, f"sweep.{key}", f"unknown key; known: {', '.join(SWEEP_KEYS)}")
-    name = sw.get("name")
-    if not isinstance(name, str) or not name.strip() or "/" in name:
-        raise _fail(source, "sweep.name", f"must be a non-empty name without '/', got {name!r}")
-    seeds = _seeds(source, "sweep.seeds", sw.get("seeds", 3))
-    estimators = _estimators(source, "sweep.estimators",
-                             sw.get("estimators", list(DEFAULT_ESTIMATORS)))
-
-    run_config = _run_config(source, "sweep.config", sw, base_dir) or RunConfig()
-    default_particles = run_config.params.get("particles", 25)
-    particles = _int_list(source, "sweep.particles", sw.get("particles", [default_particles]), 1)
-
-    oracle = sw.get("oracle", False)
-    if not isinstance(oracle, bool):
-        raise _fail(source, "sweep.oracle", f"must be true or false, got {oracle!r}")
-    diverged = sw.get("diverged_ate", DEFAULT_DIVERGED_ATE)
-    if diverged is not None:
-        diverged = _threshold(source, "sweep.diverged_ate", diverged)
-
-    default_grid_raw = sw.get("grid", {})
-    logs_raw = sw.get("logs")
-    if not isinstance(logs_raw, list) or not logs_raw or not all(isinstance(x, dict)
-                                                                 for x in logs_raw):
-        raise _fail(source, "sweep.logs", "give at least one [[sweep.logs]] table")
+    sw = check(SweepFile, data, source).sweep
+    raw = data["sweep"]
+    run_config = _run_config(sw.config, base_dir) or RunConfig()
+    particles = sw.particles or (run_config.params.get("particles", 25),)
     logs: list[LogSpec] = []
-    labels: set[str] = set()
-    for i, entry in enumerate(logs_raw):
+    for i, entry in enumerate(sw.logs):
         where = f"sweep.logs[{i}]"
-        for key in entry:
-            if key not in LOG_KEYS:
-                raise _fail(source, f"{where}.{key}", f"unknown key; known: {', '.join(LOG_KEYS)}")
-        if ("scenario" in entry) == ("path" in entry):
-            raise _fail(source, where, "give exactly one of 'scenario' or 'path'")
-        is_scenario = "scenario" in entry
+        value = entry.source
+        is_scenario = entry.scenario is not None
         scenario: Any = None
-        src_key = "scenario" if is_scenario else "path"
-        value = entry[src_key]
-        if not isinstance(value, str) or not value:
-            raise _fail(source, f"{where}.{src_key}", f"must be a non-empty string, got {value!r}")
+        scen_path = None
         if is_scenario:
-            for key in ("format", "robot"):
-                if key in entry:
-                    raise _fail(source, f"{where}.{key}", "only for logs given by 'path'")
             from comparisons.simulator.scenario import load_scenario
 
             # a scenario file is read relative to the sweep file; its id keeps the text as given
@@ -344,68 +417,41 @@ def parse_sweep(data: dict[str, Any], source: str = "<sweep>",
             try:
                 scenario = load_scenario(scen_path)
             except ConfigError as exc:
-                raise _fail(source, f"{where}.scenario", str(exc)) from None
-        fmt = entry.get("format")
-        if fmt is not None:
-            from comparisons.logs import FORMATS
-
-            if fmt not in FORMATS:
-                raise _fail(source, f"{where}.format", f"must be one of {', '.join(FORMATS)}")
-        robot = entry.get("robot", 1)
-        if isinstance(robot, bool) or not isinstance(robot, int) or robot < 1:
-            raise _fail(source, f"{where}.robot", f"must be an integer >= 1, got {robot!r}")
-        label = entry.get("label", Path(value).stem)
-        if not isinstance(label, str) or not label or "/" in label:
-            raise _fail(source, f"{where}.label", f"must be a non-empty name without '/', "
-                        f"got {label!r}")
-        if label in labels:
-            raise _fail(source, f"{where}.label", f"label {label!r} used twice; give each log "
-                        "its own label")
-        labels.add(label)
-        grid_where = f"{where}.grid" if "grid" in entry else "sweep.grid"
-        grid_raw = entry.get("grid", default_grid_raw)
-        tables = grid_raw if isinstance(grid_raw, list) else [grid_raw]
-        if not tables:
-            raise _fail(source, grid_where, "an empty list of grids")
-        grids = [_grid(source, grid_where if len(tables) == 1 else f"{grid_where}[{j}]", t,
-                       is_scenario) for j, t in enumerate(tables)]
+                raise ConfigError(source, f"{where}.scenario", str(exc)) from None
+        own_grid = entry.grid is not None
+        grid_where = f"{where}.grid" if own_grid else "sweep.grid"
+        grids = entry.grid if own_grid else sw.grid
         keys = list(dict.fromkeys(k for g in grids for k in g))
-        if is_scenario and ("landmark_spacing" in keys or "landmark_count" in keys) \
-                and scenario.layout is None:
-            raise _fail(source, grid_where, f"landmark_spacing / landmark_count need a "
-                        f"scenario with a [world.random] layout; {value!r} has none")
-        neutral = {k: _neutral(k, scenario if is_scenario else None) for k in keys}
-        cells = _cells(grids, keys, neutral)
-        log_diverged = entry.get("diverged_ate", diverged)
-        if log_diverged is not None:
-            log_diverged = _threshold(source, f"{where}.diverged_ate", log_diverged)
-        log_estimators = (_estimators(source, f"{where}.estimators", entry["estimators"])
-                          if "estimators" in entry else estimators)
-        logs.append(LogSpec(label=label, scenario=value if is_scenario else None,
-                            scenario_file=scen_path if is_scenario else None,
-                            path=None if is_scenario else value, format=fmt, robot=robot,
-                            diverged_ate=log_diverged, estimators=log_estimators,
-                            seeds=_seeds(source, f"{where}.seeds", entry["seeds"])
-                            if "seeds" in entry else seeds,
-                            cells=tuple(cells), grid=grid_raw,
-                            run_config=_run_config(source, f"{where}.config", entry, base_dir)))
-    return SweepConfig(name=name.strip(), source=source, seeds=seeds, estimators=estimators,
-                       particles=particles, oracle=oracle, diverged_ate=diverged,
-                       run_config=run_config, logs=tuple(logs))
+        if not is_scenario:
+            for j, g in enumerate(grids):
+                for key in g:
+                    if key in SCENARIO_GRID_KEYS or key.startswith(SCENARIO_PREFIX):
+                        at = grid_where if len(grids) == 1 else f"{grid_where}[{j}]"
+                        raise ConfigError(source, f"{at}.{key}", "a scenario parameter: only "
+                                          "for logs given by 'scenario', not by 'path'")
+        elif ("landmark_spacing" in keys or "landmark_count" in keys) and scenario.layout is None:
+            raise ConfigError(source, grid_where, f"landmark_spacing / landmark_count need a "
+                              f"scenario with a [world.random] layout; {value!r} has none")
+        neutral = {k: _neutral(k, scenario) for k in keys}
+        cells = _cells([{k: list(v) for k, v in g.items()} for g in grids], keys, neutral)
+        logs.append(LogSpec(
+            label=entry.label if entry.label is not None else Path(value).stem,
+            scenario=value if is_scenario else None, scenario_file=scen_path,
+            path=None if is_scenario else value, format=entry.format, robot=entry.robot,
+            diverged_ate=entry.diverged_ate if entry.diverged_ate is not None else sw.diverged_ate,
+            estimators=entry.estimators if entry.estimators is not None else sw.estimators,
+            seeds=entry.seeds if entry.seeds is not None else sw.seeds,
+            cells=tuple(cells), grid=raw["logs"][i].get("grid", raw.get("grid", {})),
+            run_config=_run_config(entry.config, base_dir)))
+    return SweepConfig(name=sw.name.strip(), source=source, seeds=sw.seeds,
+                       estimators=sw.estimators, particles=tuple(particles), oracle=sw.oracle,
+                       diverged_ate=sw.diverged_ate, run_config=run_config, logs=tuple(logs))
 
 
 def load_sweep(path: str | Path) -> SweepConfig:
     """Read and check a sweep configuration file."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(path, "<file>", "no such file") from None
-    except IsADirectoryError:
-        raise ConfigError(path, "<file>", "is a folder, not a sweep file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, "<syntax>", str(exc)) from None
-    return parse_sweep(data, source=str(path), base_dir=path.parent)
+    return parse_sweep(read_toml(path), source=str(path), base_dir=path.parent)
 
 
 def canonical_json(data: Any) -> str:
