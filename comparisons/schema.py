@@ -9,6 +9,7 @@ plain value against it and turns the first problem into a :class:`ConfigError` s
 from __future__ import annotations
 
 import tomllib
+import typing
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TypeVar
@@ -102,9 +103,15 @@ def replaced(obj: Any, changes: dict[str, Any], source: str | Path, prefix: Sequ
 
 
 def _fields_of(kind: Any) -> dict[str, Any] | None:
+    """The fields of a model or pydantic dataclass, looking through Optional, list and tuple."""
     fields = getattr(kind, "model_fields", None)
     if fields is None:
         fields = getattr(kind, "__pydantic_fields__", None)  # a pydantic dataclass
+    if fields is None:
+        for arg in typing.get_args(kind):
+            fields = _fields_of(arg)
+            if fields is not None:
+                break
     return fields
 
 
@@ -112,6 +119,8 @@ def known_keys(model: type[BaseModel], loc: Sequence[Any]) -> list[str] | None:
     """The field names of the (nested) model at ``loc``, for an unknown-key message."""
     current: Any = model
     for part in loc:
+        if isinstance(part, int):  # an item of a list: the list's item type
+            continue
         fields = _fields_of(current)
         if fields is None or part not in fields:
             return None

@@ -50,6 +50,13 @@ def _plain(value: Any) -> str:
     return repr(value)
 
 
+def _bound(value: Any) -> str:
+    """A bound as written in a message: 1e+09 rather than 1000000000.0, pi in full."""
+    if isinstance(value, float) and value and not 1e-4 <= abs(value) < 1e6:
+        return f"{value:g}"
+    return repr(value)
+
+
 def describe(error: dict[str, Any]) -> str:
     """A short sentence for one of pydantic's error entries."""
     kind, ctx, value = error["type"], error.get("ctx") or {}, error.get("input")
@@ -58,7 +65,7 @@ def describe(error: dict[str, Any]) -> str:
               "less_than": ("< ", "lt"), "less_than_equal": ("<= ", "le")}
     if kind in bounds:
         word, key = bounds[kind]
-        return f"must be {word}{ctx[key]}{got}"
+        return f"must be {word}{_bound(ctx[key])}{got}"
     if kind == AT_KEY:
         return str(ctx["reason"])
     if kind in UNKNOWN_KEY:
@@ -67,8 +74,10 @@ def describe(error: dict[str, Any]) -> str:
         return "required key is missing"
     if kind == "string_too_short":
         return f"must be a non-empty string{got}"
-    if kind in ("too_short", "too_long"):
-        return f"must have {ctx.get('min_length', ctx.get('max_length'))} items{got}"
+    if kind == "too_short":
+        return f"must have at least {ctx.get('min_length')} item(s){got}"
+    if kind == "too_long":
+        return f"must have at most {ctx.get('max_length')} item(s){got}"
     if kind == "literal_error":
         return f"must be one of {ctx.get('expected')}{got}"
     if kind in ("float_type", "float_parsing", "int_type", "int_parsing", "int_from_float"):
