@@ -191,6 +191,10 @@ def test_extra_field(folder: Path, file: str) -> None:
     ("truth.txt", 2, "1,5", "not a number"),
     ("landmarks.txt", 1, "nan", "finite"),
     ("landmarks.txt", 0, "2e0", "not an integer"),
+    ("observations.txt", 1, "2e9", r"range must be in \[0, 1e\+09\]"),
+    ("steps.txt", 2, "-1e10", r"\|value\| must be <= 1e\+09"),
+    ("truth.txt", 2, "1e300", r"\|value\| must be <= 1e\+09"),
+    ("landmarks.txt", 2, "-2e9", r"\|value\| must be <= 1e\+09"),
 ])
 def test_bad_value(folder: Path, file: str, column: int, token: str, match: str) -> None:
     path = folder / file
