@@ -1,6 +1,7 @@
-"""Sweep configuration: one TOML file, checked key by key, expanded into trials.
+"""Sweep configuration: one TOML file, checked against a schema, expanded into trials.
 
-Schema (every key is checked; an unknown key or a bad value is a ConfigError naming it)::
+Schema (the pydantic models :class:`SweepFile`, :class:`SweepTable`, :class:`LogEntry`; an unknown
+key or a bad value is a ConfigError naming it)::
 
     [sweep]
     name = "association_robustness"   # required; a results folder holds one sweep name
@@ -37,7 +38,7 @@ Grid keys:
     clutter_rate, detection_probability, noise_scale
         perturbations (``comparisons.perturb.perturb``) applied to any log, simulated or real,
         after it is loaded: injected clutter per step, the chance each detection is kept, the
-        factor on the measurement noise.
+        factor on the measurement noise; their values are those ``PerturbSettings`` allows.
     landmark_spacing, landmark_count
         scenario logs only: the random layout's ``min_spacing`` and ``count`` (the scenario
         must have a ``[world.random]`` layout).
