@@ -9,6 +9,8 @@ never numbers, and a float is never an integer.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 from typing import Annotated, Any
@@ -168,6 +170,24 @@ Flag = Annotated[bool, Strict()]
 """true or false (not 1 or "yes")."""
 Name = Annotated[str, Field(min_length=1)]
 """A non-empty text."""
+
+
+def dataclass_keywords(cls: type) -> type:
+    """Make a pydantic dataclass refuse unknown keyword arguments with a TypeError, as a
+    standard dataclass does (``dataclasses.replace`` with a wrong name, callers that catch it);
+    values are still validated by pydantic. Apply it above ``@pydantic.dataclasses.dataclass``."""
+    init = cls.__init__
+    names = {f.name for f in dataclasses.fields(cls)}
+
+    @functools.wraps(init)
+    def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
+        for key in kwargs:
+            if key not in names:
+                raise TypeError(f"{cls.__name__}() got an unexpected keyword argument {key!r}")
+        init(self, *args, **kwargs)
+
+    cls.__init__ = __init__  # type: ignore[misc]
+    return cls
 
 
 def ordered(low_key: str, low: float, high_key: str, high: float) -> None:

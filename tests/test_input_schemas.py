@@ -201,5 +201,5 @@ def test_unknown_perturbation_and_sensor_keys():
     with pytest.raises(ConfigError) as info:
         replaced(RangeBearingSensor(**SENSOR), {"sigma": 1.0}, "run.toml", ["sensor"])
     assert info.value.key == "sensor.sigma"
-    with pytest.raises(ValidationError):
+    with pytest.raises(TypeError):  # the standard dataclass contract for a wrong name
         dataclasses.replace(RangeBearingSensor(**SENSOR), sigma=1.0)

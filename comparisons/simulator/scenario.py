@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
-from pydantic import BaseModel, BeforeValidator, Field, model_validator
+from pydantic import BaseModel, Field, model_validator
 
 from comparisons.errors import ConfigError
 from comparisons.schema import check
@@ -48,15 +48,9 @@ MAX_BASE_DEPTH = 8
 CLUTTER_RATE_MAX = 1e4
 
 
-def _number(value: object) -> object:
-    if isinstance(value, bool | str):
-        raise ValueError(f"must be a number, got {value!r}")
-    return value
-
-
 # Angles in the file are in degrees.
-Degrees = Annotated[float, BeforeValidator(_number), Field(ge=-180.0, le=180.0)]
-DetectionProbability = Annotated[float, BeforeValidator(_number), Field(gt=0.0, le=1.0)]
+Degrees = Annotated[Number, Field(ge=-180.0, le=180.0)]
+DetectionProbability = Annotated[Number, Field(gt=0.0, le=1.0)]
 ClutterRate = Annotated[NonNegative, Field(le=CLUTTER_RATE_MAX)]
 
 
@@ -98,7 +92,7 @@ class RobotTable(BaseModel):
     start: FloatArray(2)
     start_heading_deg: Number
     speed: Length
-    max_turn_deg: Annotated[float, BeforeValidator(_number), Field(gt=0.0, le=180.0)]
+    max_turn_deg: Annotated[Number, Field(gt=0.0, le=180.0)]
     turn_gain: Positive = 1.0
     waypoint_radius: Length
 

@@ -32,7 +32,15 @@ from pydantic import PlainValidator, TypeAdapter, ValidationError
 from pydantic.dataclasses import dataclass
 from pydantic_core import PydanticKnownError
 
-from ..fields import STRICT_DATACLASS, UNKNOWN_KEY, Length, NonNegative, describe, error_at
+from ..fields import (
+    STRICT_DATACLASS,
+    UNKNOWN_KEY,
+    Length,
+    NonNegative,
+    dataclass_keywords,
+    describe,
+    error_at,
+)
 from .angles import wrap_angle
 
 
@@ -91,6 +99,7 @@ class MotionModel:
         return {"model": self.name, **asdict(self)}  # type: ignore[call-overload]
 
 
+@dataclass_keywords
 @dataclass(frozen=True, config=STRICT_DATACLASS)
 class DifferentialDrive(MotionModel):
     """Differential drive with wheel travel control (l, r).
@@ -170,6 +179,7 @@ class DifferentialDrive(MotionModel):
         return M
 
 
+@dataclass_keywords
 @dataclass(frozen=True, config=STRICT_DATACLASS)
 class OdometryIncrement(MotionModel):
     """Pose-increment odometry: control (dx, dy, dtheta) in the frame of the step's start pose.

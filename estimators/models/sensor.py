@@ -10,10 +10,11 @@ import numpy as np
 from pydantic import model_validator
 from pydantic.dataclasses import dataclass
 
-from ..fields import STRICT_DATACLASS, Angle, Magnitude, MaxRange, Sigma, ordered
+from ..fields import STRICT_DATACLASS, Angle, Magnitude, MaxRange, Sigma, dataclass_keywords, ordered
 from .angles import wrap_angle
 
 
+@dataclass_keywords
 @dataclass(frozen=True, config=STRICT_DATACLASS)
 class RangeBearingSensor:
     """A range-bearing sensor mounted ``offset`` ahead of the robot centre, looking forward.
