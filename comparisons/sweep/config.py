@@ -62,6 +62,7 @@ import dataclasses
 import hashlib
 import itertools
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
@@ -102,9 +103,9 @@ DEFAULT_DIVERGED_ATE = None  # no threshold: the report then shows no divergence
 DEFAULT_SEEDS = 3
 
 
-def _distinct(kind: Any, what: str, scalar: bool = False) -> Any:
-    """A non-empty list of distinct values of ``kind`` (a single value too, when ``scalar``), as
-    a tuple."""
+def _distinct(kind: Any, what: str, scalar: bool = False) -> Callable[[Any], tuple[Any, ...]]:
+    """The check of a non-empty list of distinct values of ``kind`` (a single value too, when
+    ``scalar``), giving a tuple."""
     adapter = TypeAdapter(list[kind])
 
     def validate(value: Any) -> tuple[Any, ...]:
@@ -121,19 +122,19 @@ def _distinct(kind: Any, what: str, scalar: bool = False) -> Any:
             raise ValueError(f"values must be distinct, got {value!r}")
         return tuple(items)
 
-    return PlainValidator(validate)
+    return validate
 
 
 def _seeds(value: Any) -> tuple[int, ...]:
     """n (seeds 0 .. n-1) or an explicit list of distinct seeds."""
     if isinstance(value, int) and not isinstance(value, bool):
         return tuple(range(TypeAdapter(Count).validate_python(value)))
-    return _SEED_LIST.func(value)  # type: ignore[attr-defined]
+    return _SEED_LIST(value)
 
 
 _SEED_LIST = _distinct(Seed, "seeds")
 Seeds = Annotated[tuple[int, ...], PlainValidator(_seeds)]
-Particles = Annotated[tuple[int, ...], _distinct(Count, "particle counts", scalar=True)]
+Particles = Annotated[tuple[int, ...], PlainValidator(_distinct(Count, "particle counts", scalar=True))]
 
 
 def _known_estimators(names: tuple[str, ...]) -> tuple[str, ...]:
@@ -145,7 +146,7 @@ def _known_estimators(names: tuple[str, ...]) -> tuple[str, ...]:
     return names
 
 
-Estimators = Annotated[tuple[str, ...], _distinct(Name, "estimator names"),
+Estimators = Annotated[tuple[str, ...], PlainValidator(_distinct(Name, "estimator names")),
                        AfterValidator(_known_estimators)]
 
 
@@ -198,7 +199,7 @@ def _grid_table(table: Any) -> dict[str, tuple[Any, ...]]:
             known = [*PERTURB_KEYS, *SCENARIO_GRID_KEYS, SCENARIO_PREFIX + "<field>"]
             raise error_at(key, f"unknown grid key; known: {', '.join(known)}")
         try:
-            checked = rule.func(values)
+            checked = rule(values)
         except ValueError as exc:
             raise error_at(key, str(exc)) from None
         out[key] = checked if key in _PERTURB_VALUES else tuple(
