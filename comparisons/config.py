@@ -39,9 +39,7 @@ from estimators.fields import STRICT, Angle, NonNegative, Number, Positive, Sigm
 
 from .errors import ConfigError
 from .perturb import PerturbSettings
-from .schema import as_config_error, check, read_toml
-
-PERTURB_KEYS: tuple[str, ...] = tuple(PerturbSettings.model_fields)
+from .schema import as_config_error, check, read_toml, replaced
 
 
 class SensorTable(BaseModel):
@@ -134,30 +132,13 @@ def load_config(path: str | Path | None) -> RunConfig:
     return parse_config(read_toml(path), str(path))
 
 
-def _replaced(source: str, section: str, obj: Any, changes: dict[str, Any], what: str) -> Any:
-    """``obj`` (a sensor or motion model) with ``changes``, or a ConfigError naming the key."""
-    if not changes:
-        return obj
-    known = [f.name for f in dataclasses.fields(obj)]
-    for key in changes:
-        if key not in known:
-            raise ConfigError(source, f"{section}.{key}",
-                              f"not a constant of {what}; known: {', '.join(known)}")
-    try:
-        return dataclasses.replace(obj, **changes)
-    except ValidationError as exc:
-        raise as_config_error(exc, source, (section,)) from None
-    except (ValueError, TypeError) as exc:
-        raise ConfigError(source, f"{section}.{next(iter(changes))}", str(exc)) from None
-
-
 def build_params(log: Any, cfg: RunConfig, estimator: str, **cli: Any) -> EstimatorParams:
     """The effective parameters of one estimator: log constants, then [sensor] / [motion],
     then [params], then [estimators.<name>], then command-line overrides (``cli``; a name the
     estimator's type does not have, such as ``particles`` for EKF-SLAM, does not apply to it)."""
     cls = params_class(estimator)
-    sensor = _replaced(cfg.source, "sensor", log.sensor, cfg.sensor, "the sensor")
-    motion = _replaced(cfg.source, "motion", log.motion, cfg.motion, log.motion.name)
+    sensor = replaced(log.sensor, cfg.sensor, cfg.source, ("sensor",))
+    motion = replaced(log.motion, cfg.motion, cfg.source, ("motion",))
     params = cls.from_log(log).replace(sensor=sensor, motion=motion)
     if sensor != log.sensor:
         # A density threshold means a Mahalanobis radius only together with its noise: keep the

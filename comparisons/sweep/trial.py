@@ -16,8 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from comparisons.config import PERTURB_KEYS, RunConfig, parse_config
+from comparisons.config import RunConfig, parse_config
 from comparisons.harness import LogSpec, build_log, compare
+from comparisons.perturb import PERTURB_KEYS
 
 # Metrics that measure the machine, not the estimate: they differ between runs of one trial.
 TIMING_KEYS = ("runtime_s", "ms_per_step", "finish_s")
