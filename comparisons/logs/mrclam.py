@@ -55,11 +55,23 @@ Constants
     the robot centre (offset 0: MRCLAM's measurements are given relative to the robot). The
     log has no likelihood threshold of its own (``min_likelihood = None``): SlamParams derives
     an equivalent one from the sensor noise.
+
+Bounds
+    Values no MRCLAM robot can produce are a LogFormatError naming the file and line (listed
+    per field in data/README.md), so that a corrupted record fails at reading instead of
+    overflowing an estimator. The robots (iRobot Create bases) drive below 0.5 m/s (dataset 6:
+    |v| <= 0.086 m/s, |omega| <= 0.57 rad/s); the bounds are generous: |v| <= MAX_SPEED (10
+    m/s), |omega| <= MAX_TURN_RATE (20 rad/s). Ranges: 0 < range <= MAX_MEASURED_RANGE (100 m;
+    the camera sees landmarks up to about 9 m), |bearing| <= 2 pi. Positions of the ground truth
+    and the landmarks: |x|, |y| <= ARENA_BOUND (100 m; the Vicon arena is about 5 m x 10 m),
+    |theta| <= 2 pi. Times are Unix seconds: 0 <= t <= MAX_TIME (2**32 s, the year 2106).
+    Subjects and barcodes are integers in [0, 2**31).
 """
 
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -77,7 +89,7 @@ from estimators.models import (
 )
 
 from .log import UNKNOWN, Log
-from .textio import read_table
+from .textio import check_bounds, check_file, plain, read_table
 
 BARCODES = "Barcodes.dat"
 LANDMARKS = "Landmark_Groundtruth.dat"
@@ -117,6 +129,14 @@ S_XY = S_XY_FLOOR
 S_THETA = 0.017
 START_COV = np.diag([1e-4, 1e-4, 1e-4])  # 1 cm, 0.01 rad: Vicon is far better than that
 
+# Reader bounds (module docstring, "Bounds").
+MAX_SPEED = 10.0
+MAX_TURN_RATE = 20.0
+MAX_MEASURED_RANGE = 100.0
+ARENA_BOUND = 100.0
+MAX_TIME = float(2**32)
+MAX_INTEGER = 2**31 - 1
+
 
 def robot_files(robot: int) -> tuple[str, str, str]:
     """The (odometry, measurement, ground truth) file names of robot N."""
@@ -126,7 +146,9 @@ def robot_files(robot: int) -> tuple[str, str, str]:
 
 def is_mrclam_folder(folder: Path) -> bool:
     folder = Path(folder)
-    return (folder / BARCODES).is_file() or any(folder.glob("Robot[0-9]*_Odometry.dat"))
+    # lexists: a folder or a broken link where a file should be is still this format, so that
+    # the reader reports what is wrong with it
+    return os.path.lexists(folder / BARCODES) or any(folder.glob("Robot[0-9]*_Odometry.dat"))
 
 
 def default_motion() -> OdometryIncrement:
@@ -145,21 +167,34 @@ def default_sensor() -> RangeBearingSensor:
 
 
 def _check_time(path: Path, t: np.ndarray, lines: list[int], strict: bool) -> None:
-    """Times must not decrease (strict: must increase); the error names the offending line."""
+    """Times must lie in [0, MAX_TIME] and not decrease (strict: must increase); the error names
+    the offending line."""
+    check_bounds(path, t, lines, "time [s]", 0.0, MAX_TIME, "Unix seconds")
     d = np.diff(t)
     bad = np.flatnonzero(d <= 0 if strict else d < 0)
     if len(bad):
         i = int(bad[0]) + 1
         rule = "increase" if strict else "not decrease"
-        raise LogFormatError(path, f"time {t[i]!r} after {t[i - 1]!r}: times must {rule}",
+        raise LogFormatError(path, f"time {plain(t[i])} after {plain(t[i - 1])}: times must {rule}",
                              lines[i])
 
 
 def _check_integers(path: Path, values: np.ndarray, lines: list[int], what: str) -> None:
     bad = np.flatnonzero(values != np.round(values))
     if len(bad):
-        raise LogFormatError(path, f"{what} must be an integer, got {values[bad[0]]!r}",
+        raise LogFormatError(path, f"{what} must be an integer, got {plain(values[bad[0]])}",
                              lines[int(bad[0])])
+    check_bounds(path, values, lines, what, 0, MAX_INTEGER, "a non-negative 32-bit integer")
+
+
+def _check_angles(path: Path, values: np.ndarray, lines: list[int], what: str) -> None:
+    check_bounds(path, values, lines, what, -2 * math.pi, 2 * math.pi, "an angle")
+
+
+def _check_positions(path: Path, xy: np.ndarray, lines: list[int], what: str) -> None:
+    for j, axis in enumerate("xy"):
+        check_bounds(path, xy[:, j], lines, f"{what} {axis} [m]", -ARENA_BOUND, ARENA_BOUND,
+                     "far beyond the arena")
 
 
 def read_barcodes(path: Path) -> dict[int, int]:
@@ -183,6 +218,7 @@ def read_landmarks(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if len(first) != len(ids):
         dup = sorted(set(range(len(ids))) - set(first.tolist()))[0]
         raise LogFormatError(path, f"subject {ids[dup]} listed twice", lines[dup])
+    _check_positions(path, table[:, 1:3], lines, "landmark")
     return ids, table[:, 1:3].copy()
 
 
@@ -190,6 +226,10 @@ def read_odometry(path: Path) -> tuple[np.ndarray, int]:
     """(rows (K, 3) of time, v, omega, number of repeated timestamps). Times must not decrease."""
     table, lines = read_table(path, 3)
     _check_time(path, table[:, 0], lines, strict=False)
+    check_bounds(path, table[:, 1], lines, "v [m/s]", -MAX_SPEED, MAX_SPEED,
+                 "faster than the robot can drive")
+    check_bounds(path, table[:, 2], lines, "omega [rad/s]", -MAX_TURN_RATE, MAX_TURN_RATE,
+                 "faster than the robot can turn")
     return table, int(np.sum(np.diff(table[:, 0]) == 0))
 
 
@@ -198,6 +238,8 @@ def read_groundtruth(path: Path) -> tuple[np.ndarray, int]:
     number of repeated times). Times must not decrease."""
     table, lines = read_table(path, 4)
     _check_time(path, table[:, 0], lines, strict=False)
+    _check_positions(path, table[:, 1:3], lines, "ground truth")
+    _check_angles(path, table[:, 3], lines, "theta [rad]")
     keep = np.append(np.diff(table[:, 0]) > 0, True)  # of a repeated time keep the last sample
     return table[keep], int(np.sum(~keep))
 
@@ -209,8 +251,11 @@ def read_measurements(path: Path) -> np.ndarray:
     _check_integers(path, table[:, 1], lines, "barcode")
     bad = np.flatnonzero(table[:, 2] <= 0)
     if len(bad):
-        raise LogFormatError(path, f"range must be positive, got {table[bad[0], 2]!r}",
+        raise LogFormatError(path, f"range must be positive, got {plain(table[bad[0], 2])}",
                              lines[int(bad[0])])
+    check_bounds(path, table[:, 2], lines, "range [m]", 0.0, MAX_MEASURED_RANGE,
+                 "farther than the camera can see a landmark")
+    _check_angles(path, table[:, 3], lines, "bearing [rad]")
     return table
 
 
@@ -330,8 +375,7 @@ def read_mrclam(folder: str | Path, robot: int = 1, *, motion: OdometryIncrement
         raise LogFormatError(folder, f"robot must be a positive integer, got {robot!r}")
     odo_name, meas_name, gt_name = robot_files(robot)
     for name in (odo_name, meas_name, gt_name, LANDMARKS, BARCODES):
-        if not (folder / name).is_file():
-            raise LogFormatError(folder / name, f"file not found (MRCLAM robot {robot})")
+        check_file(folder / name, f" (MRCLAM robot {robot})")
     barcodes = read_barcodes(folder / BARCODES)
     landmark_ids, landmarks = read_landmarks(folder / LANDMARKS)
     odometry, repeated_odo = read_odometry(folder / odo_name)

@@ -1,28 +1,78 @@
 """Line-oriented reading of whitespace-separated numeric tables, with errors that name the line.
 
 Every reader goes through :func:`read_table`, so every format gets the same checks: the file
-exists, CRLF and a missing final newline are accepted, and a wrong field count, a non-numeric,
-NaN or infinite value is a :class:`LogFormatError` naming the file and line.
+exists and is a readable regular file (a folder, a symbolic link loop, a dangling link or an
+unreadable file where the file should be is reported as such), CRLF and a missing final newline
+are accepted, a UTF-8 byte-order mark is reported as one, and a wrong field count, a
+non-numeric, NaN or infinite value is a :class:`LogFormatError` naming the file and line.
+:func:`check_bounds` adds a format's physical range of a column. Numbers in the messages are
+plain Python numbers (:func:`plain`), never numpy reprs.
 """
 
 from __future__ import annotations
 
+import errno
 import math
+import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from comparisons.errors import LogFormatError
 
+BOM = "\ufeff"
+
+
+def plain(value: float | int | np.generic) -> str:
+    """A number as the user wrote it: ``1248444170.0``, ``1e+308``, ``7`` (not ``np.float64(...)``)."""
+    if isinstance(value, int | np.integer):
+        return str(int(value))
+    return repr(float(value))
+
+
+def file_problem(path: Path) -> str | None:
+    """Why ``path`` is not a readable regular file, or None if it is one."""
+    try:
+        os.stat(path)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            return "is a symbolic link loop, not a file"
+        if exc.errno == errno.ENOENT:
+            if os.path.islink(path):
+                return f"is a dangling symbolic link (to {os.readlink(path)}), not a file"
+            return "file not found"
+        return f"cannot be read ({exc.strerror or exc})"
+    if path.is_dir():
+        return "is a folder, not a file"
+    if not path.is_file():
+        return "is not a regular file"
+    return None
+
+
+def check_file(path: Path, context: str = "") -> None:
+    """Raise a LogFormatError naming ``path`` unless it is a readable regular file.
+
+    context: appended to the message, e.g. ``" (MRCLAM robot 1)"``."""
+    problem = file_problem(path)
+    if problem is not None:
+        raise LogFormatError(path, problem + context)
+
 
 def read_text(path: Path) -> str:
-    """The whole file as text. Raises LogFormatError if it is missing or not UTF-8 text."""
-    if not path.is_file():
-        raise LogFormatError(path, "file not found")
+    """The whole file as text. Raises LogFormatError if it is not a readable UTF-8 text file or
+    starts with a UTF-8 byte-order mark (which would otherwise glue itself to the first token)."""
+    check_file(path)
     try:
-        return path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
         raise LogFormatError(path, f"not a text file ({exc.reason})") from None
+    except OSError as exc:
+        raise LogFormatError(path, f"cannot be read ({exc.strerror or exc})") from None
+    if text.startswith(BOM):
+        raise LogFormatError(path, "starts with a UTF-8 byte-order mark (BOM); save it as "
+                             "UTF-8 without one", 1)
+    return text
 
 
 def read_lines(path: Path) -> list[tuple[int, str]]:
@@ -42,6 +92,22 @@ def parse_floats(path: Path, line_no: int, tokens: list[str]) -> list[float]:
             raise LogFormatError(path, f"value must be finite, got {tok!r}", line_no)
         values.append(v)
     return values
+
+
+def check_bounds(path: Path, values: np.ndarray, lines: Sequence[int], what: str,
+                 low: float, high: float, why: str = "") -> None:
+    """Every value (n,) of a column must lie in [low, high]; else a LogFormatError naming the
+    line of the first one outside, e.g. ``v = 1e+308 m/s is outside [-10.0, 10.0] (...)``.
+
+    what: the field and its unit slot, e.g. ``"v [m/s]"``; why: the bound's reason, shown in
+    parentheses."""
+    values = np.asarray(values, dtype=float)
+    bad = np.flatnonzero((values < low) | (values > high))
+    if len(bad):
+        i = int(bad[0])
+        reason = f" ({why})" if why else ""
+        raise LogFormatError(path, f"{what} = {plain(values[i])} is outside "
+                             f"[{plain(low)}, {plain(high)}]{reason}", lines[i])
 
 
 def read_table(path: Path, num_fields: int | None = None, *, tag: str | None = None,
