@@ -69,8 +69,8 @@ def test_simulate_command_is_byte_identical_and_seed_matters(tmp_path: Path) -> 
         assert run_cli(tmp_path, "--scenario", "arena", "--seed", seed,
                        "--out", str(tmp_path / name)) == 0
     files = sorted(p.name for p in (tmp_path / "A").iterdir())
-    assert files == ["landmarks.txt", "manifest.toml", "observations.txt", "steps.txt",
-                     "truth.txt"]
+    assert files == [".slam-compare-run", "landmarks.txt", "manifest.toml", "observations.txt",
+                     "steps.txt", "truth.txt"]
     for f in files:
         assert (tmp_path / "A" / f).read_bytes() == (tmp_path / "B" / f).read_bytes(), f
     differ = [f for f in files

@@ -1,4 +1,10 @@
-"""``slam-compare simulate``: generate a log of a scenario in the project's own format."""
+"""``slam-compare simulate``: generate a log of a scenario in the project's own format.
+
+``--out`` is checked before the simulation (:func:`comparisons.output.prepare_output`) and the
+log is written into a temporary folder that replaces ``--out`` only when it is complete
+(:func:`comparisons.output.output_folder`): an earlier simulated log there is replaced whole, an
+interrupted run leaves it as it was, and a non-empty folder of anything else is refused.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +13,10 @@ import time
 
 from comparisons.errors import InputError
 from comparisons.logs.native import write_native
+from comparisons.output import output_folder, prepare_output
+from comparisons.schema import check_value
 from comparisons.simulator import load_scenario, scenario_names, simulate_seeded
+from estimators.fields import Seed
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,13 +37,17 @@ def main(args: argparse.Namespace) -> int:
         return 0
     if not args.out:
         raise InputError("simulate: --out DIR is required")
+    seed = check_value(Seed, args.seed, "simulate", "--seed")
+    prepare_output(args.out, "--out")  # before the scenario is read or anything simulated
     scenario = load_scenario(args.scenario)
     t0 = time.perf_counter()
-    log = simulate_seeded(scenario, args.seed)
-    folder = write_native(log, args.out)
+    log = simulate_seeded(scenario, seed)
+    with output_folder(args.out, "--out", command="simulate") as tmp:
+        write_native(log, tmp)
+    folder = args.out
     seconds = time.perf_counter() - t0
     info = log.info
-    print(f"{folder}: scenario {scenario.name}, seed {args.seed}: {log.num_steps} steps, "
+    print(f"{folder}: scenario {scenario.name}, seed {seed}: {log.num_steps} steps, "
           f"{log.num_observations} observations ({info['true_detections']} of landmarks, "
           f"{info['clutter']} clutter, {info['missed_detections']} missed), "
           f"{len(log.landmarks)} landmarks, {log.length_unit} ({seconds:.2f} s)")

@@ -1,0 +1,199 @@
+"""Output folders that are checked before any work and replaced whole only when a run completes.
+
+Commands that write a folder of results (``run --out``, ``simulate --out``) use this module::
+
+    from comparisons.output import output_folder
+
+    with output_folder(args.out, "--out", command="simulate") as tmp:
+        write_everything_into(tmp)          # a fresh, empty folder beside the target
+    # here the target holds exactly what was written into tmp, plus the marker file
+
+Rules:
+
+* :func:`prepare_output` is the check alone (``output_folder`` calls it on entry, so a bad
+  ``--out`` fails before any work starts). The target may be missing (it is created, with its
+  parents), an empty folder, or a folder that holds an earlier slam-compare run, recognised by
+  the marker file :data:`MARKER` that every run writes. Anything else is an :class:`OutputError`
+  (one line naming the option, exit status 2, nothing touched): a path that names a file, a
+  non-empty folder that holds anything else (never deleted), a location where no folder can be
+  created (``/proc/x``, a parent that is a file, no permission).
+* The run writes into a fresh temporary folder ``.<name>.slam-compare-tmp-*`` beside the target
+  (same file system, so moving it into place is a rename). When the ``with`` body completes, the
+  marker is written and the temporary folder takes the target's place: a missing or empty target
+  by one rename; an earlier run by an atomic exchange (Linux ``renameat2(RENAME_EXCHANGE)``;
+  elsewhere two renames) after which the earlier run is deleted. Nothing of the earlier run
+  stays beside the new one. SIGINT is held back during this move, so Ctrl-C lands before or
+  after it, never in between.
+* If the body raises (any exception, KeyboardInterrupt included), the temporary folder is
+  removed and the target is left exactly as it was.
+* If the target was changed during the run into something that is not to be replaced (a file, a
+  foreign folder), the run's results are kept in the temporary folder and the OutputError names
+  it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import errno
+import json
+import os
+import shutil
+import signal
+import tempfile
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+from .errors import InputError
+
+MARKER = ".slam-compare-run"
+TMP_INFIX = ".slam-compare-tmp-"
+OLD_INFIX = ".slam-compare-old-"
+
+
+class OutputError(InputError):
+    """An output folder that cannot be used: one line naming the option and the path."""
+
+    def __init__(self, option: str, path: str | Path, message: str) -> None:
+        self.option = option
+        self.path = Path(path)
+        super().__init__(f"{option} {path}: {message}")
+
+
+def is_run_folder(path: str | Path) -> bool:
+    """True if ``path`` is a folder written by a slam-compare run (it holds :data:`MARKER`)."""
+    return (Path(path) / MARKER).is_file()
+
+
+def _state(target: Path) -> str:
+    """"missing", "empty", "run" (an earlier run), "foreign" (a non-empty folder) or "file"."""
+    if not os.path.lexists(target):
+        return "missing"
+    if not target.is_dir():
+        return "file"
+    if is_run_folder(target):
+        return "run"
+    try:
+        empty = not any(os.scandir(target))
+    except OSError:
+        return "foreign"
+    return "empty" if empty else "foreign"
+
+
+def _nearest_existing(path: Path) -> Path:
+    for parent in (path, *path.parents):
+        if os.path.lexists(parent):
+            return parent
+    return Path(path.anchor or ".")
+
+
+def prepare_output(path: str | Path, option: str = "--out") -> Path:
+    """The absolute target folder of ``path``, checked (module docstring); raises OutputError.
+
+    Creates nothing that stays: whether a folder can be created is tried with a temporary
+    folder in the nearest existing ancestor, which is removed again."""
+    if path is None or str(path) == "":
+        raise OutputError(option, "''", "an output folder is required")
+    target = Path(path).expanduser()
+    target = Path(os.path.abspath(target))
+    if target.is_symlink() and target.is_dir():
+        target = target.resolve()
+    state = _state(target)
+    if state == "file":
+        raise OutputError(option, path, "is a file, not a folder")
+    if state == "foreign":
+        raise OutputError(option, path, f"is a non-empty folder that holds no slam-compare run "
+                          f"(no {MARKER} file); choose another folder or empty it")
+    base = _nearest_existing(target.parent)
+    if not base.is_dir():
+        raise OutputError(option, path, f"cannot be created: {base} is not a folder")
+    try:
+        probe = tempfile.mkdtemp(prefix=".slam-compare-probe-", dir=base)
+    except OSError as exc:
+        raise OutputError(option, path, f"cannot be created ({exc.strerror or exc})") from None
+    os.rmdir(probe)
+    return target
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap the paths ``a`` and ``b`` (Linux renameat2); False where not supported."""
+    libc_name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(libc_name, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p,
+                          ctypes.c_uint]
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+@contextlib.contextmanager
+def _sigint_held() -> Iterator[None]:
+    """SIGINT delivered only after the block (in the main thread; elsewhere a no-op)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def _move_into_place(tmp: Path, target: Path, option: str) -> None:
+    state = _state(target)
+    if state in ("file", "foreign"):
+        raise OutputError(option, target, f"changed during the run into a {state} that is not "
+                          f"replaced; this run's results are in {tmp}")
+    if state in ("missing", "empty"):
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(tmp, target)  # rename(2) replaces an empty folder
+        return
+    if _exchange(tmp, target):
+        old = tmp  # after the swap the earlier run sits at the temporary name
+    else:
+        old = Path(tempfile.mkdtemp(prefix=f".{target.name}{OLD_INFIX}", dir=target.parent))
+        os.replace(target, old)  # rename(2) replaces the empty folder just made
+        os.replace(tmp, target)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def output_folder(path: str | Path, option: str = "--out", *, command: str = "run"
+                  ) -> Iterator[Path]:
+    """Yield a fresh empty folder to write a run into; move it to ``path`` when the body
+    completes (module docstring). ``command`` is recorded in the marker file."""
+    target = prepare_output(path, option)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}{TMP_INFIX}", dir=target.parent))
+    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it 0700; a result folder is an ordinary one
+    keep_tmp = False
+    try:
+        yield tmp
+        # no timestamp: the same run gives a byte-identical folder
+        marker = {"tool": "slam-compare", "command": command}
+        (tmp / MARKER).write_text(json.dumps(marker) + "\n", encoding="utf-8")
+        with _sigint_held():
+            try:
+                _move_into_place(tmp, target, option)
+            except OutputError:
+                keep_tmp = True
+                raise
+    finally:
+        if not keep_tmp and tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
