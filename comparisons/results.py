@@ -9,7 +9,9 @@ trajectories/<name>.tum, <name>_online.tum, groundtruth.tum
               scanner for the Lego log), so evo compares like with like. The Lego ground truth
               has no heading: its rows carry the identity rotation.
 
-Files are written to a temporary name and renamed, so a run that fails leaves earlier files whole.
+Files are written to a temporary name and renamed, so a run that fails leaves earlier files whole
+(and no temporary file). A whole run folder is replaced only when complete by
+:func:`comparisons.output.output_folder`.
 """
 
 from __future__ import annotations
@@ -28,10 +30,16 @@ from .logs.log import Log
 
 
 def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename: readers see the old
+    file or the new one, never part of one; a failed write removes the temporary file."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def to_jsonable(value: Any) -> Any:
@@ -76,8 +84,13 @@ def write_json(path: Path, data: Any) -> None:
 
 
 def tum_lines(timestamps: np.ndarray, xy: np.ndarray, heading: np.ndarray | None) -> str:
-    """TUM rows for planar poses; rows with a non-finite position are left out."""
-    yaw = np.zeros(len(xy)) if heading is None else np.nan_to_num(np.asarray(heading), nan=0.0)
+    """TUM rows for planar poses; rows with a non-finite position are left out, a non-finite
+    heading is written as the identity rotation."""
+    if heading is None:
+        yaw = np.zeros(len(xy))
+    else:
+        heading = np.asarray(heading, dtype=float)
+        yaw = np.where(np.isfinite(heading), heading, 0.0)
     rows = []
     for t, (x, y), th in zip(timestamps, xy, yaw, strict=True):
         if not (math.isfinite(x) and math.isfinite(y)):

@@ -33,7 +33,7 @@ from comparisons.results import write_json
 
 from .config import SweepConfig
 from .progress import Progress
-from .store import ResultStore, read_results
+from .store import ResultStore, scan_results
 from .trial import job_of, run_trial
 
 SWEEP_JSON = "sweep.json"
@@ -204,7 +204,11 @@ def run_sweep(sweep: SweepConfig, out: str | Path, *, workers: int | None = None
     stream = stream if stream is not None else sys.stderr
     with ResultStore(out) as store:
         _check_folder(out, sweep, len(trials))
-        recorded = {r["trial_id"]: r for r in read_results(out)}
+        scan = scan_results(out)
+        warning = scan.warning(store.path)
+        if warning is not None:
+            print(f"sweep {sweep.name}: {warning}", file=stream, flush=True)
+        recorded = {r["trial_id"]: r for r in scan.records}
         wanted = {t.trial_id for t in trials}
         pending = [t for t in trials if t.trial_id not in recorded]
         old = [r for tid, r in recorded.items() if tid in wanted]

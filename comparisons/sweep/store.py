@@ -5,6 +5,9 @@ descriptor opened with O_APPEND, then fsync'ed, by the one process that drives t
 only return records). A ``kill -9`` at any moment therefore leaves complete lines, plus at worst
 one torn last line without its newline; :func:`read_results` ignores such a line and
 :class:`ResultStore` cuts it off before appending, so the next record starts on a line of its own.
+A complete line that is not a trial's record (a hand edit, a disk error) is skipped too, but
+counted: :func:`scan_results` returns the count, and a resumed sweep prints it as a warning
+(those trials are run again).
 A second sweep on the same folder at the same time is refused (an flock on ``DIR/.lock``).
 """
 
@@ -13,6 +16,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -27,33 +31,71 @@ def is_sweep_folder(folder: str | Path) -> bool:
     return (Path(folder) / RESULTS).is_file()
 
 
+@dataclass
+class ResultsScan:
+    """What :func:`scan_results` found in a results file.
+
+    records: the complete records in file order (a trial that occurs twice keeps its first);
+    skipped_lines: the line numbers (1-based) of complete, non-blank lines that are not a JSON
+    object with a string ``trial_id``; torn_tail: whether the file ends in a line without its
+    newline (a write cut short; ignored, and not counted in ``skipped_lines``);
+    duplicates: records of a trial already seen (ignored)."""
+
+    records: list[dict[str, Any]] = field(default_factory=list)
+    skipped_lines: list[int] = field(default_factory=list)
+    torn_tail: bool = False
+    duplicates: int = 0
+
+    def warning(self, path: str | Path) -> str | None:
+        """One line about the skipped lines, or None when there are none."""
+        n = len(self.skipped_lines)
+        if not n:
+            return None
+        shown = ", ".join(map(str, self.skipped_lines[:5])) + (", ..." if n > 5 else "")
+        return (f"warning: {path}: skipped {n} unreadable line{'s' if n > 1 else ''} "
+                f"(line{'s' if n > 1 else ''} {shown}): not a trial's record; "
+                "their trials, if any, run again")
+
+
+def scan_results(path: str | Path) -> ResultsScan:
+    """Read a results file (or ``DIR/results.jsonl``); see :class:`ResultsScan`."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / RESULTS
+    scan = ResultsScan()
+    if not path.exists():
+        return scan
+    data = path.read_bytes()
+    lines = data.split(b"\n")
+    scan.torn_tail = lines[-1] != b""
+    lines = lines[:-1]  # the part after the last newline: empty or a torn line
+    seen: set[str] = set()
+    for line_no, raw in enumerate(lines, start=1):
+        if not raw.strip():
+            continue
+        try:
+            rec = json.loads(raw)
+        except ValueError:  # not JSON, or not UTF-8
+            scan.skipped_lines.append(line_no)
+            continue
+        if not isinstance(rec, dict) or not isinstance(rec.get("trial_id"), str):
+            scan.skipped_lines.append(line_no)
+            continue
+        if rec["trial_id"] in seen:
+            scan.duplicates += 1
+            continue
+        seen.add(rec["trial_id"])
+        scan.records.append(rec)
+    return scan
+
+
 def read_results(path: str | Path) -> list[dict[str, Any]]:
     """Every complete record of a results file (or of ``DIR/results.jsonl``), in file order.
 
     A last line without its newline (a write cut short) is ignored, and so is any line that is
-    not a JSON object with a ``trial_id``; a trial that occurs twice keeps its first record."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / RESULTS
-    if not path.exists():
-        return []
-    data = path.read_bytes()
-    lines = data.split(b"\n")
-    lines = lines[:-1]  # the part after the last newline: empty or a torn line
-    out: list[dict[str, Any]] = []
-    seen: set[str] = set()
-    for raw in lines:
-        try:
-            rec = json.loads(raw)
-        except ValueError:
-            continue
-        if not isinstance(rec, dict) or not isinstance(rec.get("trial_id"), str):
-            continue
-        if rec["trial_id"] in seen:
-            continue
-        seen.add(rec["trial_id"])
-        out.append(rec)
-    return out
+    not a JSON object with a ``trial_id`` (:func:`scan_results` counts those); a trial that
+    occurs twice keeps its first record."""
+    return scan_results(path).records
 
 
 def encode_record(record: dict[str, Any]) -> bytes:
