@@ -1,4 +1,4 @@
-"""The errors a user can cause: bad log files and bad configuration.
+"""The errors a user can cause: bad log files, bad configuration, an unusable output folder.
 
 The CLI prints ``str(error)`` as one line and exits with status 2.
 """
@@ -30,3 +30,12 @@ class ConfigError(InputError):
         self.source = str(source)
         self.key = key
         super().__init__(f"{source}: {key}: {message}")
+
+
+class OutputError(InputError):
+    """An output folder that cannot be used (comparisons/output.py): names the option and path."""
+
+    def __init__(self, option: str, path: str | Path, message: str) -> None:
+        self.option = option
+        self.path = Path(path)
+        super().__init__(f"{option} {path}: {message}")

@@ -46,20 +46,13 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
-from .errors import InputError
+from .errors import OutputError
+
+__all__ = ["MARKER", "OutputError", "is_run_folder", "output_folder", "prepare_output"]
 
 MARKER = ".slam-compare-run"
 TMP_INFIX = ".slam-compare-tmp-"
 OLD_INFIX = ".slam-compare-old-"
-
-
-class OutputError(InputError):
-    """An output folder that cannot be used: one line naming the option and the path."""
-
-    def __init__(self, option: str, path: str | Path, message: str) -> None:
-        self.option = option
-        self.path = Path(path)
-        super().__init__(f"{option} {path}: {message}")
 
 
 def is_run_folder(path: str | Path) -> bool:
