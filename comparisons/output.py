@@ -137,15 +137,26 @@ def _exchange(a: Path, b: Path) -> bool:
 
 @contextlib.contextmanager
 def _sigint_held() -> Iterator[None]:
-    """SIGINT delivered only after the block (in the main thread; elsewhere a no-op)."""
+    """A SIGINT during the block takes effect after it (in the main thread; elsewhere a no-op).
+
+    The handler is swapped rather than the signal masked: a process-directed signal may be
+    delivered to any thread, but Python runs its handlers in the main thread only."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        signal.signal(signal.SIGINT, previous)
+        if caught:
+            if callable(previous):
+                previous(signal.SIGINT, None)  # default_int_handler raises KeyboardInterrupt
+            elif previous == signal.SIG_DFL:
+                os.kill(os.getpid(), signal.SIGINT)
+            elif previous is None:
+                raise KeyboardInterrupt
 
 
 def _move_into_place(tmp: Path, target: Path, option: str) -> None:
