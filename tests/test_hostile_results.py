@@ -69,3 +69,23 @@ def test_tum_lines_with_infinite_heading_and_huge_position():
     lines = rows.splitlines()
     assert len(lines) == 2  # the infinite position is left out
     assert lines[0].endswith(" 0 1") and lines[1].split()[1] == "1e+308"
+
+
+def test_results_file_that_is_a_folder_is_one_clear_error(tmp_path):
+    from comparisons.errors import InputError
+    from comparisons.sweep.store import ResultStore
+
+    (tmp_path / RESULTS).mkdir()
+    with pytest.raises(InputError, match=r"results\.jsonl: cannot be read"):
+        scan_results(tmp_path)
+    with pytest.raises(InputError, match="cannot be opened for appending"), ResultStore(tmp_path):
+        pass
+
+
+def test_sweep_folder_that_cannot_be_created_is_one_clear_error():
+    from comparisons.errors import InputError
+    from comparisons.sweep.store import ResultStore
+
+    with pytest.raises(InputError, match="/proc/x: cannot write a sweep here"), \
+            ResultStore("/proc/x"):
+        pass

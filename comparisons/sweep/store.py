@@ -63,9 +63,12 @@ def scan_results(path: str | Path) -> ResultsScan:
     if path.is_dir():
         path = path / RESULTS
     scan = ResultsScan()
-    if not path.exists():
+    if not os.path.lexists(path):
         return scan
-    data = path.read_bytes()
+    try:
+        data = path.read_bytes()
+    except OSError as exc:  # a folder or a link loop where the file should be, no permission
+        raise InputError(f"{path}: cannot be read ({exc.strerror or exc})") from None
     lines = data.split(b"\n")
     scan.torn_tail = lines[-1] != b""
     lines = lines[:-1]  # the part after the last newline: empty or a torn line
@@ -117,15 +120,24 @@ class ResultStore:
         self._lock_fd: int | None = None
 
     def __enter__(self) -> ResultStore:
-        self.folder.mkdir(parents=True, exist_ok=True)
-        self._lock_fd = os.open(self.folder / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            self._lock_fd = os.open(self.folder / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise InputError(f"{self.folder}: cannot write a sweep here "
+                             f"({exc.strerror or exc})") from None
         try:
             fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(self._lock_fd)
             self._lock_fd = None
             raise InputError(f"{self.folder}: another sweep is writing to this folder") from None
-        self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        except OSError as exc:
+            self.__exit__()
+            raise InputError(f"{self.path}: cannot be opened for appending "
+                             f"({exc.strerror or exc})") from None
         self._cut_torn_tail()
         return self
 
