@@ -8,15 +8,37 @@ covariance S, however the method builds S) and then applies the same rule:
 * ``"mahalanobis"``: the candidate of smallest squared Mahalanobis distance dz^T S^-1 dz; a new
   landmark when that distance is outside the chi-square gate of probability ``gate_probability``
   (2 degrees of freedom for a range-bearing observation).
+
+:func:`choose_landmark` decides each observation alone ("sequential": two observations of one
+step may pick the same landmark). :func:`assign_exclusive` decides a step's observations
+together under mutual exclusion ("exclusive"):
+
+* Criterion: among the assignments in which no two observations share a landmark and every
+  pairing passes the acceptance rule above, the one with the most pairings; among those, the
+  largest total log-likelihood ("likelihood") or the smallest total squared distance
+  ("mahalanobis").
+* Method: the per-observation choice of :func:`choose_landmark` first; where it pairs no landmark
+  twice it is already optimal (every observation that can be paired is, each to its best
+  candidate). Only the leading-dimension rows (particles) with a conflict are solved exactly, by
+  ``scipy.optimize.linear_sum_assignment`` on gated costs. Cost: O(B m K) for the check over B
+  rows of m observations and K candidates, plus O(m^2 K) per conflicting row.
+* An observation left without a landmark because each of its acceptable candidates went to
+  another observation is "displaced" and flagged apart from one that has no acceptable candidate
+  at all. Recommended handling: drop a displaced observation (neither update nor start a
+  landmark). It lies inside the acceptance region of a mapped landmark, so a landmark started from
+  it duplicates that landmark; it comes from clutter or a second detection near the landmark.
+  The caller decides; both cases read NEW_LANDMARK in the returned indices.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
 CRITERIA = ("likelihood", "mahalanobis")
+ASSIGNMENT_MODES = ("sequential", "exclusive")
 NEW_LANDMARK = -1
 
 
@@ -67,3 +89,103 @@ def choose_landmark(log_likelihood: np.ndarray, mahalanobis2: np.ndarray, criter
         accept = best_score <= gate
     best, accept = best.reshape(score.shape[:-1]), accept.reshape(score.shape[:-1])
     return np.where(accept, best, NEW_LANDMARK)
+
+
+class Assignment(NamedTuple):
+    """A step's association under :func:`assign_exclusive`.
+
+    landmark (..., m): the candidate index of each observation, NEW_LANDMARK (-1) where it has
+        none.
+    displaced (..., m): True where landmark is -1 although the observation has an acceptable
+        candidate, because every acceptable candidate went to another observation of the step
+        (always False in "sequential" mode). Where landmark is -1 and displaced is False, no
+        candidate passes the acceptance rule: a new landmark.
+    """
+
+    landmark: np.ndarray
+    displaced: np.ndarray
+
+
+def acceptable(log_likelihood: np.ndarray, mahalanobis2: np.ndarray, criterion: str,
+               min_likelihood: float, gate: float) -> np.ndarray:
+    """Which pairings pass the acceptance rule of :func:`choose_landmark`, (...) bool: log
+    likelihood >= log(min_likelihood) ("likelihood") or squared distance <= gate
+    ("mahalanobis"); NaN (degenerate S) never passes. Inputs as in :func:`choose_landmark`."""
+    if criterion not in CRITERIA:
+        raise ValueError(f"unknown association criterion {criterion!r}; known: {CRITERIA}")
+    if criterion == "likelihood":
+        return np.asarray(log_likelihood, dtype=float) >= math.log(min_likelihood)
+    return np.asarray(mahalanobis2, dtype=float) <= gate
+
+
+def assign_exclusive(log_likelihood: np.ndarray, mahalanobis2: np.ndarray, criterion: str,
+                     min_likelihood: float, gate: float, mode: str = "exclusive") -> Assignment:
+    """Associate a step's m observations with K candidates, no landmark taken twice.
+
+    log_likelihood (..., m, K): log N(dz_ik; 0, S_ik) of observation i against candidate k.
+    mahalanobis2 (..., m, K): dz_ik^T S_ik^-1 dz_ik.
+    criterion, min_likelihood, gate: the acceptance rule and score of :func:`choose_landmark`
+        (NaN is never accepted).
+    mode: "exclusive" (the default): the assignment with the most accepted pairings, no candidate
+        used twice, then the best total score (sum of log-likelihoods, largest; or sum of squared
+        distances, smallest); ties go to the per-observation choice where that is optimal.
+        "sequential": :func:`choose_landmark` for each observation alone, which may pair two
+        observations with one landmark.
+    Leading dimensions (for example particles) are decided independently. Returns an
+    :class:`Assignment` of (..., m) arrays; see the module note for displaced observations.
+    """
+    if mode not in ASSIGNMENT_MODES:
+        raise ValueError(f"unknown assignment mode {mode!r}; known: {ASSIGNMENT_MODES}")
+    log_likelihood = np.asarray(log_likelihood, dtype=float)
+    mahalanobis2 = np.asarray(mahalanobis2, dtype=float)
+    if log_likelihood.shape != mahalanobis2.shape or log_likelihood.ndim < 2:
+        raise ValueError("log_likelihood and mahalanobis2 must both be (..., m, K), got "
+                         f"{log_likelihood.shape} and {mahalanobis2.shape}")
+    choice = np.asarray(choose_landmark(log_likelihood, mahalanobis2, criterion, min_likelihood,
+                                        gate))
+    displaced = np.zeros(choice.shape, dtype=bool)
+    m, K = log_likelihood.shape[-2:]
+    if mode == "sequential" or m < 2 or K == 0:
+        return Assignment(choice, displaced)
+    flat = choice.reshape(-1, m)
+    # a row conflicts when two observations chose one candidate: sort, compare neighbours
+    s = np.sort(flat, axis=-1)
+    rows = np.flatnonzero(((s[:, 1:] == s[:, :-1]) & (s[:, 1:] >= 0)).any(axis=-1))
+    if len(rows) == 0:
+        return Assignment(choice, displaced)
+    likelihood = criterion == "likelihood"
+    score = (log_likelihood if likelihood else mahalanobis2).reshape(-1, m, K)
+    ok = acceptable(log_likelihood, mahalanobis2, criterion, min_likelihood,
+                    gate).reshape(-1, m, K)
+    flat = flat.copy()
+    flat_displaced = displaced.reshape(-1, m)
+    for r in rows:
+        flat[r] = _solve_exclusive(score[r], ok[r], likelihood)
+        flat_displaced[r] = (flat[r] == NEW_LANDMARK) & ok[r].any(axis=-1)
+    return Assignment(flat.reshape(choice.shape), flat_displaced.reshape(choice.shape))
+
+
+def _solve_exclusive(score: np.ndarray, ok: np.ndarray, likelihood: bool) -> np.ndarray:
+    """The exclusive assignment of one row: score (m, K), ok (m, K) acceptable pairings. Returns
+    (m,) candidate indices or NEW_LANDMARK.
+
+    Lexicographic objective as one linear assignment: an accepted pairing costs c - W with
+    c in [0, C] (the score turned into a cost, shifted) and W = m C + 1, any other pairing 0
+    (= unpaired). An assignment with one pairing more then always costs less, because the at
+    most m pairings together spread over less than W; among equally many, the total c decides.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    obs = np.flatnonzero(ok.any(axis=-1))
+    cols = np.flatnonzero(ok.any(axis=0))
+    sub_ok = ok[np.ix_(obs, cols)]
+    c = -score[np.ix_(obs, cols)] if likelihood else score[np.ix_(obs, cols)]
+    c = np.where(sub_ok, c, 0.0)
+    lo = c[sub_ok].min()
+    span = c[sub_ok].max() - lo
+    cost = np.where(sub_ok, c - lo - (len(obs) * span + 1.0), 0.0)
+    r, k = linear_sum_assignment(cost)
+    out = np.full(len(ok), NEW_LANDMARK, dtype=int)
+    keep = sub_ok[r, k]
+    out[obs[r[keep]]] = cols[k[keep]]
+    return out
