@@ -1,0 +1,263 @@
+"""Joint compatibility branch and bound (JCBB; Neira & Tardos 2001, "Data association in
+stochastic mapping using the joint compatibility test").
+
+Notation. A step has m observations z_i and n candidate landmarks. For the pairing (i, j) of
+observation i with landmark j, nu_ij = z_i - h_j(x) is the innovation (2,) and H_ij = dh_j/dx
+(2, d) the Jacobian of the expected measurement with respect to a state x of d coordinates with
+covariance P (d, d): typically the pose and the n candidate landmarks, x = (pose, m_0, ...,
+m_{n-1}), d = 3 + 2 n. A hypothesis H = {(i, j_i)} pairs some observations, each with a distinct
+landmark (the others are unpaired: "null"). Its joint innovation nu_H stacks the nu_ij; its
+covariance is
+
+    S_H = H_H P H_H^T + R_H,    H_H = [H_ij; ...] (2|H|, d),  R_H = blockdiag(R_i) (2|H|, 2|H|),
+
+so the pairings are correlated through the pose and the landmarks, and its joint NIS is
+D2_H = nu_H^T S_H^-1 nu_H.
+
+Criterion. Individual compatibility: a pairing (i, j) is a candidate when
+nu_ij^T S_ij^-1 nu_ij <= chi2(2, p) (p the gate probability). Joint compatibility: the search runs
+over the observations in order, each either paired with a candidate landmark not yet used or
+left unpaired, and continues from a hypothesis only when D2_H <= chi2(2 |H|, p) (this holds for
+every prefix of the returned hypothesis: the hypotheses of Neira & Tardos' recursion). Among
+those it returns the one with the most pairings; ties go to the smaller D2_H (to the first found
+when equal).
+
+Method. Depth-first branch and bound. Candidates of an observation are tried in order of their
+individual NIS, the null pairing last. A branch is pruned when its pairings plus the observations
+left cannot exceed the best pairings found, or can only equal them with a D2_H already no smaller
+than the best one's (D2_H never decreases as pairings are added). S_H is never inverted:
+the search keeps L^-1 for the Cholesky factor S_H = L L^T of the current hypothesis and extends
+it by the 2x2 block of each new pairing, so a node costs O(|H| (|H| + d)) and its D2_H grows by
+one 2-vector's squared norm.
+
+Complexity. Worst case exponential, O((n + 1)^m) nodes, when everything is compatible with
+everything; with a tight gate few pairings are candidates and a step visits tens of nodes.
+
+Budget. ``max_nodes`` (default :data:`DEFAULT_MAX_NODES`) caps the nodes visited (a node is a
+hypothesis extended by one observation, paired or null; the root counts). When the cap is reached
+the search stops and returns the best hypothesis found so far with ``cut=True``: a jointly
+compatible hypothesis whose number of pairings is a lower bound on the optimum's (and its D2_H
+is not necessarily the smallest among hypotheses with that many pairings).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .association import NEW_LANDMARK, chi2_gate
+from .models.measurement import (
+    expected_measurement,
+    jacobian_landmark,
+    jacobian_pose,
+    measurement_residual,
+)
+
+DEFAULT_MAX_NODES = 10_000
+POSE_DIM = 3
+
+
+@dataclass(frozen=True)
+class JCBBResult:
+    """The hypothesis JCBB returns.
+
+    landmark (m,): the landmark index paired with each observation, NEW_LANDMARK (-1) if none.
+    nis: its joint NIS D2_H = nu_H^T S_H^-1 nu_H (0 for no pairing).
+    nodes: nodes visited.
+    cut: True when the node budget stopped the search (the result is then a lower bound).
+    compatible (m, n): the individually compatible pairings.
+    """
+
+    landmark: np.ndarray
+    nis: float
+    nodes: int
+    cut: bool
+    compatible: np.ndarray
+
+    @property
+    def num_pairings(self) -> int:
+        return int(np.count_nonzero(self.landmark != NEW_LANDMARK))
+
+    @property
+    def displaced(self) -> np.ndarray:
+        """(m,) True where an observation is unpaired although it has an individually compatible
+        landmark (taken by another observation, or jointly incompatible): ambiguous, better
+        dropped than started as a new landmark (see estimators/association.py)."""
+        return (self.landmark == NEW_LANDMARK) & self.compatible.any(axis=-1)
+
+
+def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_probability: float,
+         max_nodes: int = DEFAULT_MAX_NODES, allowed: np.ndarray | None = None) -> JCBBResult:
+    """Joint compatibility branch and bound over a step's observations (see the module note).
+
+    nu (m, n, 2): innovation nu_ij = z_i - h_j(x) of observation i against landmark j, the
+        bearing wrapped.
+    H (n, 2, d) or (m, n, 2, d): H_ij = dh_j/dx; (n, 2, d) when it depends on the landmark only
+        (the usual case: the expected measurement of landmark j is the same for every i).
+    P (d, d): covariance of the state coordinates H differentiates by (symmetric, PSD).
+    R (2, 2) or (m, 2, 2): measurement noise covariance of each observation (SPD).
+    gate_probability: p of the chi-square gates, in (0, 1).
+    max_nodes: node budget (>= 1).
+    allowed (m, n) bool, optional: pairings that may be considered at all (e.g. landmarks in the
+        field of view); others count as incompatible.
+    """
+    nu = np.asarray(nu, dtype=float)
+    if nu.ndim != 3 or nu.shape[-1] != 2:
+        raise ValueError(f"nu must be (m, n, 2), got {nu.shape}")
+    m, n = nu.shape[:2]
+    P = np.asarray(P, dtype=float)
+    d = P.shape[0]
+    H = np.asarray(H, dtype=float)
+    if H.ndim == 3:
+        H = np.broadcast_to(H, (m, *H.shape))
+    if H.shape != (m, n, 2, d) or P.shape != (d, d):
+        raise ValueError(f"H must be (n, 2, d) or (m, n, 2, d) and P (d, d); got H {H.shape}, "
+                         f"P {P.shape} for m={m}, n={n}")
+    R = np.broadcast_to(np.asarray(R, dtype=float), (m, 2, 2))
+    if max_nodes < 1:
+        raise ValueError(f"max_nodes must be at least 1, got {max_nodes}")
+    gate = chi2_gate(gate_probability, 2)
+    thresholds = [0.0, gate] + [chi2_gate(gate_probability, 2 * k) for k in range(2, m + 1)]
+
+    HP = H @ P                                                    # (m, n, 2, d)
+    S = HP @ np.swapaxes(H, -1, -2) + R[:, None]                  # (m, n, 2, 2)
+    det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
+    x, y = nu[..., 0], nu[..., 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d2 = (S[..., 1, 1] * x * x - (S[..., 0, 1] + S[..., 1, 0]) * x * y
+              + S[..., 0, 0] * y * y) / det
+    compatible = (det > 0) & (S[..., 0, 0] > 0) & (d2 <= gate)
+    if allowed is not None:
+        compatible &= np.asarray(allowed, dtype=bool)
+    order = [sorted(np.flatnonzero(compatible[i]).tolist(), key=lambda j, i=i: d2[i, j])
+             for i in range(m)]
+
+    search = _Search(nu, H, HP, S, order, thresholds, max_nodes, d)
+    search.run()
+    landmark = np.full(m, NEW_LANDMARK, dtype=int)
+    for i, j in search.best:
+        landmark[i] = j
+    return JCBBResult(landmark, search.best_nis, search.nodes, search.cut, compatible)
+
+
+class _Search:
+    """The depth-first search of :func:`jcbb` with the factor of S_H kept incrementally.
+
+    For the current hypothesis of k pairings: Linv[:2k, :2k] = L^-1 with S_H = L L^T,
+    HPpath[:2k] = H_H P (2k, d) and w[:2k] = L^-1 nu_H, so that D2_H = |w|^2.
+    """
+
+    def __init__(self, nu, H, HP, S, order, thresholds, max_nodes, d):
+        m = len(order)
+        self.nu, self.H, self.HP, self.S = nu, H, HP, S
+        self.order, self.thresholds, self.max_nodes, self.m = order, thresholds, max_nodes, m
+        self.Linv = np.zeros((2 * m, 2 * m))
+        self.HPpath = np.zeros((2 * m, d))
+        self.w = np.zeros(2 * m)
+        self.used: set[int] = set()
+        self.path: list[tuple[int, int]] = []
+        self.best: list[tuple[int, int]] = []
+        self.best_nis = 0.0
+        self.nodes = 0
+        self.cut = False
+
+    def run(self) -> None:
+        self._visit(0, 0.0)
+
+    def _visit(self, i: int, nis: float) -> None:
+        """Visit the node of the current path (observations before i decided), D2_H = nis."""
+        if self.nodes >= self.max_nodes:
+            self.cut = True
+            return
+        self.nodes += 1
+        k = len(self.path)
+        if k > len(self.best) or (k == len(self.best) and nis < self.best_nis):
+            self.best, self.best_nis = list(self.path), nis
+        if i == self.m:
+            return
+        for j in self.order[i]:
+            if self.cut:
+                return
+            if j in self.used or not self._bound_allows(k + self.m - i, nis):
+                continue
+            grown = self._extend(k, i, j, nis)
+            if grown is None or not self._bound_allows(k + self.m - i, grown):
+                continue
+            self.path.append((i, j))
+            self.used.add(j)
+            self._visit(i + 1, grown)
+            self.path.pop()
+            self.used.discard(j)
+        if not self.cut and self._bound_allows(k + self.m - i - 1, nis):
+            self._visit(i + 1, nis)
+
+    def _bound_allows(self, most_pairings: int, nis: float) -> bool:
+        """Can a branch with at most ``most_pairings`` and D2_H >= nis beat the best?"""
+        best = len(self.best)
+        return most_pairings > best or (most_pairings == best and nis < self.best_nis)
+
+    def _extend(self, k: int, i: int, j: int, nis: float) -> float | None:
+        """D2 of the current hypothesis (k pairings) plus (i, j) if jointly compatible, with the
+        factor rows 2k:2k+2 written for it; None if not compatible.
+
+        With S_H' = [[S_H, B], [B^T, S_ij]], B = H_H P H_ij^T and X = L^-1 B, the new factor
+        block is L22 = chol(S_ij - X^T X) and the new part of L^-1 nu is
+        L22^-1 (nu_ij - X^T w)."""
+        Sij, nij = self.S[i, j], self.nu[i, j]
+        if k:
+            B = self.HPpath[:2 * k] @ self.H[i, j].T                     # (2k, 2)
+            X = self.Linv[:2 * k, :2 * k] @ B                            # (2k, 2)
+            Sc = Sij - X.T @ X
+            r = nij - X.T @ self.w[:2 * k]
+        else:
+            X, Sc, r = None, Sij, nij
+        a2 = Sc[0, 0]
+        if not a2 > 0.0:
+            return None
+        a = np.sqrt(a2)
+        b = 0.5 * (Sc[0, 1] + Sc[1, 0]) / a
+        c2 = Sc[1, 1] - b * b
+        if not c2 > 0.0:
+            return None
+        c = np.sqrt(c2)
+        w0 = r[0] / a
+        w1 = (r[1] - b * w0) / c
+        grown = nis + w0 * w0 + w1 * w1
+        if not grown <= self.thresholds[k + 1]:
+            return None
+        L22inv = np.array([[1.0 / a, 0.0], [-b / (a * c), 1.0 / c]])
+        rows = slice(2 * k, 2 * k + 2)
+        if k:
+            self.Linv[rows, :2 * k] = -L22inv @ X.T @ self.Linv[:2 * k, :2 * k]
+        self.Linv[rows, rows] = L22inv
+        self.HPpath[rows] = self.HP[i, j]
+        self.w[2 * k], self.w[2 * k + 1] = w0, w1
+        return float(grown)
+
+
+def pair_innovations(pose: np.ndarray, landmarks: np.ndarray, z: np.ndarray, offset: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """The inputs of :func:`jcbb` from the project's measurement model.
+
+    pose (3,): robot pose (x, y, theta); landmarks (n, 2): candidate landmark means m_j;
+    z (m, 2): the step's observations (range, bearing); offset: the sensor offset.
+    The state is x = (pose, m_0, ..., m_{n-1}), d = 3 + 2 n, so P is the joint covariance of
+    those coordinates in that order (EKF-SLAM: the sub-matrix of its P; a smoother: the joint
+    marginal of the pose and the candidate landmarks, the pose block in the same world-frame
+    (x, y, theta) coordinates).
+    Returns nu (m, n, 2), nu_ij = z_i - h(pose, m_j) with the bearing wrapped, and
+    H (n, 2, d): H_j = dh(pose, m_j)/dx, nonzero in the pose columns and in landmark j's.
+    """
+    pose = np.asarray(pose, dtype=float)
+    landmarks = np.asarray(landmarks, dtype=float).reshape(-1, 2)
+    z = np.asarray(z, dtype=float).reshape(-1, 2)
+    n = len(landmarks)
+    z_hat = expected_measurement(pose, landmarks, offset)                # (n, 2)
+    nu = measurement_residual(z[:, None, :], z_hat[None, :, :])          # (m, n, 2)
+    H = np.zeros((n, 2, POSE_DIM + 2 * n))
+    H[:, :, :POSE_DIM] = jacobian_pose(pose, landmarks, offset)
+    Hm = jacobian_landmark(pose, landmarks, offset)
+    for j in range(n):
+        H[j, :, POSE_DIM + 2 * j:POSE_DIM + 2 * j + 2] = Hm[j]
+    return nu, H

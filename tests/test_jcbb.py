@@ -1,0 +1,223 @@
+"""Joint compatibility branch and bound (estimators/jcbb.py) against brute force."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from finite_differences import numeric_jacobian
+
+from estimators.association import NEW_LANDMARK, chi2_gate, choose_landmark
+from estimators.jcbb import JCBBResult, jcbb, pair_innovations
+from estimators.models import (
+    expected_measurement,
+    gaussian_log_likelihood,
+    mahalanobis_squared,
+    measurement_residual,
+)
+
+PROB = 0.99
+
+
+def joint_nis(pairs, nu, H, P, R) -> float:
+    """nu_H^T S_H^-1 nu_H built from scratch for the pairings [(i, j), ...]."""
+    if not pairs:
+        return 0.0
+    HH = np.vstack([H[i, j] for i, j in pairs])
+    S = HH @ P @ HH.T
+    for a, (i, _) in enumerate(pairs):
+        S[2 * a:2 * a + 2, 2 * a:2 * a + 2] += R[i]
+    v = np.concatenate([nu[i, j] for i, j in pairs])
+    return float(v @ np.linalg.solve(S, v))
+
+
+def brute_force(nu, H, P, R, prob=PROB):
+    """Every hypothesis whose pairings are individually compatible and whose every prefix (in
+    observation order) is jointly compatible, as (pairings, joint NIS, assignment), best first:
+    all extensions of every feasible prefix, each NIS solved from scratch."""
+    m, n = nu.shape[:2]
+    H = np.broadcast_to(H, (m, *H.shape[-3:])) if H.ndim == 3 else H
+    R = np.broadcast_to(R, (m, 2, 2))
+    gate = chi2_gate(prob, 2)
+    options = [[j for j in range(n) if joint_nis([(i, j)], nu, H, P, R) <= gate] for i in range(m)]
+    out = []
+
+    def grow(i, pairs):  # every extension of a feasible prefix: a feasible hypothesis
+        if i == m:
+            a = [NEW_LANDMARK] * m
+            for oi, j in pairs:
+                a[oi] = j
+            out.append((len(pairs), joint_nis(pairs, nu, H, P, R), tuple(a)))
+            return
+        grow(i + 1, pairs)
+        for j in options[i]:
+            new = [*pairs, (i, j)]
+            if j not in {lj for _, lj in pairs} and (
+                    joint_nis(new, nu, H, P, R) <= chi2_gate(prob, 2 * len(new))):
+                grow(i + 1, new)
+
+    grow(0, [])
+    out.sort(key=lambda t: (-t[0], t[1]))
+    return out
+
+
+def random_problem(rng: np.random.Generator, m: int, n: int, per_pair_H: bool = False,
+                   plausible: float = 0.9, landmark_scale: float = 0.1,
+                   pose_scale: float = 6.0):
+    """A step with a common state error e ~ N(0, P): nu_ij = H_ij e + v_ij for the true pairing
+    of observation i (some observations have none: clutter). A wrong pairing is, with
+    probability ``plausible``, H_ij e' with a state error e' of its own (individually as
+    plausible as a true one, jointly not), else off by a random offset. P is a random SPD matrix
+    with correlations over (pose, landmarks), the pose part ``pose_scale`` and the landmark part
+    ``landmark_scale`` times a standard normal square root."""
+    d = 3 + 2 * n
+    G = rng.normal(size=(d, d)) * np.r_[np.full(3, pose_scale), np.full(2 * n, landmark_scale)][:, None]
+    P = G @ G.T / d + 0.01 * np.eye(d)
+    shape = (m, n) if per_pair_H else (n,)
+    H = np.zeros((*shape, 2, d))
+    H[..., :3] = rng.normal(size=(*shape, 2, 3))
+    for j in range(n):
+        H[..., j, :, 3 + 2 * j:5 + 2 * j] = rng.normal(size=(*shape[:-1], 2, 2))
+    A = rng.normal(size=(m, 2, 2)) * 0.3
+    R = A @ np.swapaxes(A, -1, -2) + 0.1 * np.eye(2)
+    e = rng.multivariate_normal(np.zeros(d), P)
+    Hb = np.broadcast_to(H, (m, n, 2, d))
+    nu = Hb @ e + rng.normal(size=(m, n, 2)) * 0.3
+    truth = rng.permutation(max(n, m) + 2)[:m]      # observation i is landmark truth[i] if < n
+    for i in range(m):
+        for j in range(n):
+            if j == truth[i]:
+                continue
+            if rng.random() < plausible:  # individually plausible, but of another state error
+                nu[i, j] = Hb[i, j] @ rng.multivariate_normal(np.zeros(d), P)
+            else:
+                nu[i, j] += rng.normal(size=2) * rng.uniform(0.5, 3.0)
+    return nu, H, P, R
+
+
+def check_against_brute_force(got: JCBBResult, ranked, nu, H, P, R):
+    best_n, best_nis, best_a = ranked[0]
+    assert got.num_pairings == best_n
+    assert not got.cut
+    assert got.nis == pytest.approx(best_nis, rel=1e-9, abs=1e-9)
+    m = len(got.landmark)
+    Hb = np.broadcast_to(H, (m, *H.shape[-3:])) if H.ndim == 3 else H
+    pairs = [(i, j) for i, j in enumerate(got.landmark) if j != NEW_LANDMARK]
+    assert joint_nis(pairs, nu, Hb, P, np.broadcast_to(R, (m, 2, 2))) == pytest.approx(
+        got.nis, rel=1e-9, abs=1e-9)
+    unique = len(ranked) == 1 or ranked[1][0] < best_n or ranked[1][1] - best_nis > 1e-7
+    if unique:
+        assert tuple(got.landmark.tolist()) == best_a
+
+
+@pytest.mark.parametrize("per_pair_H", [False, True])
+def test_jcbb_matches_brute_force(per_pair_H):
+    rng = np.random.default_rng(2026 + per_pair_H)
+    joint_mattered = 0
+    for _ in range(60):
+        m, n = int(rng.integers(1, 6)), int(rng.integers(1, 7))
+        nu, H, P, R = random_problem(rng, m, n, per_pair_H)
+        got = jcbb(nu, H, P, R, PROB)
+        ranked = brute_force(nu, H, P, R)
+        check_against_brute_force(got, ranked, nu, H, P, R)
+        # the most pairings of individually compatible landmarks, ignoring the joint test
+        most = max(len(set(a) - {NEW_LANDMARK}) for a in itertools.product(
+            *[[NEW_LANDMARK, *np.flatnonzero(row).tolist()] for row in got.compatible])
+            if len(set(a) - {NEW_LANDMARK}) == sum(j != NEW_LANDMARK for j in a))
+        joint_mattered += got.num_pairings < most
+    assert joint_mattered >= 8  # the joint test does cost pairings in these problems
+
+
+def test_jcbb_rejects_individually_compatible_but_jointly_incompatible_pairings():
+    # A heading error shifts the bearings of both landmarks alike: bearing innovations of
+    # opposite sign, each well inside the gate, cannot both be right.
+    pose = np.array([0.0, 0.0, 0.0])
+    landmarks = np.array([[100.0, 50.0], [100.0, -50.0]])
+    P = np.diag([1.0, 1.0, 0.05 ** 2, 1.0, 1.0, 1.0, 1.0])
+    R = np.diag([1.0, np.radians(0.5) ** 2])
+    z_hat = expected_measurement(pose, landmarks, 0.0)
+    for signs, pairings in (((1.0, -1.0), 1), ((1.0, 1.0), 2)):
+        z = z_hat + np.array([[0.0, 0.08 * signs[0]], [0.0, 0.08 * signs[1]]])
+        nu, H = pair_innovations(pose, landmarks, z, 0.0)
+        got = jcbb(nu, H, P, R, PROB)
+        assert got.compatible[0, 0] and got.compatible[1, 1]
+        assert got.num_pairings == pairings
+        assert set(got.landmark.tolist()) <= {0, 1, NEW_LANDMARK}
+        check_against_brute_force(got, brute_force(nu, H, P, R), nu, H, P, R)
+        # the per-observation rule accepts both either way
+        S = H @ P @ np.swapaxes(H, -1, -2) + R
+        d2 = mahalanobis_squared(nu, S)
+        choice = choose_landmark(gaussian_log_likelihood(nu, S), d2, "mahalanobis", 1e-3,
+                                 chi2_gate(PROB))
+        np.testing.assert_array_equal(choice, [0, 1])
+    np.testing.assert_array_equal(got.displaced, [False, False])
+
+
+def test_node_budget_returns_a_compatible_lower_bound():
+    # everything compatible with everything, more observations than landmarks: the search has
+    # to rule out many hypotheses before it knows that five pairings are the most
+    rng = np.random.default_rng(5)
+    m, n = 6, 5
+    nu, H, P, R = random_problem(rng, m, n)
+    nu = nu * 0.02
+    full = jcbb(nu, H, P, R, PROB, max_nodes=10 ** 7)
+    assert full.compatible.all() and not full.cut and full.num_pairings == 5 and full.nodes > 200
+    again = jcbb(nu, H, P, R, PROB, max_nodes=full.nodes)
+    assert not again.cut
+    np.testing.assert_array_equal(again.landmark, full.landmark)
+    for budget in (1, 3, 20, full.nodes // 2):
+        cut = jcbb(nu, H, P, R, PROB, max_nodes=budget)
+        assert cut.cut and cut.nodes == budget
+        assert cut.num_pairings <= full.num_pairings
+        assert cut.nis >= full.nis or cut.num_pairings < full.num_pairings
+        pairs = [(i, j) for i, j in enumerate(cut.landmark) if j != NEW_LANDMARK]
+        Hb, Rb = np.broadcast_to(H, (m, n, 2, 3 + 2 * n)), np.broadcast_to(R, (m, 2, 2))
+        assert joint_nis(pairs, nu, Hb, P, Rb) == pytest.approx(cut.nis, rel=1e-9, abs=1e-12)
+        for k in range(1, len(pairs) + 1):
+            assert joint_nis(pairs[:k], nu, Hb, P, Rb) <= chi2_gate(PROB, 2 * k)
+    with pytest.raises(ValueError, match="max_nodes"):
+        jcbb(nu, H, P, R, PROB, max_nodes=0)
+
+
+def test_no_observations_or_no_landmarks():
+    d = 3 + 2 * 3
+    got = jcbb(np.zeros((0, 3, 2)), np.zeros((3, 2, d)), np.eye(d), np.eye(2), PROB)
+    assert got.landmark.shape == (0,) and got.nis == 0.0 and not got.cut
+    assert got.compatible.shape == (0, 3)
+    got = jcbb(np.zeros((4, 0, 2)), np.zeros((0, 2, 3)), np.eye(3), np.eye(2), PROB)
+    np.testing.assert_array_equal(got.landmark, [NEW_LANDMARK] * 4)
+    assert got.nis == 0.0 and not got.cut and not got.displaced.any()
+
+
+def test_allowed_mask_and_shape_errors():
+    rng = np.random.default_rng(9)
+    nu, H, P, R = random_problem(rng, 3, 4)
+    nu *= 0.01
+    allowed = np.ones((3, 4), dtype=bool)
+    allowed[:, 2] = False
+    got = jcbb(nu, H, P, R, PROB, allowed=allowed)
+    assert not got.compatible[:, 2].any() and 2 not in got.landmark
+    with pytest.raises(ValueError, match="nu must be"):
+        jcbb(np.zeros((3, 4)), H, P, R, PROB)
+    with pytest.raises(ValueError, match="H must be"):
+        jcbb(nu, H[:, :, :5], P, R, PROB)
+
+
+def test_pair_innovations_follow_the_measurement_model():
+    rng = np.random.default_rng(1)
+    offset = 30.0
+    pose = np.array([120.0, -40.0, 2.9])
+    landmarks = pose[:2] + rng.uniform(-300.0, 300.0, size=(4, 2))
+    z = np.column_stack([rng.uniform(50.0, 400.0, 3), rng.uniform(-np.pi, np.pi, 3)])
+    nu, H = pair_innovations(pose, landmarks, z, offset)
+    assert nu.shape == (3, 4, 2) and H.shape == (4, 2, 11)
+    for i in range(3):
+        for j in range(4):
+            np.testing.assert_allclose(
+                nu[i, j], measurement_residual(z[i], expected_measurement(pose, landmarks[j], offset)))
+    x = np.concatenate([pose, landmarks.ravel()])
+    for j in range(4):
+        def h(s, j=j):
+            return expected_measurement(s[:3], s[3 + 2 * j:5 + 2 * j], offset)
+        np.testing.assert_allclose(H[j], numeric_jacobian(h, x, wrap_rows=(1,)), atol=1e-6)
