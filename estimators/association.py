@@ -158,34 +158,107 @@ def assign_exclusive(log_likelihood: np.ndarray, mahalanobis2: np.ndarray, crite
     ok = acceptable(log_likelihood, mahalanobis2, criterion, min_likelihood,
                     gate).reshape(-1, m, K)
     flat = flat.copy()
+    # candidates acceptable in none of these rows cannot be paired: leave them out
+    cols = np.flatnonzero(ok[rows].any(axis=(0, 1)))
+    sub_ok = ok[rows][..., cols]
+    got = _assign_rows(gated_costs(score[rows][..., cols], sub_ok, likelihood), sub_ok)
+    flat[rows] = np.where(got >= 0, cols[np.maximum(got, 0)], NEW_LANDMARK)
     flat_displaced = displaced.reshape(-1, m)
-    for r in rows:
-        flat[r] = _solve_exclusive(score[r], ok[r], likelihood)
-        flat_displaced[r] = (flat[r] == NEW_LANDMARK) & ok[r].any(axis=-1)
+    flat_displaced[rows] = (flat[rows] == NEW_LANDMARK) & ok[rows].any(axis=-1)
     return Assignment(flat.reshape(choice.shape), flat_displaced.reshape(choice.shape))
 
 
-def _solve_exclusive(score: np.ndarray, ok: np.ndarray, likelihood: bool) -> np.ndarray:
-    """The exclusive assignment of one row: score (m, K), ok (m, K) acceptable pairings. Returns
-    (m,) candidate indices or NEW_LANDMARK.
+def gated_costs(score: np.ndarray, ok: np.ndarray, likelihood: bool) -> np.ndarray:
+    """The lexicographic objective of :func:`assign_exclusive` as one linear assignment cost.
 
-    Lexicographic objective as one linear assignment: an accepted pairing costs c - W with
-    c in [0, C] (the score turned into a cost, shifted) and W = m C + 1, any other pairing 0
-    (= unpaired). An assignment with one pairing more then always costs less, because the at
-    most m pairings together spread over less than W; among equally many, the total c decides.
+    score (B, m, K), ok (B, m, K) the acceptable pairings; likelihood: True when larger scores
+    are better. Returns (B, m, K + m) costs >= 0: m dummy columns (cost W, "unpaired") so that
+    every observation can be assigned, a pairing that is not acceptable also W, an accepted one
+    c in [0, C], the score turned into a cost and shifted per row, with W = m C + 1. An
+    assignment with one accepted pairing more always costs less (the at most m pairings spread
+    over less than W); among equally many, the total c decides.
     """
-    from scipy.optimize import linear_sum_assignment
+    B, m, K = score.shape
+    c = -score if likelihood else score
+    flat_ok = ok.reshape(B, -1)
+    any_ok = flat_ok.any(axis=-1)
+    lo = np.where(any_ok, np.where(flat_ok, c.reshape(B, -1), np.inf).min(axis=-1, initial=np.inf), 0.0)
+    hi = np.where(any_ok, np.where(flat_ok, c.reshape(B, -1), -np.inf).max(axis=-1, initial=-np.inf),
+                  0.0)
+    W = (m * (hi - lo) + 1.0)[:, None, None]
+    cost = np.empty((B, m, K + m))
+    cost[..., :K] = np.where(ok, c - lo[:, None, None], W)
+    cost[..., K:] = W
+    return cost
 
-    obs = np.flatnonzero(ok.any(axis=-1))
-    cols = np.flatnonzero(ok.any(axis=0))
-    sub_ok = ok[np.ix_(obs, cols)]
-    c = -score[np.ix_(obs, cols)] if likelihood else score[np.ix_(obs, cols)]
-    c = np.where(sub_ok, c, 0.0)
-    lo = c[sub_ok].min()
-    span = c[sub_ok].max() - lo
-    cost = np.where(sub_ok, c - lo - (len(obs) * span + 1.0), 0.0)
-    r, k = linear_sum_assignment(cost)
-    out = np.full(len(ok), NEW_LANDMARK, dtype=int)
-    keep = sub_ok[r, k]
-    out[obs[r[keep]]] = cols[k[keep]]
+
+def _assign_rows(cost: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Minimum-cost assignment of every observation to a distinct column, for B rows at once.
+
+    cost (B, m, K + m) from :func:`gated_costs`, ok (B, m, K). Returns (B, m) candidate indices,
+    NEW_LANDMARK where an observation got a dummy column or a pairing that is not acceptable.
+
+    The shortest augmenting path method of ``scipy.optimize.linear_sum_assignment`` (Crouse 2016,
+    "On implementing 2D rectangular assignment algorithms"), vectorised over the rows: observation
+    r = 0 .. m-1 is added by a Dijkstra search on reduced costs that passes at most r assigned
+    columns before it reaches a free one: at most m (m + 1) / 2 steps of O(B (K + m)), each step
+    on the rows still searching only (most reach a free column at once).
+    """
+    B, m, C = cost.shape
+    K = C - m
+    ar = np.arange(B)
+    u = np.zeros((B, m))
+    v = np.zeros((B, C))
+    col4row = np.full((B, m), -1)
+    row4col = np.full((B, C), -1)
+    for cur in range(m):
+        shortest = np.full((B, C), np.inf)
+        path = np.full((B, C), -1)
+        SR = np.zeros((B, m), dtype=bool)
+        SC = np.zeros((B, C), dtype=bool)
+        i = np.full(B, cur)
+        min_val = np.zeros(B)
+        sink = np.full(B, -1)
+        idx = ar  # the rows still searching; most reach a free column at the first step
+        while len(idx):
+            ii = i[idx]
+            SR[idx, ii] = True
+            r = min_val[idx, None] + cost[idx, ii] - u[idx, ii][:, None] - v[idx]
+            sh, sc = shortest[idx], SC[idx]
+            better = ~sc & (r < sh)
+            sh = np.where(better, r, sh)
+            shortest[idx] = sh
+            path[idx] = np.where(better, ii[:, None], path[idx])
+            open_ = np.where(sc, np.inf, sh)
+            low = open_.min(axis=1)
+            tie = open_ == low[:, None]
+            r4c = row4col[idx]
+            free = tie & (r4c == -1)  # among equally short, a free column ends the search
+            j = np.where(free.any(axis=1), free.argmax(axis=1), tie.argmax(axis=1))
+            min_val[idx] = low
+            SC[idx, j] = True
+            owner = r4c[np.arange(len(idx)), j]
+            reached = owner == -1
+            sink[idx[reached]] = j[reached]
+            i[idx[~reached]] = owner[~reached]
+            idx = idx[~reached]
+        u[:, cur] += min_val
+        others = SR.copy()
+        others[:, cur] = False
+        through = np.take_along_axis(shortest, np.maximum(col4row, 0), axis=1)
+        u += np.where(others, min_val[:, None] - through, 0.0)
+        v -= np.where(SC, min_val[:, None] - shortest, 0.0)
+        j = sink.copy()
+        idx = ar
+        while len(idx):  # augment along the path back to observation cur
+            jj = j[idx]
+            ii = path[idx, jj]
+            row4col[idx, jj] = ii
+            j[idx] = col4row[idx, ii]
+            col4row[idx, ii] = jj
+            idx = idx[ii != cur]
+    out = np.where(col4row < K, col4row, NEW_LANDMARK)
+    rows, obs = np.nonzero(out >= 0)
+    reject = ~ok[rows, obs, out[rows, obs]]
+    out[rows[reject], obs[reject]] = NEW_LANDMARK
     return out

@@ -43,6 +43,7 @@ is not necessarily the smallest among hypotheses with that many pairings).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -117,8 +118,8 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
     R = np.broadcast_to(np.asarray(R, dtype=float), (m, 2, 2))
     if max_nodes < 1:
         raise ValueError(f"max_nodes must be at least 1, got {max_nodes}")
-    gate = chi2_gate(gate_probability, 2)
-    thresholds = [0.0, gate] + [chi2_gate(gate_probability, 2 * k) for k in range(2, m + 1)]
+    gate = _chi2(gate_probability, 2)
+    thresholds = [0.0, gate] + [_chi2(gate_probability, 2 * k) for k in range(2, m + 1)]
 
     HP = H @ P                                                    # (m, n, 2, d)
     S = HP @ np.swapaxes(H, -1, -2) + R[:, None]                  # (m, n, 2, 2)
@@ -139,6 +140,12 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
     for i, j in search.best:
         landmark[i] = j
     return JCBBResult(landmark, search.best_nis, search.nodes, search.cut, compatible)
+
+
+@lru_cache(maxsize=256)
+def _chi2(probability: float, dof: int) -> float:
+    """:func:`chi2_gate`, remembered: scipy's ppf costs tens of microseconds a call."""
+    return chi2_gate(probability, dof)
 
 
 class _Search:

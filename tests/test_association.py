@@ -134,3 +134,26 @@ def test_bad_arguments_raise():
         assign_exclusive(z, z, "nearest", MIN_LIK, GATE)
     with pytest.raises(ValueError, match="m, K"):
         assign_exclusive(np.zeros(3), np.zeros(3), "likelihood", MIN_LIK, GATE)
+
+
+def test_vectorised_assignment_matches_scipy_on_larger_problems():
+    from scipy.optimize import linear_sum_assignment
+
+    from estimators.association import _assign_rows, gated_costs
+
+    rng = np.random.default_rng(21)
+    for m, K in ((6, 15), (6, 3), (4, 30), (1, 5), (5, 1)):
+        ll, d2 = random_scores(rng, (200, m, K))
+        d2[..., :2] *= 0.2  # crowd the first candidates: many conflicts
+        ok = acceptable(ll, d2, "mahalanobis", MIN_LIK, GATE)
+        cost = gated_costs(d2, ok, likelihood=False)
+        got = _assign_rows(cost, ok)
+        for b in range(200):
+            r, c = linear_sum_assignment(cost[b])
+            cols = np.where(got[b] >= 0, got[b], -1)
+            # the total of the vectorised assignment, dummy / rejected pairings at cost W
+            W = cost[b, 0, K]
+            mine = sum(cost[b, i, k] if k >= 0 else W for i, k in enumerate(cols))
+            assert mine == pytest.approx(cost[b][r, c].sum(), rel=1e-12, abs=1e-9)
+            used = cols[cols >= 0]
+            assert len(used) == len(set(used.tolist()))
