@@ -110,9 +110,8 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
     P = np.asarray(P, dtype=float)
     d = P.shape[0]
     H = np.asarray(H, dtype=float)
-    if H.ndim == 3:
-        H = np.broadcast_to(H, (m, *H.shape))
-    if H.shape != (m, n, 2, d) or P.shape != (d, d):
+    if H.shape[-3:] != (n, 2, d) or H.ndim not in (3, 4) or H.shape[:-3] not in ((), (m,)) \
+            or P.shape != (d, d):
         raise ValueError(f"H must be (n, 2, d) or (m, n, 2, d) and P (d, d); got H {H.shape}, "
                          f"P {P.shape} for m={m}, n={n}")
     R = np.broadcast_to(np.asarray(R, dtype=float), (m, 2, 2))
@@ -121,8 +120,9 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
     gate = _chi2(gate_probability, 2)
     thresholds = [0.0, gate] + [_chi2(gate_probability, 2 * k) for k in range(2, m + 1)]
 
-    HP = H @ P                                                    # (m, n, 2, d)
+    HP = H @ P                                                    # ([m,] n, 2, d)
     S = HP @ np.swapaxes(H, -1, -2) + R[:, None]                  # (m, n, 2, 2)
+    H, HP = np.broadcast_to(H, (m, n, 2, d)), np.broadcast_to(HP, (m, n, 2, d))
     det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
     x, y = nu[..., 0], nu[..., 1]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -252,7 +252,8 @@ def pair_innovations(pose: np.ndarray, landmarks: np.ndarray, z: np.ndarray, off
     The state is x = (pose, m_0, ..., m_{n-1}), d = 3 + 2 n, so P is the joint covariance of
     those coordinates in that order (EKF-SLAM: the sub-matrix of its P; a smoother: the joint
     marginal of the pose and the candidate landmarks, the pose block in the same world-frame
-    (x, y, theta) coordinates).
+    (x, y, theta) coordinates; GTSAM's Pose2 marginals are in the body frame, so their
+    translation rows and columns are first rotated by the heading).
     Returns nu (m, n, 2), nu_ij = z_i - h(pose, m_j) with the bearing wrapped, and
     H (n, 2, d): H_j = dh(pose, m_j)/dx, nonzero in the pose columns and in landmark j's.
     """

@@ -196,8 +196,11 @@ def test_allowed_mask_and_shape_errors():
     nu *= 0.01
     allowed = np.ones((3, 4), dtype=bool)
     allowed[:, 2] = False
+    nu[1, 3] = np.nan  # an innovation that cannot be computed pairs nothing
     got = jcbb(nu, H, P, R, PROB, allowed=allowed)
     assert not got.compatible[:, 2].any() and 2 not in got.landmark
+    assert not got.compatible[1, 3] and got.landmark[1] != 3
+    assert got.compatible[0, 3] and got.num_pairings == 3
     with pytest.raises(ValueError, match="nu must be"):
         jcbb(np.zeros((3, 4)), H, P, R, PROB)
     with pytest.raises(ValueError, match="H must be"):
