@@ -8,15 +8,37 @@ covariance S, however the method builds S) and then applies the same rule:
 * ``"mahalanobis"``: the candidate of smallest squared Mahalanobis distance dz^T S^-1 dz; a new
   landmark when that distance is outside the chi-square gate of probability ``gate_probability``
   (2 degrees of freedom for a range-bearing observation).
+
+:func:`choose_landmark` decides each observation alone ("sequential": two observations of one
+step may pick the same landmark). :func:`assign_exclusive` decides a step's observations
+together under mutual exclusion ("exclusive"):
+
+* Criterion: among the assignments in which no two observations share a landmark and every
+  pairing passes the acceptance rule above, the one with the most pairings; among those, the
+  largest total log-likelihood ("likelihood") or the smallest total squared distance
+  ("mahalanobis").
+* Method: the per-observation choice of :func:`choose_landmark` first; where it pairs no landmark
+  twice it is already optimal (every observation that can be paired is, each to its best
+  candidate). Only the leading-dimension rows (particles) with a conflict are solved exactly, by
+  ``scipy.optimize.linear_sum_assignment`` on gated costs. Cost: O(B m K) for the check over B
+  rows of m observations and K candidates, plus O(m^2 K) per conflicting row.
+* An observation left without a landmark because each of its acceptable candidates went to
+  another observation is "displaced" and flagged apart from one that has no acceptable candidate
+  at all. Recommended handling: drop a displaced observation (neither update nor start a
+  landmark). It lies inside the acceptance region of a mapped landmark, so a landmark started from
+  it duplicates that landmark; it comes from clutter or a second detection near the landmark.
+  The caller decides; both cases read NEW_LANDMARK in the returned indices.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
 CRITERIA = ("likelihood", "mahalanobis")
+ASSIGNMENT_MODES = ("sequential", "exclusive")
 NEW_LANDMARK = -1
 
 
@@ -67,3 +89,176 @@ def choose_landmark(log_likelihood: np.ndarray, mahalanobis2: np.ndarray, criter
         accept = best_score <= gate
     best, accept = best.reshape(score.shape[:-1]), accept.reshape(score.shape[:-1])
     return np.where(accept, best, NEW_LANDMARK)
+
+
+class Assignment(NamedTuple):
+    """A step's association under :func:`assign_exclusive`.
+
+    landmark (..., m): the candidate index of each observation, NEW_LANDMARK (-1) where it has
+        none.
+    displaced (..., m): True where landmark is -1 although the observation has an acceptable
+        candidate, because every acceptable candidate went to another observation of the step
+        (always False in "sequential" mode). Where landmark is -1 and displaced is False, no
+        candidate passes the acceptance rule: a new landmark.
+    """
+
+    landmark: np.ndarray
+    displaced: np.ndarray
+
+
+def acceptable(log_likelihood: np.ndarray, mahalanobis2: np.ndarray, criterion: str,
+               min_likelihood: float, gate: float) -> np.ndarray:
+    """Which pairings pass the acceptance rule of :func:`choose_landmark`, (...) bool: log
+    likelihood >= log(min_likelihood) ("likelihood") or squared distance <= gate
+    ("mahalanobis"); NaN (degenerate S) never passes. Inputs as in :func:`choose_landmark`."""
+    if criterion not in CRITERIA:
+        raise ValueError(f"unknown association criterion {criterion!r}; known: {CRITERIA}")
+    if criterion == "likelihood":
+        return np.asarray(log_likelihood, dtype=float) >= math.log(min_likelihood)
+    return np.asarray(mahalanobis2, dtype=float) <= gate
+
+
+def assign_exclusive(log_likelihood: np.ndarray, mahalanobis2: np.ndarray, criterion: str,
+                     min_likelihood: float, gate: float, mode: str = "exclusive") -> Assignment:
+    """Associate a step's m observations with K candidates, no landmark taken twice.
+
+    log_likelihood (..., m, K): log N(dz_ik; 0, S_ik) of observation i against candidate k.
+    mahalanobis2 (..., m, K): dz_ik^T S_ik^-1 dz_ik.
+    criterion, min_likelihood, gate: the acceptance rule and score of :func:`choose_landmark`
+        (NaN is never accepted).
+    mode: "exclusive" (the default): the assignment with the most accepted pairings, no candidate
+        used twice, then the best total score (sum of log-likelihoods, largest; or sum of squared
+        distances, smallest); ties go to the per-observation choice where that is optimal.
+        "sequential": :func:`choose_landmark` for each observation alone, which may pair two
+        observations with one landmark.
+    Leading dimensions (for example particles) are decided independently. Returns an
+    :class:`Assignment` of (..., m) arrays; see the module note for displaced observations.
+    """
+    if mode not in ASSIGNMENT_MODES:
+        raise ValueError(f"unknown assignment mode {mode!r}; known: {ASSIGNMENT_MODES}")
+    log_likelihood = np.asarray(log_likelihood, dtype=float)
+    mahalanobis2 = np.asarray(mahalanobis2, dtype=float)
+    if log_likelihood.shape != mahalanobis2.shape or log_likelihood.ndim < 2:
+        raise ValueError("log_likelihood and mahalanobis2 must both be (..., m, K), got "
+                         f"{log_likelihood.shape} and {mahalanobis2.shape}")
+    choice = np.asarray(choose_landmark(log_likelihood, mahalanobis2, criterion, min_likelihood,
+                                        gate))
+    displaced = np.zeros(choice.shape, dtype=bool)
+    m, K = log_likelihood.shape[-2:]
+    if mode == "sequential" or m < 2 or K == 0:
+        return Assignment(choice, displaced)
+    flat = choice.reshape(-1, m)
+    # a row conflicts when two observations chose one candidate: sort, compare neighbours
+    s = np.sort(flat, axis=-1)
+    rows = np.flatnonzero(((s[:, 1:] == s[:, :-1]) & (s[:, 1:] >= 0)).any(axis=-1))
+    if len(rows) == 0:
+        return Assignment(choice, displaced)
+    likelihood = criterion == "likelihood"
+    score = (log_likelihood if likelihood else mahalanobis2).reshape(-1, m, K)
+    ok = acceptable(log_likelihood, mahalanobis2, criterion, min_likelihood,
+                    gate).reshape(-1, m, K)
+    flat = flat.copy()
+    # candidates acceptable in none of these rows cannot be paired: leave them out
+    cols = np.flatnonzero(ok[rows].any(axis=(0, 1)))
+    sub_ok = ok[rows][..., cols]
+    got = _assign_rows(gated_costs(score[rows][..., cols], sub_ok, likelihood), sub_ok)
+    flat[rows] = np.where(got >= 0, cols[np.maximum(got, 0)], NEW_LANDMARK)
+    flat_displaced = displaced.reshape(-1, m)
+    flat_displaced[rows] = (flat[rows] == NEW_LANDMARK) & ok[rows].any(axis=-1)
+    return Assignment(flat.reshape(choice.shape), flat_displaced.reshape(choice.shape))
+
+
+def gated_costs(score: np.ndarray, ok: np.ndarray, likelihood: bool) -> np.ndarray:
+    """The lexicographic objective of :func:`assign_exclusive` as one linear assignment cost.
+
+    score (B, m, K), ok (B, m, K) the acceptable pairings; likelihood: True when larger scores
+    are better. Returns (B, m, K + m) costs >= 0: m dummy columns (cost W, "unpaired") so that
+    every observation can be assigned, a pairing that is not acceptable also W, an accepted one
+    c in [0, C], the score turned into a cost and shifted per row, with W = m C + 1. An
+    assignment with one accepted pairing more always costs less (the at most m pairings spread
+    over less than W); among equally many, the total c decides.
+    """
+    B, m, K = score.shape
+    c = -score if likelihood else score
+    flat_ok = ok.reshape(B, -1)
+    any_ok = flat_ok.any(axis=-1)
+    lo = np.where(any_ok, np.where(flat_ok, c.reshape(B, -1), np.inf).min(axis=-1, initial=np.inf), 0.0)
+    hi = np.where(any_ok, np.where(flat_ok, c.reshape(B, -1), -np.inf).max(axis=-1, initial=-np.inf),
+                  0.0)
+    W = (m * (hi - lo) + 1.0)[:, None, None]
+    cost = np.empty((B, m, K + m))
+    cost[..., :K] = np.where(ok, c - lo[:, None, None], W)
+    cost[..., K:] = W
+    return cost
+
+
+def _assign_rows(cost: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Minimum-cost assignment of every observation to a distinct column, for B rows at once.
+
+    cost (B, m, K + m) from :func:`gated_costs`, ok (B, m, K). Returns (B, m) candidate indices,
+    NEW_LANDMARK where an observation got a dummy column or a pairing that is not acceptable.
+
+    The shortest augmenting path method of ``scipy.optimize.linear_sum_assignment`` (Crouse 2016,
+    "On implementing 2D rectangular assignment algorithms"), vectorised over the rows: observation
+    r = 0 .. m-1 is added by a Dijkstra search on reduced costs that passes at most r assigned
+    columns before it reaches a free one: at most m (m + 1) / 2 steps of O(B (K + m)), each step
+    on the rows still searching only (most reach a free column at once).
+    """
+    B, m, C = cost.shape
+    K = C - m
+    ar = np.arange(B)
+    u = np.zeros((B, m))
+    v = np.zeros((B, C))
+    col4row = np.full((B, m), -1)
+    row4col = np.full((B, C), -1)
+    for cur in range(m):
+        shortest = np.full((B, C), np.inf)
+        path = np.full((B, C), -1)
+        SR = np.zeros((B, m), dtype=bool)
+        SC = np.zeros((B, C), dtype=bool)
+        i = np.full(B, cur)
+        min_val = np.zeros(B)
+        sink = np.full(B, -1)
+        idx = ar  # the rows still searching; most reach a free column at the first step
+        while len(idx):
+            ii = i[idx]
+            SR[idx, ii] = True
+            r = min_val[idx, None] + cost[idx, ii] - u[idx, ii][:, None] - v[idx]
+            sh, sc = shortest[idx], SC[idx]
+            better = ~sc & (r < sh)
+            sh = np.where(better, r, sh)
+            shortest[idx] = sh
+            path[idx] = np.where(better, ii[:, None], path[idx])
+            open_ = np.where(sc, np.inf, sh)
+            low = open_.min(axis=1)
+            tie = open_ == low[:, None]
+            r4c = row4col[idx]
+            free = tie & (r4c == -1)  # among equally short, a free column ends the search
+            j = np.where(free.any(axis=1), free.argmax(axis=1), tie.argmax(axis=1))
+            min_val[idx] = low
+            SC[idx, j] = True
+            owner = r4c[np.arange(len(idx)), j]
+            reached = owner == -1
+            sink[idx[reached]] = j[reached]
+            i[idx[~reached]] = owner[~reached]
+            idx = idx[~reached]
+        u[:, cur] += min_val
+        others = SR.copy()
+        others[:, cur] = False
+        through = np.take_along_axis(shortest, np.maximum(col4row, 0), axis=1)
+        u += np.where(others, min_val[:, None] - through, 0.0)
+        v -= np.where(SC, min_val[:, None] - shortest, 0.0)
+        j = sink.copy()
+        idx = ar
+        while len(idx):  # augment along the path back to observation cur
+            jj = j[idx]
+            ii = path[idx, jj]
+            row4col[idx, jj] = ii
+            j[idx] = col4row[idx, ii]
+            col4row[idx, ii] = jj
+            idx = idx[ii != cur]
+    out = np.where(col4row < K, col4row, NEW_LANDMARK)
+    rows, obs = np.nonzero(out >= 0)
+    reject = ~ok[rows, obs, out[rows, obs]]
+    out[rows[reject], obs[reject]] = NEW_LANDMARK
+    return out
