@@ -16,7 +16,7 @@ TABLE_COLUMNS = [("ate_rmse", "ATE"), ("ate_rmse_online", "ATE online"), ("landm
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--log", type=Path, help="log folder (Lego, MRCLAM or slam-compare format); "
+    src.add_argument("--log", type=Path, help="log folder, iSAM file or victoria-park; "
                      "default: the simulated 'arena' scenario")
     src.add_argument("--scenario", help="simulate this scenario (name or TOML file) instead")
     p.add_argument("--scenario-seed", type=int, default=1, help="seed of the simulated log")

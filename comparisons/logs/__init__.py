@@ -1,4 +1,7 @@
-"""Logs: the one log type and its readers (format detected from the folder)."""
+"""Logs: the one log type and its readers (format detected from the folder or file).
+
+A named dataset (``isam.DATASETS``, e.g. ``"victoria-park"``) is read from GTSAM's example data
+when no file or folder of that name exists."""
 
 from __future__ import annotations
 
@@ -8,30 +11,39 @@ from comparisons.errors import LogFormatError
 
 from .log import CLUTTER, UNKNOWN, Log
 
-FORMATS = ("lego", "mrclam", "native")
+FORMATS = ("isam", "lego", "mrclam", "native")
 
 
 def detect_format(path: Path) -> str:
-    from . import lego, mrclam, native
+    from . import isam, lego, mrclam, native
 
+    if isam.is_isam_file(path):
+        return "isam"
     if native.is_native_folder(path):
         return "native"
     if lego.is_lego_folder(path):
         return "lego"
     if mrclam.is_mrclam_folder(path):
         return "mrclam"
-    raise LogFormatError(path, "not a log folder: found no Lego (robot4_*.txt), MRCLAM "
-                         "(Robot<N>_*.dat) or slam-compare (manifest.toml) files")
+    raise LogFormatError(path, "not a log: found no Lego (robot4_*.txt), MRCLAM (Robot<N>_*.dat) "
+                         "or slam-compare (manifest.toml) files, nor an iSAM file")
 
 
 def read_log(path: str | Path, format: str | None = None, robot: int = 1) -> Log:
-    """Read a log folder; ``format`` forces one of FORMATS instead of detecting it."""
+    """Read a log folder or iSAM file, or a named dataset; ``format`` forces one of FORMATS
+    instead of detecting it."""
+    from . import isam
+
     path = Path(path)
+    if not path.exists() and str(path) in isam.DATASETS:
+        return isam.read_isam(isam.dataset_path(str(path)), name=str(path))
     if not path.exists():
         raise LogFormatError(path, "no such file or folder")
-    if not path.is_dir():
-        raise LogFormatError(path, "a log is a folder, not a file")
     fmt = format or detect_format(path)
+    if fmt == "isam":
+        return isam.read_isam(path)
+    if not path.is_dir():
+        raise LogFormatError(path, "a log is a folder, not a file (only an iSAM log is a file)")
     if fmt == "lego":
         from .lego import read_lego
 

@@ -37,11 +37,15 @@ Reference instead of ground truth
 
 Noise model (derived from the data, not taken from the file)
     The file's covariances are not consistent with its data (the optimum with them has ~19
-    chi-square per factor), so they serve only to start: solve the reference with them (GTSAM's
-    reading: the ODOMETRY covariance as written, and for a LANDMARK line with c11 = c22 the
-    sigmas sqrt(c11) in range and sqrt(c11 / 10) in bearing, else 1 and 1), derive the noise
-    from its residuals (:func:`derive_noise`), then solve again with the derived noise: that
-    optimum is the log's reference, and the noise re-derived from it is the log's noise model.
+    chi-square per factor without a robust kernel), so they serve only to start: solve with
+    them (GTSAM's reading: the ODOMETRY covariance as written; for a LANDMARK line with
+    c11 = c22 the sigmas sqrt(c11) in range and sqrt(c11 / 10) in bearing, else 1 and 1),
+    derive the noise from that optimum's residuals (:func:`derive_noise`), then solve again with
+    the derived noise. The second optimum is the log's reference and the derived noise the
+    log's noise model: the reference is the optimum under the log's own noise model. The rule is
+    applied once, not iterated: residuals against an optimum shrink where the optimum can absorb
+    them (a pose seen by few sightings follows them), so iterating drifts towards ever smaller
+    sigmas (``info["noise_rederived"]`` shows one more round).
 
     Sensor: the residuals z - h(x_ref, m_ref) of all sightings; sigma_range and sigma_bearing
     are their robust spreads 1.4826 * MAD (median absolute deviation about the median), so that
@@ -49,17 +53,23 @@ Noise model (derived from the data, not taken from the file)
     core's sigma. Field of view and maximum range: the extremes of the observed bearings and
     ranges.
 
-    Motion: per step the error e = u - (x_ref[k]^-1 x_ref[k+1]) (dtheta wrapped). The
-    OdometryIncrement variances are fitted, with non-negative coefficients, by median (L1)
-    regression of e^2 on the model's variance terms (d = |(dx, dy)| of the control)::
-
-        e_dx^2 ~ CHI2_1_MEDIAN (k_along^2 d^2 + s_xy^2),   e_dy^2 ~ CHI2_1_MEDIAN (k_across^2 d^2 + s_xy^2)
-        e_dtheta^2 ~ CHI2_1_MEDIAN (k_turn^2 dtheta^2 + k_yaw_per_travel^2 d^2 + s_theta^2)
-
-    For Gaussian errors e^2 / var is chi-square(1), whose median is CHI2_1_MEDIAN (0.455): the
-    fitted variance is the one whose median squared error matches the data's, the
-    squared-error analogue of the MAD rule above. s_xy and s_theta are floored at S_FLOOR, the
-    sensor sigmas at SIGMA_FLOOR, so that every covariance stays positive definite.
+    Motion: per-step residuals cannot measure the odometry noise (where no sighting constrains
+    a step, the optimum follows the odometry whatever its noise), so the errors are taken over
+    windows of ODOMETRY_WINDOW consecutive steps (20 steps, ~12 m on Victoria Park, about the
+    median sighting range: far enough for the sightings, not the odometry, to fix the
+    reference's relative pose). For each window (:func:`window_errors`) the composed odometry
+    is compared with the reference's relative pose, e = x_odo - x_ref (3,), and the composed
+    covariance is linear in the squared constants, Sigma = sum_c theta_c B_c, with
+    theta = (k_along^2, k_across^2, k_turn^2, k_yaw_per_travel^2, s_xy^2, s_theta^2) and B_c
+    propagated through the motion model's Jacobians. theta >= 0 is fitted by median (L1)
+    regression of e_j^2 on CHI2_1_MEDIAN * (B_c)_jj over all windows and components j: for
+    Gaussian errors e_j^2 / Sigma_jj is chi-square(1), whose median is CHI2_1_MEDIAN (0.455), so
+    the fitted variance is the one whose median squared error matches the data's, the
+    squared-error analogue of the MAD rule above. The odometry's errors are not independent
+    from step to step (their spread grows faster than sqrt(window)), so the fitted constants
+    describe drift over about one window, not over the whole run. s_xy and s_theta are floored
+    at S_FLOOR and the sensor sigmas at SIGMA_FLOOR, so that every covariance stays positive
+    definite.
 
 Cache
     The reference (and the noise derived with it) is computed once per file and cached, keyed by
@@ -104,6 +114,7 @@ CHI2_1_MEDIAN = 0.454936423119572  # median of chi-square with 1 degree of freed
 S_FLOOR = 1e-4  # floor of s_xy (length unit) and s_theta (rad)
 SIGMA_FLOOR = 1e-4  # floor of the sensor sigmas (length unit, rad)
 MAX_ITERATIONS = 500
+ODOMETRY_WINDOW = 20  # steps per window of the odometry fit (module docstring)
 DATASETS = {"victoria-park": "victoria_park.txt"}  # name -> GTSAM example data file
 
 
@@ -369,9 +380,60 @@ def _median_regression(A: np.ndarray, y: np.ndarray) -> np.ndarray:
     return res.x[:p] / col * scale
 
 
+def motion_variances(motion: OdometryIncrement) -> tuple[float, ...]:
+    """The squared constants (k_along^2, k_across^2, k_turn^2, k_yaw_per_travel^2, s_xy^2,
+    s_theta^2) in which OdometryIncrement.control_covariance is linear."""
+    return (motion.k_along**2, motion.k_across**2, motion.k_turn**2,
+            motion.k_yaw_per_travel**2, motion.s_xy**2, motion.s_theta**2)
+
+
+def window_errors(controls: np.ndarray, poses: np.ndarray, window: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Odometry errors over consecutive windows of ``window`` steps and their noise basis.
+
+    controls (T, 3); poses (T + 1, 3) the reference. For each of the n = T // window windows the
+    controls are composed from the identity (x_{i+1} = g(x_i, u_i)) and the error is
+    e = x_window - (x_ref[start]^-1 x_ref[end]) (heading wrapped), in the window's start frame.
+    The composition's covariance is linear in the squared constants theta_c
+    (:func:`motion_variances`): Sigma = sum_c theta_c B_c, with B_c propagated like a covariance,
+    B_c <- G B_c G^T + V D_c(u) V^T, where G = dg/dx, V = dg/du and D_c(u) the c-th term of
+    M(u) (for example diag(d^2, 0, 0) for k_along). Returns (e (n, 3), B (6, n, 3, 3)).
+    """
+    model = OdometryIncrement()
+    T = len(controls)
+    n = T // window
+    U = controls[: n * window].reshape(n, window, 3)
+    x = np.zeros((n, 3))
+    B = np.zeros((6, n, 3, 3))
+    for i in range(window):
+        u = U[:, i]
+        G = model.jacobian_state(x, u)
+        V = model.jacobian_control(x, u)
+        d2 = u[:, 0] ** 2 + u[:, 1] ** 2
+        turn2 = wrap_angle(u[:, 2]) ** 2
+        D = np.zeros((6, n, 3, 3))
+        D[0, :, 0, 0] = d2
+        D[1, :, 1, 1] = d2
+        D[2, :, 2, 2] = turn2
+        D[3, :, 2, 2] = d2
+        D[4, :, 0, 0] = D[4, :, 1, 1] = 1.0
+        D[5, :, 2, 2] = 1.0
+        Gt = np.swapaxes(G, -1, -2)
+        B = G @ B @ Gt + V @ D @ np.swapaxes(V, -1, -2)
+        x = model.move(x, u)
+    a, b = poses[0 : n * window : window], poses[window : n * window + 1 : window]
+    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+    dxy = b[:, :2] - a[:, :2]
+    rel = np.column_stack([c * dxy[:, 0] + s * dxy[:, 1], -s * dxy[:, 0] + c * dxy[:, 1],
+                           wrap_angle(b[:, 2] - a[:, 2])])
+    e = x - rel
+    e[:, 2] = wrap_angle(e[:, 2])
+    return e, B
+
+
 def derive_noise(f: IsamFile, poses: np.ndarray, landmark_ids: np.ndarray,
-                 landmarks: np.ndarray) -> tuple[OdometryIncrement, RangeBearingSensor,
-                                                 dict[str, float]]:
+                 landmarks: np.ndarray, window: int = ODOMETRY_WINDOW
+                 ) -> tuple[OdometryIncrement, RangeBearingSensor, dict[str, float]]:
     """The noise model from the residuals against poses (T + 1, 3) and landmarks (L, 2) (rule in
     the module docstring). Returns (motion, sensor, figures): the figures add the residuals'
     RMS (``rms_*``), medians (``bias_*``) and the fraction of sightings outside the 99 %
@@ -396,51 +458,43 @@ def derive_noise(f: IsamFile, poses: np.ndarray, landmark_ids: np.ndarray,
                                 fov_min=float(z[:, 1].min()), fov_max=float(z[:, 1].max()),
                                 max_range=float(z[:, 0].max()) if len(f.obs_z) else math.inf)
 
-    u = f.controls
-    c, s = np.cos(poses[:-1, 2]), np.sin(poses[:-1, 2])
-    dxy = poses[1:, :2] - poses[:-1, :2]
-    true_inc = np.column_stack([c * dxy[:, 0] + s * dxy[:, 1], -s * dxy[:, 0] + c * dxy[:, 1],
-                                wrap_angle(poses[1:, 2] - poses[:-1, 2])])
-    e = u - true_inc
-    e[:, 2] = wrap_angle(e[:, 2])
-    d2 = u[:, 0] ** 2 + u[:, 1] ** 2
-    turn2 = wrap_angle(u[:, 2]) ** 2
-    n = len(u)
-    zeros, ones = np.zeros(n), np.ones(n)
-    A_xy = CHI2_1_MEDIAN * np.vstack([np.column_stack([d2, zeros, ones]),
-                                      np.column_stack([zeros, d2, ones])])
-    ka2, kc2, sxy2 = _median_regression(A_xy, np.concatenate([e[:, 0] ** 2, e[:, 1] ** 2]))
-    A_th = CHI2_1_MEDIAN * np.column_stack([turn2, d2, ones])
-    kt2, ky2, sth2 = _median_regression(A_th, e[:, 2] ** 2)
-    motion = OdometryIncrement(k_along=math.sqrt(ka2), k_across=math.sqrt(kc2),
-                               k_turn=math.sqrt(kt2), k_yaw_per_travel=math.sqrt(ky2),
-                               s_xy=max(math.sqrt(sxy2), S_FLOOR),
-                               s_theta=max(math.sqrt(sth2), S_FLOOR))
+    W = max(1, min(window, len(f.controls)))
+    e, B = window_errors(f.controls, poses, W)
+    y = np.concatenate([e[:, j] ** 2 for j in range(3)])
+    A = CHI2_1_MEDIAN * np.concatenate([B[:, :, j, j].T for j in range(3)])
+    theta = np.sqrt(_median_regression(A, y))
+    motion = OdometryIncrement(k_along=theta[0], k_across=theta[1], k_turn=theta[2],
+                               k_yaw_per_travel=theta[3], s_xy=max(theta[4], S_FLOOR),
+                               s_theta=max(theta[5], S_FLOOR))
+    out["odometry_window"] = W
     for j, name in enumerate(("dx", "dy", "dtheta")):
-        out[f"rms_{name}"] = float(np.sqrt(np.mean(e[:, j] ** 2)))
-    var = np.diagonal(motion.control_covariance(u), axis1=-2, axis2=-1)  # M(u) is diagonal
-    out["chi2_per_step"] = float(np.mean(np.sum(e**2 / var, axis=1))) if n else 0.0
+        out[f"robust_window_{name}"] = float(np.sqrt(np.median(e[:, j] ** 2) / CHI2_1_MEDIAN))
+    Sigma = np.einsum("c,cwij->wij", np.array(motion_variances(motion)), B)
+    var = np.diagonal(Sigma, axis1=-2, axis2=-1)
+    out["window_chi2_median"] = float(np.median(np.sum(e**2 / var, axis=1)))
     return motion, sensor, out
 
 
 def compute_reference(f: IsamFile) -> Reference:
-    """Solve with the file's noise, derive the noise, solve again with it, derive it again
-    (module docstring)."""
+    """Solve with the file's noise, derive the noise from that optimum, solve again with the
+    derived noise: the second optimum is the reference, the derived noise the log's (module
+    docstring). ``stats["rederived"]`` holds the noise derived once more from the reference,
+    for information only (residuals against an optimum shrink where the optimum can absorb
+    them, so iterating this rule drifts towards ever smaller sigmas)."""
     odo, sig = _file_noise(f)
     p0, ids, l0, s0 = solve_reference(f, odo, sig)
-    m1, q1, _ = derive_noise(f, p0, ids, l0)
-    p1, _, l1, s1 = solve_reference(f, *_model_noise(f, m1, q1), initial=(p0, ids, l0))
-    m2, q2, figures = derive_noise(f, p1, ids, l1)
+    motion, sensor, figures = derive_noise(f, p0, ids, l0)
+    p1, _, l1, s1 = solve_reference(f, *_model_noise(f, motion, sensor), initial=(p0, ids, l0))
+    m2, q2, figures2 = derive_noise(f, p1, ids, l1)
     stats = {
         "seconds": s0["seconds"] + s1["seconds"],
-        "file_noise_solve": s0,
-        "derived_noise_solve": s1,
-        "error_per_factor_file_noise": s0["error"] / s0["factors"],
-        "error_per_factor_derived_noise": s1["error"] / s1["factors"],
-        "noise_of_first_solve": {"motion": m1.to_dict(), "sensor": q1.to_dict()},
+        "file_noise_solve": {**s0, "chi2_per_factor": 2 * s0["error"] / s0["factors"]},
+        "reference_solve": {**s1, "chi2_per_factor": 2 * s1["error"] / s1["factors"]},
         "noise_figures": figures,
+        "rederived": {"motion": m2.to_dict(), "sensor": q2.to_dict(), "figures": figures2},
     }
-    return Reference(poses=p1, landmark_ids=ids, landmarks=l1, motion=m2, sensor=q2, stats=stats)
+    return Reference(poses=p1, landmark_ids=ids, landmarks=l1, motion=motion, sensor=sensor,
+                     stats=stats)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -519,12 +573,13 @@ def read_isam(path: str | Path, *, name: str | None = None, length_unit: str = "
                            "residuals (1.4826 MAD for the sensor, median regression for the "
                            "odometry), not the file's"),
         "reference_solve_seconds": ref.stats["seconds"],
-        "reference_iterations": ref.stats["derived_noise_solve"]["iterations"],
-        "reference_error_per_factor": ref.stats["error_per_factor_derived_noise"],
+        "reference_iterations": ref.stats["reference_solve"]["iterations"],
+        "reference_chi2_per_factor": ref.stats["reference_solve"]["chi2_per_factor"],
         "reference_from_cache": cached,
         "reference_cache": str(cache_path(f.sha256)),
-        "file_noise_error_per_factor": ref.stats["error_per_factor_file_noise"],
+        "file_noise_chi2_per_factor": ref.stats["file_noise_solve"]["chi2_per_factor"],
         "noise_figures": ref.stats["noise_figures"],
+        "noise_rederived": ref.stats["rederived"],
         "timestamps": "step numbers (the file has no times)",
         "pose_ids": [int(f.pose_ids[0]), int(f.pose_ids[-1])],
         "sightings": len(f.obs_z),

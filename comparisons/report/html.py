@@ -143,6 +143,7 @@ def run_rows(context: ReportContext) -> list[tuple[str, Any]]:
         ("observations", log.num_observations),
         ("length unit", log.length_unit),
         ("ground truth point", log.truth_point),
+        ("ground truth", log.info.get("reference")),  # a reference in place of truth, if any
         ("true landmarks", None if log.landmarks is None else len(log.landmarks)),
         ("true associations", log.truth_ids is not None),
         ("estimators", ", ".join(context.traces)),
