@@ -8,6 +8,7 @@ out by hand below), so its reference must be that very path and map.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,7 @@ from comparisons.logs.isam import (
     derive_noise,
     is_isam_file,
     motion_variances,
+    nearest_neighbour_agreement,
     parse_isam,
     read_isam,
     window_errors,
@@ -94,6 +96,13 @@ def test_read_by_hand(tmp_path):
     np.testing.assert_allclose(wrap_angle(log.truth_heading - TRUE_POSES[1:, 2]), 0, atol=1e-6)
     np.testing.assert_allclose(log.landmarks, [[0, 3], [4, 4]], atol=1e-6)
     np.testing.assert_allclose(log.start_pose, 0.0)
+
+
+def test_nearest_neighbour_agreement(tmp_path):
+    log = read_isam(write(tmp_path, LINES))
+    assert nearest_neighbour_agreement(log) == 1.0
+    wrong = np.array([100, 7, 7, 100])  # the second sighting is of landmark 100, not 7
+    assert nearest_neighbour_agreement(replace(log, truth_ids=wrong)) == 0.75
 
 
 def test_comments_blank_lines_crlf(tmp_path):
