@@ -36,8 +36,9 @@ Reference instead of ground truth
     a known-association optimum, not a measurement, and ``info["reference"]`` says so.
 
 Noise model (derived from the data, not taken from the file)
-    The file's covariances are not consistent with its data (the optimum with them has ~19
-    chi-square per factor without a robust kernel), so they serve only to start: solve with
+    The file's covariances are not consistent with its data (on Victoria Park the optimum with
+    them costs 4.7 chi-square per factor even with the Huber kernel, where consistent noise
+    gives the redundancy per factor, 0.66), so they serve only to start: solve with
     them (GTSAM's reading: the ODOMETRY covariance as written; for a LANDMARK line with
     c11 = c22 the sigmas sqrt(c11) in range and sqrt(c11 / 10) in bearing, else 1 and 1),
     derive the noise from that optimum's residuals (:func:`derive_noise`), then solve again with
@@ -270,7 +271,7 @@ class Reference:
 
     poses (T + 1, 3): x, y, theta of every pose (the start pose first), heading wrapped.
     landmark_ids (L,), landmarks (L, 2): the landmarks' ids (sorted) and positions.
-    motion, sensor: the noise model derived from the final optimum (module docstring).
+    motion, sensor: the derived noise model the optimum was solved with (module docstring).
     stats: solve times, iterations, errors and the derivation's figures.
     """
 
@@ -522,12 +523,17 @@ def _save(path: Path, ref: Reference) -> None:
     os.replace(tmp, path)
 
 
+STATS_KEYS = {"seconds", "file_noise_solve", "reference_solve", "noise_figures", "rederived"}
+
+
 def _load(path: Path) -> Reference | None:
     try:
         with np.load(path) as data:
             meta = json.loads(str(data["meta"]))
             motion = dict(meta["motion"])
             motion.pop("model")
+            if not set(meta["stats"]) >= STATS_KEYS:
+                return None
             return Reference(poses=data["poses"], landmark_ids=data["landmark_ids"],
                              landmarks=data["landmarks"], motion=OdometryIncrement(**motion),
                              sensor=RangeBearingSensor(**meta["sensor"]), stats=meta["stats"])
