@@ -375,7 +375,7 @@ def _median_regression(A: np.ndarray, y: np.ndarray) -> np.ndarray:
     scale = float(np.median(np.abs(y))) or 1.0
     A_eq = hstack([csr_matrix(A / col), eye(n), -eye(n)], format="csr")
     c = np.concatenate([np.zeros(p), np.ones(2 * n)])
-    res = linprog(c, A_eq=A_eq, b_eq=y / scale, bounds=(0, None), method="highs")
+    res = linprog(c, A_eq=A_eq, b_eq=y / scale, bounds=(0, None), method="highs-ipm")
     if not res.success:
         raise RuntimeError(f"median regression failed: {res.message}")
     return res.x[:p] / col * scale
@@ -463,7 +463,7 @@ def derive_noise(f: IsamFile, poses: np.ndarray, landmark_ids: np.ndarray,
     e, B = window_errors(f.controls, poses, W)
     y = np.concatenate([e[:, j] ** 2 for j in range(3)])
     A = CHI2_1_MEDIAN * np.concatenate([B[:, :, j, j].T for j in range(3)])
-    theta = np.sqrt(_median_regression(A, y))
+    theta = [float(t) for t in np.sqrt(_median_regression(A, y))]
     motion = OdometryIncrement(k_along=theta[0], k_across=theta[1], k_turn=theta[2],
                                k_yaw_per_travel=theta[3], s_xy=max(theta[4], S_FLOOR),
                                s_theta=max(theta[5], S_FLOOR))
