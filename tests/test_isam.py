@@ -7,6 +7,8 @@ out by hand below), so its reference must be that very path and map.
 
 from __future__ import annotations
 
+import html
+import json
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -126,6 +128,17 @@ def test_detection_and_read_log(tmp_path):
         read_log(other, format="isam")
 
 
+def test_cli_run_report_names_the_reference(tmp_path):
+    from comparisons.cli import main
+
+    path = write(tmp_path, LINES)
+    out = tmp_path / "out"
+    assert main(["run", "--log", str(path), "--estimators", "deadreckoning", "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["log"]["reference"] == REFERENCE_TEXT
+    assert html.escape(REFERENCE_TEXT) in (out / "report.html").read_text()
+
+
 def test_cli_bad_file_exit_2(tmp_path, capsys):
     from comparisons.cli import main
 
@@ -157,6 +170,7 @@ BAD = {
                                       "an earlier pose"),
     "landmark from an unknown pose": ([*LINES[:2], "LANDMARK 9 100 3 4 0.4 0 0.4"], 3,
                                       "an unknown pose id"),
+    "sighting at range 0": ([LINES[0], "LANDMARK 1 100 0 0 0.4 0 0.4"], 2, "range 0"),
     "odometry covariance not positive definite": (["ODOMETRY 0 1 1 0 0 0.0001 0 0 -4e-06 0 4e-06"],
                                                   1, "not positive definite"),
     "sighting covariance not positive definite": ([LINES[0], "LANDMARK 1 100 3 4 0.4 1 0.4"], 2,

@@ -186,8 +186,8 @@ def parse_isam(path: str | Path) -> IsamFile:
     """Parse and check an iSAM file (rules in the module docstring); LogFormatError names
     file:line for an unknown line type, a wrong field count, a non-number, a non-finite value,
     a non-integer or negative id, a pose id that is not the current pose or does not increase,
-    a LANDMARK line before any ODOMETRY line, a covariance that is not positive definite, or a
-    file without ODOMETRY lines."""
+    a LANDMARK line before any ODOMETRY line, a sighting at range 0, a covariance that is not
+    positive definite, or a file without ODOMETRY lines."""
     path = Path(path)
     lines = read_lines(path)
     pose_ids: list[int] = []
@@ -237,6 +237,9 @@ def parse_isam(path: str | Path) -> IsamFile:
                     "an unknown pose id"
                 raise LogFormatError(path, f"LANDMARK from pose {pose}: {why}; the current pose "
                                      f"is {pose_ids[-1]}", line_no)
+            if v[2] == 0.0 and v[3] == 0.0:
+                raise LogFormatError(path, "LANDMARK at the robot's own position (range 0)",
+                                     line_no)
             cov = np.array([[v[4], v[5]], [v[5], v[6]]])
             _positive_definite(path, line_no, cov)
             obs_step.append(len(controls) - 1)
