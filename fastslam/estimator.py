@@ -128,7 +128,6 @@ class FastSLAM(Estimator):
         U = cache.size
         row_start = self._rows * U  # flat index of (particle, slot 0) in the cache
         id_start = self._rows * ps.capacity  # and in the particle set
-        likelihood = self.params.association == "likelihood"
         for i in range(n):
             lid = self._obs_seen + i  # the id of a landmark started from this observation
             if U == 0:  # no landmark anywhere yet
@@ -137,17 +136,11 @@ class FastSLAM(Estimator):
                 ids = lid
             else:
                 _, _, d2, loglik = cache.score(z[i])
-                # the shared rule (estimators/association.py); non-candidates have a log
-                # likelihood of -inf, and their distance is masked to +inf
-                choice = choose_landmark(
-                    loglik, d2 if likelihood else np.where(cache.candidates, d2, np.inf),
-                    self.params.association, self.params.min_likelihood, self._gate)
+                choice = self._choose(i, d2, loglik, cache)
                 is_new = choice == NEW_LANDMARK
                 best = np.maximum(choice, 0)  # any slot for a new one: its values go unused
                 flat = row_start + best
-                best_ll = loglik.ravel()[flat]
-                # every particle weighs the observation once: min_likelihood or the update's
-                factor = np.where(is_new, self._log_min_lik, best_ll)
+                factor = self._weight_factor(i, is_new, loglik.ravel()[flat])
                 ids = np.where(is_new, lid, ps.ids.reshape(-1)[id_start + best])
                 upd = np.flatnonzero(~is_new)
                 if len(upd):
@@ -163,6 +156,24 @@ class FastSLAM(Estimator):
         cache.write_back(ps)
         self._start_landmarks(z, new, cache.sensor)
         return self._finish_step(z, chosen, new, nis)
+
+    def _choose(self, i: int, d2: np.ndarray, loglik: np.ndarray, cache: _StepCache
+                ) -> np.ndarray:
+        """The landmark slot (P,) each particle associates observation i with, NEW_LANDMARK (-1)
+        for a new one. d2, loglik (P, U): the squared Mahalanobis distance and log likelihood of
+        the observation against every slot of the step cache (with Ql = H Sigma H^T + Q)."""
+        # the shared rule (estimators/association.py); non-candidates have a log likelihood of
+        # -inf, and their distance is masked to +inf
+        likelihood = self.params.association == "likelihood"
+        return choose_landmark(
+            loglik, d2 if likelihood else np.where(cache.candidates, d2, np.inf),
+            self.params.association, self.params.min_likelihood, self._gate)
+
+    def _weight_factor(self, i: int, is_new: np.ndarray, best_ll: np.ndarray) -> np.ndarray:
+        """The log weight factor (P,) of observation i: log min_likelihood for a new landmark,
+        else best_ll (P,), the chosen landmark's log likelihood N(z - h; 0, Ql)."""
+        # every particle weighs the observation once: min_likelihood or the update's
+        return np.where(is_new, self._log_min_lik, best_ll)
 
     def _start_landmarks(self, z: np.ndarray, new: np.ndarray, sensor: np.ndarray) -> None:
         """Start the step's new landmarks all at once: observation i (of z (n, 2)) starts one in
