@@ -15,6 +15,7 @@ from .params import SlamParams
 ESTIMATORS: dict[str, str] = {
     "deadreckoning": "estimators.deadreckoning:DeadReckoning",
     "fastslam": "fastslam.estimator:FastSLAM",
+    "fastslam2": "fastslam.fastslam2:FastSLAM2",
     "ekf": "estimators.ekf_slam:EKFSLAM",
     "gtsam": "estimators.gtsam_smoother:GtsamSmoother",
 }

@@ -175,6 +175,11 @@ class FastSLAM(Estimator):
         # every particle weighs the observation once: min_likelihood or the update's
         return np.where(is_new, self._log_min_lik, best_ll)
 
+    def _known_weight_factor(self, i: int, rows: np.ndarray, loglik: np.ndarray) -> np.ndarray:
+        """The log weight factor of observation i in an oracle step for the particles ``rows``
+        (K,) that update its landmark: loglik (K,), the landmark's log N(z - h; 0, Ql)."""
+        return loglik
+
     def _start_landmarks(self, z: np.ndarray, new: np.ndarray, sensor: np.ndarray) -> None:
         """Start the step's new landmarks all at once: observation i (of z (n, 2)) starts one in
         particle p where new[i, p] (n, P). A landmark started in a step is no candidate for the
@@ -228,7 +233,8 @@ class FastSLAM(Estimator):
                                                             self._Q, self._offset)
                 dz = mm.measurement_residual(z[i], z_hat)
                 self._ekf_rows(upd, slots, z[i], dz)
-                ps.log_weights[upd] += mm.gaussian_log_likelihood(dz, Ql)
+                ps.log_weights[upd] += self._known_weight_factor(
+                    i, upd, mm.gaussian_log_likelihood(dz, Ql))
                 nis[i, upd] = mm.mahalanobis_squared(dz, Ql)
             chosen[i, upd] = lid[upd]
             fresh = np.flatnonzero(~has)

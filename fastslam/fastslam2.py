@@ -1,0 +1,310 @@
+"""FastSLAM 2.0: FastSLAM 1.0 with the measurement in the proposal, vectorised over particles.
+
+Montemerlo, Thrun, Koller, Wegbreit, "FastSLAM 2.0", IJCAI 2003; Probabilistic Robotics table 13.3.
+Everything but the proposal and the weight is FastSLAM 1.0's (:class:`fastslam.estimator.FastSLAM`):
+the particle set, the landmark EKFs, the association rule, the existence counters, the
+resampling, the ancestry and the diversity records.
+
+Notation (per particle; shapes without the particle axis P):
+    x_{t-1} (3,)  the particle's pose before the step; u (k,) the step's control
+    x_hat   (3,)  the predicted pose g(x_{t-1}, u)
+    R_t     (3, 3) the motion noise in pose space, V M V^T with V = dg/du (3, k) at (x_{t-1}, u)
+                  and M (k, k) the control covariance (``motion.jacobian_control`` and
+                  ``motion.control_covariance``; rank 2 for the differential drive, and 0 when
+                  the robot stands still)
+    mu_x (3,), Sigma_x (3, 3)  the proposal's mean and covariance
+    H_x (2, 3) = dh/dx, H_m (2, 2) = dh/dm at (mu_x, mu_m); Sigma_m (2, 2) a landmark's covariance
+    S (2, 2) = Q + H_m Sigma_m H_m^T;  L (2, 2) = H_x Sigma_x H_x^T + S
+
+Step t:
+1. predict: x_hat and R_t of every particle; each particle also draws FastSLAM 1.0's motion
+   sample (its own control from N(u, M), then ``motion.move``), the pose of a particle for which
+   no observation of the step finds a landmark (the book's "x_t ~ p(x_t | x_{t-1}, u_t)").
+2. proposal: mu_x = x_hat, Sigma_x = R_t; the observations in order, for each one:
+   association against the landmarks the particle had at the start of the step with the shared
+   rule (``estimators.association.choose_landmark``) on the pose-inclusive innovation
+   covariance L, i.e. the measurement's marginal likelihood N(z - h(mu_x, mu_m); 0, L) with the
+   pose integrated out (likelihood rule: below ``params.min_likelihood`` a new landmark;
+   Mahalanobis rule: d^2 = dz^T L^-1 dz against the chi-square gate). For an associated
+   observation the proposal takes in the measurement linearised at mu_x (a Kalman update of the
+   pose; for invertible Sigma_x the book's Sigma_x^-1 += H_x^T S^-1 H_x,
+   mu_x += Sigma_x H_x^T S^-1 (z - z_hat), written here as K = Sigma_x H_x^T L^-1,
+   mu_x += K (z - z_hat), Sigma_x = (I - K H_x) Sigma_x (I - K H_x)^T + K S K^T, which also
+   holds for the rank-deficient R_t of the differential drive) and the weight takes the factor
+   N(z - z_hat; 0, L). For the first
+   associated observation Sigma_x = R_t, so L is the book's H_x R_t H_x^T + S; each later one
+   is linearised at the mean and covariance the earlier ones left, so the factors multiply to the
+   joint marginal likelihood of the step's observations (chain rule). A new landmark's factor is
+   min_likelihood (the book's p0), as in 1.0.
+3. draw: a particle with at least one associated observation takes x_t = mu_x + Sigma_x^{1/2} e,
+   e ~ N(0, I_3) (the symmetric square root: defined for the rank-deficient Sigma_x, and a
+   continuous function of it); the others keep their motion sample.
+4. landmarks: FastSLAM 1.0's correction at the drawn poses with the associations of step 2:
+   existence counters, EKF updates of the associated landmarks (H_m, Ql = H_m Sigma_m H_m^T + Q
+   at x_t), new landmarks from x_t, pruning; the NIS recorded is the EKF update's (with Ql at x_t).
+   The weights take no further factor: the proposal's are the whole weight.
+5. weights normalised in log space and resampled as in 1.0.
+
+Randomness per step, all from the estimator's generator: the motion sample's controls (as in
+1.0), then e (P, 3), then the resampling's draws.
+
+Oracle runs (``correct_known``): the same proposal with the true associations (a landmark
+started earlier in the step is no candidate of the proposal, as with unknown associations), then
+1.0's oracle correction at the drawn poses, weighted with the proposal's factors.
+
+``proposal`` holds the last step's proposal (mean (P, 3), cov (P, 3, 3), choice (n, P),
+log_factor (n, P), drawn (P,) bool, noise (P, 3)) for tests and diagnostics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimators.association import NEW_LANDMARK, choose_landmark
+from estimators.base import StepAssociations
+from estimators.models import measurement as mm
+from estimators.models import wrap_angle
+from estimators.params import SlamParams
+
+from .estimator import FastSLAM, _StepCache
+
+
+@dataclass
+class Proposal:
+    """The proposal of one step (P particles, n observations).
+
+    mean (P, 3), cov (P, 3, 3): mu_x and Sigma_x after the step's observations.
+    choice (n, P): the slot each observation was associated with (-1: new landmark).
+    log_factor (n, P): the log weight factor of each associated observation, 0 elsewhere.
+    drawn (P,): the particle's pose was drawn from the proposal (else: its motion sample).
+    noise (P, 3): e, the standard normal draws of the step.
+    """
+
+    mean: np.ndarray
+    cov: np.ndarray
+    choice: np.ndarray
+    log_factor: np.ndarray
+    drawn: np.ndarray
+    noise: np.ndarray
+
+
+class FastSLAM2(FastSLAM):
+    """FastSLAM 2.0 over ``params.particles`` particles (see the module docstring)."""
+
+    name = "fastslam2"
+
+    def __init__(self, params: SlamParams, rng: np.random.Generator) -> None:
+        super().__init__(params, rng)
+        P = self.ps.num_particles
+        self._predicted = self.ps.poses.copy()
+        self._R = np.zeros((P, 3, 3))
+        self._motion_sample = self.ps.poses.copy()
+        self.proposal: Proposal | None = None
+
+    # ------------------------------------------------------------------ predict
+    def predict(self, control: np.ndarray) -> None:
+        """x_hat = g(x_{t-1}, u) and R_t = V M V^T (P, 3, 3) per particle, and 1.0's motion
+        sample, which becomes the particles' pose until the correction draws from the
+        proposal."""
+        motion = self.params.motion
+        u = np.asarray(control, dtype=float)
+        prior = self.ps.poses
+        self._predicted = motion.move(prior, u)
+        V = motion.jacobian_control(prior, u)  # (P, 3, k)
+        M = motion.control_covariance(u)  # (k, k)
+        R = V @ M @ np.swapaxes(V, -1, -2)
+        self._R = 0.5 * (R + np.swapaxes(R, -1, -2))
+        super().predict(control)
+        self._motion_sample = self.ps.poses
+
+    # ------------------------------------------------------------------ correct
+    def correct(self, z: np.ndarray) -> StepAssociations:
+        z = np.asarray(z, dtype=float).reshape(-1, 2)
+        self._propose(z, self._associate)
+        return super().correct(z)
+
+    def correct_known(self, z: np.ndarray, truth_ids: np.ndarray) -> StepAssociations:
+        z = np.asarray(z, dtype=float).reshape(-1, 2)
+        truth_ids = np.asarray(truth_ids, dtype=int).reshape(-1)
+        ps = self.ps
+        U = ps.used
+        known = np.full((len(z), ps.num_particles), NEW_LANDMARK, dtype=np.int64)
+        for i, t in enumerate(truth_ids):
+            if t < 0 or U == 0:
+                continue
+            col = self._truth_column(int(t))  # may grow self._oracle
+            lid = self._oracle[:, col]
+            match = (ps.ids[:, :U] == lid[:, None]) & ps.active[:, :U] & (lid[:, None] >= 0)
+            has = match.any(axis=1)
+            known[i] = np.where(has, np.argmax(match, axis=1), NEW_LANDMARK)
+
+        def given(i: int, d2: np.ndarray, loglik: np.ndarray) -> np.ndarray:
+            return known[i]
+
+        self._propose(z, given)
+        return super().correct_known(z, truth_ids)
+
+    def _associate(self, i: int, d2: np.ndarray, loglik: np.ndarray) -> np.ndarray:
+        """The shared association rule on the pose-inclusive d2 and log likelihood (P, U)
+        (non-candidates: log likelihood -inf, distance +inf)."""
+        return choose_landmark(loglik, d2, self.params.association,
+                               self.params.min_likelihood, self._gate)
+
+    def _propose(self, z: np.ndarray, choose) -> None:
+        """Steps 2 and 3 of the module docstring for the observations z (n, 2): the proposal
+        of every particle, its associations and weight factors (kept in ``proposal``), and the
+        drawn poses (into the particle set). ``choose(i, d2, loglik)`` returns the slot (P,)
+        observation i goes with (-1: none), from d2 and loglik (P, U) against every slot."""
+        ps = self.ps
+        P, n, U = ps.num_particles, len(z), ps.used
+        mu = self._predicted.copy()
+        cov = self._R.copy()
+        choice = np.full((n, P), NEW_LANDMARK, dtype=np.int64)
+        log_factor = np.zeros((n, P))
+        if U:
+            lm = ps.lm[:, :, :U]
+            off = np.flatnonzero(~ps.active[:, :U])
+            for i in range(n):
+                # empty slots hold stale values: their scores are masked below
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    e = proposal_entries(mu, lm, cov, self._Q, self._offset)
+                    dz, d2, loglik = _score(z[i], e)
+                loglik.reshape(-1)[off] = -np.inf
+                d2.reshape(-1)[off] = np.inf
+                c = choose(i, d2, loglik)
+                choice[i] = c
+                rows = np.flatnonzero(c >= 0)
+                if len(rows) == 0:
+                    continue
+                f = rows * U + c[rows]
+                g = e.reshape(len(e), -1)[:, f]  # (N_PROPOSAL, K)
+                log_factor[i, rows] = loglik.reshape(-1)[f]
+                mu[rows], cov[rows] = pose_update(mu[rows], cov[rows], g[HX], g[L_ENTRIES],
+                                                  g[S_ENTRIES], dz.reshape(2, -1)[:, f])
+        noise = self.rng.standard_normal((P, 3))
+        drawn = (choice >= 0).any(axis=0)
+        poses = self._motion_sample.copy()
+        rows = np.flatnonzero(drawn)
+        if len(rows):
+            x = mu[rows] + np.einsum("kij,kj->ki", sqrt_psd(cov[rows]), noise[rows])
+            x[:, 2] = wrap_angle(x[:, 2])
+            poses[rows] = x
+        ps.poses = poses
+        self.proposal = Proposal(mu, cov, choice, log_factor, drawn, noise)
+
+    # ------------------------------------------------------------------ weights
+    def _choose(self, i: int, d2: np.ndarray, loglik: np.ndarray, cache: _StepCache
+                ) -> np.ndarray:
+        assert self.proposal is not None
+        return self.proposal.choice[i]
+
+    def _weight_factor(self, i: int, is_new: np.ndarray, best_ll: np.ndarray) -> np.ndarray:
+        assert self.proposal is not None
+        return np.where(is_new, self._log_min_lik, self.proposal.log_factor[i])
+
+    def _known_weight_factor(self, i: int, rows: np.ndarray, loglik: np.ndarray) -> np.ndarray:
+        assert self.proposal is not None
+        # a landmark started earlier in the step was no candidate of the proposal: 1.0's factor
+        return np.where(self.proposal.choice[i, rows] >= 0, self.proposal.log_factor[i, rows],
+                        loglik)
+
+
+# Planes of proposal_entries.
+ZR, ZB = 0, 1
+HX = slice(2, 8)          # H_x entries 00, 01, 02, 10, 11, 12
+L_ENTRIES = slice(8, 11)  # L entries 00, 01 (= 10), 11
+S_ENTRIES = slice(11, 14)  # S = H_m Sigma_m H_m^T + Q entries 00, 01 (= 10), 11
+N_PROPOSAL = 14
+
+
+def proposal_entries(pose: np.ndarray, lm: np.ndarray, pose_cov: np.ndarray, Q: np.ndarray,
+                     offset: float) -> np.ndarray:
+    """What the proposal needs of every (particle, landmark slot) pair, entry by entry.
+
+    pose (P, 3): mu_x; lm (6, P, U): landmark entries (mean x, mean y, Sigma00, Sigma01,
+    Sigma10, Sigma11); pose_cov (P, 3, 3): Sigma_x (symmetric); Q (2, 2); offset: the sensor's
+    offset ahead of the robot centre. Returns (N_PROPOSAL, P, U): z_hat = h(mu_x, mu_m) (range,
+    bearing), the entries of H_x = dh/dx (2, 3) (row-major), of
+    L = H_x Sigma_x H_x^T + S (00, 01, 11) and of S = H_m Sigma_m H_m^T + Q (00, 01, 11).
+
+    H_x = [-H_m | -H_m ds/dtheta - (0, 1)^T] with the sensor at s = (x, y) + offset (cos, sin)
+    theta (``measurement.jacobian_pose``).
+    """
+    th = pose[:, 2:3]
+    c, s = np.cos(th), np.sin(th)
+    sx, sy = pose[:, 0:1] + offset * c, pose[:, 1:2] + offset * s
+    P, U = lm.shape[1:]
+    out = np.empty((N_PROPOSAL, P, U))
+    m = mm.measurement_entries(sx, sy, th, lm[0], lm[1])  # range, bearing, H_m entries
+    out[ZR], out[ZB] = m[0], m[1]
+    q00, q01, q11 = mm.landmark_covariance_entries(m[0], m[2], m[3], lm[2], lm[3], lm[5], Q,
+                                                   out=tuple(out[S_ENTRIES]))
+    dsx, dsy = -offset * s, offset * c  # ds/dtheta
+    h = (-m[2], -m[3], -(m[2] * dsx + m[3] * dsy),
+         -m[4], -m[5], -(m[4] * dsx + m[5] * dsy) - 1.0)
+    for k in range(6):
+        out[2 + k] = h[k]
+    S = [[pose_cov[:, a, b][:, None] for b in range(3)] for a in range(3)]
+    # A = H_x Sigma_x, row r: a_r = sum_j h_rj Sigma_j.
+    a0 = [h[0] * S[0][b] + h[1] * S[1][b] + h[2] * S[2][b] for b in range(3)]
+    a1 = [h[3] * S[0][b] + h[4] * S[1][b] + h[5] * S[2][b] for b in range(3)]
+    out[8] = a0[0] * h[0] + a0[1] * h[1] + a0[2] * h[2] + q00
+    out[9] = a0[0] * h[3] + a0[1] * h[4] + a0[2] * h[5] + q01
+    out[10] = a1[0] * h[3] + a1[1] * h[4] + a1[2] * h[5] + q11
+    return out
+
+
+def _score(z: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For one observation z (2,) against the planes e of :func:`proposal_entries`: the residual
+    dz = z - z_hat (2, P, U) (bearing wrapped), d2 = dz^T L^-1 dz and log N(dz; 0, L), (P, U)."""
+    dz = np.empty((2, *e.shape[1:]))
+    np.subtract(z[0], e[ZR], out=dz[0])
+    dz[1] = wrap_angle(z[1] - e[ZB])
+    l00, l01, l11 = e[L_ENTRIES]
+    det = l00 * l11 - l01 * l01
+    d2 = (l11 * dz[0] * dz[0] - 2.0 * l01 * dz[0] * dz[1] + l00 * dz[1] * dz[1]) / det
+    loglik = -0.5 * d2 - np.log(2.0 * np.pi) - 0.5 * np.log(det)
+    return dz, d2, loglik
+
+
+def _sym2(e: np.ndarray) -> np.ndarray:
+    """Symmetric 2x2 matrices (K, 2, 2) from their entries 00, 01, 11 (3, K)."""
+    a, b, d = e
+    return np.stack([np.stack([a, b], -1), np.stack([b, d], -1)], -2)
+
+
+def pose_update(mean: np.ndarray, cov: np.ndarray, hx: np.ndarray, L: np.ndarray,
+                S: np.ndarray, dz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The proposal's update with one linearised measurement, for K particles.
+
+    mean (K, 3), cov (K, 3, 3): mu_x and Sigma_x before; hx (6, K): H_x entries (row-major
+    2 x 3); L (3, K), S (3, K): the entries 00, 01, 11 of L = H_x Sigma_x H_x^T + S and of
+    S = H_m Sigma_m H_m^T + Q; dz (2, K) = z - z_hat (bearing wrapped). With
+    K_x = Sigma_x H_x^T L^-1 (3, 2): mu_x + K_x dz (heading wrapped) and, in Joseph form,
+    (I - K_x H_x) Sigma_x (I - K_x H_x)^T + K_x S K_x^T (= Sigma_x - K_x L K_x^T). The Joseph
+    form keeps the heading variance, 10^6 or more below the position variances in mm, to
+    round-off; the short form loses up to 7 digits of it."""
+    H = hx.T.reshape(-1, 2, 3)
+    l00, l01, l11 = L
+    det = l00 * l11 - l01 * l01
+    Linv = _sym2(np.stack([l11, -l01, l00])) / det[:, None, None]
+    gain = cov @ np.swapaxes(H, -1, -2) @ Linv  # (K, 3, 2)
+    new_mean = mean + np.einsum("kij,jk->ki", gain, dz)
+    new_mean[:, 2] = wrap_angle(new_mean[:, 2])
+    A = np.eye(3) - gain @ H
+    new_cov = A @ cov @ np.swapaxes(A, -1, -2) + gain @ _sym2(S) @ np.swapaxes(gain, -1, -2)
+    return new_mean, 0.5 * (new_cov + np.swapaxes(new_cov, -1, -2))
+
+
+def sqrt_psd(cov: np.ndarray) -> np.ndarray:
+    """The symmetric square root A = U diag(sqrt(lambda)) U^T of positive semi-definite
+    matrices (..., n, n) (A A^T = cov). Eigenvalues at round-off level (below 1e-12 of the
+    largest, or negative) count as 0: the square root is not smooth at 0, and the differential
+    drive's Sigma_x has rank 2, so the round-off of its third eigenvalue (about 1e-17 in mm^2)
+    would otherwise move the drawn pose by its square root."""
+    lam, vec = np.linalg.eigh(cov)
+    floor = 1e-12 * lam[..., -1:]
+    root = np.sqrt(np.where(lam > floor, lam, 0.0))
+    return (vec * root[..., None, :]) @ np.swapaxes(vec, -1, -2)

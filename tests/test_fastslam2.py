@@ -1,0 +1,330 @@
+"""FastSLAM 2.0 (fastslam/fastslam2.py): Jacobians, and a plain per-particle reference of
+Probabilistic Robotics table 13.3 that the vectorised estimator must match."""
+
+from __future__ import annotations
+
+import os
+from copy import deepcopy
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from conftest import LEGO
+from finite_differences import numeric_jacobian
+from scipy.special import logsumexp
+from test_fastslam_estimator import synthetic_log
+
+from comparisons.logs.log import Log
+from comparisons.runner import run_estimator
+from comparisons.simulator import load_scenario
+from comparisons.simulator.simulate import simulate_seeded
+from estimators import SlamParams, make_estimator
+from estimators.association import chi2_gate, choose_landmark
+from estimators.models import DifferentialDrive, OdometryIncrement, wrap_angle
+from estimators.models import measurement as mm
+from fastslam.fastslam2 import HX, L_ENTRIES, FastSLAM2, pose_update, proposal_entries
+from fastslam.landmark_ekf import ekf_update, jacobian_and_measurement_covariance, new_landmark
+from fastslam.resampling import resampler
+
+OFFSET = 30.0
+Q = np.diag([30.0**2, 0.03**2])
+
+
+def head(log: Log, steps: int) -> Log:
+    """The first ``steps`` steps of a log."""
+    n = int(log.obs_start[steps])
+    truth_ids = None if log.truth_ids is None else log.truth_ids[:n]
+    heading = None if log.truth_heading is None else log.truth_heading[:steps]
+    return replace(log, timestamps=log.timestamps[:steps], controls=log.controls[:steps],
+                   obs_start=log.obs_start[: steps + 1], obs_z=log.obs_z[:n],
+                   truth_xy=log.truth_xy[:steps], truth_heading=heading, truth_ids=truth_ids)
+
+
+def odometry_log(steps: int, seed: int) -> Log:
+    """The arena scenario driven with pose-increment odometry (full-rank R_t)."""
+    scenario = replace(load_scenario("arena"), motion=OdometryIncrement(), steps=steps)
+    return simulate_seeded(scenario, seed)
+
+
+@pytest.fixture(scope="module")
+def lego() -> Log:
+    from comparisons.logs import read_log
+
+    if not LEGO.is_dir():
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"Lego log not found at {LEGO}")
+        pytest.skip(f"Lego log not found at {LEGO}")
+    return read_log(LEGO, format="lego")
+
+
+# ---------------------------------------------------------------- Jacobians
+@pytest.mark.parametrize("seed", range(5))
+def test_proposal_jacobian_matches_finite_differences(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    pose = np.array([*rng.uniform(-500, 500, 2), rng.uniform(-np.pi, np.pi)])
+    lm = pose[:2] + rng.uniform(300, 1500) * np.array([np.cos(a := rng.uniform(-3, 3)),
+                                                       np.sin(a)])
+    A = rng.normal(size=(3, 3)) * [30.0, 30.0, 0.05]
+    pose_cov = A @ A.T
+    B = rng.normal(size=(2, 2)) * 50.0
+    lm_cov = B @ B.T
+    entries = np.array([*lm, lm_cov[0, 0], lm_cov[0, 1], lm_cov[1, 0], lm_cov[1, 1]])
+    e = proposal_entries(pose[None], entries[:, None, None], pose_cov[None], Q, OFFSET)[:, 0, 0]
+    Hx = e[HX].reshape(2, 3)
+    num = numeric_jacobian(lambda x: mm.expected_measurement(x, lm, OFFSET), pose, eps=1e-5,
+                           wrap_rows=(1,))
+    np.testing.assert_allclose(Hx, num, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(e[0:2], mm.expected_measurement(pose, lm, OFFSET), rtol=1e-12)
+    Hm = mm.jacobian_landmark(pose, lm, OFFSET)
+    L = num @ pose_cov @ num.T + Hm @ lm_cov @ Hm.T + Q
+    np.testing.assert_allclose(e[L_ENTRIES], [L[0, 0], L[0, 1], L[1, 1]], rtol=1e-6)
+
+
+@pytest.mark.parametrize("motion, control", [
+    (DifferentialDrive(155.0, 0.35, 0.6), np.array([40.0, 55.0])),
+    (OdometryIncrement(), np.array([40.0, 3.0, 0.1])),
+])
+def test_motion_noise_in_pose_space(motion, control) -> None:
+    """R_t = V M V^T with V = dg/du (by finite differences here) at the particle's pose."""
+    log = synthetic_log(steps=5)
+    params = SlamParams.from_log(log, particles=4, motion=motion,
+                                 start_cov=np.diag([100.0, 100.0, 0.01]))
+    est = FastSLAM2(params, np.random.default_rng(0))
+    prior = est.ps.poses.copy()
+    est.predict(control)
+    M = motion.control_covariance(control)
+    for p in range(4):
+        V = numeric_jacobian(lambda u, x=prior[p]: motion.move(x, u), control, wrap_rows=(2,))
+        R = V @ M @ V.T
+        np.testing.assert_allclose(est._R[p], R, rtol=1e-6, atol=1e-6 * np.abs(R).max())
+        np.testing.assert_allclose(est._predicted[p], motion.move(prior[p], control))
+
+
+def test_pose_update_is_the_information_form() -> None:
+    """Sigma_x^-1 += H_x^T S^-1 H_x, mu_x += Sigma_x H_x^T S^-1 dz (the book's form)."""
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(3, 3)) * [20.0, 20.0, 0.05]
+    cov = A @ A.T + np.diag([400.0, 400.0, 0.0025])
+    H = rng.normal(size=(2, 3)) * [[1.0, 1.0, 100.0], [0.001, 0.001, 1.0]]
+    S = np.diag([900.0, 1e-3])
+    dz = np.array([15.0, 0.02])
+    mean = np.array([10.0, 20.0, 0.3])
+    L = H @ cov @ H.T + S
+    m, c = pose_update(mean[None], cov[None], H.reshape(6, 1),
+                       np.array([[L[0, 0]], [L[0, 1]], [L[1, 1]]]),
+                       np.array([[S[0, 0]], [S[0, 1]], [S[1, 1]]]), dz[:, None])
+    info = np.linalg.inv(np.linalg.inv(cov) + H.T @ np.linalg.inv(S) @ H)
+    # each entry to round-off relative to its own scale (heading vs position variances)
+    scale = np.sqrt(np.outer(np.diag(info), np.diag(info)))
+    np.testing.assert_allclose(c[0] / scale, info / scale, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(m[0], mean + info @ H.T @ np.linalg.inv(S) @ dz, rtol=1e-9)
+
+
+# ---------------------------------------------------------------- the per-particle reference
+def _sqrt_psd(C: np.ndarray) -> np.ndarray:
+    lam, U = np.linalg.eigh(C)
+    lam[lam <= 1e-12 * lam.max()] = 0.0  # round-off of a rank-deficient covariance
+    return U @ np.diag(np.sqrt(lam)) @ U.T
+
+
+class ReferenceFastSLAM2:
+    """Probabilistic Robotics table 13.3, one particle at a time, for every observation of a
+    step (the proposal updated observation after observation). ``information_form``: the
+    book's Sigma_x = (H_x^T S^-1 H_x + Sigma_x^-1)^-1 (needs an invertible R_t); else the
+    equivalent Kalman form (Joseph's), which holds for the differential drive's rank-2 R_t. The random
+    draws are the estimator's: per step the motion sample's controls for the whole set, then
+    the proposal's standard normals (P, 3), then the resampling."""
+
+    def __init__(self, params: SlamParams, rng: np.random.Generator,
+                 information_form: bool) -> None:
+        self.p, self.rng, self.info = params, rng, information_form
+        P = params.particles
+        poses = params.start_pose + rng.standard_normal((P, 3)) @ np.linalg.cholesky(
+            params.start_cov).T
+        self.particles = [{"pose": np.array([x, y, wrap_angle(t)]), "lw": -np.log(P), "lms": {}}
+                          for x, y, t in poses]
+        self.seen = 0
+        self.gate = chi2_gate(params.gate_probability)
+
+    def step(self, u: np.ndarray, z: np.ndarray) -> list[dict]:
+        p, Q, d = self.p, self.p.sensor.Q, self.p.sensor.offset
+        P = len(self.particles)
+        controls = p.motion.sample_controls(u, P, self.rng)
+        noise = self.rng.standard_normal((P, 3))
+        out = []
+        for k, part in enumerate(self.particles):
+            x_prev = part["pose"]
+            mu = p.motion.move(x_prev, u)
+            V = p.motion.jacobian_control(x_prev, u)
+            cov = V @ p.motion.control_covariance(u) @ V.T
+            ids = sorted(part["lms"])  # the landmarks at the start of the step
+            chosen, factors = [], []
+            for zi in z:
+                lls, d2s, parts = [], [], []
+                for j in ids:
+                    m, C = part["lms"][j]["mean"], part["lms"][j]["cov"]
+                    Hx = mm.jacobian_pose(mu, m, d)
+                    Hm = mm.jacobian_landmark(mu, m, d)
+                    S = Q + Hm @ C @ Hm.T
+                    L = Hx @ cov @ Hx.T + S
+                    dz = mm.measurement_residual(zi, mm.expected_measurement(mu, m, d))
+                    lls.append(mm.gaussian_log_likelihood(dz, L))
+                    d2s.append(mm.mahalanobis_squared(dz, L))
+                    parts.append((Hx, S, L, dz))
+                c = int(choose_landmark(np.array(lls), np.array(d2s), p.association,
+                                        p.min_likelihood, self.gate))
+                if c < 0:
+                    chosen.append(-1)
+                    factors.append(0.0)
+                    continue
+                Hx, S, L, dz = parts[c]
+                if self.info:
+                    cov = np.linalg.inv(Hx.T @ np.linalg.inv(S) @ Hx + np.linalg.inv(cov))
+                    mu = mu + cov @ Hx.T @ np.linalg.inv(S) @ dz
+                else:
+                    K = cov @ Hx.T @ np.linalg.inv(L)
+                    A = np.eye(3) - K @ Hx
+                    mu, cov = mu + K @ dz, A @ cov @ A.T + K @ S @ K.T
+                mu[2] = wrap_angle(mu[2])
+                cov = 0.5 * (cov + cov.T)
+                chosen.append(ids[c])
+                factors.append(lls[c])
+                part["lw"] += lls[c]
+            if any(c >= 0 for c in chosen):
+                x = mu + _sqrt_psd(cov) @ noise[k]
+                x[2] = wrap_angle(x[2])
+            else:
+                x = p.motion.move(x_prev, controls[k])
+            part["pose"] = x
+            out.append({"mean": mu, "cov": cov, "chosen": chosen, "factors": factors})
+            # the landmark EKFs at the drawn pose, existence counters as in FastSLAM 1.0
+            for j in ids:
+                lm = part["lms"][j]
+                if p.sensor.in_field_of_view(mm.expected_measurement(x, lm["mean"], d)):
+                    lm["counter"] -= 1
+            for i, (zi, j) in enumerate(zip(z, chosen, strict=True)):
+                if j >= 0:
+                    lm = part["lms"][j]
+                    H, Ql = jacobian_and_measurement_covariance(x, lm["mean"], lm["cov"], Q, d)
+                    dz = mm.measurement_residual(zi, mm.expected_measurement(x, lm["mean"], d))
+                    lm["mean"], lm["cov"] = ekf_update(lm["mean"], lm["cov"], H, Ql, dz)
+                    lm["counter"] += 2
+                else:
+                    mean, C = new_landmark(x, zi, Q, d)
+                    part["lms"][self.seen + i] = {"mean": mean, "cov": C, "counter": 1}
+                    part["lw"] += np.log(p.min_likelihood)
+            part["lms"] = {j: lm for j, lm in part["lms"].items() if lm["counter"] >= 0}
+        self.seen += len(z)
+        lw = np.array([q["lw"] for q in self.particles])
+        w = np.exp(lw - logsumexp(lw))
+        for q, v in zip(self.particles, np.log(w), strict=True):
+            q["lw"] = v
+        for q, o in zip(self.particles, out, strict=True):
+            o["log_weight"] = q["lw"]
+        index = resampler(p.resampling)(w, self.rng)
+        self.particles = [deepcopy(self.particles[j]) for j in index]
+        for q in self.particles:
+            q["lw"] = -np.log(P)
+        return out
+
+
+def _compare_with_reference(log: Log, params: SlamParams, information_form: bool,
+                            seed: int) -> int:
+    est = make_estimator("fastslam2", params, np.random.default_rng(seed))
+    ref = ReferenceFastSLAM2(params, np.random.default_rng(seed), information_form)
+    np.testing.assert_allclose(est.ps.poses, [q["pose"] for q in ref.particles], rtol=1e-12)
+    associated = 0
+    for k in range(log.num_steps):
+        z = log.observations(k)
+        ids_before = est.ps.ids.copy()
+        est.predict(log.controls[k])
+        est.correct(z)
+        expected = ref.step(log.controls[k], z)
+        prop = est.proposal
+        for p, r in enumerate(expected):
+            ids = [int(ids_before[p, c]) if c >= 0 else -1 for c in prop.choice[:, p]]
+            assert ids == r["chosen"], (k, p)
+            np.testing.assert_allclose(prop.mean[p], r["mean"], rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(prop.cov[p], r["cov"], rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(prop.log_factor[:, p], r["factors"], rtol=1e-9,
+                                       atol=1e-9)
+            associated += sum(c >= 0 for c in r["chosen"])
+        np.testing.assert_allclose(est.ps.poses, [q["pose"] for q in ref.particles],
+                                   rtol=1e-9, atol=1e-9)
+        for p, q in enumerate(ref.particles):
+            lm_ids, means, covs = est.ps.landmarks_of(p)
+            order = np.argsort(lm_ids)
+            assert list(lm_ids[order]) == sorted(q["lms"])
+            keys = sorted(q["lms"])
+            np.testing.assert_allclose(means[order], [q["lms"][j]["mean"] for j in keys],
+                                       rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(covs[order], [q["lms"][j]["cov"] for j in keys],
+                                       rtol=1e-9, atol=1e-9)
+    return associated
+
+
+def test_matches_the_reference_on_the_lego_log(lego: Log) -> None:
+    """Differential drive (rank-2 R_t): the Kalman form of the reference."""
+    short = head(lego, 40)
+    params = SlamParams.from_log(short, particles=6)
+    assert _compare_with_reference(short, params, information_form=False, seed=2) > 100
+
+
+@pytest.mark.parametrize("association", ["likelihood", "mahalanobis"])
+def test_matches_the_reference_with_odometry_increments(association: str) -> None:
+    """Pose-increment odometry (full-rank R_t): the book's information form."""
+    log = odometry_log(steps=60, seed=3)
+    params = SlamParams.from_log(log, particles=5, association=association)
+    assert _compare_with_reference(log, params, information_form=True, seed=5) > 100
+
+
+# ---------------------------------------------------------------- behaviour
+def test_same_seed_same_numbers_and_only_the_generator() -> None:
+    log = synthetic_log(steps=60, clutter=0.3)
+    params = SlamParams.from_log(log, particles=20)
+    runs = []
+    for _ in range(2):
+        np.random.seed(1)  # noqa: NPY002 - the global state must not matter
+        trace = run_estimator(log, "fastslam2", params, np.random.default_rng(7))
+        np.random.seed(2)  # noqa: NPY002
+        runs.append(trace)
+    np.testing.assert_array_equal(runs[0].poses, runs[1].poses)
+    np.testing.assert_array_equal(runs[0].associations, runs[1].associations)
+    other = run_estimator(log, "fastslam2", params, np.random.default_rng(8))
+    assert not np.array_equal(other.poses, runs[0].poses)
+
+
+def test_standing_still_draws_the_predicted_pose() -> None:
+    """With zero control the differential drive's R_t is 0: the proposal has no spread."""
+    log = synthetic_log(steps=30)
+    params = SlamParams.from_log(log, particles=8)
+    est = FastSLAM2(params, np.random.default_rng(1))
+    for k in range(10):
+        est.predict(log.controls[k])
+        est.correct(log.observations(k))
+    before = est.ps.poses.copy()
+    est.predict(np.zeros(2))
+    est.correct(log.observations(10))
+    assert est.proposal.drawn.any()
+    np.testing.assert_array_equal(est.proposal.cov, 0.0)
+    np.testing.assert_allclose(est.proposal.mean[est.proposal.drawn],
+                               before[est.proposal.drawn], atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_maps_the_synthetic_world(seed: int) -> None:
+    log = synthetic_log()
+    params = SlamParams.from_log(log, particles=10)
+    trace = run_estimator(log, "fastslam2", params, np.random.default_rng(seed))
+    err = np.linalg.norm(trace.poses[:, :2] - log.truth_xy, axis=1)
+    assert np.sqrt(np.mean(err**2)) < 50.0
+    assert len(trace.final.landmark_ids) == 8
+
+
+def test_oracle_associations_weigh_with_the_proposal() -> None:
+    log = synthetic_log(steps=80, clutter=0.2)
+    params = SlamParams.from_log(log, particles=10)
+    trace = run_estimator(log, "fastslam2", params, np.random.default_rng(2), oracle=True)
+    assert len(trace.final.landmark_ids) == len(np.unique(log.truth_ids[log.truth_ids >= 0]))
+    err = np.linalg.norm(trace.poses[:, :2] - log.truth_xy, axis=1)
+    assert np.sqrt(np.mean(err**2)) < 60.0
