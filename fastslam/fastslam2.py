@@ -269,12 +269,6 @@ def _score(z: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     return dz, d2, loglik
 
 
-def _sym2(e: np.ndarray) -> np.ndarray:
-    """Symmetric 2x2 matrices (K, 2, 2) from their entries 00, 01, 11 (3, K)."""
-    a, b, d = e
-    return np.stack([np.stack([a, b], -1), np.stack([b, d], -1)], -2)
-
-
 def pose_update(mean: np.ndarray, cov: np.ndarray, hx: np.ndarray, L: np.ndarray,
                 S: np.ndarray, dz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The proposal's update with one linearised measurement, for K particles.
@@ -285,17 +279,38 @@ def pose_update(mean: np.ndarray, cov: np.ndarray, hx: np.ndarray, L: np.ndarray
     K_x = Sigma_x H_x^T L^-1 (3, 2): mu_x + K_x dz (heading wrapped) and, in Joseph form,
     (I - K_x H_x) Sigma_x (I - K_x H_x)^T + K_x S K_x^T (= Sigma_x - K_x L K_x^T). The Joseph
     form keeps the heading variance, 10^6 or more below the position variances in mm, to
-    round-off; the short form loses up to 7 digits of it."""
-    H = hx.T.reshape(-1, 2, 3)
+    round-off; the short form loses up to 7 digits of it.
+
+    The products run on the entries (K,) one by one: numpy's batched matmul of (K, 3, 3)
+    stacks is an order of magnitude slower for these sizes."""
+    C = [[cov[:, a, b] for b in range(3)] for a in range(3)]
+    h = (hx[0:3], hx[3:6])
     l00, l01, l11 = L
     det = l00 * l11 - l01 * l01
-    Linv = _sym2(np.stack([l11, -l01, l00])) / det[:, None, None]
-    gain = cov @ np.swapaxes(H, -1, -2) @ Linv  # (K, 3, 2)
-    new_mean = mean + np.einsum("kij,jk->ki", gain, dz)
+    i00, i01, i11 = l11 / det, -l01 / det, l00 / det
+    # B = Sigma_x H_x^T (3 x 2), K_x = B L^-1
+    B = [[C[a][0] * h[r][0] + C[a][1] * h[r][1] + C[a][2] * h[r][2] for r in range(2)]
+         for a in range(3)]
+    G = [(B[a][0] * i00 + B[a][1] * i01, B[a][0] * i01 + B[a][1] * i11) for a in range(3)]
+    new_mean = np.empty_like(mean)
+    for a in range(3):
+        new_mean[:, a] = mean[:, a] + G[a][0] * dz[0] + G[a][1] * dz[1]
     new_mean[:, 2] = wrap_angle(new_mean[:, 2])
-    A = np.eye(3) - gain @ H
-    new_cov = A @ cov @ np.swapaxes(A, -1, -2) + gain @ _sym2(S) @ np.swapaxes(gain, -1, -2)
-    return new_mean, 0.5 * (new_cov + np.swapaxes(new_cov, -1, -2))
+    # A = I - K_x H_x; (A Sigma_x A^T + K_x S K_x^T), upper triangle, mirrored
+    A = [[float(a == b) - (G[a][0] * h[0][b] + G[a][1] * h[1][b]) for b in range(3)]
+         for a in range(3)]
+    AC = [[A[a][0] * C[0][b] + A[a][1] * C[1][b] + A[a][2] * C[2][b] for b in range(3)]
+          for a in range(3)]
+    s00, s01, s11 = S
+    GS = [(G[a][0] * s00 + G[a][1] * s01, G[a][0] * s01 + G[a][1] * s11) for a in range(3)]
+    new_cov = np.empty_like(cov)
+    for a in range(3):
+        for b in range(a, 3):
+            v = (AC[a][0] * A[b][0] + AC[a][1] * A[b][1] + AC[a][2] * A[b][2]
+                 + GS[a][0] * G[b][0] + GS[a][1] * G[b][1])
+            new_cov[:, a, b] = v
+            new_cov[:, b, a] = v
+    return new_mean, new_cov
 
 
 def sqrt_psd(cov: np.ndarray) -> np.ndarray:
