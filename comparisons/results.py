@@ -2,7 +2,7 @@
 
 metrics.json  {"length_unit": ..., "log": {...}, "estimators": {"<name>": {<metrics>}}}
               (metric keys and formulas: comparisons/metrics/evaluate.py)
-config.json   the effective configuration: command line, config file, each estimator's SlamParams
+config.json   the effective configuration: command line, config file, each estimator's typed parameters
 trajectories/<name>.tum, <name>_online.tum, groundtruth.tum
               TUM format, one line per step: ``t x y z qx qy qz qw`` with z = 0 and the heading
               as a rotation about z. Positions are of the point the ground truth measures (the

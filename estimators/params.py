@@ -167,6 +167,11 @@ class FastSLAMParams(EstimatorParams):
         return self.particles * per_particle + super().memory_bytes(steps, observations, 0)
 
 
+class FastSLAM2Params(FastSLAMParams):
+    """FastSLAM 2.0 has FastSLAM 1.0's particle set; its own type keeps its configuration table
+    (``[estimators.fastslam2]``) apart from 1.0's."""
+
+
 class GtsamParams(EstimatorParams):
     """The GTSAM smoother (``estimators/gtsam_smoother.py`` explains each setting).
 

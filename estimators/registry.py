@@ -18,6 +18,7 @@ from .params import (
     DeadReckoningParams,
     EKFParams,
     EstimatorParams,
+    FastSLAM2Params,
     FastSLAMParams,
     GtsamParams,
 )
@@ -32,12 +33,14 @@ class Entry:
     summary: str
 
 
-# In comparison order: the floor first, then the particle filter, the filter, the smoother.
+# In comparison order: the floor first, then the particle filters, the filter, the smoother.
 REGISTRY: dict[str, Entry] = {
     "deadreckoning": Entry("estimators.deadreckoning:DeadReckoning", DeadReckoningParams,
                            "odometry only, the floor"),
     "fastslam": Entry("fastslam.estimator:FastSLAM", FastSLAMParams,
                       "FastSLAM 1.0, per-particle association"),
+    "fastslam2": Entry("fastslam.fastslam2:FastSLAM2", FastSLAM2Params,
+                       "FastSLAM 2.0, the proposal uses the measurement"),
     "ekf": Entry("estimators.ekf_slam:EKFSLAM", EKFParams, "EKF-SLAM on filterpy"),
     "gtsam": Entry("estimators.gtsam_smoother:GtsamSmoother", GtsamParams,
                    "GTSAM smoother: iSAM2 online, batch at the end"),

@@ -20,7 +20,7 @@ Step k:
      the chi-square gate chi2.ppf(gate_probability, 2); else a new landmark (weight
      min_likelihood). An update weighs with the landmark's likelihood.
    min_likelihood is a density (1 / (length unit * rad)); for logs without their own value
-   ``SlamParams.from_log`` uses ``estimators.params.equivalent_min_likelihood`` (the density of
+   ``EstimatorParams.from_log`` uses ``estimators.params.equivalent_min_likelihood`` (the density of
    N(0, Q) on a fixed probability contour), so the threshold means the same in any unit and at
    any noise level; the Lego log keeps the lecture's 0.001.
    After the observations, landmarks with a counter below 0 are removed.
@@ -129,7 +129,6 @@ class FastSLAM(Estimator):
         U = cache.size
         row_start = self._rows * U  # flat index of (particle, slot 0) in the cache
         id_start = self._rows * ps.capacity  # and in the particle set
-        likelihood = self.params.association == "likelihood"
         for i in range(n):
             lid = self._obs_seen + i  # the id of a landmark started from this observation
             if U == 0:  # no landmark anywhere yet
@@ -138,17 +137,11 @@ class FastSLAM(Estimator):
                 ids = lid
             else:
                 _, _, d2, loglik = cache.score(z[i])
-                # the shared rule (estimators/association.py); non-candidates have a log
-                # likelihood of -inf, and their distance is masked to +inf
-                choice = choose_landmark(
-                    loglik, d2 if likelihood else np.where(cache.candidates, d2, np.inf),
-                    self.params.association, self.params.min_likelihood, self._gate)
+                choice = self._choose(i, d2, loglik, cache)
                 is_new = choice == NEW_LANDMARK
                 best = np.maximum(choice, 0)  # any slot for a new one: its values go unused
                 flat = row_start + best
-                best_ll = loglik.ravel()[flat]
-                # every particle weighs the observation once: min_likelihood or the update's
-                factor = np.where(is_new, self._log_min_lik, best_ll)
+                factor = self._weight_factor(i, is_new, loglik.ravel()[flat])
                 ids = np.where(is_new, lid, ps.ids.reshape(-1)[id_start + best])
                 upd = np.flatnonzero(~is_new)
                 if len(upd):
@@ -164,6 +157,29 @@ class FastSLAM(Estimator):
         cache.write_back(ps)
         self._start_landmarks(z, new, cache.sensor)
         return self._finish_step(z, chosen, new, nis)
+
+    def _choose(self, i: int, d2: np.ndarray, loglik: np.ndarray, cache: _StepCache
+                ) -> np.ndarray:
+        """The landmark slot (P,) each particle associates observation i with, NEW_LANDMARK (-1)
+        for a new one. d2, loglik (P, U): the squared Mahalanobis distance and log likelihood of
+        the observation against every slot of the step cache (with Ql = H Sigma H^T + Q)."""
+        # the shared rule (estimators/association.py); non-candidates have a log likelihood of
+        # -inf, and their distance is masked to +inf
+        likelihood = self.params.association == "likelihood"
+        return choose_landmark(
+            loglik, d2 if likelihood else np.where(cache.candidates, d2, np.inf),
+            self.params.association, self.params.min_likelihood, self._gate)
+
+    def _weight_factor(self, i: int, is_new: np.ndarray, best_ll: np.ndarray) -> np.ndarray:
+        """The log weight factor (P,) of observation i: log min_likelihood for a new landmark,
+        else best_ll (P,), the chosen landmark's log likelihood N(z - h; 0, Ql)."""
+        # every particle weighs the observation once: min_likelihood or the update's
+        return np.where(is_new, self._log_min_lik, best_ll)
+
+    def _known_weight_factor(self, i: int, rows: np.ndarray, loglik: np.ndarray) -> np.ndarray:
+        """The log weight factor of observation i in an oracle step for the particles ``rows``
+        (K,) that update its landmark: loglik (K,), the landmark's log N(z - h; 0, Ql)."""
+        return loglik
 
     def _start_landmarks(self, z: np.ndarray, new: np.ndarray, sensor: np.ndarray) -> None:
         """Start the step's new landmarks all at once: observation i (of z (n, 2)) starts one in
@@ -218,7 +234,8 @@ class FastSLAM(Estimator):
                                                             self._Q, self._offset)
                 dz = mm.measurement_residual(z[i], z_hat)
                 self._ekf_rows(upd, slots, z[i], dz)
-                ps.log_weights[upd] += mm.gaussian_log_likelihood(dz, Ql)
+                ps.log_weights[upd] += self._known_weight_factor(
+                    i, upd, mm.gaussian_log_likelihood(dz, Ql))
                 nis[i, upd] = mm.mahalanobis_squared(dz, Ql)
             chosen[i, upd] = lid[upd]
             fresh = np.flatnonzero(~has)

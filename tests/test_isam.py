@@ -233,7 +233,8 @@ def test_derive_noise_recovers_the_generating_noise():
     motion, sensor, _ = derive_noise(f, poses, np.arange(20), landmarks, window=1)
     assert sensor.sigma_range == pytest.approx(0.1, rel=0.05)
     assert sensor.sigma_bearing == pytest.approx(0.02, rel=0.05)
-    assert sensor.fov_min == pytest.approx(f.obs_z[:, 1].min())
+    # the field of view spans the sightings, within [-pi, pi] (noise pushes some past pi)
+    assert sensor.fov_min == pytest.approx(max(-np.pi, f.obs_z[:, 1].min()))
     assert sensor.max_range == pytest.approx(f.obs_z[:, 0].max())
     # The dominant terms of each component (travel 0.5-1.5, turn up to 0.3).
     assert motion.k_along == pytest.approx(0.05, rel=0.15)

@@ -46,4 +46,5 @@ def check_options(args: argparse.Namespace) -> None:
         if value is None:
             continue
         for v in value if isinstance(value, list) else [value]:
-            check_value(kind, v, "command line", "--" + name.replace("_", "-"))
+            check_value(kind, v, getattr(args, "command", None) or "command line",
+                        "--" + name.replace("_", "-"))

@@ -14,9 +14,7 @@ import time
 from comparisons.errors import InputError
 from comparisons.logs.native import write_native
 from comparisons.output import output_folder, prepare_output
-from comparisons.schema import check_value
 from comparisons.simulator import load_scenario, scenario_names, simulate_seeded
-from estimators.fields import Seed
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,7 +35,7 @@ def main(args: argparse.Namespace) -> int:
         return 0
     if not args.out:
         raise InputError("simulate: --out DIR is required")
-    seed = check_value(Seed, args.seed, "simulate", "--seed")
+    seed = args.seed  # checked by the CLI against its schema type (commands/options.py)
     prepare_output(args.out, "--out")  # before the scenario is read or anything simulated
     scenario = load_scenario(args.scenario)
     t0 = time.perf_counter()

@@ -459,7 +459,8 @@ def derive_noise(f: IsamFile, poses: np.ndarray, landmark_ids: np.ndarray,
         out["outside_gate_99"] = float(np.mean(d2 > chi2.ppf(0.99, 2)))
     z = f.obs_z if len(f.obs_z) else np.array([[0.0, -math.pi], [0.0, math.pi]])
     sensor = RangeBearingSensor(offset=0.0, sigma_range=sig[0], sigma_bearing=sig[1],
-                                fov_min=float(z[:, 1].min()), fov_max=float(z[:, 1].max()),
+                                fov_min=max(-math.pi, float(z[:, 1].min())),
+                                fov_max=min(math.pi, float(z[:, 1].max())),
                                 max_range=float(z[:, 0].max()) if len(f.obs_z) else math.inf)
 
     W = max(1, min(window, len(f.controls)))

@@ -53,7 +53,7 @@ Constants
     of the residuals against Vicon (rule and reason at SIGMA_RANGE), so that Q describes the
     whole error distribution the estimators meet, outliers included; the camera is taken to sit at
     the robot centre (offset 0: MRCLAM's measurements are given relative to the robot). The
-    log has no likelihood threshold of its own (``min_likelihood = None``): SlamParams derives
+    log has no likelihood threshold of its own (``min_likelihood = None``): EstimatorParams derives
     an equivalent one from the sensor noise.
 
 Bounds
