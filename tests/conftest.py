@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -9,17 +10,26 @@ LEGO = SHARED_DATA / "lego_robot"
 MRCLAM = SHARED_DATA / "mrclam_dataset6"
 
 
+def require(path: Path) -> Path:
+    """``path`` (a shared data file or folder) if it is there. Missing, it fails the test under
+    CI=true, where the data is always laid out, and skips it elsewhere."""
+    if not path.exists():
+        message = f"real data not found at {path}"
+        if os.environ.get("CI") == "true":
+            pytest.fail(message)
+        pytest.skip(message)
+    return path
+
+
 @pytest.fixture(scope="session")
 def lego_path() -> Path:
-    if not (LEGO / "robot4_motors.txt").is_file():
-        pytest.skip(f"real Lego log not found at {LEGO}")
+    require(LEGO / "robot4_motors.txt")
     return LEGO
 
 
 @pytest.fixture(scope="session")
 def mrclam_path() -> Path:
-    if not (MRCLAM / "Robot1_Odometry.dat").is_file():
-        pytest.skip(f"MRCLAM dataset 6 not found at {MRCLAM}")
+    require(MRCLAM / "Robot1_Odometry.dat")
     return MRCLAM
 
 

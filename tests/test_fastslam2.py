@@ -3,13 +3,12 @@ Probabilistic Robotics table 13.3 that the vectorised estimator must match."""
 
 from __future__ import annotations
 
-import os
 from copy import deepcopy
 from dataclasses import replace
 
 import numpy as np
 import pytest
-from conftest import LEGO
+from conftest import LEGO, require
 from finite_differences import numeric_jacobian
 from scipy.special import logsumexp
 from test_fastslam_estimator import synthetic_log
@@ -50,10 +49,7 @@ def odometry_log(steps: int, seed: int) -> Log:
 def lego() -> Log:
     from comparisons.logs import read_log
 
-    if not LEGO.is_dir():
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"Lego log not found at {LEGO}")
-        pytest.skip(f"Lego log not found at {LEGO}")
+    require(LEGO)
     return read_log(LEGO, format="lego")
 
 

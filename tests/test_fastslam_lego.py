@@ -1,4 +1,4 @@
-"""FastSLAM on the real Lego log (read from ../shared/data beside the checkout; skipped without)."""
+"""FastSLAM on the real Lego log (read from ../shared/data beside the checkout)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import LEGO, require
 
 from comparisons import cli
 from comparisons.harness import stream_rng, validate_landmark_ekf
@@ -18,14 +19,12 @@ from comparisons.runner import run_estimator
 from estimators import FastSLAMParams
 from fastslam.validate import compare_updates
 
-LEGO = Path(__file__).resolve().parents[2] / "shared" / "data" / "lego_robot"
 SEEDS = (1, 2, 3, 4, 5)
 
 
 @pytest.fixture(scope="module")
 def lego() -> Log:
-    if not LEGO.is_dir():
-        pytest.skip(f"Lego log not found at {LEGO}")
+    require(LEGO)
     return read_log(LEGO, format="lego")
 
 
@@ -99,8 +98,7 @@ def test_updates_are_recorded_only_on_request(lego: Log) -> None:
 
 @pytest.mark.slow
 def test_validate_ekf_command_exits_0_on_the_lego_log(capsys: pytest.CaptureFixture[str]) -> None:
-    if not LEGO.is_dir():
-        pytest.skip(f"Lego log not found at {LEGO}")
+    require(LEGO)
     code = cli.main(["validate-ekf", "--log", str(LEGO), "--particles", "5", "--seed", "2"])
     out = capsys.readouterr().out
     assert code == 0
@@ -108,8 +106,7 @@ def test_validate_ekf_command_exits_0_on_the_lego_log(capsys: pytest.CaptureFixt
 
 
 def test_bench_command_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    if not LEGO.is_dir():
-        pytest.skip(f"Lego log not found at {LEGO}")
+    require(LEGO)
     out = tmp_path / "bench.json"
     assert cli.main(["bench", "--log", str(LEGO), "--particles", "5", "20", "--repeat", "1",
                      "--json", str(out)]) == 0

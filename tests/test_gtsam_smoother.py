@@ -8,11 +8,12 @@ failure recovery on small synthetic logs built here; the Lego log when it is ava
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import gtsam
 import numpy as np
 import pytest
+from conftest import SHARED_DATA as DATA
+from conftest import require
 from finite_differences import numeric_jacobian
 from gtsam.symbol_shorthand import L, X
 
@@ -30,7 +31,6 @@ from estimators.models import (
     wrap_angle,
 )
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 OFFSET = 30.0
 
 
@@ -534,8 +534,7 @@ def test_huber_limits_an_outlier(log):
 # --- the Lego log -----------------------------------------------------------------------------
 @pytest.mark.slow
 def test_lego_log():
-    if not (DATA / "lego_robot").is_dir():
-        pytest.skip("shared data not available")
+    require(DATA / "lego_robot")
     from comparisons.logs.lego import read_lego
     from comparisons.metrics.evaluate import evaluate
 

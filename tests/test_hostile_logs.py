@@ -13,32 +13,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+# ../shared/data beside the checkout; a git worktree sits one folder deeper (wt/<name>)
+from conftest import LEGO, MRCLAM, require
+
 from comparisons.cli import main
 from comparisons.errors import LogFormatError
 from comparisons.logs import read_log
 from comparisons.logs.mrclam import read_measurements, read_odometry
 
-# ../shared/data beside the checkout; a git worktree sits one folder deeper (wt/<name>)
-_HERE = Path(__file__).resolve()
-SHARED = next((p / "shared" / "data" for p in _HERE.parents[1:4]
-               if (p / "shared" / "data").is_dir()), _HERE.parents[2] / "shared" / "data")
-LEGO = SHARED / "lego_robot"
-MRCLAM = SHARED / "mrclam_dataset6"
 MRCLAM_FILES = ("Robot1_Odometry.dat", "Robot1_Measurement.dat", "Robot1_Groundtruth.dat",
                 "Landmark_Groundtruth.dat", "Barcodes.dat")
 
 
-def need(folder: Path) -> Path:
-    """The real data folder; a failure under CI=true, else a skip, when it is missing."""
-    if not folder.is_dir():
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"real data missing at {folder}")
-        pytest.skip(f"real data not found at {folder}")
-    return folder
-
-
 def copy_log(kind: str, tmp_path: Path) -> Path:
-    src = need(LEGO if kind == "lego" else MRCLAM)
+    src = require(LEGO if kind == "lego" else MRCLAM)
     dst = tmp_path / src.name
     dst.mkdir()
     names = MRCLAM_FILES if kind == "mrclam" else [p.name for p in src.iterdir()]
@@ -107,7 +95,7 @@ def test_out_of_range_value_is_one_line_naming_file_and_line(tmp_path, capsys, c
 
 @pytest.mark.parametrize("kind", ["lego", "mrclam"])
 def test_real_logs_are_inside_their_bounds(kind):
-    log = read_log(need(LEGO if kind == "lego" else MRCLAM))
+    log = read_log(require(LEGO if kind == "lego" else MRCLAM))
     assert log.num_steps > 0 and np.all(np.isfinite(log.controls))
 
 

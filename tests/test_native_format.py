@@ -10,14 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import tomli_w
+from conftest import LEGO, require
 
 from comparisons.errors import ConfigError, LogFormatError
 from comparisons.logs.log import CLUTTER, UNKNOWN, Log
 from comparisons.logs.native import is_native_folder, read_native, write_native
 from estimators.models import DifferentialDrive, OdometryIncrement, RangeBearingSensor
-
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-LEGO = DATA / "lego_robot"
 
 ARRAYS = ("timestamps", "controls", "obs_start", "obs_z", "start_pose", "start_cov", "truth_xy",
           "truth_heading", "landmarks", "landmark_ids", "truth_ids")
@@ -108,11 +106,10 @@ def test_heading_only_truth_round_trip(tmp_path: Path) -> None:
     assert back.truth_heading.tobytes() == log.truth_heading.tobytes()
 
 
-@pytest.mark.skipif(not LEGO.is_dir(), reason="real Lego log not in ../shared/data")
 def test_lego_log_round_trip(tmp_path: Path) -> None:
     from comparisons.logs.lego import read_lego
 
-    log = read_lego(LEGO)
+    log = read_lego(require(LEGO))
     write_native(log, tmp_path / "lego")
     back = read_native(tmp_path / "lego")
     assert back.num_steps == 278
@@ -328,12 +325,9 @@ def test_manifest_toml_syntax_error_names_line(folder: Path) -> None:
 
 
 def test_read_log_detects_the_native_format(folder: Path) -> None:
-    try:
-        from comparisons.logs import read_log
+    from comparisons.logs import read_log
 
-        back = read_log(folder)
-    except ImportError as exc:  # another format's reader not written yet
-        pytest.skip(f"comparisons.logs cannot import all readers yet: {exc}")
+    back = read_log(folder)
     assert_identical(read_native(folder), back)
 
 

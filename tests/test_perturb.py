@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import LEGO, require
 from scipy import stats
 
 from comparisons.errors import ConfigError
@@ -17,8 +18,6 @@ from comparisons.perturb import clutter_range_limits, perturb
 from comparisons.simulator import parse_scenario, simulate
 from comparisons.simulator.scenario import SCENARIO_DIR
 from estimators.models import expected_measurement, measurement_residual
-
-LEGO = Path(__file__).resolve().parents[2] / "shared" / "data" / "lego_robot"
 
 
 @pytest.fixture(scope="module")
@@ -143,11 +142,10 @@ def test_log_without_truth_ids_stays_without(base: Log) -> None:
     assert out.info["perturbations"][-1]["clutter_range"] == [lo, hi]
 
 
-@pytest.mark.skipif(not LEGO.is_dir(), reason="real Lego log not in ../shared/data")
 def test_lego_log() -> None:
     from comparisons.logs.lego import read_lego
 
-    log = read_lego(LEGO)
+    log = read_lego(require(LEGO))
     out = perturb(log, np.random.default_rng(8), clutter_rate=2.0, detection_probability=0.5)
     assert out.truth_ids is None and out.num_steps == 278
     rec = out.info["perturbations"][0]

@@ -9,10 +9,11 @@ import json
 import math
 import re
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SHARED_DATA as DATA
+from conftest import require
 from test_plots import fake_slam_trace, small_run, synthetic_log
 
 from comparisons.commands import report as report_command
@@ -32,7 +33,6 @@ from comparisons.runner import run_estimator
 from comparisons.trace import Trace
 from estimators import DeadReckoningParams
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 EXTERNAL = re.compile(r"""(?:src|href|action|data)\s*=\s*["']?\s*(?:https?:)?//""", re.I)
 
 
@@ -255,7 +255,6 @@ def test_report_command_rebuilds_into_dir(built, tmp_path, capsys):
 
 
 def test_cli_report_errors_exit_2(tmp_path, capsys):
-    pytest.importorskip("comparisons.commands.run", reason="the run command is not written yet")
     from comparisons.cli import main
 
     assert main(["report", str(tmp_path / "nothing")]) == 2
@@ -266,8 +265,7 @@ def test_cli_report_errors_exit_2(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_report_on_the_lego_log(tmp_path):
-    if not (DATA / "lego_robot").is_dir():
-        pytest.skip(f"real logs not found at {DATA}")
+    require(DATA / "lego_robot")
     from comparisons.logs.lego import read_lego
 
     log = read_lego(DATA / "lego_robot")

@@ -73,6 +73,9 @@ def main(args: argparse.Namespace) -> int:
     from comparisons.harness import build_log, compare, parse_estimators
     from comparisons.run_output import write_run
 
+    from comparisons.output import output_folder, prepare_output
+
+    prepare_output(args.out, "--out")   # before any work: a bad folder is refused at once
     cfg = load_config(args.config)
     estimators = parse_estimators(args.estimators)
     log = build_log(log_spec(args, cfg.perturb), args.seed)
@@ -84,11 +87,14 @@ def main(args: argparse.Namespace) -> int:
     if not args.no_report and not args.no_validate:
         validation = landmark_ekf_validation(log, args)
     out: Path = args.out
-    write_run(out, result, report=not args.no_report, validation=validation,
-              command=sys.argv[1:], oracle=args.oracle,
-              log=str(args.log) if args.log else None,
-              scenario=None if args.log else (args.scenario or "arena"),
-              scenario_seed=None if args.log else args.scenario_seed)
+    # Written into a fresh folder beside the target and moved into place when complete: an
+    # earlier run there is replaced whole, an interrupted one leaves it as it was.
+    with output_folder(out, "--out", command="run") as tmp:
+        write_run(tmp, result, report=not args.no_report, validation=validation,
+                  command=sys.argv[1:], oracle=args.oracle,
+                  log=str(args.log) if args.log else None,
+                  scenario=None if args.log else (args.scenario or "arena"),
+                  scenario_seed=None if args.log else args.scenario_seed)
     print(f"wrote {out / 'metrics.json'}")
     if not args.no_report:
         print(f"wrote {out / 'report.html'}")
