@@ -14,11 +14,26 @@ except dh/dpose (2, 3) in columns 0-2 and dh/dlandmark (2, 2) in the landmark's 
 R = sensor.Q (2, 2); the residual wraps the bearing. filterpy updates the covariance in Joseph
 form, P = (I - K H) P (I - K H)^T + K R K^T; it is symmetrised afterwards.
 
-Association (one single sequence): each observation is scored against every landmark that existed
-at the start of the step with S = H P H^T + R (2, 2), which includes the pose uncertainty and the
-pose-landmark correlation, and decided by :func:`estimators.association.choose_landmark`. A new
-landmark is appended to the state (see :meth:`EKFSLAM._add_landmark`). Existence counters as in
-FastSLAM (lecture slam_10_f) prune landmarks, whose rows and columns are then marginalised out.
+Association (one single sequence), against the landmarks that existed at the start of the step,
+with S = H P H^T + R (2, 2), which includes the pose uncertainty and the pose-landmark
+correlation:
+
+* ``assignment = "sequential"``: each observation scored and decided alone
+  (:func:`estimators.association.choose_landmark`) and its update applied before the next one is
+  scored (the IKG reference's order);
+* ``assignment = "exclusive"``: the step's observations scored together against the step's
+  prior and assigned under mutual exclusion (:func:`estimators.association.assign_exclusive`);
+  an observation whose acceptable landmarks all went to others is dropped;
+* ``association = "jcbb"``: joint compatibility branch and bound (:func:`estimators.jcbb.jcbb`)
+  on the joint innovation of the step's pairings with the full joint covariance; an observation
+  that was individually compatible but left out of the joint hypothesis is dropped.
+
+The chosen updates are then applied one after the other (each re-linearised at the current
+state). Observations paired with no landmark start new ones, appended to the state (see
+:meth:`EKFSLAM._add_landmark`). Landmark management (existence counters, M-of-N confirmation)
+is the shared policy of ``estimators/landmarks.py``; a dropped landmark's rows and columns are
+marginalised out. ``outlier_probability`` refuses an update whose NIS is beyond that chi-square
+quantile, with given associations too.
 """
 
 from __future__ import annotations
@@ -28,9 +43,10 @@ from typing import Any
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from .association import NEW_LANDMARK, chi2_gate, choose_landmark
+from .association import NEW_LANDMARK, assign_exclusive, chi2_gate, choose_landmark
 from .base import Estimate, Estimator, FinalEstimate, StepAssociations
-from .landmarks import ExistenceCounters, OracleLandmarks
+from .jcbb import jcbb, pair_innovations
+from .landmarks import KEEP_ALL, OracleLandmarks, policy_of
 from .models import (
     MotionModel,
     expected_measurement,
@@ -96,7 +112,8 @@ class EKFSLAM(Estimator):
     """EKF-SLAM with maximum-likelihood (or Mahalanobis-gated) association, one hypothesis.
 
     Parameters used: motion, sensor, start_pose, start_cov, association, min_likelihood,
-    gate_probability, existence_counters.
+    assignment, gate_probability, existence_counters, track_confirmation, outlier_probability,
+    jcbb_max_nodes (:class:`estimators.params.EKFParams`).
     """
 
     name = "ekf"
@@ -108,9 +125,11 @@ class EKFSLAM(Estimator):
         self.criterion = params.association
         self.gate = chi2_gate(params.gate_probability, 2)
         self.ekf = SlamEKF(params.motion, params.start_pose, params.start_cov)
-        self.policy = ExistenceCounters(params.existence_counters)
+        self.outlier_gate = (np.inf if params.outlier_probability is None
+                             else chi2_gate(params.outlier_probability, 2))
+        self.policy = policy_of(params)
         self.ids = np.zeros(0, dtype=int)          # (M,) stable landmark ids, by state slot
-        self.counters = self.policy.started(0)     # (M,) existence counters, by state slot
+        self.tracks = self.policy.started(0)       # (M, 3) landmark policy state, by state slot
         self.next_id = 0
         self.removed = 0
         self.oracle = OracleLandmarks()
@@ -190,34 +209,75 @@ class EKFSLAM(Estimator):
         # see how close true matches come to the threshold as S grows with the pose uncertainty.
         best_ll, best_d2 = np.full(n, np.nan), np.full(n, np.nan)
         candidates = np.arange(self.num_landmarks)   # the landmarks at the start of the step
-        if self.policy.enabled and len(candidates):
+        if self.policy.needs_visibility and len(candidates):
             z_hat = expected_measurement(self.pose, self.landmark_means(), self.sensor.offset)
-            self.policy.expected(self.counters, self.sensor.in_field_of_view(z_hat))
-        for i in range(n):
-            if len(candidates):
-                dz, S = self.innovations(z[i], candidates)
-                ll, d2 = gaussian_log_likelihood(dz, S), mahalanobis_squared(dz, S)
-                best_ll[i], best_d2[i] = ll.max(), d2.min()
-                choice = int(choose_landmark(ll, d2, self.criterion, self.params.min_likelihood,
-                                             self.gate))
-            else:
+            self.policy.expected(self.tracks, self.sensor.in_field_of_view(z_hat))
+        if self.params.assignment == "sequential" and self.criterion != "jcbb":
+            for i in range(n):
                 choice = NEW_LANDMARK
-            if choice == NEW_LANDMARK:
-                out.landmark_ids[i] = self._add_landmark(z[i])
-                out.is_new[i] = True
-            else:
-                slot = int(candidates[choice])
-                out.nis[i] = self._update(z[i], slot)
-                out.landmark_ids[i] = self.ids[slot]
-                self.policy.observed(self.counters, slot)
+                if len(candidates):
+                    dz, S = self.innovations(z[i], candidates)
+                    ll, d2 = gaussian_log_likelihood(dz, S), mahalanobis_squared(dz, S)
+                    best_ll[i], best_d2[i] = ll.max(), d2.min()
+                    choice = int(choose_landmark(ll, d2, self.criterion,
+                                                 self.params.min_likelihood, self.gate))
+                self._apply(z[i], i, NEW_LANDMARK if choice < 0 else int(candidates[choice]),
+                            out)
+        else:
+            slots, dropped = self._joint_choice(z, candidates, best_ll, best_d2)
+            for i in range(n):
+                if not dropped[i]:
+                    self._apply(z[i], i, int(slots[i]), out)
         self._prune()
         out.extras = {"best_log_likelihood": best_ll, "best_mahalanobis2": best_d2}
         return out
+
+    def _joint_choice(self, z: np.ndarray, candidates: np.ndarray, best_ll: np.ndarray,
+                      best_d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The step's observations decided together against the step's prior: the state slot of
+        each (NEW_LANDMARK: start one) and whether it is dropped (module docstring)."""
+        n, K = len(z), len(candidates)
+        slots = np.full(n, NEW_LANDMARK, dtype=int)
+        dropped = np.zeros(n, dtype=bool)
+        if n == 0 or K == 0:
+            return slots, dropped
+        scored = [self.innovations(z[i], candidates) for i in range(n)]
+        ll = np.stack([gaussian_log_likelihood(dz, S) for dz, S in scored])      # (n, K)
+        d2 = np.stack([mahalanobis_squared(dz, S) for dz, S in scored])          # (n, K)
+        best_ll[:], best_d2[:] = ll.max(axis=1), d2.min(axis=1)
+        if self.criterion == "jcbb":
+            nu, H = pair_innovations(self.pose, self.landmark_means()[candidates], z,
+                                     self.sensor.offset)
+            idx = np.r_[0:POSE_DIM, (POSE_DIM + 2 * candidates[:, None] + np.arange(2)).ravel()]
+            result = jcbb(nu, H, self.ekf.P[np.ix_(idx, idx)], self.R,
+                          self.params.gate_probability, max_nodes=self.params.jcbb_max_nodes)
+            choice, displaced = result.landmark, result.displaced
+        else:
+            choice, displaced = assign_exclusive(ll, d2, self.criterion,
+                                                 self.params.min_likelihood, self.gate)
+        paired = choice >= 0
+        slots[paired] = candidates[choice[paired]]
+        return slots, np.asarray(displaced, dtype=bool)
+
+    def _apply(self, z: np.ndarray, i: int, slot: int, out: StepAssociations) -> None:
+        """Observation i updates landmark ``slot`` (refused beyond the outlier gate) or, for
+        NEW_LANDMARK, starts one."""
+        if slot == NEW_LANDMARK:
+            out.landmark_ids[i] = self._add_landmark(z)
+            out.is_new[i] = True
+            return
+        nis = self._update(z, slot)
+        if nis is None:
+            return
+        out.nis[i] = nis
+        out.landmark_ids[i] = self.ids[slot]
+        self.policy.observed(self.tracks, slot)
 
     def correct_known(self, z: np.ndarray, truth_ids: np.ndarray) -> StepAssociations:
         """Oracle associations: observation i belongs to true landmark truth_ids[i]; the first
         observation of a true landmark starts it, clutter (< 0) is ignored. No pruning here:
         with oracle associations there is nothing spurious to prune."""
+        self.policy = KEEP_ALL   # oracle runs confirm and prune nothing (estimators/landmarks.py)
         z = np.asarray(z, dtype=float).reshape(-1, 2)
         truth_ids = np.asarray(truth_ids, dtype=int)
         out = StepAssociations.none(len(z))
@@ -232,25 +292,36 @@ class EKFSLAM(Estimator):
                 out.is_new[i] = True
             else:
                 slot = int(np.flatnonzero(self.ids == lid)[0])
-                out.nis[i] = self._update(z[i], slot)
+                nis = self._update(z[i], slot)
+                if nis is None:      # a gross outlier: refused although its landmark is known
+                    continue
+                out.nis[i] = nis
             out.landmark_ids[i] = lid
         return out
 
     def estimate(self) -> Estimate:
-        return Estimate(self.pose.copy(), self.ekf.P[:POSE_DIM, :POSE_DIM].copy(), self.ids.copy(),
-                        self.landmark_means().copy(), self.landmark_covs())
+        shown = self.policy.reported(self.tracks)   # tentative landmarks are not in the map
+        return Estimate(self.pose.copy(), self.ekf.P[:POSE_DIM, :POSE_DIM].copy(),
+                        self.ids[shown], self.landmark_means()[shown], self.landmark_covs()[shown])
 
     def finish(self) -> FinalEstimate:
         # A filter's final trajectory is its filtered history and its association sequence the
         # one it returned step by step: both as the runner recorded them (None here).
+        shown = self.policy.reported(self.tracks)
         return FinalEstimate(
-            None, None, self.ids.copy(), self.landmark_means().copy(), self.landmark_covs(), None,
+            None, None, self.ids[shown], self.landmark_means()[shown], self.landmark_covs()[shown],
+            None,
             info={"association": self.criterion, "landmarks_started": self.next_id,
                   "landmarks_removed": self.removed, "state_dim": int(self.ekf.dim_x)})
 
     # --- internals -----------------------------------------------------------------------
-    def _update(self, z: np.ndarray, slot: int) -> float:
-        """filterpy's EKF update with landmark ``slot``; returns the NIS y^T S^-1 y."""
+    def _update(self, z: np.ndarray, slot: int) -> float | None:
+        """filterpy's EKF update with landmark ``slot``; returns the NIS y^T S^-1 y, or None
+        when the outlier gate refuses the update."""
+        if np.isfinite(self.outlier_gate):
+            dz, S = self.innovations(z, np.array([slot]))
+            if float(mahalanobis_squared(dz, S)[0]) > self.outlier_gate:
+                return None
         self.ekf.update(z, self.h_jacobian, self.hx, R=self.R, args=(slot,), hx_args=(slot,),
                         residual=measurement_residual)
         self.ekf.x[2] = wrap_angle(self.ekf.x[2])
@@ -284,19 +355,19 @@ class EKFSLAM(Estimator):
         lid = self.next_id
         self.next_id += 1
         self.ids = np.append(self.ids, lid)
-        self.counters = np.append(self.counters, self.policy.started(1))
+        self.tracks = np.concatenate([self.tracks, self.policy.started(1)])
         return lid
 
     def _prune(self) -> None:
         """Remove landmarks whose existence counter fell below 0 (marginalise their rows/cols)."""
-        drop = self.policy.removed(self.counters)
+        drop = self.policy.removed(self.tracks)
         if not np.any(drop):
             return
         keep_slot = ~drop
         keep = np.concatenate([np.ones(POSE_DIM, dtype=bool), np.repeat(keep_slot, 2)])
         self.ekf.set_state(self.ekf.x[keep], self.ekf.P[np.ix_(keep, keep)])
         self.ids = self.ids[keep_slot]
-        self.counters = self.counters[keep_slot]
+        self.tracks = self.tracks[keep_slot]
         self.removed += int(drop.sum())
 
     def _symmetrise(self) -> None:

@@ -54,11 +54,11 @@ blocks), so ``dz^T S_bound^-1 dz <= dz^T S^-1 dz`` and no landmark that could pa
 is dropped (for "likelihood" the bound uses det S >= det Q). ``prefilter = false``
 turns it off.
 
-Existence counters (params.existence_counters, the EKF-SLAM's rule): a new landmark starts at 1,
-each step every landmark whose expected measurement is in the field of view loses 1, each match
-adds 2. A smoother cannot cheaply delete a variable, so a landmark whose counter falls below 0
+Landmark management is the shared policy of ``estimators/landmarks.py`` (existence counters,
+M-of-N confirmation). A smoother cannot cheaply delete a variable, so a landmark the policy drops
 stays in the graph with its factors but is *pruned*: no longer a candidate, never reported in a
-map. Oracle runs (``correct_known``) do not prune.
+map; a tentative landmark is a candidate but not reported. Oracle runs (``correct_known``) do
+not prune.
 
 Robust kernel: params.robust_kernel (in sigmas of the whitened error) wraps the observation
 noise in a Huber m-estimator.
@@ -82,7 +82,7 @@ from gtsam.symbol_shorthand import L, X
 
 from .association import NEW_LANDMARK, chi2_gate, choose_landmark
 from .base import NO_LANDMARK, Estimate, Estimator, FinalEstimate, StepAssociations
-from .landmarks import ExistenceCounters, OracleLandmarks
+from .landmarks import KEEP_ALL, OracleLandmarks, policy_of
 from .models import (
     MotionModel,
     expected_measurement,
@@ -225,8 +225,8 @@ class GtsamSmoother(Estimator):
         self.graph = gtsam.NonlinearFactorGraph()  # every accepted factor (for rebuilds, finish)
 
         # Landmarks by id (ids are 0, 1, 2, ... = index).
-        self.policy = ExistenceCounters(params.existence_counters)
-        self.counters = self.policy.started(0)   # (M,) existence counters, by landmark id
+        self.policy = policy_of(params)
+        self.tracks = self.policy.started(0)     # (M, 3) landmark policy state, by landmark id
         self.pruned = np.zeros(0, dtype=bool)     # (M,) no longer a candidate nor reported
         self.oracle = OracleLandmarks()
         self.lm_mean = np.zeros((0, 2))        # (M, 2) after the last update
@@ -278,9 +278,9 @@ class GtsamSmoother(Estimator):
 
         active = np.flatnonzero(~self.pruned)
         pose = np.array([S_pred.x(), S_pred.y(), S_pred.theta()])
-        if len(active) and self.policy.enabled:
+        if len(active) and self.policy.needs_visibility:
             z_hat_all = expected_measurement(pose, self.lm_mean[active], 0.0)
-            self.policy.expected(self.counters, self.params.sensor.in_field_of_view(z_hat_all),
+            self.policy.expected(self.tracks, self.params.sensor.in_field_of_view(z_hat_all),
                                  where=active)
         if n and len(active):
             cand = active
@@ -301,16 +301,17 @@ class GtsamSmoother(Estimator):
                         out.landmark_ids[i] = int(cand[choice[i]])
                         out.nis[i] = float(d2[i, choice[i]])
         matched = out.landmark_ids >= 0
-        self.policy.observed(self.counters, out.landmark_ids[matched])
+        self.policy.observed(self.tracks, out.landmark_ids[matched])
         # Every observation that matched none starts its own landmark.
         new = np.flatnonzero(~matched)
-        out.landmark_ids[new] = len(self.counters) + np.arange(len(new))
+        out.landmark_ids[new] = len(self.tracks) + np.arange(len(new))
         out.is_new[new] = True
         self._commit(z, out, S_pred, dS, odo_cov)
-        self.pruned[active] |= self.policy.removed(self.counters[active])
+        self.pruned[active] |= self.policy.removed(self.tracks[active])
         return out
 
     def correct_known(self, z: np.ndarray, truth_ids: np.ndarray) -> StepAssociations:
+        self.policy = KEEP_ALL   # oracle runs confirm and prune nothing (estimators/landmarks.py)
         z = np.asarray(z, dtype=float).reshape(-1, 2)
         truth_ids = np.asarray(truth_ids, dtype=int).reshape(-1)
         n = len(z)
@@ -319,7 +320,7 @@ class GtsamSmoother(Estimator):
         S_pred = self.S.compose(dS)
         if self.failed is not None:
             return self._dead_reckon(S_pred, dS, odo_cov, out)
-        next_id = len(self.counters)
+        next_id = len(self.tracks)
         for i in range(n):
             t = int(truth_ids[i])
             if t < 0:
@@ -333,7 +334,7 @@ class GtsamSmoother(Estimator):
             out.landmark_ids[i] = lid
         # NIS against the landmarks that existed at the step's start (not a second observation
         # of a landmark started in this step)
-        old = (out.landmark_ids >= 0) & (out.landmark_ids < len(self.counters))
+        old = (out.landmark_ids >= 0) & (out.landmark_ids < len(self.tracks))
         if np.any(old):
             pose = np.array([S_pred.x(), S_pred.y(), S_pred.theta()])
             cand = np.unique(out.landmark_ids[old])
@@ -343,7 +344,7 @@ class GtsamSmoother(Estimator):
                 out.nis[i] = float(d2[i, np.searchsorted(cand, out.landmark_ids[i])])
         self._commit(z, out, S_pred, dS, odo_cov)
         # A failed update drops the step's new landmarks: forget their truth ids too.
-        self.oracle.keep_only(below=len(self.counters))
+        self.oracle.keep_only(below=len(self.tracks))
         return out
 
     def estimate(self) -> Estimate:
@@ -358,7 +359,7 @@ class GtsamSmoother(Estimator):
                  else np.zeros(0, dtype=int))
         keep = self._reported()
         info: dict[str, Any] = {
-            "association": self.criterion, "landmarks_started": len(self.counters),
+            "association": self.criterion, "landmarks_started": len(self.tracks),
             "landmarks_pruned": int(np.sum(self.pruned)), "failures": list(self.failures),
             "factors": int(self.graph.size()),
         }
@@ -422,7 +423,8 @@ class GtsamSmoother(Estimator):
         return dS, cov
 
     def _reported(self) -> np.ndarray:
-        return np.flatnonzero(~self.pruned)
+        """Ids of the landmarks in the map: not pruned and not tentative."""
+        return np.flatnonzero(~self.pruned & self.policy.reported(self.tracks))
 
     def _predicted_pose_cov(self, dS: gtsam.Pose2, odo_cov: np.ndarray) -> tuple[np.ndarray,
                                                                                  np.ndarray]:
@@ -475,7 +477,7 @@ class GtsamSmoother(Estimator):
         refresh the cached estimate and marginals. Recovers from GTSAM errors (docstring).
 
         out.landmark_ids: the landmark of each observation (-1: none); ids from
-        ``len(self.counters)`` on are new and start at h^-1 of their first observation."""
+        ``len(self.tracks)`` on are new and start at h^-1 of their first observation."""
         k = self.k + 1
         odo = gtsam.BetweenFactorPose2(X(k - 1), X(k), dS,
                                        gtsam.noiseModel.Gaussian.Covariance(odo_cov))
@@ -483,7 +485,7 @@ class GtsamSmoother(Estimator):
         obs_graph = gtsam.NonlinearFactorGraph()
         new_lms = gtsam.Values()
         new_ids: list[int] = []
-        first = len(self.counters)
+        first = len(self.tracks)
         for i in np.flatnonzero(out.landmark_ids >= 0):
             lid = int(out.landmark_ids[i])
             if lid >= first and not new_lms.exists(L(lid)):
@@ -516,7 +518,7 @@ class GtsamSmoother(Estimator):
                 return
         else:
             self.graph.push_back(graph)
-        self.counters = np.append(self.counters, self.policy.started(len(new_ids)))
+        self.tracks = np.concatenate([self.tracks, self.policy.started(len(new_ids))])
         self.pruned = np.append(self.pruned, np.zeros(len(new_ids), dtype=bool))
         self.k = k
         self.assoc_history.append(out.landmark_ids.copy())
@@ -549,7 +551,7 @@ class GtsamSmoother(Estimator):
         out = gtsam.Values()
         for i in range(self.k + 1):
             out.insert(X(i), current.atPose2(X(i)))
-        for j in range(len(self.counters)):
+        for j in range(len(self.tracks)):
             out.insert(L(j), current.atPoint2(L(j)))
         return out
 
@@ -559,7 +561,7 @@ class GtsamSmoother(Estimator):
             # Only the newest pose and the landmarks: calculateEstimate() would cost O(T).
             self.S = self.isam.calculateEstimatePose2(X(self.k))
             self.S_cov = _sym(self.isam.marginalCovariance(X(self.k)))
-            M = len(self.counters)
+            M = len(self.tracks)
             mean = np.zeros((M, 2))
             cov = np.zeros((M, 2, 2))
             for j in range(M):

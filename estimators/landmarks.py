@@ -1,19 +1,34 @@
 """Landmark bookkeeping shared by every estimator: the landmark-management policy and the
 oracle's map from true landmarks to the estimator's own.
 
-A fair comparison needs every estimator to start, keep and drop landmarks by the same rule, so
-the rule lives here once and the estimators only say where their state is.
+A fair comparison needs every estimator to start, keep, confirm and drop landmarks by the same
+rule, so the rule lives here once and the estimators only say where their state is.
 
-Existence counters (the IKG lecture's rule), per landmark, on arrays of any shape (a filter's
-(M,) or FastSLAM's (P, M)):
+Per landmark the policy keeps a small integer state, the last axis (3,) of an array of any
+leading shape (a filter's (M, 3), FastSLAM's (P, M, 3)):
 
-* a landmark starts at ``START`` (1) when an observation creates it;
-* every step, each landmark that existed at the step's start and whose expected measurement lies
-  inside the sensor's field of view loses ``MISS`` (1);
-* every observation associated with it adds ``HIT`` (2);
-* after the step's corrections, a landmark whose counter is below 0 is removed.
+    state[..., COUNTER]  the existence counter        state[..., HITS]  associations so far
+    state[..., CHANCES]  steps in view since the landmark started (its chances to be seen)
 
-With ``existence_counters = False`` (:data:`KEEP_ALL`) nothing is ever removed.
+The events of a step, in order:
+
+* ``started``: an observation creates a landmark: counter START (1), no hits, no chances;
+* ``expected``: at the step's start, each landmark that existed then and whose expected
+  measurement lies inside the sensor's field of view loses MISS (1) on its counter and gains a
+  chance;
+* ``observed``: every observation associated with it adds HIT (2) to its counter and one hit;
+* ``removed``: after the step's corrections, which landmarks to drop.
+
+Two rules decide ``removed``, each optional:
+
+* existence counters (the IKG lecture): a counter below 0;
+* M-of-N track initiation (``confirm = (k, n)``): a landmark is *tentative* until it has been
+  associated in k of its first n chances, and is dropped as soon as that can no longer happen
+  (more than n - k chances without a hit). Tentative landmarks take part in association but not
+  in the reported map (:meth:`LandmarkPolicy.reported`): this is how clutter and single outliers
+  stay out of the map. A confirmed landmark stays confirmed (hits never decrease).
+
+Oracle runs use neither rule: with the true associations nothing spurious can arise.
 """
 
 from __future__ import annotations
@@ -22,50 +37,92 @@ from dataclasses import dataclass
 
 import numpy as np
 
+COUNTER, HITS, CHANCES = 0, 1, 2
+STATE_SIZE = 3
+
 
 @dataclass(frozen=True)
-class ExistenceCounters:
-    """The existence-counter policy (module docstring); ``enabled = False`` keeps every
-    landmark. Methods work in place on the caller's integer arrays."""
+class LandmarkPolicy:
+    """Existence counters and/or M-of-N confirmation (module docstring). The methods work in
+    place on the caller's int64 state arrays (..., 3)."""
 
-    enabled: bool = True
+    existence_counters: bool = True
+    confirm: tuple[int, int] | None = None
     START: int = 1
     HIT: int = 2
     MISS: int = 1
 
-    def started(self, n: int | tuple[int, ...]) -> np.ndarray:
-        """Counters of ``n`` new landmarks."""
-        return np.full(n, self.START, dtype=np.int64)
+    def __post_init__(self) -> None:
+        if self.confirm is not None and not 1 <= self.confirm[0] <= self.confirm[1]:
+            raise ValueError(f"track confirmation needs 1 <= k <= n, got {self.confirm}")
 
-    def expected(self, counters: np.ndarray, visible: np.ndarray,
-                 where: np.ndarray | slice | None = None) -> None:
-        """The step's start: -MISS on every landmark expected inside the field of view
-        (``visible``, booleans shaped like ``counters[where]``)."""
-        if not self.enabled:
+    @property
+    def needs_visibility(self) -> bool:
+        """Whether ``expected`` does anything (the caller may then skip computing it)."""
+        return self.existence_counters or self.confirm is not None
+
+    def started(self, shape: int | tuple[int, ...]) -> np.ndarray:
+        """The state (..., 3) of new landmarks."""
+        shape = (shape,) if isinstance(shape, int) else tuple(shape)
+        state = np.zeros((*shape, STATE_SIZE), dtype=np.int64)
+        state[..., COUNTER] = self.START
+        return state
+
+    def expected(self, state: np.ndarray, visible: np.ndarray,
+                 where: np.ndarray | slice | tuple | None = None) -> None:
+        """The step's start: the landmarks at ``where`` (an index into the leading axes; all when
+        None) expected inside the field of view (``visible``, booleans of their shape) lose MISS
+        and gain a chance."""
+        if not self.needs_visibility:
             return
-        idx = slice(None) if where is None else where
-        counters[idx] -= self.MISS * np.asarray(visible, dtype=np.int64)
+        lead = () if where is None else where if isinstance(where, tuple) else (where,)
+        seen = np.asarray(visible, dtype=np.int64)
+        state[(*lead, Ellipsis, COUNTER)] -= self.MISS * seen
+        state[(*lead, Ellipsis, CHANCES)] += seen
 
-    def observed(self, counters: np.ndarray, index: np.ndarray | int, *,
+    def observed(self, state: np.ndarray, index: np.ndarray | int, *,
                  unique: bool = False) -> None:
-        """+HIT on the landmarks at ``index`` (a flat index into ``counters``; a repeated entry
-        counts once per occurrence; ``unique`` promises there is none, which is faster)."""
-        if not self.enabled:
-            return
-        flat = counters.reshape(-1)
+        """An association with each landmark at ``index`` (a flat index over the leading axes;
+        a repeated entry counts once per occurrence; ``unique`` promises there is none, which is
+        faster)."""
+        flat = state.reshape(-1, STATE_SIZE)
         if unique:
-            flat[index] += self.HIT
+            flat[index, COUNTER] += self.HIT
+            flat[index, HITS] += 1
         else:
-            np.add.at(flat, index, self.HIT)
+            np.add.at(flat, (index, COUNTER), self.HIT)
+            np.add.at(flat, (index, HITS), 1)
 
-    def removed(self, counters: np.ndarray) -> np.ndarray:
-        """Booleans, True where a landmark is to be removed (after the step's corrections)."""
-        if not self.enabled:
-            return np.zeros(np.shape(counters), dtype=bool)
-        return counters < 0
+    def confirmed(self, state: np.ndarray) -> np.ndarray:
+        """Booleans (leading shape): True where a landmark belongs in the reported map."""
+        if self.confirm is None:
+            return np.ones(state.shape[:-1], dtype=bool)
+        return state[..., HITS] >= self.confirm[0]
+
+    reported = confirmed
+
+    def removed(self, state: np.ndarray) -> np.ndarray:
+        """Booleans (leading shape): True where a landmark is to be dropped (after the step's
+        corrections)."""
+        gone = np.zeros(state.shape[:-1], dtype=bool)
+        if self.existence_counters:
+            gone |= state[..., COUNTER] < 0
+        if self.confirm is not None:
+            k, n = self.confirm
+            hits = state[..., HITS]
+            # an association counts as a chance even where the landmark was not expected in view
+            misses = np.maximum(state[..., CHANCES], hits) - hits
+            gone |= (hits < k) & (misses > n - k)
+        return gone
 
 
-KEEP_ALL = ExistenceCounters(enabled=False)
+KEEP_ALL = LandmarkPolicy(existence_counters=False)
+
+
+def policy_of(params: object) -> LandmarkPolicy:
+    """The landmark policy an estimator's parameters ask for."""
+    return LandmarkPolicy(existence_counters=bool(getattr(params, "existence_counters", False)),
+                          confirm=getattr(params, "track_confirmation", None))
 
 
 class OracleLandmarks:

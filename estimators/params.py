@@ -34,6 +34,9 @@ DEFAULT_GATE_PROBABILITY = 0.99
 MAX_PARTICLES = 1_000_000
 
 Association = Literal["likelihood", "mahalanobis"]
+# The joint criterion of the Gaussian estimators, which hold the joint covariance it needs.
+JointAssociation = Literal["likelihood", "mahalanobis", "jcbb"]
+Assignment = Literal["exclusive", "sequential"]
 Resampling = Literal["systematic", "multinomial", "stratified", "residual"]
 
 
@@ -57,8 +60,16 @@ class EstimatorParams(BaseModel):
     min_likelihood: minimum correspondence likelihood (density, in 1 / (length unit * rad));
         None in a configuration means the log's own value, else the 99 % contour rule
         (:func:`equivalent_min_likelihood`).
+    assignment: "exclusive" (within a step no two observations go to the same landmark; an
+        assignment over the step's observations, ``estimators.association.assign_exclusive``)
+        or "sequential" (each observation decided alone, in order: the IKG reference's rule).
     existence_counters: the lecture's landmark management (``estimators/landmarks.py``): prune
         landmarks whose existence counter falls below 0.
+    track_confirmation: (k, n) for M-of-N track initiation: a new landmark is tentative until
+        associated in k of its next n chances, dropped when it cannot make it, and not reported
+        while tentative (``estimators/landmarks.py``); None: every landmark counts at once.
+    outlier_probability: refuse an update whose NIS exceeds the chi-square(2) quantile of this
+        probability, also when the association is given (oracle runs); None: no such gate.
     """
 
     model_config = STRICT
@@ -74,7 +85,20 @@ class EstimatorParams(BaseModel):
         default=None, description="minimum correspondence likelihood, 1 / (length unit * rad)")
     gate_probability: OpenProbability = Field(
         default=DEFAULT_GATE_PROBABILITY, description="chi-square gate probability, in (0, 1)")
+    assignment: Assignment = Field(default="exclusive",
+                                   description="mutual exclusion within a step, or one by one")
     existence_counters: bool = Field(default=True, description="prune by existence counters")
+    track_confirmation: tuple[Count, Count] | None = Field(
+        default=None, description="(k, n): confirmed after k associations in n chances")
+    outlier_probability: OpenProbability | None = Field(
+        default=None, description="refuse updates beyond this chi-square(2) quantile")
+
+    @model_validator(mode="after")
+    def _confirmation_in_order(self) -> EstimatorParams:
+        c = self.track_confirmation
+        if c is not None and c[0] > c[1]:
+            raise ValueError(f"track_confirmation (k, n) needs k <= n, got {list(c)}")
+        return self
 
     @model_validator(mode="after")
     def _threshold_from_the_sensor(self) -> EstimatorParams:
@@ -139,7 +163,15 @@ class DeadReckoningParams(EstimatorParams):
 
 
 class EKFParams(EstimatorParams):
-    """EKF-SLAM (filterpy): the common fields only."""
+    """EKF-SLAM (filterpy).
+
+    association: also "jcbb": the joint compatibility branch and bound over a step's
+        observations (``estimators/jcbb.py``), with the filter's full joint covariance.
+    jcbb_max_nodes: the search's node budget (the best hypothesis so far is kept when hit).
+    """
+
+    association: JointAssociation = Field(default="likelihood", description="association")
+    jcbb_max_nodes: Count = Field(default=10_000, le=10_000_000, description="JCBB node budget")
 
 
 class FastSLAMParams(EstimatorParams):
@@ -175,6 +207,8 @@ class FastSLAM2Params(FastSLAMParams):
 class GtsamParams(EstimatorParams):
     """The GTSAM smoother (``estimators/gtsam_smoother.py`` explains each setting).
 
+    association, jcbb_max_nodes: as for EKF-SLAM ("jcbb" on the joint marginal of the pose and
+        the candidate landmarks).
     robust_kernel: Huber threshold, in sigmas of the whitened error, on the observation factors
         (None: plain Gaussian factors).
     odometry_floor: (f_xy, f_theta) added to the odometry sigmas, in the log's length unit and
@@ -185,6 +219,8 @@ class GtsamParams(EstimatorParams):
     final_covariances: compute the smoothed poses' marginals at the end.
     """
 
+    association: JointAssociation = Field(default="likelihood", description="association")
+    jcbb_max_nodes: Count = Field(default=10_000, le=10_000_000, description="JCBB node budget")
     robust_kernel: Positive | None = Field(default=None, description="Huber threshold (sigmas)")
     odometry_floor: tuple[Positive, Positive] | None = Field(
         default=None, description="(f_xy, f_theta) odometry sigma floor")

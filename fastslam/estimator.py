@@ -44,7 +44,7 @@ import numpy as np
 
 from estimators.association import NEW_LANDMARK, chi2_gate, choose_landmark
 from estimators.base import Estimate, Estimator, FinalEstimate, StepAssociations
-from estimators.landmarks import ExistenceCounters
+from estimators.landmarks import KEEP_ALL, STATE_SIZE, policy_of
 from estimators.models import circular_mean, wrap_angle
 from estimators.models import measurement as mm
 from estimators.params import FastSLAMParams
@@ -74,7 +74,7 @@ class FastSLAM(Estimator):
         if params.association not in ASSOCIATIONS:
             raise ValueError(f"unknown association {params.association!r}; known: {ASSOCIATIONS}")
         self._resample = resampler(params.resampling)
-        self.policy = ExistenceCounters(params.existence_counters)
+        self.policy = policy_of(params)
         start = np.asarray(params.start_pose, dtype=float)
         # Particles start spread by the start covariance (the Lego log's is tiny).
         L = np.linalg.cholesky(np.asarray(params.start_cov, dtype=float))
@@ -201,7 +201,7 @@ class FastSLAM(Estimator):
             row[...] = value
         ps.set_entries(f, e)
         self._created += len(rows)
-        ps.counters.reshape(-1)[f] = self.policy.START
+        ps.tracks.reshape(-1, STATE_SIZE)[f] = self.policy.started(len(f))
         ps.active.reshape(-1)[f] = True
         ps.ids.reshape(-1)[f] = self._obs_seen + obs
 
@@ -210,6 +210,7 @@ class FastSLAM(Estimator):
         truth_ids = np.asarray(truth_ids, dtype=int).reshape(-1)
         ps = self.ps
         P, n = ps.num_particles, len(z)
+        self.policy = KEEP_ALL   # oracle runs confirm and prune nothing (estimators/landmarks.py)
         # No existence counters here: with the true associations nothing spurious can arise, and
         # pruning a real landmark that went undetected would only cut its history (as in the
         # EKF-SLAM and the smoother, which do not prune in oracle runs either).
@@ -259,10 +260,10 @@ class FastSLAM(Estimator):
         """Existence counters: -1 for every landmark expected inside the field of view (the
         expected measurements come from the step cache)."""
         U = cache.size
-        if not self.policy.enabled or U == 0:
+        if not self.policy.needs_visibility or U == 0:
             return
         visible = self.params.sensor.sees(cache.e[ZR], cache.e[ZB]) & cache.candidates
-        self.policy.expected(self.ps.counters, visible, where=(slice(None), slice(0, U)))
+        self.policy.expected(self.ps.tracks, visible, where=(slice(None), slice(0, U)))
 
     def _ekf_rows(self, rows: np.ndarray, slots: np.ndarray, z: np.ndarray, dz: np.ndarray
                   ) -> None:
@@ -289,7 +290,7 @@ class FastSLAM(Estimator):
         K = len(rows)
         ekf_update_stacked(prior[0:2], prior[2:6].reshape(2, 2, K), hq[0:4].reshape(2, 2, K),
                            hq[4:8].reshape(2, 2, K), dz, out=post)
-        self.policy.observed(ps.counters, f, unique=True)
+        self.policy.observed(ps.tracks, f, unique=True)
         if self._record:
             self._recorded.append({"pose": ps.poses[rows], "prior_mean": prior[0:2].T.copy(),
                                    "prior_cov": prior[2:6].T.reshape(-1, 2, 2).copy(),
@@ -316,7 +317,7 @@ class FastSLAM(Estimator):
         ps.set_entries(f, e)
         lid = self._obs_seen + obs
         self._created += len(rows)
-        ps.counters.reshape(-1)[f] = self.policy.START
+        ps.tracks.reshape(-1, STATE_SIZE)[f] = self.policy.started(len(f))
         ps.active.reshape(-1)[f] = True
         ps.ids.reshape(-1)[f] = lid
         ps.log_weights[rows] += self._log_min_lik
@@ -327,10 +328,10 @@ class FastSLAM(Estimator):
         ps = self.ps
         P, n = ps.num_particles, len(z)
         self._obs_seen += n
-        if self.policy.enabled and ps.used:
+        if self.policy.needs_visibility and ps.used:
             U = ps.used
             active = ps.active[:, :U]
-            gone = active & self.policy.removed(ps.counters[:, :U])
+            gone = active & self.policy.removed(ps.tracks[:, :U])
             if gone.any():  # most steps remove nothing
                 active &= ~gone
                 ps.ids[:, :U][gone] = -1
@@ -342,7 +343,7 @@ class FastSLAM(Estimator):
         # Highest weight; on a tie (e.g. a step without observations) keep the previous best.
         best = self._best if lw[self._best] >= lw.max() else int(np.argmax(lw))
         self._last_best = best
-        self._map = ps.landmarks_of(best)
+        self._map = ps.landmarks_of(best, self.policy.reported(ps.tracks[best]))
         w = ps.weights()
         choices, top_share = _diversity(np.where(new, NEW, chosen), w)
 

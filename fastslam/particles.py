@@ -10,7 +10,7 @@ high-water mark) are inactive in every particle, so the filter only looks at ``[
                                mean x, mean y, Sigma00, Sigma01, Sigma10, Sigma11
     means        (P, M, 2)     landmark means (a writable view of ``lm``)
     covs         (P, M, 2, 2)  landmark covariances (a writable view of ``lm``)
-    counters     (P, M) int    existence counters
+    tracks       (P, M, 3) int landmark policy state (``estimators/landmarks.py``)
     active       (P, M) bool   slot holds a landmark
     ids          (P, M) int    stable landmark id (-1 for an empty slot); a landmark keeps its
                                id in every descendant of its particle; ids are never reused
@@ -23,6 +23,8 @@ The contents of inactive slots are meaningless (they are written before a slot i
 from __future__ import annotations
 
 import numpy as np
+
+from estimators.landmarks import STATE_SIZE
 
 N_ENTRIES = 6  # mean x, mean y, Sigma00, Sigma01, Sigma10, Sigma11
 
@@ -38,12 +40,12 @@ class ParticleSet:
     """Arrays over particles and landmark slots (see the module docstring)."""
 
     def __init__(self, poses: np.ndarray, log_weights: np.ndarray, lm: np.ndarray,
-                 counters: np.ndarray, active: np.ndarray, ids: np.ndarray, used: int = 0
+                 tracks: np.ndarray, active: np.ndarray, ids: np.ndarray, used: int = 0
                  ) -> None:
         self.poses = poses
         self.log_weights = log_weights
         self.lm = lm
-        self.counters = counters
+        self.tracks = tracks
         self.active = active
         self.ids = ids
         self.used = used
@@ -56,7 +58,7 @@ class ParticleSet:
             poses=np.array(poses, dtype=float),
             log_weights=np.full(P, -np.log(P)),
             lm=_empty_landmarks(P, capacity),
-            counters=np.zeros((P, capacity), dtype=np.int64),
+            tracks=np.zeros((P, capacity, STATE_SIZE), dtype=np.int64),
             active=np.zeros((P, capacity), dtype=bool),
             ids=np.full((P, capacity), -1, dtype=np.int64),
         )
@@ -84,7 +86,8 @@ class ParticleSet:
         """Double the number of landmark slots M."""
         P, M = self.active.shape
         self.lm = np.concatenate([self.lm, _empty_landmarks(P, M)], axis=2)
-        self.counters = np.concatenate([self.counters, np.zeros((P, M), np.int64)], axis=1)
+        self.tracks = np.concatenate([self.tracks, np.zeros((P, M, STATE_SIZE), np.int64)],
+                                     axis=1)
         self.active = np.concatenate([self.active, np.zeros((P, M), bool)], axis=1)
         self.ids = np.concatenate([self.ids, np.full((P, M), -1, np.int64)], axis=1)
 
@@ -121,7 +124,7 @@ class ParticleSet:
         # np.take of whole arrays: several times faster than fancy indexing of the used slots
         self.poses = np.take(self.poses, index, axis=0)
         self.lm = np.take(self.lm, index, axis=1)
-        self.counters = np.take(self.counters, index, axis=0)
+        self.tracks = np.take(self.tracks, index, axis=0)
         self.active = np.take(self.active, index, axis=0)
         self.ids = np.take(self.ids, index, axis=0)
         self.log_weights = np.full(len(index), -np.log(len(index)))
@@ -148,8 +151,11 @@ class ParticleSet:
         """Normalised linear weights (P,)."""
         return np.exp(self.log_weights)
 
-    def landmarks_of(self, p: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The map of particle p: ids (K,), means (K, 2), covs (K, 2, 2), in slot order."""
-        on = np.flatnonzero(self.active[p])
+    def landmarks_of(self, p: int, shown: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The map of particle p: ids (K,), means (K, 2), covs (K, 2, 2), in slot order; only
+        the slots where ``shown`` (M,) is True, when given (confirmed landmarks)."""
+        on = self.active[p] if shown is None else self.active[p] & shown
+        on = np.flatnonzero(on)
         e = self.lm[:, p, on]  # (6, K)
         return self.ids[p, on], e[0:2].T.copy(), e[2:6].T.reshape(-1, 2, 2)

@@ -13,6 +13,7 @@ from comparisons.metrics import align_rigid
 from estimators import EKFParams
 from estimators.association import NEW_LANDMARK, chi2_gate, choose_landmark
 from estimators.ekf_slam import EKFSLAM, SlamEKF
+from estimators.landmarks import COUNTER
 from estimators.models import (
     DifferentialDrive,
     RangeBearingSensor,
@@ -171,7 +172,7 @@ def test_marginalising_a_landmark_keeps_the_rest_of_the_gaussian():
     est._update(np.array([700.0, 0.3]), 0)
     x, P = est.ekf.x.copy(), est.ekf.P.copy()
     ids = est.ids.copy()
-    est.counters[:] = [3, -1, 2]
+    est.tracks[:, COUNTER] = [3, -1, 2]
     est._prune()
     keep = np.r_[0:5, 7:9]
     np.testing.assert_array_equal(est.ids, ids[[0, 2]])
@@ -254,15 +255,15 @@ def test_existence_counters_prune_unseen_landmarks_in_view_and_ids_are_not_reuse
     z = expected_measurement(est.pose, np.stack([ahead, behind]), OFFSET)
     first = est.correct(z)
     assert first.is_new.all() and list(first.landmark_ids) == [0, 1]
-    assert list(est.counters) == [1, 1]
+    assert list(est.tracks[:, COUNTER]) == [1, 1]
     est.correct(np.zeros((0, 2)))          # ahead: 1 - 1 = 0, kept; behind not in view
-    assert list(est.ids) == [0, 1] and list(est.counters) == [0, 1]
+    assert list(est.ids) == [0, 1] and list(est.tracks[:, COUNTER]) == [0, 1]
     est.correct(np.zeros((0, 2)))          # ahead: -1, removed
     assert list(est.ids) == [1]
     again = est.correct(expected_measurement(est.pose, ahead, OFFSET)[None, :])
     assert again.is_new[0] and again.landmark_ids[0] == 2   # a new id, never 0 again
     seen = est.correct(expected_measurement(est.pose, ahead, OFFSET)[None, :])
-    assert seen.landmark_ids[0] == 2 and est.counters[list(est.ids).index(2)] == 1 - 1 + 2
+    assert seen.landmark_ids[0] == 2 and est.tracks[list(est.ids).index(2), COUNTER] == 1 - 1 + 2
 
     off = EKFSLAM(make_params(start_pose=np.zeros(3), existence_counters=False),
                   np.random.default_rng(0))

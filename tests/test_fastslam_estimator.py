@@ -11,6 +11,7 @@ from comparisons.logs.log import CLUTTER, Log
 from comparisons.metrics import ate
 from comparisons.runner import run_estimator
 from estimators import FastSLAMParams, make_estimator
+from estimators.landmarks import COUNTER
 from estimators.models import DifferentialDrive, RangeBearingSensor, circular_mean
 from estimators.models import measurement as mm
 from fastslam import (
@@ -200,7 +201,7 @@ def test_existence_counters_spare_landmarks_out_of_view() -> None:
         est.predict(np.zeros(2))
         est.correct(np.zeros((0, 2)))
     assert len(est.estimate().landmarks) == 1
-    assert est.ps.counters[0, slot] == 1
+    assert est.ps.tracks[0, slot, COUNTER] == 1
     est.ps.means[0, slot] = [800.0, 0.0]  # back in view: now it counts down
     for _ in range(2):
         est.predict(np.zeros(2))

@@ -213,7 +213,7 @@ def test_score_planes_equal_the_public_functions() -> None:
 def _particles(rng: np.random.Generator, P: int = 6, M: int = 4) -> ParticleSet:
     ps = ParticleSet.create(rng.normal(0, 100, (P, 3)), capacity=M)
     ps.lm[...] = rng.normal(0, 1, ps.lm.shape)
-    ps.counters[...] = rng.integers(-1, 5, (P, M))
+    ps.tracks[...] = rng.integers(-1, 5, (P, M, 3))
     ps.active[...] = rng.random((P, M)) < 0.6
     ps.ids[...] = np.where(ps.active, rng.integers(0, 50, (P, M)), -1)
     ps.used = M
@@ -236,7 +236,7 @@ def test_particle_means_and_covariances_are_writable_views() -> None:
 def test_take_and_grow_keep_every_particle_array_consistent() -> None:
     ps = _particles(np.random.default_rng(7))
     index = np.array([0, 0, 3, 5, 5, 5])
-    before = {k: getattr(ps, k).copy() for k in ("poses", "means", "covs", "counters",
+    before = {k: getattr(ps, k).copy() for k in ("poses", "means", "covs", "tracks",
                                                  "active", "ids")}
     ps.take(index)
     for k, v in before.items():
@@ -245,7 +245,7 @@ def test_take_and_grow_keep_every_particle_array_consistent() -> None:
     M = ps.capacity
     ps.grow()
     assert ps.capacity == 2 * M
-    for k in ("means", "covs", "counters", "active", "ids"):
+    for k in ("means", "covs", "tracks", "active", "ids"):
         np.testing.assert_array_equal(getattr(ps, k)[:, :M], before[k][index], err_msg=k)
     assert not ps.active[:, M:].any() and np.all(ps.ids[:, M:] == -1)
     ids, means, covs = ps.landmarks_of(2)

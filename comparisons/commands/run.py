@@ -71,9 +71,8 @@ def main(args: argparse.Namespace) -> int:
     # imported here: the CLI starts fast for every other command
     from comparisons.config import load_config
     from comparisons.harness import build_log, compare, parse_estimators
-    from comparisons.run_output import write_run
-
     from comparisons.output import output_folder, prepare_output
+    from comparisons.run_output import write_run
 
     prepare_output(args.out, "--out")   # before any work: a bad folder is refused at once
     cfg = load_config(args.config)
