@@ -8,6 +8,13 @@
 :func:`compare` runs the estimators of one comparison. Each estimator gets its own random
 generator derived from (seed, estimator name), so adding an estimator never changes another's
 numbers; the perturbation has its own stream (seed, "perturb").
+
+Repeated runs: an estimator that draws random numbers (``estimators.is_stochastic``, a flag of
+its registry entry) runs ``seeds`` times (default DEFAULT_SEEDS) on the same log, with the
+estimator seeds seed, seed + 1, ..., seed + seeds - 1 (run r draws from the stream
+(seed + r, name), so run 0 is the single run of that seed); a deterministic one runs once. Its
+metrics are the means over the runs with 95 % t-intervals and the runs' own metrics
+(``comparisons.metrics.aggregate.aggregate_runs``).
 """
 
 from __future__ import annotations
@@ -22,17 +29,20 @@ from typing import Any
 
 import numpy as np
 
-from estimators import ESTIMATORS, EstimatorParams
+from estimators import ESTIMATORS, EstimatorParams, is_stochastic, nis_includes_pose
 
 from .config import RunConfig, build_params
 from .errors import ConfigError
 from .logs.log import Log
+from .metrics.aggregate import PER_SEED, aggregate_runs
 from .metrics.evaluate import evaluate
 from .runner import run_estimator
 from .trace import Trace
 
 DEFAULT_ESTIMATORS = ("deadreckoning", "fastslam", "ekf", "gtsam")
 DEFAULT_SCENARIO = "arena"
+# Runs of a stochastic estimator per comparison unless told otherwise.
+DEFAULT_SEEDS = 5
 # A sweep grid key that changes a field of the scenario: "scenario.<field>".
 SCENARIO_PREFIX = "scenario."
 
@@ -126,10 +136,25 @@ def build_log(spec: LogSpec, seed: int) -> Log:
     return log
 
 
+def estimator_seeds(name: str, seed: int, seeds: int | None = None) -> list[int]:
+    """The estimator seeds of a comparison: seed, seed + 1, ..., seed + seeds - 1 for a
+    stochastic estimator (``seeds`` default DEFAULT_SEEDS), [seed] for a deterministic one."""
+    runs = DEFAULT_SEEDS if seeds is None else int(seeds)
+    if runs < 1:
+        raise ConfigError("--seeds", str(seeds), "must be at least 1")
+    return [seed + r for r in range(runs)] if is_stochastic(name) else [seed]
+
+
 @dataclass
 class Comparison:
     """One comparison: the log, each estimator's parameters, trace and metrics (by name, in the
-    order they ran)."""
+    order they ran).
+
+    traces: the first run of each estimator (estimator seed ``seed``), the one the report draws.
+    runs: every run's trace, in seed order (one for a deterministic estimator).
+    metrics: per estimator the mean over its runs, ``<key>_ci95`` and ``per_seed``.
+    seeds: the estimator seeds of each estimator's runs.
+    """
 
     log: Log
     params: dict[str, EstimatorParams]
@@ -137,6 +162,8 @@ class Comparison:
     metrics: dict[str, dict[str, Any]]
     config: RunConfig = field(default_factory=RunConfig)
     seed: int = 0
+    runs: dict[str, list[Trace]] = field(default_factory=dict)
+    seeds: dict[str, list[int]] = field(default_factory=dict)
 
     def table(self) -> Any:
         """The metrics as a pandas DataFrame, one row per estimator (index: its name)."""
@@ -157,13 +184,15 @@ class Comparison:
 def compare(log: Log | str | Path | LogSpec, estimators: list[str] | None = None,
             config: RunConfig | str | Path | dict | None = None, seed: int = 0, *,
             oracle: bool = False, record_maps: bool = False, progress: bool | None = None,
-            **params: Any) -> Comparison:
+            seeds: int | None = None, **params: Any) -> Comparison:
     """Run each estimator on one log and evaluate it: the public entry point.
 
     log: a :class:`Log`, a log folder, a shipped scenario's name, or a :class:`LogSpec`.
     estimators: registry names (default: all). config: a :class:`RunConfig`, a TOML file, or its
-    plain dict form. params: command-line style overrides of estimator fields (for example
+    plain dict form. seeds: runs of each stochastic estimator (default DEFAULT_SEEDS; the
+    module docstring). params: command-line style overrides of estimator fields (for example
     ``particles=100``; a field applies to the estimators whose parameter type has it).
+    record_maps: keep the maps and particles of each estimator's first run (for the report).
     """
     cfg = _as_config(config)
     if not isinstance(log, Log):
@@ -177,25 +206,37 @@ def compare(log: Log | str | Path | LogSpec, estimators: list[str] | None = None
     if progress is None:
         progress = sys.stderr.isatty()
     built = {name: build_params(log, cfg, name, **params) for name in names}
+    plan = {name: estimator_seeds(name, seed, seeds) for name in names}
+    gate = cfg.metrics.get("map_gate")
     traces: dict[str, Trace] = {}
+    runs: dict[str, list[Trace]] = {}
     metrics: dict[str, dict[str, Any]] = {}
     for name in names:
-        bar = None
-        if progress:
-            from tqdm import tqdm
+        runs[name] = []
+        per_seed = []
+        for r, s in enumerate(plan[name]):
+            bar = None
+            if progress:
+                from tqdm import tqdm
 
-            bar = tqdm(total=log.num_steps, desc=f"{name:>13}", unit="step", leave=True,
-                       file=sys.stderr)
-        try:
-            trace = run_estimator(log, name, built[name], stream_rng(seed, name), oracle=oracle,
-                                  record_maps=record_maps,
-                                  on_step=(lambda _k, b=bar: b.update()) if bar else None)
-        finally:
-            if bar is not None:
-                bar.close()
-        traces[name] = trace
-        metrics[name] = evaluate(log, trace, gate=cfg.metrics.get("map_gate"))
-    return Comparison(log, built, traces, metrics, cfg, seed)
+                label = name if len(plan[name]) == 1 else f"{name} {r + 1}/{len(plan[name])}"
+                bar = tqdm(total=log.num_steps, desc=f"{label:>13}", unit="step", leave=True,
+                           file=sys.stderr)
+            try:
+                trace = run_estimator(log, name, built[name], stream_rng(s, name), oracle=oracle,
+                                      record_maps=record_maps and r == 0,
+                                      on_step=(lambda _k, b=bar: b.update()) if bar else None)
+            finally:
+                if bar is not None:
+                    bar.close()
+            runs[name].append(trace)
+            per_seed.append(evaluate(log, trace, gate=gate,
+                                     nis_includes_pose=nis_includes_pose(name)))
+        traces[name] = runs[name][0]
+        metrics[name] = aggregate_runs(per_seed)
+        metrics[name][PER_SEED] = [{"seed": s, **m}
+                                   for s, m in zip(plan[name], per_seed, strict=True)]
+    return Comparison(log, built, traces, metrics, cfg, seed, runs, plan)
 
 
 def _as_config(config: RunConfig | str | Path | dict | None) -> RunConfig:

@@ -13,7 +13,9 @@ from .registry import (
     ESTIMATORS,
     REGISTRY,
     estimator_class,
+    is_stochastic,
     make_estimator,
+    nis_includes_pose,
     params_class,
     uses_particles,
 )
@@ -33,7 +35,9 @@ __all__ = [
     "StepAssociations",
     "equivalent_min_likelihood",
     "estimator_class",
+    "is_stochastic",
     "make_estimator",
+    "nis_includes_pose",
     "params_class",
     "uses_particles",
 ]

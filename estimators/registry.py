@@ -25,11 +25,20 @@ from .params import (
 
 @dataclass(frozen=True)
 class Entry:
-    """An estimator of the registry: where its class lives and the type of its parameters."""
+    """An estimator of the registry: where its class lives and the type of its parameters.
+
+    stochastic: the estimator draws random numbers (its results depend on the generator it is
+        given), so a comparison runs it with several seeds; a deterministic one runs once.
+    nis_includes_pose: the NIS its ``correct`` returns has the pose uncertainty in the innovation
+        covariance (S = H P H^T + Q over pose and landmark). FastSLAM's is the best particle's,
+        conditional on that particle's pose (S = H_m Sigma_m H_m^T + Q): another quantity.
+    """
 
     path: str
     params: type[EstimatorParams]
     summary: str
+    stochastic: bool = False
+    nis_includes_pose: bool = True
 
 
 # In comparison order: the floor first, then the particle filter, the filter, the smoother.
@@ -37,7 +46,8 @@ REGISTRY: dict[str, Entry] = {
     "deadreckoning": Entry("estimators.deadreckoning:DeadReckoning", DeadReckoningParams,
                            "odometry only, the floor"),
     "fastslam": Entry("fastslam.estimator:FastSLAM", FastSLAMParams,
-                      "FastSLAM 1.0, per-particle association"),
+                      "FastSLAM 1.0, per-particle association", stochastic=True,
+                      nis_includes_pose=False),
     "ekf": Entry("estimators.ekf_slam:EKFSLAM", EKFParams, "EKF-SLAM on filterpy"),
     "gtsam": Entry("estimators.gtsam_smoother:GtsamSmoother", GtsamParams,
                    "GTSAM smoother: iSAM2 online, batch at the end"),
@@ -64,6 +74,16 @@ def params_class(name: str) -> type[EstimatorParams]:
 def uses_particles(name: str) -> bool:
     """Whether the estimator draws particles (sweeps then run one line per particle count)."""
     return params_class(name).uses_particles()
+
+
+def is_stochastic(name: str) -> bool:
+    """Whether the estimator draws random numbers (a comparison then repeats it over seeds)."""
+    return _entry(name).stochastic
+
+
+def nis_includes_pose(name: str) -> bool:
+    """Whether the estimator's NIS includes the pose uncertainty in S (see :class:`Entry`)."""
+    return _entry(name).nis_includes_pose
 
 
 def make_estimator(name: str, params: EstimatorParams, rng: np.random.Generator) -> Estimator:

@@ -11,9 +11,29 @@ Keys (null where not defined; lengths in the log's unit):
     rpe_rmse            RPE over RPE_STEPS steps of the final trajectory
     landmarks           landmarks in the final map
     spurious, duplicates, missed, map_rmse   see metrics/mapping.py (after the final alignment)
+    map_gospa, map_gospa_localisation, map_gospa_missed, map_gospa_false
+                        GOSPA of the final map (metrics/gospa.py; order p = 2, alpha = 2, cut-off
+                        c = the map gate, after the same alignment): map_gospa in the length
+                        unit, its localisation part as (sum of d^2 over the assigned pairs)^(1/2)
+                        in the length unit, so that map_gospa^2 = map_gospa_localisation^2
+                        + c^2 / 2 (map_gospa_missed + map_gospa_false)
     association_accuracy, false_new, wrong_merges, clutter_merged, clutter_landmarks
                         see metrics/association.py (null without ground-truth associations)
-    nees_mean (+ nees_bounds), nis_mean (+ nis_bounds)   see metrics/consistency.py
+    nees_mean, nees_share_in_band   the pose NEES of the online estimates per step (3 degrees
+                        of freedom; robot centre, unaligned: runs start in the truth's frame) and
+                        the share of the steps with a true pose whose NEES lies in the per-step
+                        two-sided 95 % band [chi2.ppf(0.025, 3), chi2.ppf(0.975, 3)]
+                        (metrics/monte_carlo.py: the test of one run; a step with a covariance that
+                        is not positive definite counts as outside); nees_mean is the mean of the
+                        finite per-step values, descriptive only (no bound: the steps are not
+                        independent). Null without true poses and headings.
+    nis_mean, nis_share_in_band   the NIS summed over each step's updates (2 degrees of freedom
+                        per update) and the share of the steps with updates inside the per-step
+                        band of chi2(2 n_k); nis_mean is the mean per update. The innovation
+                        covariance includes the pose uncertainty (S = H P H^T + Q over pose and
+                        landmark); null for an estimator whose NIS is conditional on a sampled
+                        pose (FastSLAM's per-particle NIS: registry ``nis_includes_pose``).
+    The per-step series behind these are :func:`nees_series` and :func:`nis_series`.
     runtime_s, ms_per_step   wall time of the step loop (predict + correct + estimate)
     finish_s            time of ``finish`` (e.g. the final batch solve)
     status              "ok" or the estimator's failure description
@@ -31,8 +51,11 @@ from comparisons.trace import Trace
 
 from .alignment import RigidTransform2D, align_rigid
 from .association import association_scores
-from .consistency import chi2_mean_bounds, pose_nees
+from .consistency import normalised_error_squared
+from .difficulty import true_centre_poses
+from .gospa import map_gospa
 from .mapping import match_map
+from .monte_carlo import NIS_DOF, ConsistencyTest, pose_error, single_run_consistency
 from .trajectory import ate, rpe
 
 RPE_STEPS = 10
@@ -57,8 +80,56 @@ def _finite(x: float | None) -> float | None:
     return float(x)
 
 
-def evaluate(log: Log, trace: Trace, gate: float | None = None) -> dict[str, Any]:
-    """The metrics of one run (see the module docstring)."""
+def has_true_poses(log: Log) -> bool:
+    """Whether the log has true robot-centre poses (positions and headings) for the NEES."""
+    return log.truth_xy is not None and log.has_truth_heading
+
+
+def nees_series(log: Log, poses: np.ndarray, covs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step pose NEES (T,) of robot-centre poses (T, 3) with covariances (T, 3, 3), and
+    which steps are scored (T,) bool: those with a finite true pose. NaN where the covariance is
+    not positive definite or the estimate not finite (outside any band)."""
+    truth = true_centre_poses(log)
+    scored = np.all(np.isfinite(truth), axis=1)
+    return normalised_error_squared(pose_error(poses, truth), covs), scored
+
+
+def nis_series(log: Log, nis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step NIS sums (T,) over each step's updates (observations with a finite NIS, N,) and
+    their degrees of freedom (T,) = 2 n_k; steps without an update have dof 0 (not scored)."""
+    nis = np.asarray(nis, dtype=float)
+    ok = np.isfinite(nis)
+    step = log.obs_step
+    T = log.num_steps
+    sums = np.bincount(step[ok], weights=nis[ok], minlength=T).astype(float)
+    dof = NIS_DOF * np.bincount(step[ok], minlength=T)
+    return sums, dof
+
+
+def nees_test(log: Log, trace: Trace) -> ConsistencyTest | None:
+    """The per-step chi2(3) test of a trace's online poses (None without true poses)."""
+    if not has_true_poses(log):
+        return None
+    nees, scored = nees_series(log, trace.poses, trace.pose_covs)
+    return single_run_consistency(nees, 3, scored=scored)
+
+
+def nis_test(log: Log, trace: Trace) -> ConsistencyTest | None:
+    """The per-step chi2(2 n_k) test of a trace's NIS (None without any update)."""
+    sums, dof = nis_series(log, trace.nis)
+    scored = dof > 0
+    if not scored.any():
+        return None
+    return single_run_consistency(sums, np.maximum(dof, 1), scored=scored)
+
+
+def evaluate(log: Log, trace: Trace, gate: float | None = None, *,
+             nis_includes_pose: bool = True) -> dict[str, Any]:
+    """The metrics of one run (see the module docstring).
+
+    nis_includes_pose: whether the estimator's NIS has the pose uncertainty in S (else the NIS
+    keys are null: a per-particle NIS measures another quantity).
+    """
     final = trace.final
     gate = map_gate(log) if gate is None else gate
     out: dict[str, Any] = {"status": final.status}
@@ -92,8 +163,13 @@ def evaluate(log: Log, trace: Trace, gate: float | None = None) -> dict[str, Any
         m = match_map(final.landmarks, log.landmarks, gate, tf_final)
         out.update(spurious=m.spurious, duplicates=m.duplicates, missed=m.missed,
                    map_rmse=_finite(m.rmse))
+        g = map_gospa(final.landmarks, log.landmarks, c=gate, p=2.0, alpha=2.0,
+                      transform=tf_final)
+        out.update(map_gospa=_finite(g.total), map_gospa_localisation=_finite(g.localisation**0.5),
+                   map_gospa_missed=g.missed, map_gospa_false=g.false)
     else:
-        out.update(spurious=None, duplicates=None, missed=None, map_rmse=None)
+        out.update(spurious=None, duplicates=None, missed=None, map_rmse=None, map_gospa=None,
+                   map_gospa_localisation=None, map_gospa_missed=None, map_gospa_false=None)
 
     if log.truth_ids is not None:
         out.update(association_scores(final.associations, log.truth_ids, final.landmark_ids))
@@ -101,16 +177,18 @@ def evaluate(log: Log, trace: Trace, gate: float | None = None) -> dict[str, Any
         out.update(association_accuracy=None, false_new=None, wrong_merges=None,
                    clutter_merged=None, clutter_landmarks=None)
 
-    out["nees_mean"], out["nees_bounds"] = None, None
-    if log.has_truth_heading and log.truth_point == "centre" and log.truth_xy is not None:
-        nees = pose_nees(trace.poses, trace.pose_covs, log.truth_xy, log.truth_heading)
-        ok = np.isfinite(nees)
-        if ok.any():
-            out["nees_mean"] = float(nees[ok].mean())
-            out["nees_bounds"] = list(chi2_mean_bounds(3, int(ok.sum())))
+    out["nees_mean"], out["nees_share_in_band"] = None, None
+    nees = nees_test(log, trace)
+    if nees is not None and nees.scored_steps:
+        values = nees.statistic[np.isfinite(nees.statistic)]
+        out["nees_mean"] = float(values.mean()) if len(values) else None
+        out["nees_share_in_band"] = _finite(nees.share_inside)
+    out["nis_mean"], out["nis_share_in_band"] = None, None
     nis = trace.nis[np.isfinite(trace.nis)]
-    out["nis_mean"] = float(nis.mean()) if len(nis) else None
-    out["nis_bounds"] = list(chi2_mean_bounds(2, len(nis))) if len(nis) else None
+    if nis_includes_pose and len(nis):
+        out["nis_mean"] = float(nis.mean())
+        test = nis_test(log, trace)
+        out["nis_share_in_band"] = None if test is None else _finite(test.share_inside)
 
     out["runtime_s"] = trace.runtime_s
     out["ms_per_step"] = trace.ms_per_step

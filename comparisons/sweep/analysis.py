@@ -5,7 +5,8 @@ metric against that axis holds the other axes at their easiest value (least clut
 noise, detection probability and landmark spacing highest, see EASIEST), so a one-axis-at-a-time
 study reads directly and a full product still gives clean one-factor curves. Each point is the
 mean over the seeds of the trials that ran (status "ok") and have the metric defined, with the
-95 % confidence interval of the mean: mean +- t(0.975, n - 1) s / sqrt(n) (no band for n = 1).
+95 % confidence interval of the mean: mean +- t(0.975, n - 1) s / sqrt(n) (no band for n = 1;
+``comparisons.metrics.aggregate.mean_ci``, the same as a run's repeated seeds).
 
 A run counts as diverged when its ATE exceeds the log's ``diverged_ate`` threshold or is not
 finite although the log has ground truth positions.
@@ -13,14 +14,11 @@ finite although the log has ground truth positions.
 
 from __future__ import annotations
 
-import math
 from collections import defaultdict
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-from scipy import stats
-
+from comparisons.metrics.aggregate import Stat, mean_ci
 from estimators import ESTIMATORS
 
 # Which end of an axis is easy: "min" (the smallest value) or "max".
@@ -40,33 +38,6 @@ AXIS_NAMES = {"clutter_rate": "clutter rate (false detections per step)",
               "detection_probability": "detection probability",
               "landmark_spacing": "landmark spacing (minimum)",
               "landmark_count": "landmark count"}
-
-
-@dataclass(frozen=True)
-class Stat:
-    """Mean of n values with the half-width of its 95 % t-interval (NaN for n < 2)."""
-
-    mean: float
-    half_width: float
-    n: int
-
-    def text(self, digits: int = 3) -> str:
-        if self.n == 0:
-            return "–"
-        if not math.isfinite(self.half_width):
-            return f"{self.mean:.{digits}g}"
-        return f"{self.mean:.{digits}g} ± {self.half_width:.2g}"
-
-
-def mean_ci(values: list[float], level: float = 0.95) -> Stat:
-    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
-    n = len(v)
-    if n == 0:
-        return Stat(math.nan, math.nan, 0)
-    if n == 1:
-        return Stat(float(v[0]), math.nan, 1)
-    sem = float(v.std(ddof=1)) / math.sqrt(n)
-    return Stat(float(v.mean()), float(stats.t.ppf(0.5 + level / 2, n - 1)) * sem, n)
 
 
 def metric_value(record: dict[str, Any], key: str) -> float | None:
