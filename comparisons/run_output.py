@@ -10,12 +10,21 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from .logs.log import Log
 from .results import write_ground_truth, write_json, write_trajectories
+
+
+def log_section(log: Log) -> dict[str, Any]:
+    """The ``log`` section of metrics.json: the log's summary and its association ceiling."""
+    from .metrics.difficulty import ceiling_summary
+
+    return {**log.summary(), "association_ceiling": ceiling_summary(log)}
 
 
 def run_config(result: Any, command: list[str], **source: Any) -> dict[str, Any]:
     """The effective configuration written as ``config.json``."""
-    return {"command": command, "seed": result.seed, **source,
+    return {"command": command, "seed": result.seed,
+            "estimator_seeds": dict(getattr(result, "seeds", {}) or {}), **source,
             "config_file": None if result.config.source.startswith("<") else result.config.source,
             "config": result.config.to_dict(),
             "params": {n: p.to_dict() for n, p in result.params.items()}}
@@ -31,7 +40,8 @@ def write_run(out: Path, result: Any, *, report: bool = True, validation: dict |
     write_ground_truth(out, log)
     config = run_config(result, command or [], **source)
     write_json(out / "config.json", config)
-    metrics = {"length_unit": log.length_unit, "log": log.summary(), "estimators": result.metrics}
+    metrics = {"length_unit": log.length_unit, "log": log_section(log),
+               "estimators": result.metrics}
     write_json(out / "metrics.json", metrics)
     if report:
         from .report import write_report

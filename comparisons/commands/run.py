@@ -10,8 +10,9 @@ from typing import Annotated, Any
 from comparisons.logs import FORMATS, Log
 
 TABLE_COLUMNS = [("ate_rmse", "ATE"), ("ate_rmse_online", "ATE online"), ("landmarks", "lm"),
-                 ("spurious", "spur"), ("map_rmse", "map RMSE"),
-                 ("association_accuracy", "assoc"), ("ms_per_step", "ms/step")]
+                 ("spurious", "spur"), ("map_gospa", "map GOSPA"), ("map_rmse", "map RMSE"),
+                 ("association_accuracy", "assoc"), ("nees_share_in_band", "NEES in band"),
+                 ("ms_per_step", "ms/step")]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -25,6 +26,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--estimators", help="comma-separated names (default: all available)")
     p.add_argument("--particles", type=int, help="FastSLAM particle count")
     p.add_argument("--seed", type=int, default=0, help="seed of the estimators' randomness")
+    p.add_argument("--seeds", type=int, help="runs of each estimator that draws random numbers, "
+                   "with estimator seeds seed, seed+1, ... on the same log (default 5; a "
+                   "deterministic estimator runs once)")
     p.add_argument("--config", type=Path, help="TOML configuration (see README)")
     p.add_argument("--out", type=Path, default=Path("slam-compare-out"), help="output folder")
     p.add_argument("--oracle", action="store_true",
@@ -41,10 +45,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def option_types() -> dict[str, Any]:
     from comparisons.perturb import PerturbSettings
     from estimators import FastSLAMParams
-    from estimators.fields import Seed
+    from estimators.fields import Count, Seed
 
     perturb = PerturbSettings.model_fields
     return {"seed": Seed, "scenario_seed": Seed, "robot": Seed,
+            "seeds": Count,
             "particles": FastSLAMParams.model_fields["particles"],
             "clutter": perturb["clutter_rate"],
             "detection_probability": perturb["detection_probability"],
@@ -68,7 +73,7 @@ def check_options(args: argparse.Namespace) -> None:
 
 def log_spec(args: argparse.Namespace, cfg_perturb: dict) -> Any:
     """The run's log source and perturbation (``[perturb]``, then the command line)."""
-    from comparisons.harness import LogSpec
+    from comparisons.harness import DEFAULT_SCENARIO, LogSpec
 
     settings = {**cfg_perturb}
     for key, value in (("clutter_rate", args.clutter),
@@ -78,19 +83,32 @@ def log_spec(args: argparse.Namespace, cfg_perturb: dict) -> Any:
             settings[key] = value
     if args.log is not None:
         return LogSpec(path=str(args.log), format=args.format, robot=args.robot, perturb=settings)
-    return LogSpec(scenario=args.scenario or "arena", scenario_seed=args.scenario_seed,
+    return LogSpec(scenario=args.scenario or DEFAULT_SCENARIO, scenario_seed=args.scenario_seed,
                    perturb=settings)
 
 
+def format_cell(m: dict, key: str) -> str:
+    """A metric as table text: the value (mean over the runs) and, where the runs give one, the
+    half-width of its 95 % t-interval, "mean ± h"."""
+    from comparisons.metrics.aggregate import CI_SUFFIX
+
+    v = m.get(key)
+    if v is None:
+        return "-"
+    text = f"{v:.3g}" if isinstance(v, float) else str(v)
+    ci = m.get(key + CI_SUFFIX)
+    if ci is not None:
+        text += f" ± {(ci[1] - ci[0]) / 2:.2g}"
+    return text
+
+
 def format_table(metrics: dict[str, dict], unit: str) -> str:
-    head = ["estimator"] + [f"{label} [{unit}]" if "rmse" in key else label
-                            for key, label in TABLE_COLUMNS]
+    head = ["estimator", "runs"] + [f"{label} [{unit}]" if "rmse" in key or "gospa" in key
+                                    else label for key, label in TABLE_COLUMNS]
     rows = [head]
     for name, m in metrics.items():
-        row = [name]
-        for key, _ in TABLE_COLUMNS:
-            v = m.get(key)
-            row.append("-" if v is None else f"{v:.3g}" if isinstance(v, float) else str(v))
+        row = [name, str(len(m.get("per_seed") or [None]))]
+        row += [format_cell(m, key) for key, _ in TABLE_COLUMNS]
         rows.append(row)
     widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
     return "\n".join("  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in rows)
@@ -99,7 +117,7 @@ def format_table(metrics: dict[str, dict], unit: str) -> str:
 def main(args: argparse.Namespace) -> int:
     # imported here: the CLI starts fast for every other command
     from comparisons.config import load_config
-    from comparisons.harness import build_log, compare, parse_estimators
+    from comparisons.harness import DEFAULT_SCENARIO, build_log, compare, parse_estimators
     from comparisons.run_output import write_run
 
     check_options(args)
@@ -107,9 +125,15 @@ def main(args: argparse.Namespace) -> int:
     estimators = parse_estimators(args.estimators)
     log = build_log(log_spec(args, cfg.perturb), args.seed)
     result = compare(log, estimators, cfg, args.seed, oracle=args.oracle,
-                     record_maps=not args.no_report, particles=args.particles)
+                     record_maps=not args.no_report, seeds=args.seeds, particles=args.particles)
     print(f"log {log.name}: {log.num_steps} steps, {log.num_observations} observations")
+    ceiling = log_ceiling(log)
+    if ceiling is not None:
+        print(f"association ceiling (true pose and map): nearest neighbour "
+              f"{ceiling['nearest']:.3f}, the estimators' rule {ceiling['likelihood']:.3f}")
     print(format_table(result.metrics, log.length_unit))
+    print("mean ± half-width of the 95 % t-interval over the runs (estimator seeds "
+          f"{args.seed}, {args.seed + 1}, ...)")
     validation = None
     if not args.no_report and not args.no_validate:
         validation = landmark_ekf_validation(log, args)
@@ -117,12 +141,19 @@ def main(args: argparse.Namespace) -> int:
     write_run(out, result, report=not args.no_report, validation=validation,
               command=sys.argv[1:], oracle=args.oracle,
               log=str(args.log) if args.log else None,
-              scenario=None if args.log else (args.scenario or "arena"),
+              scenario=None if args.log else (args.scenario or DEFAULT_SCENARIO),
               scenario_seed=None if args.log else args.scenario_seed)
     print(f"wrote {out / 'metrics.json'}")
     if not args.no_report:
         print(f"wrote {out / 'report.html'}")
     return 0
+
+
+def log_ceiling(log: Log) -> dict | None:
+    """The log's association ceiling as metrics.json has it (None without true associations)."""
+    from comparisons.metrics.difficulty import ceiling_summary
+
+    return ceiling_summary(log)
 
 
 def landmark_ekf_validation(log: Log, args: argparse.Namespace) -> dict:

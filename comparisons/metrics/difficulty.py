@@ -80,7 +80,9 @@ class AssociationCeiling:
     gate: float
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """The figures as a JSON-safe dict: NaN shares (nothing to score) become None."""
+        return {k: None if isinstance(v, float) and not math.isfinite(v) else v
+                for k, v in asdict(self).items()}
 
 
 def association_ceiling(poses: np.ndarray, landmarks: np.ndarray, landmark_ids: np.ndarray,
@@ -189,3 +191,18 @@ def log_association_ceiling(log: Log, gate_probability: float = 0.99,
     poses = true_centre_poses(log)[log.obs_step]
     return association_ceiling(poses, log.landmarks, log.landmark_ids, log.obs_z, log.truth_ids,
                                log.sensor, min_likelihood, gate_probability)
+
+
+def has_association_truth(log: Log) -> bool:
+    """Whether the log has what the ceiling needs: true poses with headings, landmarks and
+    associations."""
+    return (log.landmarks is not None and log.landmark_ids is not None
+            and log.truth_ids is not None and log.truth_xy is not None and log.has_truth_heading)
+
+
+def ceiling_summary(log: Log) -> dict[str, Any] | None:
+    """``log.association_ceiling`` of metrics.json: :func:`log_association_ceiling` as a
+    JSON-safe dict (NaN as None), or None for a log without the truth it needs."""
+    if not has_association_truth(log):
+        return None
+    return log_association_ceiling(log).to_dict()

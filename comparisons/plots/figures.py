@@ -17,6 +17,8 @@ from matplotlib.patches import Patch
 from ..logs.log import CLUTTER, UNKNOWN, Log
 from ..metrics.alignment import RigidTransform2D
 from ..metrics.association import majority_labels, primary_estimates
+from ..metrics.evaluate import has_true_poses, map_gate, nees_test, nis_test
+from ..metrics.gospa import map_gospa
 from ..metrics.trajectory import position_errors
 from ..trace import Trace
 from .aligned import align_trace, has_truth_positions
@@ -100,9 +102,12 @@ def plot_trajectories(log: Log, traces: Mapping[str, Trace],
 
 
 def plot_map(log: Log, traces: Mapping[str, Trace],
-             colors: Mapping[str, str] | None = None) -> Figure:
+             colors: Mapping[str, str] | None = None, gate: float | None = None) -> Figure:
     """Each estimator's final map (one panel per estimator that has one): landmarks with their
-    2-sigma ellipses, aligned like the final trajectory, over the true landmarks."""
+    2-sigma ellipses, aligned like the final trajectory, over the true landmarks; the title
+    gives the map's GOSPA (p = 2, cut-off ``gate``, default the metrics' map gate) and its parts
+    where the log has true landmarks."""
+    gate = map_gate(log) if gate is None else gate
     colors = _colors(traces, colors)
     with_map = {n: t for n, t in traces.items() if len(t.final.landmarks) > 0}
     if not with_map:
@@ -125,7 +130,12 @@ def plot_map(log: Log, traces: Mapping[str, Trace],
         ax.scatter(lm[:, 0], lm[:, 1], s=14, color=c, label=f"{len(lm)} landmarks (2σ)", zorder=4)
         _xy_axes(ax, log, view.aligned, "box" if n > 1 else "datalim")
         status = "" if trace.final.status == "ok" else f" [{trace.final.status}]"
-        ax.set_title(f"{name}: final map{status}")
+        title = f"{name}: final map{status}"
+        if log.landmarks is not None and view.aligned:
+            g = map_gospa(lm, log.landmarks, c=gate)
+            title += (f"\nGOSPA {g.total:.4g} {_unit(log)} (localisation "
+                      f"{g.localisation ** 0.5:.4g}, missed {g.missed}, false {g.false})")
+        ax.set_title(title, fontsize=10)
         ax.legend(fontsize=7, loc="best", framealpha=0.85)
     for ax in list(axes.flat)[n:]:
         ax.set_axis_off()
@@ -170,10 +180,12 @@ def association_outcomes(associations: np.ndarray, truth_ids: np.ndarray | None)
     observations whose truth is known: each true landmark's primary estimate is the estimated
     landmark holding most of its observations; each estimated id is labelled with the true id
     (CLUTTER counts) most often associated with it. A real landmark's observation is CORRECT when
-    it went into its true landmark's primary estimate, WRONG when into another landmark (a
-    duplicate or a wrong merge), NOT_USED when into none; clutter is CORRECT when unused or put
-    into a landmark labelled CLUTTER, else WRONG. TRUTH_UNKNOWN where the log cannot tell. The
-    share of CORRECT among the known observations is the metric's ``association_accuracy``.
+    it went into its true landmark's primary estimate and that estimate is labelled with its true
+    landmark, WRONG when into another landmark (a duplicate or a wrong merge: a primary estimate
+    that mostly holds another landmark's observations counts too), NOT_USED when into none;
+    clutter is CORRECT when unused or put into a landmark labelled CLUTTER, else WRONG.
+    TRUTH_UNKNOWN where the log cannot tell. The share of CORRECT among the known observations
+    is the metric's ``association_accuracy`` (the same rule, one definition).
     """
     assoc = np.asarray(associations, dtype=int)
     out = np.full(assoc.shape, TRUTH_UNKNOWN, dtype=int)
@@ -200,7 +212,8 @@ def association_outcomes(associations: np.ndarray, truth_ids: np.ndarray | None)
         idx = np.clip(np.searchsorted(tids, truth), 0, len(tids) - 1)
         hit = real & (tids[idx] == truth)
         own[hit] = pids[idx[hit]]
-    out[real & used] = np.where(assoc[real & used] == own[real & used], CORRECT, WRONG)
+    hit = (assoc == own) & (label == truth)  # its primary estimate, labelled with it
+    out[real & used] = np.where(hit[real & used], CORRECT, WRONG)
     out[real & ~used] = NOT_USED
     out[clutter] = np.where(~used[clutter] | (label[clutter] == CLUTTER), CORRECT, WRONG)
     return out
@@ -254,7 +267,8 @@ def plot_association_timeline(log: Log, traces: Mapping[str, Trace],
         title = f"{name}: chosen landmark per observation"
         if np.any(known):
             share = float(np.mean(outcome[known] == CORRECT))
-            title += f" (correct {100.0 * share:.1f} % of {int(known.sum())} with known truth)"
+            title += (f" (association accuracy {share:.3f} over {int(known.sum())} observations"
+                      " with known truth)")
         ax.set_title(title, fontsize=10)
         ax.set_ylabel("landmark (by id)")
         if len(ids) <= 24:
@@ -342,11 +356,71 @@ def plot_runtime(traces: Mapping[str, Trace], colors: Mapping[str, str] | None =
     return fig
 
 
+def plot_consistency(log: Log, traces: Mapping[str, Trace],
+                     colors: Mapping[str, str] | None = None,
+                     nis_traces: Mapping[str, Trace] | None = None) -> Figure:
+    """Per-step NEES of every estimator's online pose (log scale) with the two-sided 95 % band
+    of chi2(3), and the per-step NIS (sum over the step's updates divided by its degrees of
+    freedom 2 n_k) with the band of chi2(2 n_k) / (2 n_k). The legend gives the share of the
+    steps inside the band (``comparisons/metrics/monte_carlo.py``: the test of one run, no
+    average over steps). ``nis_traces``: the traces whose NIS includes the pose uncertainty
+    (default: all)."""
+    colors = _colors(traces, colors)
+    nis_traces = traces if nis_traces is None else nis_traces
+    fig = Figure(figsize=(9.0, 6.4), layout="constrained")
+    ax_nees, ax_nis = fig.subplots(2, 1, sharex=True)
+    T = log.num_steps
+    steps = np.arange(T)
+    if has_true_poses(log):
+        band = None
+        for name, trace in traces.items():
+            test = nees_test(log, trace)
+            if test is None or not test.scored_steps:
+                continue
+            band = test
+            ax_nees.plot(steps, test.statistic, color=colors[name], lw=1.0,
+                         label=f"{name} ({100 * test.share_inside:.0f} % of steps in band)")
+        if band is not None:
+            ax_nees.fill_between(steps, band.lower, band.upper, color="#000000", alpha=0.12,
+                                 lw=0, label="95 % band of chi2(3)")
+        ax_nees.set_yscale("log")
+        ax_nees.legend(fontsize=8, loc="upper left", framealpha=0.85)
+    else:
+        ax_nees.text(0.5, 0.5, "the log has no true poses with headings: no NEES",
+                     ha="center", va="center", transform=ax_nees.transAxes, color="#777777")
+    ax_nees.set_ylabel("NEES (pose, 3 dof)")
+    ax_nees.set_title("Consistency per step: NEES of the online pose, NIS of the updates")
+    ax_nees.grid(True, alpha=0.3)
+    drawn = False
+    for name, trace in nis_traces.items():
+        test = nis_test(log, trace)
+        if test is None:
+            continue
+        drawn = True
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d = np.where(test.runs > 0, test.dof, np.nan)
+            ax_nis.plot(steps, test.statistic / d, color=colors[name], lw=0.8, marker=".", ms=2,
+                        label=f"{name} ({100 * test.share_inside:.0f} % of steps in band)")
+            ax_nis.plot(steps, test.lower / d, color=colors[name], lw=0.6, ls=":")
+            ax_nis.plot(steps, test.upper / d, color=colors[name], lw=0.6, ls=":")
+    if drawn:
+        ax_nis.set_yscale("log")
+        ax_nis.legend(fontsize=8, loc="upper left", framealpha=0.85)
+    else:
+        ax_nis.text(0.5, 0.5, "no estimator's NIS includes the pose uncertainty",
+                    ha="center", va="center", transform=ax_nis.transAxes, color="#777777")
+    ax_nis.set_ylabel("NIS / dof (dotted: 95 % band)")
+    ax_nis.set_xlabel("step")
+    ax_nis.grid(True, alpha=0.3)
+    return fig
+
+
 # (stem, caption) of every figure, in report order.
 FIGURES: tuple[tuple[str, str], ...] = (
     ("trajectories", "Trajectories over the reference (aligned to the ground truth)"),
     ("map", "Final maps with 2-sigma ellipses and the true landmarks"),
     ("position_error", "Position error over time"),
+    ("consistency", "NEES and NIS over time with the per-step 95 % chi-square bands"),
     ("associations", "Association timeline"),
     ("association_diversity", "Association diversity over time"),
     ("runtime", "Run time per estimator"),
@@ -354,13 +428,18 @@ FIGURES: tuple[tuple[str, str], ...] = (
 
 
 def make_figures(log: Log, traces: Mapping[str, Trace],
-                 colors: Mapping[str, str] | None = None) -> dict[str, Figure]:
-    """All figures by stem (see FIGURES), skipping the ones with nothing to show (diversity)."""
+                 colors: Mapping[str, str] | None = None, *, gate: float | None = None,
+                 nis_traces: Mapping[str, Trace] | None = None) -> dict[str, Figure]:
+    """All figures by stem (see FIGURES), skipping the ones with nothing to show (diversity).
+
+    gate: the map gate of the GOSPA cut-off (default the metrics'); nis_traces: the traces whose
+    NIS includes the pose uncertainty (default all)."""
     colors = _colors(traces, colors)
     figs: dict[str, Figure | None] = {
         "trajectories": plot_trajectories(log, traces, colors),
-        "map": plot_map(log, traces, colors),
+        "map": plot_map(log, traces, colors, gate),
         "position_error": plot_position_error(log, traces, colors),
+        "consistency": plot_consistency(log, traces, colors, nis_traces),
         "associations": plot_association_timeline(log, traces, colors),
         "association_diversity": plot_association_diversity(log, traces, colors),
         "runtime": plot_runtime(traces, colors),

@@ -14,6 +14,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from ..metrics.aggregate import CI_SUFFIX, PER_SEED
+from ..metrics.difficulty import ceiling_summary
 from ..plots import FIGURES, estimator_colors, make_figures, save_figure
 from ..results import to_jsonable
 from .assets import CSS, JS
@@ -35,9 +37,15 @@ METRIC_COLUMNS: tuple[tuple[str, str, bool], ...] = (
     ("spurious", "spurious", False),
     ("missed", "missed", False),
     ("duplicates", "duplicates", False),
+    ("map_gospa", "map GOSPA", True),
+    ("map_gospa_localisation", "GOSPA localisation", True),
+    ("map_gospa_missed", "GOSPA missed", False),
+    ("map_gospa_false", "GOSPA false", False),
     ("map_rmse", "map RMSE", True),
-    ("association_accuracy", "assoc. accuracy", False),
+    ("association_accuracy", "association accuracy", False),
+    ("nees_share_in_band", "NEES steps in 95 % band", False),
     ("nees_mean", "NEES mean", False),
+    ("nis_share_in_band", "NIS steps in 95 % band", False),
     ("nis_mean", "NIS mean", False),
     ("runtime_s", "run time [s]", False),
     ("ms_per_step", "ms / step", False),
@@ -45,7 +53,7 @@ METRIC_COLUMNS: tuple[tuple[str, str, bool], ...] = (
 MISSING = "–"
 # Headers of further metrics the harness writes (any other key is shown under its own name).
 EXTRA_LABELS: dict[str, str] = {
-    "nees_bounds": "NEES bounds", "nis_bounds": "NIS bounds", "finish_s": "finish [s]",
+    "finish_s": "finish [s]",
     "ate_scale": "scale of the scale-aligned ATE",
     "false_new": "false new landmarks", "wrong_merges": "wrong merges",
     "clutter_merged": "clutter merged", "clutter_landmarks": "clutter landmarks",
@@ -74,6 +82,16 @@ def format_value(value: Any) -> str:
     return str(value)
 
 
+def format_metric(m: dict[str, Any], key: str) -> str:
+    """A metric of one estimator as table text: the value (the mean over its runs) and, where its
+    runs give a 95 % t-interval (``<key>_ci95``), "mean ± half-width"."""
+    text = format_value(m.get(key))
+    ci = m.get(key + CI_SUFFIX)
+    if text != MISSING and isinstance(ci, list | tuple) and len(ci) == 2 and None not in ci:
+        text += f" ± {(ci[1] - ci[0]) / 2:.2g}"
+    return text
+
+
 def _is_shown(value: Any) -> bool:
     scalar = (int, float, str)
     return value is None or isinstance(value, scalar) or (
@@ -90,9 +108,12 @@ def metrics_table(context: ReportContext) -> tuple[list[str], list[list[str]], l
     extra: list[str] = []
     for n in names:
         for k, v in per.get(n, {}).items():
+            if k.endswith(CI_SUFFIX) or k == PER_SEED:
+                continue
             if k not in keys and k not in extra and _is_shown(v):
                 extra.append(k)
     headers = ["estimator"] + [f"{h} [{unit}]" if is_len else h for _, h, is_len in METRIC_COLUMNS]
+    headers.insert(1, "runs (estimator seeds)")
     headers += [EXTRA_LABELS.get(k, k) for k in extra]
     statuses = {n: t.final.status for n, t in context.traces.items()}
     show_status = "status" not in extra and any(s != "ok" for s in statuses.values())
@@ -101,7 +122,8 @@ def metrics_table(context: ReportContext) -> tuple[list[str], list[list[str]], l
     rows = []
     for n in names:
         m = per.get(n, {})
-        row = [n] + [format_value(m.get(k)) for k in keys + extra]
+        row = [n, str(len(m.get(PER_SEED) or [None]))]
+        row += [format_metric(m, k) for k in keys + extra]
         if show_status:
             row.append(statuses.get(n, MISSING))
         rows.append(row)
@@ -148,10 +170,47 @@ def run_rows(context: ReportContext) -> list[tuple[str, Any]]:
         ("estimators", ", ".join(context.traces)),
         ("oracle associations", any(t.oracle for t in context.traces.values())),
         ("seed", cfg.get("seed")),
+        ("estimator seeds", ", ".join(f"{n}: {', '.join(map(str, v))}"
+                                      for n, v in (cfg.get("estimator_seeds") or {}).items())
+         or None),
         ("motion model", json.dumps(log.motion.to_dict())),
         ("sensor", json.dumps(to_jsonable(log.sensor.to_dict()))),
     ]
     return [(k, v) for k, v in rows if v is not None]
+
+
+def log_ceiling(context: ReportContext) -> dict[str, Any] | None:
+    """The log's association ceiling: from metrics.json's ``log`` section, else computed."""
+    section = context.metrics.get("log")
+    if isinstance(section, dict) and "association_ceiling" in section:
+        return section["association_ceiling"]
+    return ceiling_summary(context.log)
+
+
+def difficulty_html(context: ReportContext) -> str:
+    """The log's difficulty next to the estimators' association accuracy: the shares of the
+    observations that nearest neighbour and the estimators' own rules associate correctly given
+    the true pose and the true map (upper bounds for any estimator with this noise model)."""
+    ceiling = log_ceiling(context)
+    if ceiling is None:
+        return ('<p class="muted" id="ceiling">The log has no true associations with true poses: '
+                "no association ceiling.</p>")
+    per = per_estimator_metrics(context.metrics)
+    rows = [("nearest neighbour (Mahalanobis, no gate), true pose and map", ceiling["nearest"]),
+            ("maximum likelihood with the estimators' min_likelihood", ceiling["likelihood"]),
+            (f"chi-square gate {ceiling['gate_probability']:g}", ceiling["gated"]),
+            ("ambiguous (more than one landmark in the gate)", ceiling["ambiguous"]),
+            ("observations scored", ceiling["scored"])]
+    ceil = "".join(f"<tr><th>{_esc(k)}</th><td class=\"num\">{_esc(format_value(v))}</td></tr>"
+                   for k, v in rows)
+    acc = "".join(
+        f"<tr><th>{_esc(n)}</th><td class=\"num\">"
+        f"{_esc(format_metric(m, 'association_accuracy'))}</td></tr>"
+        for n, m in per.items() if m.get("association_accuracy") is not None)
+    return (f'<div class="difficulty" id="ceiling"><table class="kv"><caption>Association '
+            f"ceiling of the log (share correct)</caption>{ceil}</table>"
+            f'<table class="kv"><caption>association accuracy of the estimators</caption>'
+            f"{acc}</table></div>")
 
 
 def validation_status(validation: dict[str, Any] | None) -> tuple[str, str]:
@@ -179,6 +238,12 @@ def _table_html(headers: list[str], rows: list[list[str]], names: list[str],
             f"<tbody>{''.join(body)}</tbody></table>")
 
 
+def _nis_includes_pose(estimator: str) -> bool:
+    from estimators import REGISTRY, nis_includes_pose
+
+    return nis_includes_pose(estimator) if estimator in REGISTRY else True
+
+
 def _json_for_script(value: Any) -> str:
     # Inside <script>, "</" would end the element early.
     return json.dumps(value, separators=(",", ":"), allow_nan=False).replace("</", "<\\/")
@@ -197,7 +262,9 @@ def build_report(out_dir: str | Path, context: ReportContext) -> Path:
 
     captions = dict(FIGURES)
     figure_html = []
-    figs = make_figures(log, traces, colors)
+    figs = make_figures(log, traces, colors, gate=(context.config.get("config") or {}).get(
+        "metrics", {}).get("map_gate"), nis_traces={
+            n: t for n, t in traces.items() if _nis_includes_pose(t.estimator)})
     for stem, fig in figs.items():
         png, _ = save_figure(fig, out / FIGURES_DIR, stem)
         b64 = base64.b64encode(png.read_bytes()).decode("ascii")
@@ -235,8 +302,28 @@ def build_report(out_dir: str | Path, context: ReportContext) -> Path:
 <p class="muted">{_esc(len(traces))} estimators on {_esc(log.num_steps)} steps,
 lengths in {unit}. Everything drawn over the reference is aligned to the ground truth with the
 same rigid alignment as the metrics.</p>
-<nav><a href="#run">Run</a><a href="#metrics">Metrics</a><a href="#validation">Validation</a>
+<nav><a href="#difficulty">Difficulty</a><a href="#metrics">Metrics</a><a href="#run">Run</a>
+<a href="#validation">Validation</a>
 <a href="#step-view">Step through</a><a href="#figures">Figures</a></nav>
+
+<section id="difficulty">
+<h2>Log difficulty</h2>
+{difficulty_html(context)}
+</section>
+
+<section id="metrics">
+<h2>Metrics</h2>
+{_table_html(headers, rows, names, colors)}
+<p class="muted">Lengths in {unit}; {MISSING} where a metric is not defined for an estimator or
+log. An estimator that draws random numbers runs once per estimator seed on the same log: its
+figures are the mean ± the half-width of the 95 % t-interval over its runs. ATE after a rigid
+2-D alignment; "online" uses each step's filtered estimate. Map GOSPA (p = 2, cut-off c = the
+map gate): GOSPA² = localisation² + c²/2 (missed + false). Association accuracy counts an
+observation as correct only in its true landmark's primary estimate (duplicates and merges are
+wrong). NEES / NIS: the share of steps inside the per-step 95 % chi-square band (about 0.95
+for a consistent filter); FastSLAM's NIS is conditional on its best particle's pose and is not
+shown.</p>
+</section>
 
 <section id="run">
 <h2>What was run</h2>
@@ -245,13 +332,6 @@ same rigid alignment as the metrics.</p>
 <pre id="config">{_esc(json.dumps(context.config, indent=2, sort_keys=True))}</pre></details>
 <h3>Software</h3>
 {_kv_table(list(versions.items()), "kv versions")}
-</section>
-
-<section id="metrics">
-<h2>Metrics</h2>
-{_table_html(headers, rows, names, colors)}
-<p class="muted">Lengths in {unit}; {MISSING} where a metric is not defined for an estimator or
-log. ATE after a rigid 2-D alignment; "online" uses each step's filtered estimate.</p>
 </section>
 
 <section id="validation">
