@@ -265,7 +265,8 @@ def run_one(exp: Experiment, seed: int) -> dict[str, Any]:
     if exp.config_file is None and not exp.params and exp.group == "final":
         cfg = RunConfig()  # the log's constants and the CLI's defaults, untouched
     kw = {} if exp.particles is None else {"particles": exp.particles}
-    res = compare(_LOG, [exp.estimator], cfg, seed, oracle=exp.oracle, progress=False, **kw)
+    res = compare(_LOG, [exp.estimator], cfg, seed, oracle=exp.oracle, progress=False, seeds=1,
+                  **kw)
     m = res.metrics[exp.estimator]
     row = {"group": exp.group, "label": exp.label, "estimator": exp.estimator,
            "oracle": exp.oracle, "seed": seed, "status": m["status"],

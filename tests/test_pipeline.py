@@ -54,9 +54,17 @@ def test_metrics_import_the_trace_type_not_the_runner():
         assert "comparisons.harness" not in _imports(path)
 
 
+def _untimed(m: dict) -> dict:
+    """A metrics dict without the timing keys, in it and in its per-seed runs."""
+    out = {k: v for k, v in m.items() if k not in TIMING and k.removesuffix("_ci95") not in TIMING}
+    if "per_seed" in out:
+        out["per_seed"] = [_untimed(r) for r in out["per_seed"]]
+    return out
+
+
 def _metrics(path: Path) -> dict:
     data = json.loads(path.read_text())["estimators"]
-    return {n: {k: v for k, v in m.items() if k not in TIMING} for n, m in data.items()}
+    return {n: _untimed(m) for n, m in data.items()}
 
 
 def test_sweep_trial_and_run_give_identical_metrics(tmp_path):
@@ -75,12 +83,13 @@ def test_sweep_trial_and_run_give_identical_metrics(tmp_path):
     for trial in sweep.trials():
         rec = run_trial(job_of(trial, cwd=tmp_path))
         assert rec["status"] == "ok", rec["error"]
-        records[rec["estimator"]] = {k: v for k, v in rec["metrics"].items() if k not in TIMING}
+        records[rec["estimator"]] = _untimed(rec["metrics"])
     assert set(records) == {"fastslam", "ekf"}
     out = tmp_path / "run"
+    # one estimator seed, as in a trial (a run repeats FastSLAM over 5 seeds by default)
     assert cli_main(["run", "--scenario", "arena", "--scenario-seed", "2", "--seed", "2",
-                     "--estimators", "fastslam,ekf", "--clutter", "1", "--config", str(cfg),
-                     "--no-report", "--out", str(out)]) == 0
+                     "--seeds", "1", "--estimators", "fastslam,ekf", "--clutter", "1",
+                     "--config", str(cfg), "--no-report", "--out", str(out)]) == 0
     assert _metrics(out / "metrics.json") == records
 
 

@@ -16,6 +16,7 @@ from matplotlib.collections import EllipseCollection
 from comparisons.logs.log import CLUTTER, UNKNOWN, Log
 from comparisons.metrics import ate
 from comparisons.metrics.association import association_scores
+from comparisons.metrics.evaluate import evaluate
 from comparisons.plots import (
     CORRECT,
     FIGURES,
@@ -221,8 +222,16 @@ def test_map_plot_has_one_panel_per_mapping_estimator(run, tmp_path):
     three = {**traces, "other": fake_slam_trace(log, seed=5, angle=-1.0),
              "third": fake_slam_trace(log, seed=6, angle=2.0)}
     fig = plot_map(log, three)
-    assert [ax.get_title() for ax in fig.axes if ax.axison] == [
+    titles = [ax.get_title() for ax in fig.axes if ax.axison]
+    assert [t.splitlines()[0] for t in titles] == [
         "fastslam: final map", "other: final map", "third: final map"]
+    # the second line is the map's GOSPA as the metrics compute it (same alignment and cut-off)
+    mapping = [t for t in three.values() if len(t.final.landmarks)]  # not dead reckoning
+    for title, trace in zip(titles, mapping, strict=True):
+        m = evaluate(log, trace)
+        assert title.splitlines()[1] == (
+            f"GOSPA {m['map_gospa']:.4g} mm (localisation {m['map_gospa_localisation']:.4g}, "
+            f"missed {m['map_gospa_missed']}, false {m['map_gospa_false']})")
     save_figure(fig, tmp_path, "map")  # shared axes must still lay out and draw
 
 
@@ -276,7 +285,7 @@ def test_association_timeline_marks_outcomes_and_new_landmarks(run):
     assert ticks == ["none", *(str(i) for i in ids)]
     # The share in the title is the metric's association accuracy.
     score = association_scores(assoc, log.truth_ids, traces["fastslam"].final.landmark_ids)
-    assert f"correct {100.0 * score['association_accuracy']:.1f} %" in fig.axes[0].get_title()
+    assert f"association accuracy {score['association_accuracy']:.3f} " in fig.axes[0].get_title()
 
 
 def test_diversity_plot_only_from_traces_that_record_it(run):
@@ -309,3 +318,14 @@ def test_colours_are_fixed_per_name():
     b = estimator_colors(["fastslam", "gtsam", "other", "mine"])
     assert a["gtsam"] == b["gtsam"] and a["fastslam"] == b["fastslam"]
     assert len(set(b.values())) == 4
+
+
+def test_association_outcomes_count_a_merged_primary_estimate_as_wrong():
+    """Landmark 1's observations went into its primary estimate (10), but 10 mostly holds
+    landmark 2's: the metric counts them wrong, and so does the figure's outcome."""
+    truth = np.array([1, 1, 2, 2, 2])
+    assoc = np.array([10, 10, 10, 10, 10])
+    outcome = association_outcomes(assoc, truth)
+    np.testing.assert_array_equal(outcome, [WRONG, WRONG, CORRECT, CORRECT, CORRECT])
+    score = association_scores(assoc, truth, np.array([10]))
+    assert np.mean(outcome == CORRECT) == score["association_accuracy"] == 0.6

@@ -80,7 +80,7 @@ def test_report_has_the_table_the_figures_and_the_run(built, run):
     assert "ATE [mm]" in table and "custom_figure" in table  # extra scalar metrics are kept
     imgs = re.findall(r'<img src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
     figures = sorted(p.stem for p in (out / "figures").glob("*.png"))
-    assert len(imgs) == len(figures) == 6
+    assert len(imgs) == len(figures) == 7  # FIGURES, with the consistency figure
     assert sorted(p.stem for p in (out / "figures").glob("*.svg")) == figures
     for b64 in imgs:
         assert base64.b64decode(b64)[:8] == b"\x89PNG\r\n\x1a\n"
@@ -209,7 +209,7 @@ def test_report_for_a_log_without_ground_truth(tmp_path):
     path = write_report(tmp_path, log, {"x": trace}, {"estimators": {"x": {"ate_rmse": None}}},
                         {})
     page = path.read_text()
-    assert page.count("<img ") == 6
+    assert page.count("<img ") == 7
     assert "unaligned" in page or "no ground" in page
     build_report(tmp_path / "again", load_run_data(tmp_path))
 

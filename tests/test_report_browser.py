@@ -71,7 +71,7 @@ def test_table_and_figures_are_shown(page_and_log):
     row = table.locator("tbody tr", has_text="ATE online [mm]").locator("td")
     assert row.all_text_contents() == ["12.5", "13.5"]
     imgs = page.locator("#figures img")
-    assert imgs.count() == 6
+    assert imgs.count() == 7
     for i in range(imgs.count()):
         img = imgs.nth(i)
         img.scroll_into_view_if_needed()

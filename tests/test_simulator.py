@@ -218,18 +218,24 @@ def test_truth_ids_point_to_visible_landmarks_or_clutter(name: str) -> None:
 # ------------------------------------------------------------------------------- scenarios
 
 def test_shipped_scenarios() -> None:
-    assert {"arena", "dense", "clutter", "large"} <= set(scenario_names())
+    assert {"arena", "arena_hard", "dense", "clutter", "large"} <= set(scenario_names())
     arena = load_scenario("arena")
     assert arena.length_unit == "mm" and len(arena.landmarks) == 6 and arena.layout is None
     assert 250 <= arena.steps <= 350 and arena.min_likelihood is None
-    # the Lego model and geometry, with the real robot's noise level (see arena.toml)
+    # the Lego model and geometry, with the real robot's motion noise (see arena.toml)
     assert arena.motion == DifferentialDrive(155.0, 0.05, 0.1)
     assert arena.sensor.sigma_range == 200.0
-    assert arena.sensor.sigma_bearing == pytest.approx(math.radians(15.0))
+    assert arena.sensor.sigma_bearing == pytest.approx(math.radians(5.0))
     assert np.ptp(arena.landmarks, axis=0).max() <= 2000.0
-    clutter = load_scenario("clutter")  # the arena (base) with more clutter
-    assert clutter.clutter_rate > 5 * arena.clutter_rate
-    assert clutter.landmarks.tobytes() == arena.landmarks.tobytes()
+    # arena_hard: the same arena with the lecture filter's bearing noise
+    hard = load_scenario("arena_hard")
+    assert hard.sensor.sigma_range == 200.0
+    assert hard.sensor.sigma_bearing == pytest.approx(math.radians(15.0))
+    assert hard.landmarks.tobytes() == arena.landmarks.tobytes() and hard.motion == arena.motion
+    clutter = load_scenario("clutter")  # arena_hard (base) with more clutter
+    assert clutter.clutter_rate > 5 * hard.clutter_rate
+    assert clutter.landmarks.tobytes() == hard.landmarks.tobytes()
+    assert clutter.sensor.sigma_bearing == hard.sensor.sigma_bearing
     assert load_scenario("large").layout.count >= 1000
 
 

@@ -104,8 +104,9 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
                          "has_truth_associations": log.truth_ids is not None,
                          "has_truth_positions": log.truth_xy is not None, **info}
         name = params["estimator"]
+        # One run per trial: the sweep's seeds are its repetitions (scenario and estimator seed).
         result = compare(log, [name], cfg, int(params["seed"]), oracle=bool(params.get("oracle")),
-                         progress=False, particles=params.get("particles"))
+                         progress=False, seeds=1, particles=params.get("particles"))
         record["metrics"] = _finite(result.metrics[name])
         record["extras"] = extras_summary(result.traces[name].extras)
     except Exception as exc:  # a failing trial is a result, not the end of the sweep
@@ -116,11 +117,20 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
     return _finite(record)
 
 
+def _untimed(metrics: dict[str, Any]) -> dict[str, Any]:
+    """A metrics dict without the timing keys (and their intervals), also in its per-seed runs."""
+    out = {k: v for k, v in metrics.items()
+           if k not in TIMING_KEYS and k.removesuffix("_ci95") not in TIMING_KEYS}
+    if isinstance(out.get("per_seed"), list):
+        out["per_seed"] = [_untimed(r) for r in out["per_seed"]]
+    return out
+
+
 def comparable(record: dict[str, Any]) -> dict[str, Any]:
     """The part of a record that must not depend on where or how fast the trial ran."""
     metrics = record.get("metrics")
     if metrics is not None:
-        metrics = {k: v for k, v in metrics.items() if k not in TIMING_KEYS}
+        metrics = _untimed(metrics)
     return {"trial_id": record["trial_id"], "status": record["status"],
             "error": record.get("error"), "metrics": metrics, "extras": record.get("extras"),
             "log": record.get("log")}
