@@ -81,9 +81,9 @@ def _status(runs: Sequence[dict[str, Any]]) -> str:
 def aggregate_runs(runs: Sequence[dict[str, Any]], level: float = CI_LEVEL) -> dict[str, Any]:
     """One metrics dict from the metrics dicts of n >= 1 runs (see the module docstring).
 
-    A numeric key (int or float in any run; None where a run has it undefined) becomes the mean
-    of its defined values (None when no run defines it) and gets ``<key>_ci95``: [lo, hi] or None
-    for fewer than two defined values. ``status`` is "ok" when every run is, else says how many
+    A numeric key (int, float or None in every run; None where a run has it undefined) becomes
+    the mean of its defined values (None when no run defines it) and gets ``<key>_ci95``:
+    [lo, hi], or None for fewer than two defined values. ``status`` is "ok" when every run is, else says how many
     failed and the first failure. Other keys keep the first run's value. ``per_seed``: the runs'
     dicts, in run order.
     """
@@ -99,8 +99,7 @@ def aggregate_runs(runs: Sequence[dict[str, Any]], level: float = CI_LEVEL) -> d
         values = [r.get(key) for r in runs]
         if key == "status":
             out[key] = _status(runs)
-        elif any(_is_number(v) for v in values) and all(v is None or _is_number(v)
-                                                        for v in values):
+        elif all(v is None or _is_number(v) for v in values):
             s = mean_ci([float(v) for v in values if v is not None], level)
             out[key] = None if s.n == 0 else s.mean
             out[key + CI_SUFFIX] = None if s.interval is None else list(s.interval)

@@ -55,7 +55,13 @@ from .consistency import normalised_error_squared
 from .difficulty import true_centre_poses
 from .gospa import map_gospa
 from .mapping import match_map
-from .monte_carlo import NIS_DOF, ConsistencyTest, pose_error, single_run_consistency
+from .monte_carlo import (
+    NIS_DOF,
+    ConsistencyTest,
+    monte_carlo_consistency,
+    pose_error,
+    single_run_consistency,
+)
 from .trajectory import ate, rpe
 
 RPE_STEPS = 10
@@ -121,6 +127,45 @@ def nis_test(log: Log, trace: Trace) -> ConsistencyTest | None:
     if not scored.any():
         return None
     return single_run_consistency(sums, np.maximum(dof, 1), scored=scored)
+
+
+def monte_carlo_nees(logs: list[Log], traces: list[Trace], probability: float = 0.95
+                     ) -> ConsistencyTest:
+    """The Monte Carlo NEES test of R runs (metrics/monte_carlo.py): run r is ``traces[r]`` on
+    ``logs[r]`` (independent logs, e.g. scenario seeds, with the same number of steps T). Per
+    step the NEES averaged over the runs with a true pose, against the two-sided bounds of
+    chi2(3 R_k) / R_k."""
+    if len(logs) != len(traces) or not logs:
+        raise ValueError("give one trace per log, at least one")
+    T = logs[0].num_steps
+    if any(lg.num_steps != T for lg in logs):
+        raise ValueError("the Monte Carlo runs must have the same number of steps")
+    values = np.full((len(logs), T), np.nan)
+    scored = np.zeros((len(logs), T), dtype=bool)
+    for r, (lg, tr) in enumerate(zip(logs, traces, strict=True)):
+        if has_true_poses(lg):
+            values[r], scored[r] = nees_series(lg, tr.poses, tr.pose_covs)
+    return monte_carlo_consistency(values, 3, probability, scored)
+
+
+def monte_carlo_nis(logs: list[Log], traces: list[Trace], probability: float = 0.95
+                    ) -> ConsistencyTest:
+    """The Monte Carlo NIS test of R runs on independent logs of T steps each. The runs update
+    different numbers n_rk of landmarks per step, so the test is on the sum over the runs:
+    sum_r NIS_rk ~ chi2(sum_r 2 n_rk), the same test as the average against
+    chi2(d R) / R when every run has d degrees of freedom. ``statistic`` and the bounds are
+    those of the sum (divide by R for the average); ``runs`` is 1 where any run updated."""
+    if len(logs) != len(traces) or not logs:
+        raise ValueError("give one trace per log, at least one")
+    T = logs[0].num_steps
+    if any(lg.num_steps != T for lg in logs):
+        raise ValueError("the Monte Carlo runs must have the same number of steps")
+    total, dof = np.zeros(T), np.zeros(T, dtype=int)
+    for lg, tr in zip(logs, traces, strict=True):
+        sums, d = nis_series(lg, tr.nis)
+        total += sums
+        dof += d
+    return single_run_consistency(total, np.maximum(dof, 1), probability, scored=dof > 0)
 
 
 def evaluate(log: Log, trace: Trace, gate: float | None = None, *,
