@@ -239,3 +239,35 @@ def test_monte_carlo_needs_runs_of_one_length(short_log):
     longer = simulate_seeded(dataclasses.replace(load_scenario("arena"), steps=61), 3)
     with pytest.raises(ValueError, match="same number of steps"):
         monte_carlo_nees([short_log, longer], _dead_reckoning([short_log, longer]))
+
+
+def test_sweep_report_shows_the_monte_carlo_nees_over_its_seeds(tmp_path):
+    """The sweep's seeds of a simulated log are independent logs: its NEES figure is the Monte
+    Carlo test over them, the same as monte_carlo_nees on those logs."""
+    import io
+
+    from comparisons.sweep import load_sweep, read_results, run_sweep
+    from comparisons.sweep.analysis import nees_curves
+    from comparisons.sweep.report import build_sweep_report
+
+    (tmp_path / "short.toml").write_text('base = "arena"\nname = "short"\nsteps = 40\n')
+    (tmp_path / "sweep.toml").write_text(
+        '[sweep]\nname = "mc"\nseeds = 4\nestimators = ["deadreckoning", "ekf"]\n'
+        '[sweep.grid]\nclutter_rate = [0.0, 1.0]\n'
+        '[[sweep.logs]]\nscenario = "short.toml"\nlabel = "short"\n')
+    sweep = load_sweep(tmp_path / "sweep.toml")
+    run_sweep(sweep, tmp_path / "out", workers=1, stream=io.StringIO(), tty=False)
+    records = read_results(tmp_path / "out")
+    got = {c.line: c.test for c in nees_curves(records)}
+    assert set(got) == {"deadreckoning", "ekf"}
+    seeds = sorted({r["seed"] for r in records})
+    logs = [simulate_seeded(load_scenario(str(tmp_path / "short.toml")), s) for s in seeds]
+    traces = [compare(log, ["ekf"], seed=s, seeds=1, progress=False).traces["ekf"]
+              for log, s in zip(logs, seeds, strict=True)]
+    want = monte_carlo_nees(logs, traces)  # the easiest cell: no injected clutter
+    np.testing.assert_allclose(got["ekf"].statistic, want.statistic)
+    assert got["ekf"].share_inside == want.share_inside
+    assert int(got["ekf"].runs.max()) == 4
+    paths = build_sweep_report(tmp_path / "out")
+    page = paths["html"].read_text()
+    assert 'id="fig-short_nees"' in page and "chi2(3 R) / R" in page

@@ -83,9 +83,9 @@ def aggregate_runs(runs: Sequence[dict[str, Any]], level: float = CI_LEVEL) -> d
 
     A numeric key (int, float or None in every run; None where a run has it undefined) becomes
     the mean of its defined values (None when no run defines it) and gets ``<key>_ci95``:
-    [lo, hi], or None for fewer than two defined values. ``status`` is "ok" when every run is, else says how many
-    failed and the first failure. Other keys keep the first run's value. ``per_seed``: the runs'
-    dicts, in run order.
+    [lo, hi], or None for fewer than two defined values. ``status`` is "ok" when every run is,
+    else says how many failed and the first failure. Other keys keep the first run's value.
+    ``per_seed``: the runs' dicts, in run order.
     """
     if not runs:
         raise ValueError("aggregate_runs needs at least one run")

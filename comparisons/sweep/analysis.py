@@ -180,3 +180,46 @@ def findings(curve_list: list[Curve]) -> list[str]:
         if parts:
             out.append(f"{c.label}, {c.axis} {order[0]} → {order[-1]}: " + "; ".join(parts))
     return out
+
+
+@dataclass
+class NeesCurve:
+    """The Monte Carlo NEES test of one (log, line) over the sweep's seeds at the easiest grid
+    cell: the seeds of a simulated log are independent logs, so the per-step NEES averaged over
+    them is tested against chi2(3 R) / R (``comparisons.metrics.monte_carlo``)."""
+
+    label: str
+    line: str
+    test: Any  # comparisons.metrics.monte_carlo.ConsistencyTest
+
+
+def nees_curves(records: list[dict[str, Any]]) -> list[NeesCurve]:
+    """Per simulated log and line, the Monte Carlo NEES test over the seeds of the trials that
+    ran at the cell where every axis takes its easiest value (the runs must have one length; a
+    log read from files is left out: its seeds share the log's noise)."""
+    import numpy as np
+
+    from comparisons.metrics.monte_carlo import monte_carlo_consistency
+
+    out: list[NeesCurve] = []
+    by_label: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for r in records:
+        by_label[r["label"]].append(r)
+    for label, recs in by_label.items():
+        values: dict[str, set] = defaultdict(set)
+        for r in recs:
+            for k, v in (r.get("grid") or {}).items():
+                values[k].add(v)
+        cell = {k: easiest(k, sorted(v)) for k, v in values.items()}
+        chosen = [r for r in recs if r.get("status") == "ok" and r.get("series")
+                  and (r.get("log") or {}).get("scenario_seed") is not None
+                  and all((r.get("grid") or {}).get(k) == v for k, v in cell.items())]
+        for line in line_order([r["line"] for r in chosen]):
+            runs = [r["series"] for r in chosen if r["line"] == line]
+            lengths = {len(s["nees"]) for s in runs}
+            if len(lengths) != 1:
+                continue
+            nees = np.array([[np.nan if v is None else v for v in s["nees"]] for s in runs])
+            scored = np.array([s["nees_scored"] for s in runs], dtype=bool)
+            out.append(NeesCurve(label, line, monte_carlo_consistency(nees, 3, scored=scored)))
+    return out

@@ -6,6 +6,8 @@
   diverged runs; one line per estimator (FastSLAM per particle count), the mean over seeds with
   its 95 % t-interval as a band.
 * ``diverged``: the share of diverged runs per log and estimator line, over all cells.
+* ``<label>_nees``: for one simulated log, the pose NEES averaged over the seeds at the easiest
+  cell, per step and line, with the two-sided 95 % bounds of chi2(3 R) / R.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from matplotlib.figure import Figure
 
 from comparisons.plots import estimator_colors, save_figure
 
-from .analysis import AXIS_NAMES, CURVE_METRICS, Curve, Overview
+from .analysis import AXIS_NAMES, CURVE_METRICS, Curve, NeesCurve, Overview
 
 
 def line_colors(lines: list[str]) -> dict[str, str]:
@@ -116,11 +118,46 @@ def diverged_figure(rows: list[Overview]) -> Figure | None:
     return fig
 
 
+def nees_figure(label: str, nees: list[NeesCurve]) -> Figure:
+    """The Monte Carlo NEES over time of one log's lines (log scale) and the chi2(3 R) / R
+    bounds; the legend gives each line's share of steps inside and its R."""
+    fig = Figure(figsize=(10.0, 4.6), layout="constrained")
+    ax = fig.add_subplot()
+    colors = line_colors([c.line for c in nees])
+    for c in nees:
+        t = c.test
+        steps = np.arange(len(t.statistic))
+        R = int(t.runs.max())
+        ax.plot(steps, t.statistic, color=colors[c.line], lw=1.0,
+                label=f"{c.line} (R = {R}: {100 * t.share_inside:.0f} % of steps inside)")
+        ax.plot(steps, t.upper, color=colors[c.line], lw=0.6, ls=":")
+        ax.plot(steps, t.lower, color=colors[c.line], lw=0.6, ls=":")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("pose NEES averaged over the seeds")
+    ax.grid(True, alpha=0.3)
+    ax.set_title(f"{label}: Monte Carlo NEES at the easiest cell (dotted: 95 % bounds of "
+                 "chi2(3 R) / R)", fontsize=11)
+    ax.legend(fontsize=8, loc="upper left")
+    return fig
+
+
 def write_figures(curves: list[Curve], rows: list[Overview], out_dir: str | Path,
-                  units: dict[str, str] | None = None) -> list[tuple[str, Path, str]]:
+                  units: dict[str, str] | None = None, nees: list[NeesCurve] | None = None
+                  ) -> list[tuple[str, Path, str]]:
     """Write every figure (PNG + SVG) into ``out_dir``; returns (stem, png path, caption)."""
     units = units or {}
     written = []
+    by_label: dict[str, list[NeesCurve]] = {}
+    for c in nees or []:
+        by_label.setdefault(c.label, []).append(c)
+    for label, group in by_label.items():
+        stem = safe_stem(f"{label}_nees")
+        png, _ = save_figure(nees_figure(label, group), out_dir, stem)
+        written.append((stem, png, f"{label}: pose NEES per step averaged over the seeds "
+                        "(independent simulated logs) at the easiest cell, with the two-sided "
+                        "95 % bounds of chi2(3 R) / R; a consistent filter stays inside at about "
+                        "95 % of the steps."))
     for c in curves:
         stem = safe_stem(f"{c.label}_{c.axis}")
         fig = curve_figure(c, units.get(c.label))

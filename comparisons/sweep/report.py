@@ -12,7 +12,16 @@ from typing import Any
 
 from comparisons.results import atomic_write_text
 
-from .analysis import AXIS_NAMES, CURVE_METRICS, Curve, Overview, curves, findings, overview
+from .analysis import (
+    AXIS_NAMES,
+    CURVE_METRICS,
+    Curve,
+    Overview,
+    curves,
+    findings,
+    nees_curves,
+    overview,
+)
 from .plots import write_figures
 from .store import RESULTS, is_sweep_folder, read_results
 
@@ -128,7 +137,7 @@ def build_sweep_report(folder: str | Path) -> dict[str, Path]:
     units = _units(records)
     curve_list = curves(records)
     rows = overview(records)
-    figs = write_figures(curve_list, rows, folder / FIGURES_DIR, units)
+    figs = write_figures(curve_list, rows, folder / FIGURES_DIR, units, nees_curves(records))
     found = findings(curve_list)
     failed = _failed(records)
     n_ok = sum(r.get("status") == "ok" for r in records)

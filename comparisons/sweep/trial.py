@@ -84,6 +84,19 @@ def extras_summary(extras: dict[str, np.ndarray]) -> dict[str, float | None]:
     return out
 
 
+def consistency_series(log: Any, trace: Any) -> dict[str, Any] | None:
+    """The trial's per-step pose NEES (null where the covariance is not positive definite) and
+    which steps have a true pose, for the sweep's Monte Carlo NEES test over its seeds; None
+    for a log without true poses."""
+    from comparisons.metrics.evaluate import has_true_poses, nees_series
+
+    if not has_true_poses(log):
+        return None
+    nees, scored = nees_series(log, trace.poses, trace.pose_covs)
+    return {"nees": [float(v) if math.isfinite(v) else None for v in nees],
+            "nees_scored": [bool(b) for b in scored]}
+
+
 def run_trial(job: dict[str, Any]) -> dict[str, Any]:
     """Run one trial (a :func:`job_of` dict); the results.jsonl record. Never raises."""
     t0 = time.perf_counter()
@@ -92,7 +105,7 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
         "trial_id": job["trial_id"], "status": "ok", "error": None, "label": job["label"],
         "line": job["line"], "estimator": params["estimator"], "particles": params.get("particles"),
         "seed": params["seed"], "grid": params["grid"], "diverged_ate": job["diverged_ate"],
-        "params": params, "log": None, "metrics": None, "extras": None,
+        "params": params, "log": None, "metrics": None, "extras": None, "series": None,
     }
     try:
         cfg = parse_config(params.get("config", {}), "<sweep>")
@@ -109,6 +122,7 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
                          progress=False, seeds=1, particles=params.get("particles"))
         record["metrics"] = _finite(result.metrics[name])
         record["extras"] = extras_summary(result.traces[name].extras)
+        record["series"] = consistency_series(log, result.traces[name])
     except Exception as exc:  # a failing trial is a result, not the end of the sweep
         record["status"] = "failed"
         record["error"] = f"{type(exc).__name__}: {exc}"
