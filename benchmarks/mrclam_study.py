@@ -279,8 +279,9 @@ def run_one(exp: Experiment, seed: int) -> dict[str, Any]:
 
 def strict_accuracy(assoc: np.ndarray, truth: np.ndarray) -> float | None:
     """Share of the landmark observations associated with their true landmark's primary
-    estimate *and* that estimate labelled with that true landmark. ``association_accuracy``
-    omits the second condition, so the minority of two merged true landmarks counts as right."""
+    estimate *and* that estimate labelled with that true landmark: the rule of
+    ``association_accuracy`` restricted to landmark observations (the metric also scores
+    clutter; on MRCLAM, which has none, the two are equal)."""
     assoc, truth = np.asarray(assoc, dtype=int), np.asarray(truth, dtype=int)
     known = truth >= 0
     if not known.any() or not (assoc >= 0).any():
@@ -363,7 +364,7 @@ def main(argv: list[str] | None = None) -> int:
     table.write_text(f"# MRCLAM study ({args.log.name})\n\nMap gate {MAP_GATE} m, except the "
                      "'log defaults' rows (the CLI's default, 1.5 x the log's sigma_range) and "
                      "configuration files (their own [metrics] map_gate).\n"
-                     "strict acc: association_accuracy that also counts merges as wrong.\n"
+                     "strict acc: association_accuracy over the landmark observations only.\n"
                      f"{text}")
     print(text)
     print(f"wrote {table} and {raw}", file=sys.stderr)
