@@ -1,10 +1,12 @@
 """Filter consistency: NEES of the pose and NIS of the measurement updates.
 
 NEES_k = e_k^T P_k^-1 e_k with e_k = (x, y, theta) estimated minus true robot-centre pose (heading
-wrapped), unaligned: the estimator started in the ground truth's frame. Steps whose covariance is
-not positive definite (e.g. all particles identical) are left out. NIS is the estimators' own
-normalised innovation squared per update. For a consistent estimator the mean NEES over K steps
-lies in chi2.ppf([0.025, 0.975], 3 K) / K (and NIS likewise with 2 degrees of freedom).
+wrapped), unaligned: the estimator started in the ground truth's frame; NaN where the covariance
+is not positive definite (e.g. all particles identical). NIS is the normalised innovation squared
+of an update. The tests on these values are in :mod:`.monte_carlo`: per step, one run against
+chi2(d), R independent runs' average against chi2(d R) / R. A filter's errors are correlated
+from step to step, so the mean over the K steps of one run is not tested against
+chi2(d K) / K; :func:`chi2_mean_bounds` is for a mean of independent values (e.g. of runs).
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ def normalised_error_squared(errors: np.ndarray, covs: np.ndarray) -> np.ndarray
 
 
 def chi2_mean_bounds(dof: int, count: int, probability: float = 0.95) -> tuple[float, float]:
-    """Two-sided bounds of the mean of ``count`` chi-square(dof) values."""
+    """Two-sided bounds of the mean of ``count`` independent chi-square(dof) values."""
     if count == 0:
         return (float("nan"), float("nan"))
     lo, hi = chi2.ppf([(1 - probability) / 2, (1 + probability) / 2], dof * count) / count
