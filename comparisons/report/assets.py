@@ -23,7 +23,7 @@ table.metrics td.num { min-width: 6.5rem; }
 table.metrics { font-size: 0.84rem; }
 table.kv th { width: 13rem; }
 .difficulty { display: flex; gap: 2rem; flex-wrap: wrap; align-items: flex-start; }
-.difficulty table.kv th { width: 26rem; }
+.difficulty table.kv th { width: auto; max-width: 24rem; }
 caption { text-align: left; font-weight: 600; padding: 0.2rem 0; }
 pre { background: var(--alt); padding: 0.6rem; overflow-x: auto; font-size: 0.8rem;
       max-height: 28rem; }

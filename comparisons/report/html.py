@@ -356,6 +356,9 @@ aria-label="step"><span id="step-label"></span></div>
 
 <section id="figures">
 <h2>Figures</h2>
+<p class="muted">The figures and the step-through view show each estimator's first run
+(estimator seed {_esc(context.config.get("seed"))}); the table's figures of an estimator with
+several runs are means over them.</p>
 {"".join(figure_html)}
 </section>
 </body>
