@@ -133,6 +133,13 @@ def nees_figure(label: str, nees: list[NeesCurve]) -> Figure:
         ax.plot(steps, t.upper, color=colors[c.line], lw=0.6, ls=":")
         ax.plot(steps, t.lower, color=colors[c.line], lw=0.6, ls=":")
     ax.set_yscale("log")
+    # Degenerate particle sets reach 1e10 and more: keep the bounds readable, clip above.
+    highest = max((float(np.nanmax(c.test.statistic, initial=1.0)) for c in nees), default=1.0)
+    bound = max((float(np.nanmax(c.test.upper, initial=1.0)) for c in nees), default=1.0)
+    if highest > 1e3 * bound:
+        ax.set_ylim(top=1e3 * bound)
+        ax.text(0.99, 0.98, "values above the axis clipped", transform=ax.transAxes,
+                ha="right", va="top", fontsize=8, color="#555555")
     ax.set_xlabel("step")
     ax.set_ylabel("pose NEES averaged over the seeds")
     ax.grid(True, alpha=0.3)
