@@ -113,7 +113,7 @@ class Experiment:
 
 def assoc_variants() -> dict[str, dict[str, Any]]:
     """Association rule variants: the likelihood threshold as the density on the p contour of Q
-    (SlamParams' rule, p = 0.99 by default) and the chi-square gate of probability p."""
+    (EstimatorParams' rule, p = 0.99 by default) and the chi-square gate of probability p."""
     return {"lik.99": {"association": "likelihood"},
             "mah.99": {"association": "mahalanobis", "gate_probability": 0.99},
             "mah.999": {"association": "mahalanobis", "gate_probability": 0.999}}

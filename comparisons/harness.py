@@ -36,8 +36,9 @@ from .errors import ConfigError
 from .logs.log import Log
 from .metrics.aggregate import PER_SEED, aggregate_runs
 from .metrics.evaluate import evaluate
+from .resources import check_memory
 from .runner import run_estimator
-from .trace import Trace
+from .trace import Trace, failure_status
 
 DEFAULT_ESTIMATORS = ("deadreckoning", "fastslam", "ekf", "gtsam")
 DEFAULT_SCENARIO = "arena"
@@ -165,6 +166,12 @@ class Comparison:
     runs: dict[str, list[Trace]] = field(default_factory=dict)
     seeds: dict[str, list[int]] = field(default_factory=dict)
 
+    @property
+    def failures(self) -> dict[str, str]:
+        """The estimators that failed, with their status line."""
+        return {n: m["status"] for n, m in self.metrics.items()
+                if str(m.get("status", "")).startswith("failed")}
+
     def table(self) -> Any:
         """The metrics as a pandas DataFrame, one row per estimator (index: its name)."""
         import pandas as pd
@@ -206,6 +213,7 @@ def compare(log: Log | str | Path | LogSpec, estimators: list[str] | None = None
     if progress is None:
         progress = sys.stderr.isatty()
     built = {name: build_params(log, cfg, name, **params) for name in names}
+    check_memory(log, built)
     plan = {name: estimator_seeds(name, seed, seeds) for name in names}
     gate = cfg.metrics.get("map_gate")
     traces: dict[str, Trace] = {}
@@ -230,13 +238,27 @@ def compare(log: Log | str | Path | LogSpec, estimators: list[str] | None = None
                 if bar is not None:
                     bar.close()
             runs[name].append(trace)
-            per_seed.append(evaluate(log, trace, gate=gate,
-                                     nis_includes_pose=nis_includes_pose(name)))
+            per_seed.append(score(log, trace, gate, nis_includes_pose=nis_includes_pose(name)))
         traces[name] = runs[name][0]
         metrics[name] = aggregate_runs(per_seed)
         metrics[name][PER_SEED] = [{"seed": s, **m}
                                    for s, m in zip(plan[name], per_seed, strict=True)]
     return Comparison(log, built, traces, metrics, cfg, seed, runs, plan)
+
+
+def score(log: Log, trace: Trace, gate: float | None = None, *,
+          nis_includes_pose: bool = True) -> dict[str, Any]:
+    """The metrics of one trace; a failed estimator gets its status and timings only, and a
+    metric that cannot be computed marks the run failed instead of ending the comparison.
+    nis_includes_pose: see :func:`comparisons.metrics.evaluate.evaluate`."""
+    timings = {"runtime_s": trace.runtime_s, "ms_per_step": trace.ms_per_step,
+               "finish_s": trace.finish_seconds}
+    if trace.failed:
+        return {"status": trace.final.status, **timings}
+    try:
+        return evaluate(log, trace, gate=gate, nis_includes_pose=nis_includes_pose)
+    except Exception as exc:  # a metric's bug must not cost the other estimators' results
+        return {"status": failure_status("in the metrics", exc), **timings}
 
 
 def _as_config(config: RunConfig | str | Path | dict | None) -> RunConfig:

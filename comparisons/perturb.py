@@ -18,13 +18,14 @@ three mechanisms are applied in this order, with all randomness from ``rng``:
    random places among the step's observations. Where the log has ground-truth associations
    they are marked CLUTTER; a log without them (Lego) stays without.
 
-What was done is recorded in ``log.info["perturbations"]`` (a list, one entry per call).
+What was done is recorded in ``log.info["perturbations"]`` (a list, one entry per call). The
+settings' allowed values are :class:`PerturbSettings`, shared by the run configuration and sweeps.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 from pydantic import BaseModel, Field
@@ -36,30 +37,28 @@ from estimators.fields import STRICT, NonNegative, Number, Probability
 from estimators.models import wrap_angle
 
 SOURCE = "perturbation"
-# Bounds that keep a perturbed log within memory and floating point: 10^4 false detections per
-# step already make a 300-step log of 3 million observations; a noise factor of 10^6 turns any
-# sensor into noise.
-MAX_CLUTTER_RATE = 1e4
-MAX_NOISE_SCALE = 1e6
+# Above 1e4 false detections per step a run measures the association's cost, not its robustness;
+# above a noise factor of 1e6 the measurements carry no information.
+CLUTTER_RATE_MAX = 1e4
+NOISE_SCALE_MAX = 1e6
 
 
 class PerturbSettings(BaseModel):
-    """The perturbation of a log (module docstring), as ``[perturb]`` in a run configuration, a
-    sweep grid's axes and the ``run`` command's options. One rule for each value everywhere."""
+    """The three perturbations (module docstring), as ``[perturb]`` of a run configuration and
+    the perturbation keys of a sweep grid give them.
+
+    clutter_rate: mean false detections per step, in [0, 1e4].
+    detection_probability: chance that each observation is kept, in [0, 1].
+    noise_scale: factor k on the measurement noise, in [1, 1e6] (noise can only be added).
+    """
 
     model_config = STRICT
-    clutter_rate: NonNegative = Field(default=0.0, le=MAX_CLUTTER_RATE,
-                                      description="false detections per step (Poisson mean)")
-    detection_probability: Probability = Field(default=1.0,
-                                               description="chance each detection is kept")
-    noise_scale: Number = Field(default=1.0, ge=1.0, le=MAX_NOISE_SCALE,
-                                description="factor on the measurement noise (>= 1)")
+    clutter_rate: Annotated[NonNegative, Field(le=CLUTTER_RATE_MAX)] = 0.0
+    detection_probability: Probability = 1.0
+    noise_scale: Annotated[Number, Field(ge=1.0, le=NOISE_SCALE_MAX)] = 1.0
 
 
-def _check(clutter_rate: float, detection_probability: float, noise_scale: float) -> None:
-    check(PerturbSettings, {"clutter_rate": clutter_rate,
-                            "detection_probability": detection_probability,
-                            "noise_scale": noise_scale}, SOURCE)
+PERTURB_KEYS = tuple(PerturbSettings.model_fields)
 
 
 def clutter_range_limits(log: Log, range_limits: tuple[float, float] | None = None
@@ -85,7 +84,11 @@ def perturb(log: Log, rng: np.random.Generator, clutter_rate: float = 0.0,
             detection_probability: float = 1.0, noise_scale: float = 1.0, *,
             range_limits: tuple[float, float] | None = None) -> Log:
     """A copy of ``log`` with scaled noise, dropped detections and added clutter (module doc)."""
-    _check(clutter_rate, detection_probability, noise_scale)
+    settings = check(PerturbSettings, {"clutter_rate": clutter_rate,
+                                       "detection_probability": detection_probability,
+                                       "noise_scale": noise_scale}, SOURCE)
+    clutter_rate, detection_probability = settings.clutter_rate, settings.detection_probability
+    noise_scale = settings.noise_scale
     if clutter_rate == 0 and detection_probability == 1 and noise_scale == 1:
         return log
     T = log.num_steps

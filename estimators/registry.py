@@ -18,6 +18,7 @@ from .params import (
     DeadReckoningParams,
     EKFParams,
     EstimatorParams,
+    FastSLAM2Params,
     FastSLAMParams,
     GtsamParams,
 )
@@ -30,8 +31,9 @@ class Entry:
     stochastic: the estimator draws random numbers (its results depend on the generator it is
         given), so a comparison runs it with several seeds; a deterministic one runs once.
     nis_includes_pose: the NIS its ``correct`` returns has the pose uncertainty in the innovation
-        covariance (S = H P H^T + Q over pose and landmark). FastSLAM's is the best particle's,
-        conditional on that particle's pose (S = H_m Sigma_m H_m^T + Q): another quantity.
+        covariance (S = H P H^T + Q over pose and landmark). FastSLAM's (1.0 and 2.0) is the best
+        particle's, conditional on that particle's pose (S = H_m Sigma_m H_m^T + Q): another
+        quantity.
     """
 
     path: str
@@ -41,18 +43,22 @@ class Entry:
     nis_includes_pose: bool = True
 
 
-# In comparison order: the floor first, then the particle filter, the filter, the smoother.
+# In comparison order: the floor first, then the particle filters, the filter, the smoother.
 REGISTRY: dict[str, Entry] = {
     "deadreckoning": Entry("estimators.deadreckoning:DeadReckoning", DeadReckoningParams,
                            "odometry only, the floor"),
     "fastslam": Entry("fastslam.estimator:FastSLAM", FastSLAMParams,
                       "FastSLAM 1.0, per-particle association", stochastic=True,
                       nis_includes_pose=False),
+    "fastslam2": Entry("fastslam.fastslam2:FastSLAM2", FastSLAM2Params,
+                       "FastSLAM 2.0, the proposal uses the measurement", stochastic=True,
+                       nis_includes_pose=False),
     "ekf": Entry("estimators.ekf_slam:EKFSLAM", EKFParams, "EKF-SLAM on filterpy"),
     "gtsam": Entry("estimators.gtsam_smoother:GtsamSmoother", GtsamParams,
                    "GTSAM smoother: iSAM2 online, batch at the end"),
 }
-ESTIMATORS: tuple[str, ...] = tuple(REGISTRY)
+# The names, in comparison order (the registry itself: ``name in ESTIMATORS`` and iteration).
+ESTIMATORS = REGISTRY
 
 
 def _entry(name: str) -> Entry:

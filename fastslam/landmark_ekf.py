@@ -48,7 +48,7 @@ def correspondence_likelihood(z: np.ndarray, pose: np.ndarray, landmark: np.ndar
                               ) -> np.ndarray:
     """w = 1 / (2 pi sqrt(det Ql)) exp(-dz^T Ql^-1 dz / 2) with dz = z - h (bearing wrapped), (...).
 
-    A density in 1 / (length unit * rad); compare it with ``SlamParams.min_likelihood``.
+    A density in 1 / (length unit * rad); compare it with ``EstimatorParams.min_likelihood``.
     """
     return np.exp(correspondence_log_likelihood(z, pose, landmark, landmark_cov, Q,
                                                 sensor_offset))

@@ -90,9 +90,9 @@ BAD_VALUES = [
     ("[params]\ngate_probability = 1\n", "params.gate_probability", "< 1"),
     ("[estimators.gtsam]\nrobust_kernel = -1\n", "estimators.gtsam.robust_kernel", "> 0"),
     ("[estimators.fastslam]\nparticles = 0\n", "estimators.fastslam.particles", ">= 1"),
-    ("[estimators.fastslam]\nparticles = true\n", "estimators.fastslam.particles", "boolean"),
+    ("[estimators.fastslam]\nparticles = true\n", "estimators.fastslam.particles", "got True"),
     ("[perturb]\ndetection_probability = 1.5\n", "perturb.detection_probability", "<= 1"),
-    ("[perturb]\nnoise_scale = 1e200\n", "perturb.noise_scale", "<= 1000000"),
+    ("[perturb]\nnoise_scale = 1e200\n", "perturb.noise_scale", "<= 1e+06"),
 ]
 
 

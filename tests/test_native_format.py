@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+import tomllib
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+import tomli_w
 
 from comparisons.errors import ConfigError, LogFormatError
 from comparisons.logs.log import CLUTTER, UNKNOWN, Log
@@ -182,13 +184,17 @@ def test_extra_field(folder: Path, file: str) -> None:
     ("steps.txt", 3, "inf", "finite"),
     ("steps.txt", 0, "1.5", "not an integer"),
     ("observations.txt", 1, "nan", "finite"),
-    ("observations.txt", 1, "-1.0", "range must be >= 0"),
+    ("observations.txt", 1, "-1.0", r"range must be in \[0, "),
     ("observations.txt", 2, "-inf", "finite"),
     ("observations.txt", 3, "x", "not an integer"),
     ("truth.txt", 1, "inf", "finite or nan"),
     ("truth.txt", 2, "1,5", "not a number"),
     ("landmarks.txt", 1, "nan", "finite"),
     ("landmarks.txt", 0, "2e0", "not an integer"),
+    ("observations.txt", 1, "2e9", r"range must be in \[0, 1e\+09\]"),
+    ("steps.txt", 2, "-1e10", r"\|value\| must be <= 1e\+09"),
+    ("truth.txt", 2, "1e300", r"\|value\| must be <= 1e\+09"),
+    ("landmarks.txt", 2, "-2e9", r"\|value\| must be <= 1e\+09"),
 ])
 def test_bad_value(folder: Path, file: str, column: int, token: str, match: str) -> None:
     path = folder / file
@@ -309,7 +315,7 @@ def test_manifest_missing_key(folder: Path) -> None:
     m = folder / "manifest.toml"
     m.write_text("\n".join(line for line in m.read_text().splitlines()
                            if not line.startswith("sigma_bearing")) + "\n")
-    with pytest.raises(ConfigError, match=r"sensor\.sigma_bearing: missing key"):
+    with pytest.raises(ConfigError, match=r"sensor\.sigma_bearing: required key is missing"):
         read_native(folder)
 
 
@@ -341,11 +347,16 @@ def test_read_log_detects_the_native_format(folder: Path) -> None:
     ("cov = ", "[[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]]", "start.cov"),
 ])
 def test_bad_manifest_number(folder: Path, prefix: str, value: str, key: str) -> None:
+    # the manifest is edited as data (tomli-w writes arrays over several lines)
     m = folder / "manifest.toml"
-    lines = m.read_text().splitlines()
-    idx = next(i for i, line in enumerate(lines) if line.startswith(prefix))
-    lines[idx] = prefix + value
-    m.write_text("\n".join(lines) + "\n")
+    data = tomllib.loads(m.read_text())
+    *tables, name = key.split(".")
+    table = data
+    for t in tables:
+        table = table[t]
+    assert prefix == f"{name} = " and name in table
+    table[name] = tomllib.loads(f"v = {value}")["v"]
+    m.write_text(tomli_w.dumps(data))
     with pytest.raises(ConfigError) as info:
         read_native(folder)
     assert info.value.key == key

@@ -69,8 +69,8 @@ def test_simulate_command_is_byte_identical_and_seed_matters(tmp_path: Path) -> 
         assert run_cli(tmp_path, "--scenario", "arena", "--seed", seed,
                        "--out", str(tmp_path / name)) == 0
     files = sorted(p.name for p in (tmp_path / "A").iterdir())
-    assert files == ["landmarks.txt", "manifest.toml", "observations.txt", "steps.txt",
-                     "truth.txt"]
+    assert files == [".slam-compare-run", "landmarks.txt", "manifest.toml", "observations.txt",
+                     "steps.txt", "truth.txt"]
     for f in files:
         assert (tmp_path / "A" / f).read_bytes() == (tmp_path / "B" / f).read_bytes(), f
     differ = [f for f in files
@@ -288,8 +288,8 @@ def test_edited_copy_of_a_scenario(tmp_path: Path) -> None:
     ({"path": {"waypoints": [[1, 2], [3]]}}, "path.waypoints", "same length|pairs"),
     ({"robot": {"start": [1.0, 2.0, 3.0]}}, "robot.start", "2 numbers"),
     ({"top": {"steps": 0}}, "steps", ">= 1"),
-    ({"sensor": {"sigma_range": -1.0}}, "sensor.sigma_range", "> 0"),
-    ({"sensor": {"detection_probability": 1.5}}, "sensor.detection_probability", r"\(0, 1\]"),
+    ({"sensor": {"sigma_range": -1.0}}, "sensor.sigma_range", ">= 1e-09"),
+    ({"sensor": {"detection_probability": 1.5}}, "sensor.detection_probability", "<= 1"),
     ({"sensor": {"clutter_rate": -0.1}}, "sensor.clutter_rate", ">= 0"),
     ({"sensor": {"max_range": math.inf}}, "sensor.max_range", "finite"),
     ({"sensor": {"fov_min_deg": 90.0, "fov_max_deg": 10.0}}, "sensor.fov_min_deg", "fov"),

@@ -68,7 +68,7 @@ def test_aggregate_of_one_run_has_no_interval_and_the_same_keys():
 
 def test_aggregate_reports_failed_runs():
     out = aggregate_runs([{"status": "ok", "ate": 1.0}, {"status": "failed at step 3: x"}])
-    assert out["status"] == "1 of 2 runs failed: failed at step 3: x"
+    assert out["status"] == "failed in 1 of 2 runs: failed at step 3: x"
     with pytest.raises(ValueError):
         aggregate_runs([])
 
@@ -86,7 +86,7 @@ def test_the_stochastic_flag_says_whether_the_generator_matters(short_log):
         same = np.array_equal(a.poses, b.poses) and np.array_equal(a.final.trajectory,
                                                                    b.final.trajectory)
         assert same != is_stochastic(name), name
-    assert [n for n in ESTIMATORS if REGISTRY[n].stochastic] == ["fastslam"]
+    assert REGISTRY["fastslam"].stochastic and not REGISTRY["ekf"].stochastic
 
 
 def test_compare_repeats_stochastic_estimators_over_seeds(short_log):

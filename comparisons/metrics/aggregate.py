@@ -75,7 +75,7 @@ def _status(runs: Sequence[dict[str, Any]]) -> str:
         return "ok"
     if len(runs) == 1:
         return str(bad[0])
-    return f"{len(bad)} of {len(runs)} runs failed: {bad[0]}"
+    return f"failed in {len(bad)} of {len(runs)} runs: {bad[0]}"
 
 
 def aggregate_runs(runs: Sequence[dict[str, Any]], level: float = CI_LEVEL) -> dict[str, Any]:
@@ -84,7 +84,7 @@ def aggregate_runs(runs: Sequence[dict[str, Any]], level: float = CI_LEVEL) -> d
     A numeric key (int, float or None in every run; None where a run has it undefined) becomes
     the mean of its defined values (None when no run defines it) and gets ``<key>_ci95``:
     [lo, hi], or None for fewer than two defined values. ``status`` is "ok" when every run is,
-    else says how many failed and the first failure. Other keys keep the first run's value.
+    else "failed in k of n runs: " and the first failure. Other keys keep the first run's value.
     ``per_seed``: the runs' dicts, in run order.
     """
     if not runs:

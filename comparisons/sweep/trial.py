@@ -16,8 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from comparisons.config import PERTURB_KEYS, RunConfig, parse_config
+from comparisons.config import RunConfig, parse_config
 from comparisons.harness import LogSpec, build_log, compare
+from comparisons.perturb import PERTURB_KEYS
 
 # Metrics that measure the machine, not the estimate: they differ between runs of one trial.
 TIMING_KEYS = ("runtime_s", "ms_per_step", "finish_s")
@@ -121,6 +122,9 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
         result = compare(log, [name], cfg, int(params["seed"]), oracle=bool(params.get("oracle")),
                          progress=False, seeds=1, particles=params.get("particles"))
         record["metrics"] = _finite(result.metrics[name])
+        if name in result.failures:
+            record["status"] = "failed"
+            record["error"] = result.failures[name]
         record["extras"] = extras_summary(result.traces[name].extras)
         record["series"] = consistency_series(log, result.traces[name])
     except Exception as exc:  # a failing trial is a result, not the end of the sweep
