@@ -49,7 +49,11 @@ def test_failing_estimators_are_recorded_and_the_others_go_on(broken):
         "diverging": "failed: at step 3: FloatingPointError: non-finite pose estimate"}
     ok = result.metrics["deadreckoning"]
     assert ok["status"] == "ok" and ok["ate_rmse"] > 0
-    assert set(result.metrics["exploding"]) == {"status", "runtime_s", "ms_per_step", "finish_s"}
+    failed = result.metrics["exploding"]
+    # the metrics of the one run, with the aggregation's interval keys and its per-seed record
+    assert {k for k in failed if not k.endswith("_ci95") and k != "per_seed"} == {
+        "status", "runtime_s", "ms_per_step", "finish_s"}
+    assert len(failed["per_seed"]) == 1
 
 
 def test_cli_records_a_failed_smoother_and_exits_0(tmp_path, capsys):

@@ -5,7 +5,8 @@ metric against that axis holds the other axes at their easiest value (least clut
 noise, detection probability and landmark spacing highest, see EASIEST), so a one-axis-at-a-time
 study reads directly and a full product still gives clean one-factor curves. Each point is the
 mean over the seeds of the trials that ran (status "ok") and have the metric defined, with the
-95 % confidence interval of the mean: mean +- t(0.975, n - 1) s / sqrt(n) (no band for n = 1).
+95 % confidence interval of the mean: mean +- t(0.975, n - 1) s / sqrt(n) (no band for n = 1;
+``comparisons.metrics.aggregate.mean_ci``, the same as a run's repeated seeds).
 
 A run counts as diverged when its ATE exceeds the log's ``diverged_ate`` threshold or is not
 finite although the log has ground truth positions.
@@ -13,14 +14,11 @@ finite although the log has ground truth positions.
 
 from __future__ import annotations
 
-import math
 from collections import defaultdict
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-from scipy import stats
-
+from comparisons.metrics.aggregate import Stat, mean_ci
 from estimators import ESTIMATORS
 
 # Which end of an axis is easy: "min" (the smallest value) or "max".
@@ -40,33 +38,6 @@ AXIS_NAMES = {"clutter_rate": "clutter rate (false detections per step)",
               "detection_probability": "detection probability",
               "landmark_spacing": "landmark spacing (minimum)",
               "landmark_count": "landmark count"}
-
-
-@dataclass(frozen=True)
-class Stat:
-    """Mean of n values with the half-width of its 95 % t-interval (NaN for n < 2)."""
-
-    mean: float
-    half_width: float
-    n: int
-
-    def text(self, digits: int = 3) -> str:
-        if self.n == 0:
-            return "–"
-        if not math.isfinite(self.half_width):
-            return f"{self.mean:.{digits}g}"
-        return f"{self.mean:.{digits}g} ± {self.half_width:.2g}"
-
-
-def mean_ci(values: list[float], level: float = 0.95) -> Stat:
-    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
-    n = len(v)
-    if n == 0:
-        return Stat(math.nan, math.nan, 0)
-    if n == 1:
-        return Stat(float(v[0]), math.nan, 1)
-    sem = float(v.std(ddof=1)) / math.sqrt(n)
-    return Stat(float(v.mean()), float(stats.t.ppf(0.5 + level / 2, n - 1)) * sem, n)
 
 
 def metric_value(record: dict[str, Any], key: str) -> float | None:
@@ -208,4 +179,47 @@ def findings(curve_list: list[Curve]) -> list[str]:
             parts.append(f"{name}: {text}")
         if parts:
             out.append(f"{c.label}, {c.axis} {order[0]} → {order[-1]}: " + "; ".join(parts))
+    return out
+
+
+@dataclass
+class NeesCurve:
+    """The Monte Carlo NEES test of one (log, line) over the sweep's seeds at the easiest grid
+    cell: the seeds of a simulated log are independent logs, so the per-step NEES averaged over
+    them is tested against chi2(3 R) / R (``comparisons.metrics.monte_carlo``)."""
+
+    label: str
+    line: str
+    test: Any  # comparisons.metrics.monte_carlo.ConsistencyTest
+
+
+def nees_curves(records: list[dict[str, Any]]) -> list[NeesCurve]:
+    """Per simulated log and line, the Monte Carlo NEES test over the seeds of the trials that
+    ran at the cell where every axis takes its easiest value (the runs must have one length; a
+    log read from files is left out: its seeds share the log's noise)."""
+    import numpy as np
+
+    from comparisons.metrics.monte_carlo import monte_carlo_consistency
+
+    out: list[NeesCurve] = []
+    by_label: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for r in records:
+        by_label[r["label"]].append(r)
+    for label, recs in by_label.items():
+        values: dict[str, set] = defaultdict(set)
+        for r in recs:
+            for k, v in (r.get("grid") or {}).items():
+                values[k].add(v)
+        cell = {k: easiest(k, sorted(v)) for k, v in values.items()}
+        chosen = [r for r in recs if r.get("status") == "ok" and r.get("series")
+                  and (r.get("log") or {}).get("scenario_seed") is not None
+                  and all((r.get("grid") or {}).get(k) == v for k, v in cell.items())]
+        for line in line_order([r["line"] for r in chosen]):
+            runs = [r["series"] for r in chosen if r["line"] == line]
+            lengths = {len(s["nees"]) for s in runs}
+            if len(lengths) != 1:
+                continue
+            nees = np.array([[np.nan if v is None else v for v in s["nees"]] for s in runs])
+            scored = np.array([s["nees_scored"] for s in runs], dtype=bool)
+            out.append(NeesCurve(label, line, monte_carlo_consistency(nees, 3, scored=scored)))
     return out

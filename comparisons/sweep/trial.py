@@ -85,6 +85,19 @@ def extras_summary(extras: dict[str, np.ndarray]) -> dict[str, float | None]:
     return out
 
 
+def consistency_series(log: Any, trace: Any) -> dict[str, Any] | None:
+    """The trial's per-step pose NEES (null where the covariance is not positive definite) and
+    which steps have a true pose, for the sweep's Monte Carlo NEES test over its seeds; None
+    for a log without true poses."""
+    from comparisons.metrics.evaluate import has_true_poses, nees_series
+
+    if not has_true_poses(log):
+        return None
+    nees, scored = nees_series(log, trace.poses, trace.pose_covs)
+    return {"nees": [float(v) if math.isfinite(v) else None for v in nees],
+            "nees_scored": [bool(b) for b in scored]}
+
+
 def run_trial(job: dict[str, Any]) -> dict[str, Any]:
     """Run one trial (a :func:`job_of` dict); the results.jsonl record. Never raises."""
     t0 = time.perf_counter()
@@ -93,7 +106,7 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
         "trial_id": job["trial_id"], "status": "ok", "error": None, "label": job["label"],
         "line": job["line"], "estimator": params["estimator"], "particles": params.get("particles"),
         "seed": params["seed"], "grid": params["grid"], "diverged_ate": job["diverged_ate"],
-        "params": params, "log": None, "metrics": None, "extras": None,
+        "params": params, "log": None, "metrics": None, "extras": None, "series": None,
     }
     try:
         cfg = parse_config(params.get("config", {}), "<sweep>")
@@ -105,13 +118,15 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
                          "has_truth_associations": log.truth_ids is not None,
                          "has_truth_positions": log.truth_xy is not None, **info}
         name = params["estimator"]
+        # One run per trial: the sweep's seeds are its repetitions (scenario and estimator seed).
         result = compare(log, [name], cfg, int(params["seed"]), oracle=bool(params.get("oracle")),
-                         progress=False, particles=params.get("particles"))
+                         progress=False, seeds=1, particles=params.get("particles"))
         record["metrics"] = _finite(result.metrics[name])
         if name in result.failures:
             record["status"] = "failed"
             record["error"] = result.failures[name]
         record["extras"] = extras_summary(result.traces[name].extras)
+        record["series"] = consistency_series(log, result.traces[name])
     except Exception as exc:  # a failing trial is a result, not the end of the sweep
         record["status"] = "failed"
         record["error"] = f"{type(exc).__name__}: {exc}"
@@ -120,11 +135,20 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
     return _finite(record)
 
 
+def _untimed(metrics: dict[str, Any]) -> dict[str, Any]:
+    """A metrics dict without the timing keys (and their intervals), also in its per-seed runs."""
+    out = {k: v for k, v in metrics.items()
+           if k not in TIMING_KEYS and k.removesuffix("_ci95") not in TIMING_KEYS}
+    if isinstance(out.get("per_seed"), list):
+        out["per_seed"] = [_untimed(r) for r in out["per_seed"]]
+    return out
+
+
 def comparable(record: dict[str, Any]) -> dict[str, Any]:
     """The part of a record that must not depend on where or how fast the trial ran."""
     metrics = record.get("metrics")
     if metrics is not None:
-        metrics = {k: v for k, v in metrics.items() if k not in TIMING_KEYS}
+        metrics = _untimed(metrics)
     return {"trial_id": record["trial_id"], "status": record["status"],
             "error": record.get("error"), "metrics": metrics, "extras": record.get("extras"),
             "log": record.get("log")}
