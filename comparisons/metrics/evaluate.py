@@ -19,6 +19,9 @@ Keys (null where not defined; lengths in the log's unit):
                         + c^2 / 2 (map_gospa_missed + map_gospa_false)
     association_accuracy, false_new, wrong_merges, clutter_merged, clutter_landmarks
                         see metrics/association.py (null without ground-truth associations)
+    revised_associations, merged_landmarks   a smoother's revisions of its own decisions
+                        (observations moved to another landmark, landmarks merged); null for an
+                        estimator that does not revise
     nees_mean, nees_share_in_band   the pose NEES of the online estimates per step (3 degrees
                         of freedom; robot centre, unaligned: runs start in the truth's frame) and
                         the share of the steps with a true pose whose NEES lies in the per-step
@@ -65,6 +68,9 @@ from .monte_carlo import (
 from .trajectory import ate, rpe
 
 RPE_STEPS = 10
+# Counts an estimator reports in FinalEstimate.info, copied into the metrics (null elsewhere):
+# the observations whose association a smoother revised, and the landmarks it merged.
+ESTIMATOR_COUNTS = ("revised_associations", "merged_landmarks")
 MAP_GATE_SIGMAS = 1.5  # map gate = 1.5 range sigmas: 300 mm for the Lego robot's 200 mm
 
 
@@ -234,6 +240,11 @@ def evaluate(log: Log, trace: Trace, gate: float | None = None, *,
         out["nis_mean"] = float(nis.mean())
         test = nis_test(log, trace)
         out["nis_share_in_band"] = None if test is None else _finite(test.share_inside)
+
+    # What an estimator reports of its own decisions (a smoother's revisions), where it has any.
+    for key in ESTIMATOR_COUNTS:
+        value = final.info.get(key)
+        out[key] = None if value is None else int(value)
 
     out["runtime_s"] = trace.runtime_s
     out["ms_per_step"] = trace.ms_per_step

@@ -1,0 +1,142 @@
+"""EKF-SLAM's association modes: mutual exclusion, JCBB, the outlier gate and M-of-N track
+confirmation (estimators/ekf_slam.py on the shared rules of estimators/association.py,
+estimators/jcbb.py and estimators/landmarks.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from test_ekf_slam import OFFSET, make_params, simulated_log, with_landmarks
+
+from comparisons.logs.log import CLUTTER
+from comparisons.runner import run_estimator
+from estimators.association import assign_exclusive, chi2_gate
+from estimators.ekf_slam import POSE_DIM, EKFSLAM
+from estimators.jcbb import jcbb, pair_innovations
+from estimators.models import expected_measurement, gaussian_log_likelihood, mahalanobis_squared
+
+
+def two_landmarks(**overrides) -> EKFSLAM:
+    est = EKFSLAM(make_params(association="mahalanobis", gate_probability=0.999, **overrides),
+                  np.random.default_rng(0))
+    pose = est.pose.copy()
+    return with_landmarks(est, np.array([pose[:2] + [1000.0, 0.0], pose[:2] + [1000.0, 250.0]]))
+
+
+def test_exclusive_never_gives_one_landmark_two_observations_of_a_step():
+    est = two_landmarks(assignment="exclusive")
+    pose = est.pose.copy()
+    lm = est.landmark_means().copy()
+    # both observations lie nearest to landmark 0; the second is still acceptable for landmark 1
+    z = expected_measurement(pose, np.array([lm[0], lm[0] + [0.0, 90.0]]), OFFSET)
+    seq = two_landmarks(assignment="sequential")
+    seq_out = seq.correct(z.copy())
+    out = est.correct(z.copy())
+    assert list(seq_out.landmark_ids) == [0, 0]           # the one-by-one rule reuses landmark 0
+    assert sorted(out.landmark_ids.tolist()) == [0, 1]    # exclusion: one each
+    assert not out.is_new.any()
+
+
+def test_exclusive_choice_is_the_shared_rules_on_the_step_prior():
+    log = simulated_log(seed=5, clutter=0.5)
+    est = EKFSLAM(make_params(association="mahalanobis").replace(
+        motion=log.motion, sensor=log.sensor, start_pose=log.start_pose,
+        start_cov=log.start_cov), np.random.default_rng(0))
+    checked = 0
+    for k in range(60):
+        est.predict(log.controls[k])
+        z = log.observations(k)
+        if est.num_landmarks and len(z) > 1:
+            cands = np.arange(est.num_landmarks)
+            scored = [est.innovations(zi, cands) for zi in z]
+            ll = np.stack([gaussian_log_likelihood(dz, S) for dz, S in scored])
+            d2 = np.stack([mahalanobis_squared(dz, S) for dz, S in scored])
+            expect = assign_exclusive(ll, d2, "mahalanobis", est.params.min_likelihood, est.gate)
+            ids_before = est.ids.copy()
+            out = est.correct(z)
+            for i, c in enumerate(expect.landmark):
+                if c >= 0:
+                    assert out.landmark_ids[i] == ids_before[c]
+                elif expect.displaced[i]:
+                    assert out.landmark_ids[i] == -1 and not out.is_new[i]
+                else:
+                    assert out.is_new[i]
+            checked += 1
+        else:
+            est.correct(z)
+    assert checked > 10
+
+
+def test_jcbb_decisions_are_those_of_the_joint_test_on_the_full_covariance():
+    log = simulated_log(seed=7, clutter=0.5)
+    params = make_params(association="jcbb", gate_probability=0.99).replace(
+        motion=log.motion, sensor=log.sensor, start_pose=log.start_pose, start_cov=log.start_cov)
+    est = EKFSLAM(params, np.random.default_rng(0))
+    joint_steps = 0
+    for k in range(80):
+        est.predict(log.controls[k])
+        z = log.observations(k)
+        if est.num_landmarks and len(z):
+            cands = np.arange(est.num_landmarks)
+            nu, H = pair_innovations(est.pose, est.landmark_means(), z, OFFSET)
+            idx = np.r_[0:POSE_DIM, (POSE_DIM + 2 * cands[:, None] + np.arange(2)).ravel()]
+            expect = jcbb(nu, H, est.ekf.P[np.ix_(idx, idx)], est.R, 0.99)
+            ids_before = est.ids.copy()
+            out = est.correct(z)
+            for i, c in enumerate(expect.landmark):
+                assert out.landmark_ids[i] == (ids_before[c] if c >= 0 else out.landmark_ids[i])
+                assert out.is_new[i] == (c < 0 and not expect.displaced[i])
+            joint_steps += expect.num_pairings > 1
+        else:
+            est.correct(z)
+    assert joint_steps > 10
+
+
+def test_outlier_gate_refuses_a_gross_outlier_even_with_the_true_association():
+    for gate in (None, 0.999):
+        est = EKFSLAM(make_params(outlier_probability=gate), np.random.default_rng(0))
+        z0 = np.array([[1000.0, 0.2]])
+        est.correct_known(z0, np.array([7]))                  # starts true landmark 7
+        x = est.ekf.x.copy()
+        outlier = np.array([[1000.0 + 8 * 200.0, 0.2]])      # 8 sigma in range
+        out = est.correct_known(outlier, np.array([7]))
+        if gate is None:
+            assert out.landmark_ids[0] == 0 and np.isfinite(out.nis[0])
+        else:
+            assert out.landmark_ids[0] == -1 and np.isnan(out.nis[0])
+            np.testing.assert_array_equal(est.ekf.x, x)
+    assert chi2_gate(0.999) < 64.0
+
+
+def test_track_confirmation_keeps_clutter_out_of_the_map():
+    log = simulated_log(seed=3, clutter=0.8)
+    runs = {}
+    for confirm in (None, (3, 5)):
+        params = make_params(association="mahalanobis", gate_probability=0.999,
+                             existence_counters=False, track_confirmation=confirm).replace(
+            motion=log.motion, sensor=log.sensor, start_pose=log.start_pose,
+            start_cov=log.start_cov)
+        trace = run_estimator(log, "ekf", params, np.random.default_rng(0))
+        final = trace.final
+        # distance of each mapped landmark to the nearest true one
+        d = np.linalg.norm(final.landmarks[:, None] - log.landmarks[None], axis=2).min(axis=1)
+        runs[confirm] = (len(final.landmarks), int(np.sum(d > 200.0)))
+    assert runs[None][1] > 0                 # without confirmation clutter reaches the map
+    assert runs[(3, 5)] == (6, 0)            # with it: the six landmarks and nothing else
+    assert np.sum(log.truth_ids == CLUTTER) > 20
+
+
+def test_tentative_landmarks_are_candidates_but_not_reported():
+    est = EKFSLAM(make_params(association="mahalanobis", track_confirmation=(2, 3)),
+                  np.random.default_rng(0))
+    z = np.array([[1000.0, 0.1]])
+    est.correct(z)
+    assert est.num_landmarks == 1 and len(est.estimate().landmarks) == 0   # tentative
+    est.predict(np.zeros(2))
+    out = est.correct(z)
+    assert out.landmark_ids[0] == 0 and len(est.estimate().landmarks) == 0   # 1 of 2 hits
+    est.predict(np.zeros(2))
+    est.correct(z)
+    assert len(est.estimate().landmarks) == 1                              # confirmed
+    assert math.isclose(est.estimate().landmarks[0][0], est.landmark_means()[0][0])
