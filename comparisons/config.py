@@ -12,6 +12,8 @@
 
     [estimators.fastslam]   # one estimator's own fields, on top of [params]
     particles = 300         # (the registry's parameter type of that estimator is the schema)
+    [estimators.fastslam.sensor]    # the sensor noise this estimator assumes, over [sensor]
+    sigma_range = 0.3
 
     [perturb]           # applied to the log before any estimator sees it
     clutter_rate = 0.0
@@ -97,7 +99,9 @@ class RunConfig:
 
 
 def _table(source: str, prefix: tuple[str, ...], model: type[EstimatorParams],
-           table: dict[str, Any]) -> dict[str, Any]:
+           table: dict[str, Any], own_sensor: bool = False) -> dict[str, Any]:
+    table = dict(table)
+    sensor = table.pop("sensor", None) if own_sensor else None
     for key in table:
         if key in model.LOG_FIELDS:
             raise ConfigError(source, ".".join((*prefix, key)),
@@ -106,7 +110,10 @@ def _table(source: str, prefix: tuple[str, ...], model: type[EstimatorParams],
             raise ConfigError(source, ".".join((*prefix, key)),
                               f"unknown key; known: {', '.join(model.config_fields())}")
     check(model, table, source, prefix)
-    return dict(table)
+    if sensor is not None:
+        table["sensor"] = check(SensorTable, sensor, source, (*prefix, "sensor")
+                                ).model_dump(exclude_unset=True)
+    return table
 
 
 def parse_config(data: dict[str, Any], source: str = "<config>") -> RunConfig:
@@ -117,7 +124,8 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> RunConfig:
         if name not in ESTIMATORS:
             raise ConfigError(source, f"estimators.{name}",
                               f"unknown estimator; known: {', '.join(ESTIMATORS)}")
-        estimators[name] = _table(source, ("estimators", name), params_class(name), table)
+        estimators[name] = _table(source, ("estimators", name), params_class(name), table,
+                                  own_sensor=True)
     return RunConfig(params=_table(source, ("params",), EstimatorParams, raw.params),
                      sensor=raw.sensor.model_dump(exclude_unset=True),
                      motion=dict(raw.motion), estimators=estimators,
@@ -137,7 +145,9 @@ def build_params(log: Any, cfg: RunConfig, estimator: str, **cli: Any) -> Estima
     then [params], then [estimators.<name>], then command-line overrides (``cli``; a name the
     estimator's type does not have, such as ``particles`` for EKF-SLAM, does not apply to it)."""
     cls = params_class(estimator)
-    sensor = replaced(log.sensor, cfg.sensor, cfg.source, ("sensor",))
+    own = dict(cfg.estimators.get(estimator, {}))
+    # [estimators.<name>.sensor]: the noise this estimator assumes, over [sensor]
+    sensor = replaced(log.sensor, {**cfg.sensor, **own.pop("sensor", {})}, cfg.source, ("sensor",))
     motion = replaced(log.motion, cfg.motion, cfg.source, ("motion",))
     params = cls.from_log(log).replace(sensor=sensor, motion=motion)
     if sensor != log.sensor:
@@ -146,7 +156,7 @@ def build_params(log: Any, cfg: RunConfig, estimator: str, **cli: Any) -> Estima
         scale = (log.sensor.sigma_range * log.sensor.sigma_bearing
                  / (sensor.sigma_range * sensor.sigma_bearing))
         params = params.replace(min_likelihood=params.min_likelihood * scale)
-    overrides = {**cfg.params, **cfg.estimators.get(estimator, {}),
+    overrides = {**cfg.params, **own,
                  **{k: v for k, v in cli.items() if v is not None and k in cls.model_fields}}
     try:
         return params.replace(**overrides)

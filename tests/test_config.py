@@ -79,7 +79,9 @@ BAD_VALUES = [
     ("[estimators.ekff]\ngate_probability = 0.9\n", "estimators.ekff", "unknown estimator"),
     ("[estimators.fastslam]\noptions = {x = 1}\n", "estimators.fastslam.options", "unknown key"),
     ("[estimators.gtsam]\nprefilterr = false\n", "estimators.gtsam.prefilterr", "unknown key"),
-    ("[estimators.ekf]\nsensor = 1\n", "estimators.ekf.sensor", "comes from the log"),
+    ("[estimators.ekf]\nmotion = 1\n", "estimators.ekf.motion", "comes from the log"),
+    ("[estimators.ekf]\nsensor = 1\n", "estimators.ekf.sensor", "must be a table"),
+    ("[estimators.ekf.sensor]\nsigma_rang = 1\n", "estimators.ekf.sensor.sigma_rang", "unknown"),
     ("[sensor]\nsigma_range = nan\n", "sensor.sigma_range", "finite"),
     ("[sensor]\nsigma_range = 0\n", "sensor.sigma_range", ">= 1e-09"),
     ("[metrics]\nmap_gate = -5\n", "metrics.map_gate", "> 0"),
@@ -150,3 +152,16 @@ def test_cli_numeric_option_one_line_exit_2(tmp_path, option, value):
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.count("\n") == 1 and option in proc.stderr
     assert "Traceback" not in proc.stderr and not (tmp_path / "o").exists()
+
+
+def test_an_estimator_may_assume_its_own_sensor_noise(tmp_path, lego_log):
+    cfg = load_config(write(tmp_path, """
+[sensor]
+sigma_range = 300.0
+[estimators.ekf.sensor]
+sigma_bearing = 0.5
+"""))
+    ekf, gtsam = build_params(lego_log, cfg, "ekf"), build_params(lego_log, cfg, "gtsam")
+    assert (ekf.sensor.sigma_range, ekf.sensor.sigma_bearing) == (300.0, 0.5)
+    assert gtsam.sensor.sigma_range == 300.0
+    assert gtsam.sensor.sigma_bearing == lego_log.sensor.sigma_bearing
