@@ -114,3 +114,37 @@ def test_python_api_checks_its_configuration():
         compare("arena", estimators=["gtsam"], config={"estimators": {"gtsam": {"robust_kernel": -1}}})
     with pytest.raises(ConfigError, match="unknown estimator"):
         compare("arena", estimators=["magic"])
+
+
+def test_sweep_variant_is_its_estimator_with_the_variant_fields(tmp_path):
+    """A [sweep.variants] line runs its estimator with the variant's fields, as a run with those
+    fields in [estimators.<name>] does."""
+    from comparisons.sweep.config import parse_sweep
+    from comparisons.sweep.trial import job_of, run_trial
+
+    sweep = parse_sweep({"sweep": {
+        "name": "v", "seeds": [1], "estimators": ["ekf", "ekf-jcbb"],
+        "variants": {"ekf-jcbb": {"estimator": "ekf", "association": "jcbb"}},
+        "logs": [{"scenario": "arena_hard"}]}}, source=str(tmp_path / "s.toml"),
+        base_dir=tmp_path)
+    trials = sweep.trials()
+    assert [t.line for t in trials] == ["ekf", "ekf-jcbb"]
+    assert trials[0].trial_id != trials[1].trial_id
+    metrics = {}
+    for t in trials:
+        rec = run_trial(job_of(t, cwd=tmp_path))
+        assert rec["status"] == "ok", rec["error"]
+        metrics[t.line] = {k: v for k, v in rec["metrics"].items()
+                           if k.removesuffix("_ci95") not in TIMING}
+    assert metrics["ekf"] != metrics["ekf-jcbb"]
+    cfg = tmp_path / "jcbb.toml"
+    cfg.write_text("[estimators.ekf]\nassociation = 'jcbb'\n")
+    out = tmp_path / "run"
+    assert cli_main(["run", "--scenario", "arena_hard", "--scenario-seed", "1", "--seed", "1",
+                     "--estimators", "ekf", "--config", str(cfg), "--no-report",
+                     "--out", str(out)]) == 0
+    run = {k: v for k, v in _metrics(out / "metrics.json")["ekf"].items()
+           if k.removesuffix("_ci95") not in TIMING}
+    run.pop("per_seed", None)
+    metrics["ekf-jcbb"].pop("per_seed", None)
+    assert run == metrics["ekf-jcbb"]

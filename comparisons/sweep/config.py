@@ -17,6 +17,9 @@ key or a bad value is a ConfigError naming it)::
     [sweep.grid]                      # the default grid of every log: lists of values
     clutter_rate = [0, 1, 2]
 
+    [sweep.variants]                  # named settings of an estimator, each its own line:
+    ekf-jcbb = { estimator = "ekf", association = "jcbb" }   # name them in `estimators`
+
     [[sweep.logs]]                    # one table per log; at least one
     scenario = "arena"                # a shipped scenario name or a scenario .toml file ...
     # path = "../shared/data/lego_robot"   # ... or a log folder (relative to the cwd)
@@ -136,17 +139,18 @@ Seeds = Annotated[tuple[int, ...], PlainValidator(_seeds)]
 Particles = Annotated[tuple[int, ...], PlainValidator(_distinct(Count, "particle counts", scalar=True))]
 
 
-def _known_estimators(names: tuple[str, ...]) -> tuple[str, ...]:
+# Estimator names or variant names ([sweep.variants]); checked against both by SweepTable.
+Estimators = Annotated[tuple[str, ...], PlainValidator(_distinct(Name, "estimator names"))]
+
+
+def _unknown_line(names: tuple[str, ...], variants: dict[str, Any]) -> str | None:
     from estimators import ESTIMATORS
 
     for name in names:
-        if name not in ESTIMATORS:
-            raise ValueError(f"unknown estimator {name!r}; known: {', '.join(ESTIMATORS)}")
-    return names
-
-
-Estimators = Annotated[tuple[str, ...], PlainValidator(_distinct(Name, "estimator names")),
-                       AfterValidator(_known_estimators)]
+        if name not in ESTIMATORS and name not in variants:
+            return (f"unknown estimator {name!r}; known: {', '.join(ESTIMATORS)}"
+                    + (f" and the variants {', '.join(variants)}" if variants else ""))
+    return None
 
 
 def _label(text: str) -> str:
@@ -274,7 +278,28 @@ class SweepTable(BaseModel):
     oracle: Flag = False
     diverged_ate: Positive | None = DEFAULT_DIVERGED_ATE
     grid: Grids = {}  # type: ignore[assignment]
+    variants: dict[Label, dict[str, Any]] = {}
     logs: Annotated[list[LogEntry], Field(min_length=1)]
+
+    @model_validator(mode="after")
+    def _known_lines(self) -> SweepTable:
+        from estimators import ESTIMATORS
+
+        for name, table in self.variants.items():
+            if name in ESTIMATORS:
+                raise error_at(("variants", name), "a variant needs a name of its own, not an "
+                               "estimator's")
+            if table.get("estimator") not in ESTIMATORS:
+                raise error_at(("variants", name, "estimator"), "name the estimator it varies; "
+                               f"known: {', '.join(ESTIMATORS)}")
+        problem = _unknown_line(self.estimators, self.variants)
+        if problem:
+            raise error_at("estimators", problem)
+        for i, entry in enumerate(self.logs):
+            problem = _unknown_line(entry.estimators or (), self.variants)
+            if problem:
+                raise error_at(("logs", i, "estimators"), problem)
+        return self
 
     @model_validator(mode="after")
     def _distinct_labels(self) -> SweepTable:
@@ -347,6 +372,8 @@ class SweepConfig:
     diverged_ate: float | None
     run_config: RunConfig
     logs: tuple[LogSpec, ...]
+    # variant name -> (estimator, its parameter overrides), checked by the estimator's type
+    variants: dict[str, tuple[str, dict[str, Any]]] = field(default_factory=dict)
 
     def trials(self) -> list[Trial]:
         return expand_trials(self)
@@ -445,9 +472,30 @@ def parse_sweep(data: dict[str, Any], source: str = "<sweep>",
             seeds=entry.seeds if entry.seeds is not None else sw.seeds,
             cells=tuple(cells), grid=raw["logs"][i].get("grid", raw.get("grid", {})),
             run_config=_run_config(entry.config, base_dir)))
+    variants = {}
+    for name, table in sw.variants.items():
+        fields = {k: v for k, v in table.items() if k != "estimator"}
+        est = table["estimator"]
+        variants[name] = (est, _variant_table(source, name, est, fields))
     return SweepConfig(name=sw.name.strip(), source=source, seeds=sw.seeds,
                        estimators=sw.estimators, particles=tuple(particles), oracle=sw.oracle,
-                       diverged_ate=sw.diverged_ate, run_config=run_config, logs=tuple(logs))
+                       diverged_ate=sw.diverged_ate, run_config=run_config, logs=tuple(logs),
+                       variants=variants)
+
+
+def _variant_table(source: str, name: str, estimator: str, fields: dict[str, Any]
+                   ) -> dict[str, Any]:
+    """A variant's fields, checked by its estimator's parameter type (as a run config's
+    ``[estimators.<estimator>]`` table would be)."""
+    from comparisons.config import parse_config
+
+    prefix = f"sweep.variants.{name}."
+    try:
+        parse_config({"estimators": {estimator: fields}}, source)
+    except ConfigError as exc:
+        key = exc.key.removeprefix(f"estimators.{estimator}.")
+        raise ConfigError(source, prefix + key, str(exc).split(": ", 2)[-1]) from None
+    return dict(fields)
 
 
 def load_sweep(path: str | Path) -> SweepConfig:
@@ -471,8 +519,9 @@ def line_name(estimator: str, particles: int | None) -> str:
 
 
 def trial_params(sweep: SweepConfig, log: LogSpec, estimator: str, particles: int | None,
-                 cell: dict[str, Any], seed: int) -> dict[str, Any]:
-    """Exactly what determines a trial's result (and so its id)."""
+                 cell: dict[str, Any], seed: int, variant: str | None = None) -> dict[str, Any]:
+    """Exactly what determines a trial's result (and so its id). A variant's fields go into
+    the trial's run configuration, as ``[estimators.<estimator>]`` of a run would have them."""
     params: dict[str, Any] = {"estimator": estimator, "log": log.identity(), "grid": cell,
                               "seed": seed}
     if particles is not None:
@@ -480,6 +529,10 @@ def trial_params(sweep: SweepConfig, log: LogSpec, estimator: str, particles: in
     if sweep.oracle:
         params["oracle"] = True
     run = (log.run_config or sweep.run_config).to_dict()
+    if variant is not None:
+        params["variant"] = variant
+        own = {**run["estimators"].get(estimator, {}), **sweep.variants[variant][1]}
+        run["estimators"] = {**run["estimators"], estimator: own}
     if any(run.values()):
         params["config"] = run
     return params
@@ -498,17 +551,19 @@ def expand_trials(sweep: SweepConfig) -> list[Trial]:
     for log in sweep.logs:
         for cell in log.cells:
             for seed in log.seeds:
-                for estimator in log.estimators:
+                for line in log.estimators:
+                    variant = line if line in sweep.variants else None
+                    estimator = sweep.variants[line][0] if variant else line
                     counts: tuple[int | None, ...] = (None,)
                     if uses_particles(estimator):
                         counts = sweep.particles or (effective_particles(
                             log.run_config or sweep.run_config, estimator),)
                     for p in counts:
-                        params = trial_params(sweep, log, estimator, p, cell, seed)
+                        params = trial_params(sweep, log, estimator, p, cell, seed, variant)
                         tid = trial_id(params)
                         if tid in seen:  # two log entries naming the same log and cell
                             continue
                         seen.add(tid)
-                        trials.append(Trial(tid, params, log.label, line_name(estimator, p),
+                        trials.append(Trial(tid, params, log.label, line_name(line, p),
                                             log.diverged_ate, log.scenario_file))
     return trials
