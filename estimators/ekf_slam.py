@@ -78,6 +78,53 @@ class SlamEKF(ExtendedKalmanFilter):
         self.motion = motion
         self.set_state(x, P)
 
+    def predict(self, u: Any = 0) -> None:
+        """filterpy's prediction, P = F P F^T + Q, for an F that equals the identity outside the
+        pose rows (landmarks do not move):
+
+            A = F P:    A[:3] = F[:3] P, the other rows those of P          (3 n^2)
+            F P F^T:    (A F^T)[:, :3] = A F[:3]^T, the other columns A's   (3 n^2)
+
+        O(n^2) where the dense product costs n^3; the same sums, so the same numbers up to
+        round-off (tests/test_ekf_slam.py compares it with filterpy's own)."""
+        self.predict_x(u)
+        F3 = self.F[:POSE_DIM]
+        A = self.P.copy()
+        A[:POSE_DIM] = F3 @ self.P
+        B = A.copy()
+        B[:, :POSE_DIM] = A @ F3.T
+        self.P = B + self.Q
+        self.x_prior = self.x.copy()
+        self.P_prior = self.P.copy()
+
+    def update(self, z: np.ndarray, HJacobian: Any, Hx: Any, R: np.ndarray | None = None,
+               args: tuple = (), hx_args: tuple = (), residual: Any = np.subtract) -> None:
+        """filterpy's EKF update (Joseph form) for an H (2, n) that is zero outside a few
+        columns c (the pose and one landmark):
+
+            P H^T = P[:, c] H_c^T (n, 2),  S = H_c (P H^T)[c] + R,  K = P H^T S^-1
+            A = (I - K H) P = P - K (P H^T)^T
+            P <- A (I - K H)^T + K R K^T = A - (A[:, c] H_c^T) K^T + K R K^T
+
+        O(n^2) per update where filterpy's products cost n^3; the same numbers up to round-off
+        (tests/test_ekf_slam.py compares it with filterpy's own update)."""
+        R = self.R if R is None else R
+        H = HJacobian(self.x, *args)
+        cols = np.flatnonzero(np.any(H != 0.0, axis=0))
+        Hc = H[:, cols]
+        PHT = self.P[:, cols] @ Hc.T
+        self.S = Hc @ PHT[cols] + R
+        self.SI = np.linalg.inv(self.S)
+        self.K = PHT @ self.SI
+        self.y = residual(z, Hx(self.x, *hx_args))
+        self.x = self.x + self.K @ self.y
+        A = self.P - self.K @ PHT.T
+        self.P = A - (A[:, cols] @ Hc.T) @ self.K.T + self.K @ R @ self.K.T
+        self._log_likelihood = self._likelihood = self._mahalanobis = None
+        self.z = np.array(z, dtype=float)
+        self.x_post = self.x.copy()
+        self.P_post = self.P.copy()
+
     def predict_x(self, u: Any = 0) -> None:
         """x_pose <- g(x_pose, u) with the shared model (heading wrapped); landmarks stay."""
         x = self.x.copy()

@@ -383,3 +383,41 @@ def test_lego_must_show(lego_log):
         m = evaluate(lego_log, run_estimator(lego_log, "ekf", params, np.random.default_rng(0)))
         assert m["landmarks"] == 6 and m["spurious"] == 0 and m["duplicates"] == 0, (label, m)
         assert m["ate_rmse"] <= (70.0 if label == "lecture" else 80.0), (label, m)
+
+
+def test_structured_predict_and_update_equal_filterpys_dense_ones():
+    """SlamEKF's O(n^2) predict and update against filterpy's own (dense) equations."""
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    rng = np.random.default_rng(4)
+    n = 3 + 2 * 12
+    A = rng.standard_normal((n, n))
+    P = A @ A.T + n * np.eye(n)
+    x = rng.standard_normal(n) * 500.0
+    x[2] = 0.3
+    ours = SlamEKF(MOTION, x, P)
+    dense = SlamEKF(MOTION, x, P)
+    u = np.array([30.0, 42.0])
+    F = np.eye(n)
+    F[:3, :3] = MOTION.jacobian_state(x[:3], u)
+    V = MOTION.jacobian_control(x[:3], u)
+    Q = np.zeros((n, n))
+    Q[:3, :3] = V @ MOTION.control_covariance(u) @ V.T
+    for f in (ours, dense):
+        f.F, f.Q = F, Q
+    ours.predict(u)
+    dense.predict_x(u)
+    dense.P = F @ dense.P @ F.T + Q
+    np.testing.assert_allclose(ours.P, dense.P, rtol=1e-12, atol=1e-9)
+    est = EKFSLAM(make_params(), np.random.default_rng(0))
+    est.ekf.set_state(ours.x, ours.P)
+    z = np.array([800.0, 0.2])
+    for slot in (0, 5, 11):
+        args = dict(R=SENSOR.Q, args=(slot,), hx_args=(slot,), residual=measurement_residual)
+        est.ekf.set_state(ours.x, ours.P)
+        est.ekf.update(z, est.h_jacobian, est.hx, **args)
+        ref = SlamEKF(MOTION, ours.x, ours.P)
+        ExtendedKalmanFilter.update(ref, z, est.h_jacobian, est.hx, **args)
+        np.testing.assert_allclose(est.ekf.x, ref.x, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(est.ekf.P, ref.P, rtol=1e-10, atol=1e-8)
+        np.testing.assert_allclose(est.ekf.S, ref.S, rtol=1e-12)
