@@ -12,7 +12,7 @@ from test_ekf_slam import OFFSET, make_params, simulated_log, with_landmarks
 from comparisons.logs.log import CLUTTER
 from comparisons.runner import run_estimator
 from estimators.association import assign_exclusive, chi2_gate
-from estimators.ekf_slam import POSE_DIM, EKFSLAM
+from estimators.ekf_slam import EKFSLAM, POSE_DIM
 from estimators.jcbb import jcbb, pair_innovations
 from estimators.models import expected_measurement, gaussian_log_likelihood, mahalanobis_squared
 
