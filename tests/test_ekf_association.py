@@ -21,7 +21,7 @@ def two_landmarks(**overrides) -> EKFSLAM:
     est = EKFSLAM(make_params(association="mahalanobis", gate_probability=0.999, **overrides),
                   np.random.default_rng(0))
     pose = est.pose.copy()
-    return with_landmarks(est, np.array([pose[:2] + [1000.0, 0.0], pose[:2] + [1000.0, 250.0]]))
+    return with_landmarks(est, pose[:2] + np.array([[1000.0, 0.0], [1000.0, 250.0]]))
 
 
 def test_exclusive_never_gives_one_landmark_two_observations_of_a_step():
