@@ -296,8 +296,12 @@ class EKFSLAM(Estimator):
             nu, H = pair_innovations(self.pose, self.landmark_means()[candidates], z,
                                      self.sensor.offset)
             idx = np.r_[0:POSE_DIM, (POSE_DIM + 2 * candidates[:, None] + np.arange(2)).ravel()]
+            # the choice under mutual exclusion is the incumbent the joint search must beat
+            start = assign_exclusive(ll, d2, "mahalanobis", self.params.min_likelihood,
+                                     self.gate).landmark
             result = jcbb(nu, H, self.ekf.P[np.ix_(idx, idx)], self.R,
-                          self.params.gate_probability, max_nodes=self.params.jcbb_max_nodes)
+                          self.params.gate_probability, max_nodes=self.params.jcbb_max_nodes,
+                          initial=start)
             choice, displaced = result.landmark, result.displaced
         else:
             choice, displaced = assign_exclusive(ll, d2, self.criterion,

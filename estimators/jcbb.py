@@ -89,7 +89,8 @@ class JCBBResult:
 
 
 def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_probability: float,
-         max_nodes: int = DEFAULT_MAX_NODES, allowed: np.ndarray | None = None) -> JCBBResult:
+         max_nodes: int = DEFAULT_MAX_NODES, allowed: np.ndarray | None = None,
+         initial: np.ndarray | None = None) -> JCBBResult:
     """Joint compatibility branch and bound over a step's observations (see the module note).
 
     nu (m, n, 2): innovation nu_ij = z_i - h_j(x) of observation i against landmark j, the
@@ -102,6 +103,10 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
     max_nodes: node budget (>= 1).
     allowed (m, n) bool, optional: pairings that may be considered at all (e.g. landmarks in the
         field of view); others count as incompatible.
+    initial (m,) int, optional: a hypothesis to start from (landmark index or -1 per
+        observation, for example the per-observation choice under mutual exclusion). Where it
+        is jointly compatible it is the incumbent the search must beat, so that the bound prunes
+        from the first node on and a search cut by the budget returns at least it.
     """
     nu = np.asarray(nu, dtype=float)
     if nu.ndim != 3 or nu.shape[-1] != 2:
@@ -135,6 +140,9 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
              for i in range(m)]
 
     search = _Search(nu, H, HP, S, order, thresholds, max_nodes, d)
+    if initial is not None:
+        search.seed([(i, int(jj)) for i, jj in enumerate(initial)
+                     if jj >= 0 and compatible[i, jj]])
     search.run()
     landmark = np.full(m, NEW_LANDMARK, dtype=int)
     for i, j in search.best:
@@ -171,6 +179,17 @@ class _Search:
 
     def run(self) -> None:
         self._visit(0, 0.0)
+
+    def seed(self, pairs: list[tuple[int, int]]) -> None:
+        """Take ``pairs`` (in observation order, distinct landmarks) as the incumbent when they
+        are jointly compatible at every prefix, as a hypothesis of the search would be."""
+        nis = 0.0
+        for k, (i, j) in enumerate(pairs):
+            grown = self._extend(k, i, j, nis)
+            if grown is None:
+                return
+            nis = grown
+        self.best, self.best_nis = list(pairs), nis
 
     def _visit(self, i: int, nis: float) -> None:
         """Visit the node of the current path (observations before i decided), D2_H = nis."""

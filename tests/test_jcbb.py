@@ -224,3 +224,17 @@ def test_pair_innovations_follow_the_measurement_model():
         def h(s, j=j):
             return expected_measurement(s[:3], s[3 + 2 * j:5 + 2 * j], offset)
         np.testing.assert_allclose(H[j], numeric_jacobian(h, x, wrap_rows=(1,)), atol=1e-6)
+
+
+def test_a_jointly_compatible_start_is_kept_or_beaten():
+    """Seeded with a hypothesis, JCBB returns one at least as good (more pairings, or as many
+    with no larger joint NIS), also when the budget cuts the search at once."""
+    rng = np.random.default_rng(11)
+    for _ in range(40):
+        m, n = int(rng.integers(2, 5)), int(rng.integers(2, 6))
+        nu, H, P, R = random_problem(rng, m, n)
+        free = jcbb(nu, H, P, R, 0.99)
+        for budget in (1, 10_000):
+            seeded = jcbb(nu, H, P, R, 0.99, max_nodes=budget, initial=free.landmark)
+            assert seeded.num_pairings == free.num_pairings
+            assert seeded.nis == pytest.approx(free.nis, abs=1e-9)
