@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from estimators.association import NEW_LANDMARK, chi2_gate, choose_landmark
+from estimators.association import NEW_LANDMARK, assign_exclusive, chi2_gate, choose_landmark
 from estimators.base import Estimate, Estimator, FinalEstimate, StepAssociations
 from estimators.landmarks import KEEP_ALL, STATE_SIZE, policy_of
 from estimators.models import circular_mean, wrap_angle
@@ -89,6 +89,12 @@ class FastSLAM(Estimator):
         self._gate = np.inf
         if params.association == "mahalanobis":
             self._gate = chi2_gate(params.gate_probability)
+        self._exclusive = params.assignment == "exclusive"
+        self._outlier_gate = (np.inf if params.outlier_probability is None
+                              else chi2_gate(params.outlier_probability))
+        # the gate the landmark step applies to the NIS of each update (FastSLAM 2.0 gates in its
+        # proposal instead, on the pose-inclusive covariance)
+        self._update_gate = self._outlier_gate
         self._record = params.record_updates
         self._recorded: list[dict[str, np.ndarray]] = []
         # A landmark's id is the log-wide index of the observation that started it: unique within
@@ -129,6 +135,7 @@ class FastSLAM(Estimator):
         U = cache.size
         row_start = self._rows * U  # flat index of (particle, slot 0) in the cache
         id_start = self._rows * ps.capacity  # and in the particle set
+        plan = self._plan(z, cache) if U else None
         for i in range(n):
             lid = self._obs_seen + i  # the id of a landmark started from this observation
             if U == 0:  # no landmark anywhere yet
@@ -137,13 +144,22 @@ class FastSLAM(Estimator):
                 ids = lid
             else:
                 _, _, d2, loglik = cache.score(z[i])
-                choice = self._choose(i, d2, loglik, cache)
-                is_new = choice == NEW_LANDMARK
+                if plan is None:
+                    choice, dropped = self._choose(i, d2, loglik, cache), None
+                else:
+                    choice, dropped = plan[0][i], plan[1][i]
+                paired = choice != NEW_LANDMARK
                 best = np.maximum(choice, 0)  # any slot for a new one: its values go unused
                 flat = row_start + best
-                factor = self._weight_factor(i, is_new, loglik.ravel()[flat])
-                ids = np.where(is_new, lid, ps.ids.reshape(-1)[id_start + best])
-                upd = np.flatnonzero(~is_new)
+                if np.isfinite(self._update_gate):  # the outlier gate on the update's NIS
+                    refused = paired & (d2.ravel()[flat] > self._update_gate)
+                    paired &= ~refused
+                    dropped = refused if dropped is None else dropped | refused
+                is_new = ~paired if dropped is None else ~paired & ~dropped
+                factor = self._weight_factor(i, ~paired, loglik.ravel()[flat])
+                ids = np.where(paired, ps.ids.reshape(-1)[id_start + best],
+                               lid if dropped is None else np.where(dropped, NEW, lid))
+                upd = np.flatnonzero(paired)
                 if len(upd):
                     f = flat[upd]
                     g = cache.update_inputs(f)
@@ -158,6 +174,29 @@ class FastSLAM(Estimator):
         self._start_landmarks(z, new, cache.sensor)
         return self._finish_step(z, chosen, new, nis)
 
+    def _plan(self, z: np.ndarray, cache: _StepCache) -> tuple[np.ndarray, np.ndarray] | None:
+        """The step's associations decided before any update, or None to decide each
+        observation in turn with :meth:`_choose` ("sequential": the lecture's order).
+
+        "exclusive": every observation of z (n, 2) scored against every slot of the step cache
+        (the particle's map at the step's start, Ql = H Sigma H^T + Q), (P, n, U), and the step
+        assigned per particle under mutual exclusion (``estimators.association.assign_exclusive``
+        with the association rule and threshold of :meth:`_choose`). Returns choice (n, P), the
+        slot of each observation (NEW_LANDMARK: none), and dropped (n, P): displaced
+        observations, whose acceptable landmarks all went to others; they neither update nor
+        start a landmark."""
+        if not self._exclusive or len(z) < 2:
+            return None
+        likelihood = self.params.association == "likelihood"
+        d2s, lls = [], []
+        for zi in z:
+            _, _, d2, loglik = cache.score(zi)
+            d2s.append(d2 if likelihood else np.where(cache.candidates, d2, np.inf))
+            lls.append(loglik.copy())
+        got = assign_exclusive(np.stack(lls, axis=1), np.stack(d2s, axis=1),
+                               self.params.association, self.params.min_likelihood, self._gate)
+        return got.landmark.T, got.displaced.T
+
     def _choose(self, i: int, d2: np.ndarray, loglik: np.ndarray, cache: _StepCache
                 ) -> np.ndarray:
         """The landmark slot (P,) each particle associates observation i with, NEW_LANDMARK (-1)
@@ -170,16 +209,27 @@ class FastSLAM(Estimator):
             loglik, d2 if likelihood else np.where(cache.candidates, d2, np.inf),
             self.params.association, self.params.min_likelihood, self._gate)
 
-    def _weight_factor(self, i: int, is_new: np.ndarray, best_ll: np.ndarray) -> np.ndarray:
-        """The log weight factor (P,) of observation i: log min_likelihood for a new landmark,
-        else best_ll (P,), the chosen landmark's log likelihood N(z - h; 0, Ql)."""
-        # every particle weighs the observation once: min_likelihood or the update's
-        return np.where(is_new, self._log_min_lik, best_ll)
+    def _weight_factor(self, i: int, unexplained: np.ndarray, best_ll: np.ndarray
+                       ) -> np.ndarray:
+        """The log weight factor (P,) of observation i: log min_likelihood where no landmark
+        explains it (``unexplained`` (P,): a new landmark, a displaced observation or an update
+        the outlier gate refused), else best_ll (P,), the chosen landmark's log likelihood
+        N(z - h; 0, Ql)."""
+        # Every particle weighs the observation once, with a density: min_likelihood is the
+        # density the filter gives an observation that no mapped landmark explains, whatever
+        # then happens to it. A factor of 1 for a dropped observation would depend on the units
+        # and would favour particles whose maps crowd landmarks together (more displacements).
+        return np.where(unexplained, self._log_min_lik, best_ll)
 
     def _known_weight_factor(self, i: int, rows: np.ndarray, loglik: np.ndarray) -> np.ndarray:
         """The log weight factor of observation i in an oracle step for the particles ``rows``
         (K,) that update its landmark: loglik (K,), the landmark's log N(z - h; 0, Ql)."""
         return loglik
+
+    def _refused_known(self, i: int, rows: np.ndarray, d2: np.ndarray) -> np.ndarray:
+        """Which of the oracle updates of observation i in particles ``rows`` (K,) the outlier
+        gate refuses: d2 (K,), the NIS dz^T Ql^-1 dz, beyond the gate."""
+        return d2 > self._outlier_gate
 
     def _start_landmarks(self, z: np.ndarray, new: np.ndarray, sensor: np.ndarray) -> None:
         """Start the step's new landmarks all at once: observation i (of z (n, 2)) starts one in
@@ -234,10 +284,17 @@ class FastSLAM(Estimator):
                 _, Ql = jacobian_and_measurement_covariance(pose, mu, ps.covs[upd, slots],
                                                             self._Q, self._offset)
                 dz = mm.measurement_residual(z[i], z_hat)
-                self._ekf_rows(upd, slots, z[i], dz)
-                ps.log_weights[upd] += self._known_weight_factor(
-                    i, upd, mm.gaussian_log_likelihood(dz, Ql))
-                nis[i, upd] = mm.mahalanobis_squared(dz, Ql)
+                d2 = mm.mahalanobis_squared(dz, Ql)
+                refused = self._refused_known(i, upd, d2)
+                if refused.any():  # a gross outlier: no update, the weight of "unexplained"
+                    ps.log_weights[upd[refused]] += self._log_min_lik
+                    keep = ~refused
+                    upd, slots, dz, Ql, d2 = upd[keep], slots[keep], dz[keep], Ql[keep], d2[keep]
+                if len(upd):
+                    self._ekf_rows(upd, slots, z[i], dz)
+                    ps.log_weights[upd] += self._known_weight_factor(
+                        i, upd, mm.gaussian_log_likelihood(dz, Ql))
+                    nis[i, upd] = d2
             chosen[i, upd] = lid[upd]
             fresh = np.flatnonzero(~has)
             ids = self._apply_new(fresh, z[i], i)

@@ -58,11 +58,12 @@ log_factor (n, P), drawn (P,) bool, noise (P, 3)) for tests and diagnostics.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from estimators.association import NEW_LANDMARK, choose_landmark
+from estimators.association import NEW_LANDMARK, assign_exclusive
 from estimators.base import StepAssociations
 from estimators.models import measurement as mm
 from estimators.models import wrap_angle
@@ -76,7 +77,9 @@ class Proposal:
     """The proposal of one step (P particles, n observations).
 
     mean (P, 3), cov (P, 3, 3): mu_x and Sigma_x after the step's observations.
-    choice (n, P): the slot each observation was associated with (-1: new landmark).
+    choice (n, P): the slot each observation was associated with (-1: none).
+    dropped (n, P): no slot although not a new landmark (displaced under mutual exclusion, or
+        refused by the outlier gate): the observation neither updates nor starts a landmark.
     log_factor (n, P): the log weight factor of each associated observation, 0 elsewhere.
     drawn (P,): the particle's pose was drawn from the proposal (else: its motion sample).
     noise (P, 3): e, the standard normal draws of the step.
@@ -85,6 +88,7 @@ class Proposal:
     mean: np.ndarray
     cov: np.ndarray
     choice: np.ndarray
+    dropped: np.ndarray
     log_factor: np.ndarray
     drawn: np.ndarray
     noise: np.ndarray
@@ -102,6 +106,12 @@ class FastSLAM2(FastSLAM):
         self._R = np.zeros((P, 3, 3))
         self._motion_sample = self.ps.poses.copy()
         self.proposal: Proposal | None = None
+        # the proposal applies the outlier gate, on L; the landmark step takes its decisions
+        self._update_gate = np.inf
+        # the likelihood rule's threshold as a Mahalanobis contour (see _associate):
+        # N(0, Q) has the density min_likelihood where d2 = -2 log(2 pi sqrt(det Q) min_lik)
+        self._d2_star = -2.0 * math.log(2.0 * math.pi * math.sqrt(np.linalg.det(self._Q))
+                                        * params.min_likelihood)
 
     # ------------------------------------------------------------------ predict
     def predict(self, control: np.ndarray) -> None:
@@ -122,7 +132,7 @@ class FastSLAM2(FastSLAM):
     # ------------------------------------------------------------------ correct
     def correct(self, z: np.ndarray) -> StepAssociations:
         z = np.asarray(z, dtype=float).reshape(-1, 2)
-        self._propose(z, self._associate)
+        self._propose(z)
         return super().correct(z)
 
     def correct_known(self, z: np.ndarray, truth_ids: np.ndarray) -> StepAssociations:
@@ -139,50 +149,86 @@ class FastSLAM2(FastSLAM):
             match = (ps.ids[:, :U] == lid[:, None]) & ps.active[:, :U] & (lid[:, None] >= 0)
             has = match.any(axis=1)
             known[i] = np.where(has, np.argmax(match, axis=1), NEW_LANDMARK)
-
-        def given(i: int, d2: np.ndarray, loglik: np.ndarray) -> np.ndarray:
-            return known[i]
-
-        self._propose(z, given)
+        self._propose(z, known)
         return super().correct_known(z, truth_ids)
 
-    def _associate(self, i: int, d2: np.ndarray, loglik: np.ndarray) -> np.ndarray:
-        """The shared association rule on the pose-inclusive d2 and log likelihood (P, U)
-        (non-candidates: log likelihood -inf, distance +inf)."""
-        return choose_landmark(loglik, d2, self.params.association,
-                               self.params.min_likelihood, self._gate)
+    def _associate(self, d2: np.ndarray, loglik: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The step's associations from the pose-inclusive scores d2, loglik (n, P, U) against
+        the predicted pose (non-candidates: log likelihood -inf, distance +inf): the shared
+        rule per particle (``estimators.association.assign_exclusive`` in the configured
+        ``assignment`` mode). Returns choice (n, P) (NEW_LANDMARK: none) and displaced (n, P).
 
-    def _propose(self, z: np.ndarray, choose) -> None:
-        """Steps 2 and 3 of the module docstring for the observations z (n, 2): the proposal
-        of every particle, its associations and weight factors (kept in ``proposal``), and the
-        drawn poses (into the particle set). ``choose(i, d2, loglik)`` returns the slot (P,)
-        observation i goes with (-1: none), from d2 and loglik (P, U) against every slot."""
+        The likelihood rule's threshold is min_likelihood scaled by sqrt(det Q / det L): a
+        pairing is acceptable where d2 <= d2*, the Mahalanobis contour on which N(0, Q) has the
+        density min_likelihood (``self._d2_star``). The density N(dz; 0, L) itself falls as the
+        pose uncertainty widens L, so an unscaled threshold would reject true matches more
+        often the less certain the predicted pose is; the scaled one keeps the acceptance
+        region at the same probability of L whatever the pose uncertainty. Among acceptable
+        candidates the likelihood still ranks."""
+        likelihood = self.params.association == "likelihood"
+        min_lik = self.params.min_likelihood
+        if likelihood:
+            # acceptance moved into the scores: below every finite log-likelihood of an
+            # acceptable pairing (|log det L| stays far below 1400), above -inf
+            loglik = np.where(d2 <= self._d2_star, loglik, -np.inf)
+            min_lik = np.finfo(float).tiny
+        got = assign_exclusive(np.moveaxis(loglik, 0, 1), np.moveaxis(d2, 0, 1),
+                               self.params.association, min_lik, self._gate,
+                               mode=self.params.assignment)
+        return got.landmark.T, got.displaced.T
+
+    def _propose(self, z: np.ndarray, known: np.ndarray | None = None) -> None:
+        """Steps 2 and 3 of the module docstring for the observations z (n, 2): the step's
+        associations (``known`` (n, P) slots, -1 for none, in an oracle step; else
+        :meth:`_associate`), the proposal of every particle over its associated pairs in order
+        of increasing d2, its weight factors (all kept in ``proposal``) and the drawn poses
+        (into the particle set)."""
         ps = self.ps
         P, n, U = ps.num_particles, len(z), ps.used
         mu = self._predicted.copy()
         cov = self._R.copy()
         choice = np.full((n, P), NEW_LANDMARK, dtype=np.int64)
+        dropped = np.zeros((n, P), dtype=bool)
         log_factor = np.zeros((n, P))
-        if U:
-            lm = ps.lm[:, :, :U]
-            off = np.flatnonzero(~ps.active[:, :U])
-            for i in range(n):
-                # empty slots hold stale values: their scores are masked below
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    e = proposal_entries(mu, lm, cov, self._Q, self._offset)
-                    dz, d2, loglik = _score(z[i], e)
-                loglik.reshape(-1)[off] = -np.inf
-                d2.reshape(-1)[off] = np.inf
-                c = choose(i, d2, loglik)
-                choice[i] = c
-                rows = np.flatnonzero(c >= 0)
+        if U and n:
+            # every observation against every slot, at the predicted pose with Sigma_x = R_t;
+            # empty slots hold stale values: their scores are masked below
+            with np.errstate(divide="ignore", invalid="ignore"):
+                e = proposal_entries(mu, ps.lm[:, :, :U], cov, self._Q, self._offset)
+                _, d2, loglik = _score(z.T[:, :, None, None], e[:, None])  # (n, P, U)
+            off = ~ps.active[:, :U]
+            loglik[:, off] = -np.inf
+            d2[:, off] = np.inf
+            if known is None:
+                choice, dropped = self._associate(d2, loglik)
+            else:
+                choice = known.copy()
+            cols = np.arange(P)
+            paired = choice >= 0
+            key = np.where(paired, np.take_along_axis(d2, np.maximum(choice, 0)[..., None],
+                                                      axis=2)[..., 0], np.inf)
+            order = np.argsort(key, axis=0, kind="stable")  # (n, P): most certain pair first
+            for r in range(n):
+                obs = order[r]
+                rows = np.flatnonzero(paired[obs, cols])
                 if len(rows) == 0:
-                    continue
-                f = rows * U + c[rows]
-                g = e.reshape(len(e), -1)[:, f]  # (N_PROPOSAL, K)
-                log_factor[i, rows] = loglik.reshape(-1)[f]
+                    break  # the rest are unpaired in every particle (sorted last)
+                obs = obs[rows]
+                slots = choice[obs, rows]
+                g = proposal_entries(mu[rows], ps.lm[:, rows, slots][:, :, None], cov[rows],
+                                     self._Q, self._offset)[..., 0]  # (N_PROPOSAL, K)
+                dz, d2_now, ll_now = _score(z[obs].T, g)
+                if np.isfinite(self._outlier_gate):
+                    # the outlier gate on the innovation against the proposal as it stands
+                    refused = d2_now > self._outlier_gate
+                    choice[obs[refused], rows[refused]] = NEW_LANDMARK
+                    dropped[obs[refused], rows[refused]] = True
+                    keep = ~refused
+                    rows, obs, g, dz, ll_now = rows[keep], obs[keep], g[:, keep], dz[:, keep], \
+                        ll_now[keep]
+                log_factor[obs, rows] = ll_now
                 mu[rows], cov[rows] = pose_update(mu[rows], cov[rows], g[HX], g[L_ENTRIES],
-                                                  g[S_ENTRIES], dz.reshape(2, -1)[:, f])
+                                                  g[S_ENTRIES], dz)
         noise = self.rng.standard_normal((P, 3))
         drawn = (choice >= 0).any(axis=0)
         poses = self._motion_sample.copy()
@@ -192,23 +238,27 @@ class FastSLAM2(FastSLAM):
             x[:, 2] = wrap_angle(x[:, 2])
             poses[rows] = x
         ps.poses = poses
-        self.proposal = Proposal(mu, cov, choice, log_factor, drawn, noise)
+        self.proposal = Proposal(mu, cov, choice, dropped, log_factor, drawn, noise)
 
     # ------------------------------------------------------------------ weights
-    def _choose(self, i: int, d2: np.ndarray, loglik: np.ndarray, cache: _StepCache
-                ) -> np.ndarray:
+    def _plan(self, z: np.ndarray, cache: _StepCache) -> tuple[np.ndarray, np.ndarray]:
         assert self.proposal is not None
-        return self.proposal.choice[i]
+        return self.proposal.choice, self.proposal.dropped
 
-    def _weight_factor(self, i: int, is_new: np.ndarray, best_ll: np.ndarray) -> np.ndarray:
+    def _weight_factor(self, i: int, unexplained: np.ndarray, best_ll: np.ndarray
+                       ) -> np.ndarray:
         assert self.proposal is not None
-        return np.where(is_new, self._log_min_lik, self.proposal.log_factor[i])
+        return np.where(unexplained, self._log_min_lik, self.proposal.log_factor[i])
 
     def _known_weight_factor(self, i: int, rows: np.ndarray, loglik: np.ndarray) -> np.ndarray:
         assert self.proposal is not None
         # a landmark started earlier in the step was no candidate of the proposal: 1.0's factor
         return np.where(self.proposal.choice[i, rows] >= 0, self.proposal.log_factor[i, rows],
                         loglik)
+
+    def _refused_known(self, i: int, rows: np.ndarray, d2: np.ndarray) -> np.ndarray:
+        assert self.proposal is not None
+        return self.proposal.dropped[i, rows]
 
 
 # Planes of proposal_entries.
@@ -257,11 +307,10 @@ def proposal_entries(pose: np.ndarray, lm: np.ndarray, pose_cov: np.ndarray, Q: 
 
 
 def _score(z: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For one observation z (2,) against the planes e of :func:`proposal_entries`: the residual
-    dz = z - z_hat (2, P, U) (bearing wrapped), d2 = dz^T L^-1 dz and log N(dz; 0, L), (P, U)."""
-    dz = np.empty((2, *e.shape[1:]))
-    np.subtract(z[0], e[ZR], out=dz[0])
-    dz[1] = wrap_angle(z[1] - e[ZB])
+    """For observations z (2, ...) against the planes e (N_PROPOSAL, ...) of
+    :func:`proposal_entries` (broadcast against each other): the residual dz = z - z_hat
+    (2, ...) (bearing wrapped), d2 = dz^T L^-1 dz and log N(dz; 0, L), (...)."""
+    dz = np.stack(np.broadcast_arrays(z[0] - e[ZR], wrap_angle(z[1] - e[ZB])))
     l00, l01, l11 = e[L_ENTRIES]
     det = l00 * l11 - l01 * l01
     d2 = (l11 * dz[0] * dz[0] - 2.0 * l01 * dz[0] * dz[1] + l00 * dz[1] * dz[1]) / det
