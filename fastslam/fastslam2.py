@@ -152,37 +152,45 @@ class FastSLAM2(FastSLAM):
         self._propose(z, known)
         return super().correct_known(z, truth_ids)
 
-    def _associate(self, d2: np.ndarray, loglik: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The step's associations from the pose-inclusive scores d2, loglik (n, P, U) against
-        the predicted pose (non-candidates: log likelihood -inf, distance +inf): the shared
-        rule per particle (``estimators.association.assign_exclusive`` in the configured
-        ``assignment`` mode). Returns choice (n, P) (NEW_LANDMARK: none) and displaced (n, P).
+    def _accept(self, d2: np.ndarray, loglik: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The acceptance rule on the pose-inclusive scores d2, loglik (...): the acceptable
+        pairings (...) bool, and log likelihoods (...) with the unacceptable ones at -inf.
 
         The likelihood rule's threshold is min_likelihood scaled by sqrt(det Q / det L): a
         pairing is acceptable where d2 <= d2*, the Mahalanobis contour on which N(0, Q) has the
         density min_likelihood (``self._d2_star``). The density N(dz; 0, L) itself falls as the
         pose uncertainty widens L, so an unscaled threshold would reject true matches more
-        often the less certain the predicted pose is; the scaled one keeps the acceptance
-        region at the same probability of L whatever the pose uncertainty. Among acceptable
-        candidates the likelihood still ranks."""
+        often the less certain the pose is; the scaled one keeps the acceptance region at the
+        same probability of L whatever the pose uncertainty. The Mahalanobis rule's chi-square
+        gate on L has that meaning already."""
+        if self.params.association == "likelihood":
+            ok = d2 <= self._d2_star
+        else:
+            ok = d2 <= self._gate
+        return ok, np.where(ok, loglik, -np.inf)
+
+    def _decide(self, d2: np.ndarray, loglik: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """The step's associations from the pose-inclusive scores d2, loglik (n, P, U) at the
+        predicted pose (non-candidates: distance +inf; loglik -inf where not acceptable) and the
+        acceptable pairings ok (n, P, U): the shared rule per particle
+        (``estimators.association.assign_exclusive`` in the configured ``assignment`` mode,
+        acceptance by :meth:`_accept`). Returns the slots (n, P), -1: none."""
         likelihood = self.params.association == "likelihood"
-        min_lik = self.params.min_likelihood
-        if likelihood:
-            # acceptance moved into the scores: below every finite log-likelihood of an
-            # acceptable pairing (|log det L| stays far below 1400), above -inf
-            loglik = np.where(d2 <= self._d2_star, loglik, -np.inf)
-            min_lik = np.finfo(float).tiny
+        # the acceptance is in the scores already: log(tiny) lies below every finite
+        # log-likelihood of an acceptable pairing (|log det L| stays far below 700), above -inf
         got = assign_exclusive(np.moveaxis(loglik, 0, 1), np.moveaxis(d2, 0, 1),
-                               self.params.association, min_lik, self._gate,
+                               self.params.association,
+                               np.finfo(float).tiny if likelihood else 1.0,
+                               np.inf if likelihood else self._gate,
                                mode=self.params.assignment)
-        return got.landmark.T, got.displaced.T
+        return got.landmark.T
 
     def _propose(self, z: np.ndarray, known: np.ndarray | None = None) -> None:
-        """Steps 2 and 3 of the module docstring for the observations z (n, 2): the step's
-        associations (``known`` (n, P) slots, -1 for none, in an oracle step; else
-        :meth:`_associate`), the proposal of every particle over its associated pairs in order
-        of increasing d2, its weight factors (all kept in ``proposal``) and the drawn poses
-        (into the particle set)."""
+        """Steps 2 and 3 of the module docstring for the observations z (n, 2): the proposal
+        of every particle over its associated pairs, most certain first, its associations and
+        weight factors (all kept in ``proposal``) and the drawn poses (into the particle set).
+        ``known`` (n, P): the slots of an oracle step (-1: none); else each round decides the
+        remaining observations with :meth:`_decide`."""
         ps = self.ps
         P, n, U = ps.num_particles, len(z), ps.used
         mu = self._predicted.copy()
@@ -191,44 +199,48 @@ class FastSLAM2(FastSLAM):
         dropped = np.zeros((n, P), dtype=bool)
         log_factor = np.zeros((n, P))
         if U and n:
-            # every observation against every slot, at the predicted pose with Sigma_x = R_t;
-            # empty slots hold stale values: their scores are masked below
-            with np.errstate(divide="ignore", invalid="ignore"):
-                e = proposal_entries(mu, ps.lm[:, :, :U], cov, self._Q, self._offset)
-                _, d2, loglik = _score(z.T[:, :, None, None], e[:, None])  # (n, P, U)
-            off = ~ps.active[:, :U]
-            loglik[:, off] = -np.inf
-            d2[:, off] = np.inf
-            if known is None:
-                choice, dropped = self._associate(d2, loglik)
-            else:
-                choice = known.copy()
-            cols = np.arange(P)
-            paired = choice >= 0
-            key = np.where(paired, np.take_along_axis(d2, np.maximum(choice, 0)[..., None],
-                                                      axis=2)[..., 0], np.inf)
-            order = np.argsort(key, axis=0, kind="stable")  # (n, P): most certain pair first
-            for r in range(n):
-                obs = order[r]
-                rows = np.flatnonzero(paired[obs, cols])
-                if len(rows) == 0:
-                    break  # the rest are unpaired in every particle (sorted last)
-                obs = obs[rows]
-                slots = choice[obs, rows]
-                g = proposal_entries(mu[rows], ps.lm[:, rows, slots][:, :, None], cov[rows],
-                                     self._Q, self._offset)[..., 0]  # (N_PROPOSAL, K)
-                dz, d2_now, ll_now = _score(z[obs].T, g)
-                if np.isfinite(self._outlier_gate):
-                    # the outlier gate on the innovation against the proposal as it stands
-                    refused = d2_now > self._outlier_gate
-                    choice[obs[refused], rows[refused]] = NEW_LANDMARK
+            done = np.zeros((n, P), dtype=bool)       # paired or refused
+            act = np.arange(P)                        # particles with pairs left
+            plan = None
+            zT = z.T[:, :, None, None]
+            while len(act):
+                A = len(act)
+                # empty slots hold stale values: their scores are masked below
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    e = proposal_entries(mu[act], ps.lm[:, act, :U], cov[act], self._Q,
+                                         self._offset)
+                    dz, d2, loglik = _score(zT, e[:, None])  # (2, n, A, U), (n, A, U)
+                bad = np.isnan(d2) | ~ps.active[act, :U][None]
+                d2[bad], loglik[bad] = np.inf, -np.inf
+                if plan is None:
+                    if known is None:
+                        ok, accepted = self._accept(d2, loglik)
+                        plan = self._decide(d2, accepted, ok)
+                        dropped = (plan < 0) & ok.any(axis=-1)
+                    else:
+                        plan = known
+                c = np.where(done[:, act], NEW_LANDMARK, plan[:, act])
+                k = np.arange(A)
+                key = np.where(c >= 0, np.take_along_axis(d2, np.maximum(c, 0)[..., None],
+                                                          axis=2)[..., 0], np.inf)
+                obs = np.argmin(key, axis=0)               # the most certain pair left
+                has = key[obs, k] < np.inf
+                act, obs, k = act[has], obs[has], k[has]
+                slots = c[obs, k]
+                done[obs, act] = True
+                g = e[:, k, slots]                         # (N_PROPOSAL, K)
+                dzk, d2k, llk = dz[:, obs, k, slots], d2[obs, k, slots], loglik[obs, k, slots]
+                rows = act
+                refused = d2k > self._outlier_gate         # the outlier gate, on L as it stands
+                if refused.any():
                     dropped[obs[refused], rows[refused]] = True
                     keep = ~refused
-                    rows, obs, g, dz, ll_now = rows[keep], obs[keep], g[:, keep], dz[:, keep], \
-                        ll_now[keep]
-                log_factor[obs, rows] = ll_now
+                    rows, obs, slots, g, dzk, llk = (rows[keep], obs[keep], slots[keep],
+                                                     g[:, keep], dzk[:, keep], llk[keep])
+                choice[obs, rows] = slots
+                log_factor[obs, rows] = llk
                 mu[rows], cov[rows] = pose_update(mu[rows], cov[rows], g[HX], g[L_ENTRIES],
-                                                  g[S_ENTRIES], dz)
+                                                  g[S_ENTRIES], dzk)
         noise = self.rng.standard_normal((P, 3))
         drawn = (choice >= 0).any(axis=0)
         poses = self._motion_sample.copy()

@@ -18,7 +18,7 @@ from comparisons.runner import run_estimator
 from comparisons.simulator import load_scenario
 from comparisons.simulator.simulate import simulate_seeded
 from estimators import FastSLAM2Params, make_estimator
-from estimators.association import chi2_gate, choose_landmark
+from estimators.association import chi2_gate
 from estimators.models import DifferentialDrive, OdometryIncrement, wrap_angle
 from estimators.models import measurement as mm
 from fastslam.fastslam2 import HX, L_ENTRIES, FastSLAM2, pose_update, proposal_entries
@@ -43,6 +43,23 @@ def odometry_log(steps: int, seed: int) -> Log:
     """The arena scenario driven with pose-increment odometry (full-rank R_t)."""
     scenario = replace(load_scenario("arena"), motion=OdometryIncrement(), steps=steps)
     return simulate_seeded(scenario, seed)
+
+
+def close_clutter_log(steps: int, seed: int) -> Log:
+    """The synthetic circle log with a second detection beside most true ones (30-60 mm off in
+    range): under mutual exclusion one of the two is displaced."""
+    log = head(synthetic_log(steps=steps + 1, seed=seed), steps)
+    rng = np.random.default_rng(seed)
+    obs, ids, starts = [], [], [0]
+    for k in range(steps):
+        z = log.observations(k)
+        t = log.truth_ids[log.obs_start[k]:log.obs_start[k + 1]]
+        near = z[rng.random(len(z)) < 0.7] + [rng.uniform(30.0, 60.0), 0.0]
+        obs.append(np.vstack([z, near]))
+        ids.append(np.concatenate([t, np.full(len(near), -1)]))
+        starts.append(starts[-1] + len(z) + len(near))
+    return replace(log, obs_start=np.array(starts), obs_z=np.vstack(obs),
+                   truth_ids=np.concatenate(ids))
 
 
 @pytest.fixture(scope="module")
@@ -123,11 +140,42 @@ def _sqrt_psd(C: np.ndarray) -> np.ndarray:
     return U @ np.diag(np.sqrt(lam)) @ U.T
 
 
+def _best_assignment(acceptable: np.ndarray, score: np.ndarray, larger_is_better: bool
+                     ) -> list[int]:
+    """Mutual exclusion by exhaustive search over the acceptable pairings of one particle:
+    the most pairings, then the best total score. acceptable, score (n, U); returns the slot
+    of each observation (-1: none)."""
+    n = len(acceptable)
+    best: tuple[tuple[int, float], list[int]] | None = None
+
+    def walk(i: int, taken: frozenset, pick: list[int], total: float) -> None:
+        nonlocal best
+        if i == n:
+            pairs = sum(c >= 0 for c in pick)
+            key = (pairs, total if larger_is_better else -total)
+            if best is None or key > best[0]:
+                best = (key, list(pick))
+            return
+        walk(i + 1, taken, [*pick, -1], total)
+        for j in np.flatnonzero(acceptable[i]):
+            if int(j) not in taken:
+                walk(i + 1, taken | {int(j)}, [*pick, int(j)], total + float(score[i, j]))
+
+    walk(0, frozenset(), [], 0.0)
+    assert best is not None
+    return best[1]
+
+
 class ReferenceFastSLAM2:
-    """Probabilistic Robotics table 13.3, one particle at a time, for every observation of a
-    step (the proposal updated observation after observation). ``information_form``: the
-    book's Sigma_x = (H_x^T S^-1 H_x + Sigma_x^-1)^-1 (needs an invertible R_t); else the
-    equivalent Kalman form (Joseph's), which holds for the differential drive's rank-2 R_t. The random
+    """Probabilistic Robotics table 13.3, one particle at a time. Per step and particle: every
+    observation scored against the landmarks of the step's start at the predicted pose with
+    Sigma_x = R_t (L = H_x R_t H_x^T + S); the step's associations decided from those scores
+    (each alone, or under mutual exclusion by exhaustive search); the proposal then updated
+    pair after pair, each time with the pair of smallest squared Mahalanobis distance against
+    the proposal as it stands (linearised there, refused beyond the outlier gate). The likelihood rule accepts
+    N(dz; 0, L) >= min_likelihood sqrt(det Q / det L). ``information_form``: the book's
+    Sigma_x = (H_x^T S^-1 H_x + Sigma_x^-1)^-1 (needs an invertible R_t); else the equivalent
+    Kalman form (Joseph's), which holds for the differential drive's rank-2 R_t. The random
     draws are the estimator's: per step the motion sample's controls for the whole set, then
     the proposal's standard normals (P, 3), then the resampling."""
 
@@ -141,6 +189,27 @@ class ReferenceFastSLAM2:
                           for x, y, t in poses]
         self.seen = 0
         self.gate = chi2_gate(params.gate_probability)
+        self.outlier_gate = (np.inf if params.outlier_probability is None
+                             else chi2_gate(params.outlier_probability))
+
+    def _decide(self, lls: np.ndarray, d2s: np.ndarray, dets: np.ndarray
+                ) -> tuple[list[int], list[bool]]:
+        """The step's slots (-1: none) and displaced flags from the scores (n, U)."""
+        p = self.p
+        if p.association == "likelihood":
+            floor = p.min_likelihood * np.sqrt(np.linalg.det(p.sensor.Q) / dets)
+            ok = np.exp(lls) >= floor
+            score, larger = lls, True
+        else:
+            ok = d2s <= self.gate
+            score, larger = d2s, False
+        if p.assignment == "sequential":
+            pick = [int(np.flatnonzero(ok[i])[np.argmax(score[i, ok[i]]) if larger
+                                              else np.argmin(score[i, ok[i]])])
+                    if ok[i].any() else -1 for i in range(len(ok))]
+        else:
+            pick = _best_assignment(ok, score, larger)
+        return pick, [pick[i] < 0 and bool(ok[i].any()) for i in range(len(ok))]
 
     def step(self, u: np.ndarray, z: np.ndarray) -> list[dict]:
         p, Q, d = self.p, self.p.sensor.Q, self.p.sensor.offset
@@ -154,26 +223,37 @@ class ReferenceFastSLAM2:
             V = p.motion.jacobian_control(x_prev, u)
             cov = V @ p.motion.control_covariance(u) @ V.T
             ids = sorted(part["lms"])  # the landmarks at the start of the step
-            chosen, factors = [], []
-            for zi in z:
-                lls, d2s, parts = [], [], []
-                for j in ids:
+            n, U = len(z), len(ids)
+            lls, d2s, dets = np.zeros((n, U)), np.zeros((n, U)), np.ones((n, U))
+            for i, zi in enumerate(z):
+                for c, j in enumerate(ids):
                     m, C = part["lms"][j]["mean"], part["lms"][j]["cov"]
+                    Hx = mm.jacobian_pose(mu, m, d)
+                    Hm = mm.jacobian_landmark(mu, m, d)
+                    L = Hx @ cov @ Hx.T + Q + Hm @ C @ Hm.T
+                    dz = mm.measurement_residual(zi, mm.expected_measurement(mu, m, d))
+                    lls[i, c] = mm.gaussian_log_likelihood(dz, L)
+                    d2s[i, c] = mm.mahalanobis_squared(dz, L)
+                    dets[i, c] = np.linalg.det(L)
+            pick, displaced = self._decide(lls, d2s, dets) if U else ([-1] * n, [False] * n)
+            chosen = [ids[c] if c >= 0 else -1 for c in pick]
+            factors = [0.0] * n
+            left = [i for i in range(n) if pick[i] >= 0]
+            while left:  # the pair of smallest d2 against the proposal as it stands, first
+                now = []
+                for i in left:
+                    m, C = part["lms"][chosen[i]]["mean"], part["lms"][chosen[i]]["cov"]
                     Hx = mm.jacobian_pose(mu, m, d)
                     Hm = mm.jacobian_landmark(mu, m, d)
                     S = Q + Hm @ C @ Hm.T
                     L = Hx @ cov @ Hx.T + S
-                    dz = mm.measurement_residual(zi, mm.expected_measurement(mu, m, d))
-                    lls.append(mm.gaussian_log_likelihood(dz, L))
-                    d2s.append(mm.mahalanobis_squared(dz, L))
-                    parts.append((Hx, S, L, dz))
-                c = int(choose_landmark(np.array(lls), np.array(d2s), p.association,
-                                        p.min_likelihood, self.gate))
-                if c < 0:
-                    chosen.append(-1)
-                    factors.append(0.0)
+                    dz = mm.measurement_residual(z[i], mm.expected_measurement(mu, m, d))
+                    now.append((mm.mahalanobis_squared(dz, L), i, Hx, S, L, dz))
+                d2_now, i, Hx, S, L, dz = min(now, key=lambda t: (t[0], t[1]))
+                left.remove(i)
+                if d2_now > self.outlier_gate:
+                    chosen[i], displaced[i] = -1, True
                     continue
-                Hx, S, L, dz = parts[c]
                 if self.info:
                     cov = np.linalg.inv(Hx.T @ np.linalg.inv(S) @ Hx + np.linalg.inv(cov))
                     mu = mu + cov @ Hx.T @ np.linalg.inv(S) @ dz
@@ -183,16 +263,16 @@ class ReferenceFastSLAM2:
                     mu, cov = mu + K @ dz, A @ cov @ A.T + K @ S @ K.T
                 mu[2] = wrap_angle(mu[2])
                 cov = 0.5 * (cov + cov.T)
-                chosen.append(ids[c])
-                factors.append(lls[c])
-                part["lw"] += lls[c]
+                factors[i] = mm.gaussian_log_likelihood(dz, L)
+                part["lw"] += factors[i]
             if any(c >= 0 for c in chosen):
                 x = mu + _sqrt_psd(cov) @ noise[k]
                 x[2] = wrap_angle(x[2])
             else:
                 x = p.motion.move(x_prev, controls[k])
             part["pose"] = x
-            out.append({"mean": mu, "cov": cov, "chosen": chosen, "factors": factors})
+            out.append({"mean": mu, "cov": cov, "chosen": chosen, "factors": factors,
+                        "dropped": displaced})
             # the landmark EKFs at the drawn pose, existence counters as in FastSLAM 1.0
             for j in ids:
                 lm = part["lms"][j]
@@ -205,10 +285,11 @@ class ReferenceFastSLAM2:
                     dz = mm.measurement_residual(zi, mm.expected_measurement(x, lm["mean"], d))
                     lm["mean"], lm["cov"] = ekf_update(lm["mean"], lm["cov"], H, Ql, dz)
                     lm["counter"] += 2
-                else:
+                    continue
+                if not displaced[i]:
                     mean, C = new_landmark(x, zi, Q, d)
                     part["lms"][self.seen + i] = {"mean": mean, "cov": C, "counter": 1}
-                    part["lw"] += np.log(p.min_likelihood)
+                part["lw"] += np.log(p.min_likelihood)
             part["lms"] = {j: lm for j, lm in part["lms"].items() if lm["counter"] >= 0}
         self.seen += len(z)
         lw = np.array([q["lw"] for q in self.particles])
@@ -225,11 +306,12 @@ class ReferenceFastSLAM2:
 
 
 def _compare_with_reference(log: Log, params: FastSLAM2Params, information_form: bool,
-                            seed: int) -> int:
+                            seed: int) -> tuple[int, int]:
+    """Run both side by side; returns the numbers of associated and of dropped observations."""
     est = make_estimator("fastslam2", params, np.random.default_rng(seed))
     ref = ReferenceFastSLAM2(params, np.random.default_rng(seed), information_form)
     np.testing.assert_allclose(est.ps.poses, [q["pose"] for q in ref.particles], rtol=1e-12)
-    associated = 0
+    associated = dropped = 0
     for k in range(log.num_steps):
         z = log.observations(k)
         ids_before = est.ps.ids.copy()
@@ -240,11 +322,13 @@ def _compare_with_reference(log: Log, params: FastSLAM2Params, information_form:
         for p, r in enumerate(expected):
             ids = [int(ids_before[p, c]) if c >= 0 else -1 for c in prop.choice[:, p]]
             assert ids == r["chosen"], (k, p)
+            assert list(prop.dropped[:, p]) == r["dropped"], (k, p)
             np.testing.assert_allclose(prop.mean[p], r["mean"], rtol=1e-9, atol=1e-9)
             np.testing.assert_allclose(prop.cov[p], r["cov"], rtol=1e-9, atol=1e-9)
             np.testing.assert_allclose(prop.log_factor[:, p], r["factors"], rtol=1e-9,
                                        atol=1e-9)
             associated += sum(c >= 0 for c in r["chosen"])
+            dropped += sum(r["dropped"])
         np.testing.assert_allclose(est.ps.poses, [q["pose"] for q in ref.particles],
                                    rtol=1e-9, atol=1e-9)
         for p, q in enumerate(ref.particles):
@@ -256,14 +340,16 @@ def _compare_with_reference(log: Log, params: FastSLAM2Params, information_form:
                                        rtol=1e-9, atol=1e-9)
             np.testing.assert_allclose(covs[order], [q["lms"][j]["cov"] for j in keys],
                                        rtol=1e-9, atol=1e-9)
-    return associated
+    return associated, dropped
 
 
-def test_matches_the_reference_on_the_lego_log(lego: Log) -> None:
+@pytest.mark.parametrize("assignment", ["exclusive", "sequential"])
+def test_matches_the_reference_on_the_lego_log(lego: Log, assignment: str) -> None:
     """Differential drive (rank-2 R_t): the Kalman form of the reference."""
     short = head(lego, 40)
-    params = FastSLAM2Params.from_log(short, particles=6)
-    assert _compare_with_reference(short, params, information_form=False, seed=2) > 100
+    params = FastSLAM2Params.from_log(short, particles=6, assignment=assignment)
+    associated, _ = _compare_with_reference(short, params, information_form=False, seed=2)
+    assert associated > 100
 
 
 @pytest.mark.parametrize("association", ["likelihood", "mahalanobis"])
@@ -271,7 +357,19 @@ def test_matches_the_reference_with_odometry_increments(association: str) -> Non
     """Pose-increment odometry (full-rank R_t): the book's information form."""
     log = odometry_log(steps=60, seed=3)
     params = FastSLAM2Params.from_log(log, particles=5, association=association)
-    assert _compare_with_reference(log, params, information_form=True, seed=5) > 100
+    associated, _ = _compare_with_reference(log, params, information_form=True, seed=5)
+    assert associated > 100
+
+
+@pytest.mark.parametrize("assignment", ["exclusive", "sequential"])
+def test_matches_the_reference_with_displacements_and_the_outlier_gate(assignment: str) -> None:
+    """Clutter beside the landmarks and a tight outlier gate: displaced and refused
+    observations, dropped alike by both."""
+    log = close_clutter_log(steps=60, seed=4)
+    params = FastSLAM2Params.from_log(log, particles=5, assignment=assignment,
+                                      outlier_probability=0.9)
+    associated, dropped = _compare_with_reference(log, params, information_form=False, seed=1)
+    assert associated > 100 and dropped > 5
 
 
 # ---------------------------------------------------------------- behaviour
