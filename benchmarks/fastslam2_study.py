@@ -6,8 +6,8 @@ estimators' random streams are ``stream_rng(seed, name)``). Groups (``--groups``
     arena   the arena scenario with a sensor far more accurate than the motion: sensor noise
             18 mm / 2 deg (the Lego log's measured residuals), motion noise 0.35 / 0.6 (the
             lecture's factors), drawn and assumed alike; scenario seeds 1-5 (the estimator seed
-            equals the scenario seed). FastSLAM 1.0 with 1 / 10 / 100 particles, FastSLAM 2.0
-            with 1 / 10 / 100, dead reckoning for scale; with the parameters' default
+            equals the scenario seed). FastSLAM 1.0 with 100 particles, FastSLAM 2.0
+            with 1 / 10, dead reckoning for scale; with the parameters' default
             association (likelihood against min_likelihood) and with the Mahalanobis gate.
     lego    the Lego log, 25 particles, seeds 1-5, the log's own constants.
     mrclam  MRCLAM dataset 6 robots 1, 2, 4 with data/configs/mrclam.toml, seeds 1-5, both
@@ -64,7 +64,9 @@ def fmt(values: list[float], digits: int = 1) -> str:
 
 def run(log: Any, name: str, seed: int, cfg: RunConfig | None = None, **params: Any
         ) -> dict[str, Any]:
-    return compare(log, [name], cfg or RunConfig(), seed, progress=False, **params).metrics[name]
+    """One run of ``name`` with estimator seed ``seed`` (``compare`` with seeds=1)."""
+    return compare(log, [name], cfg or RunConfig(), seed, progress=False, seeds=1,
+                   **params).metrics[name]
 
 
 def arena_scenario():
@@ -81,7 +83,7 @@ def arena() -> None:
     logs = {s: simulate_seeded(scenario, s) for s in SEEDS}
     rows = [("deadreckoning", 1, "likelihood")] + [
         (name, P, association) for association in ("likelihood", "mahalanobis")
-        for name in ("fastslam", "fastslam2") for P in (1, 10, 100)]
+        for name, P in (("fastslam", 100), ("fastslam2", 10), ("fastslam2", 1))]
     print("\n## arena: sensor 18 mm / 2 deg, motion 0.35 / 0.6, scenario seeds 1-5\n")
     print("| estimator | particles | association | ATE online (mm) | ATE final (mm) "
           "| per seed (online) | landmarks | spurious | ms/step |")
@@ -100,31 +102,36 @@ def arena() -> None:
 def lego(data: Path) -> None:
     log = read_log(data / "lego_robot", format="lego")
     print("\n## Lego log, 25 particles, seeds 1-5\n")
-    print("| estimator | ATE online (mm) | ATE final (mm) | per seed (online) | landmarks "
-          "| spurious | map RMSE (mm) |")
-    print("|---|---|---|---|---|---|---|")
-    for name in ("fastslam", "fastslam2"):
-        ms = [run(log, name, s, particles=25) for s in SEEDS]
+    print("| estimator | assignment | ATE online (mm) | ATE final (mm) | per seed (online) "
+          "| landmarks | spurious | map RMSE (mm) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, assignment in [(n, a) for n in ("fastslam", "fastslam2")
+                             for a in ("exclusive", "sequential")]:
+        ms = [run(log, name, s, particles=25, assignment=assignment) for s in SEEDS]
         online = [m["ate_rmse_online"] for m in ms]
-        print(f"| {name} | {fmt(online)} | {fmt([m['ate_rmse'] for m in ms])} "
+        print(f"| {name} | {assignment} | {fmt(online)} | {fmt([m['ate_rmse'] for m in ms])} "
               f"| {' '.join(f'{v:.1f}' for v in online)} "
               f"| {' '.join(str(m['landmarks']) for m in ms)} "
               f"| {' '.join(str(m['spurious']) for m in ms)} "
               f"| {fmt([m['map_rmse'] for m in ms])} |", flush=True)
 
 
-def mrclam(data: Path, particles: int) -> None:
+def mrclam(data: Path, particles: int, robots: tuple[int, ...] = (1, 2, 4),
+           seeds: tuple[int, ...] = SEEDS) -> None:
     cfg = load_config(ROOT / "data" / "configs" / "mrclam.toml")
     print(f"\n## MRCLAM dataset 6, data/configs/mrclam.toml, {particles} particles, "
-          "seeds 1-5\n")
-    print("| robot | estimator | ATE online (m) | ATE final (m) | association accuracy "
-          "| landmarks | ms/step |")
-    print("|---|---|---|---|---|---|---|")
-    for robot in (1, 2, 4):
+          f"seeds {', '.join(map(str, seeds))}\n")
+    print("| robot | estimator | assignment | ATE online (m) | ATE final (m) "
+          "| association accuracy | landmarks | ms/step |")
+    print("|---|---|---|---|---|---|---|---|")
+    for robot in robots:
         log = read_log(data / "mrclam_dataset6", format="mrclam", robot=robot)
-        for name in ("fastslam", "fastslam2"):
-            ms = [run(log, name, s, cfg, particles=particles) for s in SEEDS]
-            print(f"| {robot} | {name} | {fmt([m['ate_rmse_online'] for m in ms], 3)} "
+        for name, assignment in [(n, a) for n in ("fastslam", "fastslam2")
+                                 for a in ("exclusive", "sequential")]:
+            ms = [run(log, name, s, cfg, particles=particles, assignment=assignment)
+                  for s in seeds]
+            print(f"| {robot} | {name} | {assignment} "
+                  f"| {fmt([m['ate_rmse_online'] for m in ms], 3)} "
                   f"| {fmt([m['ate_rmse'] for m in ms], 3)} "
                   f"| {fmt([m['association_accuracy'] for m in ms], 3)} "
                   f"| {' '.join(str(m['landmarks']) for m in ms)} "
@@ -151,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="folder with lego_robot/ and mrclam_dataset6/")
     p.add_argument("--groups", default=",".join(GROUPS), help=f"comma-separated: {GROUPS}")
     p.add_argument("--mrclam-particles", type=int, default=300)
+    p.add_argument("--mrclam-robots", default="1,2,4", help="comma-separated robot numbers")
+    p.add_argument("--mrclam-seeds", type=int, default=len(SEEDS), help="seeds 1 .. this")
     p.add_argument("--repeats", type=int, default=3)
     args = p.parse_args(argv)
     t0 = time.perf_counter()
@@ -160,7 +169,9 @@ def main(argv: list[str] | None = None) -> int:
         elif group == "lego":
             lego(args.data)
         elif group == "mrclam":
-            mrclam(args.data, args.mrclam_particles)
+            mrclam(args.data, args.mrclam_particles,
+                   tuple(int(r) for r in args.mrclam_robots.split(",")),
+                   tuple(range(1, args.mrclam_seeds + 1)))
         elif group == "speed":
             speed(args.data, args.repeats)
         else:

@@ -23,7 +23,26 @@ Step k:
    ``EstimatorParams.from_log`` uses ``estimators.params.equivalent_min_likelihood`` (the density of
    N(0, Q) on a fixed probability contour), so the threshold means the same in any unit and at
    any noise level; the Lego log keeps the lecture's 0.001.
-   After the observations, landmarks with a counter below 0 are removed.
+   ``params.assignment`` says how the step's observations share the landmarks:
+   - "sequential" (the lecture's order, above): each observation decided alone, so two
+     observations of one step may update the same landmark.
+   - "exclusive" (default): every observation scored against the particle's map at the step's
+     start, (P, n, U), and the step assigned per particle under mutual exclusion
+     (``estimators.association.assign_exclusive``: the most accepted pairings with no landmark
+     taken twice, then the best total score; vectorised over the particles). A displaced
+     observation (its acceptable landmarks all went to other observations) is dropped: no
+     update and no new landmark (it would duplicate a mapped one), and the weight factor
+     min_likelihood, the density of an observation no landmark explains -- as for a new
+     landmark, so that every particle weighs each observation once with a density, whatever
+     it does with it (a factor of 1 would depend on the units and favour particles that
+     displace observations). The updates then follow in observation order.
+   ``params.outlier_probability`` (None: off): an update whose NIS dz^T Ql^-1 dz exceeds the
+   chi-square(2) quantile of this probability is refused (no update, no new landmark, weight
+   min_likelihood), in oracle steps too.
+   After the observations, landmarks with a counter below 0 are removed (and, with
+   ``track_confirmation``, tentative landmarks that can no longer be confirmed: the shared
+   policy of ``estimators/landmarks.py``; tentative landmarks are candidates of the
+   association but not in the reported map).
 3. weights are kept in log space and normalised with log-sum-exp; the particles are resampled
    (``params.resampling``) when N_eff / N < ``params.resample_threshold`` (1.0: every step).
 

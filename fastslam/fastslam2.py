@@ -20,26 +20,37 @@ Step t:
 1. predict: x_hat and R_t of every particle; each particle also draws FastSLAM 1.0's motion
    sample (its own control from N(u, M), then ``motion.move``), the pose of a particle for which
    no observation of the step finds a landmark (the book's "x_t ~ p(x_t | x_{t-1}, u_t)").
-2. proposal: mu_x = x_hat, Sigma_x = R_t; the observations in order, for each one:
-   association against the landmarks the particle had at the start of the step with the shared
-   rule (``estimators.association.choose_landmark``) on the pose-inclusive innovation
-   covariance L, i.e. the measurement's marginal likelihood N(z - h(mu_x, mu_m); 0, L) with the
-   pose integrated out (likelihood rule: below ``params.min_likelihood`` a new landmark;
-   Mahalanobis rule: d^2 = dz^T L^-1 dz against the chi-square gate). For an associated
-   observation the proposal takes in the measurement linearised at mu_x (a Kalman update of the
-   pose; for invertible Sigma_x the book's Sigma_x^-1 += H_x^T S^-1 H_x,
-   mu_x += Sigma_x H_x^T S^-1 (z - z_hat), written here as K = Sigma_x H_x^T L^-1,
-   mu_x += K (z - z_hat), Sigma_x = (I - K H_x) Sigma_x (I - K H_x)^T + K S K^T, which also
-   holds for the rank-deficient R_t of the differential drive) and the weight takes the factor
-   N(z - z_hat; 0, L). For the first
-   associated observation Sigma_x = R_t, so L is the book's H_x R_t H_x^T + S; each later one
-   is linearised at the mean and covariance the earlier ones left, so the factors multiply to the
-   joint marginal likelihood of the step's observations (chain rule). A new landmark's factor is
-   min_likelihood (the book's p0), as in 1.0.
+2. proposal: mu_x = x_hat, Sigma_x = R_t.
+   a. associations, once per step: every observation scored against the landmarks the
+      particle had at the start of the step with the pose-inclusive innovation covariance
+      L = H_x R_t H_x^T + S at x_hat, i.e. the measurement's marginal likelihood
+      N(z - h(x_hat, mu_m); 0, L) with the pose integrated out, (P, n, U); then the shared
+      rule per particle (``estimators.association.assign_exclusive``, in the configured
+      ``assignment`` mode: "exclusive" no landmark twice, "sequential" each observation
+      alone). Likelihood rule: min_likelihood scaled by sqrt(det Q / det L), i.e. a pairing is
+      acceptable where d^2 = dz^T L^-1 dz <= d2*, the contour on which N(0, Q) has the density
+      min_likelihood (an unscaled density threshold rejects true matches the more often the
+      wider the pose uncertainty makes L); among acceptable candidates the likelihood ranks.
+      Mahalanobis rule: the chi-square gate on L. A displaced observation (exclusion) is
+      dropped as in 1.0.
+   b. the proposal over the associated pairs, each time the pair of smallest d^2 against the
+      proposal as it stands (the most certain first: a doubtful pair then meets a proposal
+      already narrowed by the sure ones, and pulls it less): the measurement linearised at
+      mu_x (a Kalman update of the pose; for invertible Sigma_x the book's
+      Sigma_x^-1 += H_x^T S^-1 H_x, mu_x += Sigma_x H_x^T S^-1 (z - z_hat), written here as
+      K = Sigma_x H_x^T L^-1, mu_x += K (z - z_hat),
+      Sigma_x = (I - K H_x) Sigma_x (I - K H_x)^T + K S K^T, which also holds for the
+      rank-deficient R_t of the differential drive), and the weight takes the factor
+      N(z - z_hat; 0, L) with L at the current Sigma_x: the factors multiply to the joint
+      marginal likelihood of the step's pairs (chain rule, in any order). With
+      ``outlier_probability``, a pair whose d^2 there exceeds the chi-square(2) quantile is
+      refused (dropped: no pose update, no landmark update, no new landmark). An unpaired
+      observation's factor is min_likelihood (the book's p0), as in 1.0.
 3. draw: a particle with at least one associated observation takes x_t = mu_x + Sigma_x^{1/2} e,
    e ~ N(0, I_3) (the symmetric square root: defined for the rank-deficient Sigma_x, and a
    continuous function of it); the others keep their motion sample.
-4. landmarks: FastSLAM 1.0's correction at the drawn poses with the associations of step 2:
+4. landmarks: FastSLAM 1.0's correction at the drawn poses with the associations of step 2
+   (1.0's outlier gate is not applied again: the proposal's, on L, decided):
    existence counters, EKF updates of the associated landmarks (H_m, Ql = H_m Sigma_m H_m^T + Q
    at x_t), new landmarks from x_t, pruning; the NIS recorded is the EKF update's (with Ql at x_t).
    The weights take no further factor: the proposal's are the whole weight.
@@ -48,12 +59,13 @@ Step t:
 Randomness per step, all from the estimator's generator: the motion sample's controls (as in
 1.0), then e (P, 3), then the resampling's draws.
 
-Oracle runs (``correct_known``): the same proposal with the true associations (a landmark
-started earlier in the step is no candidate of the proposal, as with unknown associations), then
-1.0's oracle correction at the drawn poses, weighted with the proposal's factors.
+Oracle runs (``correct_known``): the same proposal with the true associations in step 2a (a
+landmark started earlier in the step is no candidate of the proposal, as with unknown
+associations), then 1.0's oracle correction at the drawn poses, weighted with the proposal's
+factors; the outlier gate as in step 2b.
 
 ``proposal`` holds the last step's proposal (mean (P, 3), cov (P, 3, 3), choice (n, P),
-log_factor (n, P), drawn (P,) bool, noise (P, 3)) for tests and diagnostics.
+dropped (n, P), log_factor (n, P), drawn (P,) bool, noise (P, 3)) for tests and diagnostics.
 """
 
 from __future__ import annotations
@@ -185,12 +197,30 @@ class FastSLAM2(FastSLAM):
                                mode=self.params.assignment)
         return got.landmark.T
 
+    def _plan_step(self, z: np.ndarray, mu: np.ndarray, cov: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Step 2a: every observation z (n, 2) against every slot at the predicted pose mu
+        (P, 3) with Sigma_x = cov (P, 3, 3) = R_t, decided with :meth:`_decide`. Returns the
+        slots (n, P) (-1: none) and the displaced observations (n, P)."""
+        ps = self.ps
+        U = ps.used
+        # empty slots hold stale values: their scores are masked below
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = proposal_entries(mu, ps.lm[:, :, :U], cov, self._Q, self._offset)
+            _, d2, loglik = _score(z.T[:, :, None, None], e[:, None])  # (n, P, U)
+        bad = np.isnan(d2) | ~ps.active[:, :U][None]
+        d2[bad], loglik[bad] = np.inf, -np.inf
+        ok, accepted = self._accept(d2, loglik)
+        plan = self._decide(d2, accepted, ok)
+        return plan, (plan < 0) & ok.any(axis=-1)
+
     def _propose(self, z: np.ndarray, known: np.ndarray | None = None) -> None:
         """Steps 2 and 3 of the module docstring for the observations z (n, 2): the proposal
         of every particle over its associated pairs, most certain first, its associations and
         weight factors (all kept in ``proposal``) and the drawn poses (into the particle set).
-        ``known`` (n, P): the slots of an oracle step (-1: none); else each round decides the
-        remaining observations with :meth:`_decide`."""
+        ``known`` (n, P): the slots of an oracle step (-1: none); else :meth:`_plan_step`.
+        Each round scores every particle's remaining pairs at its proposal as it stands (one
+        vectorised pass) and applies the pair of smallest d2."""
         ps = self.ps
         P, n, U = ps.num_particles, len(z), ps.used
         mu = self._predicted.copy()
@@ -202,34 +232,28 @@ class FastSLAM2(FastSLAM):
             done = np.zeros((n, P), dtype=bool)       # paired or refused
             act = np.arange(P)                        # particles with pairs left
             plan = None
-            zT = z.T[:, :, None, None]
             while len(act):
                 A = len(act)
-                # empty slots hold stale values: their scores are masked below
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    e = proposal_entries(mu[act], ps.lm[:, act, :U], cov[act], self._Q,
-                                         self._offset)
-                    dz, d2, loglik = _score(zT, e[:, None])  # (2, n, A, U), (n, A, U)
-                bad = np.isnan(d2) | ~ps.active[act, :U][None]
-                d2[bad], loglik[bad] = np.inf, -np.inf
                 if plan is None:
                     if known is None:
-                        ok, accepted = self._accept(d2, loglik)
-                        plan = self._decide(d2, accepted, ok)
-                        dropped = (plan < 0) & ok.any(axis=-1)
+                        plan, dropped = self._plan_step(z, mu, cov)
                     else:
                         plan = known
-                c = np.where(done[:, act], NEW_LANDMARK, plan[:, act])
+                # the remaining pairs, scored at the particles' proposal as it stands
+                c = np.where(done[:, act], NEW_LANDMARK, plan[:, act]).T      # (A, n)
+                lm = ps.lm[:, act[:, None], np.maximum(c, 0)]                  # (6, A, n)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    e = proposal_entries(mu[act], lm, cov[act], self._Q, self._offset)
+                    dz, d2, loglik = _score(z.T[:, None, :], e)             # (A, n)
                 k = np.arange(A)
-                key = np.where(c >= 0, np.take_along_axis(d2, np.maximum(c, 0)[..., None],
-                                                          axis=2)[..., 0], np.inf)
-                obs = np.argmin(key, axis=0)               # the most certain pair left
-                has = key[obs, k] < np.inf
+                key = np.where((c >= 0) & ~np.isnan(d2), d2, np.inf)
+                obs = np.argmin(key, axis=1)               # the most certain pair left
+                has = key[k, obs] < np.inf
                 act, obs, k = act[has], obs[has], k[has]
-                slots = c[obs, k]
+                slots = c[k, obs]
                 done[obs, act] = True
-                g = e[:, k, slots]                         # (N_PROPOSAL, K)
-                dzk, d2k, llk = dz[:, obs, k, slots], d2[obs, k, slots], loglik[obs, k, slots]
+                g = e[:, k, obs]                           # (N_PROPOSAL, K)
+                dzk, d2k, llk = dz[:, k, obs], d2[k, obs], loglik[k, obs]
                 rows = act
                 refused = d2k > self._outlier_gate         # the outlier gate, on L as it stands
                 if refused.any():

@@ -43,7 +43,8 @@ def lecture_runs(lego: Log) -> list[tuple[dict, float]]:
     the online (weighted-mean) trajectory."""
     out = []
     for seed in SEEDS:
-        params = FastSLAMParams.from_log(lego, particles=25)
+        # the lecture's rule: each observation decided alone, in order
+        params = FastSLAMParams.from_log(lego, particles=25, assignment="sequential")
         trace = run_estimator(lego, "fastslam", params, stream_rng(seed, "fastslam"))
         m = evaluate(lego, trace)
         online = match_map(trace.final.landmarks, lego.landmarks, map_gate(lego),
