@@ -75,7 +75,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimators.association import NEW_LANDMARK, assign_exclusive
+from estimators.association import NEW_LANDMARK, assign_exclusive, chi2_gate
 from estimators.base import StepAssociations
 from estimators.models import measurement as mm
 from estimators.models import wrap_angle
@@ -120,6 +120,7 @@ class FastSLAM2(FastSLAM):
         self.proposal: Proposal | None = None
         # the proposal applies the outlier gate, on L; the landmark step takes its decisions
         self._update_gate = np.inf
+        self._joint_gates: list[float] = []
         # the likelihood rule's threshold as a Mahalanobis contour (see _associate):
         # N(0, Q) has the density min_likelihood where d2 = -2 log(2 pi sqrt(det Q) min_lik)
         self._d2_star = -2.0 * math.log(2.0 * math.pi * math.sqrt(np.linalg.det(self._Q))
@@ -199,20 +200,97 @@ class FastSLAM2(FastSLAM):
 
     def _plan_step(self, z: np.ndarray, mu: np.ndarray, cov: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
-        """Step 2a: every observation z (n, 2) against every slot at the predicted pose mu
-        (P, 3) with Sigma_x = cov (P, 3, 3) = R_t, decided with :meth:`_decide`. Returns the
-        slots (n, P) (-1: none) and the displaced observations (n, P)."""
+        """Step 2a: the step's associations per particle, from every observation z (n, 2)
+        against every slot at the predicted pose mu (P, 3) with Sigma_x = cov (P, 3, 3) = R_t.
+        Returns the slots (n, P) (-1: none) and the displaced observations (n, P).
+
+        The plain plan decides every observation on its own L (:meth:`_decide`). The step's
+        observations share one pose error, though: where the predicted pose is off by more
+        than its gate allows, every true pairing lies just outside its own gate although all
+        of them agree on one pose, and a chance pairing inside the gate wins. So each
+        observation's nearest landmark (smallest d2, inside the gate or not) also seeds a
+        hypothesis (one-point RANSAC, Civera et al. 2010): the proposal conditioned on that
+        pair, the other observations decided against it. A hypothesis replaces the plain plan
+        where it pairs more observations and its pairs are jointly compatible: the sum of
+        their squared distances (the seed's on L, the others' on the conditioned L) within
+        the chi-square(2 m) quantile of ``gate_probability`` for m pairs. Among such
+        hypotheses: the most pairs, then the largest total log-likelihood."""
+        ps = self.ps
+        P, n, U = ps.num_particles, len(z), ps.used
+        d2, loglik, ok = self._scores(z, mu, cov, np.arange(P))
+        plan = self._decide(d2, np.where(ok, loglik, -np.inf), ok)
+        displaced = (plan < 0) & ok.any(axis=-1)
+        if n < 2:
+            return plan, displaced
+        # hypotheses h = i P + p: observation i's nearest slot seeds particle p's
+        seed = np.argmin(d2, axis=-1)                                  # (n, P)
+        seed_d2 = np.take_along_axis(d2, seed[..., None], axis=-1)[..., 0]
+        hyp = np.flatnonzero(np.isfinite(seed_d2).ravel())
+        if len(hyp) == 0:
+            return plan, displaced
+        obs, part = np.divmod(hyp, P)
+        slot = seed.ravel()[hyp]
+        e = proposal_entries(mu[part], ps.lm[:, part, slot][:, :, None], cov[part], self._Q,
+                             self._offset)[..., 0]
+        dz, _, seed_ll = _score(z[obs].T, e)
+        m_h, c_h = pose_update(mu[part], cov[part], e[HX], e[L_ENTRIES], e[S_ENTRIES], dz)
+        d2_h, ll_h, ok_h = self._scores(z, m_h, c_h, part)             # (n, H, U)
+        H = len(hyp)
+        out = np.zeros((n, H, U), dtype=bool)
+        out[obs, np.arange(H)] = True                                  # the seed observation
+        if self.params.assignment == "exclusive":
+            out[:, np.arange(H), slot] = True                          # and its landmark
+        free = ok_h & ~out
+        rest = self._decide(np.where(out, np.inf, d2_h), np.where(free, ll_h, -np.inf), free)
+        paired = rest >= 0
+        at = np.maximum(rest, 0)[..., None]
+        count = paired.sum(axis=0) + 1
+        nis = seed_d2.ravel()[hyp] + np.where(
+            paired, np.take_along_axis(d2_h, at, axis=-1)[..., 0], 0.0).sum(axis=0)
+        total = seed_ll + np.where(
+            paired, np.take_along_axis(ll_h, at, axis=-1)[..., 0], 0.0).sum(axis=0)
+        valid = nis <= self._joint_gate(count)
+        plain = (plan >= 0).sum(axis=0)                                # (P,)
+        better = valid & (count > plain[part])
+        if not better.any():
+            return plan, displaced
+        # per particle the best of its better hypotheses: most pairs, then total likelihood
+        score = np.where(better, count * 1e6 + np.clip(total, -1e5, 1e5), -np.inf)
+        best = np.full(P, -np.inf)
+        np.maximum.at(best, part, score)
+        win = np.flatnonzero(better & (score == best[part]))
+        win = win[np.unique(part[win], return_index=True)[1]]          # first on ties
+        p_w = part[win]
+        plan[:, p_w] = rest[:, win]
+        plan[obs[win], p_w] = slot[win]
+        displaced[:, p_w] = (rest[:, win] < 0) & ok_h[:, win].any(axis=-1)
+        displaced[obs[win], p_w] = False
+        return plan, displaced
+
+    def _scores(self, z: np.ndarray, mu: np.ndarray, cov: np.ndarray, part: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """d2, loglik and the acceptable pairings (:meth:`_accept`), each (n, K, U), of the
+        observations z (n, 2) against the slots of particles ``part`` (K,) at the proposals
+        mu (K, 3), cov (K, 3, 3); non-candidates: +inf, -inf, False."""
         ps = self.ps
         U = ps.used
         # empty slots hold stale values: their scores are masked below
         with np.errstate(divide="ignore", invalid="ignore"):
-            e = proposal_entries(mu, ps.lm[:, :, :U], cov, self._Q, self._offset)
-            _, d2, loglik = _score(z.T[:, :, None, None], e[:, None])  # (n, P, U)
-        bad = np.isnan(d2) | ~ps.active[:, :U][None]
+            e = proposal_entries(mu, ps.lm[:, part, :U], cov, self._Q, self._offset)
+            _, d2, loglik = _score(z.T[:, :, None, None], e[:, None])
+        bad = np.isnan(d2) | ~ps.active[part, :U][None]
         d2[bad], loglik[bad] = np.inf, -np.inf
-        ok, accepted = self._accept(d2, loglik)
-        plan = self._decide(d2, accepted, ok)
-        return plan, (plan < 0) & ok.any(axis=-1)
+        ok, _ = self._accept(d2, loglik)
+        return d2, loglik, ok
+
+    def _joint_gate(self, m: np.ndarray) -> np.ndarray:
+        """chi2.ppf(gate_probability, 2 m) for pair counts m (...)."""
+        top = int(m.max()) if m.size else 0
+        while len(self._joint_gates) <= top:
+            self._joint_gates.append(chi2_gate(self.params.gate_probability,
+                                               2 * len(self._joint_gates)) if self._joint_gates
+                                     else 0.0)
+        return np.asarray(self._joint_gates)[m]
 
     def _propose(self, z: np.ndarray, known: np.ndarray | None = None) -> None:
         """Steps 2 and 3 of the module docstring for the observations z (n, 2): the proposal

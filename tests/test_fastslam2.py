@@ -191,25 +191,97 @@ class ReferenceFastSLAM2:
         self.gate = chi2_gate(params.gate_probability)
         self.outlier_gate = (np.inf if params.outlier_probability is None
                              else chi2_gate(params.outlier_probability))
+        self.hypotheses_won = 0  # particle steps where a one-point hypothesis won
 
-    def _decide(self, lls: np.ndarray, d2s: np.ndarray, dets: np.ndarray
-                ) -> tuple[list[int], list[bool]]:
-        """The step's slots (-1: none) and displaced flags from the scores (n, U)."""
+    def _decide(self, lls: np.ndarray, d2s: np.ndarray, allowed: np.ndarray
+                ) -> tuple[list[int], np.ndarray]:
+        """The slots (-1: none) from the scores (n, U) over the ``allowed`` pairings, and the
+        acceptable pairings (n, U) (allowed or not)."""
         p = self.p
         if p.association == "likelihood":
-            floor = p.min_likelihood * np.sqrt(np.linalg.det(p.sensor.Q) / dets)
-            ok = np.exp(lls) >= floor
+            # the likelihood rule: N(dz; 0, L) >= min_likelihood sqrt(det Q / det L)
+            ok = d2s <= -2.0 * np.log(2 * np.pi * np.sqrt(np.linalg.det(p.sensor.Q))
+                                      * p.min_likelihood)
             score, larger = lls, True
         else:
             ok = d2s <= self.gate
             score, larger = d2s, False
+        use = ok & allowed
         if p.assignment == "sequential":
-            pick = [int(np.flatnonzero(ok[i])[np.argmax(score[i, ok[i]]) if larger
-                                              else np.argmin(score[i, ok[i]])])
-                    if ok[i].any() else -1 for i in range(len(ok))]
+            pick = [int(np.flatnonzero(use[i])[np.argmax(score[i, use[i]]) if larger
+                                               else np.argmin(score[i, use[i]])])
+                    if use[i].any() else -1 for i in range(len(use))]
         else:
-            pick = _best_assignment(ok, score, larger)
-        return pick, [pick[i] < 0 and bool(ok[i].any()) for i in range(len(ok))]
+            pick = _best_assignment(use, score, larger)
+        return pick, ok
+
+    def _scores(self, part: dict, ids: list, z: np.ndarray, mu: np.ndarray, cov: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, list]:
+        """log N(dz; 0, L), dz^T L^-1 dz (n, U) and the linearisations of every pairing."""
+        p, Q, d = self.p, self.p.sensor.Q, self.p.sensor.offset
+        n, U = len(z), len(ids)
+        lls, d2s = np.zeros((n, U)), np.zeros((n, U))
+        parts: list = [[None] * U for _ in range(n)]
+        for i, zi in enumerate(z):
+            for c, j in enumerate(ids):
+                m, C = part["lms"][j]["mean"], part["lms"][j]["cov"]
+                Hx = mm.jacobian_pose(mu, m, d)
+                Hm = mm.jacobian_landmark(mu, m, d)
+                S = Q + Hm @ C @ Hm.T
+                L = Hx @ cov @ Hx.T + S
+                dz = mm.measurement_residual(zi, mm.expected_measurement(mu, m, d))
+                lls[i, c] = mm.gaussian_log_likelihood(dz, L)
+                d2s[i, c] = mm.mahalanobis_squared(dz, L)
+                parts[i][c] = (Hx, S, L, dz)
+        del p
+        return lls, d2s, parts
+
+    def _condition(self, mu: np.ndarray, cov: np.ndarray, Hx: np.ndarray, S: np.ndarray,
+                   L: np.ndarray, dz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.info:
+            cov = np.linalg.inv(Hx.T @ np.linalg.inv(S) @ Hx + np.linalg.inv(cov))
+            mu = mu + cov @ Hx.T @ np.linalg.inv(S) @ dz
+        else:
+            K = cov @ Hx.T @ np.linalg.inv(L)
+            A = np.eye(3) - K @ Hx
+            mu, cov = mu + K @ dz, A @ cov @ A.T + K @ S @ K.T
+        mu[2] = wrap_angle(mu[2])
+        return mu, 0.5 * (cov + cov.T)
+
+    def _plan(self, part: dict, ids: list, z: np.ndarray, mu: np.ndarray, cov: np.ndarray
+              ) -> tuple[list[int], list[bool], np.ndarray]:
+        """The plain plan, replaced by the best jointly compatible one-point hypothesis that
+        pairs more observations. Returns slots, displaced flags and the d2s at (mu, cov)."""
+        n, U = len(z), len(ids)
+        lls, d2s, parts = self._scores(part, ids, z, mu, cov)
+        pick, ok = self._decide(lls, d2s, np.ones((n, U), dtype=bool))
+        displaced = [pick[i] < 0 and bool(ok[i].any()) for i in range(n)]
+        best = None
+        for i in range(n if n >= 2 else 0):
+            s = int(np.argmin(d2s[i]))
+            mu_s, cov_s = self._condition(mu.copy(), cov, *parts[i][s])
+            lls2, d2s2, _ = self._scores(part, ids, z, mu_s, cov_s)
+            allowed = np.ones((n, U), dtype=bool)
+            allowed[i] = False
+            if self.p.assignment == "exclusive":
+                allowed[:, s] = False
+            rest, ok2 = self._decide(lls2, d2s2, allowed)
+            pairs = [(r, c) for r, c in enumerate(rest) if c >= 0]
+            count = 1 + len(pairs)
+            nis = d2s[i, s] + sum(d2s2[r, c] for r, c in pairs)
+            total = lls[i, s] + sum(lls2[r, c] for r, c in pairs)
+            if count <= sum(c >= 0 for c in pick) or nis > chi2_gate(self.p.gate_probability,
+                                                                      2 * count):
+                continue
+            if best is None or (count, total) > best[0]:
+                plan = list(rest)
+                plan[i] = s
+                flags = [rest[r] < 0 and bool(ok2[r].any()) and r != i for r in range(n)]
+                best = ((count, total), plan, flags)
+        if best is not None:
+            pick, displaced = best[1], best[2]
+            self.hypotheses_won += 1
+        return pick, displaced, d2s
 
     def step(self, u: np.ndarray, z: np.ndarray) -> list[dict]:
         p, Q, d = self.p, self.p.sensor.Q, self.p.sensor.offset
@@ -224,18 +296,10 @@ class ReferenceFastSLAM2:
             cov = V @ p.motion.control_covariance(u) @ V.T
             ids = sorted(part["lms"])  # the landmarks at the start of the step
             n, U = len(z), len(ids)
-            lls, d2s, dets = np.zeros((n, U)), np.zeros((n, U)), np.ones((n, U))
-            for i, zi in enumerate(z):
-                for c, j in enumerate(ids):
-                    m, C = part["lms"][j]["mean"], part["lms"][j]["cov"]
-                    Hx = mm.jacobian_pose(mu, m, d)
-                    Hm = mm.jacobian_landmark(mu, m, d)
-                    L = Hx @ cov @ Hx.T + Q + Hm @ C @ Hm.T
-                    dz = mm.measurement_residual(zi, mm.expected_measurement(mu, m, d))
-                    lls[i, c] = mm.gaussian_log_likelihood(dz, L)
-                    d2s[i, c] = mm.mahalanobis_squared(dz, L)
-                    dets[i, c] = np.linalg.det(L)
-            pick, displaced = self._decide(lls, d2s, dets) if U else ([-1] * n, [False] * n)
+            if U:
+                pick, displaced, _ = self._plan(part, ids, z, mu, cov)
+            else:
+                pick, displaced = [-1] * n, [False] * n
             chosen = [ids[c] if c >= 0 else -1 for c in pick]
             factors = [0.0] * n
             left = [i for i in range(n) if pick[i] >= 0]
@@ -306,8 +370,9 @@ class ReferenceFastSLAM2:
 
 
 def _compare_with_reference(log: Log, params: FastSLAM2Params, information_form: bool,
-                            seed: int) -> tuple[int, int]:
-    """Run both side by side; returns the numbers of associated and of dropped observations."""
+                            seed: int) -> tuple[int, int, int]:
+    """Run both side by side; returns the numbers of associated and of dropped observations,
+    and of particle steps where a one-point hypothesis replaced the plain plan."""
     est = make_estimator("fastslam2", params, np.random.default_rng(seed))
     ref = ReferenceFastSLAM2(params, np.random.default_rng(seed), information_form)
     np.testing.assert_allclose(est.ps.poses, [q["pose"] for q in ref.particles], rtol=1e-12)
@@ -340,7 +405,7 @@ def _compare_with_reference(log: Log, params: FastSLAM2Params, information_form:
                                        rtol=1e-9, atol=1e-9)
             np.testing.assert_allclose(covs[order], [q["lms"][j]["cov"] for j in keys],
                                        rtol=1e-9, atol=1e-9)
-    return associated, dropped
+    return associated, dropped, ref.hypotheses_won
 
 
 @pytest.mark.parametrize("assignment", ["exclusive", "sequential"])
@@ -348,7 +413,8 @@ def test_matches_the_reference_on_the_lego_log(lego: Log, assignment: str) -> No
     """Differential drive (rank-2 R_t): the Kalman form of the reference."""
     short = head(lego, 40)
     params = FastSLAM2Params.from_log(short, particles=6, assignment=assignment)
-    associated, _ = _compare_with_reference(short, params, information_form=False, seed=2)
+    associated, _, _ = _compare_with_reference(short, params, information_form=False,
+                                               seed=2)
     assert associated > 100
 
 
@@ -357,7 +423,7 @@ def test_matches_the_reference_with_odometry_increments(association: str) -> Non
     """Pose-increment odometry (full-rank R_t): the book's information form."""
     log = odometry_log(steps=60, seed=3)
     params = FastSLAM2Params.from_log(log, particles=5, association=association)
-    associated, _ = _compare_with_reference(log, params, information_form=True, seed=5)
+    associated, _, _ = _compare_with_reference(log, params, information_form=True, seed=5)
     assert associated > 100
 
 
@@ -368,8 +434,22 @@ def test_matches_the_reference_with_displacements_and_the_outlier_gate(assignmen
     log = close_clutter_log(steps=60, seed=4)
     params = FastSLAM2Params.from_log(log, particles=5, assignment=assignment,
                                       outlier_probability=0.9)
-    associated, dropped = _compare_with_reference(log, params, information_form=False, seed=1)
+    associated, dropped, _ = _compare_with_reference(log, params, information_form=False,
+                                                     seed=1)
     assert associated > 100 and dropped > 5
+
+
+@pytest.mark.parametrize("assignment", ["exclusive", "sequential"])
+def test_matches_the_reference_where_one_point_hypotheses_win(assignment: str) -> None:
+    """A sensor far more accurate than the motion (benchmarks/fastslam2_study.py's arena):
+    predicted poses off by more than the gate, jointly compatible hypotheses."""
+    scenario = load_scenario("arena")
+    sensor = replace(scenario.sensor, sigma_range=18.0, sigma_bearing=np.radians(2.0))
+    motion = replace(scenario.motion, motion_factor=0.35, turn_factor=0.6)
+    log = simulate_seeded(replace(scenario, sensor=sensor, motion=motion, steps=60), 2)
+    params = FastSLAM2Params.from_log(log, particles=4, assignment=assignment)
+    associated, _, won = _compare_with_reference(log, params, information_form=False, seed=2)
+    assert associated > 100 and won >= 3
 
 
 # ---------------------------------------------------------------- behaviour
