@@ -32,7 +32,15 @@ Step t:
       min_likelihood (an unscaled density threshold rejects true matches the more often the
       wider the pose uncertainty makes L); among acceptable candidates the likelihood ranks.
       Mahalanobis rule: the chi-square gate on L. A displaced observation (exclusion) is
-      dropped as in 1.0.
+      dropped as in 1.0. The observations of a step share one pose error: where the
+      predicted pose is off by more than the gate allows, every true pairing lies outside its
+      own gate although all agree on one pose, and a chance pairing inside the gate wins. So
+      each observation's nearest landmark also seeds a one-point hypothesis (Civera et al.,
+      "1-point RANSAC for EKF filtering", 2010): the proposal conditioned on that pair, the
+      other observations decided against it by the same rule. A hypothesis replaces the plain
+      decision where it pairs more observations and its m pairs are jointly compatible (the
+      sum of their squared distances within chi2.ppf(gate_probability, 2 m)); the most pairs
+      win, then the largest total log-likelihood (``FastSLAM2._plan_step``).
    b. the proposal over the associated pairs, each time the pair of smallest d^2 against the
       proposal as it stands (the most certain first: a doubtful pair then meets a proposal
       already narrowed by the sure ones, and pulls it less): the measurement linearised at
