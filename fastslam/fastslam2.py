@@ -20,26 +20,45 @@ Step t:
 1. predict: x_hat and R_t of every particle; each particle also draws FastSLAM 1.0's motion
    sample (its own control from N(u, M), then ``motion.move``), the pose of a particle for which
    no observation of the step finds a landmark (the book's "x_t ~ p(x_t | x_{t-1}, u_t)").
-2. proposal: mu_x = x_hat, Sigma_x = R_t; the observations in order, for each one:
-   association against the landmarks the particle had at the start of the step with the shared
-   rule (``estimators.association.choose_landmark``) on the pose-inclusive innovation
-   covariance L, i.e. the measurement's marginal likelihood N(z - h(mu_x, mu_m); 0, L) with the
-   pose integrated out (likelihood rule: below ``params.min_likelihood`` a new landmark;
-   Mahalanobis rule: d^2 = dz^T L^-1 dz against the chi-square gate). For an associated
-   observation the proposal takes in the measurement linearised at mu_x (a Kalman update of the
-   pose; for invertible Sigma_x the book's Sigma_x^-1 += H_x^T S^-1 H_x,
-   mu_x += Sigma_x H_x^T S^-1 (z - z_hat), written here as K = Sigma_x H_x^T L^-1,
-   mu_x += K (z - z_hat), Sigma_x = (I - K H_x) Sigma_x (I - K H_x)^T + K S K^T, which also
-   holds for the rank-deficient R_t of the differential drive) and the weight takes the factor
-   N(z - z_hat; 0, L). For the first
-   associated observation Sigma_x = R_t, so L is the book's H_x R_t H_x^T + S; each later one
-   is linearised at the mean and covariance the earlier ones left, so the factors multiply to the
-   joint marginal likelihood of the step's observations (chain rule). A new landmark's factor is
-   min_likelihood (the book's p0), as in 1.0.
+2. proposal: mu_x = x_hat, Sigma_x = R_t.
+   a. associations, once per step: every observation scored against the landmarks the
+      particle had at the start of the step with the pose-inclusive innovation covariance
+      L = H_x R_t H_x^T + S at x_hat, i.e. the measurement's marginal likelihood
+      N(z - h(x_hat, mu_m); 0, L) with the pose integrated out, (P, n, U); then the shared
+      rule per particle (``estimators.association.assign_exclusive``, in the configured
+      ``assignment`` mode: "exclusive" no landmark twice, "sequential" each observation
+      alone). Likelihood rule: min_likelihood scaled by sqrt(det Q / det L), i.e. a pairing is
+      acceptable where d^2 = dz^T L^-1 dz <= d2*, the contour on which N(0, Q) has the density
+      min_likelihood (an unscaled density threshold rejects true matches the more often the
+      wider the pose uncertainty makes L); among acceptable candidates the likelihood ranks.
+      Mahalanobis rule: the chi-square gate on L. A displaced observation (exclusion) is
+      dropped as in 1.0. The observations of a step share one pose error: where the
+      predicted pose is off by more than the gate allows, every true pairing lies outside its
+      own gate although all agree on one pose, and a chance pairing inside the gate wins. So
+      each observation's nearest landmark also seeds a one-point hypothesis (Civera et al.,
+      "1-point RANSAC for EKF filtering", 2010): the proposal conditioned on that pair, the
+      other observations decided against it by the same rule. A hypothesis replaces the plain
+      decision where it pairs more observations and its m pairs are jointly compatible (the
+      sum of their squared distances within chi2.ppf(gate_probability, 2 m)); the most pairs
+      win, then the largest total log-likelihood (``FastSLAM2._plan_step``).
+   b. the proposal over the associated pairs, each time the pair of smallest d^2 against the
+      proposal as it stands (the most certain first: a doubtful pair then meets a proposal
+      already narrowed by the sure ones, and pulls it less): the measurement linearised at
+      mu_x (a Kalman update of the pose; for invertible Sigma_x the book's
+      Sigma_x^-1 += H_x^T S^-1 H_x, mu_x += Sigma_x H_x^T S^-1 (z - z_hat), written here as
+      K = Sigma_x H_x^T L^-1, mu_x += K (z - z_hat),
+      Sigma_x = (I - K H_x) Sigma_x (I - K H_x)^T + K S K^T, which also holds for the
+      rank-deficient R_t of the differential drive), and the weight takes the factor
+      N(z - z_hat; 0, L) with L at the current Sigma_x: the factors multiply to the joint
+      marginal likelihood of the step's pairs (chain rule, in any order). With
+      ``outlier_probability``, a pair whose d^2 there exceeds the chi-square(2) quantile is
+      refused (dropped: no pose update, no landmark update, no new landmark). An unpaired
+      observation's factor is min_likelihood (the book's p0), as in 1.0.
 3. draw: a particle with at least one associated observation takes x_t = mu_x + Sigma_x^{1/2} e,
    e ~ N(0, I_3) (the symmetric square root: defined for the rank-deficient Sigma_x, and a
    continuous function of it); the others keep their motion sample.
-4. landmarks: FastSLAM 1.0's correction at the drawn poses with the associations of step 2:
+4. landmarks: FastSLAM 1.0's correction at the drawn poses with the associations of step 2
+   (1.0's outlier gate is not applied again: the proposal's, on L, decided):
    existence counters, EKF updates of the associated landmarks (H_m, Ql = H_m Sigma_m H_m^T + Q
    at x_t), new landmarks from x_t, pruning; the NIS recorded is the EKF update's (with Ql at x_t).
    The weights take no further factor: the proposal's are the whole weight.
@@ -48,21 +67,23 @@ Step t:
 Randomness per step, all from the estimator's generator: the motion sample's controls (as in
 1.0), then e (P, 3), then the resampling's draws.
 
-Oracle runs (``correct_known``): the same proposal with the true associations (a landmark
-started earlier in the step is no candidate of the proposal, as with unknown associations), then
-1.0's oracle correction at the drawn poses, weighted with the proposal's factors.
+Oracle runs (``correct_known``): the same proposal with the true associations in step 2a (a
+landmark started earlier in the step is no candidate of the proposal, as with unknown
+associations), then 1.0's oracle correction at the drawn poses, weighted with the proposal's
+factors; the outlier gate as in step 2b.
 
 ``proposal`` holds the last step's proposal (mean (P, 3), cov (P, 3, 3), choice (n, P),
-log_factor (n, P), drawn (P,) bool, noise (P, 3)) for tests and diagnostics.
+dropped (n, P), log_factor (n, P), drawn (P,) bool, noise (P, 3)) for tests and diagnostics.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from estimators.association import NEW_LANDMARK, choose_landmark
+from estimators.association import NEW_LANDMARK, assign_exclusive, chi2_gate
 from estimators.base import StepAssociations
 from estimators.models import measurement as mm
 from estimators.models import wrap_angle
@@ -76,7 +97,9 @@ class Proposal:
     """The proposal of one step (P particles, n observations).
 
     mean (P, 3), cov (P, 3, 3): mu_x and Sigma_x after the step's observations.
-    choice (n, P): the slot each observation was associated with (-1: new landmark).
+    choice (n, P): the slot each observation was associated with (-1: none).
+    dropped (n, P): no slot although not a new landmark (displaced under mutual exclusion, or
+        refused by the outlier gate): the observation neither updates nor starts a landmark.
     log_factor (n, P): the log weight factor of each associated observation, 0 elsewhere.
     drawn (P,): the particle's pose was drawn from the proposal (else: its motion sample).
     noise (P, 3): e, the standard normal draws of the step.
@@ -85,6 +108,7 @@ class Proposal:
     mean: np.ndarray
     cov: np.ndarray
     choice: np.ndarray
+    dropped: np.ndarray
     log_factor: np.ndarray
     drawn: np.ndarray
     noise: np.ndarray
@@ -102,6 +126,13 @@ class FastSLAM2(FastSLAM):
         self._R = np.zeros((P, 3, 3))
         self._motion_sample = self.ps.poses.copy()
         self.proposal: Proposal | None = None
+        # the proposal applies the outlier gate, on L; the landmark step takes its decisions
+        self._update_gate = np.inf
+        self._joint_gates: list[float] = []
+        # the likelihood rule's threshold as a Mahalanobis contour (see _associate):
+        # N(0, Q) has the density min_likelihood where d2 = -2 log(2 pi sqrt(det Q) min_lik)
+        self._d2_star = -2.0 * math.log(2.0 * math.pi * math.sqrt(np.linalg.det(self._Q))
+                                        * params.min_likelihood)
 
     # ------------------------------------------------------------------ predict
     def predict(self, control: np.ndarray) -> None:
@@ -122,7 +153,7 @@ class FastSLAM2(FastSLAM):
     # ------------------------------------------------------------------ correct
     def correct(self, z: np.ndarray) -> StepAssociations:
         z = np.asarray(z, dtype=float).reshape(-1, 2)
-        self._propose(z, self._associate)
+        self._propose(z)
         return super().correct(z)
 
     def correct_known(self, z: np.ndarray, truth_ids: np.ndarray) -> StepAssociations:
@@ -139,50 +170,187 @@ class FastSLAM2(FastSLAM):
             match = (ps.ids[:, :U] == lid[:, None]) & ps.active[:, :U] & (lid[:, None] >= 0)
             has = match.any(axis=1)
             known[i] = np.where(has, np.argmax(match, axis=1), NEW_LANDMARK)
-
-        def given(i: int, d2: np.ndarray, loglik: np.ndarray) -> np.ndarray:
-            return known[i]
-
-        self._propose(z, given)
+        self._propose(z, known)
         return super().correct_known(z, truth_ids)
 
-    def _associate(self, i: int, d2: np.ndarray, loglik: np.ndarray) -> np.ndarray:
-        """The shared association rule on the pose-inclusive d2 and log likelihood (P, U)
-        (non-candidates: log likelihood -inf, distance +inf)."""
-        return choose_landmark(loglik, d2, self.params.association,
-                               self.params.min_likelihood, self._gate)
+    def _accept(self, d2: np.ndarray, loglik: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The acceptance rule on the pose-inclusive scores d2, loglik (...): the acceptable
+        pairings (...) bool, and log likelihoods (...) with the unacceptable ones at -inf.
 
-    def _propose(self, z: np.ndarray, choose) -> None:
+        The likelihood rule's threshold is min_likelihood scaled by sqrt(det Q / det L): a
+        pairing is acceptable where d2 <= d2*, the Mahalanobis contour on which N(0, Q) has the
+        density min_likelihood (``self._d2_star``). The density N(dz; 0, L) itself falls as the
+        pose uncertainty widens L, so an unscaled threshold would reject true matches more
+        often the less certain the pose is; the scaled one keeps the acceptance region at the
+        same probability of L whatever the pose uncertainty. The Mahalanobis rule's chi-square
+        gate on L has that meaning already."""
+        if self.params.association == "likelihood":
+            ok = d2 <= self._d2_star
+        else:
+            ok = d2 <= self._gate
+        return ok, np.where(ok, loglik, -np.inf)
+
+    def _decide(self, d2: np.ndarray, loglik: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """The step's associations from the pose-inclusive scores d2, loglik (n, P, U) at the
+        predicted pose (non-candidates: distance +inf; loglik -inf where not acceptable) and the
+        acceptable pairings ok (n, P, U): the shared rule per particle
+        (``estimators.association.assign_exclusive`` in the configured ``assignment`` mode,
+        acceptance by :meth:`_accept`). Returns the slots (n, P), -1: none."""
+        likelihood = self.params.association == "likelihood"
+        # the acceptance is in the scores already: log(tiny) lies below every finite
+        # log-likelihood of an acceptable pairing (|log det L| stays far below 700), above -inf
+        got = assign_exclusive(np.moveaxis(loglik, 0, 1), np.moveaxis(d2, 0, 1),
+                               self.params.association,
+                               np.finfo(float).tiny if likelihood else 1.0,
+                               np.inf if likelihood else self._gate,
+                               mode=self.params.assignment)
+        return got.landmark.T
+
+    def _plan_step(self, z: np.ndarray, mu: np.ndarray, cov: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Step 2a: the step's associations per particle, from every observation z (n, 2)
+        against every slot at the predicted pose mu (P, 3) with Sigma_x = cov (P, 3, 3) = R_t.
+        Returns the slots (n, P) (-1: none) and the displaced observations (n, P).
+
+        The plain plan decides every observation on its own L (:meth:`_decide`). The step's
+        observations share one pose error, though: where the predicted pose is off by more
+        than its gate allows, every true pairing lies just outside its own gate although all
+        of them agree on one pose, and a chance pairing inside the gate wins. So each
+        observation's nearest landmark (smallest d2, inside the gate or not) also seeds a
+        hypothesis (one-point RANSAC, Civera et al. 2010): the proposal conditioned on that
+        pair, the other observations decided against it. A hypothesis replaces the plain plan
+        where it pairs more observations and its pairs are jointly compatible: the sum of
+        their squared distances (the seed's on L, the others' on the conditioned L) within
+        the chi-square(2 m) quantile of ``gate_probability`` for m pairs. Among such
+        hypotheses: the most pairs, then the largest total log-likelihood."""
+        ps = self.ps
+        P, n, U = ps.num_particles, len(z), ps.used
+        d2, loglik, ok = self._scores(z, mu, cov, np.arange(P))
+        plan = self._decide(d2, np.where(ok, loglik, -np.inf), ok)
+        displaced = (plan < 0) & ok.any(axis=-1)
+        if n < 2:
+            return plan, displaced
+        # hypotheses h = i P + p: observation i's nearest slot seeds particle p's
+        seed = np.argmin(d2, axis=-1)                                  # (n, P)
+        seed_d2 = np.take_along_axis(d2, seed[..., None], axis=-1)[..., 0]
+        hyp = np.flatnonzero(np.isfinite(seed_d2).ravel())
+        if len(hyp) == 0:
+            return plan, displaced
+        obs, part = np.divmod(hyp, P)
+        slot = seed.ravel()[hyp]
+        e = proposal_entries(mu[part], ps.lm[:, part, slot][:, :, None], cov[part], self._Q,
+                             self._offset)[..., 0]
+        dz, _, seed_ll = _score(z[obs].T, e)
+        m_h, c_h = pose_update(mu[part], cov[part], e[HX], e[L_ENTRIES], e[S_ENTRIES], dz)
+        d2_h, ll_h, ok_h = self._scores(z, m_h, c_h, part)             # (n, H, U)
+        H = len(hyp)
+        out = np.zeros((n, H, U), dtype=bool)
+        out[obs, np.arange(H)] = True                                  # the seed observation
+        if self.params.assignment == "exclusive":
+            out[:, np.arange(H), slot] = True                          # and its landmark
+        free = ok_h & ~out
+        rest = self._decide(np.where(out, np.inf, d2_h), np.where(free, ll_h, -np.inf), free)
+        paired = rest >= 0
+        at = np.maximum(rest, 0)[..., None]
+        count = paired.sum(axis=0) + 1
+        nis = seed_d2.ravel()[hyp] + np.where(
+            paired, np.take_along_axis(d2_h, at, axis=-1)[..., 0], 0.0).sum(axis=0)
+        total = seed_ll + np.where(
+            paired, np.take_along_axis(ll_h, at, axis=-1)[..., 0], 0.0).sum(axis=0)
+        valid = nis <= self._joint_gate(count)
+        plain = (plan >= 0).sum(axis=0)                                # (P,)
+        better = valid & (count > plain[part])
+        if not better.any():
+            return plan, displaced
+        # per particle the best of its better hypotheses: most pairs, then total likelihood
+        score = np.where(better, count * 1e6 + np.clip(total, -1e5, 1e5), -np.inf)
+        best = np.full(P, -np.inf)
+        np.maximum.at(best, part, score)
+        win = np.flatnonzero(better & (score == best[part]))
+        win = win[np.unique(part[win], return_index=True)[1]]          # first on ties
+        p_w = part[win]
+        plan[:, p_w] = rest[:, win]
+        plan[obs[win], p_w] = slot[win]
+        displaced[:, p_w] = (rest[:, win] < 0) & ok_h[:, win].any(axis=-1)
+        displaced[obs[win], p_w] = False
+        return plan, displaced
+
+    def _scores(self, z: np.ndarray, mu: np.ndarray, cov: np.ndarray, part: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """d2, loglik and the acceptable pairings (:meth:`_accept`), each (n, K, U), of the
+        observations z (n, 2) against the slots of particles ``part`` (K,) at the proposals
+        mu (K, 3), cov (K, 3, 3); non-candidates: +inf, -inf, False."""
+        ps = self.ps
+        U = ps.used
+        # empty slots hold stale values: their scores are masked below
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = proposal_entries(mu, ps.lm[:, part, :U], cov, self._Q, self._offset)
+            _, d2, loglik = _score(z.T[:, :, None, None], e[:, None])
+        bad = np.isnan(d2) | ~ps.active[part, :U][None]
+        d2[bad], loglik[bad] = np.inf, -np.inf
+        ok, _ = self._accept(d2, loglik)
+        return d2, loglik, ok
+
+    def _joint_gate(self, m: np.ndarray) -> np.ndarray:
+        """chi2.ppf(gate_probability, 2 m) for pair counts m (...)."""
+        top = int(m.max()) if m.size else 0
+        while len(self._joint_gates) <= top:
+            self._joint_gates.append(chi2_gate(self.params.gate_probability,
+                                               2 * len(self._joint_gates)) if self._joint_gates
+                                     else 0.0)
+        return np.asarray(self._joint_gates)[m]
+
+    def _propose(self, z: np.ndarray, known: np.ndarray | None = None) -> None:
         """Steps 2 and 3 of the module docstring for the observations z (n, 2): the proposal
-        of every particle, its associations and weight factors (kept in ``proposal``), and the
-        drawn poses (into the particle set). ``choose(i, d2, loglik)`` returns the slot (P,)
-        observation i goes with (-1: none), from d2 and loglik (P, U) against every slot."""
+        of every particle over its associated pairs, most certain first, its associations and
+        weight factors (all kept in ``proposal``) and the drawn poses (into the particle set).
+        ``known`` (n, P): the slots of an oracle step (-1: none); else :meth:`_plan_step`.
+        Each round scores every particle's remaining pairs at its proposal as it stands (one
+        vectorised pass) and applies the pair of smallest d2."""
         ps = self.ps
         P, n, U = ps.num_particles, len(z), ps.used
         mu = self._predicted.copy()
         cov = self._R.copy()
         choice = np.full((n, P), NEW_LANDMARK, dtype=np.int64)
+        dropped = np.zeros((n, P), dtype=bool)
         log_factor = np.zeros((n, P))
-        if U:
-            lm = ps.lm[:, :, :U]
-            off = np.flatnonzero(~ps.active[:, :U])
-            for i in range(n):
-                # empty slots hold stale values: their scores are masked below
+        if U and n:
+            done = np.zeros((n, P), dtype=bool)       # paired or refused
+            act = np.arange(P)                        # particles with pairs left
+            plan = None
+            while len(act):
+                A = len(act)
+                if plan is None:
+                    if known is None:
+                        plan, dropped = self._plan_step(z, mu, cov)
+                    else:
+                        plan = known
+                # the remaining pairs, scored at the particles' proposal as it stands
+                c = np.where(done[:, act], NEW_LANDMARK, plan[:, act]).T      # (A, n)
+                lm = ps.lm[:, act[:, None], np.maximum(c, 0)]                  # (6, A, n)
                 with np.errstate(divide="ignore", invalid="ignore"):
-                    e = proposal_entries(mu, lm, cov, self._Q, self._offset)
-                    dz, d2, loglik = _score(z[i], e)
-                loglik.reshape(-1)[off] = -np.inf
-                d2.reshape(-1)[off] = np.inf
-                c = choose(i, d2, loglik)
-                choice[i] = c
-                rows = np.flatnonzero(c >= 0)
-                if len(rows) == 0:
-                    continue
-                f = rows * U + c[rows]
-                g = e.reshape(len(e), -1)[:, f]  # (N_PROPOSAL, K)
-                log_factor[i, rows] = loglik.reshape(-1)[f]
+                    e = proposal_entries(mu[act], lm, cov[act], self._Q, self._offset)
+                    dz, d2, loglik = _score(z.T[:, None, :], e)             # (A, n)
+                k = np.arange(A)
+                key = np.where((c >= 0) & ~np.isnan(d2), d2, np.inf)
+                obs = np.argmin(key, axis=1)               # the most certain pair left
+                has = key[k, obs] < np.inf
+                act, obs, k = act[has], obs[has], k[has]
+                slots = c[k, obs]
+                done[obs, act] = True
+                g = e[:, k, obs]                           # (N_PROPOSAL, K)
+                dzk, d2k, llk = dz[:, k, obs], d2[k, obs], loglik[k, obs]
+                rows = act
+                refused = d2k > self._outlier_gate         # the outlier gate, on L as it stands
+                if refused.any():
+                    dropped[obs[refused], rows[refused]] = True
+                    keep = ~refused
+                    rows, obs, slots, g, dzk, llk = (rows[keep], obs[keep], slots[keep],
+                                                     g[:, keep], dzk[:, keep], llk[keep])
+                choice[obs, rows] = slots
+                log_factor[obs, rows] = llk
                 mu[rows], cov[rows] = pose_update(mu[rows], cov[rows], g[HX], g[L_ENTRIES],
-                                                  g[S_ENTRIES], dz.reshape(2, -1)[:, f])
+                                                  g[S_ENTRIES], dzk)
         noise = self.rng.standard_normal((P, 3))
         drawn = (choice >= 0).any(axis=0)
         poses = self._motion_sample.copy()
@@ -192,23 +360,27 @@ class FastSLAM2(FastSLAM):
             x[:, 2] = wrap_angle(x[:, 2])
             poses[rows] = x
         ps.poses = poses
-        self.proposal = Proposal(mu, cov, choice, log_factor, drawn, noise)
+        self.proposal = Proposal(mu, cov, choice, dropped, log_factor, drawn, noise)
 
     # ------------------------------------------------------------------ weights
-    def _choose(self, i: int, d2: np.ndarray, loglik: np.ndarray, cache: _StepCache
-                ) -> np.ndarray:
+    def _plan(self, z: np.ndarray, cache: _StepCache) -> tuple[np.ndarray, np.ndarray]:
         assert self.proposal is not None
-        return self.proposal.choice[i]
+        return self.proposal.choice, self.proposal.dropped
 
-    def _weight_factor(self, i: int, is_new: np.ndarray, best_ll: np.ndarray) -> np.ndarray:
+    def _weight_factor(self, i: int, unexplained: np.ndarray, best_ll: np.ndarray
+                       ) -> np.ndarray:
         assert self.proposal is not None
-        return np.where(is_new, self._log_min_lik, self.proposal.log_factor[i])
+        return np.where(unexplained, self._log_min_lik, self.proposal.log_factor[i])
 
     def _known_weight_factor(self, i: int, rows: np.ndarray, loglik: np.ndarray) -> np.ndarray:
         assert self.proposal is not None
         # a landmark started earlier in the step was no candidate of the proposal: 1.0's factor
         return np.where(self.proposal.choice[i, rows] >= 0, self.proposal.log_factor[i, rows],
                         loglik)
+
+    def _refused_known(self, i: int, rows: np.ndarray, d2: np.ndarray) -> np.ndarray:
+        assert self.proposal is not None
+        return self.proposal.dropped[i, rows]
 
 
 # Planes of proposal_entries.
@@ -257,11 +429,10 @@ def proposal_entries(pose: np.ndarray, lm: np.ndarray, pose_cov: np.ndarray, Q: 
 
 
 def _score(z: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For one observation z (2,) against the planes e of :func:`proposal_entries`: the residual
-    dz = z - z_hat (2, P, U) (bearing wrapped), d2 = dz^T L^-1 dz and log N(dz; 0, L), (P, U)."""
-    dz = np.empty((2, *e.shape[1:]))
-    np.subtract(z[0], e[ZR], out=dz[0])
-    dz[1] = wrap_angle(z[1] - e[ZB])
+    """For observations z (2, ...) against the planes e (N_PROPOSAL, ...) of
+    :func:`proposal_entries` (broadcast against each other): the residual dz = z - z_hat
+    (2, ...) (bearing wrapped), d2 = dz^T L^-1 dz and log N(dz; 0, L), (...)."""
+    dz = np.stack(np.broadcast_arrays(z[0] - e[ZR], wrap_angle(z[1] - e[ZB])))
     l00, l01, l11 = e[L_ENTRIES]
     det = l00 * l11 - l01 * l01
     d2 = (l11 * dz[0] * dz[0] - 2.0 * l01 * dz[0] * dz[1] + l00 * dz[1] * dz[1]) / det
