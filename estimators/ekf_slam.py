@@ -34,6 +34,14 @@ state). Observations paired with no landmark start new ones, appended to the sta
 is the shared policy of ``estimators/landmarks.py``; a dropped landmark's rows and columns are
 marginalised out. ``outlier_probability`` refuses an update whose NIS is beyond that chi-square
 quantile, with given associations too.
+
+Self-calibration (``calibrate``, ``estimators/calibration.py``): the p calibration parameters c
+sit between the pose and the landmarks, x = [pose (3), c (p), landmarks], with the priors as their
+initial covariance and a constant-parameter process model (c_k = c_{k-1}, no process noise).
+The prediction uses the calibrated motion model g(x, a(u, c)): F's pose rows gain the block
+C = dg/dc (3, p); Q = V M(u) V^T with V = dg/du at the logged control. Every measurement model
+evaluation (update, association, new landmarks, JCBB) uses the calibrated h_c(x, m, c), whose
+H gains dh_c/dc (2, p) in c's columns. The landmarks start at index r = 3 + p.
 """
 
 from __future__ import annotations
@@ -45,6 +53,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from .association import NEW_LANDMARK, assign_exclusive, chi2_gate, choose_landmark
 from .base import Estimate, Estimator, FinalEstimate, StepAssociations
+from .calibration import Calibration, calibration_of
 from .jcbb import jcbb, pair_innovations
 from .landmarks import KEEP_ALL, OracleLandmarks, policy_of
 from .models import (
@@ -72,16 +81,23 @@ class SlamEKF(ExtendedKalmanFilter):
     x is kept as a flat (n,) vector (filterpy's update then works in (n,) throughout).
     """
 
-    def __init__(self, motion: MotionModel, x: np.ndarray, P: np.ndarray) -> None:
+    def __init__(self, motion: MotionModel, x: np.ndarray, P: np.ndarray,
+                 calibration: Calibration | None = None) -> None:
         x = np.asarray(x, dtype=float)
         super().__init__(dim_x=len(x), dim_z=2)
         self.motion = motion
+        self.calibration = calibration
         self.set_state(x, P)
 
     def predict_x(self, u: Any = 0) -> None:
-        """x_pose <- g(x_pose, u) with the shared model (heading wrapped); landmarks stay."""
+        """x_pose <- g(x_pose, u) with the shared model (heading wrapped), calibrated by the
+        state's c when there is one; c and the landmarks stay."""
         x = self.x.copy()
-        x[:POSE_DIM] = self.motion.move(self.x[:POSE_DIM], u)
+        if self.calibration is None:
+            x[:POSE_DIM] = self.motion.move(self.x[:POSE_DIM], u)
+        else:
+            c = self.x[POSE_DIM:POSE_DIM + self.calibration.dim]
+            x[:POSE_DIM] = self.calibration.move(self.x[:POSE_DIM], u, c)
         self.x = x
 
     def set_state(self, x: np.ndarray, P: np.ndarray) -> None:
@@ -113,7 +129,7 @@ class EKFSLAM(Estimator):
 
     Parameters used: motion, sensor, start_pose, start_cov, association, min_likelihood,
     assignment, gate_probability, existence_counters, track_confirmation, outlier_probability,
-    jcbb_max_nodes (:class:`estimators.params.EKFParams`).
+    jcbb_max_nodes, calibrate, calibration_sigmas (:class:`estimators.params.EKFParams`).
     """
 
     name = "ekf"
@@ -124,7 +140,16 @@ class EKFSLAM(Estimator):
         self.R = params.sensor.Q
         self.criterion = params.association
         self.gate = chi2_gate(params.gate_probability, 2)
-        self.ekf = SlamEKF(params.motion, params.start_pose, params.start_cov)
+        self.calib = calibration_of(params)
+        # r: the robot block (pose, then the calibration), where the landmarks start
+        self.r = POSE_DIM + (0 if self.calib is None else self.calib.dim)
+        x0, P0 = params.start_pose, params.start_cov
+        if self.calib is not None:
+            x0 = np.concatenate([x0, self.calib.prior_mean])
+            P0 = np.zeros((self.r, self.r))
+            P0[:POSE_DIM, :POSE_DIM] = params.start_cov
+            P0[POSE_DIM:, POSE_DIM:] = self.calib.prior_cov
+        self.ekf = SlamEKF(params.motion, x0, P0, self.calib)
         self.outlier_gate = (np.inf if params.outlier_probability is None
                              else chi2_gate(params.outlier_probability, 2))
         self.policy = policy_of(params)
@@ -145,45 +170,56 @@ class EKFSLAM(Estimator):
 
     def landmark_means(self) -> np.ndarray:
         """(M, 2) landmark positions."""
-        return self.ekf.x[POSE_DIM:].reshape(-1, 2)
+        return self.ekf.x[self.r:].reshape(-1, 2)
 
     def landmark_covs(self) -> np.ndarray:
         """(M, 2, 2) marginal landmark covariances."""
-        idx = POSE_DIM + 2 * np.arange(self.num_landmarks)[:, None] + np.arange(2)
+        idx = self.r + 2 * np.arange(self.num_landmarks)[:, None] + np.arange(2)
         return self.ekf.P[idx[:, :, None], idx[:, None, :]]
 
     # --- measurement model on the full state (filterpy's HJacobian and Hx) -----------------
-    def h_jacobian(self, x: np.ndarray, slot: int) -> np.ndarray:
-        """H (2, n): d h / d state for landmark ``slot``, zero outside pose and that landmark."""
+    def measurement_blocks(self, x: np.ndarray, lm: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """h (..., 2), H_r (..., 2, r) = dh / d(pose, c) and H_m (..., 2, 2) = dh / dm of the
+        landmarks ``lm`` (..., 2), with the state x's calibration if it has one."""
+        pose = x[:POSE_DIM]
         off = self.sensor.offset
-        cols = slice(POSE_DIM + 2 * slot, POSE_DIM + 2 * slot + 2)
-        lm = x[cols]
+        if self.calib is None:
+            return (expected_measurement(pose, lm, off), jacobian_pose(pose, lm, off),
+                    jacobian_landmark(pose, lm, off))
+        c = x[POSE_DIM:self.r]
+        Hx, Hm, Hc = self.calib.measurement_jacobians(pose, lm, c)
+        return self.calib.measure(pose, lm, c), np.concatenate([Hx, Hc], axis=-1), Hm
+
+    def h_jacobian(self, x: np.ndarray, slot: int) -> np.ndarray:
+        """H (2, n): d h / d state for landmark ``slot``, zero outside the robot block (pose,
+        calibration) and that landmark."""
+        cols = slice(self.r + 2 * slot, self.r + 2 * slot + 2)
+        _, Hr, Hm = self.measurement_blocks(x, x[cols])
         H = np.zeros((2, len(x)))
-        H[:, :POSE_DIM] = jacobian_pose(x[:POSE_DIM], lm, off)
-        H[:, cols] = jacobian_landmark(x[:POSE_DIM], lm, off)
+        H[:, :self.r] = Hr
+        H[:, cols] = Hm
         return H
 
     def hx(self, x: np.ndarray, slot: int) -> np.ndarray:
         """h(x) (2,): expected (range, bearing) of landmark ``slot``."""
-        lm = x[POSE_DIM + 2 * slot : POSE_DIM + 2 * slot + 2]
-        return expected_measurement(x[:POSE_DIM], lm, self.sensor.offset)
+        lm = x[self.r + 2 * slot : self.r + 2 * slot + 2]
+        return self.measurement_blocks(x, lm)[0]
 
     def innovations(self, z: np.ndarray, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Innovation dz (K, 2) and its covariance S = H P H^T + R (K, 2, 2) of observation z (2,)
         against the landmarks in ``slots`` (K,), all at once from the sparse blocks of H."""
         x, P = self.ekf.x, self.ekf.P
-        pose = x[:POSE_DIM]
+        r = self.r
         lm = self.landmark_means()[slots]
-        off = self.sensor.offset
-        Hp = jacobian_pose(pose, lm, off)                        # (K, 2, 3)
-        Hl = jacobian_landmark(pose, lm, off)                    # (K, 2, 2)
-        idx = POSE_DIM + 2 * np.asarray(slots)[:, None] + np.arange(2)   # (K, 2)
-        P_pl = np.moveaxis(P[:POSE_DIM][:, idx], 0, 1)           # (K, 3, 2) pose-landmark
+        z_hat, Hp, Hl = self.measurement_blocks(x, lm)           # (K, 2), (K, 2, r), (K, 2, 2)
+        idx = r + 2 * np.asarray(slots)[:, None] + np.arange(2)  # (K, 2)
+        P_pl = np.moveaxis(P[:r][:, idx], 0, 1)                  # (K, r, 2) robot-landmark
         P_ll = P[idx[:, :, None], idx[:, None, :]]               # (K, 2, 2)
         cross = Hp @ P_pl @ np.swapaxes(Hl, -1, -2)
-        S = (Hp @ P[:POSE_DIM, :POSE_DIM] @ np.swapaxes(Hp, -1, -2) + cross
+        S = (Hp @ P[:r, :r] @ np.swapaxes(Hp, -1, -2) + cross
              + np.swapaxes(cross, -1, -2) + Hl @ P_ll @ np.swapaxes(Hl, -1, -2) + self.R)
-        dz = measurement_residual(z, expected_measurement(pose, lm, off))
+        dz = measurement_residual(z, z_hat)
         return dz, S
 
     # --- the estimator interface ---------------------------------------------------------
@@ -193,8 +229,13 @@ class EKFSLAM(Estimator):
         pose = self.pose.copy()
         n = self.ekf.dim_x
         F = np.eye(n)
-        F[:POSE_DIM, :POSE_DIM] = motion.jacobian_state(pose, control)
-        V = motion.jacobian_control(pose, control)
+        if self.calib is None:
+            F[:POSE_DIM, :POSE_DIM] = motion.jacobian_state(pose, control)
+            V = motion.jacobian_control(pose, control)
+        else:
+            G, V, C = self.calib.motion_jacobians(pose, control, self.ekf.x[POSE_DIM:self.r])
+            F[:POSE_DIM, :POSE_DIM] = G
+            F[:POSE_DIM, POSE_DIM:self.r] = C
         Q = np.zeros((n, n))
         Q[:POSE_DIM, :POSE_DIM] = V @ motion.control_covariance(control) @ V.T
         self.ekf.F, self.ekf.Q = F, Q
@@ -210,7 +251,7 @@ class EKFSLAM(Estimator):
         best_ll, best_d2 = np.full(n, np.nan), np.full(n, np.nan)
         candidates = np.arange(self.num_landmarks)   # the landmarks at the start of the step
         if self.policy.needs_visibility and len(candidates):
-            z_hat = expected_measurement(self.pose, self.landmark_means(), self.sensor.offset)
+            z_hat = self.measurement_blocks(self.ekf.x, self.landmark_means())[0]
             self.policy.expected(self.tracks, self.sensor.in_field_of_view(z_hat))
         if self.params.assignment == "sequential" and self.criterion != "jcbb":
             for i in range(n):
@@ -246,9 +287,13 @@ class EKFSLAM(Estimator):
         d2 = np.stack([mahalanobis_squared(dz, S) for dz, S in scored])          # (n, K)
         best_ll[:], best_d2[:] = ll.max(axis=1), d2.min(axis=1)
         if self.criterion == "jcbb":
-            nu, H = pair_innovations(self.pose, self.landmark_means()[candidates], z,
-                                     self.sensor.offset)
-            idx = np.r_[0:POSE_DIM, (POSE_DIM + 2 * candidates[:, None] + np.arange(2)).ravel()]
+            if self.calib is None:
+                nu, H = pair_innovations(self.pose, self.landmark_means()[candidates], z,
+                                         self.sensor.offset)
+            else:
+                nu, H = self.calib.pair_innovations(self.pose, self.landmark_means()[candidates],
+                                                    z, self.ekf.x[POSE_DIM:self.r])
+            idx = np.r_[0:self.r, (self.r + 2 * candidates[:, None] + np.arange(2)).ravel()]
             result = jcbb(nu, H, self.ekf.P[np.ix_(idx, idx)], self.R,
                           self.params.gate_probability, max_nodes=self.params.jcbb_max_nodes)
             choice, displaced = result.landmark, result.displaced
@@ -308,11 +353,15 @@ class EKFSLAM(Estimator):
         # A filter's final trajectory is its filtered history and its association sequence the
         # one it returned step by step: both as the runner recorded them (None here).
         shown = self.policy.reported(self.tracks)
+        info: dict[str, Any] = {"association": self.criterion, "landmarks_started": self.next_id,
+                                "landmarks_removed": self.removed,
+                                "state_dim": int(self.ekf.dim_x)}
+        if self.calib is not None:
+            info["calibration"] = self.calib.report(self.ekf.x[POSE_DIM:self.r],
+                                                    self.ekf.P[POSE_DIM:self.r, POSE_DIM:self.r])
         return FinalEstimate(
             None, None, self.ids[shown], self.landmark_means()[shown], self.landmark_covs()[shown],
-            None,
-            info={"association": self.criterion, "landmarks_started": self.next_id,
-                  "landmarks_removed": self.removed, "state_dim": int(self.ekf.dim_x)})
+            None, info=info)
 
     # --- internals -----------------------------------------------------------------------
     def _update(self, z: np.ndarray, slot: int) -> float | None:
@@ -332,19 +381,24 @@ class EKFSLAM(Estimator):
     def _add_landmark(self, z: np.ndarray) -> int:
         """Append landmark m = h^-1(pose, z) to the state; returns its new id.
 
-        With Jx = d h^-1 / dpose (2, 3) and Jz = d h^-1 / dz (2, 2)::
+        With Jx = d h^-1 / d(pose, c) (2, r) and Jz = d h^-1 / dz (2, 2)::
 
-            P_mm = Jx P_pp Jx^T + Jz R Jz^T      (2, 2)
-            P_m* = Jx P[:3, :]                  (2, n)   cross-covariance with the old state
+            P_mm = Jx P_rr Jx^T + Jz R Jz^T      (2, 2)
+            P_m* = Jx P[:r, :]                  (2, n)   cross-covariance with the old state
         """
         x, P = self.ekf.x, self.ekf.P
         pose = x[:POSE_DIM]
         off = self.sensor.offset
-        m = inverse_measurement(pose, z, off)
-        Jx = inverse_jacobian_pose(pose, z, off)
-        Jz = inverse_jacobian_measurement(pose, z, off)
-        P_mx = Jx @ P[:POSE_DIM, :]
-        P_mm = Jx @ P[:POSE_DIM, :POSE_DIM] @ Jx.T + Jz @ self.R @ Jz.T
+        r = self.r
+        if self.calib is None:
+            m = inverse_measurement(pose, z, off)
+            Jx = inverse_jacobian_pose(pose, z, off)
+            Jz = inverse_jacobian_measurement(pose, z, off)
+        else:
+            m, Jpose, Jz, Jc = self.calib.inverse(pose, z, x[POSE_DIM:r])
+            Jx = np.concatenate([Jpose, Jc], axis=-1)
+        P_mx = Jx @ P[:r, :]
+        P_mm = Jx @ P[:r, :r] @ Jx.T + Jz @ self.R @ Jz.T
         n = len(x)
         P_new = np.empty((n + 2, n + 2))
         P_new[:n, :n] = P
@@ -364,7 +418,7 @@ class EKFSLAM(Estimator):
         if not np.any(drop):
             return
         keep_slot = ~drop
-        keep = np.concatenate([np.ones(POSE_DIM, dtype=bool), np.repeat(keep_slot, 2)])
+        keep = np.concatenate([np.ones(self.r, dtype=bool), np.repeat(keep_slot, 2)])
         self.ekf.set_state(self.ekf.x[keep], self.ekf.P[np.ix_(keep, keep)])
         self.ids = self.ids[keep_slot]
         self.tracks = self.tracks[keep_slot]

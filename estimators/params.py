@@ -20,7 +20,18 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 from pydantic import BaseModel, Field, model_validator
 
-from .fields import STRICT, Count, NonNegative, OpenProbability, Positive, Probability
+from .calibration import PARAMETERS, CalibrationError, check_observability
+from .fields import (
+    STRICT,
+    Count,
+    Name,
+    NonNegative,
+    OpenProbability,
+    Positive,
+    Probability,
+    Sigma,
+    error_at,
+)
 from .models import MotionModel, RangeBearingSensor
 
 # The lecture's minimum correspondence likelihood (IKG Lego log; range sigma 200 mm, bearing sigma
@@ -70,6 +81,12 @@ class EstimatorParams(BaseModel):
         while tentative (``estimators/landmarks.py``); None: every landmark counts at once.
     outlier_probability: refuse an update whose NIS exceeds the chi-square(2) quantile of this
         probability, also when the association is given (oracle runs); None: no such gate.
+    calibrate: the calibration parameters estimated with the path and the map
+        (``estimators/calibration.py``: names, models, the observability rule); empty: none.
+        An estimator that cannot estimate them ignores them.
+    calibration_sigmas: {name: sigma} overriding the default prior sigma of a parameter in
+        ``calibrate`` (a scale's sigma is a fraction; the range offset's in the length unit, the
+        bearing offset's in rad).
     """
 
     model_config = STRICT
@@ -92,6 +109,26 @@ class EstimatorParams(BaseModel):
         default=None, description="(k, n): confirmed after k associations in n chances")
     outlier_probability: OpenProbability | None = Field(
         default=None, description="refuse updates beyond this chi-square(2) quantile")
+    calibrate: list[Name] = Field(default_factory=list,
+                                  description="calibration parameters to estimate")
+    calibration_sigmas: dict[str, Sigma] = Field(default_factory=dict,
+                                                 description="prior sigmas of calibrate's names")
+
+    @model_validator(mode="after")
+    def _calibration_well_posed(self) -> EstimatorParams:
+        for name in self.calibrate:
+            if name not in PARAMETERS:
+                raise error_at("calibrate", f"unknown calibration parameter {name!r}; known: "
+                               f"{', '.join(PARAMETERS)}")
+        for name in self.calibration_sigmas:
+            if name not in self.calibrate:
+                raise error_at("calibration_sigmas", f"{name!r} is not in calibrate")
+        if self.calibrate and self.motion is not None:
+            try:
+                check_observability(self.calibrate, self.motion, self.calibration_sigmas)
+            except CalibrationError as exc:
+                raise error_at(exc.key, str(exc)) from None
+        return self
 
     @model_validator(mode="after")
     def _confirmation_in_order(self) -> EstimatorParams:

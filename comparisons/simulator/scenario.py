@@ -20,9 +20,11 @@ from typing import Annotated, Any
 
 import numpy as np
 from pydantic import BaseModel, Field, model_validator
+from pydantic_core import PydanticCustomError
 
 from comparisons.errors import ConfigError
 from comparisons.schema import check
+from estimators.calibration import MOTION_PARAMETERS, SENSOR_PARAMETERS
 from estimators.fields import (
     STRICT,
     Count,
@@ -50,6 +52,9 @@ CLUTTER_RATE_MAX = 1e4
 
 # Angles in the file are in degrees.
 Degrees = Annotated[Number, Field(ge=-180.0, le=180.0)]
+# An injected calibration error: a scale factor within a factor of 2 of nominal, a bearing offset
+# within 45 deg (beyond that the sensor is mounted differently, not miscalibrated).
+CalibrationScale = Annotated[Number, Field(gt=0.5, lt=2.0)]
 DetectionProbability = Annotated[Number, Field(gt=0.0, le=1.0)]
 ClutterRate = Annotated[NonNegative, Field(le=CLUTTER_RATE_MAX)]
 
@@ -138,6 +143,40 @@ class WorldTable(BaseModel):
         return self
 
 
+class CalibrationTable(BaseModel):
+    """``[calibration]``: calibration errors of the simulated robot (``estimators/calibration.py``
+    defines each parameter). The log's written constants stay nominal; the true motion is the
+    motion model applied to the calibrated control, the observations are the calibrated
+    measurement model's. Only the motion model's own parameters may be set."""
+
+    model_config = STRICT
+    travel_scale: CalibrationScale = 1.0
+    left_scale: CalibrationScale = 1.0
+    right_scale: CalibrationScale = 1.0
+    wheel_gauge: CalibrationScale = 1.0
+    translation_scale: CalibrationScale = 1.0
+    yaw_rate_scale: CalibrationScale = 1.0
+    range_scale: CalibrationScale = 1.0
+    range_offset: Magnitude = 0.0
+    bearing_offset_deg: Annotated[Number, Field(ge=-45.0, le=45.0)] = 0.0
+
+    def values(self, motion: MotionModel) -> dict[str, float]:
+        """{parameter: true value} (radians for the bearing offset) of the motion model's and
+        the sensor's parameters; an error at the key of another model's parameter that is set."""
+        own = (*MOTION_PARAMETERS.get(motion.name, ()), *SENSOR_PARAMETERS)
+        out: dict[str, float] = {}
+        for key in self.model_fields_set:
+            name = "bearing_offset" if key == "bearing_offset_deg" else key
+            if name not in own:
+                raise error_at(key, f"not a parameter of the {motion.name} motion model")
+        for name in own:
+            if name == "bearing_offset":
+                out[name] = math.radians(self.bearing_offset_deg)
+            else:
+                out[name] = float(getattr(self, name))
+        return out
+
+
 class ScenarioFile(BaseModel):
     """A scenario file after ``base`` merging (the schema in ``data/README.md``)."""
 
@@ -154,6 +193,17 @@ class ScenarioFile(BaseModel):
     robot: RobotTable
     path: PathTable
     world: WorldTable
+    calibration: CalibrationTable | None = None
+
+    @model_validator(mode="after")
+    def _calibration_of_the_model(self) -> ScenarioFile:
+        if self.calibration is not None:
+            try:
+                self.calibration.values(self.motion)
+            except PydanticCustomError as exc:
+                at = (exc.context or {}).get("at", ())
+                raise error_at(["calibration", *at], exc.message()) from None
+        return self
 
 
 @dataclass(frozen=True)
@@ -181,6 +231,7 @@ class Scenario:
     waypoint_radius: a waypoint counts as reached within this distance.
     waypoints (W, 2), loop: the path (loop: after the last waypoint, go back to the first).
     landmarks (L0, 2): listed landmarks; layout: an optional random layout added after them.
+    calibration: the true calibration {parameter: value} (``[calibration]``); None: nominal.
     """
 
     name: str
@@ -204,6 +255,7 @@ class Scenario:
     landmarks: np.ndarray
     layout: RandomLayout | None
     source: str = "<scenario>"
+    calibration: dict[str, float] | None = None
 
 
 def scenario_names() -> list[str]:
@@ -285,4 +337,5 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
         clutter_rate=sen.clutter_rate, start=start, speed=rob.speed,
         max_turn=math.radians(rob.max_turn_deg), turn_gain=rob.turn_gain,
         waypoint_radius=rob.waypoint_radius, waypoints=f.path.waypoints, loop=f.path.loop,
-        landmarks=landmarks, layout=layout, source=source)
+        landmarks=landmarks, layout=layout, source=source,
+        calibration=None if f.calibration is None else f.calibration.values(f.motion))

@@ -2,8 +2,9 @@
 
 For every step k with true robot-centre pose x_k and every landmark m_j:
 
-* z_hat = h(x_k, m_j) (the shared measurement model); the landmark is *visible* when z_hat is in
-  the sensor's field of view and min_range <= range <= max_range;
+* z_hat = h(x_k, m_j) (the shared measurement model; with a calibration (c, its true values)
+  the calibrated one, h_c(x_k, m_j, c) of ``estimators/calibration.py``); the landmark is
+  *visible* when z_hat is in the sensor's field of view and min_range <= range <= max_range;
 * a visible landmark is detected with probability ``detection_probability``; its observation is
   z = z_hat + N(0, Q), Q = diag(sigma_range^2, sigma_bearing^2), bearing wrapped;
   a sensor reports no negative range, so the (rare) draws with range < 0 are discarded and counted;
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from comparisons.logs.log import CLUTTER
+from estimators.calibration import Calibration
 from estimators.models import RangeBearingSensor, expected_measurement, wrap_angle
 
 BLOCK_ELEMENTS = 2_000_000  # steps x landmarks per vectorized block (bounds memory)
@@ -42,8 +44,11 @@ class SimulatedObservations:
 def simulate_observations(poses: np.ndarray, landmarks: np.ndarray, landmark_ids: np.ndarray,
                           sensor: RangeBearingSensor, min_range: float,
                           detection_probability: float, clutter_rate: float,
-                          rng: np.random.Generator) -> SimulatedObservations:
-    """Observations of the true ``poses`` (T, 3) of the ``landmarks`` (L, 2); see module doc."""
+                          rng: np.random.Generator,
+                          calibration: tuple[Calibration, np.ndarray] | None = None
+                          ) -> SimulatedObservations:
+    """Observations of the true ``poses`` (T, 3) of the ``landmarks`` (L, 2); see module doc.
+    ``calibration``: the sensor's true calibration (the model and c), None: nominal."""
     T, L = len(poses), len(landmarks)
     block = max(1, BLOCK_ELEMENTS // max(L, 1))
     sigma = np.array([sensor.sigma_range, sensor.sigma_bearing])
@@ -52,7 +57,12 @@ def simulate_observations(poses: np.ndarray, landmarks: np.ndarray, landmark_ids
     for a in range(0, T, block):
         b = min(T, a + block)
         if L:
-            z_hat = expected_measurement(poses[a:b, None, :], landmarks[None, :, :], sensor.offset)
+            if calibration is None:
+                z_hat = expected_measurement(poses[a:b, None, :], landmarks[None, :, :],
+                                             sensor.offset)
+            else:
+                z_hat = calibration[0].measure(poses[a:b, None, :], landmarks[None, :, :],
+                                               calibration[1])
             vis = sensor.in_field_of_view(z_hat) & (z_hat[..., 0] >= min_range)
             s_idx, l_idx = np.nonzero(vis)
             keep = rng.random(len(s_idx)) < detection_probability

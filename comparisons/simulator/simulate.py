@@ -9,6 +9,11 @@ log. The generating noise is exactly the noise model the log declares:
   x_k = move(x_{k-1}, u_k') with x_{-1} = the scenario's start pose (the log's start pose);
 * the observations of step k are made from x_k (see ``sensing``); ground truth is x_k
   (robot centre, with heading) and the true association of every observation.
+
+A scenario's ``[calibration]`` makes the robot miscalibrated while the log declares the nominal
+constants: the true pose is x_k = g(x_{k-1}, a(u_k', c)) and the observations are the calibrated
+measurement model's (``estimators/calibration.py``), c the scenario's true values, recorded in
+``info["calibration_truth"]``.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from dataclasses import replace
 import numpy as np
 
 from comparisons.logs.log import Log
+from estimators.calibration import Calibration
 
 from .controller import WaypointFollower, command_control
 from .scenario import Scenario, load_scenario
@@ -29,10 +35,22 @@ from .world import make_landmarks
 START_COV = np.diag([1e-6, 1e-6, 1e-10])
 
 
+def true_calibration(scenario: Scenario) -> tuple[Calibration, np.ndarray] | None:
+    """The scenario's calibration errors as a calibration over all its parameters and their true
+    values c, or None when the scenario has none."""
+    if scenario.calibration is None:
+        return None
+    names = tuple(scenario.calibration)
+    calib = Calibration(names, np.zeros(len(names)), np.ones(len(names)), scenario.motion,
+                        scenario.sensor)
+    return calib, np.array([scenario.calibration[n] for n in calib.names])
+
+
 def simulate_trajectory(scenario: Scenario, rng: np.random.Generator
                         ) -> tuple[np.ndarray, np.ndarray]:
     """(commanded controls (T, k), true poses after each step (T, 3))."""
     motion = scenario.motion
+    truth = true_calibration(scenario)
     follower = WaypointFollower(scenario.waypoints, scenario.loop, scenario.speed,
                                 scenario.max_turn, scenario.turn_gain, scenario.waypoint_radius)
     T = scenario.steps
@@ -43,7 +61,8 @@ def simulate_trajectory(scenario: Scenario, rng: np.random.Generator
         travel, turn = follower.command(pose)
         u = command_control(motion, travel, turn)
         true_u = motion.sample_controls(u, 1, rng)[0]
-        pose = motion.move(pose, true_u)
+        pose = (motion.move(pose, true_u) if truth is None
+                else truth[0].move(pose, true_u, truth[1]))
         controls[k] = u
         poses[k] = pose
     return controls, poses
@@ -56,7 +75,7 @@ def simulate(scenario: Scenario, rng: np.random.Generator) -> Log:
     controls, poses = simulate_trajectory(scenario, rng)
     obs = simulate_observations(poses, landmarks, landmark_ids, scenario.sensor,
                                 scenario.min_range, scenario.detection_probability,
-                                scenario.clutter_rate, rng)
+                                scenario.clutter_rate, rng, true_calibration(scenario))
     T = scenario.steps
     obs_start = np.concatenate([[0], np.cumsum(np.bincount(obs.steps, minlength=T))]).astype(
         np.int64)
@@ -72,6 +91,8 @@ def simulate(scenario: Scenario, rng: np.random.Generator) -> Log:
         "clutter_rate": scenario.clutter_rate,
         "min_range": scenario.min_range,
     }
+    if scenario.calibration is not None:
+        info["calibration_truth"] = dict(scenario.calibration)
     return Log(
         name=scenario.name,
         length_unit=scenario.length_unit,
