@@ -267,6 +267,19 @@ class Calibration:
             return u * scale, np.diag(scale), B
         return u, np.eye(k), B
 
+    def true_controls(self, controls: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """The calibrated controls a(u_k, c) of logged controls (T, k): the controls a robot with
+        calibration c would have to log for the nominal model to be right."""
+        return np.array([self.control(u, c)[0] for u in np.asarray(controls, dtype=float)]
+                        ).reshape(np.shape(controls))
+
+    def true_observations(self, z: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """Observations (N, 2) with the calibration c removed, ((z_r - o_r) / s_r, z_b - o_b),
+        bearing wrapped: what a sensor with nominal calibration would have reported."""
+        s, o, ob = self._sensor_values(c)
+        z = np.asarray(z, dtype=float)
+        return np.stack([(z[..., 0] - o) / s, wrap_angle(z[..., 1] - ob)], axis=-1)
+
     def move(self, pose: np.ndarray, u: np.ndarray, c: np.ndarray) -> np.ndarray:
         """g(x, a(u, c)): the calibrated motion model, (3,)."""
         return self.motion.move(pose, self.control(u, c)[0])

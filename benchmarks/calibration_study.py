@@ -1,0 +1,131 @@
+"""Self-calibration on the simulator: recovery of injected calibration errors.
+
+On ``arena_calibration`` (travel x1.05, range x1.03 + 40 mm, bearing +2 deg; sensor 20 mm /
+1 deg) and on the same scenario without the errors, scenario seeds 1-5, with the calibration
+``--calibrate`` (default: travel_scale, range_scale, range_offset, bearing_offset):
+
+* EKF-SLAM with its own association and with the true associations (oracle), and the calibrated
+  GTSAM batch smoother (``estimators/gtsam_calibration.py``) with the true associations;
+* each estimated parameter against the truth: the error, in sigmas and relative (the offsets:
+  the range offset relative to the log's median range, the bearing offset in degrees);
+* ATE (rigid alignment) against the same estimator given the true calibration (the log with the
+  calibration removed: controls a(u, c), observations h_c^-1) and without calibration.
+
+    python benchmarks/calibration_study.py [--seeds 5] [--scenario arena_calibration]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+
+import numpy as np
+
+from comparisons.harness import score
+from comparisons.metrics.trajectory import ate
+from comparisons.runner import run_estimator
+from comparisons.simulator import load_scenario, simulate_seeded
+from estimators import params_class
+from estimators.calibration import Calibration
+from estimators.gtsam_calibration import smooth_with_calibration
+
+DEFAULT_SET = "travel_scale,range_scale,range_offset,bearing_offset"
+
+
+def truth_vector(log, names):
+    truth = log.info.get("calibration_truth") or {}
+    calib = Calibration.build(names, log.motion, log.sensor)
+    return calib, np.array([truth.get(n, v) for n, v in zip(calib.names, calib.prior_mean,
+                                                            strict=True)])
+
+
+def corrected_log(log, names):
+    """The log with its true calibration removed (what the nominal model expects)."""
+    truth = log.info.get("calibration_truth") or {}
+    all_names = tuple(truth)
+    if not all_names:
+        return log
+    calib = Calibration(all_names, np.zeros(len(all_names)), np.ones(len(all_names)),
+                        log.motion, log.sensor)
+    c = np.array([truth[n] for n in calib.names])
+    return dataclasses.replace(log, controls=calib.true_controls(log.controls, c),
+                               obs_z=calib.true_observations(log.obs_z, c))
+
+
+def errors(report, calib, c_true, median_range):
+    out = {}
+    for i, n in enumerate(calib.names):
+        est, sig = report[n]["estimate"], report[n]["sigma"]
+        err = est - c_true[i]
+        if n == "bearing_offset":
+            rel, unit = math.degrees(err), "deg"
+        elif n == "range_offset":
+            rel, unit = 100 * err / median_range, "% of median range"
+        else:
+            rel, unit = 100 * err / c_true[i], "%"
+        out[n] = (est, sig, err / sig, rel, unit)
+    return out
+
+
+def ekf(log, names, oracle):
+    p = params_class("ekf").from_log(log, calibrate=names)
+    tr = run_estimator(log, "ekf", p, np.random.default_rng(0), oracle=oracle)
+    m = score(log, tr)
+    return m, tr.final.info.get("calibration")
+
+
+def gtsam_batch(log, names):
+    calib = Calibration.build(names, log.motion, log.sensor) if names else None
+    r = smooth_with_calibration(log, calib, log.start_pose, log.start_cov, log.truth_ids)
+    return ate(log.truth_point_of(r.poses), log.truth_xy), r.calibration
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--scenario", default="arena_calibration")
+    ap.add_argument("--calibrate", default=DEFAULT_SET)
+    ap.add_argument("--no-gtsam", action="store_true")
+    args = ap.parse_args()
+    names = args.calibrate.split(",")
+    injected = load_scenario(args.scenario)
+    for label, scenario in (("injected", injected),
+                            ("nominal", dataclasses.replace(injected, calibration=None))):
+        print(f"== {label} ({args.scenario}), calibrate = {names}")
+        for seed in range(1, args.seeds + 1):
+            log = simulate_seeded(scenario, seed)
+            calib, c_true = truth_vector(log, names)
+            med = float(np.median(log.obs_z[:, 0]))
+            truth_log = corrected_log(log, names)
+            runs = [("ekf", lambda lg, nm: ekf(lg, nm, False)),
+                    ("ekf-oracle", lambda lg, nm: ekf(lg, nm, True))]
+            if not args.no_gtsam:
+                runs.append(("gtsam-batch-oracle", gtsam_batch))
+            for est, fn in runs:
+                res = fn(log, names)
+                ref = fn(truth_log, [])
+                plain = fn(log, []) if label == "nominal" else None
+                if est.startswith("ekf"):
+                    (m, report), ate_true = res, ref[0]["ate_rmse"]
+                    a, extra = m["ate_rmse"], (f"lm {m['landmarks']}/{m['spurious']} acc "
+                                               f"{m['association_accuracy']:.3f}")
+                    a_plain = None if plain is None else plain[0]["ate_rmse"]
+                else:
+                    (a, report), ate_true, extra = res, ref[0], ""
+                    a_plain = None if plain is None else plain[0]
+                errs = errors(report, calib, c_true, med)
+                ok3 = all(abs(e[2]) <= 3 for e in errs.values())
+                ok1 = all(abs(e[3]) <= (0.2 if n == "bearing_offset" else 1.0)
+                          for n, e in errs.items())
+                text = "  ".join(f"{n} {e[0]:.4f}±{e[1]:.4f} ({e[2]:+.1f}σ, {e[3]:+.2f})"
+                                 for n, e in errs.items())
+                cmp = f"ATE {a:.1f} / true-calib {ate_true:.1f} = {a / ate_true:.2f}"
+                if a_plain is not None:
+                    cmp += f" / uncalibrated {a_plain:.1f}"
+                print(f"seed {seed} {est:19s} {cmp}  3σ {ok3} 1% {ok1}  {extra}\n    {text}",
+                      flush=True)
+
+
+if __name__ == "__main__":
+    main()
