@@ -87,6 +87,7 @@ def main() -> None:
     ap.add_argument("--scenario", default="arena_calibration")
     ap.add_argument("--calibrate", default=DEFAULT_SET)
     ap.add_argument("--no-gtsam", action="store_true")
+    ap.add_argument("--no-ekf", action="store_true")
     args = ap.parse_args()
     names = args.calibrate.split(",")
     injected = load_scenario(args.scenario)
@@ -98,8 +99,8 @@ def main() -> None:
             calib, c_true = truth_vector(log, names)
             med = float(np.median(log.obs_z[:, 0]))
             truth_log = corrected_log(log, names)
-            runs = [("ekf", lambda lg, nm: ekf(lg, nm, False)),
-                    ("ekf-oracle", lambda lg, nm: ekf(lg, nm, True))]
+            runs = [] if args.no_ekf else [("ekf", lambda lg, nm: ekf(lg, nm, False)),
+                                           ("ekf-oracle", lambda lg, nm: ekf(lg, nm, True))]
             if not args.no_gtsam:
                 runs.append(("gtsam-batch-oracle", gtsam_batch))
             for est, fn in runs:

@@ -25,8 +25,8 @@ delta = W(theta) xi to first order, W = blockdiag(R(theta), 1); Point2 and Vecto
 
       e = wrap_bearing(z - h_c(x_k, m_j, c))      (2,),   noise diag(sigma_r^2, sigma_b^2)
 
-Hooks the GTSAM smoother (``estimators/gtsam_smoother.py``) needs to use them: see the end of
-this docstring's module, :data:`SMOOTHER_HOOKS`.
+The hooks the GTSAM smoother (``estimators/gtsam_smoother.py``) needs to use them are listed in
+:data:`SMOOTHER_HOOKS`.
 """
 
 from __future__ import annotations
@@ -198,9 +198,10 @@ def smooth_with_calibration(log: Any, calib: Calibration | None, start_pose: np.
     """Levenberg-Marquardt over poses X(0..T), landmarks and C(0) with given associations.
 
     log: a :class:`comparisons.logs.Log` (controls, observations); calib: the calibration to
-    estimate (None: the nominal models, the same factors without C(0)); associations (N,): the landmark id of every observation
-    (< 0: not used), e.g. the log's true ids (an oracle run). Initial values: dead reckoning with
-    the prior mean, each landmark from its first observation.
+    estimate (None: the nominal models, the same factors without C(0)); associations (N,): the
+    landmark id of every observation (< 0: not used), e.g. the log's true ids (an oracle run).
+    Initial values: dead reckoning with the prior mean, each landmark from its first
+    observation.
     """
     if floor is None:
         floor = (ODOMETRY_FLOOR * log.sensor.sigma_range,
