@@ -400,3 +400,29 @@ def test_batch_smoother_recovers_injected_calibration():
     ate_cal = ate(log.truth_point_of(res.poses), log.truth_xy)
     ate_plain = ate(log.truth_point_of(plain.poses), log.truth_xy)
     assert ate_cal < 0.5 * ate_plain
+
+
+# --- the Lego log -------------------------------------------------------------------------
+def test_lego_calibration_config(lego_log):
+    """data/configs/lego_calibration.toml: EKF-SLAM with the range scale estimated beats the
+    uncalibrated filter's 73 mm rigid ATE on the Lego log, with the same map (6 landmarks, none
+    spurious), and finds the ranges short."""
+    from pathlib import Path
+
+    from comparisons.config import load_config
+    from comparisons.harness import score
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "data" / "configs"
+                      / "lego_calibration.toml")
+    results = {}
+    for calibrated in (False, True):
+        params = build_params(lego_log, cfg, "ekf")
+        if not calibrated:
+            params = params.replace(calibrate=[])
+        trace = run_estimator(lego_log, "ekf", params, np.random.default_rng(1))
+        results[calibrated] = (score(lego_log, trace), trace.final.info.get("calibration"))
+    (plain, _), (cal, report) = results[False], results[True]
+    assert cal["ate_rmse"] <= 60.0 < plain["ate_rmse"]
+    assert (cal["landmarks"], cal["spurious"]) == (6, 0)
+    r = report["range_scale"]
+    assert r["estimate"] + 1.5 * r["sigma"] < 1.0
