@@ -12,6 +12,24 @@ On ``arena_calibration`` (travel x1.05, range x1.03 + 40 mm, bearing +2 deg; sen
   calibration removed: controls a(u, c), observations h_c^-1) and without calibration.
 
     python benchmarks/calibration_study.py [--seeds 5] [--scenario arena_calibration]
+        [--calibrate NAMES] [--nominal NAMES] [--no-ekf] [--no-gtsam]
+
+Measured (seeds 1-5; "ratio" = ATE / ATE given the true calibration, ATE in mm):
+
+* all four free (travel x1.05, range x1.03 + 40 mm, bearing +2 deg injected): every estimate
+  within 3 sigma and 1 % (0.2 deg) for EKF-SLAM (own and oracle associations) and the batch;
+  sigmas 0.3 % (scales), 1.1 mm, 0.03 deg. Ratio: batch 1.15-1.48 (ATE 2.5-3.4), EKF-SLAM
+  2.3-7.2 (7-22): with both length scales free the world scale is seen only through the turn,
+  its 0.3 % sigma is 3-6 mm over the arena, and the filter keeps the path it estimated before
+  the calibration settled. Without injected errors: estimates within 0.25 % of nominal; batch
+  ATE 0.96-1.11 x, EKF-SLAM 2-4 x the uncalibrated run's.
+* travel_scale, range_offset, bearing_offset free, range scale not injected (the odometry as
+  the metric reference): estimates within 1 % (0.2 deg), within 3 sigma except seed 4's bearing
+  offset (3.1-3.6 sigma, 0.11-0.13 deg off); ratio: batch 0.91-1.17, EKF-SLAM 1.35-2.4.
+  Without injected errors: batch 0.96-1.08 x, EKF-SLAM 1.17-1.65 x the uncalibrated run's.
+
+``--nominal range_scale`` removes that injected error (the odometry-as-reference case, where
+the world scale is fixed by the odometry rather than only through the turn).
 """
 
 from __future__ import annotations
@@ -88,9 +106,16 @@ def main() -> None:
     ap.add_argument("--calibrate", default=DEFAULT_SET)
     ap.add_argument("--no-gtsam", action="store_true")
     ap.add_argument("--no-ekf", action="store_true")
+    ap.add_argument("--nominal", default="",
+                    help="comma-separated injected parameters to set to nominal instead")
     args = ap.parse_args()
     names = args.calibrate.split(",")
     injected = load_scenario(args.scenario)
+    if args.nominal:
+        truth = dict(injected.calibration)
+        for name in args.nominal.split(","):
+            truth[name] = 0.0 if name in ("range_offset", "bearing_offset") else 1.0
+        injected = dataclasses.replace(injected, calibration=truth)
     for label, scenario in (("injected", injected),
                             ("nominal", dataclasses.replace(injected, calibration=None))):
         print(f"== {label} ({args.scenario}), calibrate = {names}")
