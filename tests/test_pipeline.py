@@ -148,3 +148,13 @@ def test_sweep_variant_is_its_estimator_with_the_variant_fields(tmp_path):
     run.pop("per_seed", None)
     metrics["ekf-jcbb"].pop("per_seed", None)
     assert run == metrics["ekf-jcbb"]
+
+
+def test_the_readme_configuration_example_is_a_valid_configuration():
+    from comparisons.config import parse_config
+
+    text = (ROOT / "README.md").read_text()
+    start = text.index("[params]                     # common fields")
+    block = text[start:text.index("```", start)]
+    cfg = parse_config(__import__("tomllib").loads(block), "README.md")
+    assert cfg.estimators["ekf"]["calibrate"] == ["range_scale"]
