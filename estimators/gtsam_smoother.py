@@ -80,9 +80,10 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 
-from .association import NEW_LANDMARK, chi2_gate, choose_landmark
+from .association import NEW_LANDMARK, assign_exclusive, chi2_gate, choose_landmark
 from .base import NO_LANDMARK, Estimate, Estimator, FinalEstimate, StepAssociations
-from .landmarks import KEEP_ALL, OracleLandmarks, policy_of
+from .jcbb import jcbb, pair_innovations
+from .landmarks import COUNTER, HITS, KEEP_ALL, OracleLandmarks, policy_of
 from .models import (
     MotionModel,
     expected_measurement,
@@ -96,6 +97,7 @@ from .models import (
 )
 from .params import GtsamParams
 
+REVISION_ITERATIONS = 20   # Levenberg-Marquardt iterations of a revision's re-optimisation
 ODOMETRY_FLOOR = 1e-3  # odometry sigma floor, as a fraction of the sensor's sigmas (see above)
 # Errors GTSAM raises through its Python bindings (indeterminate system -> RuntimeError, a key
 # missing from the Bayes tree -> IndexError, a bad value type -> ValueError).
@@ -201,6 +203,9 @@ class GtsamSmoother(Estimator):
         self.final_covariances = params.final_covariances
         self.criterion = params.association
         self.gate = chi2_gate(params.gate_probability)
+        self.outlier_gate = (math.inf if params.outlier_probability is None
+                             else chi2_gate(params.outlier_probability))
+        self.merge_gate = chi2_gate(params.merge_probability)
         # Squared-distance bound of the pre-gate (module docstring).
         if self.criterion == "likelihood":
             self.pregate = (-2.0 * math.log(params.min_likelihood) - 2.0 * math.log(2.0 * math.pi)
@@ -228,13 +233,21 @@ class GtsamSmoother(Estimator):
         self.policy = policy_of(params)
         self.tracks = self.policy.started(0)     # (M, 3) landmark policy state, by landmark id
         self.pruned = np.zeros(0, dtype=bool)     # (M,) no longer a candidate nor reported
+        self.gone = np.zeros(0, dtype=bool)       # (M,) merged away or left without factors
+        self.alias = np.zeros(0, dtype=int)       # (M,) the id each landmark was merged into
         self.oracle = OracleLandmarks()
         self.lm_mean = np.zeros((0, 2))        # (M, 2) after the last update
         self.lm_cov = np.zeros((0, 2, 2))      # (M, 2, 2) marginals after the last update
 
         self.k = 0                             # pose index of the latest pose X(k)
         self._pending: tuple[gtsam.Pose2, np.ndarray] | None = None
-        self.assoc_history: list[np.ndarray] = []
+        self.assoc_history: list[np.ndarray] = []   # per step (n,) landmark ids, revised
+        self.online_history: list[np.ndarray] = []  # per step (n,) the ids correct returned
+        self.z_history: list[np.ndarray] = []       # per step (n, 2) observations
+        self.failed_steps: set[int] = set()         # steps whose observations GTSAM refused
+        self.merged = 0                             # landmarks merged into others
+        self.revisions = 0
+        self.oracle_run = False
         self.failures: list[str] = []
         self.failed: str | None = None
         self.online: list[np.ndarray] = []     # robot-centre online poses (dead-reckoning fallback)
@@ -274,7 +287,7 @@ class GtsamSmoother(Estimator):
         dS, odo_cov = self._take_pending()
         S_pred = self.S.compose(dS)
         if self.failed is not None:
-            return self._dead_reckon(S_pred, dS, odo_cov, out)
+            return self._dead_reckon(z, S_pred, dS, odo_cov, out)
 
         active = np.flatnonzero(~self.pruned)
         pose = np.array([S_pred.x(), S_pred.y(), S_pred.theta()])
@@ -282,6 +295,7 @@ class GtsamSmoother(Estimator):
             z_hat_all = expected_measurement(pose, self.lm_mean[active], 0.0)
             self.policy.expected(self.tracks, self.params.sensor.in_field_of_view(z_hat_all),
                                  where=active)
+        dropped = np.zeros(n, dtype=bool)   # displaced or refused: no update, no new landmark
         if n and len(active):
             cand = active
             if self.prefilter:
@@ -292,25 +306,55 @@ class GtsamSmoother(Estimator):
             else:
                 out.extras["candidates"] = np.full(n, float(len(active)))
             if len(cand):
-                dz, S = self._innovations(z, pose, dS, odo_cov, cand)      # (n, C, 2), (C, 2, 2)
-                d2 = mahalanobis_squared(dz, S)
-                choice = choose_landmark(gaussian_log_likelihood(dz, S), d2, self.criterion,
-                                         self.params.min_likelihood, self.gate)
+                joint = self.criterion == "jcbb"
+                dz, S, Sigma = self._innovations(z, pose, dS, odo_cov, cand, joint=joint)
+                d2 = mahalanobis_squared(dz, S)                  # (n, C)
+                choice, displaced = self._choose(z, pose, cand, dz, S, d2, Sigma)
+                dropped |= displaced
                 for i in range(n):
-                    if choice[i] != NEW_LANDMARK:
-                        out.landmark_ids[i] = int(cand[choice[i]])
-                        out.nis[i] = float(d2[i, choice[i]])
+                    if choice[i] == NEW_LANDMARK:
+                        continue
+                    if d2[i, choice[i]] > self.outlier_gate:     # refused as an outlier
+                        dropped[i] = True
+                        continue
+                    out.landmark_ids[i] = int(cand[choice[i]])
+                    out.nis[i] = float(d2[i, choice[i]])
         matched = out.landmark_ids >= 0
         self.policy.observed(self.tracks, out.landmark_ids[matched])
-        # Every observation that matched none starts its own landmark.
-        new = np.flatnonzero(~matched)
+        # Every observation that matched none (and was not dropped) starts its own landmark.
+        new = np.flatnonzero(~matched & ~dropped)
         out.landmark_ids[new] = len(self.tracks) + np.arange(len(new))
         out.is_new[new] = True
         self._commit(z, out, S_pred, dS, odo_cov)
         self.pruned[active] |= self.policy.removed(self.tracks[active])
+        every = self.params.revise_every
+        if (self.params.revise and every is not None and self.failed is None
+                and len(self.assoc_history) % every == 0):
+            self._revise()
         return out
 
+    def _choose(self, z: np.ndarray, pose: np.ndarray, cand: np.ndarray, dz: np.ndarray,
+                S: np.ndarray, d2: np.ndarray, Sigma: np.ndarray | None
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """The step's association rule: (n,) candidate index of each observation (NEW_LANDMARK:
+        none) and (n,) whether it is displaced (an acceptable candidate went elsewhere: dropped).
+
+        dz (n, C, 2), S (C, 2, 2), d2 (n, C) from :meth:`_innovations`; Sigma (3 + 2C, 3 + 2C)
+        the world-frame joint covariance of (new sensor pose, candidates), needed by "jcbb"."""
+        p = self.params
+        if self.criterion == "jcbb":
+            nu, H = pair_innovations(pose, self.lm_mean[cand], z, 0.0)
+            result = jcbb(nu, H, Sigma, self.Q, p.gate_probability, max_nodes=p.jcbb_max_nodes)
+            return result.landmark, result.displaced
+        ll = gaussian_log_likelihood(dz, S)
+        if p.assignment == "sequential":
+            return (choose_landmark(ll, d2, self.criterion, p.min_likelihood, self.gate),
+                    np.zeros(len(z), dtype=bool))
+        a = assign_exclusive(ll, d2, self.criterion, p.min_likelihood, self.gate)
+        return a.landmark, a.displaced
+
     def correct_known(self, z: np.ndarray, truth_ids: np.ndarray) -> StepAssociations:
+        self.oracle_run = True   # given associations are never revised
         self.policy = KEEP_ALL   # oracle runs confirm and prune nothing (estimators/landmarks.py)
         z = np.asarray(z, dtype=float).reshape(-1, 2)
         truth_ids = np.asarray(truth_ids, dtype=int).reshape(-1)
@@ -319,7 +363,7 @@ class GtsamSmoother(Estimator):
         dS, odo_cov = self._take_pending()
         S_pred = self.S.compose(dS)
         if self.failed is not None:
-            return self._dead_reckon(S_pred, dS, odo_cov, out)
+            return self._dead_reckon(z, S_pred, dS, odo_cov, out)
         next_id = len(self.tracks)
         for i in range(n):
             t = int(truth_ids[i])
@@ -338,10 +382,14 @@ class GtsamSmoother(Estimator):
         if np.any(old):
             pose = np.array([S_pred.x(), S_pred.y(), S_pred.theta()])
             cand = np.unique(out.landmark_ids[old])
-            dz, S = self._innovations(z, pose, dS, odo_cov, cand)
+            dz, S, _ = self._innovations(z, pose, dS, odo_cov, cand)
             d2 = mahalanobis_squared(dz, S)
             for i in np.flatnonzero(old):
-                out.nis[i] = float(d2[i, np.searchsorted(cand, out.landmark_ids[i])])
+                nis = float(d2[i, np.searchsorted(cand, out.landmark_ids[i])])
+                if nis > self.outlier_gate:    # a gross outlier: refused although given
+                    out.landmark_ids[i] = NO_LANDMARK
+                else:
+                    out.nis[i] = nis
         self._commit(z, out, S_pred, dS, odo_cov)
         # A failed update drops the step's new landmarks: forget their truth ids too.
         self.oracle.keep_only(below=len(self.tracks))
@@ -355,6 +403,8 @@ class GtsamSmoother(Estimator):
                         keep.copy(), self.lm_mean[keep].copy(), self.lm_cov[keep].copy())
 
     def finish(self) -> FinalEstimate:
+        if self.params.revise and not self.oracle_run and self.failed is None:
+            self._revise()
         assoc = (np.concatenate(self.assoc_history) if self.assoc_history
                  else np.zeros(0, dtype=int))
         keep = self._reported()
@@ -362,6 +412,8 @@ class GtsamSmoother(Estimator):
             "association": self.criterion, "landmarks_started": len(self.tracks),
             "landmarks_pruned": int(np.sum(self.pruned)), "failures": list(self.failures),
             "factors": int(self.graph.size()),
+            "revisions": self.revisions, "merged_landmarks": self.merged,
+            "revised_associations": self._revised_count(assoc),
         }
         if self.failed is None:
             try:
@@ -449,18 +501,22 @@ class GtsamSmoother(Estimator):
         return mahalanobis_squared(dz, S[None])
 
     def _innovations(self, z: np.ndarray, pose: np.ndarray, dS: gtsam.Pose2,
-                     odo_cov: np.ndarray, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                     odo_cov: np.ndarray, cand: np.ndarray, joint: bool = False
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """dz (n, C, 2) and S (C, 2, 2) of the observations against landmarks ``cand`` (C,),
-        with the exact joint covariance of (new pose, landmark) (module docstring)."""
+        with the exact joint covariance of (new pose, landmark) (module docstring); with
+        ``joint`` also Sigma (3 + 2C, 3 + 2C), the world-frame joint covariance of (new sensor
+        pose (x, y, theta), m_cand[0], ..., m_cand[C-1]) (JCBB's P), else None."""
         C = len(cand)
         keys = [X(self.k), *[L(int(j)) for j in cand]]
-        joint = self.isam.jointMarginalCovariance(keys).fullMatrix()   # (3 + 2C, 3 + 2C)
+        joint_cov = self.isam.jointMarginalCovariance(keys).fullMatrix()   # (3 + 2C, 3 + 2C)
         A, P_new = self._predicted_pose_cov(dS, odo_cov)
         W = body_to_world(float(pose[2]))
         Pxx = W @ P_new @ W.T                                           # (3, 3)
-        Pxl = (W @ A @ joint[:3, 3:]).reshape(3, C, 2).transpose(1, 0, 2)  # (C, 3, 2)
+        Pxl = (W @ A @ joint_cov[:3, 3:]).reshape(3, C, 2).transpose(1, 0, 2)  # (C, 3, 2)
         idx = 3 + 2 * np.arange(C)
-        Pll = np.stack([joint[i:i + 2, i:i + 2] for i in idx]) if C else np.zeros((0, 2, 2))
+        Pll = (np.stack([joint_cov[i:i + 2, i:i + 2] for i in idx]) if C
+               else np.zeros((0, 2, 2)))
         m = self.lm_mean[cand]
         Hx = jacobian_pose(pose, m, 0.0)
         Hm = jacobian_landmark(pose, m, 0.0)
@@ -469,7 +525,15 @@ class GtsamSmoother(Estimator):
         S = (Hx @ Pxx @ np.swapaxes(Hx, 1, 2) + cross + np.swapaxes(cross, 1, 2)
              + Hm @ Pll @ HmT + self.Q)
         dz = measurement_residual(z[:, None, :], expected_measurement(pose, m, 0.0)[None])
-        return dz, _sym(S)
+        Sigma = None
+        if joint:
+            Sigma = np.empty((3 + 2 * C, 3 + 2 * C))
+            Sigma[:3, :3] = Pxx
+            Sigma[:3, 3:] = W @ A @ joint_cov[:3, 3:]
+            Sigma[3:, :3] = Sigma[:3, 3:].T
+            Sigma[3:, 3:] = joint_cov[3:, 3:]
+            Sigma = _sym(Sigma)
+        return dz, _sym(S), Sigma
 
     def _commit(self, z: np.ndarray, out: StepAssociations, S_pred: gtsam.Pose2,
                 dS: gtsam.Pose2, odo_cov: np.ndarray) -> None:
@@ -506,6 +570,7 @@ class GtsamSmoother(Estimator):
             out.is_new[:] = False
             out.nis[:] = np.nan
             new_ids = []
+            self.failed_steps.add(k - 1)
             graph = gtsam.NonlinearFactorGraph()
             graph.add(odo)
             values = gtsam.Values()
@@ -514,15 +579,23 @@ class GtsamSmoother(Estimator):
                 self.failed = f"failed at step {k - 1}: {_one_line(e)}"
                 self.k = k
                 self._dead_reckon_state(S_pred, dS, odo_cov)
-                self.assoc_history.append(out.landmark_ids.copy())
+                self._record(z, out)
                 return
         else:
             self.graph.push_back(graph)
         self.tracks = np.concatenate([self.tracks, self.policy.started(len(new_ids))])
         self.pruned = np.append(self.pruned, np.zeros(len(new_ids), dtype=bool))
+        self.gone = np.append(self.gone, np.zeros(len(new_ids), dtype=bool))
+        self.alias = np.append(self.alias, np.array(new_ids, dtype=int))
         self.k = k
-        self.assoc_history.append(out.landmark_ids.copy())
+        self._record(z, out)
         self._refresh(S_pred, dS, odo_cov)
+
+    def _record(self, z: np.ndarray, out: StepAssociations) -> None:
+        """Keep a step's observations and associations (for the final sequence and revision)."""
+        self.assoc_history.append(out.landmark_ids.copy())
+        self.online_history.append(out.landmark_ids.copy())
+        self.z_history.append(np.array(z, dtype=float).reshape(-1, 2))
 
     def _rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> bool:
         """A fresh iSAM2 over every accepted factor plus ``graph``; False when that fails too."""
@@ -551,29 +624,35 @@ class GtsamSmoother(Estimator):
         out = gtsam.Values()
         for i in range(self.k + 1):
             out.insert(X(i), current.atPose2(X(i)))
-        for j in range(len(self.tracks)):
-            out.insert(L(j), current.atPoint2(L(j)))
+        for j in np.flatnonzero(~self.gone):
+            out.insert(L(int(j)), current.atPoint2(L(int(j))))
         return out
 
     def _refresh(self, S_pred: gtsam.Pose2, dS: gtsam.Pose2, odo_cov: np.ndarray) -> None:
         """Cache the iSAM2 estimate and the marginals of the newest pose and active landmarks."""
         try:
-            # Only the newest pose and the landmarks: calculateEstimate() would cost O(T).
-            self.S = self.isam.calculateEstimatePose2(X(self.k))
-            self.S_cov = _sym(self.isam.marginalCovariance(X(self.k)))
-            M = len(self.tracks)
-            mean = np.zeros((M, 2))
-            cov = np.zeros((M, 2, 2))
-            for j in range(M):
-                mean[j] = self.isam.calculateEstimatePoint2(L(j))
-                if not self.pruned[j]:
-                    cov[j] = _sym(self.isam.marginalCovariance(L(j)))
-            self.lm_mean, self.lm_cov = mean, cov
+            self._cache()
         except GTSAM_ERRORS as e:
             self.failed = f"failed at step {self.k - 1}: {_one_line(e)}"
             self.failures.append(self.failed)
             self.S, self.S_cov = S_pred, self._predicted_pose_cov(dS, odo_cov)[1]
         self.online.append(robot_pose(self.S, self.offset))
+
+    def _cache(self) -> None:
+        """The iSAM2 estimate and marginals of the newest pose and of the landmarks still in the
+        graph (covariances of the candidates only); raises GTSAM's errors."""
+        # Only the newest pose and the landmarks: calculateEstimate() would cost O(T).
+        S = self.isam.calculateEstimatePose2(X(self.k))
+        S_cov = _sym(self.isam.marginalCovariance(X(self.k)))
+        M = len(self.tracks)
+        mean = np.zeros((M, 2))
+        mean[:min(M, len(self.lm_mean))] = self.lm_mean[:M]     # gone landmarks keep theirs
+        cov = np.zeros((M, 2, 2))
+        for j in np.flatnonzero(~self.gone):
+            mean[j] = self.isam.calculateEstimatePoint2(L(int(j)))
+            if not self.pruned[j]:
+                cov[j] = _sym(self.isam.marginalCovariance(L(int(j))))
+        self.S, self.S_cov, self.lm_mean, self.lm_cov = S, S_cov, mean, cov
 
     def _dead_reckon_state(self, S_pred: gtsam.Pose2, dS: gtsam.Pose2,
                            odo_cov: np.ndarray) -> None:
@@ -581,13 +660,238 @@ class GtsamSmoother(Estimator):
         self.S = S_pred
         self.online.append(robot_pose(self.S, self.offset))
 
-    def _dead_reckon(self, S_pred: gtsam.Pose2, dS: gtsam.Pose2, odo_cov: np.ndarray,
-                     out: StepAssociations) -> StepAssociations:
+    def _dead_reckon(self, z: np.ndarray, S_pred: gtsam.Pose2, dS: gtsam.Pose2,
+                     odo_cov: np.ndarray, out: StepAssociations) -> StepAssociations:
         """After a failure that could not be recovered: integrate the odometry only."""
         self.k += 1
         self._dead_reckon_state(S_pred, dS, odo_cov)
-        self.assoc_history.append(out.landmark_ids.copy())
+        self._record(z, out)
         return out
+
+    # --- revision (module docstring, "Revision") ---------------------------------------------
+    def _revise(self) -> None:
+        """Rounds of (decide merges and moves, rebuild, re-optimise) until a round changes
+        nothing or ``max_revision_rounds``; the cached estimate then follows the new graph."""
+        self.revisions += 1
+        for _ in range(self.params.max_revision_rounds):
+            if not self._revision_round():
+                break
+        if self.online:
+            self.online[-1] = robot_pose(self.S, self.offset)
+
+    def _revision_round(self) -> bool:
+        """One round; True when it changed (and re-optimised) something."""
+        M = len(self.tracks)
+        live = np.flatnonzero(~self.gone)
+        mean = np.full((M, 2), np.nan)
+        cov = np.full((M, 2, 2), np.nan)
+        try:
+            values = self.isam.calculateEstimate()
+            marg = gtsam.Marginals(self.graph, values)
+            for j in live:
+                mean[j] = values.atPoint2(L(int(j)))
+                cov[j] = _sym(marg.marginalCovariance(L(int(j))))
+        except GTSAM_ERRORS as e:
+            self.failures.append(f"revision after step {len(self.assoc_history) - 1} skipped: "
+                                 f"{_one_line(e)}")
+            return False
+        assoc = [ids.copy() for ids in self.assoc_history]
+        merges = self._merges(marg, mean, cov, live, assoc)
+        mapping = np.arange(M)
+        for a, b in merges:
+            mapping[b] = a
+        for ids in assoc:
+            ids[ids >= 0] = mapping[ids[ids >= 0]]
+        touched = np.array(sorted({j for pair in merges for j in pair}), dtype=int)
+        moved = self._moves(values, marg, mean, cov, assoc, touched)
+        if not merges and not moved:
+            return False
+        used = self._rebuild_from(assoc, values)
+        if used is None:
+            return False
+        # bookkeeping: the policy state follows the associations each landmark now has
+        before, after = _counts(self.assoc_history, M), _counts(assoc, M)
+        delta = after - before
+        self.tracks[:, HITS] += delta
+        self.tracks[:, COUNTER] += self.policy.HIT * delta
+        for a, b in merges:
+            self.pruned[a] &= self.pruned[b]
+            self.alias[self.alias == b] = a
+        empty = np.ones(M, dtype=bool)
+        empty[list(used)] = False
+        self.gone |= empty
+        self.pruned |= empty
+        self.merged += len(merges)
+        self.assoc_history = assoc
+        try:
+            self._cache()
+        except GTSAM_ERRORS as e:
+            self.failed = f"failed after a revision at step {self.k - 1}: {_one_line(e)}"
+            self.failures.append(self.failed)
+        return True
+
+    def _merges(self, marg: gtsam.Marginals, mean: np.ndarray, cov: np.ndarray,
+                live: np.ndarray, assoc: list[np.ndarray]) -> list[tuple[int, int]]:
+        """(survivor, merged) pairs of duplicate landmarks (module docstring), each landmark in
+        at most one pair, the most similar pairs first.
+
+        mean (M, 2), cov (M, 2, 2): smoothed landmark means and marginals (NaN where gone);
+        live (K,): the landmarks in the graph; assoc: the per-step associations."""
+        if len(live) < 2:
+            return []
+        from scipy.spatial import cKDTree
+
+        # Pre-gate: P_ab + P_ba >= -(P_aa + P_bb), so S <= 2 (P_aa + P_bb) and
+        # d^T [2 (P_aa + P_bb)]^-1 d <= d^T S^-1 d: no pair that passes is lost. It needs
+        # |d|^2 <= gate * 2 (tr P_aa + tr P_bb) <= (max(r_a, r_b))^2, r_a^2 = 4 gate tr P_aa.
+        gate = self.merge_gate
+        r = np.sqrt(4.0 * gate * np.trace(cov[live], axis1=1, axis2=2))
+        tree = cKDTree(mean[live])
+        pairs = set()
+        for i, near in enumerate(tree.query_ball_point(mean[live], r)):
+            pairs.update((min(i, j), max(i, j)) for j in near if j != i)
+        if not pairs:
+            return []
+        ij = np.array(sorted(pairs))
+        a, b = live[ij[:, 0]], live[ij[:, 1]]
+        bound = mahalanobis_squared(mean[a] - mean[b], 2.0 * (cov[a] + cov[b]))
+        keep = (bound <= gate) & ~(self.pruned[a] & self.pruned[b])
+        a, b = a[keep], b[keep]
+        if not len(a):
+            return []
+        steps: dict[int, set[int]] = {}
+        for s, ids in enumerate(assoc):
+            for j in ids[ids >= 0].tolist():
+                steps.setdefault(j, set()).add(s)
+        found = []
+        for x, y in zip(a.tolist(), b.tolist(), strict=True):
+            if steps.get(x, set()) & steps.get(y, set()):
+                continue              # seen in one step: two landmarks (mutual exclusion)
+            try:
+                J = marg.jointMarginalCovariance([L(x), L(y)]).fullMatrix()    # (4, 4)
+            except GTSAM_ERRORS:
+                continue
+            S = J[:2, :2] + J[2:, 2:] - J[:2, 2:] - J[2:, :2]
+            d2 = float(mahalanobis_squared(mean[x] - mean[y], _sym(S)))
+            if d2 <= gate:
+                found.append((d2, x, y))
+        found.sort()
+        used: set[int] = set()
+        out = []
+        for _, x, y in found:
+            if x in used or y in used:
+                continue
+            used.update((x, y))
+            # the survivor: a candidate landmark over a pruned one, then the better observed,
+            # then the older
+            nx, ny = len(steps.get(x, ())), len(steps.get(y, ()))
+            if (self.pruned[x], -nx, x) <= (self.pruned[y], -ny, y):
+                out.append((x, y))
+            else:
+                out.append((y, x))
+        return out
+
+    def _moves(self, values: gtsam.Values, marg: gtsam.Marginals, mean: np.ndarray,
+               cov: np.ndarray, assoc: list[np.ndarray], touched: np.ndarray) -> int:
+        """Re-associate each step's observations against the smoothed estimate, in place in
+        ``assoc``; returns how many changed (module docstring).
+
+        For observation z of step s and candidate landmark m: S = Hx Px Hx^T + Hm Pm Hm^T + Q
+        (2, 2) with Px (3, 3) the smoothed marginal of the sensor pose X(s+1) (world frame) and
+        Pm (2, 2) the landmark's; the step's observations are assigned under mutual exclusion
+        by squared distance inside the gate. Observations of landmarks in ``touched`` (merged in
+        this round) and steps whose observations GTSAM refused are left alone."""
+        targets = np.flatnonzero(~self.pruned & ~self.gone)
+        targets = targets[~np.isin(targets, touched)]
+        if not len(targets):
+            return 0
+        m = mean[targets]
+        Pm = cov[targets]
+        changed = 0
+        for s, ids in enumerate(assoc):
+            movable = ~np.isin(ids, touched)
+            if not movable.any() or s in self.failed_steps:
+                continue
+            z = self.z_history[s][movable]
+            cur = ids[movable]
+            try:
+                Sk = values.atPose2(X(s + 1))
+                P = marg.marginalCovariance(X(s + 1))
+            except GTSAM_ERRORS:
+                continue
+            pose = np.array([Sk.x(), Sk.y(), Sk.theta()])
+            W = body_to_world(pose[2])
+            Px = W @ P @ W.T
+            Hx = jacobian_pose(pose, m, 0.0)                  # (T, 2, 3)
+            Hm = jacobian_landmark(pose, m, 0.0)              # (T, 2, 2)
+            S = (Hx @ Px @ np.swapaxes(Hx, 1, 2) + Hm @ Pm @ np.swapaxes(Hm, 1, 2) + self.Q)
+            dz = measurement_residual(z[:, None, :], expected_measurement(pose, m, 0.0)[None])
+            d2 = mahalanobis_squared(dz, S)                   # (n, T)
+            got = assign_exclusive(-0.5 * d2, d2, "mahalanobis", 1.0, self.gate)
+            new = np.where(got.landmark >= 0, targets[np.maximum(got.landmark, 0)], NO_LANDMARK)
+            taken = set(new[new >= 0].tolist()) | set(ids[~movable].tolist())
+            for i in np.flatnonzero(got.landmark < 0):
+                c = int(cur[i])
+                if c < 0 or c in taken:
+                    continue          # none, or its landmark went to another observation
+                t = np.flatnonzero(targets == c)
+                if len(t) and d2[i, t[0]] > self.outlier_gate:
+                    continue          # its own landmark no longer explains it: dropped
+                new[i] = c
+                taken.add(c)
+            changed += int(np.count_nonzero(new != cur))
+            ids[movable] = new
+        return changed
+
+    def _rebuild_from(self, assoc: list[np.ndarray], values: gtsam.Values) -> set[int] | None:
+        """The graph of the odometry, the prior and one factor per associated observation of
+        ``assoc``, re-optimised by Levenberg-Marquardt from ``values`` and loaded into a fresh
+        iSAM2; returns the landmarks it holds (None, nothing changed, when GTSAM fails)."""
+        graph = gtsam.NonlinearFactorGraph()
+        for i in range(self.graph.size()):
+            f = self.graph.at(i)
+            if not isinstance(f, gtsam.BearingRangeFactor2D):
+                graph.add(f)
+        used: set[int] = set()
+        for s, ids in enumerate(assoc):
+            z = self.z_history[s]
+            for i in np.flatnonzero(ids >= 0):
+                j = int(ids[i])
+                graph.add(observation_factor(X(s + 1), L(j), z[i], self.obs_noise))
+                used.add(j)
+        init = gtsam.Values()
+        for i in range(self.k + 1):
+            init.insert(X(i), values.atPose2(X(i)))
+        for j in sorted(used):
+            init.insert(L(j), values.atPoint2(L(j)))
+        try:
+            lm = gtsam.LevenbergMarquardtParams()
+            lm.setMaxIterations(REVISION_ITERATIONS)
+            result = gtsam.LevenbergMarquardtOptimizer(graph, init, lm).optimize()
+            isam = gtsam.ISAM2(self.isam_params)
+            isam.update(graph, result)
+        except GTSAM_ERRORS as e:
+            self.failures.append(f"revision after step {len(assoc) - 1} not applied: "
+                                 f"{_one_line(e)}")
+            return None
+        self.isam, self.graph = isam, graph
+        return used
+
+    def _revised_count(self, assoc: np.ndarray) -> int:
+        """Observations whose final landmark differs from the one ``correct`` returned (a merged
+        id read as its survivor: a merge alone revises nothing)."""
+        if not self.online_history:
+            return 0
+        online = np.concatenate(self.online_history)
+        mapped = np.where(online >= 0, self.alias[np.maximum(online, 0)], online) \
+            if len(self.alias) else online
+        return int(np.count_nonzero(mapped != assoc))
+
+
+def _counts(assoc: list[np.ndarray], M: int) -> np.ndarray:
+    """(M,) the number of observations associated with each landmark."""
+    ids = np.concatenate(assoc) if assoc else np.zeros(0, dtype=int)
+    return np.bincount(ids[ids >= 0], minlength=M)[:M]
 
 
 def _one_line(e: BaseException) -> str:

@@ -217,6 +217,16 @@ class GtsamParams(EstimatorParams):
     relinearize_threshold: iSAM2's relinearisation threshold, in sensor sigmas.
     relinearize_skip: iSAM2 relinearises every this many updates.
     final_covariances: compute the smoothed poses' marginals at the end.
+    revise: revise past associations against the smoothed estimate (module docstring of
+        ``estimators/gtsam_smoother.py``, "Revision"): merge duplicate landmarks, move
+        observations to the landmark that now explains them best, drop those beyond the
+        outlier gate; then rebuild the graph and re-optimise.
+    revise_every: revise after every this many steps (and always once at the end, before the
+        batch solve); None: only at the end.
+    merge_probability: p of the 2-dof chi-square test on the difference of two landmarks
+        (their joint marginal) that decides a merge.
+    max_revision_rounds: rounds of (decide, rebuild, re-optimise) per revision at most; a
+        revision stops earlier at a fixed point (a round that changes nothing).
     """
 
     association: JointAssociation = Field(default="likelihood", description="association")
@@ -228,3 +238,8 @@ class GtsamParams(EstimatorParams):
     relinearize_threshold: NonNegative = Field(default=0.01, description="iSAM2, in sensor sigmas")
     relinearize_skip: Count = Field(default=10, description="iSAM2 relinearisation period")
     final_covariances: bool = Field(default=True, description="marginals of the smoothed poses")
+    revise: bool = Field(default=False, description="revise past associations (merge, move)")
+    revise_every: Count | None = Field(default=100, description="revision period, in steps")
+    merge_probability: OpenProbability = Field(default=0.99,
+                                               description="chi-square(2) merge test probability")
+    max_revision_rounds: Count = Field(default=3, le=100, description="revision rounds at most")

@@ -350,7 +350,7 @@ def test_innovation_covariance_matches_gtsam_linearisation(log):
     pose = pose_vec(S_pred)
     cand = est._reported()
     z = log.observations(k)
-    dz, S = est._innovations(z, pose, dS, odo_cov, cand)
+    dz, S, _ = est._innovations(z, pose, dS, odo_cov, cand)
 
     graph = gtsam.NonlinearFactorGraph()
     graph.push_back(est.graph)
