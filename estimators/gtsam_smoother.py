@@ -638,20 +638,30 @@ class GtsamSmoother(Estimator):
             self.S, self.S_cov = S_pred, self._predicted_pose_cov(dS, odo_cov)[1]
         self.online.append(robot_pose(self.S, self.offset))
 
-    def _cache(self) -> None:
+    def _cache(self, full: bool = False) -> None:
         """The iSAM2 estimate and marginals of the newest pose and of the landmarks still in the
-        graph (covariances of the candidates only); raises GTSAM's errors."""
+        graph; raises GTSAM's errors. Covariances of candidates only; of each one observed in
+        the latest step or without one yet, and of all with ``full`` (module docstring)."""
         # Only the newest pose and the landmarks: calculateEstimate() would cost O(T).
         S = self.isam.calculateEstimatePose2(X(self.k))
         S_cov = _sym(self.isam.marginalCovariance(X(self.k)))
         M = len(self.tracks)
+        old = min(M, len(self.lm_mean))
         mean = np.zeros((M, 2))
-        mean[:min(M, len(self.lm_mean))] = self.lm_mean[:M]     # gone landmarks keep theirs
+        mean[:old] = self.lm_mean[:old]           # gone landmarks keep theirs
         cov = np.zeros((M, 2, 2))
         for j in np.flatnonzero(~self.gone):
             mean[j] = self.isam.calculateEstimatePoint2(L(int(j)))
-            if not self.pruned[j]:
-                cov[j] = _sym(self.isam.marginalCovariance(L(int(j))))
+        refresh = ~self.gone & ~self.pruned
+        if not full and old:
+            cov[:old] = self.lm_cov[:old]
+            stale = cov[:old, 0, 0] > 0.0
+            if self.assoc_history:
+                seen = self.assoc_history[-1]
+                stale[seen[(seen >= 0) & (seen < old)]] = False
+            refresh[:old] &= ~stale
+        for j in np.flatnonzero(refresh):
+            cov[j] = _sym(self.isam.marginalCovariance(L(int(j))))
         self.S, self.S_cov, self.lm_mean, self.lm_cov = S, S_cov, mean, cov
 
     def _dead_reckon_state(self, S_pred: gtsam.Pose2, dS: gtsam.Pose2,
@@ -724,7 +734,7 @@ class GtsamSmoother(Estimator):
         self.merged += len(merges)
         self.assoc_history = assoc
         try:
-            self._cache()
+            self._cache(full=True)
         except GTSAM_ERRORS as e:
             self.failed = f"failed after a revision at step {self.k - 1}: {_one_line(e)}"
             self.failures.append(self.failed)

@@ -1,0 +1,320 @@
+"""Tests of the GTSAM smoother's association (estimators/gtsam_smoother.py): mutual exclusion
+against brute force, JCBB on the joint marginal, the outlier gate, the sequential rule, and the
+revision of past associations (merging a landmark started twice)."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import L, X
+from test_gtsam_smoother import LANDMARKS, drive, synthetic_log, synthetic_params
+
+import estimators.gtsam_smoother as gs
+from comparisons.runner import run_estimator
+from estimators.association import acceptable, choose_landmark
+from estimators.jcbb import jcbb, pair_innovations
+from estimators.models import expected_measurement, gaussian_log_likelihood, mahalanobis_squared
+
+
+@pytest.fixture(scope="module")
+def log():
+    return synthetic_log(clutter_every=7)
+
+
+def scores_before_correct(est: gs.GtsamSmoother, z: np.ndarray, joint: bool = False):
+    """What ``correct`` scores, computed from the estimator's state after ``predict``: the
+    candidates (every active landmark; prefilter off), dz, S, Sigma, pose."""
+    dS, odo_cov = est._pending
+    S_pred = est.S.compose(dS)
+    pose = np.array([S_pred.x(), S_pred.y(), S_pred.theta()])
+    cand = np.flatnonzero(~est.pruned)
+    dz, S, Sigma = est._innovations(z, pose, dS, odo_cov, cand, joint=joint)
+    return cand, dz, S, Sigma, pose
+
+
+def brute_force_exclusive(ll: np.ndarray, d2: np.ndarray, criterion: str, min_lik: float,
+                          gate: float) -> np.ndarray:
+    """Every injective assignment of the observations to candidates or none with accepted
+    pairings only: the most pairings, then the best total score."""
+    n, C = ll.shape
+    ok = acceptable(ll, d2, criterion, min_lik, gate)
+    best, best_key = None, None
+    for choice in itertools.product(range(-1, C), repeat=n):
+        used = [c for c in choice if c >= 0]
+        if len(used) != len(set(used)) or any(c >= 0 and not ok[i, c]
+                                              for i, c in enumerate(choice)):
+            continue
+        total = sum((ll[i, c] if criterion == "likelihood" else -d2[i, c])
+                    for i, c in enumerate(choice) if c >= 0)
+        key = (len(used), total)
+        if best_key is None or key > best_key:
+            best, best_key = choice, key
+    return np.array(best)
+
+
+@pytest.mark.parametrize("criterion", ["likelihood", "mahalanobis"])
+def test_exclusive_matches_brute_force(log, criterion):
+    """Two observations near one landmark (its true one and a second close by) and one of
+    another: one of the two gets the landmark, the other is dropped, not started."""
+    params = synthetic_params(log, association=criterion, prefilter=False)
+    est = gs.GtsamSmoother(params, np.random.default_rng(0))
+    drive(est, log, steps=30)
+    est.predict(log.controls[30])
+    truth_pose = np.array([*log.truth_xy[30], log.truth_heading[30]])
+    z_true = expected_measurement(truth_pose, LANDMARKS[[0, 4]], gs_offset(log))
+    z = np.vstack([z_true[0], z_true[0] + [20.0, 0.01], z_true[1]])
+    cand, dz, S, _, _ = scores_before_correct(est, z)
+    ll, d2 = gaussian_log_likelihood(dz, S), mahalanobis_squared(dz, S)
+    expected = brute_force_exclusive(ll, d2, criterion, params.min_likelihood, est.gate)
+    seq = choose_landmark(ll, d2, criterion, params.min_likelihood, est.gate)
+    assert seq[0] == seq[1] >= 0, "the case must be a conflict for the per-observation rule"
+    n_before = len(est.tracks)
+    out = est.correct(z)
+    want = np.where(expected >= 0, cand[np.maximum(expected, 0)], -1)
+    np.testing.assert_array_equal(out.landmark_ids, want)
+    assert np.count_nonzero(want >= 0) == 2
+    assert not out.is_new.any() and len(est.tracks) == n_before   # displaced: dropped
+
+
+def gs_offset(log) -> float:
+    return float(log.sensor.offset)
+
+
+def test_sequential_is_the_per_observation_rule(log):
+    """assignment = "sequential": each observation alone (choose_landmark), so two observations
+    may take one landmark; the graph gets both factors."""
+    params = synthetic_params(log, assignment="sequential", prefilter=False)
+    est = gs.GtsamSmoother(params, np.random.default_rng(0))
+    drive(est, log, steps=30)
+    est.predict(log.controls[30])
+    truth_pose = np.array([*log.truth_xy[30], log.truth_heading[30]])
+    z0 = expected_measurement(truth_pose, LANDMARKS[0], gs_offset(log))
+    z = np.vstack([z0, z0 + np.array([20.0, 0.01])])
+    cand, dz, S, _, _ = scores_before_correct(est, z)
+    seq = choose_landmark(gaussian_log_likelihood(dz, S), mahalanobis_squared(dz, S),
+                          "likelihood", params.min_likelihood, est.gate)
+    out = est.correct(z)
+    np.testing.assert_array_equal(out.landmark_ids, cand[seq])
+    assert out.landmark_ids[0] == out.landmark_ids[1]
+
+
+def test_sequential_run_follows_the_rule_at_every_step(log):
+    """Over a whole short run in sequential mode (with the pre-gate), every step's associations
+    are those of choose_landmark on the exact innovations against all active landmarks."""
+    params = synthetic_params(log, assignment="sequential")
+    est = gs.GtsamSmoother(params, np.random.default_rng(0))
+    for k in range(40):
+        est.predict(log.controls[k])
+        z = log.observations(k)
+        active = np.flatnonzero(~est.pruned)
+        want = np.full(len(z), -1)
+        if len(active):
+            cand, dz, S, _, _ = scores_before_correct(est, z)
+            c = choose_landmark(gaussian_log_likelihood(dz, S), mahalanobis_squared(dz, S),
+                                "likelihood", params.min_likelihood, est.gate)
+            want = np.where(c >= 0, cand[np.maximum(c, 0)], -1)
+        first = len(est.tracks)
+        out = est.correct(z)
+        old = ~out.is_new
+        np.testing.assert_array_equal(out.landmark_ids[old], want[old])
+        assert np.all(want[out.is_new] == -1)
+        assert np.all(out.landmark_ids[out.is_new] >= first)
+
+
+def test_jcbb_path_chooses_what_jcbb_chooses(log):
+    """association = "jcbb": the step's choice is jcbb on (nu, H) of the shared model and the
+    world-frame joint marginal of (new pose, candidates); jointly incompatible or displaced
+    observations are dropped."""
+    params = synthetic_params(log, association="jcbb", prefilter=False)
+    est = gs.GtsamSmoother(params, np.random.default_rng(0))
+    drive(est, log, steps=30)
+    est.predict(log.controls[30])
+    truth_pose = np.array([*log.truth_xy[30], log.truth_heading[30]])
+    z_true = expected_measurement(truth_pose, LANDMARKS[[0, 4]], gs_offset(log))
+    z = np.vstack([z_true[0], z_true[0] + [20.0, 0.01], z_true[1], [900.0, 0.3]])
+    cand, _, _, Sigma, pose = scores_before_correct(est, z, joint=True)
+    nu, H = pair_innovations(pose, est.lm_mean[cand], z, 0.0)
+    result = jcbb(nu, H, Sigma, log.sensor.Q, params.gate_probability,
+                  max_nodes=params.jcbb_max_nodes)
+    assert result.num_pairings >= 2 and result.displaced.any()
+    n_before = len(est.tracks)
+    out = est.correct(z)
+    paired = result.landmark >= 0
+    np.testing.assert_array_equal(out.landmark_ids[paired], cand[result.landmark[paired]])
+    np.testing.assert_array_equal(out.landmark_ids[result.displaced], -1)
+    new = ~paired & ~result.displaced
+    assert np.all(out.is_new == new)
+    assert len(est.tracks) == n_before + int(new.sum())
+
+
+def test_joint_covariance_is_the_batch_joint_marginal(log):
+    """Sigma (JCBB's P) is the batch joint marginal of (new pose, candidates) after adding the
+    odometry factor, with the pose block rotated into the world frame."""
+    params = synthetic_params(log, relinearize_threshold=0.0, relinearize_skip=1)
+    est = gs.GtsamSmoother(params, np.random.default_rng(0))
+    drive(est, log, steps=25)
+    for _ in range(5):
+        est.isam.update()
+    est._cache(full=True)
+    est.predict(log.controls[25])
+    dS, odo_cov = est._pending
+    cand, _, _, Sigma, pose = scores_before_correct(est, log.observations(25), joint=True)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.push_back(est.graph)
+    graph.add(gtsam.BetweenFactorPose2(X(est.k), X(est.k + 1), dS,
+                                       gtsam.noiseModel.Gaussian.Covariance(odo_cov)))
+    values = est.isam.calculateEstimate()
+    values.insert(X(est.k + 1), est.S.compose(dS))
+    joint = gtsam.Marginals(graph, values).jointMarginalCovariance(
+        [X(est.k + 1), *[L(int(j)) for j in cand]]).fullMatrix()
+    T = np.eye(3 + 2 * len(cand))
+    T[:3, :3] = gs.body_to_world(pose[2])
+    np.testing.assert_allclose(Sigma, T @ joint @ T.T, rtol=1e-5, atol=1e-9)
+    assert np.all(np.linalg.eigvalsh(Sigma) > 0)
+
+
+# --- the outlier gate -------------------------------------------------------------------------
+def test_outlier_gate_refuses_a_gross_outlier_in_an_oracle_run(log):
+    truth = log.truth_ids.copy()
+    z = log.obs_z.copy()
+    i = int(np.flatnonzero(truth == 0)[3])
+    z[i, 0] += 800.0
+    bad = log.with_observations(log.obs_start, z, truth)
+    moved = {}
+    for p in (None, 0.999):
+        params = synthetic_params(bad, outlier_probability=p)
+        trace = run_estimator(bad, "gtsam", params, np.random.default_rng(0), oracle=True)
+        final = trace.final
+        first = int(np.flatnonzero(truth == 0)[0])
+        lm = final.landmarks[list(final.landmark_ids).index(int(trace.associations[first]))]
+        moved[p] = np.linalg.norm(lm - LANDMARKS[0])
+        real = truth >= 0
+        others = real.copy()
+        others[i] = False
+        if p is None:
+            assert trace.associations[i] >= 0
+        else:
+            assert trace.associations[i] == -1 and np.isnan(trace.nis[i])
+            # ... and nothing else is refused
+            assert np.all(final.associations[others] >= 0)
+    assert moved[0.999] < 0.5 * moved[None]
+
+
+def test_outlier_gate_refuses_in_own_association(log):
+    """A gross outlier that the (loose) association rule pairs is refused: no update and no new
+    landmark."""
+    params = synthetic_params(log, association="mahalanobis", gate_probability=1 - 1e-12,
+                              outlier_probability=0.999, prefilter=False)
+    est = gs.GtsamSmoother(params, np.random.default_rng(0))
+    drive(est, log, steps=30)
+    est.predict(log.controls[30])
+    truth_pose = np.array([*log.truth_xy[30], log.truth_heading[30]])
+    z = expected_measurement(truth_pose, LANDMARKS[[0]], gs_offset(log)) + np.array([260.0, 0.0])
+    _, dz, S, _, _ = scores_before_correct(est, z)
+    d2 = mahalanobis_squared(dz, S)[0]
+    assert est.outlier_gate < d2.min() <= est.gate      # paired by the rule, beyond the gate
+    n_before = len(est.tracks)
+    out = est.correct(z)
+    assert out.landmark_ids.tolist() == [-1] and not out.is_new.any()
+    assert len(est.tracks) == n_before
+
+
+# --- revision --------------------------------------------------------------------------------
+def run_with_duplicates(log, revise: bool, split_at: int = 12, **overrides):
+    """A run in which every landmark seen at step ``split_at`` is started a second time (the
+    gate closed for that one step), then association as usual."""
+    params = synthetic_params(log, association="mahalanobis", revise=revise,
+                              revise_every=None, **overrides)
+    est = gs.GtsamSmoother(params, np.random.default_rng(0))
+    for k in range(log.num_steps):
+        est.predict(log.controls[k])
+        if k == split_at:
+            gate, pregate = est.gate, est.pregate
+            est.gate = est.pregate = 0.0
+            est.correct(log.observations(k))
+            est.gate, est.pregate = gate, pregate
+        else:
+            est.correct(log.observations(k))
+    return est, est.finish()
+
+
+def test_revision_merges_a_landmark_started_twice():
+    log = synthetic_log()          # no clutter: every observation is of a true landmark
+    truth = log.truth_ids
+    split_at = 12
+    at = slice(log.obs_start[split_at], log.obs_start[split_at + 1])
+    first = np.array([int(np.flatnonzero(truth == t)[0]) for t in truth[at]])
+    plain_est, plain = run_with_duplicates(log, revise=False, split_at=split_at)
+    assert np.all(plain_est.online_history[split_at] >= len(LANDMARKS) - 1)   # all started
+    assert np.all(plain.associations[at] != plain.associations[first])
+    est, final = run_with_duplicates(log, revise=True, split_at=split_at)
+    assert final.status == "ok"
+    assert final.info["merged_landmarks"] >= 1
+    # the duplicates' observations point at the first landmark of their true landmark
+    np.testing.assert_array_equal(final.associations[at], final.associations[first])
+    for t in range(len(LANDMARKS)):
+        values, counts = np.unique(final.associations[truth == t], return_counts=True)
+        assert values[np.argmax(counts)] in final.landmark_ids
+        assert counts.max() >= 0.97 * counts.sum(), (t, values, counts)
+        plain_values = np.unique(plain.associations[truth == t])
+        assert len(values) <= len(plain_values)
+    assert len(final.landmarks) == len(LANDMARKS)
+    # the graph holds exactly the revised associations
+    from test_gtsam_smoother import observation_factor_keys
+    steps = log.obs_step + 1
+    used = final.associations >= 0
+    want = sorted(zip(steps[used].tolist(), final.associations[used].tolist(), strict=True))
+    assert sorted(observation_factor_keys(est.graph)) == want
+    # a merge alone revises no association: merged ids read as their survivor
+    assert 0 < final.info["revised_associations"] < np.count_nonzero(
+        plain.associations != final.associations)
+    err = np.linalg.norm(final.trajectory[:, :2] - log.truth_xy, axis=1)
+    assert np.sqrt(np.mean(err ** 2)) < 60.0
+
+
+def test_revision_keeps_landmarks_seen_in_one_step_apart():
+    """Two landmarks observed in the same step are never merged, however close: two true
+    landmarks 60 apart (2 range sigmas) both observed at every step stay two."""
+    log = synthetic_log()
+    params = synthetic_params(log, association="mahalanobis", revise=True, revise_every=20,
+                              merge_probability=1 - 1e-9)
+    trace = run_estimator(log, "gtsam", params, np.random.default_rng(0))
+    final = trace.final
+    # every true landmark keeps its own id (they are seen together at many steps)
+    firsts = {int(np.unique(final.associations[log.truth_ids == t])[0])
+              for t in range(len(LANDMARKS))}
+    assert len(firsts) == len(LANDMARKS)
+    assert final.info["revisions"] >= log.num_steps // 20
+
+
+def test_periodic_revision_runs_online(log):
+    params = synthetic_params(log, revise=True, revise_every=15)
+    est = gs.GtsamSmoother(params, np.random.default_rng(0))
+    drive(est, log, steps=45)
+    assert est.revisions == 3
+    final = est.finish()
+    assert final.status == "ok" and final.info["revisions"] == 4
+    assert len(final.associations) == log.obs_start[45]
+    for key in ("merged_landmarks", "revised_associations"):
+        assert isinstance(final.info[key], int)
+
+
+def test_oracle_runs_are_not_revised(log):
+    params = synthetic_params(log, revise=True, revise_every=10)
+    trace = run_estimator(log, "gtsam", params, np.random.default_rng(0), oracle=True)
+    assert trace.final.info["revisions"] == 0
+    np.testing.assert_array_equal(trace.final.associations, trace.associations)
+
+
+def test_revision_parameters_are_checked():
+    from pydantic import ValidationError
+
+    from estimators import GtsamParams
+    for bad in ({"merge_probability": 1.0}, {"revise_every": 0}, {"max_revision_rounds": 0}):
+        with pytest.raises(ValidationError):
+            GtsamParams(**bad)
+    assert math.isclose(GtsamParams().merge_probability, 0.99)
