@@ -44,15 +44,62 @@ the predicted sensor pose (offset 0) and Sigma (5, 5) the world-frame joint cova
 
     S = H Sigma H^T + Q   (2, 2),   dz = z - h(pose, m) (bearing wrapped)
 
-and :func:`estimators.association.choose_landmark` (the EKF-SLAM's chooser) decides: most
-likely above ``min_likelihood`` ("likelihood") or nearest inside the chi-square gate
-("mahalanobis"); otherwise a new landmark is started at h^-1(pose, z). Candidates are the
+and the step's rule decides, with EKF-SLAM's semantics:
+
+* ``assignment = "sequential"``: :func:`estimators.association.choose_landmark` for each
+  observation alone: most likely above ``min_likelihood`` ("likelihood") or nearest inside the
+  chi-square gate ("mahalanobis"); two observations may take one landmark;
+* ``assignment = "exclusive"`` (the default): the step's observations together on the same
+  (n, C) scores, :func:`estimators.association.assign_exclusive` (no landmark taken twice);
+  a *displaced* observation (its acceptable landmarks all went to others) is dropped;
+* ``association = "jcbb"``: :func:`estimators.jcbb.jcbb` with nu, H of the shared model
+  (:func:`estimators.jcbb.pair_innovations`) and P = Sigma (3 + 2C, 3 + 2C), the world-frame
+  joint covariance of (new pose, candidates) built from the same propagated joint marginal
+  (pose rows and columns rotated by W); displaced or jointly incompatible observations are
+  dropped.
+
+An observation paired with no landmark and not dropped starts a new one at h^-1(pose, z).
+``outlier_probability`` refuses a pairing whose NIS dz^T S^-1 dz exceeds that chi-square(2)
+quantile (dropped: no factor, no new landmark), also in ``correct_known``. Candidates are the
 landmarks that existed (and were not pruned) at the step's start. Before the joint marginal, a
 cheap conservative pre-gate uses the marginals cached after the previous update:
 ``S_bound = 2 (Hx Px Hx^T + Hm Pm Hm^T) + Q >= S`` (the cross-covariance can at most double the
 blocks), so ``dz^T S_bound^-1 dz <= dz^T S^-1 dz`` and no landmark that could pass the final rule
 is dropped (for "likelihood" the bound uses det S >= det Q). ``prefilter = false``
-turns it off.
+turns it off. The cached landmark marginals are refreshed for the landmarks observed in the
+latest step (and new ones); the others keep the marginal of their last refresh, which is no
+smaller than the current one (information only accumulates), so the bound stays conservative
+and a step costs O(observations) marginals, not O(landmarks). ``estimate`` reports these.
+
+Revision (``revise = true``): after every ``revise_every`` steps of ``correct`` and once in
+``finish`` before the batch solve, past associations are re-evaluated against the smoothed
+estimate (iSAM2's, with ``gtsam.Marginals`` of the accepted graph), in rounds:
+
+(a) merge: two candidate landmarks a, b never associated in the same step (mutual exclusion)
+    whose difference d = l_a - l_b passes d^T S^-1 d <= chi2(2, ``merge_probability``) with
+    S = P_aa + P_bb - P_ab - P_ba (2, 2) from their joint marginal. Joint marginals are taken
+    only for pairs that pass the bound S <= 2 (P_aa + P_bb) (found with a k-d tree); each
+    landmark takes part in one merge per round, the most similar pairs first; the survivor is
+    the better observed (then the older) and the merged id reads as the survivor's everywhere;
+(b) move: an observation of a candidate landmark that its landmark no longer explains (squared
+    distance beyond the gate ``gate_probability``, with S = Hx Px Hx^T + Hm Pm Hm^T + Q from
+    the smoothed marginals of its pose and the landmark) is assigned, under mutual exclusion
+    within its step, to the best landmark inside the gate that the step's other observations
+    leave free (hysteresis: an observation inside its own landmark's gate stays, so that a
+    revision does not undo the step's joint decision);
+(c) drop: such an observation that no landmark takes and whose own landmark is beyond the
+    outlier gate (``outlier_probability``; never without it) loses its factor.
+
+Observations dropped online and those of pruned landmarks are left alone (displaced ones were
+ambiguous, and a pruned landmark's were outside every gate: most likely clutter). A round that
+changes something rebuilds the graph (prior, odometry, one factor per revised association),
+re-optimises it by Levenberg-Marquardt (at most REVISION_ITERATIONS iterations) and loads the
+result into a fresh iSAM2; rounds repeat to a fixed point, at most ``max_revision_rounds``. A
+landmark left without observations leaves the graph. The policy state follows the moved
+associations (hits and counter). ``FinalEstimate.associations`` is the revised sequence;
+``info["merged_landmarks"]`` counts merges, ``info["revised_associations"]`` the observations
+whose final landmark differs from the one ``correct`` returned (merged ids read as the
+survivor), ``info["revisions"]`` the revisions run. Oracle runs are never revised.
 
 Landmark management is the shared policy of ``estimators/landmarks.py`` (existence counters,
 M-of-N confirmation). A smoother cannot cheaply delete a variable, so a landmark the policy drops
@@ -692,7 +739,7 @@ class GtsamSmoother(Estimator):
     def _revision_round(self) -> bool:
         """One round; True when it changed (and re-optimised) something."""
         M = len(self.tracks)
-        live = np.flatnonzero(~self.gone)
+        live = np.flatnonzero(~self.gone & ~self.pruned)
         mean = np.full((M, 2), np.nan)
         cov = np.full((M, 2, 2), np.nan)
         try:
@@ -765,7 +812,7 @@ class GtsamSmoother(Estimator):
         ij = np.array(sorted(pairs))
         a, b = live[ij[:, 0]], live[ij[:, 1]]
         bound = mahalanobis_squared(mean[a] - mean[b], 2.0 * (cov[a] + cov[b]))
-        keep = (bound <= gate) & ~(self.pruned[a] & self.pruned[b])
+        keep = (bound <= gate) & ~self.pruned[a] & ~self.pruned[b]
         a, b = a[keep], b[keep]
         if not len(a):
             return []
@@ -803,14 +850,13 @@ class GtsamSmoother(Estimator):
 
     def _moves(self, values: gtsam.Values, marg: gtsam.Marginals, mean: np.ndarray,
                cov: np.ndarray, assoc: list[np.ndarray], touched: np.ndarray) -> int:
-        """Re-associate each step's observations against the smoothed estimate, in place in
-        ``assoc``; returns how many changed (module docstring).
+        """Moves and drops (module docstring (b), (c)), in place in ``assoc``; returns how many
+        observations changed.
 
         For observation z of step s and candidate landmark m: S = Hx Px Hx^T + Hm Pm Hm^T + Q
         (2, 2) with Px (3, 3) the smoothed marginal of the sensor pose X(s+1) (world frame) and
-        Pm (2, 2) the landmark's; the step's observations are assigned under mutual exclusion
-        by squared distance inside the gate. Observations of landmarks in ``touched`` (merged in
-        this round) and steps whose observations GTSAM refused are left alone."""
+        Pm (2, 2) the landmark's. Observations of landmarks in ``touched`` (merged in this
+        round) and steps whose observations GTSAM refused are left alone."""
         targets = np.flatnonzero(~self.pruned & ~self.gone)
         targets = targets[~np.isin(targets, touched)]
         if not len(targets):
@@ -819,7 +865,10 @@ class GtsamSmoother(Estimator):
         Pm = cov[targets]
         changed = 0
         for s, ids in enumerate(assoc):
-            movable = ~np.isin(ids, touched)
+            # Only observations of candidate landmarks move. One dropped online was ambiguous
+            # (displaced) or refused among its step's observations; one of a pruned landmark
+            # started it, outside every gate, and is most likely clutter.
+            movable = np.isin(ids, targets)
             if not movable.any() or s in self.failed_steps:
                 continue
             z = self.z_history[s][movable]
@@ -837,18 +886,23 @@ class GtsamSmoother(Estimator):
             S = (Hx @ Px @ np.swapaxes(Hx, 1, 2) + Hm @ Pm @ np.swapaxes(Hm, 1, 2) + self.Q)
             dz = measurement_residual(z[:, None, :], expected_measurement(pose, m, 0.0)[None])
             d2 = mahalanobis_squared(dz, S)                   # (n, T)
-            got = assign_exclusive(-0.5 * d2, d2, "mahalanobis", 1.0, self.gate)
-            new = np.where(got.landmark >= 0, targets[np.maximum(got.landmark, 0)], NO_LANDMARK)
-            taken = set(new[new >= 0].tolist()) | set(ids[~movable].tolist())
-            for i in np.flatnonzero(got.landmark < 0):
-                c = int(cur[i])
-                if c < 0 or c in taken:
-                    continue          # none, or its landmark went to another observation
-                t = np.flatnonzero(targets == c)
-                if len(t) and d2[i, t[0]] > self.outlier_gate:
-                    continue          # its own landmark no longer explains it: dropped
-                new[i] = c
-                taken.add(c)
+            own = np.searchsorted(targets, cur)
+            d2_own = d2[np.arange(len(cur)), own]
+            # Hysteresis: an observation its landmark still explains (inside the gate) stays;
+            # the others are assigned, under mutual exclusion, among the landmarks that the
+            # step's staying observations leave free.
+            stays = d2_own <= self.gate
+            new = cur.copy()
+            taken = np.isin(targets, np.concatenate([ids[~movable], cur[stays]]))
+            loose = np.flatnonzero(~stays)
+            if len(loose):
+                sub = np.where(taken[None, :], np.inf, d2[loose])
+                got = assign_exclusive(-0.5 * sub, sub, "mahalanobis", 1.0, self.gate).landmark
+                for i, g in zip(loose.tolist(), got.tolist(), strict=True):
+                    if g >= 0:
+                        new[i] = targets[g]
+                    elif d2_own[i] > self.outlier_gate:
+                        new[i] = NO_LANDMARK   # no landmark explains it any more: dropped
             changed += int(np.count_nonzero(new != cur))
             ids[movable] = new
         return changed
