@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 import sys
 import zlib
 from dataclasses import dataclass, field
@@ -275,7 +276,7 @@ def _as_spec(source: str | Path | LogSpec, cfg: RunConfig) -> LogSpec:
     if isinstance(source, LogSpec):
         return source
     path = Path(source)
-    if path.exists():
+    if os.path.lexists(path):  # a dangling link too: read_log reports it as such
         return LogSpec(path=str(path), perturb=dict(cfg.perturb))
     return LogSpec(scenario=str(source), perturb=dict(cfg.perturb))
 

@@ -43,7 +43,7 @@ import shutil
 import signal
 import tempfile
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from .errors import OutputError
@@ -60,13 +60,14 @@ def is_run_folder(path: str | Path) -> bool:
     return (Path(path) / MARKER).is_file()
 
 
-def _state(target: Path) -> str:
-    """"missing", "empty", "run" (an earlier run), "foreign" (a non-empty folder) or "file"."""
+def _state(target: Path, holds: Callable[[Path], bool] = is_run_folder) -> str:
+    """"missing", "empty", "run" (an earlier run: ``holds(target)``), "foreign" (a non-empty
+    folder) or "file"."""
     if not os.path.lexists(target):
         return "missing"
     if not target.is_dir():
         return "file"
-    if is_run_folder(target):
+    if holds(target):
         return "run"
     try:
         empty = not any(os.scandir(target))
@@ -82,9 +83,14 @@ def _nearest_existing(path: Path) -> Path:
     return Path(path.anchor or ".")
 
 
-def prepare_output(path: str | Path, option: str = "--out") -> Path:
+def prepare_output(path: str | Path, option: str = "--out", *,
+                   holds: Callable[[Path], bool] = is_run_folder,
+                   holds_what: str = f"slam-compare run (no {MARKER} file)") -> Path:
     """The absolute target folder of ``path``, checked (module docstring); raises OutputError.
 
+    holds: recognises a folder of the command's own earlier results, which is accepted (the
+    default: a run's folder, by its marker; a sweep passes its results folder); holds_what
+    names such a folder in the message about a foreign one.
     Creates nothing that stays: whether a folder can be created is tried with a temporary
     folder in the nearest existing ancestor, which is removed again."""
     if path is None or str(path) == "":
@@ -93,12 +99,12 @@ def prepare_output(path: str | Path, option: str = "--out") -> Path:
     target = Path(os.path.abspath(target))
     if target.is_symlink() and target.is_dir():
         target = target.resolve()
-    state = _state(target)
+    state = _state(target, holds)
     if state == "file":
         raise OutputError(option, path, "is a file, not a folder")
     if state == "foreign":
-        raise OutputError(option, path, f"is a non-empty folder that holds no slam-compare run "
-                          f"(no {MARKER} file); choose another folder or empty it")
+        raise OutputError(option, path, f"is a non-empty folder that holds no {holds_what}; "
+                          "choose another folder or empty it")
     base = _nearest_existing(target.parent)
     if not base.is_dir():
         raise OutputError(option, path, f"cannot be created: {base} is not a folder")

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from comparisons.errors import ConfigError
 from comparisons.logs import FORMATS, Log
 
 TABLE_COLUMNS = [("ate_rmse", "ATE"), ("ate_rmse_online", "ATE online"), ("landmarks", "lm"),
@@ -22,7 +23,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--scenario", help="simulate this scenario (name or TOML file) instead")
     p.add_argument("--scenario-seed", type=int, default=1, help="seed of the simulated log")
     p.add_argument("--format", choices=FORMATS, help="force the log format")
-    p.add_argument("--robot", type=int, default=1, help="MRCLAM robot number (default 1)")
+    p.add_argument("--robot", type=int, help="MRCLAM robot number (default 1; only for an MRCLAM "
+                   "log)")
     p.add_argument("--estimators", help="comma-separated names (default: all available)")
     p.add_argument("--particles", type=int, help="FastSLAM particle count")
     p.add_argument("--seed", type=int, default=0, help="seed of the estimators' randomness")
@@ -52,9 +54,33 @@ def log_spec(args: argparse.Namespace, cfg_perturb: dict) -> Any:
         if value is not None:
             settings[key] = value
     if args.log is not None:
-        return LogSpec(path=str(args.log), format=args.format, robot=args.robot, perturb=settings)
+        check_robot(args.log, args.format, args.robot)
+        robot = 1 if args.robot is None else args.robot
+        return LogSpec(path=str(args.log), format=args.format, robot=robot, perturb=settings)
+    if args.robot is not None:
+        raise ConfigError("run", "--robot", "only an MRCLAM log (--log) has robots; the "
+                          "simulated scenario has one")
     return LogSpec(scenario=args.scenario or DEFAULT_SCENARIO, scenario_seed=args.scenario_seed,
                    perturb=settings)
+
+
+def check_robot(path: Path, format: str | None, robot: int | None) -> None:
+    """An explicit ``--robot`` is refused unless the log is an MRCLAM log (the other formats
+    hold one robot, and a silently ignored robot number would compare the wrong data)."""
+    from comparisons.logs import detect_format, isam
+
+    if robot is None:
+        return
+    if format is None:
+        if path.exists():
+            format = detect_format(path)
+        elif str(path) in isam.DATASETS:
+            format = "isam"
+        else:
+            return  # read_log reports a missing log, a dangling link or a link loop
+    if format != "mrclam":
+        raise ConfigError("run", "--robot", f"only an MRCLAM log has robots; {path} is in the "
+                          f"{format} format (leave --robot out)")
 
 
 def format_cell(m: dict, key: str) -> str:

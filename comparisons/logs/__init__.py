@@ -5,6 +5,7 @@ when no file or folder of that name exists."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from comparisons.errors import LogFormatError
@@ -33,12 +34,14 @@ def read_log(path: str | Path, format: str | None = None, robot: int = 1) -> Log
     """Read a log folder or iSAM file, or a named dataset; ``format`` forces one of FORMATS
     instead of detecting it."""
     from . import isam
+    from .textio import stat_problem
 
     path = Path(path)
-    if not path.exists() and str(path) in isam.DATASETS:
+    if not os.path.lexists(path) and str(path) in isam.DATASETS:
         return isam.read_isam(isam.dataset_path(str(path)), name=str(path))
-    if not path.exists():
-        raise LogFormatError(path, "no such file or folder")
+    problem = stat_problem(path, what="a log folder or file", missing="no such file or folder")
+    if problem is not None:
+        raise LogFormatError(path, problem)
     fmt = format or detect_format(path)
     if fmt == "isam":
         return isam.read_isam(path)

@@ -31,18 +31,28 @@ def plain(value: float | int | np.generic) -> str:
     return repr(float(value))
 
 
-def file_problem(path: Path) -> str | None:
-    """Why ``path`` is not a readable regular file, or None if it is one."""
+def stat_problem(path: Path, what: str = "a file", missing: str = "file not found") -> str | None:
+    """Why ``path`` cannot be reached (a symbolic link loop, a dangling link, nothing there,
+    no permission), or None if it can. what: what it should be, for the message ("a file");
+    missing: the message when nothing is there."""
     try:
         os.stat(path)
     except OSError as exc:
         if exc.errno == errno.ELOOP:
-            return "is a symbolic link loop, not a file"
+            return f"is a symbolic link loop, not {what}"
         if exc.errno == errno.ENOENT:
             if os.path.islink(path):
-                return f"is a dangling symbolic link (to {os.readlink(path)}), not a file"
-            return "file not found"
+                return f"is a dangling symbolic link (to {os.readlink(path)}), not {what}"
+            return missing
         return f"cannot be read ({exc.strerror or exc})"
+    return None
+
+
+def file_problem(path: Path) -> str | None:
+    """Why ``path`` is not a readable regular file, or None if it is one."""
+    problem = stat_problem(path)
+    if problem is not None:
+        return problem
     if path.is_dir():
         return "is a folder, not a file"
     if not path.is_file():

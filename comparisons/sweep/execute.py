@@ -29,11 +29,12 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from comparisons.errors import InputError
+from comparisons.output import prepare_output
 from comparisons.results import write_json
 
 from .config import SweepConfig
 from .progress import Progress
-from .store import ResultStore, scan_results
+from .store import RESULTS, ResultStore, is_sweep_folder, scan_results
 from .trial import job_of, run_trial
 
 SWEEP_JSON = "sweep.json"
@@ -193,10 +194,18 @@ def _check_folder(out: Path, sweep: SweepConfig, trials: int) -> None:
 
 def run_sweep(sweep: SweepConfig, out: str | Path, *, workers: int | None = None,
               dask: str | None = None, stream: TextIO | None = None, tty: bool | None = None,
-              on_record: Callable[[dict[str, Any]], None] | None = None) -> SweepOutcome:
+              on_record: Callable[[dict[str, Any]], None] | None = None,
+              option: str = "--out") -> SweepOutcome:
     """Run every trial of ``sweep`` not yet recorded in ``out/results.jsonl``, appending each
-    record as it arrives. Returns the counts; the report is built separately."""
+    record as it arrives. Returns the counts; the report is built separately.
+
+    ``out`` must be missing, an empty folder or a sweep's results folder (it holds
+    ``results.jsonl``); anything else is an OutputError naming ``option``, before any trial."""
     out = Path(out)
+    # Before any trial: a file, a foreign folder or an uncreatable path is refused (one line);
+    # a sweep's own results folder is resumed in place.
+    prepare_output(out, option, holds=is_sweep_folder,
+                   holds_what=f"sweep results (no {RESULTS} file)")
     workers = workers or os.cpu_count() or 1
     if workers < 1:
         raise InputError(f"--workers must be at least 1, got {workers}")
