@@ -34,6 +34,7 @@ def option_types() -> dict[str, Any]:
         "repeat": Annotated[Count, Field(le=1000)],
         "workers": Annotated[Count, Field(le=1024)],
         "seeds": Annotated[Count, Field(le=10_000)],
+        "steps": Annotated[Count, Field(le=100_000)],
     }
 
 
