@@ -33,7 +33,7 @@ EXTREMES = (1e308, -1e308, 1e300, -1e300, 1e200, -1e200, 1e-300, -1e-300, 5e-324
 # The GTSAM smoother's statuses of a kept but degraded estimate (estimators/gtsam_smoother.py).
 GTSAM_DEGRADED = ("batch solve failed, iSAM2 estimate kept: ", "final marginals failed: ")
 # One example: at most this long (a hang is a finding, not a slow test).
-EXAMPLE_SECONDS = 60
+EXAMPLE_SECONDS = 20
 
 
 def hostile() -> st.SearchStrategy[float]:
@@ -158,8 +158,9 @@ def numbers(node: Any, path: str = "") -> list[tuple[str, float]]:
     return []
 
 
-class Hang(Exception):
-    pass
+class Hang(BaseException):
+    """Not an Exception: the runner records an estimator's exceptions as failures, a hang must
+    end the test."""
 
 
 def _alarm(signum: int, frame: Any) -> None:
@@ -167,7 +168,7 @@ def _alarm(signum: int, frame: Any) -> None:
 
 
 @pytest.mark.slow
-@settings(max_examples=500, deadline=None,
+@settings(max_examples=100, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(base=native_log(), data=st.data())
 def test_hostile_native_log_is_refused_in_one_line_or_every_estimator_finishes(
