@@ -73,6 +73,8 @@ MANIFEST_CASES = {
     "sensor offset 1e308": ("sensor", "offset", 1e308, "sensor.offset: must be <= 1e+09"),
     "sigma_bearing 1e300": ("sensor", "sigma_bearing", 1e300,
                             "sensor.sigma_bearing: must be <= 1e+09"),
+    "motion factor 1e308": ("motion", "motion_factor", 1e308,
+                            "motion.motion_factor: must be <= 1e+09"),
     "sigma_range 1e-300": ("sensor", "sigma_range", 1e-300,
                            "sensor.sigma_range: must be >= 1e-09"),
 }

@@ -255,6 +255,14 @@ class Manifest(BaseModel):
         return version
 
     @model_validator(mode="after")
+    def _motion_noise(self) -> Manifest:
+        # A noise factor beyond 1e9 (of its unit) makes the control covariance overflow.
+        for key, value in self.motion.to_dict().items():
+            if isinstance(value, float) and abs(value) > MAGNITUDE_MAX:
+                raise error_at(("motion", key), f"must be <= {MAGNITUDE_MAX:g}, got {value!r}")
+        return self
+
+    @model_validator(mode="after")
     def _landmark_count(self) -> Manifest:
         if self.counts.landmarks is not None and self.files.landmarks is None:
             raise error_at(("counts", "landmarks"), "given, but files.landmarks names no file")
