@@ -168,7 +168,7 @@ def _alarm(signum: int, frame: Any) -> None:
 
 
 @pytest.mark.slow
-@settings(max_examples=100, deadline=None, derandomize=True,
+@settings(max_examples=400, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(base=native_log(), data=st.data())
 def test_hostile_native_log_is_refused_in_one_line_or_every_estimator_finishes(
