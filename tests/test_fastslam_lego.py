@@ -114,6 +114,8 @@ def test_bench_command_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture
     import json
 
     rows = json.loads(out.read_text())["rows"]
-    assert [r["particles"] for r in rows] == [5, 20]
+    assert [(r["estimator"], r["particles"]) for r in rows] == [
+        ("fastslam", 5), ("fastslam", 20), ("fastslam2", 5), ("fastslam2", 20)]
     assert all(r["ms_per_step"] > 0 for r in rows)
     assert "ms/step" in capsys.readouterr().out
+    assert cli.main(["bench", "--log", str(LEGO), "--estimators", "ekf"]) == 2

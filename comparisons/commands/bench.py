@@ -39,24 +39,28 @@ CLUTTER_BUDGET_S = 60.0
 class BudgetExceeded(Exception):
     """Raised between two steps when an estimator has used up the clutter benchmark's budget."""
 PLAIN_MS_PER_PARTICLE_STEP = 0.4
+# The particle filters the particle benchmark measures side by side.
+PARTICLE_ESTIMATORS = ("fastslam", "fastslam2")
 
 
-def bench(log: Log, particles: list[int], repeat: int = 1, seed: int = 1) -> list[dict]:
-    """One row per particle count: particles, ms_per_step, log_seconds, us_per_particle_step,
-    speedup (against PLAIN_MS_PER_PARTICLE_STEP)."""
+def bench(log: Log, particles: list[int], repeat: int = 1, seed: int = 1,
+          estimators: tuple[str, ...] = PARTICLE_ESTIMATORS) -> list[dict]:
+    """One row per particle estimator and count: estimator, particles, ms_per_step,
+    log_seconds, us_per_particle_step, speedup (against PLAIN_MS_PER_PARTICLE_STEP)."""
     from comparisons.config import RunConfig, build_params
     from comparisons.runner import run_estimator
 
     rows = []
-    for P in particles:
-        params = build_params(log, RunConfig(), "fastslam", particles=int(P))
-        best = min(run_estimator(log, "fastslam", params, np.random.default_rng(seed)).runtime_s
-                   for _ in range(max(repeat, 1)))
-        ms = 1000.0 * best / log.num_steps
-        per = 1000.0 * ms / P
-        rows.append({"particles": int(P), "ms_per_step": ms, "log_seconds": best,
-                     "us_per_particle_step": per,
-                     "speedup": 1000.0 * PLAIN_MS_PER_PARTICLE_STEP / per})
+    for name in estimators:
+        for P in particles:
+            params = build_params(log, RunConfig(), name, particles=int(P))
+            best = min(run_estimator(log, name, params, np.random.default_rng(seed)).runtime_s
+                       for _ in range(max(repeat, 1)))
+            ms = 1000.0 * best / log.num_steps
+            per = 1000.0 * ms / P
+            rows.append({"estimator": name, "particles": int(P), "ms_per_step": ms,
+                         "log_seconds": best, "us_per_particle_step": per,
+                         "speedup": 1000.0 * PLAIN_MS_PER_PARTICLE_STEP / per})
     return rows
 
 
@@ -116,11 +120,12 @@ def format_clutter_table(rows: list[dict]) -> str:
 
 
 def format_table(rows: list[dict]) -> str:
-    lines = [f"{'particles':>9}  {'ms/step':>9}  {'log s':>8}  {'us/particle-step':>16}  "
-             f"{'x plain':>8}"]
+    lines = [f"{'estimator':>10}  {'particles':>9}  {'ms/step':>9}  {'log s':>8}  "
+             f"{'us/particle-step':>16}  {'x plain':>8}"]
     for r in rows:
-        lines.append(f"{r['particles']:>9}  {r['ms_per_step']:>9.2f}  {r['log_seconds']:>8.2f}  "
-                     f"{r['us_per_particle_step']:>16.2f}  {r['speedup']:>8.0f}")
+        lines.append(f"{r['estimator']:>10}  {r['particles']:>9}  {r['ms_per_step']:>9.2f}  "
+                     f"{r['log_seconds']:>8.2f}  {r['us_per_particle_step']:>16.2f}  "
+                     f"{r['speedup']:>8.0f}")
     return "\n".join(lines)
 
 
@@ -137,7 +142,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "arena with this many false detections per step (Poisson mean), ms per step")
     p.add_argument("--steps", type=int, help=f"with --clutter: steps of the arena (default "
                    f"{CLUTTER_STEPS})")
-    p.add_argument("--estimators", help="with --clutter: comma-separated names (default: "
+    p.add_argument("--estimators", help="comma-separated names (default: "
+                   f"{','.join(PARTICLE_ESTIMATORS)}; with --clutter: "
                    f"{','.join(CLUTTER_ESTIMATORS)})")
 
 
@@ -146,15 +152,25 @@ def main(args: argparse.Namespace) -> int:
     from comparisons.harness import LogSpec, build_log
 
     if args.clutter is None:
-        for option, value in (("--steps", args.steps), ("--estimators", args.estimators)):
-            if value is not None:
-                raise ConfigError("bench", option, "only with --clutter")
+        if args.steps is not None:
+            raise ConfigError("bench", "--steps", "only with --clutter")
     else:
         return clutter_main(args)
 
+    names = PARTICLE_ESTIMATORS
+    if args.estimators is not None:
+        from comparisons.harness import parse_estimators
+        from estimators import uses_particles
+
+        names = tuple(parse_estimators(args.estimators))
+        for name in names:
+            if not uses_particles(name):
+                raise ConfigError("bench", "--estimators", f"{name} has no particles; the "
+                                  "particle benchmark takes particle filters (or use --clutter)")
     log = build_log(LogSpec(path=str(args.log or DEFAULT_LOG), format=args.format), args.seed)
-    rows = bench(log, args.particles, repeat=args.repeat, seed=args.seed)
-    print(f"FastSLAM on {log.name}: {log.num_steps} steps, {log.num_observations} observations")
+    rows = bench(log, args.particles, repeat=args.repeat, seed=args.seed, estimators=names)
+    print(f"{', '.join(names)} on {log.name}: {log.num_steps} steps, "
+          f"{log.num_observations} observations")
     print(format_table(rows))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
