@@ -11,7 +11,7 @@ import gtsam
 import numpy as np
 import pytest
 from gtsam.symbol_shorthand import L, X
-from test_gtsam_smoother import LANDMARKS, drive, synthetic_log, synthetic_params
+from test_gtsam_smoother import LANDMARKS, drive, synthetic_log, synthetic_params, with_outlier
 
 import estimators.gtsam_smoother as gs
 from comparisons.runner import run_estimator
@@ -179,11 +179,8 @@ def test_joint_covariance_is_the_batch_joint_marginal(log):
 
 # --- the outlier gate -------------------------------------------------------------------------
 def test_outlier_gate_refuses_a_gross_outlier_in_an_oracle_run(log):
-    truth = log.truth_ids.copy()
-    z = log.obs_z.copy()
-    i = int(np.flatnonzero(truth == 0)[3])
-    z[i, 0] += 800.0
-    bad = log.with_observations(log.obs_start, z, truth)
+    truth = log.truth_ids
+    bad, i = with_outlier(log)
     moved = {}
     for p in (None, 0.999):
         params = synthetic_params(bad, outlier_probability=p)

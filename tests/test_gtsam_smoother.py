@@ -513,13 +513,19 @@ def test_failed_batch_solve_keeps_isam2_estimate(log, monkeypatch):
     np.testing.assert_allclose(final.trajectory[-1], online, atol=1e-6)
 
 
-def test_huber_limits_an_outlier(log):
-    """An outlier given (oracle) as a true landmark moves that landmark less with Huber."""
+def with_outlier(log: Log) -> tuple[Log, int]:
+    """The log with the fourth observation of true landmark 0 pushed 800 mm out in range, and
+    that observation's index."""
     truth = log.truth_ids.copy()
     z = log.obs_z.copy()
     i = int(np.flatnonzero(truth == 0)[3])
     z[i, 0] += 800.0
-    bad = log.with_observations(log.obs_start, z, truth)
+    return log.with_observations(log.obs_start, z, truth), i
+
+
+def test_huber_limits_an_outlier(log):
+    """An outlier given (oracle) as a true landmark moves that landmark less with Huber."""
+    bad, i = with_outlier(log)
     moved = {}
     for kernel in (None, 1.5):
         params = synthetic_params(bad, robust_kernel=kernel)
