@@ -29,6 +29,7 @@ class ConfigError(InputError):
     def __init__(self, source: str | Path, key: str, message: str) -> None:
         self.source = str(source)
         self.key = key
+        self.message = message
         super().__init__(f"{source}: {key}: {message}")
 
 

@@ -175,7 +175,7 @@ def _move_into_place(tmp: Path, target: Path, option: str) -> None:
         os.replace(tmp, target)  # rename(2) replaces an empty folder
         return
     if _exchange(tmp, target):
-        old = tmp  # after the swap the earlier run sits at the temporary name
+        old = tmp  # the exchange leaves the replaced run at the temporary name
     else:
         old = Path(tempfile.mkdtemp(prefix=f".{target.name}{OLD_INFIX}", dir=target.parent))
         os.replace(target, old)  # rename(2) replaces the empty folder just made

@@ -255,7 +255,8 @@ class EKFSLAM(Estimator):
 
     def innovations(self, z: np.ndarray, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Innovation dz (K, 2) and its covariance S = H P H^T + R (K, 2, 2) of observation z (2,)
-        against the landmarks in ``slots`` (K,), all at once from the sparse blocks of H."""
+        against the landmarks in ``slots`` (K,), all at once from the sparse blocks of H; for
+        observations z (n, 2), dz is (n, K, 2) (S does not depend on z)."""
         x, P = self.ekf.x, self.ekf.P
         r = self.r
         lm = self.landmark_means()[slots]
@@ -266,7 +267,7 @@ class EKFSLAM(Estimator):
         cross = Hp @ P_pl @ np.swapaxes(Hl, -1, -2)
         S = (Hp @ P[:r, :r] @ np.swapaxes(Hp, -1, -2) + cross
              + np.swapaxes(cross, -1, -2) + Hl @ P_ll @ np.swapaxes(Hl, -1, -2) + self.R)
-        dz = measurement_residual(z, z_hat)
+        dz = measurement_residual(np.asarray(z)[..., None, :], z_hat)
         return dz, S
 
     # --- the estimator interface ---------------------------------------------------------
@@ -329,9 +330,9 @@ class EKFSLAM(Estimator):
         dropped = np.zeros(n, dtype=bool)
         if n == 0 or K == 0:
             return slots, dropped
-        scored = [self.innovations(z[i], candidates) for i in range(n)]
-        ll = np.stack([gaussian_log_likelihood(dz, S) for dz, S in scored])      # (n, K)
-        d2 = np.stack([mahalanobis_squared(dz, S) for dz, S in scored])          # (n, K)
+        dz, S = self.innovations(z, candidates)                                  # (n, K, 2)
+        ll = gaussian_log_likelihood(dz, S[None])                                # (n, K)
+        d2 = mahalanobis_squared(dz, S[None])                                    # (n, K)
         best_ll[:], best_d2[:] = ll.max(axis=1), d2.min(axis=1)
         if self.criterion == "jcbb":
             if self.calib is None:

@@ -37,6 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .params import EstimatorParams
+
 COUNTER, HITS, CHANCES = 0, 1, 2
 STATE_SIZE = 3
 
@@ -93,13 +95,11 @@ class LandmarkPolicy:
             np.add.at(flat, (index, COUNTER), self.HIT)
             np.add.at(flat, (index, HITS), 1)
 
-    def confirmed(self, state: np.ndarray) -> np.ndarray:
+    def reported(self, state: np.ndarray) -> np.ndarray:
         """Booleans (leading shape): True where a landmark belongs in the reported map."""
         if self.confirm is None:
             return np.ones(state.shape[:-1], dtype=bool)
         return state[..., HITS] >= self.confirm[0]
-
-    reported = confirmed
 
     def removed(self, state: np.ndarray) -> np.ndarray:
         """Booleans (leading shape): True where a landmark is to be dropped (after the step's
@@ -119,10 +119,10 @@ class LandmarkPolicy:
 KEEP_ALL = LandmarkPolicy(existence_counters=False)
 
 
-def policy_of(params: object) -> LandmarkPolicy:
+def policy_of(params: EstimatorParams) -> LandmarkPolicy:
     """The landmark policy an estimator's parameters ask for."""
-    return LandmarkPolicy(existence_counters=bool(getattr(params, "existence_counters", False)),
-                          confirm=getattr(params, "track_confirmation", None))
+    return LandmarkPolicy(existence_counters=params.existence_counters,
+                          confirm=params.track_confirmation)
 
 
 class OracleLandmarks:

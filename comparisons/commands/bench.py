@@ -109,24 +109,27 @@ def clutter_bench(clutter: float, steps: int = CLUTTER_STEPS,
     return log, rows
 
 
+def _columns(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
+    """Rows as right-aligned columns: (key, header, format spec) each."""
+    cells = [[h for _, h, _ in columns]]
+    cells += [[format(r[k], spec) for k, _, spec in columns] for r in rows]
+    widths = [max(len(row[i]) for row in cells) for i in range(len(columns))]
+    return "\n".join("  ".join(c.rjust(w) for c, w in zip(row, widths, strict=True))
+                     for row in cells)
+
+
 def format_clutter_table(rows: list[dict]) -> str:
-    lines = [f"{'estimator':>13}  {'steps':>5}  {'ms/step':>9}  {'max step ms':>11}  "
-             f"{'finish s':>8}  {'landmarks':>9}  status"]
-    for r in rows:
-        lines.append(f"{r['estimator']:>13}  {r['steps']:>5d}  {r['ms_per_step']:>9.2f}  "
-                     f"{r['max_step_ms']:>11.1f}  "
-                     f"{r['finish_s']:>8.2f}  {r['landmarks']:>9d}  {r['status']}")
-    return "\n".join(lines)
+    return _columns(rows, [("estimator", "estimator", ""), ("steps", "steps", "d"),
+                           ("ms_per_step", "ms/step", ".2f"),
+                           ("max_step_ms", "max step ms", ".1f"), ("finish_s", "finish s", ".2f"),
+                           ("landmarks", "landmarks", "d"), ("status", "status", "")])
 
 
 def format_table(rows: list[dict]) -> str:
-    lines = [f"{'estimator':>10}  {'particles':>9}  {'ms/step':>9}  {'log s':>8}  "
-             f"{'us/particle-step':>16}  {'x plain':>8}"]
-    for r in rows:
-        lines.append(f"{r['estimator']:>10}  {r['particles']:>9}  {r['ms_per_step']:>9.2f}  "
-                     f"{r['log_seconds']:>8.2f}  {r['us_per_particle_step']:>16.2f}  "
-                     f"{r['speedup']:>8.0f}")
-    return "\n".join(lines)
+    return _columns(rows, [("estimator", "estimator", ""), ("particles", "particles", "d"),
+                           ("ms_per_step", "ms/step", ".2f"), ("log_seconds", "log s", ".2f"),
+                           ("us_per_particle_step", "us/particle-step", ".2f"),
+                           ("speedup", "x plain", ".0f")])
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

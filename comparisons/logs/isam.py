@@ -249,8 +249,8 @@ def parse_isam(path: str | Path) -> IsamFile:
     if not controls:
         raise LogFormatError(path, "no ODOMETRY lines (an empty log)")
     xy = np.array(obs_xy, dtype=float).reshape(-1, 2)
-    obs_z = np.column_stack([np.hypot(xy[:, 0], xy[:, 1]),
-                             wrap_angle(np.arctan2(xy[:, 1], xy[:, 0]))])
+    # a sighting in the robot frame is h of that point seen from the origin (sensor offset 0)
+    obs_z = expected_measurement(np.zeros(3), xy, 0.0)
     return IsamFile(
         path=path,
         pose_ids=np.array(pose_ids, dtype=int),

@@ -494,7 +494,7 @@ def _variant_table(source: str, name: str, estimator: str, fields: dict[str, Any
         parse_config({"estimators": {estimator: fields}}, source)
     except ConfigError as exc:
         key = exc.key.removeprefix(f"estimators.{estimator}.")
-        raise ConfigError(source, prefix + key, str(exc).split(": ", 2)[-1]) from None
+        raise ConfigError(source, prefix + key, exc.message) from None
     return dict(fields)
 
 
