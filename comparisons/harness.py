@@ -39,10 +39,10 @@ from .metrics.aggregate import PER_SEED, aggregate_runs
 from .metrics.evaluate import evaluate
 from .resources import check_memory
 from .runner import run_estimator
+from .simulator.scenario import DEFAULT_SCENARIO
 from .trace import Trace, failure_status
 
 DEFAULT_ESTIMATORS = ("deadreckoning", "fastslam", "ekf", "gtsam")
-DEFAULT_SCENARIO = "arena"
 # Runs of a stochastic estimator per comparison unless told otherwise.
 DEFAULT_SEEDS = 5
 # A sweep grid key that changes a field of the scenario: "scenario.<field>".

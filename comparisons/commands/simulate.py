@@ -15,10 +15,11 @@ from comparisons.errors import InputError
 from comparisons.logs.native import write_native
 from comparisons.output import output_folder, prepare_output
 from comparisons.simulator import load_scenario, scenario_names, simulate_seeded
+from comparisons.simulator.scenario import DEFAULT_SCENARIO
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", default="arena", metavar="NAME|FILE.toml",
+    parser.add_argument("--scenario", default=DEFAULT_SCENARIO, metavar="NAME|FILE.toml",
                         help="a shipped scenario (%(default)s by default; see --list) or a TOML "
                              "file (copy one from data/scenarios/ and edit it)")
     parser.add_argument("--seed", type=int, default=1,

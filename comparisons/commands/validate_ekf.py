@@ -16,10 +16,10 @@ from comparisons.logs import FORMATS, Log
 
 def load_log(path: Path | None, format: str | None = None) -> Log:
     """The log at ``path``, or the embedded default (the simulated arena) when none is given."""
-    from comparisons.harness import LogSpec, build_log
+    from comparisons.harness import DEFAULT_SCENARIO, LogSpec, build_log
 
     if path is None:
-        return build_log(LogSpec(scenario="arena", scenario_seed=1), seed=0)
+        return build_log(LogSpec(scenario=DEFAULT_SCENARIO, scenario_seed=1), seed=0)
     return build_log(LogSpec(path=str(path), format=format), seed=0)
 
 

@@ -44,6 +44,8 @@ from estimators.models import MotionModel, RangeBearingSensor
 from estimators.models.motion import MotionSpec
 
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "data" / "scenarios"
+# The simulated log of `slam-compare run`, `validate-ekf` and `simulate` when none is named.
+DEFAULT_SCENARIO = "arena"
 MAX_BASE_DEPTH = 8
 # Bounds of the simulator's own clutter: beyond 1e4 false detections per step a run is a
 # benchmark of the association, not a scenario.

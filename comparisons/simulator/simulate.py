@@ -26,7 +26,7 @@ from comparisons.logs.log import Log
 from estimators.calibration import Calibration
 
 from .controller import WaypointFollower, command_control
-from .scenario import Scenario, load_scenario
+from .scenario import DEFAULT_SCENARIO, Scenario, load_scenario
 from .sensing import simulate_observations
 from .world import make_landmarks
 
@@ -125,4 +125,4 @@ def simulate_seeded(scenario: Scenario | str, seed: int) -> Log:
 
 def default_log(seed: int = 1) -> Log:
     """The embedded default log of ``slam-compare run``: the ``arena`` scenario, generated now."""
-    return simulate_seeded("arena", seed)
+    return simulate_seeded(DEFAULT_SCENARIO, seed)
