@@ -20,8 +20,11 @@ together under mutual exclusion ("exclusive"):
 * Method: the per-observation choice of :func:`choose_landmark` first; where it pairs no landmark
   twice it is already optimal (every observation that can be paired is, each to its best
   candidate). Only the leading-dimension rows (particles) with a conflict are solved exactly, by
-  ``scipy.optimize.linear_sum_assignment`` on gated costs. Cost: O(B m K) for the check over B
-  rows of m observations and K candidates, plus O(m^2 K) per conflicting row.
+  the shortest augmenting path method of ``scipy.optimize.linear_sum_assignment`` on gated costs:
+  many rows of few observations (particles) at once by its vectorised port, few rows of many
+  observations (a filter, heavy clutter) one by one by scipy on the observations that contest a
+  candidate. Cost: O(B m K) for the check over B rows of m observations and K candidates, plus
+  O(m^2 K) per conflicting row at most.
 * An observation left without a landmark because each of its acceptable candidates went to
   another observation is "displaced" and flagged apart from one that has no acceptable candidate
   at all. Recommended handling: drop a displaced observation (neither update nor start a
@@ -158,11 +161,15 @@ def assign_exclusive(log_likelihood: np.ndarray, mahalanobis2: np.ndarray, crite
     ok = acceptable(log_likelihood, mahalanobis2, criterion, min_likelihood,
                     gate).reshape(-1, m, K)
     flat = flat.copy()
-    # candidates acceptable in none of these rows cannot be paired: leave them out
-    cols = np.flatnonzero(ok[rows].any(axis=(0, 1)))
-    sub_ok = ok[rows][..., cols]
-    got = _assign_rows(gated_costs(score[rows][..., cols], sub_ok, likelihood), sub_ok)
-    flat[rows] = np.where(got >= 0, cols[np.maximum(got, 0)], NEW_LANDMARK)
+    if len(rows) <= m * m:
+        # few rows of many observations (a filter's one row, heavy clutter): each row alone
+        flat[rows] = _assign_contested(score[rows], ok[rows], flat[rows], likelihood)
+    else:
+        # candidates acceptable in none of these rows cannot be paired: leave them out
+        cols = np.flatnonzero(ok[rows].any(axis=(0, 1)))
+        sub_ok = ok[rows][..., cols]
+        got = _assign_rows(gated_costs(score[rows][..., cols], sub_ok, likelihood), sub_ok)
+        flat[rows] = np.where(got >= 0, cols[np.maximum(got, 0)], NEW_LANDMARK)
     flat_displaced = displaced.reshape(-1, m)
     flat_displaced[rows] = (flat[rows] == NEW_LANDMARK) & ok[rows].any(axis=-1)
     return Assignment(flat.reshape(choice.shape), flat_displaced.reshape(choice.shape))
@@ -190,6 +197,50 @@ def gated_costs(score: np.ndarray, ok: np.ndarray, likelihood: bool) -> np.ndarr
     cost[..., :K] = np.where(ok, c - lo[:, None, None], W)
     cost[..., K:] = W
     return cost
+
+
+def _assign_contested(score: np.ndarray, ok: np.ndarray, choice: np.ndarray,
+                      likelihood: bool) -> np.ndarray:
+    """The exclusive assignment of each of B rows alone, solved only where it can differ from
+    the per-observation choice.
+
+    score, ok (B, m, K) as in :func:`gated_costs`; choice (B, m) the per-observation choice.
+    The objective decomposes over the connected parts of the graph of acceptable pairings, and
+    a part with one observation is decided by its choice. So per row each part with two or more
+    observations goes alone to ``scipy.optimize.linear_sum_assignment``: under heavy clutter
+    many parts of a few observations each, where one problem over all of them would cost the
+    cube of their number. Returns the (B, m) assignment.
+    """
+    from scipy.optimize import linear_sum_assignment
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    out = choice.copy()
+    for b in range(len(score)):
+        okb = ok[b]
+        obs = np.flatnonzero((okb & (okb.sum(axis=0) >= 2)).any(axis=1))
+        if len(obs) < 2:
+            continue
+        cands = np.flatnonzero(okb[obs].any(axis=0))
+        sub_ok = okb[np.ix_(obs, cands)]
+        i, k = np.nonzero(sub_ok)
+        n_o, n_c = len(obs), len(cands)
+        graph = coo_matrix((np.ones(len(i)), (i, n_o + k)), shape=(n_o + n_c, n_o + n_c))
+        _, part = connected_components(graph, directed=False)
+        sub_score = score[b][np.ix_(obs, cands)]
+        for p in np.unique(part[:n_o]):
+            po = np.flatnonzero(part[:n_o] == p)
+            pc = np.flatnonzero(part[n_o:] == p)
+            p_ok = sub_ok[np.ix_(po, pc)]
+            # without the dummy columns: a rectangular assignment leaves the surplus rows
+            # unpaired, and a pairing at cost W is one too; the same optimum, a smaller problem
+            cost = gated_costs(sub_score[np.ix_(po, pc)][None], p_ok[None],
+                               likelihood)[0, :, :len(pc)]
+            r, c = linear_sum_assignment(cost)
+            paired = p_ok[r, c]
+            out[b, obs[po]] = NEW_LANDMARK
+            out[b, obs[po[r]]] = np.where(paired, cands[pc[c]], NEW_LANDMARK)
+    return out
 
 
 def _assign_rows(cost: np.ndarray, ok: np.ndarray) -> np.ndarray:

@@ -91,6 +91,14 @@ from estimators.params import FastSLAM2Params
 
 from .estimator import FastSLAM, _StepCache
 
+# The one-point hypotheses of a step rescore every observation against every slot, n * U
+# pairings per hypothesis: with n seeds per particle, n^2 U per particle and step. Each particle
+# seeds from at most HYPOTHESIS_PAIRINGS // (n U) observations (at least one), those nearest
+# their landmark (the most likely true pairs), so a step costs at most about this many
+# pairings per particle however much clutter it holds. Logs with a few observations per step
+# (Lego: n U <= 60, MRCLAM: a few hundred) stay far below it: there every observation seeds.
+HYPOTHESIS_PAIRINGS = 16384
+
 
 @dataclass
 class Proposal:
@@ -222,7 +230,8 @@ class FastSLAM2(FastSLAM):
         where it pairs more observations and its pairs are jointly compatible: the sum of
         their squared distances (the seed's on L, the others' on the conditioned L) within
         the chi-square(2 m) quantile of ``gate_probability`` for m pairs. Among such
-        hypotheses: the most pairs, then the largest total log-likelihood."""
+        hypotheses: the most pairs, then the largest total log-likelihood. Under clutter
+        only the seeds within the budget HYPOTHESIS_PAIRINGS take part."""
         ps = self.ps
         P, n, U = ps.num_particles, len(z), ps.used
         d2, loglik, ok = self._scores(z, mu, cov, np.arange(P))
@@ -233,7 +242,14 @@ class FastSLAM2(FastSLAM):
         # hypotheses h = i P + p: observation i's nearest slot seeds particle p's
         seed = np.argmin(d2, axis=-1)                                  # (n, P)
         seed_d2 = np.take_along_axis(d2, seed[..., None], axis=-1)[..., 0]
-        hyp = np.flatnonzero(np.isfinite(seed_d2).ravel())
+        seeding = np.isfinite(seed_d2)
+        per = max(1, HYPOTHESIS_PAIRINGS // (n * max(U, 1)))
+        if per < n:   # the budget (HYPOTHESIS_PAIRINGS): each particle's nearest seeds only
+            rank = np.empty((n, P), dtype=np.int64)
+            np.put_along_axis(rank, np.argsort(seed_d2, axis=0, kind="stable"),
+                              np.arange(n)[:, None], axis=0)
+            seeding &= rank < per
+        hyp = np.flatnonzero(seeding.ravel())
         if len(hyp) == 0:
             return plan, displaced
         obs, part = np.divmod(hyp, P)

@@ -157,3 +157,28 @@ def test_vectorised_assignment_matches_scipy_on_larger_problems():
             assert mine == pytest.approx(cost[b][r, c].sum(), rel=1e-12, abs=1e-9)
             used = cols[cols >= 0]
             assert len(used) == len(set(used.tolist()))
+
+
+def test_one_row_of_many_observations_matches_scipy_on_the_whole_problem():
+    # a filter under heavy clutter: one row, many observations, few of them contested; the
+    # contested-only solve must reach the optimum of the whole problem
+    from scipy.optimize import linear_sum_assignment
+
+    from estimators.association import gated_costs
+
+    rng = np.random.default_rng(5)
+    for m, K in ((60, 80), (120, 40), (30, 30)):
+        d2 = rng.uniform(0.0, 200.0, (1, m, K))
+        ll = -0.5 * d2
+        ok = acceptable(ll, d2, "mahalanobis", MIN_LIK, GATE)
+        got = assign_exclusive(ll, d2, "mahalanobis", MIN_LIK, GATE).landmark[0]
+        used = got[got != NEW_LANDMARK]
+        assert len(used) == len(set(used.tolist()))
+        assert all(ok[0, i, k] for i, k in enumerate(got) if k != NEW_LANDMARK)
+        cost = gated_costs(d2, ok, likelihood=False)[0]
+        r, c = linear_sum_assignment(cost)
+        best_pairs = sum(1 for i, k in zip(r, c) if k < K and ok[0, i, k])
+        best_total = sum(d2[0, i, k] for i, k in zip(r, c) if k < K and ok[0, i, k])
+        assert len(used) == best_pairs
+        assert sum(d2[0, i, k] for i, k in enumerate(got) if k >= 0) == pytest.approx(best_total)
+        assert (ok[0].sum(axis=0) >= 2).any()  # some candidates are contested
