@@ -11,8 +11,9 @@ zeros, V = dg/du (3, k), M = control covariance (k, k). Landmarks do not move.
 
 Correction (filterpy ``update``), one observation z = (range, bearing) at a time: H (2, n) is zero
 except dh/dpose (2, 3) in columns 0-2 and dh/dlandmark (2, 2) in the landmark's two columns;
-R = sensor.Q (2, 2); the residual wraps the bearing. filterpy updates the covariance in Joseph
-form, P = (I - K H) P (I - K H)^T + K R K^T; it is symmetrised afterwards.
+R = sensor.Q (2, 2); the residual wraps the bearing. The covariance update is filterpy's Joseph
+form, P = (I - K H) P (I - K H)^T + K R K^T, written as the symmetric rank-4 update it is
+(:meth:`SlamEKF.update`), so that P stays exactly symmetric.
 
 Association (one single sequence), against the landmarks that existed at the start of the step,
 with S = H P H^T + R (2, 2), which includes the pose uncertainty and the pose-landmark
@@ -29,8 +30,9 @@ correlation:
   that was individually compatible but left out of the joint hypothesis is dropped.
 
 The chosen updates are then applied one after the other (each re-linearised at the current
-state). Observations paired with no landmark start new ones, appended to the state (see
-:meth:`EKFSLAM._add_landmark`). Landmark management (existence counters, M-of-N confirmation)
+state), and the step's observations paired with no landmark start new ones, appended to the
+state together at the updated pose (see :meth:`EKFSLAM._add_landmarks`; in "sequential" mode
+each one as its turn comes). Landmark management (existence counters, M-of-N confirmation)
 is the shared policy of ``estimators/landmarks.py``; a dropped landmark's rows and columns are
 marginalised out. ``outlier_probability`` refuses an update whose NIS is beyond that chi-square
 quantile, with given associations too.
@@ -74,12 +76,45 @@ from .params import EKFParams
 POSE_DIM = 3
 
 
+def _sym_take(P: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """P[rows, cols] (broadcast index arrays) of a symmetric P read from its lower triangle
+    only, which is current also while the upper one is stale (:class:`SlamEKF`)."""
+    return P[np.maximum(rows, cols), np.minimum(rows, cols)]
+
+
 class SlamEKF(ExtendedKalmanFilter):
     """filterpy's ExtendedKalmanFilter with the motion model's g as the state transition and a
     state that grows and shrinks.
 
     x is kept as a flat (n,) vector (filterpy's update then works in (n,) throughout).
+
+    P is a property over ``_P``: :meth:`update` writes only P's lower triangle (one BLAS syr2k,
+    half the memory traffic of a full n x n pass) and marks the upper one stale, so a step's
+    updates cost O(n^2) each with a small constant; reading P mirrors the lower triangle into
+    the upper one first (once, however many updates came before), so every reader sees the
+    full symmetric matrix. :meth:`take` reads entries without mirroring.
     """
+
+    @property
+    def P(self) -> np.ndarray:
+        if self._stale:
+            n = len(self._P)
+            if self._upper is None or len(self._upper) != n:
+                self._upper = np.triu(np.ones((n, n), dtype=bool), 1)
+            np.copyto(self._P, self._P.T, where=self._upper)
+            self._stale = False
+        return self._P
+
+    @P.setter
+    def P(self, value: np.ndarray) -> None:
+        self._P = np.ascontiguousarray(value, dtype=float)
+        self._stale = False
+        if not hasattr(self, "_upper"):
+            self._upper = None
+
+    def take(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """P[rows, cols] for broadcast index arrays, without mirroring a stale upper triangle."""
+        return _sym_take(self._P, np.asarray(rows), np.asarray(cols))
 
     def __init__(self, motion: MotionModel, x: np.ndarray, P: np.ndarray,
                  calibration: Calibration | None = None) -> None:
@@ -114,27 +149,39 @@ class SlamEKF(ExtendedKalmanFilter):
         columns c (the pose and one landmark):
 
             P H^T = P[:, c] H_c^T (n, 2),  S = H_c (P H^T)[c] + R,  K = P H^T S^-1
-            A = (I - K H) P = P - K (P H^T)^T
-            P <- A (I - K H)^T + K R K^T = A - (A[:, c] H_c^T) K^T + K R K^T
+            P <- (I - K H) P (I - K H)^T + K R K^T
+               = P - K (P H^T)^T - (P H^T) K^T + K S K^T
+               = P + K W^T + W K^T,   W = K S / 2 - P H^T   (n, 2)
 
-        O(n^2) per update where filterpy's products cost n^3; the same numbers up to round-off
-        (tests/test_ekf_slam.py compares it with filterpy's own update)."""
+        The last line is the Joseph form expanded (an identity for any K), a symmetric rank-4
+        update: one BLAS syr2k on P's lower triangle (the class docstring). O(n^2) per update
+        where filterpy's products cost n^3; the same numbers up to round-off
+        (tests/test_ekf_slam.py compares it with filterpy's own update). ``P_post`` is the
+        current P itself, not a copy (a copy would cost another n x n pass per update)."""
+        from scipy.linalg.blas import dsyr2k
+
         R = self.R if R is None else R
         H = HJacobian(self.x, *args)
         cols = np.flatnonzero(np.any(H != 0.0, axis=0))
         Hc = H[:, cols]
-        PHT = self.P[:, cols] @ Hc.T
-        self.S = Hc @ PHT[cols] + R
+        PHT = self.take(np.arange(len(self.x))[:, None], cols[None, :]) @ Hc.T
+        S = Hc @ PHT[cols] + R
+        self.S = 0.5 * (S + S.T)
         self.SI = np.linalg.inv(self.S)
         self.K = PHT @ self.SI
         self.y = residual(z, Hx(self.x, *hx_args))
         self.x = self.x + self.K @ self.y
-        A = self.P - self.K @ PHT.T
-        self.P = A - (A[:, cols] @ Hc.T) @ self.K.T + self.K @ R @ self.K.T
+        W = 0.5 * self.K @ self.S - PHT
+        # c = P^T is P's memory in Fortran order: syr2k updates c's upper triangle in place,
+        # which is P's lower one
+        out = dsyr2k(1.0, self.K, W, beta=1.0, c=self._P.T, trans=0, lower=0, overwrite_c=True)
+        if not np.shares_memory(out, self._P):
+            self._P = np.ascontiguousarray(out.T)
+        self._stale = True
         self._log_likelihood = self._likelihood = self._mahalanobis = None
         self.z = np.array(z, dtype=float)
         self.x_post = self.x.copy()
-        self.P_post = self.P.copy()
+        self.P_post = self._P
 
     def predict_x(self, u: Any = 0) -> None:
         """x_pose <- g(x_pose, u) with the shared model (heading wrapped), calibrated by the
@@ -257,15 +304,17 @@ class EKFSLAM(Estimator):
         """Innovation dz (K, 2) and its covariance S = H P H^T + R (K, 2, 2) of observation z (2,)
         against the landmarks in ``slots`` (K,), all at once from the sparse blocks of H; for
         observations z (n, 2), dz is (n, K, 2) (S does not depend on z)."""
-        x, P = self.ekf.x, self.ekf.P
+        x, take = self.ekf.x, self.ekf.take
         r = self.r
         lm = self.landmark_means()[slots]
         z_hat, Hp, Hl = self.measurement_blocks(x, lm)           # (K, 2), (K, 2, r), (K, 2, 2)
         idx = r + 2 * np.asarray(slots)[:, None] + np.arange(2)  # (K, 2)
-        P_pl = np.moveaxis(P[:r][:, idx], 0, 1)                  # (K, r, 2) robot-landmark
-        P_ll = P[idx[:, :, None], idx[:, None, :]]               # (K, 2, 2)
+        ar = np.arange(r)
+        P_rr = take(ar[:, None], ar[None, :])                    # (r, r)
+        P_pl = take(ar[None, :, None], idx[:, None, :])          # (K, r, 2) robot-landmark
+        P_ll = take(idx[:, :, None], idx[:, None, :])            # (K, 2, 2)
         cross = Hp @ P_pl @ np.swapaxes(Hl, -1, -2)
-        S = (Hp @ P[:r, :r] @ np.swapaxes(Hp, -1, -2) + cross
+        S = (Hp @ P_rr @ np.swapaxes(Hp, -1, -2) + cross
              + np.swapaxes(cross, -1, -2) + Hl @ P_ll @ np.swapaxes(Hl, -1, -2) + self.R)
         dz = measurement_residual(np.asarray(z)[..., None, :], z_hat)
         return dz, S
@@ -314,9 +363,11 @@ class EKFSLAM(Estimator):
                             out)
         else:
             slots, dropped = self._joint_choice(z, candidates, best_ll, best_d2)
-            for i in range(n):
-                if not dropped[i]:
-                    self._apply(z[i], i, int(slots[i]), out)
+            for i in np.flatnonzero(~dropped & (slots != NEW_LANDMARK)):
+                self._apply(z[i], int(i), int(slots[i]), out)
+            new = np.flatnonzero(~dropped & (slots == NEW_LANDMARK))
+            out.landmark_ids[new] = self._add_landmarks(z[new])
+            out.is_new[new] = True
         self._prune()
         out.extras = {"best_log_likelihood": best_ll, "best_mahalanobis2": best_d2}
         return out
@@ -423,46 +474,71 @@ class EKFSLAM(Estimator):
             dz, S = self.innovations(z, np.array([slot]))
             if float(mahalanobis_squared(dz, S)[0]) > self.outlier_gate:
                 return None
-        self.ekf.update(z, self.h_jacobian, self.hx, R=self.R, args=(slot,), hx_args=(slot,),
+        # h and H at the prior from one evaluation of the model (filterpy asks for them
+        # separately, at the same x): what h_jacobian and hx give
+        x = self.ekf.x
+        cols = slice(self.r + 2 * slot, self.r + 2 * slot + 2)
+        z_hat, Hr, Hm = self.measurement_blocks(x, x[cols])
+        H = np.zeros((2, len(x)))
+        H[:, :self.r] = Hr
+        H[:, cols] = Hm
+        self.ekf.update(z, lambda _x: H, lambda _x: z_hat, R=self.R,
                         residual=measurement_residual)
         self.ekf.x[2] = wrap_angle(self.ekf.x[2])
-        self._symmetrise()
         y = self.ekf.y
         return float(y @ self.ekf.SI @ y)
 
     def _add_landmark(self, z: np.ndarray) -> int:
-        """Append landmark m = h^-1(pose, z) to the state; returns its new id.
+        """Append landmark m = h^-1(pose, z) to the state; returns its new id."""
+        return int(self._add_landmarks(np.asarray(z, dtype=float).reshape(1, 2))[0])
 
-        With Jx = d h^-1 / d(pose, c) (2, r) and Jz = d h^-1 / dz (2, 2)::
+    def _add_landmarks(self, z: np.ndarray) -> np.ndarray:
+        """Append landmarks m_a = h^-1(pose, z_a), a = 1..k, for the observations z (k, 2) to
+        the state, all at the current pose; returns their new ids (k,).
 
-            P_mm = Jx P_rr Jx^T + Jz R Jz^T      (2, 2)
-            P_m* = Jx P[:r, :]                  (2, n)   cross-covariance with the old state
+        With Jx_a = d h^-1 / d(pose, c) (2, r) and Jz_a = d h^-1 / dz (2, 2) of observation a::
+
+            P_ab = Jx_a P_rr Jx_b^T + [a == b] Jz_a R Jz_a^T      (2, 2)
+            P_a* = Jx_a P[:r, :]                                  (2, n)   with the old state
+
+        the covariance that adding them one after the other gives (the new landmarks are
+        correlated through the pose), built with one copy of P instead of k.
         """
+        z = np.asarray(z, dtype=float).reshape(-1, 2)
+        k = len(z)
+        if k == 0:
+            return np.zeros(0, dtype=int)
         x, P = self.ekf.x, self.ekf.P
         pose = x[:POSE_DIM]
         off = self.sensor.offset
         r = self.r
         if self.calib is None:
-            m = inverse_measurement(pose, z, off)
-            Jx = inverse_jacobian_pose(pose, z, off)
-            Jz = inverse_jacobian_measurement(pose, z, off)
+            m = inverse_measurement(pose, z, off)                          # (k, 2)
+            Jx = inverse_jacobian_pose(pose, z, off)                       # (k, 2, 3)
+            Jz = inverse_jacobian_measurement(pose, z, off)                # (k, 2, 2)
         else:
-            m, Jpose, Jz, Jc = self.calib.inverse(pose, z, x[POSE_DIM:r])
-            Jx = np.concatenate([Jpose, Jc], axis=-1)
-        P_mx = Jx @ P[:r, :]
-        P_mm = Jx @ P[:r, :r] @ Jx.T + Jz @ self.R @ Jz.T
+            parts = [self.calib.inverse(pose, za, x[POSE_DIM:r]) for za in z]
+            m = np.stack([q[0] for q in parts])
+            Jx = np.stack([np.concatenate([q[1], q[3]], axis=-1) for q in parts])
+            Jz = np.stack([q[2] for q in parts])
+        Jx = Jx.reshape(2 * k, r)
+        P_mx = Jx @ P[:r, :]                                               # (2k, n)
+        P_mm = Jx @ P[:r, :r] @ Jx.T                                       # (2k, 2k)
+        for a in range(k):
+            blk = slice(2 * a, 2 * a + 2)
+            P_mm[blk, blk] += Jz[a] @ self.R @ Jz[a].T
         n = len(x)
-        P_new = np.empty((n + 2, n + 2))
+        P_new = np.empty((n + 2 * k, n + 2 * k))
         P_new[:n, :n] = P
         P_new[n:, :n] = P_mx
         P_new[:n, n:] = P_mx.T
         P_new[n:, n:] = 0.5 * (P_mm + P_mm.T)
-        self.ekf.set_state(np.concatenate([x, m]), P_new)
-        lid = self.next_id
-        self.next_id += 1
-        self.ids = np.append(self.ids, lid)
-        self.tracks = np.concatenate([self.tracks, self.policy.started(1)])
-        return lid
+        self.ekf.set_state(np.concatenate([x, np.asarray(m).reshape(-1)]), P_new)
+        lids = self.next_id + np.arange(k)
+        self.next_id += k
+        self.ids = np.append(self.ids, lids)
+        self.tracks = np.concatenate([self.tracks, self.policy.started(k)])
+        return lids
 
     def _prune(self) -> None:
         """Remove landmarks whose existence counter fell below 0 (marginalise their rows/cols)."""
