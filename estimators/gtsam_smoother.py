@@ -66,10 +66,16 @@ cheap conservative pre-gate uses the marginals cached after the previous update:
 ``S_bound = 2 (Hx Px Hx^T + Hm Pm Hm^T) + Q >= S`` (the cross-covariance can at most double the
 blocks), so ``dz^T S_bound^-1 dz <= dz^T S^-1 dz`` and no landmark that could pass the final rule
 is dropped (for "likelihood" the bound uses det S >= det Q). ``prefilter = false``
-turns it off. The cached landmark marginals are refreshed for the landmarks observed in the
-latest step (and new ones); the others keep the marginal of their last refresh, which is no
+turns it off. The cached landmark marginals cost no extra marginal computation: a new
+landmark's is that of its first observation, Jx Px Jx^T + Jz Q Jz^T (Jx, Jz the Jacobians of
+h^-1 at the new pose, Px that pose's marginal: exact to first order, since one observation
+tells nothing about the pose), and a candidate's is refreshed from the joint marginal its step
+computes anyway. Every other landmark keeps the marginal of its last refresh, which is no
 smaller than the current one (information only accumulates), so the bound stays conservative
-and a step costs O(observations) marginals, not O(landmarks). ``estimate`` reports these.
+and a step's marginals are the newest pose's and the one joint marginal of its candidates,
+whatever the number of landmarks it observes. (Many separate marginals would each pay for the
+Bayes tree's root clique, which holds every landmark the newest pose sees: under heavy clutter
+hundreds.) ``estimate`` reports these.
 
 Revision (``revise = true``): after every ``revise_every`` steps of ``correct`` and once in
 ``finish`` before the batch solve, past associations are re-evaluated against the smoothed
@@ -135,6 +141,8 @@ from .models import (
     MotionModel,
     expected_measurement,
     gaussian_log_likelihood,
+    inverse_jacobian_measurement,
+    inverse_jacobian_pose,
     inverse_measurement,
     jacobian_landmark,
     jacobian_pose,
@@ -564,6 +572,7 @@ class GtsamSmoother(Estimator):
         idx = 3 + 2 * np.arange(C)
         Pll = (np.stack([joint_cov[i:i + 2, i:i + 2] for i in idx]) if C
                else np.zeros((0, 2, 2)))
+        self.lm_cov[cand] = _sym(Pll)     # the cache's refresh (module docstring)
         m = self.lm_mean[cand]
         Hx = jacobian_pose(pose, m, 0.0)
         Hm = jacobian_landmark(pose, m, 0.0)
@@ -687,8 +696,8 @@ class GtsamSmoother(Estimator):
 
     def _cache(self, full: bool = False) -> None:
         """The iSAM2 estimate and marginals of the newest pose and of the landmarks still in the
-        graph; raises GTSAM's errors. Covariances of candidates only; of each one observed in
-        the latest step or without one yet, and of all with ``full`` (module docstring)."""
+        graph; raises GTSAM's errors. Landmark covariances: a new landmark's from its first
+        observation, the others kept (module docstring); with ``full`` all from iSAM2."""
         # Only the newest pose and the landmarks: calculateEstimate() would cost O(T).
         S = self.isam.calculateEstimatePose2(X(self.k))
         S_cov = _sym(self.isam.marginalCovariance(X(self.k)))
@@ -700,16 +709,36 @@ class GtsamSmoother(Estimator):
         for j in np.flatnonzero(~self.gone):
             mean[j] = self.isam.calculateEstimatePoint2(L(int(j)))
         refresh = ~self.gone & ~self.pruned
-        if not full and old:
+        if full:
+            for j in np.flatnonzero(refresh):
+                cov[j] = _sym(self.isam.marginalCovariance(L(int(j))))
+        else:
             cov[:old] = self.lm_cov[:old]
-            stale = cov[:old, 0, 0] > 0.0
-            if self.assoc_history:
-                seen = self.assoc_history[-1]
-                stale[seen[(seen >= 0) & (seen < old)]] = False
-            refresh[:old] &= ~stale
-        for j in np.flatnonzero(refresh):
-            cov[j] = _sym(self.isam.marginalCovariance(L(int(j))))
+            fresh = np.flatnonzero(refresh & (cov[:, 0, 0] <= 0.0))
+            if len(fresh):
+                cov[fresh] = self._first_marginals(fresh, S, S_cov)
         self.S, self.S_cov, self.lm_mean, self.lm_cov = S, S_cov, mean, cov
+
+    def _first_marginals(self, lms: np.ndarray, S: gtsam.Pose2, S_cov: np.ndarray
+                         ) -> np.ndarray:
+        """(K, 2, 2) the marginals of landmarks ``lms`` started at the newest step, from their
+        one observation z: Jx Px Jx^T + Jz Q Jz^T at the new sensor pose (module docstring)."""
+        z = self.z_history[-1]
+        ids = self.assoc_history[-1]
+        pose = np.array([S.x(), S.y(), S.theta()])
+        W = body_to_world(float(pose[2]))
+        Px = W @ S_cov @ W.T
+        out = np.empty((len(lms), 2, 2))
+        for a, j in enumerate(lms.tolist()):
+            hit = np.flatnonzero(ids == j)
+            if not len(hit):       # not started by the newest step: ask iSAM2
+                out[a] = _sym(self.isam.marginalCovariance(L(int(j))))
+                continue
+            zi = z[hit[0]]
+            Jx = inverse_jacobian_pose(pose, zi, 0.0)
+            Jz = inverse_jacobian_measurement(pose, zi, 0.0)
+            out[a] = _sym(Jx @ Px @ Jx.T + Jz @ self.Q @ Jz.T)
+        return out
 
     def _dead_reckon_state(self, S_pred: gtsam.Pose2, dS: gtsam.Pose2,
                            odo_cov: np.ndarray) -> None:
