@@ -60,15 +60,13 @@ from .jcbb import jcbb, pair_innovations
 from .landmarks import KEEP_ALL, OracleLandmarks, policy_of
 from .models import (
     MotionModel,
-    expected_measurement,
     gaussian_log_likelihood,
     inverse_jacobian_measurement,
     inverse_jacobian_pose,
     inverse_measurement,
-    jacobian_landmark,
-    jacobian_pose,
     mahalanobis_squared,
     measurement_residual,
+    measurement_with_jacobians,
     wrap_angle,
 )
 from .params import EKFParams
@@ -126,22 +124,29 @@ class SlamEKF(ExtendedKalmanFilter):
 
     def predict(self, u: Any = 0) -> None:
         """filterpy's prediction, P = F P F^T + Q, for an F that equals the identity outside the
-        pose rows (landmarks do not move):
+        pose rows (landmarks do not move) and a Q that is zero outside the pose block, in place
+        on the robot rows and columns only, with r the robot block (pose and calibration) and
+        F3 = F[:3, :r]:
 
-            A = F P:    A[:3] = F[:3] P, the other rows those of P          (3 n^2)
-            F P F^T:    (A F^T)[:, :3] = A F[:3]^T, the other columns A's   (3 n^2)
+            F P:      rows 0-2 become F3 P[:r, :], the other rows stay      (3 r n)
+            F P F^T:  columns 0-2 become (F P)[:, :r] F3^T, the others stay  (3 r n)
 
-        O(n^2) where the dense product costs n^3; the same sums, so the same numbers up to
-        round-off (tests/test_ekf_slam.py compares it with filterpy's own)."""
+        O(n) where the dense product costs n^3; the same sums, so the same numbers up to
+        round-off (tests/test_ekf_slam.py compares it with filterpy's own). Rows 0-2 are then
+        set from columns 0-2, so P stays exactly symmetric. ``P_prior`` is P itself, not a copy
+        (a copy would cost an n x n pass per step)."""
         self.predict_x(u)
-        F3 = self.F[:POSE_DIM]
-        A = self.P.copy()
-        A[:POSE_DIM] = F3 @ self.P
-        B = A.copy()
-        B[:, :POSE_DIM] = A @ F3.T
-        self.P = B + self.Q
+        r = POSE_DIM + (0 if self.calibration is None else self.calibration.dim)
+        F3 = self.F[:POSE_DIM, :r]
+        P = self.P
+        P[:POSE_DIM] = F3 @ P[:r]
+        left = P[:, :r] @ F3.T
+        left[:POSE_DIM] += self.Q[:POSE_DIM, :POSE_DIM]
+        P[:, :POSE_DIM] = left
+        P[:POSE_DIM, POSE_DIM:] = left[POSE_DIM:].T
+        P[:POSE_DIM, :POSE_DIM] = 0.5 * (left[:POSE_DIM] + left[:POSE_DIM].T)
         self.x_prior = self.x.copy()
-        self.P_prior = self.P.copy()
+        self.P_prior = P
 
     def update(self, z: np.ndarray, HJacobian: Any, Hx: Any, R: np.ndarray | None = None,
                args: tuple = (), hx_args: tuple = (), residual: Any = np.subtract) -> None:
@@ -199,8 +204,9 @@ class SlamEKF(ExtendedKalmanFilter):
 
         THE one place where filterpy's size-dependent members are resized: filterpy fixes dim_x,
         the identity _I (used by update's Joseph form), F, Q, K and the prior / posterior copies
-        at construction; all of them are rebuilt here for the new n. F and Q are set again by
-        every prediction; the others are outputs that update overwrites.
+        at construction; all of them are rebuilt here for the new n. F (the identity) and Q
+        (zero) are built here once per size, and every prediction writes their robot block;
+        the others are outputs that update overwrites.
         """
         x = np.array(x, dtype=float).reshape(-1)
         P = np.array(P, dtype=float)
@@ -214,8 +220,8 @@ class SlamEKF(ExtendedKalmanFilter):
         self.F = np.eye(n)
         self.Q = np.zeros((n, n))
         self.K = np.zeros((n, self.dim_z))
-        self.x_prior, self.P_prior = x.copy(), P.copy()
-        self.x_post, self.P_post = x.copy(), P.copy()
+        self.x_prior, self.x_post = x.copy(), x.copy()
+        self.P_prior = self.P_post = self._P     # P itself (predict, update)
 
 
 class EKFSLAM(Estimator):
@@ -279,8 +285,7 @@ class EKFSLAM(Estimator):
         pose = x[:POSE_DIM]
         off = self.sensor.offset
         if self.calib is None:
-            return (expected_measurement(pose, lm, off), jacobian_pose(pose, lm, off),
-                    jacobian_landmark(pose, lm, off))
+            return measurement_with_jacobians(pose, lm, off)
         c = x[POSE_DIM:self.r]
         Hx, Hm, Hc = self.calib.measurement_jacobians(pose, lm, c)
         return self.calib.measure(pose, lm, c), np.concatenate([Hx, Hc], axis=-1), Hm
@@ -324,8 +329,9 @@ class EKFSLAM(Estimator):
         control = np.asarray(control, dtype=float)
         motion = self.params.motion
         pose = self.pose.copy()
-        n = self.ekf.dim_x
-        F = np.eye(n)
+        # F stays the identity and Q zero outside the robot block (set_state builds them once
+        # per state size): only that block is written, so a step costs O(n), not O(n^2)
+        F, Q = self.ekf.F, self.ekf.Q
         if self.calib is None:
             F[:POSE_DIM, :POSE_DIM] = motion.jacobian_state(pose, control)
             V = motion.jacobian_control(pose, control)
@@ -333,11 +339,8 @@ class EKFSLAM(Estimator):
             G, V, C = self.calib.motion_jacobians(pose, control, self.ekf.x[POSE_DIM:self.r])
             F[:POSE_DIM, :POSE_DIM] = G
             F[:POSE_DIM, POSE_DIM:self.r] = C
-        Q = np.zeros((n, n))
         Q[:POSE_DIM, :POSE_DIM] = V @ motion.control_covariance(control) @ V.T
-        self.ekf.F, self.ekf.Q = F, Q
         self.ekf.predict(u=control)
-        self._symmetrise()
 
     def correct(self, z: np.ndarray) -> StepAssociations:
         z = np.asarray(z, dtype=float).reshape(-1, 2)
@@ -551,9 +554,6 @@ class EKFSLAM(Estimator):
         self.ids = self.ids[keep_slot]
         self.tracks = self.tracks[keep_slot]
         self.removed += int(drop.sum())
-
-    def _symmetrise(self) -> None:
-        self.ekf.P = 0.5 * (self.ekf.P + self.ekf.P.T)
 
 
 __all__ = ["EKFSLAM", "SlamEKF"]

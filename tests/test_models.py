@@ -23,6 +23,7 @@ from estimators.models import (
     jacobian_landmark,
     jacobian_pose,
     measurement_residual,
+    measurement_with_jacobians,
     wrap_angle,
 )
 
@@ -141,6 +142,20 @@ def test_measurement_jacobians(offset, pose, lm):
     Hm = numeric_jacobian(lambda m: expected_measurement(pose, m, offset), lm, wrap_rows=(1,))
     assert np.allclose(jacobian_pose(pose, lm, offset), Hx, atol=1e-6)
     assert np.allclose(jacobian_landmark(pose, lm, offset), Hm, atol=1e-9)
+
+
+@pytest.mark.parametrize("offset", [0.0, 30.0])
+@pytest.mark.parametrize("pose", POSES)
+def test_measurement_with_jacobians_is_h_and_both_jacobians(offset, pose):
+    lms = np.array(LANDMARKS)                                   # (3, 2), broadcast against pose
+    z, Hx, Hm = measurement_with_jacobians(pose, lms, offset)
+    np.testing.assert_allclose(z, expected_measurement(pose, lms, offset), rtol=1e-15, atol=1e-12)
+    np.testing.assert_allclose(Hx, jacobian_pose(pose, lms, offset), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(Hm, jacobian_landmark(pose, lms, offset), rtol=1e-12, atol=1e-15)
+    for k, lm in enumerate(LANDMARKS):
+        num = numeric_jacobian(lambda p, lm=lm: expected_measurement(p, lm, offset), pose,
+                               wrap_rows=(1,))
+        assert np.allclose(Hx[k], num, atol=1e-6)
 
 
 @pytest.mark.parametrize("offset", [0.0, 30.0])

@@ -12,6 +12,7 @@ from .measurement import (
     jacobian_pose,
     mahalanobis_squared,
     measurement_residual,
+    measurement_with_jacobians,
     sensor_position,
 )
 from .motion import (
@@ -38,6 +39,7 @@ __all__ = [
     "jacobian_pose",
     "mahalanobis_squared",
     "measurement_residual",
+    "measurement_with_jacobians",
     "motion_model_from_dict",
     "sensor_position",
     "wrap_angle",

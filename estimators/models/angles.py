@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+TWO_PI = 2.0 * math.pi
 
 
 def wrap_angle(angle: np.ndarray | float, out: np.ndarray | None = None) -> np.ndarray:
@@ -10,6 +14,9 @@ def wrap_angle(angle: np.ndarray | float, out: np.ndarray | None = None) -> np.n
     a = np.asarray(angle, dtype=float)
     # floor instead of %: several times faster on large arrays (FastSLAM's hot path)
     if a.ndim == 0 and out is None:
+        x = float(a)
+        if math.isfinite(x):   # the same IEEE operations in math: a filter's scalar headings
+            return np.float64(x - TWO_PI * math.floor((x + math.pi) / TWO_PI))
         return a - 2.0 * np.pi * np.floor((a + np.pi) / (2.0 * np.pi))
     turns = a + np.pi
     turns /= 2.0 * np.pi

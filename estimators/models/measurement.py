@@ -26,7 +26,10 @@ from .angles import wrap_angle
 def sensor_position(pose: np.ndarray, offset: float) -> np.ndarray:
     """Position of the sensor for robot-centre poses, (..., 2)."""
     pose = np.asarray(pose, dtype=float)
-    return pose[..., :2] + offset * np.stack([np.cos(pose[..., 2]), np.sin(pose[..., 2])], axis=-1)
+    s = np.empty((*pose.shape[:-1], 2))
+    s[..., 0] = pose[..., 0] + offset * np.cos(pose[..., 2])
+    s[..., 1] = pose[..., 1] + offset * np.sin(pose[..., 2])
+    return s
 
 
 def _delta(pose: np.ndarray, landmark: np.ndarray, offset: float) -> np.ndarray:
@@ -38,9 +41,37 @@ def expected_measurement(pose: np.ndarray, landmark: np.ndarray, offset: float) 
     pose = np.asarray(pose, dtype=float)
     d = _delta(pose, landmark, offset)
     # sqrt(dx^2 + dy^2) rather than np.hypot: the same to an ulp, and several times faster
-    rng = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
-    bearing = wrap_angle(np.arctan2(d[..., 1], d[..., 0]) - pose[..., 2])
-    return np.stack([rng, bearing], axis=-1)
+    out = np.empty(d.shape)
+    out[..., 0] = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
+    out[..., 1] = wrap_angle(np.arctan2(d[..., 1], d[..., 0]) - pose[..., 2])
+    return out
+
+
+def measurement_with_jacobians(pose: np.ndarray, landmark: np.ndarray, offset: float
+                               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """h(x, m) (..., 2), H_x = dh/dx (..., 2, 3) and H_m = dh/dm (..., 2, 2) together: the
+    values of :func:`expected_measurement`, :func:`jacobian_pose` and
+    :func:`jacobian_landmark`, from one evaluation of delta (what a filter's update needs)."""
+    pose = np.asarray(pose, dtype=float)
+    d = _delta(pose, landmark, offset)
+    dx, dy = d[..., 0], d[..., 1]
+    q = dx * dx + dy * dy
+    sq = np.sqrt(q)
+    z = np.empty(d.shape)
+    z[..., 0] = sq
+    z[..., 1] = wrap_angle(np.arctan2(dy, dx) - pose[..., 2])
+    Hm = np.empty((*d.shape[:-1], 2, 2))
+    Hm[..., 0, 0] = dx / sq
+    Hm[..., 0, 1] = dy / sq
+    Hm[..., 1, 0] = -dy / q
+    Hm[..., 1, 1] = dx / q
+    # dh/ds = -H_m and ds/dtheta = offset * (-sin theta, cos theta)
+    c, s = offset * np.cos(pose[..., 2]), offset * np.sin(pose[..., 2])
+    Hx = np.empty((*d.shape[:-1], 2, 3))
+    Hx[..., :, :2] = -Hm
+    Hx[..., 0, 2] = Hm[..., 0, 0] * s - Hm[..., 0, 1] * c
+    Hx[..., 1, 2] = Hm[..., 1, 0] * s - Hm[..., 1, 1] * c - 1.0
+    return z, Hx, Hm
 
 
 def jacobian_landmark(pose: np.ndarray, landmark: np.ndarray, offset: float) -> np.ndarray:
@@ -160,8 +191,11 @@ def inverse_measurement(pose: np.ndarray, z: np.ndarray, offset: float) -> np.nd
     pose = np.asarray(pose, dtype=float)
     z = np.asarray(z, dtype=float)
     ang = pose[..., 2] + z[..., 1]
-    s = sensor_position(pose, offset)
-    return s + z[..., 0:1] * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+    m = np.empty((*np.broadcast_shapes(pose.shape[:-1], z.shape[:-1]), 2))
+    m[...] = sensor_position(pose, offset)
+    m[..., 0] += z[..., 0] * np.cos(ang)
+    m[..., 1] += z[..., 0] * np.sin(ang)
+    return m
 
 
 def inverse_jacobian_pose(pose: np.ndarray, z: np.ndarray, offset: float) -> np.ndarray:
