@@ -227,19 +227,29 @@ def _assign_contested(score: np.ndarray, ok: np.ndarray, choice: np.ndarray,
         n_o, n_c = len(obs), len(cands)
         graph = coo_matrix((np.ones(len(i)), (i, n_o + k)), shape=(n_o + n_c, n_o + n_c))
         _, part = connected_components(graph, directed=False)
-        sub_score = score[b][np.ix_(obs, cands)]
-        for p in np.unique(part[:n_o]):
-            po = np.flatnonzero(part[:n_o] == p)
-            pc = np.flatnonzero(part[n_o:] == p)
+        sub = score[b][np.ix_(obs, cands)]
+        c_all = -sub if likelihood else sub
+        out[b, obs] = NEW_LANDMARK
+        # parts in order of their label: one stable sort instead of a search per part
+        order_o = np.argsort(part[:n_o], kind="stable")
+        order_c = np.argsort(part[n_o:], kind="stable")
+        bounds_o = np.searchsorted(part[:n_o][order_o], np.arange(part.max() + 2))
+        bounds_c = np.searchsorted(part[n_o:][order_c], np.arange(part.max() + 2))
+        for p in range(part.max() + 1):
+            po = order_o[bounds_o[p]:bounds_o[p + 1]]
+            if len(po) == 0:
+                continue
+            pc = order_c[bounds_c[p]:bounds_c[p + 1]]
             p_ok = sub_ok[np.ix_(po, pc)]
-            # without the dummy columns: a rectangular assignment leaves the surplus rows
-            # unpaired, and a pairing at cost W is one too; the same optimum, a smaller problem
-            cost = gated_costs(sub_score[np.ix_(po, pc)][None], p_ok[None],
-                               likelihood)[0, :, :len(pc)]
-            r, c = linear_sum_assignment(cost)
-            paired = p_ok[r, c]
-            out[b, obs[po]] = NEW_LANDMARK
-            out[b, obs[po[r]]] = np.where(paired, cands[pc[c]], NEW_LANDMARK)
+            c = c_all[np.ix_(po, pc)]
+            # gated_costs without the dummy columns: a rectangular assignment leaves the
+            # surplus rows unpaired, and a pairing at cost W is one too; the same optimum of a
+            # smaller problem
+            lo, hi = c[p_ok].min(), c[p_ok].max()
+            cost = np.where(p_ok, c - lo, len(po) * (hi - lo) + 1.0)
+            r, col = linear_sum_assignment(cost)
+            paired = p_ok[r, col]
+            out[b, obs[po[r[paired]]]] = cands[pc[col[paired]]]
     return out
 
 
