@@ -40,7 +40,7 @@ import numpy as np
 from gtsam.symbol_shorthand import C, L, X
 
 from .calibration import Calibration
-from .gtsam_smoother import ODOMETRY_FLOOR, body_to_world, mount
+from .gtsam_frames import ODOMETRY_FLOOR, body_to_world, mount
 from .models import wrap_angle
 
 CALIBRATION_KEY = C(0)

@@ -135,6 +135,15 @@ from gtsam.symbol_shorthand import L, X
 
 from .association import NEW_LANDMARK, assign_exclusive, chi2_gate, choose_landmark
 from .base import NO_LANDMARK, Estimate, Estimator, FinalEstimate, StepAssociations
+from .gtsam_frames import (
+    ODOMETRY_FLOOR,
+    body_to_world,
+    mount,
+    robot_pose,
+    robot_world_to_sensor_tangent,
+    sensor_pose,
+    sensor_tangent_to_robot_world,
+)
 from .jcbb import jcbb, pair_innovations
 from .landmarks import COUNTER, HITS, KEEP_ALL, OracleLandmarks, policy_of
 from .models import (
@@ -148,51 +157,13 @@ from .models import (
     jacobian_pose,
     mahalanobis_squared,
     measurement_residual,
-    wrap_angle,
 )
 from .params import GtsamParams
 
 REVISION_ITERATIONS = 20   # Levenberg-Marquardt iterations of a revision's re-optimisation
-ODOMETRY_FLOOR = 1e-3  # odometry sigma floor, as a fraction of the sensor's sigmas (see above)
 # Errors GTSAM raises through its Python bindings (indeterminate system -> RuntimeError, a key
 # missing from the Bayes tree -> IndexError, a bad value type -> ValueError).
 GTSAM_ERRORS = (RuntimeError, ValueError, IndexError)
-
-
-# --- frames ---------------------------------------------------------------------------------
-def body_to_world(theta: float) -> np.ndarray:
-    """W (3, 3) = blockdiag(R(theta), 1): a pose's tangent perturbation xi (body x, y, theta)
-    as a world-frame perturbation delta = W xi of (x, y, theta), to first order."""
-    c, s = math.cos(theta), math.sin(theta)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def mount(offset: float) -> gtsam.Pose2:
-    """M: the sensor's pose in the robot frame (offset ahead along the heading)."""
-    return gtsam.Pose2(offset, 0.0, 0.0)
-
-
-def sensor_pose(pose: np.ndarray, offset: float) -> gtsam.Pose2:
-    """S = X * M for a robot-centre pose (3,)."""
-    return gtsam.Pose2(float(pose[0]), float(pose[1]), float(pose[2])).compose(mount(offset))
-
-
-def robot_pose(S: gtsam.Pose2, offset: float) -> np.ndarray:
-    """The robot-centre pose (3,) of a sensor pose, X = S * M^-1, heading wrapped."""
-    x = S.compose(mount(offset).inverse())
-    return np.array([x.x(), x.y(), float(wrap_angle(x.theta()))])
-
-
-def robot_world_to_sensor_tangent(theta: float, offset: float) -> np.ndarray:
-    """J (3, 3): a world-frame perturbation delta of the robot-centre pose (heading theta) as the
-    tangent perturbation xi of the sensor pose, xi = J delta (S' = S Exp(xi))."""
-    return mount(offset).inverse().AdjointMap() @ body_to_world(theta).T
-
-
-def sensor_tangent_to_robot_world(theta: float, offset: float) -> np.ndarray:
-    """J (3, 3): a tangent perturbation eta of the sensor pose (heading theta) as the world-frame
-    perturbation delta = J eta of the robot-centre pose."""
-    return body_to_world(theta) @ mount(offset).AdjointMap()
 
 
 def odometry_jacobian(motion: MotionModel, control: np.ndarray, offset: float) -> np.ndarray:
