@@ -80,19 +80,45 @@ def _robot(value: gtsam.Pose2, offset: float | None) -> tuple[np.ndarray, np.nda
 
 def odometry_covariance(calib: Calibration, u: np.ndarray, floor: tuple[float, float]
                         ) -> np.ndarray:
-    """Sigma (3, 3): V0 M(u) V0^T + diag(f_xy^2, f_xy^2, f_th^2), V0 = d g(0, a(u, c0)) / du."""
-    _, V, _ = calib.motion_jacobians(np.zeros(3), u, calib.prior_mean)
-    cov = V @ calib.motion.control_covariance(np.asarray(u, dtype=float)) @ V.T
-    return 0.5 * (cov + cov.T) + np.diag([floor[0] ** 2, floor[0] ** 2, floor[1] ** 2])
+    """Sigma (3, 3): V0 M(u) V0^T + diag(f_xy^2, f_xy^2, f_th^2), V0 = d g(0, a(u, c0)) / du.
+
+    u (k,) one control, or (m, k) the controls of m predictions without a correction between
+    them (the smoother then has one pose variable for all of them): each control's term is
+    carried to the end of the chain by the calibrated motion model's G, Sigma <- G Sigma G^T +
+    V0 M V0^T + floor, from the zero pose."""
+    U = np.atleast_2d(np.asarray(u, dtype=float))
+    x = np.zeros(3)
+    total = np.zeros((3, 3))
+    for ui in U:
+        G, V, _ = calib.motion_jacobians(x, ui, calib.prior_mean)
+        cov = V @ calib.motion.control_covariance(ui) @ V.T
+        total = G @ total @ G.T + (0.5 * (cov + cov.T)
+                                   + np.diag([floor[0] ** 2, floor[0] ** 2, floor[1] ** 2]))
+        x = calib.move(x, ui, calib.prior_mean)
+    return total
+
+
+def predict_chain(calib: Calibration, x: np.ndarray, u: np.ndarray, c: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The calibrated motion over one control u (k,) or a chain (m, k): the predicted pose (3,),
+    d pred / dx (3, 3) and d pred / dc (3, p), world-frame perturbations."""
+    pred = np.asarray(x, dtype=float)
+    G = np.eye(3)
+    Cc = np.zeros((3, calib.dim))
+    for ui in np.atleast_2d(np.asarray(u, dtype=float)):
+        Gi, _, Ci = calib.motion_jacobians(pred, ui, c)
+        Cc = Gi @ Cc + Ci
+        G = Gi @ G
+        pred = calib.move(pred, ui, c)
+    return pred, G, Cc
 
 
 def odometry_error(calib: Calibration, u: np.ndarray, xa: np.ndarray, xb: np.ndarray,
                    c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """e (3,) of the odometry factor for robot-centre poses xa, xb (3,) (world frame) and
     calibration c (p,); with de/dxa (3, 3), de/dxb (3, 3) (world-frame perturbations) and
-    de/dc (3, p)."""
-    pred = calib.move(xa, u, c)
-    G, _, Cc = calib.motion_jacobians(xa, u, c)
+    de/dc (3, p). u: one control (k,) or a chain (m, k) (:func:`predict_chain`)."""
+    pred, G, Cc = predict_chain(calib, xa, u, c)
     ca, sa = math.cos(xa[2]), math.sin(xa[2])
     Rt = np.array([[ca, sa], [-sa, ca]])
     dRt = np.array([[-sa, ca], [-ca, -sa]])            # d R^T / d theta_a
@@ -128,7 +154,7 @@ def odometry_factor(key_a: int, key_b: int, key_c: int | None, calib: Calibratio
                     ) -> gtsam.CustomFactor:
     """The calibrated odometry factor between pose variables key_a, key_b (Pose2; sensor poses
     when ``offset`` is given) and the calibration key_c (Vector; None: the calibration held at
-    its prior mean, a two-pose factor)."""
+    its prior mean, a two-pose factor); u: one control (k,) or a chain (m, k)."""
     u = np.array(u, dtype=float)
     noise = gtsam.noiseModel.Gaussian.Covariance(odometry_covariance(calib, u, floor))
 
@@ -255,4 +281,4 @@ def smooth_with_calibration(log: Any, calib: Calibration | None, start_pose: np.
 
 __all__ = ["CALIBRATION_KEY", "SMOOTHER_HOOKS", "CalibratedSmoothing", "observation_error",
            "observation_factor", "odometry_covariance", "odometry_error", "odometry_factor",
-           "smooth_with_calibration"]
+           "predict_chain", "smooth_with_calibration"]

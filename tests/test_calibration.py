@@ -36,8 +36,10 @@ from estimators.ekf_slam import EKFSLAM
 from estimators.gtsam_calibration import (
     observation_error,
     observation_factor,
+    odometry_covariance,
     odometry_error,
     odometry_factor,
+    predict_chain,
     smooth_with_calibration,
 )
 from estimators.models import DifferentialDrive, OdometryIncrement, RangeBearingSensor
@@ -68,6 +70,9 @@ def calibration(motion, names: list[str]) -> tuple[Calibration, np.ndarray]:
 CASES = [(DD, DD_ALL, np.array([40.0, 55.0])), (DD, ["right_scale", "range_scale"],
                                                 np.array([-20.0, 35.0])),
          (ODO, ODO_ALL, np.array([0.3, 0.05, 0.2]))]
+# Chains of controls (predictions without a correction between them: one odometry factor).
+CHAIN_CASES = [(DD, DD_ALL, np.array([[40.0, 55.0], [-20.0, 35.0]])),
+               (ODO, ODO_ALL, np.array([[0.3, 0.05, 0.2], [0.1, -0.02, -0.4], [0.2, 0.0, 0.1]]))]
 
 
 # --- the calibrated models ----------------------------------------------------------------
@@ -327,7 +332,7 @@ def test_ekf_recovers_injected_calibration():
 
 
 # --- GTSAM factors ------------------------------------------------------------------------
-@pytest.mark.parametrize("motion, names, u", CASES)
+@pytest.mark.parametrize("motion, names, u", CASES + CHAIN_CASES)
 def test_odometry_error_jacobians(motion, names, u):
     cal, c = calibration(motion, names)
     xa, xb = np.array([100.0, 50.0, 2.9]), np.array([140.0, 80.0, -3.0])
@@ -339,6 +344,31 @@ def test_odometry_error_jacobians(motion, names, u):
                        atol=1e-6)
     assert np.allclose(Jc, numeric_jacobian(lambda v: f(xa, xb, v), c, wrap_rows=(2,)),
                        atol=1e-5)
+
+
+@pytest.mark.parametrize("motion, names, u", CHAIN_CASES)
+def test_a_chain_of_controls_is_the_composed_motion(motion, names, u):
+    """One factor over m controls predicts the m calibrated moves in turn, and its covariance
+    is that of the end pose when every control is noisy (sampled, at the prior mean)."""
+    cal, c = calibration(motion, names)
+    xa = np.array([100.0, 50.0, 2.9])
+    x = xa
+    for ui in u:
+        x = cal.move(x, ui, c)
+    assert np.allclose(predict_chain(cal, xa, u, c)[0], x)
+    floor = (1e-9, 1e-9)
+    assert np.array_equal(odometry_covariance(cal, u[:1], floor),
+                          odometry_covariance(cal, u[0], floor))
+    rng = np.random.default_rng(3)
+    x = np.zeros((40_000, 3))
+    for ui in u:
+        x = cal.motion.move(x, cal.motion.sample_controls(ui, len(x), rng))
+    x[:, 2] = (x[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    cov = odometry_covariance(cal, u, floor)
+    # the sample covariance's standard error is about sqrt(S_ii S_jj / n) per entry
+    d = np.sqrt(np.diag(cov))
+    assert np.all(np.abs(np.cov(x.T) - cov) <= 6 * np.outer(d, d) / math.sqrt(len(x))
+                  + 0.02 * np.abs(cov))
 
 
 def test_observation_error_jacobians():
@@ -361,7 +391,7 @@ def _whitened(factor: gtsam.CustomFactor, entries: list) -> np.ndarray:
 
 
 @pytest.mark.parametrize("offset", [None, 30.0])
-@pytest.mark.parametrize("motion, names, u", CASES)
+@pytest.mark.parametrize("motion, names, u", CASES + CHAIN_CASES)
 def test_custom_factors_against_gtsam_numerical_derivative(motion, names, u, offset):
     """The CustomFactors' Jacobians (in GTSAM's tangent spaces, also with sensor-pose
     variables) against gtsam.utils.numerical_derivative of the whitened error."""
