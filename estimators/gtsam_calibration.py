@@ -20,13 +20,20 @@ delta = W(theta) xi to first order, W = blockdiag(R(theta), 1); Point2 and Vecto
 
   whose covariance does not depend on the heading: Sigma = V0 M(u) V0^T + floor, V0 = dg/du at
   the zero pose (logged control, calibration at its prior mean) -- the frame of the motion
-  models' V;
+  models' V. Over the controls of several predictions without a correction between them, the
+  prediction is the calibrated motion chained (:func:`predict_chain`) and Sigma accumulates
+  each control's term carried to the end of the chain;
 * observation, keys (X(k), L(j), C(0)), z = (range, bearing)::
 
       e = wrap_bearing(z - h_c(x_k, m_j, c))      (2,),   noise diag(sigma_r^2, sigma_b^2)
 
-The hooks the GTSAM smoother (``estimators/gtsam_smoother.py``) needs to use them are listed in
-:data:`SMOOTHER_HOOKS`.
+The GTSAM smoother (``estimators/gtsam_smoother.py``, section "Self-calibration") builds its
+graph from these factors when ``calibrate`` is set: C(0) with its prior beside the start prior,
+the calibrated odometry factor over each step's controls, the calibrated observation factor, and
+its association on the calibrated model (innovations, pre-gate, JCBB, revision) with C(0) in the
+joint marginals; its ``finish`` reports the calibration with the batch marginal's sigmas.
+:func:`smooth_with_calibration` is the same batch on given associations (an oracle run), without
+the smoother's association.
 """
 
 from __future__ import annotations
@@ -44,23 +51,6 @@ from .gtsam_frames import ODOMETRY_FLOOR, body_to_world, mount
 from .models import wrap_angle
 
 CALIBRATION_KEY = C(0)
-
-SMOOTHER_HOOKS = """\
-1. __init__: c = calibration_of(params); if not None, insert C(0) = c.prior_mean and add
-   PriorFactorVector(C(0), prior_mean, Diagonal.Sigmas(prior_sigma)) with the start prior.
-2. predict/_commit: replace BetweenFactorPose2(X(k-1), X(k), dS, cov) with
-   odometry_factor(X(k-1), X(k), C(0), calib, u, floor, offset) (mount = the sensor offset,
-   since its pose variables are sensor poses); the predicted pose S_pred from
-   calib.move(robot_pose(S_{k-1}), u, c_current) instead of the odometry mean dS.
-3. correct/_commit: replace BearingRangeFactor2D with observation_factor(X(k), L(j), C(0),
-   calib, z, offset=offset) and the new landmark's initial value with calib.inverse(...).
-4. association (_innovations, _pregate_distances, jcbb): h -> calib.measure, H gains the
-   calibration columns (measurement_jacobians' H_c) and the joint marginal includes C(0)
-   (jointMarginalCovariance over [X(k-1), C(0), L(j)...]); the pre-gate bound must add the
-   H_c P_c H_c^T term (times the same factor 2 per block, three blocks: factor 3).
-5. finish: report FinalEstimate.info["calibration"] = calib.report(c, marginalCovariance(C(0))).
-"""
-
 
 def _pose_array(p: gtsam.Pose2) -> np.ndarray:
     return np.array([p.x(), p.y(), p.theta()])
@@ -85,23 +75,25 @@ def odometry_covariance(calib: Calibration, u: np.ndarray, floor: tuple[float, f
     u (k,) one control, or (m, k) the controls of m predictions without a correction between
     them (the smoother then has one pose variable for all of them): each control's term is
     carried to the end of the chain by the calibrated motion model's G, Sigma <- G Sigma G^T +
-    V0 M V0^T + floor, from the zero pose."""
+    V0 M V0^T + floor, from the zero pose; (0, k), no control: the floor alone."""
     U = np.atleast_2d(np.asarray(u, dtype=float))
+    floor_cov = np.diag([floor[0] ** 2, floor[0] ** 2, floor[1] ** 2])
     x = np.zeros(3)
-    total = np.zeros((3, 3))
+    total: np.ndarray | None = None
     for ui in U:
         G, V, _ = calib.motion_jacobians(x, ui, calib.prior_mean)
         cov = V @ calib.motion.control_covariance(ui) @ V.T
-        total = G @ total @ G.T + (0.5 * (cov + cov.T)
-                                   + np.diag([floor[0] ** 2, floor[0] ** 2, floor[1] ** 2]))
+        term = 0.5 * (cov + cov.T) + floor_cov
+        total = term if total is None else G @ total @ G.T + term
         x = calib.move(x, ui, calib.prior_mean)
-    return total
+    # no control (a correction without a prediction): no motion, the floor alone
+    return floor_cov if total is None else total
 
 
 def predict_chain(calib: Calibration, x: np.ndarray, u: np.ndarray, c: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The calibrated motion over one control u (k,) or a chain (m, k): the predicted pose (3,),
-    d pred / dx (3, 3) and d pred / dc (3, p), world-frame perturbations."""
+    d pred / dx (3, 3) and d pred / dc (3, p), world-frame perturbations; (0, k): x itself."""
     pred = np.asarray(x, dtype=float)
     G = np.eye(3)
     Cc = np.zeros((3, calib.dim))
@@ -279,6 +271,6 @@ def smooth_with_calibration(log: Any, calib: Calibration | None, start_pose: np.
         c_cov, calib.report(c, c_cov), optimizer.iterations(), graph.error(result))
 
 
-__all__ = ["CALIBRATION_KEY", "SMOOTHER_HOOKS", "CalibratedSmoothing", "observation_error",
+__all__ = ["CALIBRATION_KEY", "CalibratedSmoothing", "observation_error",
            "observation_factor", "odometry_covariance", "odometry_error", "odometry_factor",
            "predict_chain", "smooth_with_calibration"]

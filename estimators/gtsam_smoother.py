@@ -9,6 +9,9 @@ Graph (plain statements, as in GTSAM's PlanarSLAMExample)::
     BetweenFactorPose2(X(k-1), X(k))        odometry of step k-1
     BearingRangeFactor2D(X(k), L(j))        observation of step k-1 (error [bearing, range])
 
+and with ``calibrate`` (section "Self-calibration" below) C(0), the calibration (Vector (p,)),
+with the calibrated odometry and observation factors in place of the two above.
+
 Sensor offset, exactly (option (a) of issue 5): the pose variables are **sensor poses**
 S = X * M, with X the robot-centre pose and M = Pose2(offset, 0, 0) the fixed mounting, so that
 GTSAM's own bearing-range factor (which measures from the pose's origin along its heading) is
@@ -116,6 +119,30 @@ not prune.
 Robust kernel: params.robust_kernel (in sigmas of the whitened error) wraps the observation
 noise in a Huber m-estimator.
 
+Self-calibration (``calibrate``; the parameters, priors and calibrated models are
+``estimators/calibration.py``'s, the factors ``estimators/gtsam_calibration.py``'s). The
+calibration c (p,) is one more variable, C(0), with its prior N(c0, diag(sigma^2)) as a
+PriorFactorVector beside the start prior. Every odometry factor is the calibrated one on
+(X(k-1), X(k), C(0)) over the step's logged controls (several when ``predict`` came more than
+once), every observation factor the calibrated range-bearing factor on (X(k), L(j), C(0))
+(error (range, bearing), the robust kernel as configured): iSAM2 estimates c online with the
+path and the map, and the batch solve at the end with everything. The new pose is predicted
+(and initialised) by the calibrated motion with the current estimate of c,
+x_k = g(x_{k-1}, a(u, c)), a new landmark starts at h_c^-1(x_k, z, c). Association uses the
+calibrated model h_c throughout, on the robot block r = (robot-centre pose, c) (3 + p): the
+joint covariance of (x_k, c, candidates) (world frame) is iSAM2's joint marginal of (X(k-1),
+C(0), candidates) carried through [[G, C_c], [0, I]] (G = dg/dx, C_c = dg/dc, X(k-1)'s tangent
+mapped to the robot centre's world frame first) plus the odometry noise, and
+H = [dh_c/dx, dh_c/dc, dh_c/dm]. So S, JCBB's P (on the state of
+:meth:`estimators.calibration.Calibration.pair_innovations`), the outlier gate, the pre-gate
+(its robot block is the exact joint of the newest pose and c cached after each update, so the
+factor-2 bound above holds as it is) and the revision's moves (the smoothed joint of a pose and
+c) all include c's uncertainty. iSAM2 relinearises C(0) past ``relinearize_threshold`` times its
+prior sigmas, which for the offsets are the sensor sigmas of the pose and landmark thresholds.
+``finish`` reports ``info["calibration"] = {name: {"estimate", "sigma", "nominal"}}`` (EKF-SLAM's
+shape) from the batch solution and its marginal covariance of C(0). Without ``calibrate`` the
+graph holds GTSAM's own factors only, as described above.
+
 Failures. GTSAM errors (RuntimeError from an indeterminate system, etc.) are caught and
 recorded with the step in ``info["failures"]``. A failed update is retried without that step's
 observation factors on a rebuilt iSAM2; if that fails too the run continues by dead reckoning
@@ -127,6 +154,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import gtsam
@@ -135,6 +163,10 @@ from gtsam.symbol_shorthand import L, X
 
 from .association import NEW_LANDMARK, assign_exclusive, chi2_gate, choose_landmark
 from .base import NO_LANDMARK, Estimate, Estimator, FinalEstimate, StepAssociations
+from .calibration import calibration_of
+from .gtsam_calibration import CALIBRATION_KEY, odometry_covariance, predict_chain
+from .gtsam_calibration import observation_factor as calibrated_observation_factor
+from .gtsam_calibration import odometry_factor as calibrated_odometry_factor
 from .gtsam_frames import (
     ODOMETRY_FLOOR,
     body_to_world,
@@ -199,10 +231,46 @@ def observation_noise(sigma_range: float, sigma_bearing: float,
                       huber: float | None = None) -> gtsam.noiseModel.Base:
     """Noise of a bearing-range factor: sigmas ordered [bearing, range] like its error vector;
     wrapped in a Huber kernel (threshold ``huber`` in sigmas) when given."""
-    base = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_bearing, sigma_range]))
+    return _robust(gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_bearing, sigma_range])),
+                   huber)
+
+
+def _robust(base: gtsam.noiseModel.Base, huber: float | None) -> gtsam.noiseModel.Base:
+    """``base`` in a Huber kernel of threshold ``huber`` (sigmas), or ``base`` for None."""
     if huber is None:
         return base
     return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber), base)
+
+
+def _is_observation(factor: gtsam.NonlinearFactor) -> bool:
+    """Whether a factor of the smoother's graph is an observation: the only factors on a
+    landmark (the nominal BearingRangeFactor2D and the calibrated CustomFactor alike)."""
+    keys = factor.keys()
+    return any(gtsam.Symbol(key).chr() == ord("l") for key in keys)
+
+
+@dataclass
+class _CalibratedStep:
+    """The calibrated prediction of a step's new pose (module docstring, "Self-calibration").
+
+    controls (m, k): the logged controls since the last correction (m = 0: none);
+    x (3,): the predicted robot-centre pose g(x_{k-1}, a(u, c)) with the current estimate of c;
+    A (r, r), r = 3 + p: d(x_k, c) / d(X(k-1), C(0)), from X(k-1)'s tangent and c to the new
+        robot-centre pose's world-frame perturbation and c;
+    noise (r, r): the odometry noise of x_k in the world frame, zero in c's rows and columns;
+    S_pred: the predicted sensor pose (the new variable's initial value).
+    """
+
+    controls: np.ndarray
+    x: np.ndarray
+    A: np.ndarray
+    noise: np.ndarray
+    S_pred: gtsam.Pose2
+
+    def robot_cov(self, joint: np.ndarray) -> np.ndarray:
+        """(r, r) covariance of (x_k world, c) from the joint marginal (r, r) of (X(k-1), C(0))
+        (X's tangent frame)."""
+        return _sym(self.A @ joint @ self.A.T + self.noise)
 
 
 def _sym(A: np.ndarray) -> np.ndarray:
@@ -240,6 +308,12 @@ class GtsamSmoother(Estimator):
             self.pregate = self.gate
         self.obs_noise = observation_noise(sensor.sigma_range, sensor.sigma_bearing,
                                            params.robust_kernel)
+        # Self-calibration (module docstring): the calibration variable C(0) and the calibrated
+        # factors, whose error is ordered (range, bearing).
+        self.calib = calibration_of(params)
+        self.cal_obs_noise = _robust(gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([sensor.sigma_range, sensor.sigma_bearing])), params.robust_kernel)
+        self._controls: list[np.ndarray] = []   # logged controls since the last correction
 
         # Relinearisation thresholds per variable type, in sensor sigmas so that they mean the
         # same in any length unit (pose: body x, y and heading; landmark: x, y).
@@ -248,6 +322,10 @@ class GtsamSmoother(Estimator):
         sr, sb = sensor.sigma_range, sensor.sigma_bearing
         thresholds.insert(("x", np.array([t * sr, t * sr, t * sb])))
         thresholds.insert(("l", np.array([t * sr, t * sr])))
+        if self.calib is not None:
+            # in prior sigmas, which for the offsets are the sensor sigmas; iSAM2 needs a
+            # threshold for every variable type it holds
+            thresholds.insert(("c", t * self.calib.prior_sigma))
         isam_params = gtsam.ISAM2Params()
         isam_params.setRelinearizeThreshold(thresholds)
         isam_params.relinearizeSkip = params.relinearize_skip
@@ -282,12 +360,26 @@ class GtsamSmoother(Estimator):
         J0 = robot_world_to_sensor_tangent(float(params.start_pose[2]), self.offset)
         # floored like the odometry, so that an exactly known start (zero covariance) works
         cov0 = _sym(J0 @ np.asarray(params.start_cov, dtype=float) @ J0.T) + self._floor_cov()
+        # the calibration's latest estimate (p,) and the joint marginal of (newest pose, c)
+        # (r, r), the pose in its tangent frame; None without a calibration
+        self.c: np.ndarray | None = None
+        self.xc_cov: np.ndarray | None = None
         try:
             graph = gtsam.NonlinearFactorGraph()
             graph.add(gtsam.PriorFactorPose2(X(0), S0,
                                              gtsam.noiseModel.Gaussian.Covariance(cov0)))
             values = gtsam.Values()
             values.insert(X(0), S0)
+            if self.calib is not None:
+                cal = self.calib
+                self.c = cal.prior_mean.copy()
+                self.xc_cov = np.zeros((3 + cal.dim, 3 + cal.dim))
+                self.xc_cov[:3, :3] = cov0
+                self.xc_cov[3:, 3:] = cal.prior_cov
+                graph.add(gtsam.PriorFactorVector(
+                    CALIBRATION_KEY, cal.prior_mean,
+                    gtsam.noiseModel.Diagonal.Sigmas(cal.prior_sigma)))
+                values.insert(CALIBRATION_KEY, cal.prior_mean)
             self.isam.update(graph, values)
             self.graph.push_back(graph)
         except GTSAM_ERRORS as e:     # e.g. a start covariance that is not positive definite
@@ -304,6 +396,8 @@ class GtsamSmoother(Estimator):
             A = dS.inverse().AdjointMap()
             dS, cov = dS0.compose(dS), _sym(A @ cov0 @ A.T + cov)
         self._pending = (dS, cov)
+        if self.calib is not None:   # the calibrated factor takes the controls themselves
+            self._controls.append(np.array(control, dtype=float).reshape(-1))
 
     def correct(self, z: np.ndarray) -> StepAssociations:
         z = np.asarray(z, dtype=float).reshape(-1, 2)
@@ -311,21 +405,23 @@ class GtsamSmoother(Estimator):
         out = StepAssociations.none(n)
         out.extras["candidates"] = np.zeros(n)
         dS, odo_cov = self._take_pending()
-        S_pred = self.S.compose(dS)
+        step = self._calibrated_step()
+        S_pred = self.S.compose(dS) if step is None else step.S_pred
         if self.failed is not None:
-            return self._dead_reckon(z, S_pred, dS, odo_cov, out)
+            return self._dead_reckon(z, S_pred, dS, odo_cov, out, step)
 
         active = np.flatnonzero(~self.pruned)
         pose = np.array([S_pred.x(), S_pred.y(), S_pred.theta()])
         if len(active) and self.policy.needs_visibility:
-            z_hat_all = expected_measurement(pose, self.lm_mean[active], 0.0)
+            z_hat_all = (expected_measurement(pose, self.lm_mean[active], 0.0) if step is None
+                         else self.calib.measure(step.x, self.lm_mean[active], self.c))
             self.policy.expected(self.tracks, self.params.sensor.in_field_of_view(z_hat_all),
                                  where=active)
         dropped = np.zeros(n, dtype=bool)   # displaced or refused: no update, no new landmark
         if n and len(active):
             cand = active
             if self.prefilter:
-                d2 = self._pregate_distances(z, pose, dS, odo_cov, active)   # (n, A)
+                d2 = self._pregate_distances(z, pose, dS, odo_cov, active, step)   # (n, A)
                 passed = d2 <= self.pregate
                 out.extras["candidates"] = passed.sum(axis=1).astype(float)
                 cand = active[np.any(passed, axis=0)]
@@ -333,9 +429,10 @@ class GtsamSmoother(Estimator):
                 out.extras["candidates"] = np.full(n, float(len(active)))
             if len(cand):
                 joint = self.criterion == "jcbb"
-                dz, S, Sigma = self._innovations(z, pose, dS, odo_cov, cand, joint=joint)
+                dz, S, Sigma = self._innovations(z, pose, dS, odo_cov, cand, joint=joint,
+                                                 step=step)
                 d2 = mahalanobis_squared(dz, S)                  # (n, C)
-                choice, displaced = self._choose(z, pose, cand, dz, S, d2, Sigma)
+                choice, displaced = self._choose(z, pose, cand, dz, S, d2, Sigma, step)
                 dropped |= displaced
                 for i in range(n):
                     if choice[i] == NEW_LANDMARK:
@@ -351,7 +448,7 @@ class GtsamSmoother(Estimator):
         new = np.flatnonzero(~matched & ~dropped)
         out.landmark_ids[new] = len(self.tracks) + np.arange(len(new))
         out.is_new[new] = True
-        self._commit(z, out, S_pred, dS, odo_cov)
+        self._commit(z, out, S_pred, dS, odo_cov, step)
         self.pruned[active] |= self.policy.removed(self.tracks[active])
         every = self.params.revise_every
         if (self.params.revise and every is not None and self.failed is None
@@ -360,16 +457,20 @@ class GtsamSmoother(Estimator):
         return out
 
     def _choose(self, z: np.ndarray, pose: np.ndarray, cand: np.ndarray, dz: np.ndarray,
-                S: np.ndarray, d2: np.ndarray, Sigma: np.ndarray | None
-                ) -> tuple[np.ndarray, np.ndarray]:
+                S: np.ndarray, d2: np.ndarray, Sigma: np.ndarray | None,
+                step: _CalibratedStep | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The step's association rule: (n,) candidate index of each observation (NEW_LANDMARK:
         none) and (n,) whether it is displaced (an acceptable candidate went elsewhere: dropped).
 
         dz (n, C, 2), S (C, 2, 2), d2 (n, C) from :meth:`_innovations`; Sigma (3 + 2C, 3 + 2C)
-        the world-frame joint covariance of (new sensor pose, candidates), needed by "jcbb"."""
+        the world-frame joint covariance of (new sensor pose, candidates), needed by "jcbb"
+        (with a calibration (r + 2C, r + 2C): of (new robot-centre pose, c, candidates))."""
         p = self.params
         if self.criterion == "jcbb":
-            nu, H = pair_innovations(pose, self.lm_mean[cand], z, 0.0)
+            if step is None:
+                nu, H = pair_innovations(pose, self.lm_mean[cand], z, 0.0)
+            else:
+                nu, H = self.calib.pair_innovations(step.x, self.lm_mean[cand], z, self.c)
             result = jcbb(nu, H, Sigma, self.Q, p.gate_probability, max_nodes=p.jcbb_max_nodes)
             return result.landmark, result.displaced
         ll = gaussian_log_likelihood(dz, S)
@@ -387,9 +488,10 @@ class GtsamSmoother(Estimator):
         n = len(z)
         out = StepAssociations.none(n)
         dS, odo_cov = self._take_pending()
-        S_pred = self.S.compose(dS)
+        step = self._calibrated_step()
+        S_pred = self.S.compose(dS) if step is None else step.S_pred
         if self.failed is not None:
-            return self._dead_reckon(z, S_pred, dS, odo_cov, out)
+            return self._dead_reckon(z, S_pred, dS, odo_cov, out, step)
         next_id = len(self.tracks)
         for i in range(n):
             t = int(truth_ids[i])
@@ -408,7 +510,7 @@ class GtsamSmoother(Estimator):
         if np.any(old):
             pose = np.array([S_pred.x(), S_pred.y(), S_pred.theta()])
             cand = np.unique(out.landmark_ids[old])
-            dz, S, _ = self._innovations(z, pose, dS, odo_cov, cand)
+            dz, S, _ = self._innovations(z, pose, dS, odo_cov, cand, step=step)
             d2 = mahalanobis_squared(dz, S)
             for i in np.flatnonzero(old):
                 nis = float(d2[i, np.searchsorted(cand, out.landmark_ids[i])])
@@ -416,7 +518,7 @@ class GtsamSmoother(Estimator):
                     out.landmark_ids[i] = NO_LANDMARK
                 else:
                     out.nis[i] = nis
-        self._commit(z, out, S_pred, dS, odo_cov)
+        self._commit(z, out, S_pred, dS, odo_cov, step)
         # A failed update drops the step's new landmarks: forget their truth ids too.
         self.oracle.keep_only(below=len(self.tracks))
         return out
@@ -447,6 +549,8 @@ class GtsamSmoother(Estimator):
             except GTSAM_ERRORS as e:
                 self.failed = f"failed at the end: {_one_line(e)}"
         if self.failed is not None:      # the online (partly dead-reckoned) estimate
+            if self.calib is not None:
+                info["calibration"] = self.calib.report(self.c, self.xc_cov[3:, 3:])
             return FinalEstimate(np.array(self.online).reshape(-1, 3), None, keep,
                                  self.lm_mean[keep], self.lm_cov[keep], assoc,
                                  status=self.failed, info=info)
@@ -469,6 +573,7 @@ class GtsamSmoother(Estimator):
         lms = np.array([result.atPoint2(L(int(j))) for j in keep]).reshape(-1, 2)
         traj_cov: np.ndarray | None = None
         lm_cov = self.lm_cov[keep]
+        marg: gtsam.Marginals | None = None
         if self.final_covariances:
             t1 = time.perf_counter()
             try:
@@ -484,8 +589,26 @@ class GtsamSmoother(Estimator):
                 if status == "ok":
                     status = f"final marginals failed: {_one_line(e)}"
             info["marginals_seconds"] = time.perf_counter() - t1
+        if self.calib is not None:
+            info["calibration"] = self._calibration_report(result, marg, info)
         return FinalEstimate(traj.reshape(-1, 3), traj_cov, keep, lms, lm_cov, assoc,
                              status=status, info=info)
+
+    def _calibration_report(self, values: gtsam.Values, marg: gtsam.Marginals | None,
+                            info: dict[str, Any]) -> dict[str, dict[str, float]]:
+        """The calibration in ``values`` (the batch solution) with its marginal covariance, from
+        ``marg`` when the final marginals were computed; iSAM2's last marginal when GTSAM fails
+        (said in info["failures"]). The shape of EKF-SLAM's report (Calibration.report)."""
+        c = np.asarray(values.atVector(CALIBRATION_KEY), dtype=float)
+        try:
+            if marg is None:
+                marg = gtsam.Marginals(self.graph, values)
+            cov = _sym(marg.marginalCovariance(CALIBRATION_KEY))
+        except GTSAM_ERRORS as e:
+            info["failures"].append(f"calibration marginal failed, iSAM2's kept: "
+                                    f"{_one_line(e)}")
+            cov = self.xc_cov[3:, 3:]
+        return self.calib.report(c, cov)
 
     # --- internals -------------------------------------------------------------------------
     def _floor_cov(self) -> np.ndarray:
@@ -511,10 +634,55 @@ class GtsamSmoother(Estimator):
         A = dS.inverse().AdjointMap()
         return A, _sym(A @ self.S_cov @ A.T + odo_cov)
 
+    def _calibrated_step(self) -> _CalibratedStep | None:
+        """The calibrated prediction over the controls since the last correction, which it
+        takes (module docstring, "Self-calibration"); None without a calibration."""
+        if self.calib is None:
+            return None
+        cal, r = self.calib, 3 + self.calib.dim
+        controls = np.array(self._controls, dtype=float).reshape(-1, self.params.motion.control_dim)
+        self._controls = []
+        xa = robot_pose(self.S, self.offset)
+        x, G, Cc = predict_chain(cal, xa, controls, self.c)
+        F = np.eye(r)
+        F[:3, :3], F[:3, 3:] = G, Cc
+        T = np.eye(r)
+        T[:3, :3] = sensor_tangent_to_robot_world(self.S.theta(), self.offset)
+        # the factor's error is in the frame of x_{k-1}: its noise rotated into the world
+        Wa = body_to_world(float(xa[2]))
+        noise = np.zeros((r, r))
+        noise[:3, :3] = Wa @ odometry_covariance(cal, controls, self.floor) @ Wa.T
+        return _CalibratedStep(controls, x, F @ T, noise, sensor_pose(x, self.offset))
+
+    def _set_predicted_cov(self, dS: gtsam.Pose2, odo_cov: np.ndarray,
+                           step: _CalibratedStep | None) -> None:
+        """The new pose's marginal (with a calibration also its joint with c) predicted from the
+        cached ones, for a step that iSAM2 did not take or whose marginals failed."""
+        if step is None:
+            self.S_cov = self._predicted_pose_cov(dS, odo_cov)[1]
+            return
+        P = step.robot_cov(self.xc_cov)
+        J = np.eye(len(P))
+        J[:3, :3] = robot_world_to_sensor_tangent(float(step.x[2]), self.offset)
+        self.xc_cov = _sym(J @ P @ J.T)
+        self.S_cov = self.xc_cov[:3, :3].copy()
+
     def _pregate_distances(self, z: np.ndarray, pose: np.ndarray, dS: gtsam.Pose2,
-                           odo_cov: np.ndarray, lms: np.ndarray) -> np.ndarray:
+                           odo_cov: np.ndarray, lms: np.ndarray,
+                           step: _CalibratedStep | None = None) -> np.ndarray:
         """dz^T S_bound^-1 dz (n, A) with S_bound = 2 (Hx Px Hx^T + Hm Pm Hm^T) + Q from the
-        marginals only (module docstring): a lower bound of the exact squared distance."""
+        marginals only (module docstring): a lower bound of the exact squared distance. With a
+        calibration, Hx Px Hx^T is Hr Prr Hr^T of the robot block r = (pose, c) (the exact
+        predicted joint of the newest pose and c, cached), and h is the calibrated model."""
+        if step is not None:
+            cal = self.calib
+            m = self.lm_mean[lms]
+            Hx, Hm, Hc = cal.measurement_jacobians(step.x, m, self.c)
+            Hr = np.concatenate([Hx, Hc], axis=-1)         # (A, 2, r)
+            S = 2.0 * (Hr @ step.robot_cov(self.xc_cov) @ np.swapaxes(Hr, 1, 2)
+                       + Hm @ self.lm_cov[lms] @ np.swapaxes(Hm, 1, 2)) + self.Q
+            dz = measurement_residual(z[:, None, :], cal.measure(step.x, m, self.c)[None])
+            return mahalanobis_squared(dz, S[None])
         _, P = self._predicted_pose_cov(dS, odo_cov)
         W = body_to_world(float(pose[2]))
         Px = W @ P @ W.T                                   # (3, 3) world frame
@@ -527,12 +695,16 @@ class GtsamSmoother(Estimator):
         return mahalanobis_squared(dz, S[None])
 
     def _innovations(self, z: np.ndarray, pose: np.ndarray, dS: gtsam.Pose2,
-                     odo_cov: np.ndarray, cand: np.ndarray, joint: bool = False
+                     odo_cov: np.ndarray, cand: np.ndarray, joint: bool = False,
+                     step: _CalibratedStep | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """dz (n, C, 2) and S (C, 2, 2) of the observations against landmarks ``cand`` (C,),
         with the exact joint covariance of (new pose, landmark) (module docstring); with
         ``joint`` also Sigma (3 + 2C, 3 + 2C), the world-frame joint covariance of (new sensor
-        pose (x, y, theta), m_cand[0], ..., m_cand[C-1]) (JCBB's P), else None."""
+        pose (x, y, theta), m_cand[0], ..., m_cand[C-1]) (JCBB's P), else None. With a
+        calibration (``step``): :meth:`_calibrated_innovations`."""
+        if step is not None:
+            return self._calibrated_innovations(z, step, cand, joint)
         C = len(cand)
         keys = [X(self.k), *[L(int(j)) for j in cand]]
         joint_cov = self.isam.jointMarginalCovariance(keys).fullMatrix()   # (3 + 2C, 3 + 2C)
@@ -562,16 +734,60 @@ class GtsamSmoother(Estimator):
             Sigma = _sym(Sigma)
         return dz, _sym(S), Sigma
 
+    def _calibrated_innovations(self, z: np.ndarray, step: _CalibratedStep, cand: np.ndarray,
+                                joint: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """:meth:`_innovations` with the calibrated measurement model h_c (module docstring):
+        from iSAM2's joint marginal of (X(k), C(0), candidates), propagated through the
+        calibrated motion, the covariance of (new robot-centre pose, c, candidates) (world
+        frame), and with Hr = [dh_c/dx, dh_c/dc] (2, r), r = 3 + p::
+
+            S = Hr Prr Hr^T + Hr Prl Hm^T + (Hr Prl Hm^T)^T + Hm Pll Hm^T + Q
+
+        Sigma (r + 2C, r + 2C) with ``joint``: JCBB's P on the state (pose, c, candidates)
+        of :meth:`estimators.calibration.Calibration.pair_innovations`."""
+        cal, C = self.calib, len(cand)
+        r = 3 + cal.dim
+        keys = [X(self.k), CALIBRATION_KEY, *[L(int(j)) for j in cand]]
+        J = self.isam.jointMarginalCovariance(keys).fullMatrix()          # (r + 2C, r + 2C)
+        P_rr = step.robot_cov(J[:r, :r])
+        P_rl = step.A @ J[:r, r:]                                          # (r, 2C)
+        Prl = P_rl.reshape(r, C, 2).transpose(1, 0, 2)                     # (C, r, 2)
+        idx = r + 2 * np.arange(C)
+        Pll = np.stack([J[i:i + 2, i:i + 2] for i in idx]) if C else np.zeros((0, 2, 2))
+        m = self.lm_mean[cand]
+        Hx, Hm, Hc = cal.measurement_jacobians(step.x, m, self.c)
+        Hr = np.concatenate([Hx, Hc], axis=-1)                             # (C, 2, r)
+        HmT = np.swapaxes(Hm, 1, 2)
+        cross = Hr @ Prl @ HmT
+        S = (Hr @ P_rr @ np.swapaxes(Hr, 1, 2) + cross + np.swapaxes(cross, 1, 2)
+             + Hm @ Pll @ HmT + self.Q)
+        dz = measurement_residual(z[:, None, :], cal.measure(step.x, m, self.c)[None])
+        Sigma = None
+        if joint:
+            Sigma = np.empty((r + 2 * C, r + 2 * C))
+            Sigma[:r, :r] = P_rr
+            Sigma[:r, r:] = P_rl
+            Sigma[r:, :r] = P_rl.T
+            Sigma[r:, r:] = J[r:, r:]
+            Sigma = _sym(Sigma)
+        return dz, _sym(S), Sigma
+
     def _commit(self, z: np.ndarray, out: StepAssociations, S_pred: gtsam.Pose2,
-                dS: gtsam.Pose2, odo_cov: np.ndarray) -> None:
+                dS: gtsam.Pose2, odo_cov: np.ndarray,
+                step: _CalibratedStep | None = None) -> None:
         """Add the odometry factor, the observation factors and new landmarks; one iSAM2 update;
         refresh the cached estimate and marginals. Recovers from GTSAM errors (docstring).
 
         out.landmark_ids: the landmark of each observation (-1: none); ids from
-        ``len(self.tracks)`` on are new and start at h^-1 of their first observation."""
+        ``len(self.tracks)`` on are new and start at h^-1 of their first observation (the
+        calibrated h_c^-1 with the current c when ``step`` is given)."""
         k = self.k + 1
-        odo = gtsam.BetweenFactorPose2(X(k - 1), X(k), dS,
-                                       gtsam.noiseModel.Gaussian.Covariance(odo_cov))
+        if step is None:
+            odo = gtsam.BetweenFactorPose2(X(k - 1), X(k), dS,
+                                           gtsam.noiseModel.Gaussian.Covariance(odo_cov))
+        else:
+            odo = calibrated_odometry_factor(X(k - 1), X(k), CALIBRATION_KEY, self.calib,
+                                             step.controls, self.floor, offset=self.offset)
         pose = np.array([S_pred.x(), S_pred.y(), S_pred.theta()])
         obs_graph = gtsam.NonlinearFactorGraph()
         new_lms = gtsam.Values()
@@ -580,9 +796,10 @@ class GtsamSmoother(Estimator):
         for i in np.flatnonzero(out.landmark_ids >= 0):
             lid = int(out.landmark_ids[i])
             if lid >= first and not new_lms.exists(L(lid)):
-                new_lms.insert(L(lid), inverse_measurement(pose, z[i], 0.0))
+                new_lms.insert(L(lid), inverse_measurement(pose, z[i], 0.0) if step is None
+                               else self.calib.inverse(step.x, z[i], self.c)[0])
                 new_ids.append(lid)
-            obs_graph.add(observation_factor(X(k), L(lid), z[i], self.obs_noise))
+            obs_graph.add(self._observation_factor(X(k), L(lid), z[i]))
         graph = gtsam.NonlinearFactorGraph()
         graph.add(odo)
         graph.push_back(obs_graph)
@@ -605,7 +822,7 @@ class GtsamSmoother(Estimator):
             if not self._rebuild(graph, values):
                 self.failed = f"failed at step {k - 1}: {_one_line(e)}"
                 self.k = k
-                self._dead_reckon_state(S_pred, dS, odo_cov)
+                self._dead_reckon_state(S_pred, dS, odo_cov, step)
                 self._record(z, out)
                 return
         else:
@@ -616,7 +833,16 @@ class GtsamSmoother(Estimator):
         self.alias = np.append(self.alias, np.array(new_ids, dtype=int))
         self.k = k
         self._record(z, out)
-        self._refresh(S_pred, dS, odo_cov)
+        self._refresh(S_pred, dS, odo_cov, step)
+
+    def _observation_factor(self, key_x: int, key_l: int, z: np.ndarray
+                            ) -> gtsam.NonlinearFactor:
+        """The factor of observation z (2,) from sensor pose key_x of landmark key_l: GTSAM's
+        bearing-range factor, or with a calibration the calibrated factor on C(0) too."""
+        if self.calib is None:
+            return observation_factor(key_x, key_l, z, self.obs_noise)
+        return calibrated_observation_factor(key_x, key_l, CALIBRATION_KEY, self.calib, z,
+                                             self.cal_obs_noise, offset=self.offset)
 
     def _record(self, z: np.ndarray, out: StepAssociations) -> None:
         """Keep a step's observations and associations (for the final sequence and revision)."""
@@ -653,16 +879,20 @@ class GtsamSmoother(Estimator):
             out.insert(X(i), current.atPose2(X(i)))
         for j in np.flatnonzero(~self.gone):
             out.insert(L(int(j)), current.atPoint2(L(int(j))))
+        if self.calib is not None:
+            out.insert(CALIBRATION_KEY, current.atVector(CALIBRATION_KEY))
         return out
 
-    def _refresh(self, S_pred: gtsam.Pose2, dS: gtsam.Pose2, odo_cov: np.ndarray) -> None:
+    def _refresh(self, S_pred: gtsam.Pose2, dS: gtsam.Pose2, odo_cov: np.ndarray,
+                 step: _CalibratedStep | None = None) -> None:
         """Cache the iSAM2 estimate and the marginals of the newest pose and active landmarks."""
         try:
             self._cache()
         except GTSAM_ERRORS as e:
             self.failed = f"failed at step {self.k - 1}: {_one_line(e)}"
             self.failures.append(self.failed)
-            self.S, self.S_cov = S_pred, self._predicted_pose_cov(dS, odo_cov)[1]
+            self._set_predicted_cov(dS, odo_cov, step)
+            self.S = S_pred
         self.online.append(robot_pose(self.S, self.offset))
 
     def _cache(self, full: bool = False) -> None:
@@ -671,7 +901,15 @@ class GtsamSmoother(Estimator):
         observation, the others kept (module docstring); with ``full`` all from iSAM2."""
         # Only the newest pose and the landmarks: calculateEstimate() would cost O(T).
         S = self.isam.calculateEstimatePose2(X(self.k))
-        S_cov = _sym(self.isam.marginalCovariance(X(self.k)))
+        c, xc_cov = self.c, self.xc_cov
+        if self.calib is None:
+            S_cov = _sym(self.isam.marginalCovariance(X(self.k)))
+        else:
+            # the joint of the newest pose and c: the next prediction and pre-gate need it
+            c = np.asarray(self.isam.calculateEstimateVector(CALIBRATION_KEY), dtype=float)
+            xc_cov = _sym(self.isam.jointMarginalCovariance([X(self.k), CALIBRATION_KEY]
+                                                            ).fullMatrix())
+            S_cov = xc_cov[:3, :3].copy()
         M = len(self.tracks)
         old = min(M, len(self.lm_mean))
         mean = np.zeros((M, 2))
@@ -689,6 +927,7 @@ class GtsamSmoother(Estimator):
             if len(fresh):
                 cov[fresh] = self._first_marginals(fresh, S, S_cov)
         self.S, self.S_cov, self.lm_mean, self.lm_cov = S, S_cov, mean, cov
+        self.c, self.xc_cov = c, xc_cov
 
     def _first_marginals(self, lms: np.ndarray, S: gtsam.Pose2, S_cov: np.ndarray
                          ) -> np.ndarray:
@@ -712,16 +951,18 @@ class GtsamSmoother(Estimator):
         return out
 
     def _dead_reckon_state(self, S_pred: gtsam.Pose2, dS: gtsam.Pose2,
-                           odo_cov: np.ndarray) -> None:
-        self.S_cov = self._predicted_pose_cov(dS, odo_cov)[1]
+                           odo_cov: np.ndarray, step: _CalibratedStep | None = None) -> None:
+        self._set_predicted_cov(dS, odo_cov, step)
         self.S = S_pred
         self.online.append(robot_pose(self.S, self.offset))
 
     def _dead_reckon(self, z: np.ndarray, S_pred: gtsam.Pose2, dS: gtsam.Pose2,
-                     odo_cov: np.ndarray, out: StepAssociations) -> StepAssociations:
-        """After a failure that could not be recovered: integrate the odometry only."""
+                     odo_cov: np.ndarray, out: StepAssociations,
+                     step: _CalibratedStep | None = None) -> StepAssociations:
+        """After a failure that could not be recovered: integrate the odometry only (with a
+        calibration, the calibrated motion with the last estimate of c)."""
         self.k += 1
-        self._dead_reckon_state(S_pred, dS, odo_cov)
+        self._dead_reckon_state(S_pred, dS, odo_cov, step)
         self._record(z, out)
         return out
 
@@ -855,8 +1096,10 @@ class GtsamSmoother(Estimator):
 
         For observation z of step s and candidate landmark m: S = Hx Px Hx^T + Hm Pm Hm^T + Q
         (2, 2) with Px (3, 3) the smoothed marginal of the sensor pose X(s+1) (world frame) and
-        Pm (2, 2) the landmark's. Observations of landmarks in ``touched`` (merged in this
-        round) and steps whose observations GTSAM refused are left alone."""
+        Pm (2, 2) the landmark's; with a calibration the calibrated h_c at the smoothed c, and
+        Hx Px Hx^T is Hr Prr Hr^T of the smoothed joint of (robot-centre pose, c) (r, r).
+        Observations of landmarks in ``touched`` (merged in this round) and steps whose
+        observations GTSAM refused are left alone."""
         targets = np.flatnonzero(~self.pruned & ~self.gone)
         targets = targets[~np.isin(targets, touched)]
         if not len(targets):
@@ -864,6 +1107,7 @@ class GtsamSmoother(Estimator):
         m = mean[targets]
         Pm = cov[targets]
         changed = 0
+        c = None if self.calib is None else values.atVector(CALIBRATION_KEY)
         for s, ids in enumerate(assoc):
             # Only observations of candidate landmarks move. One dropped online was ambiguous
             # (displaced) or refused among its step's observations; one of a pruned landmark
@@ -875,16 +1119,27 @@ class GtsamSmoother(Estimator):
             cur = ids[movable]
             try:
                 Sk = values.atPose2(X(s + 1))
-                P = marg.marginalCovariance(X(s + 1))
+                P = (marg.marginalCovariance(X(s + 1)) if c is None else
+                     marg.jointMarginalCovariance([X(s + 1), CALIBRATION_KEY]).fullMatrix())
             except GTSAM_ERRORS:
                 continue
-            pose = np.array([Sk.x(), Sk.y(), Sk.theta()])
-            W = body_to_world(pose[2])
-            Px = W @ P @ W.T
-            Hx = jacobian_pose(pose, m, 0.0)                  # (T, 2, 3)
-            Hm = jacobian_landmark(pose, m, 0.0)              # (T, 2, 2)
+            if c is None:
+                pose = np.array([Sk.x(), Sk.y(), Sk.theta()])
+                W = body_to_world(pose[2])
+                Px = W @ P @ W.T
+                Hx = jacobian_pose(pose, m, 0.0)                  # (T, 2, 3)
+                Hm = jacobian_landmark(pose, m, 0.0)              # (T, 2, 2)
+                z_hat = expected_measurement(pose, m, 0.0)
+            else:
+                x = robot_pose(Sk, self.offset)
+                W = np.eye(len(P))
+                W[:3, :3] = sensor_tangent_to_robot_world(Sk.theta(), self.offset)
+                Px = W @ P @ W.T                                  # (r, r) (pose, c)
+                Hx, Hm, Hc = self.calib.measurement_jacobians(x, m, c)
+                Hx = np.concatenate([Hx, Hc], axis=-1)            # (T, 2, r)
+                z_hat = self.calib.measure(x, m, c)
             S = (Hx @ Px @ np.swapaxes(Hx, 1, 2) + Hm @ Pm @ np.swapaxes(Hm, 1, 2) + self.Q)
-            dz = measurement_residual(z[:, None, :], expected_measurement(pose, m, 0.0)[None])
+            dz = measurement_residual(z[:, None, :], z_hat[None])
             d2 = mahalanobis_squared(dz, S)                   # (n, T)
             own = np.searchsorted(targets, cur)
             d2_own = d2[np.arange(len(cur)), own]
@@ -914,20 +1169,22 @@ class GtsamSmoother(Estimator):
         graph = gtsam.NonlinearFactorGraph()
         for i in range(self.graph.size()):
             f = self.graph.at(i)
-            if not isinstance(f, gtsam.BearingRangeFactor2D):
+            if not _is_observation(f):
                 graph.add(f)
         used: set[int] = set()
         for s, ids in enumerate(assoc):
             z = self.z_history[s]
             for i in np.flatnonzero(ids >= 0):
                 j = int(ids[i])
-                graph.add(observation_factor(X(s + 1), L(j), z[i], self.obs_noise))
+                graph.add(self._observation_factor(X(s + 1), L(j), z[i]))
                 used.add(j)
         init = gtsam.Values()
         for i in range(self.k + 1):
             init.insert(X(i), values.atPose2(X(i)))
         for j in sorted(used):
             init.insert(L(j), values.atPoint2(L(j)))
+        if self.calib is not None:
+            init.insert(CALIBRATION_KEY, values.atVector(CALIBRATION_KEY))
         try:
             lm = gtsam.LevenbergMarquardtParams()
             lm.setMaxIterations(REVISION_ITERATIONS)
