@@ -433,10 +433,12 @@ def test_batch_smoother_recovers_injected_calibration():
 
 
 # --- the Lego log -------------------------------------------------------------------------
-def test_lego_calibration_config(lego_log):
-    """data/configs/lego_calibration.toml: EKF-SLAM with the range scale estimated beats the
-    uncalibrated filter's 73 mm rigid ATE on the Lego log, with the same map (6 landmarks, none
-    spurious), and finds the ranges short."""
+@pytest.mark.parametrize("estimator, bound", [("ekf", 60.0), ("gtsam", 58.0)])
+def test_lego_calibration_config(lego_log, estimator, bound):
+    """data/configs/lego_calibration.toml: EKF-SLAM and the GTSAM smoother with the range scale
+    estimated beat their uncalibrated rigid ATE (73 and 77 mm) on the Lego log, with the same
+    map (6 landmarks, none spurious), and find the ranges short. (GTSAM's batch measures
+    56.4 mm, its online estimate 46.9: data/configs/README.md.)"""
     from pathlib import Path
 
     from comparisons.config import load_config
@@ -446,13 +448,13 @@ def test_lego_calibration_config(lego_log):
                       / "lego_calibration.toml")
     results = {}
     for calibrated in (False, True):
-        params = build_params(lego_log, cfg, "ekf")
+        params = build_params(lego_log, cfg, estimator)
         if not calibrated:
             params = params.replace(calibrate=[])
-        trace = run_estimator(lego_log, "ekf", params, np.random.default_rng(1))
+        trace = run_estimator(lego_log, estimator, params, np.random.default_rng(1))
         results[calibrated] = (score(lego_log, trace), trace.final.info.get("calibration"))
     (plain, _), (cal, report) = results[False], results[True]
-    assert cal["ate_rmse"] <= 60.0 < plain["ate_rmse"]
+    assert cal["ate_rmse"] <= bound < plain["ate_rmse"]
     assert (cal["landmarks"], cal["spurious"]) == (6, 0)
     r = report["range_scale"]
     assert r["estimate"] + 1.5 * r["sigma"] < 1.0
