@@ -4,8 +4,9 @@ On ``arena_calibration`` (travel x1.05, range x1.03 + 40 mm, bearing +2 deg; sen
 1 deg) and on the same scenario without the errors, scenario seeds 1-5, with the calibration
 ``--calibrate`` (default: travel_scale, range_scale, range_offset, bearing_offset):
 
-* EKF-SLAM with its own association and with the true associations (oracle), and the calibrated
-  GTSAM batch smoother (``estimators/gtsam_calibration.py``) with the true associations;
+* EKF-SLAM with its own association and with the true associations (oracle), the GTSAM
+  smoother (iSAM2 online, batch at the end) with its own association, and the calibrated GTSAM
+  batch (``estimators/gtsam_calibration.py``) with the true associations;
 * each estimated parameter against the truth: the error, in sigmas and relative (the offsets:
   the range offset relative to the log's median range, the bearing offset in degrees);
 * ATE (rigid alignment) against the same estimator given the true calibration (the log with the
@@ -86,9 +87,10 @@ def errors(report, calib, c_true, median_range):
     return out
 
 
-def ekf(log, names, oracle):
-    p = params_class("ekf").from_log(log, calibrate=names)
-    tr = run_estimator(log, "ekf", p, np.random.default_rng(0), oracle=oracle)
+def estimator(name, log, names, oracle):
+    """A registered estimator (ekf, gtsam) with ``calibrate = names``: metrics and report."""
+    p = params_class(name).from_log(log, calibrate=names)
+    tr = run_estimator(log, name, p, np.random.default_rng(0), oracle=oracle)
     m = score(log, tr)
     return m, tr.final.info.get("calibration")
 
@@ -124,15 +126,17 @@ def main() -> None:
             calib, c_true = truth_vector(log, names)
             med = float(np.median(log.obs_z[:, 0]))
             truth_log = corrected_log(log, names)
-            runs = [] if args.no_ekf else [("ekf", lambda lg, nm: ekf(lg, nm, False)),
-                                           ("ekf-oracle", lambda lg, nm: ekf(lg, nm, True))]
+            runs = [] if args.no_ekf else [
+                ("ekf", lambda lg, nm: estimator("ekf", lg, nm, False)),
+                ("ekf-oracle", lambda lg, nm: estimator("ekf", lg, nm, True))]
             if not args.no_gtsam:
-                runs.append(("gtsam-batch-oracle", gtsam_batch))
+                runs += [("gtsam", lambda lg, nm: estimator("gtsam", lg, nm, False)),
+                         ("gtsam-batch-oracle", gtsam_batch)]
             for est, fn in runs:
                 res = fn(log, names)
                 ref = fn(truth_log, [])
                 plain = fn(log, []) if label == "nominal" else None
-                if est.startswith("ekf"):
+                if not est.startswith("gtsam-batch"):
                     (m, report), ate_true = res, ref[0]["ate_rmse"]
                     a, extra = m["ate_rmse"], (f"lm {m['landmarks']}/{m['spurious']} acc "
                                                f"{m['association_accuracy']:.3f}")

@@ -640,7 +640,8 @@ class GtsamSmoother(Estimator):
         if self.calib is None:
             return None
         cal, r = self.calib, 3 + self.calib.dim
-        controls = np.array(self._controls, dtype=float).reshape(-1, self.params.motion.control_dim)
+        k = self.params.motion.control_dim
+        controls = np.array(self._controls, dtype=float).reshape(-1, k)
         self._controls = []
         xa = robot_pose(self.S, self.offset)
         x, G, Cc = predict_chain(cal, xa, controls, self.c)
