@@ -24,6 +24,13 @@ Measured (seeds 1-5; "ratio" = ATE / ATE given the true calibration, ATE in mm):
   its 0.3 % sigma is 3-6 mm over the arena, and the filter keeps the path it estimated before
   the calibration settled. Without injected errors: estimates within 0.25 % of nominal; batch
   ATE 0.96-1.11 x, EKF-SLAM 2-4 x the uncalibrated run's.
+* the GTSAM smoother with its own association, all four free: every estimate within 3 sigma
+  and 1 % (0.2 deg) on every seed (at most 2.2 sigma, 0.37 %, 0.07 deg), sigmas as the batch's;
+  ATE 2.6-3.5 mm, ratio 1.13-1.50 (the oracle batch 1.15-1.48), association accuracy
+  0.977-0.987, 6-7 landmarks with at most one spurious (clutter), where the uncalibrated
+  smoother loses the map (ATE 440-514 mm, accuracy 0.12-0.13, 8-12 spurious). Without
+  injected errors: estimates within 0.28 % of nominal (0.05 deg, 1.1 mm), ATE 0.99-1.18 x the
+  uncalibrated run's.
 * travel_scale, range_offset, bearing_offset free, range scale not injected (the odometry as
   the metric reference): estimates within 1 % (0.2 deg), within 3 sigma except seed 4's bearing
   offset (3.1-3.6 sigma, 0.11-0.13 deg off); ratio: batch 0.91-1.17, EKF-SLAM 1.35-2.4.
