@@ -137,8 +137,10 @@ H = [dh_c/dx, dh_c/dc, dh_c/dm]. So S, JCBB's P (on the state of
 :meth:`estimators.calibration.Calibration.pair_innovations`), the outlier gate, the pre-gate
 (its robot block is the exact joint of the newest pose and c cached after each update, so the
 factor-2 bound above holds as it is) and the revision's moves (the smoothed joint of a pose and
-c) all include c's uncertainty. iSAM2 relinearises C(0) past ``relinearize_threshold`` times its
-prior sigmas, which for the offsets are the sensor sigmas of the pose and landmark thresholds.
+c) all include c's uncertainty, and so do the cached landmark marginals (a new landmark's
+from h_c^-1 on the joint of its pose and c). iSAM2 relinearises C(0) past
+``relinearize_threshold`` times its prior sigmas, which for the offsets are the sensor sigmas of
+the pose and landmark thresholds.
 ``finish`` reports ``info["calibration"] = {name: {"estimate", "sigma", "nominal"}}`` (EKF-SLAM's
 shape) from the batch solution and its marginal covariance of C(0). Without ``calibrate`` the
 graph holds GTSAM's own factors only, as described above.
@@ -755,6 +757,7 @@ class GtsamSmoother(Estimator):
         Prl = P_rl.reshape(r, C, 2).transpose(1, 0, 2)                     # (C, r, 2)
         idx = r + 2 * np.arange(C)
         Pll = np.stack([J[i:i + 2, i:i + 2] for i in idx]) if C else np.zeros((0, 2, 2))
+        self.lm_cov[cand] = _sym(Pll)     # the cache's refresh (module docstring)
         m = self.lm_mean[cand]
         Hx, Hm, Hc = cal.measurement_jacobians(step.x, m, self.c)
         Hr = np.concatenate([Hx, Hc], axis=-1)                             # (C, 2, r)
@@ -926,19 +929,29 @@ class GtsamSmoother(Estimator):
             cov[:old] = self.lm_cov[:old]
             fresh = np.flatnonzero(refresh & (cov[:, 0, 0] <= 0.0))
             if len(fresh):
-                cov[fresh] = self._first_marginals(fresh, S, S_cov)
+                cov[fresh] = self._first_marginals(fresh, S, S_cov, c, xc_cov)
         self.S, self.S_cov, self.lm_mean, self.lm_cov = S, S_cov, mean, cov
         self.c, self.xc_cov = c, xc_cov
 
-    def _first_marginals(self, lms: np.ndarray, S: gtsam.Pose2, S_cov: np.ndarray
+    def _first_marginals(self, lms: np.ndarray, S: gtsam.Pose2, S_cov: np.ndarray,
+                         c: np.ndarray | None = None, xc_cov: np.ndarray | None = None
                          ) -> np.ndarray:
         """(K, 2, 2) the marginals of landmarks ``lms`` started at the newest step, from their
-        one observation z: Jx Px Jx^T + Jz Q Jz^T at the new sensor pose (module docstring)."""
+        one observation z: Jx Px Jx^T + Jz Q Jz^T at the new sensor pose (module docstring).
+        With a calibration, of the calibrated h_c^-1 at the robot-centre pose and c:
+        Jr Prr Jr^T + Jz Q Jz^T with Jr = [Jx, Jc] and Prr the joint of the pose and c (r, r)
+        (``xc_cov``, the pose in its tangent frame), since c's uncertainty enters too."""
         z = self.z_history[-1]
         ids = self.assoc_history[-1]
         pose = np.array([S.x(), S.y(), S.theta()])
-        W = body_to_world(float(pose[2]))
-        Px = W @ S_cov @ W.T
+        if self.calib is None:
+            W = body_to_world(float(pose[2]))
+            Px = W @ S_cov @ W.T
+        else:
+            x = robot_pose(S, self.offset)
+            W = np.eye(len(xc_cov))
+            W[:3, :3] = sensor_tangent_to_robot_world(S.theta(), self.offset)
+            Px = W @ xc_cov @ W.T                               # (r, r) (pose, c)
         out = np.empty((len(lms), 2, 2))
         for a, j in enumerate(lms.tolist()):
             hit = np.flatnonzero(ids == j)
@@ -946,8 +959,12 @@ class GtsamSmoother(Estimator):
                 out[a] = _sym(self.isam.marginalCovariance(L(int(j))))
                 continue
             zi = z[hit[0]]
-            Jx = inverse_jacobian_pose(pose, zi, 0.0)
-            Jz = inverse_jacobian_measurement(pose, zi, 0.0)
+            if self.calib is None:
+                Jx = inverse_jacobian_pose(pose, zi, 0.0)
+                Jz = inverse_jacobian_measurement(pose, zi, 0.0)
+            else:
+                _, Jpose, Jz, Jc = self.calib.inverse(x, zi, c)
+                Jx = np.concatenate([Jpose, Jc], axis=-1)       # (2, r)
             out[a] = _sym(Jx @ Px @ Jx.T + Jz @ self.Q @ Jz.T)
         return out
 

@@ -85,6 +85,38 @@ def test_calibrated_innovations_match_gtsam_marginals():
     assert np.all(bound <= mahalanobis_squared(dz, S) * (1 + 1e-9))
 
 
+def test_first_landmark_marginals_include_the_calibration():
+    """A new landmark's cached marginal (from its one observation, h_c^-1 on the joint of the
+    pose and c) is GTSAM's marginal at the same linearisation point; leaving out c's
+    uncertainty would not be (here the range offset's prior alone is a range sigma)."""
+    log = calibration_log(15)
+    params = params_class("gtsam").from_log(log, calibrate=NAMES, relinearize_threshold=0.0,
+                                            relinearize_skip=1)
+    est = gs.GtsamSmoother(params, np.random.default_rng(0))
+    checked = 0
+    for k in range(log.num_steps):
+        est.predict(log.controls[k])
+        out = est.correct(log.observations(k))
+        new = np.unique(out.landmark_ids[out.is_new])
+        if not len(new):
+            continue
+        for _ in range(3):   # converge: a new landmark's factor then has no residual left
+            est.isam.update()
+        values = est.isam.calculateEstimate()
+        marginals = gtsam.Marginals(est.graph, values)
+        xc = marginals.jointMarginalCovariance([X(est.k), C(0)]).fullMatrix()
+        S = values.atPose2(X(est.k))
+        ours = est._first_marginals(new, S, xc[:3, :3], values.atVector(C(0)), xc)
+        gtsam_own = np.array([marginals.marginalCovariance(L(int(j))) for j in new])
+        np.testing.assert_allclose(ours, gtsam_own, rtol=1e-3, atol=1e-9 * np.abs(ours).max())
+        pose_only = xc.copy()
+        pose_only[3:, :] = pose_only[:, 3:] = 0.0
+        without_c = est._first_marginals(new, S, xc[:3, :3], values.atVector(C(0)), pose_only)
+        assert np.abs(without_c - gtsam_own).max() > 0.05 * np.abs(gtsam_own).max()
+        checked += len(new)
+    assert checked >= 3
+
+
 def test_online_smoother_recovers_injected_calibration():
     """150 steps of arena_calibration with the smoother's own association: every parameter
     within 3 sigma of the injected truth with a finite positive sigma well below its prior's,
