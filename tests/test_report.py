@@ -288,3 +288,32 @@ def test_report_on_the_lego_log(tmp_path):
     assert raw > expect + 1.0  # the alignment did something
     assert build_report(tmp_path / "again", load_run_data(tmp_path)).read_bytes() == \
         path.read_bytes()
+
+
+def test_calibration_has_its_own_table_with_sigma_nominal_and_truth(run, tmp_path):
+    from comparisons.metrics.evaluate import calibration_metrics
+
+    log, traces = run
+    metrics = metrics_for(traces)
+    name = next(iter(traces))
+    flat = calibration_metrics(
+        {"range_scale": {"estimate": 1.0289, "sigma": 0.0031, "nominal": 1.0},
+         "bearing_offset": {"estimate": 0.0347, "sigma": 0.0005, "nominal": 0.0}},
+        {"calibration_truth": {"range_scale": 1.03}})
+    assert flat["calibration_range_scale_true"] == 1.03
+    assert flat["calibration_bearing_offset_true"] is None       # not injected: unknown
+    assert calibration_metrics(None, {}) == {}
+    metrics["estimators"][name].update(flat)
+    text = write_report(tmp_path, log, traces, metrics, CONFIG).read_text()
+    section = text[text.index('<section id="calibration">'):]
+    section = section[:section.index("</section>")]
+    for cell in ("range_scale", "1.029", "0.0031", "1.03", "bearing_offset", "0.0347"):
+        assert f"<td>{cell}</td>" in section, cell
+    # the calibration keys are not repeated as columns of the metrics table
+    metrics_part = text[text.index('<section id="metrics">'):text.index('<section id="calibration">')]
+    assert "calibration_range_scale" not in metrics_part
+
+
+def test_no_calibration_section_without_calibrating_estimators(built):
+    _, path = built
+    assert 'id="calibration"' not in path.read_text()

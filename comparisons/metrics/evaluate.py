@@ -22,6 +22,11 @@ Keys (null where not defined; lengths in the log's unit):
     revised_associations, merged_landmarks   a smoother's revisions of its own decisions
                         (observations moved to another landmark, landmarks merged); null for an
                         estimator that does not revise
+    calibration_<p>, calibration_<p>_sigma, calibration_<p>_nominal, calibration_<p>_true
+                        per calibration parameter p an estimator estimates (``calibrate``):
+                        its estimate, marginal sigma and nominal value, and the true value
+                        where the log knows it (a simulated log's injected calibration, else
+                        null); absent for an estimator that estimates none
     nees_mean, nees_share_in_band   the pose NEES of the online estimates per step (3 degrees
                         of freedom; robot centre, unaligned: runs start in the truth's frame) and
                         the share of the steps with a true pose whose NEES lies in the per-step
@@ -72,6 +77,28 @@ RPE_STEPS = 10
 # the observations whose association a smoother revised, and the landmarks it merged.
 ESTIMATOR_COUNTS = ("revised_associations", "merged_landmarks")
 MAP_GATE_SIGMAS = 1.5  # map gate = 1.5 range sigmas: 300 mm for the Lego robot's 200 mm
+
+
+CALIBRATION_PREFIX = "calibration_"
+
+
+def calibration_metrics(report: dict[str, dict[str, float]] | None,
+                        log_info: dict[str, Any]) -> dict[str, float | None]:
+    """The flat calibration keys (module docstring) of an estimator's calibration report
+    {p: {"estimate", "sigma", "nominal"}}, with the true values of ``log_info``'s
+    ``calibration_truth``; {} without a report. Flat numbers, so that runs over seeds average
+    them with intervals like every other metric."""
+    if not report:
+        return {}
+    truth = log_info.get("calibration_truth") or {}
+    out: dict[str, float | None] = {}
+    for name, r in report.items():
+        key = CALIBRATION_PREFIX + name
+        out[key] = _finite(r.get("estimate"))
+        out[key + "_sigma"] = _finite(r.get("sigma"))
+        out[key + "_nominal"] = _finite(r.get("nominal"))
+        out[key + "_true"] = _finite(truth.get(name)) if name in truth else None
+    return out
 
 
 def map_gate(log: Log) -> float:
@@ -245,6 +272,8 @@ def evaluate(log: Log, trace: Trace, gate: float | None = None, *,
     for key in ESTIMATOR_COUNTS:
         value = final.info.get(key)
         out[key] = None if value is None else int(value)
+
+    out.update(calibration_metrics(final.info.get("calibration"), log.info))
 
     out["runtime_s"] = trace.runtime_s
     out["ms_per_step"] = trace.ms_per_step

@@ -16,6 +16,7 @@ from typing import Any
 
 from ..metrics.aggregate import CI_SUFFIX, PER_SEED
 from ..metrics.difficulty import ceiling_summary
+from ..metrics.evaluate import CALIBRATION_PREFIX
 from ..plots import FIGURES, estimator_colors, make_figures, save_figure
 from ..results import to_jsonable
 from .assets import CSS, JS
@@ -110,7 +111,8 @@ def metrics_table(context: ReportContext) -> tuple[list[str], list[list[str]], l
         for k, v in per.get(n, {}).items():
             if k.endswith(CI_SUFFIX) or k == PER_SEED:
                 continue
-            if k not in keys and k not in extra and _is_shown(v):
+            if (k not in keys and k not in extra and _is_shown(v)
+                    and not k.startswith(CALIBRATION_PREFIX)):   # their own table
                 extra.append(k)
     headers = ["estimator"] + [f"{h} [{unit}]" if is_len else h for _, h, is_len in METRIC_COLUMNS]
     headers.insert(1, "runs (estimator seeds)")
@@ -128,6 +130,45 @@ def metrics_table(context: ReportContext) -> tuple[list[str], list[list[str]], l
             row.append(statuses.get(n, MISSING))
         rows.append(row)
     return headers, rows, names
+
+
+def calibration_table(context: ReportContext) -> tuple[list[str], list[list[str]]] | None:
+    """(headers, rows) of the estimated calibration: one row per estimator and parameter it
+    estimates (estimate, its marginal sigma, the nominal value, the true value where the log
+    knows it); None when no estimator estimates any."""
+    per = per_estimator_metrics(context.metrics)
+    rows = []
+    for name, m in per.items():
+        params = [k[len(CALIBRATION_PREFIX):] for k in m
+                  if k.startswith(CALIBRATION_PREFIX) and not k.endswith(CI_SUFFIX)
+                  and not k.endswith(("_sigma", "_nominal", "_true"))]
+        for p in params:
+            key = CALIBRATION_PREFIX + p
+            rows.append([name, p, format_metric(m, key), format_metric(m, key + "_sigma"),
+                         format_value(m.get(key + "_nominal")),
+                         format_value(m.get(key + "_true"))])
+    if not rows:
+        return None
+    return (["estimator", "parameter", "estimate", "sigma", "nominal", "true"], rows)
+
+
+def calibration_html(context: ReportContext) -> str:
+    table = calibration_table(context)
+    if table is None:
+        return ""
+    headers, rows = table
+    head = "".join(f"<th>{_esc(h)}</th>" for h in headers)
+    body = "".join("<tr>" + "".join(f"<td>{_esc(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return f"""<section id="calibration">
+<h2>Calibration</h2>
+<table class="metrics"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>
+<p class="muted">The calibration each estimator estimated with the path and the map
+(<code>calibrate</code>): the estimate (mean ± half-width of the 95 % t-interval over the runs
+where there are several), its marginal sigma, the nominal value the log declares and, on a
+simulated log, the value the simulator used. The metrics above are those of the calibrating
+estimators; run without <code>calibrate</code> to compare.</p>
+</section>
+"""
 
 
 def _esc(value: Any) -> str:
@@ -326,6 +367,7 @@ for a consistent filter); FastSLAM's NIS is conditional on its best particle's p
 shown.</p>
 </section>
 
+{calibration_html(context)}
 <section id="run">
 <h2>What was run</h2>
 {_kv_table(run_rows(context))}
