@@ -157,6 +157,10 @@ def test_shipped_experiments_load():
     assert {"clutter_rate", "landmark_spacing", "noise_scale"} <= axes
     lines = {t.line for t in study.trials()}
     assert sum(ln.startswith("fastslam-") for ln in lines) >= 3
+    criteria = load_sweep(EXPERIMENTS / "association_criteria.toml")
+    assert {t.line for t in criteria.trials()} == {
+        "ekf-nn", "ekf", "ekf-jcbb", "gtsam", "gtsam-jcbb", "gtsam-jcbb-revise",
+        "fastslam-sequential-25", "fastslam-25"}
 
 
 # ------------------------------------------------------------------ store
