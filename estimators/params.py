@@ -49,6 +49,9 @@ Association = Literal["likelihood", "mahalanobis"]
 JointAssociation = Literal["likelihood", "mahalanobis", "jcbb"]
 Assignment = Literal["exclusive", "sequential"]
 Resampling = Literal["systematic", "multinomial", "stratified", "residual"]
+# FastSLAM 1.0's correction and resampling gather: numba's compiled per-particle loops
+# (fastslam/kernel.py) or the vectorised numpy path they are tested against.
+Kernel = Literal["numba", "numpy"]
 
 
 def equivalent_min_likelihood(sensor: RangeBearingSensor,
@@ -219,6 +222,9 @@ class FastSLAMParams(EstimatorParams):
     resample_threshold: resample when N_eff / P falls below it (1.0: every step; 0: never).
     initial_capacity: landmark slots per particle allocated at the start (the arrays grow).
     record_updates: keep every landmark EKF update, for the replay through filterpy.
+    kernel: "numba" (the default: compiled loops over particles and landmarks,
+        ``fastslam/kernel.py``; several times faster at every particle count measured) or
+        "numpy" (the vectorised reference; the same numbers to round-off).
     """
 
     particles: Count = Field(default=25, le=MAX_PARTICLES, description="number of particles")
@@ -226,6 +232,7 @@ class FastSLAMParams(EstimatorParams):
     resample_threshold: Probability = Field(default=1.0, description="N_eff / P threshold")
     initial_capacity: Count = Field(default=8, le=100_000, description="landmark slots at start")
     record_updates: bool = Field(default=False, description="keep every landmark EKF update")
+    kernel: Kernel = Field(default="numba", description="correction kernel: numba or numpy")
 
     def memory_bytes(self, steps: int, observations: int, landmarks: int) -> int:
         # Per particle: ~25 numbers per landmark slot (mean, covariance, counters, ids and the
@@ -238,7 +245,10 @@ class FastSLAMParams(EstimatorParams):
 
 class FastSLAM2Params(FastSLAMParams):
     """FastSLAM 2.0 has FastSLAM 1.0's particle set; its own type keeps its configuration table
-    (``[estimators.fastslam2]``) apart from 1.0's."""
+    (``[estimators.fastslam2]``) apart from 1.0's. Its proposal and weights have no compiled
+    kernel: ``kernel`` is "numpy" only."""
+
+    kernel: Literal["numpy"] = Field(default="numpy", description="correction kernel: numpy")
 
 
 class GtsamParams(EstimatorParams):

@@ -57,6 +57,7 @@ update (prior, pose, z, posterior) for :mod:`fastslam.validate` (``finish().info
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -116,6 +117,13 @@ class FastSLAM(Estimator):
         self._update_gate = self._outlier_gate
         self._record = params.record_updates
         self._recorded: list[dict[str, np.ndarray]] = []
+        # The compiled kernel (fastslam/kernel.py) in place of the numpy correction; its scratch
+        # buffer for the step cache is kept between steps (a fresh one costs page faults).
+        self._compiled = params.kernel == "numba"
+        self._q = np.ascontiguousarray(self._Q, dtype=float).reshape(4)
+        # choose_landmark's threshold, computed as it computes it (math.log, not np.log)
+        self._accept_log = math.log(params.min_likelihood)
+        self._scratch = np.empty(0)
         # A landmark's id is the log-wide index of the observation that started it: unique within
         # a particle, never reused, and the same in every particle that started a landmark from
         # that observation -- so ids compare association hypotheses across particles.
@@ -144,6 +152,8 @@ class FastSLAM(Estimator):
     # ------------------------------------------------------------------ correct
     def correct(self, z: np.ndarray) -> StepAssociations:
         z = np.asarray(z, dtype=float).reshape(-1, 2)
+        if self._compiled:
+            return self._correct_compiled(z)
         ps = self.ps
         P, n = ps.num_particles, len(z)
         cache = _StepCache(ps, self._Q, self._offset)
@@ -191,6 +201,87 @@ class FastSLAM(Estimator):
             new[i] = is_new
         cache.write_back(ps)
         self._start_landmarks(z, new, cache.sensor)
+        return self._finish_step(z, chosen, new, nis)
+
+    def _correct_compiled(self, z: np.ndarray) -> StepAssociations:
+        """:meth:`correct` through the numba kernels (``fastslam/kernel.py``): the step cache,
+        the association, the landmark EKF updates, the weights and the new landmarks in loops
+        over the particles; the landmark policy's events, the exclusive assignment of the
+        particles where observations contest a landmark, and the step's end stay here, shared
+        with the numpy path."""
+        from . import kernel as kn  # numba loads only where the kernel is used
+
+        z = np.ascontiguousarray(z)
+        ps = self.ps
+        P, n, U = ps.num_particles, len(z), ps.used
+        sensor = _sensor_planes(ps.poses, self._offset)
+        if self._scratch.size < P * U * kn.NS:
+            self._scratch = np.empty(P * max(U, ps.capacity) * kn.NS)
+        planes = self._scratch[:P * U * kn.NS].reshape(kn.NS, P, U)
+        if U:
+            kn.score_planes(sensor, ps.lm, kn.landmark_directions(sensor, ps.lm, U), self._q,
+                            planes)
+            kn.finish_log_norm(planes)
+            if self.policy.needs_visibility:
+                visible = self.params.sensor.sees(planes[kn.S_ZR], planes[kn.S_ZB])
+                visible &= ps.active[:, :U]
+                self.policy.expected(ps.tracks, visible, where=(slice(None), slice(0, U)))
+
+        likelihood = self.params.association == "likelihood"
+        plan = np.empty((P, n), dtype=np.int64)
+        dropped = np.zeros((P, n), dtype=bool)
+        use_plan = self._exclusive and n >= 2 and U > 0
+        if use_plan:
+            # the per-observation choice in the kernel; the shared rule decides the particles
+            # whose observations contest a landmark (for the others it is that same choice)
+            ll, d2 = np.empty((P, n, U)), np.empty((P, n, U))
+            conflict = np.empty(P, dtype=bool)
+            if kn.score_observations(planes, ps.active, z, likelihood, self._accept_log,
+                                     self._gate, plan, ll, d2, conflict):
+                rows = np.flatnonzero(conflict)
+                got = assign_exclusive(ll[rows], d2[rows], self.params.association,
+                                       self.params.min_likelihood, self._gate)
+                plan[rows] = got.landmark
+                dropped[rows] = got.displaced
+
+        chosen = np.empty((n, P), dtype=np.int64)
+        new = np.empty((n, P), dtype=bool)
+        nis = np.full((n, P), np.nan)
+        updated = np.empty((n, P), dtype=np.int64)
+        shape = (n, 6, P) if self._record else (0, 6, 0)
+        prior, post = np.empty(shape), np.empty(shape)
+        kn.apply_observations(planes, sensor, ps.lm, ps.active, ps.ids, ps.log_weights, z,
+                              self._obs_seen, plan, dropped, use_plan, likelihood,
+                              self._accept_log, self._gate, float(self._update_gate),
+                              self._log_min_lik, self._q, chosen, new, nis, updated,
+                              self._record, prior, post)
+        flat = updated[updated >= 0]
+        if len(flat):
+            # an exclusive step updates a landmark once at most; a sequential one may twice
+            self.policy.observed(ps.tracks, flat, unique=self._exclusive)
+        if self._record:
+            for i in range(n):
+                rows = np.flatnonzero(updated[i] >= 0)
+                if len(rows):
+                    self._recorded.append({
+                        "pose": ps.poses[rows], "prior_mean": prior[i, 0:2, rows].copy(),
+                        "prior_cov": prior[i, 2:6, rows].reshape(-1, 2, 2).copy(),
+                        "z": np.broadcast_to(z[i], (len(rows), 2)).copy(),
+                        "mean": post[i, 0:2, rows].copy(),
+                        "cov": post[i, 2:6, rows].reshape(-1, 2, 2).copy()})
+
+        started = np.empty(n * P, dtype=np.int64)
+        while (count := kn.start_landmarks(sensor, ps.lm, ps.active, ps.ids, z, new,
+                                           self._obs_seen, self._q, started)) < 0:
+            short = -count
+            while short > 0:  # doubling, as ParticleSet.nth_free_slots grows
+                short -= ps.capacity
+                ps.grow()
+        if count:
+            f = started[:count]
+            ps.tracks.reshape(-1, STATE_SIZE)[f] = self.policy.started(count)
+            ps.used = max(ps.used, int((f % ps.capacity).max()) + 1)
+            self._created += count
         return self._finish_step(z, chosen, new, nis)
 
     def _plan(self, z: np.ndarray, cache: _StepCache) -> tuple[np.ndarray, np.ndarray] | None:
@@ -430,7 +521,7 @@ class FastSLAM(Estimator):
         threshold = self.params.resample_threshold
         if threshold >= 1.0 or effective_sample_size(w) / P < threshold:
             index = self._resample(w, self.rng)
-            ps.take(index)
+            ps.take(index, compiled=self._compiled)
             if self._oracle.shape[1]:
                 self._oracle = self._oracle[index]
             self._pending_parent = index

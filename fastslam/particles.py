@@ -49,6 +49,10 @@ class ParticleSet:
         self.active = active
         self.ids = ids
         self.used = used
+        # The compiled take's second set of arrays (the set before the last take), reused as
+        # the next take's output, and the high-water mark of its used slots.
+        self._spare: tuple[np.ndarray, ...] | None = None
+        self._spare_used = 0
 
     @classmethod
     def create(cls, poses: np.ndarray, capacity: int = 8) -> ParticleSet:
@@ -119,14 +123,32 @@ class ParticleSet:
             self.used = max(self.used, int(slots.max()) + 1)
         return slots
 
-    def take(self, index: np.ndarray) -> None:
-        """Replace the set by the particles ``index`` (P,) (resampling); weights become equal."""
-        # np.take of whole arrays: several times faster than fancy indexing of the used slots
-        self.poses = np.take(self.poses, index, axis=0)
-        self.lm = np.take(self.lm, index, axis=1)
-        self.tracks = np.take(self.tracks, index, axis=0)
-        self.active = np.take(self.active, index, axis=0)
-        self.ids = np.take(self.ids, index, axis=0)
+    def take(self, index: np.ndarray, compiled: bool = False) -> None:
+        """Replace the set by the particles ``index`` (P,) (resampling); weights become equal.
+        ``compiled``: gather with the numba kernel (``fastslam.kernel.take_particles``): one
+        pass over the particles, only the used slots, into the arrays the set had before the
+        last compiled take (allocating and first touching fresh arrays of every slot costs
+        more than the copy); the same contents in every used slot, and the arrays that were
+        current before this call are overwritten by the next one."""
+        if compiled:
+            from .kernel import take_particles  # numba loads only where the kernel is used
+
+            current = (self.poses, self.lm, self.tracks, self.active, self.ids)
+            out = self._spare
+            if out is None or any(o.shape != c.shape for o, c in zip(out, current, strict=True)):
+                out = tuple(np.empty_like(c) for c in current)
+                self._spare_used = self.capacity  # fresh memory: every slot may look used
+            take_particles(np.ascontiguousarray(index, dtype=np.int64), self.used,
+                           max(self._spare_used, self.used), *current, *out)
+            self._spare, self._spare_used = current, self.used
+            self.poses, self.lm, self.tracks, self.active, self.ids = out
+        else:
+            # np.take of whole arrays: several times faster than fancy indexing of the used slots
+            self.poses = np.take(self.poses, index, axis=0)
+            self.lm = np.take(self.lm, index, axis=1)
+            self.tracks = np.take(self.tracks, index, axis=0)
+            self.active = np.take(self.active, index, axis=0)
+            self.ids = np.take(self.ids, index, axis=0)
         self.log_weights = np.full(len(index), -np.log(len(index)))
 
     def entries_at(self, flat: np.ndarray) -> np.ndarray:

@@ -1,0 +1,419 @@
+"""FastSLAM 1.0's correction and resampling gather, compiled with numba: one loop over particles.
+
+The vectorised numpy path of :class:`fastslam.estimator.FastSLAM` spends most of a step in the
+per-call overhead of numpy (a few dozen elementwise calls per observation on (P, U) planes of a
+few landmarks each). These kernels walk the particles one by one and each particle's landmark
+slots one by one, with the same arithmetic in the same order as the numpy path (the formulas of
+``estimators.models.measurement.measurement_entries``, ``landmark_covariance_entries``,
+``inverse_measurement_entries``, ``fastslam.landmark_ekf.ekf_update_stacked`` and
+``new_landmark_entries``, and ``estimators.models.angles.wrap_angle``), so that with the same
+seed both paths give the same numbers up to the round-off of the transcendental functions
+(tests/test_fastslam_kernel.py holds them to 1e-12). The numpy path stays the reference.
+
+What the kernels do not do, and where it stays:
+
+* prediction (the motion model's draws and ``move``): numpy, shared, one call per step;
+* the exclusive assignment's conflict step: :func:`score_observations` applies the
+  per-observation rule of ``estimators.association.choose_landmark`` and flags the particles
+  where two observations chose one landmark; only those go to the shared
+  ``estimators.association.assign_exclusive`` (the estimator calls it), whose answer for the
+  other particles is that same per-observation choice;
+* the landmark policy's events (``estimators/landmarks.py``): the kernels return what the
+  policy needs (the visible landmarks, the updated slots, the new slots) and the estimator
+  applies it;
+* normalisation, the choice of the best particle, the resampling indices: numpy, shared.
+
+Layouts (P particles, M landmark slots, U = the used slots, n observations):
+
+    sensor   (3, P)      sensor x, y and robot heading of each particle
+    lm       (6, P, M)   landmark entries: mean x, mean y, Sigma00, Sigma01, Sigma10, Sigma11
+    active   (P, M)      slot holds a landmark;  ids (P, M) its landmark id
+    cache    (P, U, NC)  per (particle, slot) the planes below, computed at the step's start and
+                         refreshed where an update changed a landmark
+    z        (n, 2)      the step's observations (range, bearing)
+
+Numba compiles each kernel on its first call and keeps the machine code on disk
+(``cache=True``), so that later processes load it instead of compiling again.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# The score planes of the step, (NS, P, U): per (particle, slot) the expected range and bearing,
+# the entries 00, 2 x 01 and 11 of Ql^-1 (Ql = H Sigma H^T + Q) and the log norm
+# -log(2 pi) - log(det Ql) / 2. One contiguous (P, U) plane each, as in the numpy path's step
+# cache: the loops over a particle's slots then run over contiguous memory without branches,
+# which the compiler vectorises.
+S_ZR, S_ZB, S_I00, S_I01X2, S_I11, S_LN = range(6)
+NS = 6
+
+TWO_PI = 2.0 * np.pi
+# the numpy path's constant, computed as it computes it
+NEG_LOG_2PI = float(-np.log(2.0 * np.pi))
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _wrap(a: float) -> float:
+    # wrap_angle's floor form, in its order: a - 2 pi floor((a + pi) / (2 pi))
+    return a - math.floor((a + np.pi) / TWO_PI) * TWO_PI
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _innovation(dx: float, dy: float, s00: float, s01: float, s11: float, q: np.ndarray
+                ) -> tuple[float, float, float, float, float, float, float, float, float]:
+    """For a landmark at (dx, dy) from the sensor with covariance entries s00, s01 (= s10), s11
+    and Q's entries q (4,) (00, 01, 10, 11): the expected range r, H = dh/dlandmark (00, 01,
+    10, 11), Ql = H Sigma H^T + Q (00, 01 = 10, 11) and det Ql, with the arithmetic of
+    ``measurement_entries`` and ``landmark_covariance_entries`` in their order."""
+    qq = dx * dx + dy * dy
+    sq = math.sqrt(qq)
+    h00 = dx / sq
+    h01 = dy / sq
+    h10 = -dy / qq
+    h11 = dx / qq
+    cc = h00 * h00
+    ss = h01 * h01
+    cs = h00 * h01
+    t = cs * s01
+    t = t + t
+    q00 = cc * s00
+    q00 += ss * s11
+    q00 += t
+    q00 += q[0]
+    q11 = ss * s00
+    q11 += cc * s11
+    q11 -= t
+    q11 /= sq * sq
+    q11 += q[3]
+    q01 = s11 - s00
+    q01 *= cs
+    q01 += (cc - ss) * s01
+    q01 /= sq
+    q01 += 0.5 * (q[1] + q[2])
+    det = q00 * q11 - q01 * q01
+    return sq, h00, h01, h10, h11, q00, q01, q11, det
+
+
+def landmark_directions(sensor: np.ndarray, lm: np.ndarray, U: int) -> np.ndarray:
+    """atan2 of every (particle, slot < U) landmark's offset from its particle's sensor, (P, U):
+    numpy's arctan2 over the whole plane, as the numpy path computes it; libm's atan2, which
+    the kernels would call one pair at a time, costs several times more."""
+    dx = lm[0, :, :U] - sensor[0][:, None]
+    dy = lm[1, :, :U] - sensor[1][:, None]
+    return np.arctan2(dy, dx, out=dy)
+
+
+@njit(cache=True, error_model="numpy")
+def score_planes(sensor: np.ndarray, lm: np.ndarray, bearing: np.ndarray, q: np.ndarray,
+                 planes: np.ndarray) -> None:
+    """The step's score planes (NS, P, U) of every slot below U = planes.shape[2], active or
+    not (an empty slot's numbers are meaningless and never read: every reader checks
+    ``active``). bearing (P, U): :func:`landmark_directions`. The plane S_LN receives det Ql:
+    the caller turns it into the log norm with numpy (:func:`finish_log_norm`), whose log is
+    vectorised."""
+    P, U = planes.shape[1], planes.shape[2]
+    for p in range(P):
+        sx, sy, th = sensor[0, p], sensor[1, p], sensor[2, p]
+        for s in range(U):
+            r, _, _, _, _, q00, q01, q11, det = _innovation(
+                lm[0, p, s] - sx, lm[1, p, s] - sy, lm[2, p, s], lm[3, p, s], lm[5, p, s], q)
+            planes[S_ZR, p, s] = r
+            planes[S_ZB, p, s] = _wrap(bearing[p, s] - th)
+            planes[S_I00, p, s] = q11 / det
+            planes[S_I01X2, p, s] = (-q01 / det) * 2.0
+            planes[S_I11, p, s] = q00 / det
+            planes[S_LN, p, s] = det
+
+
+def finish_log_norm(planes: np.ndarray) -> None:
+    """det Ql in the plane S_LN becomes -log(2 pi) - log(det Ql) / 2, in the numpy path's
+    order (empty slots may hold anything, hence no warnings)."""
+    ln = planes[S_LN]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.log(ln, out=ln)
+    ln *= 0.5
+    np.subtract(NEG_LOG_2PI, ln, out=ln)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _score(planes: np.ndarray, p: int, s: int, z0: float, z1: float
+           ) -> tuple[float, float, float, float]:
+    """Residual (range, wrapped bearing), squared Mahalanobis distance and log likelihood of
+    the observation (z0, z1) against slot s of particle p, in the numpy path's order."""
+    dr = z0 - planes[S_ZR, p, s]
+    db = _wrap(z1 - planes[S_ZB, p, s])
+    d2 = planes[S_I00, p, s] * dr
+    d2 += planes[S_I01X2, p, s] * db
+    d2 *= dr
+    t = planes[S_I11, p, s] * db
+    t *= db
+    d2 += t
+    return dr, db, d2, planes[S_LN, p, s] - d2 * 0.5
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _scores(planes: np.ndarray, p: int, z0: float, z1: float, ll: np.ndarray, d2: np.ndarray
+            ) -> None:
+    """:func:`_score`'s distance and log likelihood against every slot of particle p, into
+    ll and d2 (U,): one loop without branches."""
+    for s in range(ll.shape[0]):
+        _, _, d, l = _score(planes, p, s, z0, z1)
+        d2[s] = d
+        ll[s] = l
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _choose(active_p: np.ndarray, ll: np.ndarray, d2: np.ndarray, likelihood: bool,
+            accept_log: float, gate: float) -> int:
+    """``choose_landmark`` for one observation of one particle from its scores ll, d2 (U,):
+    the active slot of largest log likelihood (of smallest squared distance), the first on a
+    tie, or -1 where that fails the acceptance rule (or there is no active slot). NaN never
+    wins."""
+    best = -1
+    best_v = -np.inf if likelihood else np.inf
+    for s in range(ll.shape[0]):
+        if not active_p[s]:
+            continue
+        if likelihood:
+            if ll[s] > best_v:
+                best, best_v = s, ll[s]
+        elif d2[s] < best_v:
+            best, best_v = s, d2[s]
+    if best < 0:
+        return -1
+    if likelihood:
+        return best if best_v >= accept_log else -1
+    return best if best_v <= gate else -1
+
+
+@njit(cache=True, error_model="numpy")
+def score_observations(planes: np.ndarray, active: np.ndarray, z: np.ndarray, likelihood: bool,
+                       accept_log: float, gate: float, choice: np.ndarray, ll_out: np.ndarray,
+                       d2_out: np.ndarray, conflict: np.ndarray) -> int:
+    """Every observation against the step's planes: the per-observation choice (P, n) of each
+    particle (``choose_landmark``'s rule; accept_log = log(min_likelihood) as it computes it,
+    gate its Mahalanobis gate) and ``conflict`` (P,): True where two observations chose one
+    landmark. For those particles only, ll_out and d2_out (P, n, U) receive the scores that
+    ``assign_exclusive`` needs (log likelihood; squared distance; -inf and +inf for slots that
+    are no candidate). Returns the number of conflicting particles."""
+    P, U = planes.shape[1], planes.shape[2]
+    n = z.shape[0]
+    ll = np.empty((n, U))
+    d2 = np.empty((n, U))
+    count = 0
+    for p in range(P):
+        for i in range(n):
+            _scores(planes, p, z[i, 0], z[i, 1], ll[i], d2[i])
+            choice[p, i] = _choose(active[p], ll[i], d2[i], likelihood, accept_log, gate)
+        clash = False
+        for i in range(n):
+            if choice[p, i] < 0:
+                continue
+            for j in range(i + 1, n):
+                if choice[p, j] == choice[p, i]:
+                    clash = True
+        conflict[p] = clash
+        if clash:
+            count += 1
+            for i in range(n):
+                for s in range(U):
+                    on = active[p, s]
+                    ll_out[p, i, s] = ll[i, s] if on else -np.inf
+                    d2_out[p, i, s] = d2[i, s] if on else np.inf
+    return count
+
+
+@njit(cache=True, error_model="numpy")
+def apply_observations(planes: np.ndarray, sensor: np.ndarray, lm: np.ndarray,
+                       active: np.ndarray, ids: np.ndarray, log_weights: np.ndarray,
+                       z: np.ndarray, first_id: int, plan: np.ndarray, dropped: np.ndarray,
+                       use_plan: bool, likelihood: bool, accept_log: float, gate: float,
+                       update_gate: float, log_min: float, q: np.ndarray, chosen: np.ndarray,
+                       new: np.ndarray, nis: np.ndarray, updated: np.ndarray, record: bool,
+                       prior_out: np.ndarray, post_out: np.ndarray) -> None:
+    """The step's observations, in order, for every particle: association (``plan`` (P, n) and
+    ``dropped`` (P, n) when ``use_plan``, else the per-observation rule against the landmarks as
+    the earlier observations left them: accept_log is log(min_likelihood) as the rule computes
+    it, gate the Mahalanobis gate), the outlier gate ``update_gate`` on the update's NIS (a
+    refused update counts as dropped), the landmark EKF update (into lm; without a plan its
+    planes are refreshed for the later observations) and the log weight factor (the chosen
+    landmark's log likelihood, else log_min, the filter's log min_likelihood).
+
+    Writes chosen (n, P) (the landmark id; ``first_id + i`` for a new landmark from observation
+    i; -1 for a dropped observation), new (n, P), nis (n, P) (NaN where nothing was updated) and
+    updated (n, P) (the flat slot index p M + s of the update, -1 for none). With ``record``,
+    prior_out and post_out (n, 6, P) receive the landmark entries before and after each update.
+    New landmarks are not started here (:func:`start_landmarks`)."""
+    P, U = planes.shape[1], planes.shape[2]
+    M = lm.shape[2]
+    n = z.shape[0]
+    ll_s = np.empty(U)
+    d2_s = np.empty(U)
+    for p in range(P):
+        sx, sy, th = sensor[0, p], sensor[1, p], sensor[2, p]
+        lw = log_weights[p]
+        for i in range(n):
+            z0, z1 = z[i, 0], z[i, 1]
+            if use_plan:
+                s = plan[p, i]
+                drop = dropped[p, i]
+            else:
+                _scores(planes, p, z0, z1, ll_s, d2_s)
+                s = _choose(active[p], ll_s, d2_s, likelihood, accept_log, gate)
+                drop = False
+            updated[i, p] = -1
+            dr = db = d2 = ll = 0.0
+            if s >= 0:
+                dr, db, d2, ll = _score(planes, p, s, z0, z1)
+                if d2 > update_gate:  # refused: unexplained, neither update nor new landmark
+                    s = -1
+                    drop = True
+            if s < 0:
+                lw += log_min
+                chosen[i, p] = -1 if drop else first_id + i
+                new[i, p] = not drop
+                continue
+            lw += ll
+            chosen[i, p] = ids[p, s]
+            new[i, p] = False
+            nis[i, p] = d2
+            updated[i, p] = p * M + s
+            m0, m1 = lm[0, p, s], lm[1, p, s]
+            s00, s01, s10, s11 = lm[2, p, s], lm[3, p, s], lm[4, p, s], lm[5, p, s]
+            _, h00, h01, h10, h11, q00, q01, q11, det = _innovation(m0 - sx, m1 - sy, s00, s01,
+                                                                    s11, q)
+            # ekf_update_stacked: K = Sigma H^T Ql^-1; mu + K dz; Sigma - K (Sigma H^T)^T,
+            # symmetrised
+            a00, a01, a10, a11 = q11 / det, -q01 / det, -q01 / det, q00 / det
+            t00 = s00 * h00 + s01 * h01
+            t01 = s00 * h10 + s01 * h11
+            t10 = s10 * h00 + s11 * h01
+            t11 = s10 * h10 + s11 * h11
+            k00 = t00 * a00 + t01 * a10
+            k01 = t00 * a01 + t01 * a11
+            k10 = t10 * a00 + t11 * a10
+            k11 = t10 * a01 + t11 * a11
+            n0 = m0 + (k00 * dr + k01 * db)
+            n1 = m1 + (k10 * dr + k11 * db)
+            c00 = s00 - (k00 * t00 + k01 * t01)
+            off = (s01 - (k00 * t10 + k01 * t11)) + (s10 - (k10 * t00 + k11 * t01))
+            c01 = off * 0.5
+            c11 = s11 - (k10 * t10 + k11 * t11)
+            if record:
+                for e in range(6):
+                    prior_out[i, e, p] = lm[e, p, s]
+            lm[0, p, s] = n0
+            lm[1, p, s] = n1
+            lm[2, p, s] = c00
+            lm[3, p, s] = c01
+            lm[4, p, s] = c01
+            lm[5, p, s] = c11
+            if record:
+                for e in range(6):
+                    post_out[i, e, p] = lm[e, p, s]
+            if not use_plan and i + 1 < n:
+                # a later observation of the step may pick this landmark again (a plan never
+                # does: mutual exclusion)
+                r, _, _, _, _, q00, q01, q11, det = _innovation(n0 - sx, n1 - sy, c00, c01, c11,
+                                                                q)
+                planes[S_ZR, p, s] = r
+                planes[S_ZB, p, s] = _wrap(math.atan2(n1 - sy, n0 - sx) - th)
+                planes[S_I00, p, s] = q11 / det
+                planes[S_I01X2, p, s] = (-q01 / det) * 2.0
+                planes[S_I11, p, s] = q00 / det
+                planes[S_LN, p, s] = NEG_LOG_2PI - math.log(det) * 0.5
+        log_weights[p] = lw
+
+
+@njit(cache=True, error_model="numpy")
+def start_landmarks(sensor: np.ndarray, lm: np.ndarray, active: np.ndarray, ids: np.ndarray,
+                    z: np.ndarray, new: np.ndarray, first_id: int, q: np.ndarray,
+                    started: np.ndarray) -> int:
+    """Start the step's new landmarks: observation i starts one in particle p where new[i, p]
+    (n, P), in the particle's first free slots in observation order (as ``nth_free_slots``),
+    with mean h^-1(x, z) and covariance J Q J^T (``new_landmark_entries``) and id first_id + i.
+    ``started`` (n P,) receives the flat slot indices p M + s of the new landmarks.
+
+    Returns the number of new landmarks (>= 0), or, when some particle has fewer free slots
+    than new landmarks, minus the largest shortfall, having changed nothing (the caller grows
+    the slots and calls again)."""
+    n, P = new.shape
+    M = active.shape[1]
+    short = 0
+    for p in range(P):
+        k = 0
+        for i in range(n):
+            if new[i, p]:
+                k += 1
+        if k:
+            free = 0
+            for s in range(M):
+                if not active[p, s]:
+                    free += 1
+            short = max(short, k - free)
+    if short > 0:
+        return -short
+    count = 0
+    for p in range(P):
+        sx, sy, th = sensor[0, p], sensor[1, p], sensor[2, p]
+        s = 0
+        for i in range(n):
+            if not new[i, p]:
+                continue
+            while active[p, s]:
+                s += 1
+            zr, zb = z[i, 0], z[i, 1]
+            ang = th + zb
+            c, sn = math.cos(ang), math.sin(ang)
+            # J = dh^-1/dz = [[c, -r sn], [sn, r c]]; J Q J^T as new_landmark_entries computes it
+            j00, j01, j10, j11 = c, -zr * sn, sn, zr * c
+            t00 = j00 * q[0] + j01 * q[2]
+            t01 = j00 * q[1] + j01 * q[3]
+            t10 = j10 * q[0] + j11 * q[2]
+            t11 = j10 * q[1] + j11 * q[3]
+            c00 = t00 * j00 + t01 * j01
+            c01 = t00 * j10 + t01 * j11
+            c10 = t10 * j00 + t11 * j01
+            c11 = t10 * j10 + t11 * j11
+            lm[0, p, s] = sx + zr * c
+            lm[1, p, s] = sy + zr * sn
+            lm[2, p, s] = 0.5 * (c00 + c00)
+            lm[3, p, s] = 0.5 * (c01 + c10)
+            lm[4, p, s] = 0.5 * (c10 + c01)
+            lm[5, p, s] = 0.5 * (c11 + c11)
+            active[p, s] = True
+            ids[p, s] = first_id + i
+            started[count] = p * M + s
+            count += 1
+    return count
+
+
+@njit(cache=True, error_model="numpy")
+def take_particles(index: np.ndarray, used: int, stale: int, poses: np.ndarray, lm: np.ndarray,
+                   tracks: np.ndarray, active: np.ndarray, ids: np.ndarray,
+                   poses_out: np.ndarray, lm_out: np.ndarray, tracks_out: np.ndarray,
+                   active_out: np.ndarray, ids_out: np.ndarray) -> None:
+    """Resampling's gather: particle j of the outputs becomes particle index[j] (P,) of the
+    inputs. Only the slots below ``used`` are copied (no slot above it holds a landmark); in
+    the outputs, slots from ``used`` up to ``stale`` (where the outputs may still hold
+    landmarks of their own) are marked empty, and their other entries are left as they are
+    (an empty slot's entries are written before it is used)."""
+    for j in range(index.shape[0]):
+        p = index[j]
+        for e in range(3):
+            poses_out[j, e] = poses[p, e]
+        for e in range(6):
+            for s in range(used):
+                lm_out[e, j, s] = lm[e, p, s]
+        for s in range(used):
+            active_out[j, s] = active[p, s]
+            ids_out[j, s] = ids[p, s]
+            for e in range(tracks.shape[2]):
+                tracks_out[j, s, e] = tracks[p, s, e]
+        for s in range(used, stale):
+            active_out[j, s] = False
+            ids_out[j, s] = -1
