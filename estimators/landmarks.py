@@ -70,30 +70,48 @@ class LandmarkPolicy:
         state[..., COUNTER] = self.START
         return state
 
+    @property
+    def expected_delta(self) -> np.ndarray:
+        """What ``expected`` adds to a landmark's state (3,): -MISS on the counter, a chance
+        (compiled kernels apply the same numbers: fastslam/kernel.py)."""
+        delta = np.zeros(STATE_SIZE, dtype=np.int64)
+        delta[COUNTER], delta[CHANCES] = -self.MISS, 1
+        return delta
+
+    @property
+    def observed_delta(self) -> np.ndarray:
+        """What ``observed`` adds to a landmark's state (3,) per association: HIT on the
+        counter, a hit."""
+        delta = np.zeros(STATE_SIZE, dtype=np.int64)
+        delta[COUNTER], delta[HITS] = self.HIT, 1
+        return delta
+
     def expected(self, state: np.ndarray, visible: np.ndarray,
                  where: np.ndarray | slice | tuple | None = None) -> None:
         """The step's start: the landmarks at ``where`` (an index into the leading axes; all when
         None) expected inside the field of view (``visible``, booleans of their shape) lose MISS
-        and gain a chance."""
+        and gain a chance (``expected_delta``)."""
         if not self.needs_visibility:
             return
         lead = () if where is None else where if isinstance(where, tuple) else (where,)
         seen = np.asarray(visible, dtype=np.int64)
-        state[(*lead, Ellipsis, COUNTER)] -= self.MISS * seen
-        state[(*lead, Ellipsis, CHANCES)] += seen
+        delta = self.expected_delta
+        state[(*lead, Ellipsis, COUNTER)] += delta[COUNTER] * seen
+        state[(*lead, Ellipsis, CHANCES)] += delta[CHANCES] * seen
 
     def observed(self, state: np.ndarray, index: np.ndarray | int, *,
                  unique: bool = False) -> None:
         """An association with each landmark at ``index`` (a flat index over the leading axes;
         a repeated entry counts once per occurrence; ``unique`` promises there is none, which is
-        faster)."""
+        faster): ``observed_delta`` each."""
         flat = state.reshape(-1, STATE_SIZE)
+        delta = self.observed_delta
         if unique:
-            flat[index, COUNTER] += self.HIT
-            flat[index, HITS] += 1
+            flat[index, COUNTER] += delta[COUNTER]
+            flat[index, HITS] += delta[HITS]
         else:
-            np.add.at(flat, (index, COUNTER), self.HIT)
-            np.add.at(flat, (index, HITS), 1)
+            np.add.at(flat, (index, COUNTER), delta[COUNTER])
+            np.add.at(flat, (index, HITS), delta[HITS])
 
     def reported(self, state: np.ndarray) -> np.ndarray:
         """Booleans (leading shape): True where a landmark belongs in the reported map."""

@@ -218,47 +218,44 @@ class FastSLAM(Estimator):
         if self._scratch.size < P * U * kn.NS:
             self._scratch = np.empty(P * max(U, ps.capacity) * kn.NS)
         planes = self._scratch[:P * U * kn.NS].reshape(kn.NS, P, U)
+        policy, sensor_model = self.policy, self.params.sensor
         if U:
-            kn.score_planes(sensor, ps.lm, kn.landmark_directions(sensor, ps.lm, U), self._q,
-                            planes)
+            kn.score_planes(sensor, ps.lm, ps.active, kn.landmark_directions(sensor, ps.lm, U),
+                            self._q, float(sensor_model.fov_min), float(sensor_model.fov_max),
+                            float(sensor_model.max_range), policy.needs_visibility,
+                            policy.expected_delta, ps.tracks, planes)
             kn.finish_log_norm(planes)
-            if self.policy.needs_visibility:
-                visible = self.params.sensor.sees(planes[kn.S_ZR], planes[kn.S_ZB])
-                visible &= ps.active[:, :U]
-                self.policy.expected(ps.tracks, visible, where=(slice(None), slice(0, U)))
 
-        likelihood = self.params.association == "likelihood"
-        plan = np.empty((P, n), dtype=np.int64)
-        dropped = np.zeros((P, n), dtype=bool)
-        use_plan = self._exclusive and n >= 2 and U > 0
-        if use_plan:
-            # the per-observation choice in the kernel; the shared rule decides the particles
-            # whose observations contest a landmark (for the others it is that same choice)
-            ll, d2 = np.empty((P, n, U)), np.empty((P, n, U))
-            conflict = np.empty(P, dtype=bool)
-            if kn.score_observations(planes, ps.active, z, likelihood, self._accept_log,
-                                     self._gate, plan, ll, d2, conflict):
-                rows = np.flatnonzero(conflict)
-                got = assign_exclusive(ll[rows], d2[rows], self.params.association,
-                                       self.params.min_likelihood, self._gate)
-                plan[rows] = got.landmark
-                dropped[rows] = got.displaced
-
+        # Exclusive: the kernel applies the per-observation choice where no two observations
+        # contest a landmark (there it is the exclusive assignment) and leaves the other
+        # particles to the shared rule.
+        exclusive = self._exclusive and n >= 2 and U > 0
+        choice = np.empty((P, n), dtype=np.int64)
+        # the scores of the contested particles, for the shared rule (written only for them)
+        ll, d2 = (np.empty((P, n, U)), np.empty((P, n, U))) if exclusive else \
+            (np.empty((0, 0, 0)), np.empty((0, 0, 0)))
+        conflict = np.zeros(P, dtype=bool)
         chosen = np.empty((n, P), dtype=np.int64)
         new = np.empty((n, P), dtype=bool)
         nis = np.full((n, P), np.nan)
         updated = np.empty((n, P), dtype=np.int64)
         shape = (n, 6, P) if self._record else (0, 6, 0)
         prior, post = np.empty(shape), np.empty(shape)
-        kn.apply_observations(planes, sensor, ps.lm, ps.active, ps.ids, ps.log_weights, z,
-                              self._obs_seen, plan, dropped, use_plan, likelihood,
-                              self._accept_log, self._gate, float(self._update_gate),
-                              self._log_min_lik, self._q, chosen, new, nis, updated,
-                              self._record, prior, post)
-        flat = updated[updated >= 0]
-        if len(flat):
-            # an exclusive step updates a landmark once at most; a sequential one may twice
-            self.policy.observed(ps.tracks, flat, unique=self._exclusive)
+        likelihood = self.params.association == "likelihood"
+        common = (planes, sensor, ps.lm, ps.active, ps.ids, ps.tracks, ps.log_weights, z,
+                  self._obs_seen)
+        tail = (self._log_min_lik, self._q, policy.observed_delta)
+        update_gate = float(self._update_gate)
+        if kn.correct_particles(*common, exclusive, likelihood, self._accept_log, self._gate,
+                                update_gate, *tail,
+                                choice, ll, d2, conflict, chosen, new, nis, updated,
+                                self._record, prior, post):
+            rows = np.flatnonzero(conflict)
+            got = assign_exclusive(ll[rows], d2[rows], self.params.association,
+                                   self.params.min_likelihood, self._gate)
+            kn.apply_rows(rows, *common, np.ascontiguousarray(got.landmark, dtype=np.int64),
+                          np.ascontiguousarray(got.displaced), update_gate, *tail, chosen, new,
+                          nis, updated, self._record, prior, post)
         if self._record:
             for i in range(n):
                 rows = np.flatnonzero(updated[i] >= 0)

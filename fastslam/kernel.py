@@ -108,13 +108,20 @@ def landmark_directions(sensor: np.ndarray, lm: np.ndarray, U: int) -> np.ndarra
 
 
 @njit(cache=True, error_model="numpy")
-def score_planes(sensor: np.ndarray, lm: np.ndarray, bearing: np.ndarray, q: np.ndarray,
+def score_planes(sensor: np.ndarray, lm: np.ndarray, active: np.ndarray, bearing: np.ndarray,
+                 q: np.ndarray, fov_min: float, fov_max: float, max_range: float,
+                 count_visible: bool, expected_delta: np.ndarray, tracks: np.ndarray,
                  planes: np.ndarray) -> None:
     """The step's score planes (NS, P, U) of every slot below U = planes.shape[2], active or
     not (an empty slot's numbers are meaningless and never read: every reader checks
     ``active``). bearing (P, U): :func:`landmark_directions`. The plane S_LN receives det Ql:
     the caller turns it into the log norm with numpy (:func:`finish_log_norm`), whose log is
-    vectorised."""
+    vectorised.
+
+    With ``count_visible``, every active landmark whose expected measurement the sensor sees
+    (``RangeBearingSensor.sees``: the wrapped bearing inside [fov_min, fov_max], the range at
+    most max_range) gets the landmark policy's ``expected_delta`` (3,) added to its state in
+    tracks (P, M, 3)."""
     P, U = planes.shape[1], planes.shape[2]
     for p in range(P):
         sx, sy, th = sensor[0, p], sensor[1, p], sensor[2, p]
@@ -127,6 +134,14 @@ def score_planes(sensor: np.ndarray, lm: np.ndarray, bearing: np.ndarray, q: np.
             planes[S_I01X2, p, s] = (-q01 / det) * 2.0
             planes[S_I11, p, s] = q00 / det
             planes[S_LN, p, s] = det
+        if count_visible:
+            for s in range(U):
+                if not active[p, s]:
+                    continue
+                b = _wrap(planes[S_ZB, p, s])
+                if b >= fov_min and b <= fov_max and planes[S_ZR, p, s] <= max_range:
+                    for e in range(tracks.shape[2]):
+                        tracks[p, s, e] += expected_delta[e]
 
 
 def finish_log_norm(planes: np.ndarray) -> None:
@@ -190,143 +205,190 @@ def _choose(active_p: np.ndarray, ll: np.ndarray, d2: np.ndarray, likelihood: bo
     return best if best_v <= gate else -1
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _clash(choice_p: np.ndarray) -> bool:
+    """Whether two observations chose one landmark (choice_p (n,), -1 for none)."""
+    n = choice_p.shape[0]
+    for i in range(n):
+        if choice_p[i] < 0:
+            continue
+        for j in range(i + 1, n):
+            if choice_p[j] == choice_p[i]:
+                return True
+    return False
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _apply_particle(p: int, planes: np.ndarray, sensor: np.ndarray, lm: np.ndarray,
+                    active: np.ndarray, ids: np.ndarray, tracks: np.ndarray,
+                    log_weights: np.ndarray, z: np.ndarray, first_id: int, plan_p: np.ndarray,
+                    dropped_p: np.ndarray, use_plan: bool, likelihood: bool, accept_log: float,
+                    gate: float, update_gate: float, log_min: float, q: np.ndarray,
+                    observed_delta: np.ndarray, chosen: np.ndarray, new: np.ndarray,
+                    nis: np.ndarray, updated: np.ndarray, record: bool, prior_out: np.ndarray,
+                    post_out: np.ndarray, ll_s: np.ndarray, d2_s: np.ndarray) -> None:
+    """The step's observations, in order, for particle p (see :func:`correct_particles`);
+    ll_s, d2_s (U,) scratch."""
+    M = lm.shape[2]
+    n = z.shape[0]
+    U = planes.shape[2]
+    sx, sy, th = sensor[0, p], sensor[1, p], sensor[2, p]
+    lw = log_weights[p]
+    for i in range(n):
+        z0, z1 = z[i, 0], z[i, 1]
+        if use_plan:
+            s = plan_p[i]
+            drop = dropped_p[i]
+        else:
+            s = -1
+            if U:
+                _scores(planes, p, z0, z1, ll_s, d2_s)
+                s = _choose(active[p], ll_s, d2_s, likelihood, accept_log, gate)
+            drop = False
+        updated[i, p] = -1
+        dr = db = d2 = ll = 0.0
+        if s >= 0:
+            dr, db, d2, ll = _score(planes, p, s, z0, z1)
+            if d2 > update_gate:  # refused: unexplained, neither update nor new landmark
+                s = -1
+                drop = True
+        if s < 0:
+            lw += log_min
+            chosen[i, p] = -1 if drop else first_id + i
+            new[i, p] = not drop
+            continue
+        lw += ll
+        chosen[i, p] = ids[p, s]
+        new[i, p] = False
+        nis[i, p] = d2
+        updated[i, p] = p * M + s
+        for e in range(tracks.shape[2]):
+            tracks[p, s, e] += observed_delta[e]
+        m0, m1 = lm[0, p, s], lm[1, p, s]
+        s00, s01, s10, s11 = lm[2, p, s], lm[3, p, s], lm[4, p, s], lm[5, p, s]
+        _, h00, h01, h10, h11, q00, q01, q11, det = _innovation(m0 - sx, m1 - sy, s00, s01, s11,
+                                                                q)
+        # ekf_update_stacked: K = Sigma H^T Ql^-1; mu + K dz; Sigma - K (Sigma H^T)^T,
+        # symmetrised
+        a00, a01, a10, a11 = q11 / det, -q01 / det, -q01 / det, q00 / det
+        t00 = s00 * h00 + s01 * h01
+        t01 = s00 * h10 + s01 * h11
+        t10 = s10 * h00 + s11 * h01
+        t11 = s10 * h10 + s11 * h11
+        k00 = t00 * a00 + t01 * a10
+        k01 = t00 * a01 + t01 * a11
+        k10 = t10 * a00 + t11 * a10
+        k11 = t10 * a01 + t11 * a11
+        n0 = m0 + (k00 * dr + k01 * db)
+        n1 = m1 + (k10 * dr + k11 * db)
+        c00 = s00 - (k00 * t00 + k01 * t01)
+        off = (s01 - (k00 * t10 + k01 * t11)) + (s10 - (k10 * t00 + k11 * t01))
+        c01 = off * 0.5
+        c11 = s11 - (k10 * t10 + k11 * t11)
+        if record:
+            for e in range(6):
+                prior_out[i, e, p] = lm[e, p, s]
+        lm[0, p, s] = n0
+        lm[1, p, s] = n1
+        lm[2, p, s] = c00
+        lm[3, p, s] = c01
+        lm[4, p, s] = c01
+        lm[5, p, s] = c11
+        if record:
+            for e in range(6):
+                post_out[i, e, p] = lm[e, p, s]
+        if not use_plan and i + 1 < n:
+            # a later observation of the step may pick this landmark again (a plan never
+            # does: mutual exclusion)
+            r, _, _, _, _, q00, q01, q11, det = _innovation(n0 - sx, n1 - sy, c00, c01, c11, q)
+            planes[S_ZR, p, s] = r
+            planes[S_ZB, p, s] = _wrap(math.atan2(n1 - sy, n0 - sx) - th)
+            planes[S_I00, p, s] = q11 / det
+            planes[S_I01X2, p, s] = (-q01 / det) * 2.0
+            planes[S_I11, p, s] = q00 / det
+            planes[S_LN, p, s] = NEG_LOG_2PI - math.log(det) * 0.5
+    log_weights[p] = lw
+
+
 @njit(cache=True, error_model="numpy")
-def score_observations(planes: np.ndarray, active: np.ndarray, z: np.ndarray, likelihood: bool,
-                       accept_log: float, gate: float, choice: np.ndarray, ll_out: np.ndarray,
-                       d2_out: np.ndarray, conflict: np.ndarray) -> int:
-    """Every observation against the step's planes: the per-observation choice (P, n) of each
-    particle (``choose_landmark``'s rule; accept_log = log(min_likelihood) as it computes it,
-    gate its Mahalanobis gate) and ``conflict`` (P,): True where two observations chose one
-    landmark. For those particles only, ll_out and d2_out (P, n, U) receive the scores that
-    ``assign_exclusive`` needs (log likelihood; squared distance; -inf and +inf for slots that
-    are no candidate). Returns the number of conflicting particles."""
+def correct_particles(planes: np.ndarray, sensor: np.ndarray, lm: np.ndarray,
+                      active: np.ndarray, ids: np.ndarray, tracks: np.ndarray,
+                      log_weights: np.ndarray, z: np.ndarray, first_id: int, exclusive: bool,
+                      likelihood: bool, accept_log: float, gate: float, update_gate: float,
+                      log_min: float, q: np.ndarray, observed_delta: np.ndarray,
+                      choice: np.ndarray, ll_out: np.ndarray, d2_out: np.ndarray,
+                      conflict: np.ndarray, chosen: np.ndarray, new: np.ndarray,
+                      nis: np.ndarray, updated: np.ndarray, record: bool,
+                      prior_out: np.ndarray, post_out: np.ndarray) -> int:
+    """The step's observations for every particle, against the score planes of the step's
+    start.
+
+    Association: with ``exclusive``, every observation is scored first and chosen by the
+    per-observation rule (``choose_landmark``: accept_log = log(min_likelihood) as it computes
+    it, gate its Mahalanobis gate), into choice (P, n); a particle where two observations chose
+    one landmark is flagged in ``conflict`` (P,), its scores go to ll_out and d2_out (P, n, U)
+    (-inf and +inf for slots that are no candidate: what ``assign_exclusive`` needs) and it is
+    left for :func:`apply_rows`; every other particle applies its choice (for it the exclusive
+    assignment is that choice). Without ``exclusive``, each observation is chosen in turn
+    against the landmarks as the earlier ones left them (the lecture's order).
+
+    Then, per observation in order: the outlier gate ``update_gate`` on the update's NIS (a
+    refused update counts as dropped), the landmark EKF update (into lm), the landmark policy's
+    ``observed_delta`` (3,) on its state in tracks, and the log weight factor (the chosen
+    landmark's log likelihood, else log_min, the filter's log min_likelihood).
+
+    Writes chosen (n, P) (the landmark id; ``first_id + i`` for a new landmark from observation
+    i; -1 for a dropped observation), new (n, P), nis (n, P) (left NaN where nothing was
+    updated) and updated (n, P) (the flat slot index p M + s of the update, -1 for none). With
+    ``record``, prior_out and post_out (n, 6, P) receive the landmark entries before and after
+    each update. New landmarks are not started here (:func:`start_landmarks`). Returns the
+    number of conflicting particles."""
     P, U = planes.shape[1], planes.shape[2]
     n = z.shape[0]
     ll = np.empty((n, U))
     d2 = np.empty((n, U))
+    none = np.zeros(n, dtype=np.bool_)
     count = 0
     for p in range(P):
-        for i in range(n):
-            _scores(planes, p, z[i, 0], z[i, 1], ll[i], d2[i])
-            choice[p, i] = _choose(active[p], ll[i], d2[i], likelihood, accept_log, gate)
-        clash = False
-        for i in range(n):
-            if choice[p, i] < 0:
-                continue
-            for j in range(i + 1, n):
-                if choice[p, j] == choice[p, i]:
-                    clash = True
-        conflict[p] = clash
-        if clash:
-            count += 1
+        if exclusive:
             for i in range(n):
-                for s in range(U):
-                    on = active[p, s]
-                    ll_out[p, i, s] = ll[i, s] if on else -np.inf
-                    d2_out[p, i, s] = d2[i, s] if on else np.inf
+                _scores(planes, p, z[i, 0], z[i, 1], ll[i], d2[i])
+                choice[p, i] = _choose(active[p], ll[i], d2[i], likelihood, accept_log, gate)
+            clash = _clash(choice[p])
+            conflict[p] = clash
+            if clash:
+                count += 1
+                for i in range(n):
+                    for s in range(U):
+                        on = active[p, s]
+                        ll_out[p, i, s] = ll[i, s] if on else -np.inf
+                        d2_out[p, i, s] = d2[i, s] if on else np.inf
+                continue
+        _apply_particle(p, planes, sensor, lm, active, ids, tracks, log_weights, z, first_id,
+                        choice[p], none, exclusive, likelihood, accept_log, gate, update_gate,
+                        log_min, q, observed_delta, chosen, new, nis, updated, record,
+                        prior_out, post_out, ll[0], d2[0])
     return count
 
 
 @njit(cache=True, error_model="numpy")
-def apply_observations(planes: np.ndarray, sensor: np.ndarray, lm: np.ndarray,
-                       active: np.ndarray, ids: np.ndarray, log_weights: np.ndarray,
-                       z: np.ndarray, first_id: int, plan: np.ndarray, dropped: np.ndarray,
-                       use_plan: bool, likelihood: bool, accept_log: float, gate: float,
-                       update_gate: float, log_min: float, q: np.ndarray, chosen: np.ndarray,
-                       new: np.ndarray, nis: np.ndarray, updated: np.ndarray, record: bool,
-                       prior_out: np.ndarray, post_out: np.ndarray) -> None:
-    """The step's observations, in order, for every particle: association (``plan`` (P, n) and
-    ``dropped`` (P, n) when ``use_plan``, else the per-observation rule against the landmarks as
-    the earlier observations left them: accept_log is log(min_likelihood) as the rule computes
-    it, gate the Mahalanobis gate), the outlier gate ``update_gate`` on the update's NIS (a
-    refused update counts as dropped), the landmark EKF update (into lm; without a plan its
-    planes are refreshed for the later observations) and the log weight factor (the chosen
-    landmark's log likelihood, else log_min, the filter's log min_likelihood).
-
-    Writes chosen (n, P) (the landmark id; ``first_id + i`` for a new landmark from observation
-    i; -1 for a dropped observation), new (n, P), nis (n, P) (NaN where nothing was updated) and
-    updated (n, P) (the flat slot index p M + s of the update, -1 for none). With ``record``,
-    prior_out and post_out (n, 6, P) receive the landmark entries before and after each update.
-    New landmarks are not started here (:func:`start_landmarks`)."""
-    P, U = planes.shape[1], planes.shape[2]
-    M = lm.shape[2]
-    n = z.shape[0]
-    ll_s = np.empty(U)
-    d2_s = np.empty(U)
-    for p in range(P):
-        sx, sy, th = sensor[0, p], sensor[1, p], sensor[2, p]
-        lw = log_weights[p]
-        for i in range(n):
-            z0, z1 = z[i, 0], z[i, 1]
-            if use_plan:
-                s = plan[p, i]
-                drop = dropped[p, i]
-            else:
-                _scores(planes, p, z0, z1, ll_s, d2_s)
-                s = _choose(active[p], ll_s, d2_s, likelihood, accept_log, gate)
-                drop = False
-            updated[i, p] = -1
-            dr = db = d2 = ll = 0.0
-            if s >= 0:
-                dr, db, d2, ll = _score(planes, p, s, z0, z1)
-                if d2 > update_gate:  # refused: unexplained, neither update nor new landmark
-                    s = -1
-                    drop = True
-            if s < 0:
-                lw += log_min
-                chosen[i, p] = -1 if drop else first_id + i
-                new[i, p] = not drop
-                continue
-            lw += ll
-            chosen[i, p] = ids[p, s]
-            new[i, p] = False
-            nis[i, p] = d2
-            updated[i, p] = p * M + s
-            m0, m1 = lm[0, p, s], lm[1, p, s]
-            s00, s01, s10, s11 = lm[2, p, s], lm[3, p, s], lm[4, p, s], lm[5, p, s]
-            _, h00, h01, h10, h11, q00, q01, q11, det = _innovation(m0 - sx, m1 - sy, s00, s01,
-                                                                    s11, q)
-            # ekf_update_stacked: K = Sigma H^T Ql^-1; mu + K dz; Sigma - K (Sigma H^T)^T,
-            # symmetrised
-            a00, a01, a10, a11 = q11 / det, -q01 / det, -q01 / det, q00 / det
-            t00 = s00 * h00 + s01 * h01
-            t01 = s00 * h10 + s01 * h11
-            t10 = s10 * h00 + s11 * h01
-            t11 = s10 * h10 + s11 * h11
-            k00 = t00 * a00 + t01 * a10
-            k01 = t00 * a01 + t01 * a11
-            k10 = t10 * a00 + t11 * a10
-            k11 = t10 * a01 + t11 * a11
-            n0 = m0 + (k00 * dr + k01 * db)
-            n1 = m1 + (k10 * dr + k11 * db)
-            c00 = s00 - (k00 * t00 + k01 * t01)
-            off = (s01 - (k00 * t10 + k01 * t11)) + (s10 - (k10 * t00 + k11 * t01))
-            c01 = off * 0.5
-            c11 = s11 - (k10 * t10 + k11 * t11)
-            if record:
-                for e in range(6):
-                    prior_out[i, e, p] = lm[e, p, s]
-            lm[0, p, s] = n0
-            lm[1, p, s] = n1
-            lm[2, p, s] = c00
-            lm[3, p, s] = c01
-            lm[4, p, s] = c01
-            lm[5, p, s] = c11
-            if record:
-                for e in range(6):
-                    post_out[i, e, p] = lm[e, p, s]
-            if not use_plan and i + 1 < n:
-                # a later observation of the step may pick this landmark again (a plan never
-                # does: mutual exclusion)
-                r, _, _, _, _, q00, q01, q11, det = _innovation(n0 - sx, n1 - sy, c00, c01, c11,
-                                                                q)
-                planes[S_ZR, p, s] = r
-                planes[S_ZB, p, s] = _wrap(math.atan2(n1 - sy, n0 - sx) - th)
-                planes[S_I00, p, s] = q11 / det
-                planes[S_I01X2, p, s] = (-q01 / det) * 2.0
-                planes[S_I11, p, s] = q00 / det
-                planes[S_LN, p, s] = NEG_LOG_2PI - math.log(det) * 0.5
-        log_weights[p] = lw
+def apply_rows(rows: np.ndarray, planes: np.ndarray, sensor: np.ndarray, lm: np.ndarray,
+               active: np.ndarray, ids: np.ndarray, tracks: np.ndarray,
+               log_weights: np.ndarray, z: np.ndarray, first_id: int, plan: np.ndarray,
+               dropped: np.ndarray, update_gate: float, log_min: float, q: np.ndarray,
+               observed_delta: np.ndarray, chosen: np.ndarray, new: np.ndarray,
+               nis: np.ndarray, updated: np.ndarray, record: bool, prior_out: np.ndarray,
+               post_out: np.ndarray) -> None:
+    """:func:`correct_particles` for the particles ``rows`` (K,) that it left for the
+    exclusive assignment: plan (K, n) the landmark slot of each observation (-1: none) and
+    dropped (K, n) the displaced observations, as ``assign_exclusive`` decided."""
+    U = planes.shape[2]
+    scratch = np.empty(U)
+    for k in range(rows.shape[0]):
+        _apply_particle(rows[k], planes, sensor, lm, active, ids, tracks, log_weights, z,
+                        first_id, plan[k], dropped[k], True, True, 0.0, 0.0, update_gate,
+                        log_min, q, observed_delta, chosen, new, nis, updated, record,
+                        prior_out, post_out, scratch, scratch)
 
 
 @njit(cache=True, error_model="numpy")
