@@ -99,6 +99,8 @@ class PlainFastSLAM:
         # every particle's landmark id for each observation of the last step (-1: dropped),
         # in the particle order before resampling
         self.choices: list[list[int]] = []
+        # the last resampling's ancestor of each particle (None: the last step kept the set)
+        self.ancestors: np.ndarray | None = None
 
     def predict(self, control: np.ndarray) -> None:
         """Move every particle with its own noisy control drawn from the motion model."""
@@ -195,8 +197,10 @@ class PlainFastSLAM:
         self.choices = choices
         P = len(self.particles)
         threshold = params.resample_threshold
+        self.ancestors = None
         if threshold >= 1.0 or effective_sample_size(weights) / P < threshold:
             index = self._resample(weights, self.rng)
+            self.ancestors = index
             best = [j for j, i in enumerate(index) if i == self.best]
             self.particles = [copy.deepcopy(self.particles[i]) for i in index]
             for particle in self.particles:

@@ -177,8 +177,8 @@ def test_one_row_of_many_observations_matches_scipy_on_the_whole_problem():
         assert all(ok[0, i, k] for i, k in enumerate(got) if k != NEW_LANDMARK)
         cost = gated_costs(d2, ok, likelihood=False)[0]
         r, c = linear_sum_assignment(cost)
-        best_pairs = sum(1 for i, k in zip(r, c) if k < K and ok[0, i, k])
-        best_total = sum(d2[0, i, k] for i, k in zip(r, c) if k < K and ok[0, i, k])
+        best_pairs = sum(1 for i, k in zip(r, c, strict=True) if k < K and ok[0, i, k])
+        best_total = sum(d2[0, i, k] for i, k in zip(r, c, strict=True) if k < K and ok[0, i, k])
         assert len(used) == best_pairs
         assert sum(d2[0, i, k] for i, k in enumerate(got) if k >= 0) == pytest.approx(best_total)
         assert (ok[0].sum(axis=0) >= 2).any()  # some candidates are contested

@@ -110,12 +110,27 @@ def test_bench_command_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture
     require(LEGO)
     out = tmp_path / "bench.json"
     assert cli.main(["bench", "--log", str(LEGO), "--particles", "5", "20", "--repeat", "1",
+                     "--plain-particles", "3", "--plain-steps", "20", "--per-step", "ekf",
                      "--json", str(out)]) == 0
     import json
 
-    rows = json.loads(out.read_text())["rows"]
-    assert [(r["estimator"], r["particles"]) for r in rows] == [
-        ("fastslam", 5), ("fastslam", 20), ("fastslam2", 5), ("fastslam2", 20)]
+    got = json.loads(out.read_text())
+    rows = got["rows"]
+    assert [(r["estimator"], r["kernel"], r["particles"]) for r in rows] == [
+        ("fastslam", "numba", 5), ("fastslam", "numba", 20), ("fastslam", "numpy", 5),
+        ("fastslam", "numpy", 20), ("fastslam2", "numpy", 5), ("fastslam2", "numpy", 20)]
     assert all(r["ms_per_step"] > 0 for r in rows)
-    assert "ms/step" in capsys.readouterr().out
+    plain = got["plain"]
+    assert (plain["particles"], plain["steps"]) == (3, 20) and plain["us_per_particle_step"] > 0
+    # each row's factor is the plain figure over its own, both measured in this run
+    for r in rows:
+        assert r["speedup"] == pytest.approx(plain["us_per_particle_step"]
+                                             / r["us_per_particle_step"])
+    assert got["warm_up_s"] > 0
+    assert [r["estimator"] for r in got["per_step"]] == ["ekf"]
+    assert got["per_step"][0]["ms_per_step"] > 0 and got["per_step"][0]["status"] == "ok"
+    printed = capsys.readouterr().out
+    assert "ms/step" in printed and "plain per-particle" in printed and "warm-up" in printed
     assert cli.main(["bench", "--log", str(LEGO), "--estimators", "ekf"]) == 2
+    assert cli.main(["bench", "--log", str(LEGO), "--per-step", "fastslam"]) == 2
+    assert cli.main(["bench", "--log", str(LEGO), "--plain-steps", "0"]) == 2

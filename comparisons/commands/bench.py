@@ -1,11 +1,24 @@
-"""``slam-compare bench``: FastSLAM's speed, milliseconds per step at several particle counts;
-with ``--clutter N``, every estimator's milliseconds per step under heavy clutter.
+"""``slam-compare bench``: FastSLAM's speed, milliseconds per step at several particle counts,
+beside a plain per-particle implementation measured in the same process and the Gaussian
+estimators' milliseconds per step; with ``--clutter N``, every estimator's milliseconds per step
+under heavy clutter.
 
 Each particle count runs the whole log ``--repeat`` times through ``comparisons.runner`` and
 reports the fastest run (``Trace.runtime_s``: predict + correct + estimate, the filter loop only)
-as ms per step, the whole-log time and microseconds per particle-step. The reference is a plain
-per-particle implementation (one Python object per particle, deepcopy on resampling): about
-0.4 ms per particle and step.
+as ms per step, the whole-log time and microseconds per particle-step, for FastSLAM 1.0 with
+each of ``--kernels`` (the compiled numba kernel and the vectorised numpy path) and FastSLAM 2.0.
+Before any timing, the numba kernel runs once on the log's first steps, so that its compilation
+(or the load of its on-disk cache) is not in the figures; the output gives that warm-up time
+apart.
+
+The reference, "x plain", is ``fastslam.plain.PlainFastSLAM`` (one Python object per particle,
+loops over particles and landmarks, deepcopy on resampling; the same filter) with
+``--plain-particles`` particles (default 25) over the first ``--plain-steps`` steps (default:
+the whole log), timed like the rows (predict + correct + estimate per step), in microseconds per
+particle-step; each row's "x plain" is that figure over the row's.
+
+``--per-step`` (default ekf gtsam): those estimators' ms per step on the same log (fastest of
+``--repeat`` runs, the step loop; the smoother's final ``finish`` apart).
 
 ``--clutter N`` (``benchmarks/heavy_clutter.py``): the simulated ``arena`` cut to its first
 ``--steps`` steps (default 30) with Poisson clutter of mean N per step, each of ``--estimators``
@@ -18,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -38,29 +52,119 @@ CLUTTER_BUDGET_S = 60.0
 
 class BudgetExceeded(Exception):
     """Raised between two steps when an estimator has used up the clutter benchmark's budget."""
-PLAIN_MS_PER_PARTICLE_STEP = 0.4
+
+
 # The particle filters the particle benchmark measures side by side.
 PARTICLE_ESTIMATORS = ("fastslam", "fastslam2")
+KERNELS = ("numba", "numpy")
+# The plain implementation's particles: enough for resampling to matter, few enough that the
+# whole Lego log takes seconds, not minutes (its cost per particle-step hardly depends on P).
+PLAIN_PARTICLES = 25
+PER_STEP_ESTIMATORS = ("ekf", "gtsam")
+# The warm-up's cut of the log and particles: every kernel runs (new landmarks, updates,
+# contested observations, resampling) within the Lego log's first 30 steps.
+WARMUP_STEPS, WARMUP_PARTICLES = 30, 5
+
+
+def head(log: Log, steps: int) -> Log:
+    """The first ``steps`` steps of a log (all of it when it has fewer)."""
+    from dataclasses import replace
+
+    steps = min(int(steps), log.num_steps)
+    n = int(log.obs_start[steps])
+    cut = {"timestamps": log.timestamps[:steps], "controls": log.controls[:steps],
+           "obs_start": log.obs_start[: steps + 1], "obs_z": log.obs_z[:n]}
+    for name in ("truth_xy", "truth_heading"):
+        if getattr(log, name, None) is not None:
+            cut[name] = getattr(log, name)[:steps]
+    if getattr(log, "truth_ids", None) is not None:
+        cut["truth_ids"] = log.truth_ids[:n]
+    return replace(log, **cut)
+
+
+def warm_up(log: Log, seed: int = 1) -> float:
+    """Run FastSLAM's numba kernel on the log's first steps, so that numba compiles it (or loads
+    it from its on-disk cache) before anything is timed. Returns the seconds it took."""
+    from comparisons.config import RunConfig, build_params
+    from comparisons.runner import run_estimator
+
+    start = time.perf_counter()
+    short = head(log, WARMUP_STEPS)
+    for assignment in ("exclusive", "sequential"):
+        params = build_params(short, RunConfig(), "fastslam", particles=WARMUP_PARTICLES,
+                              kernel="numba", assignment=assignment)
+        run_estimator(short, "fastslam", params, np.random.default_rng(seed))
+    return time.perf_counter() - start
+
+
+def plain_bench(log: Log, particles: int = PLAIN_PARTICLES, steps: int | None = None,
+                seed: int = 1) -> dict:
+    """The plain per-particle FastSLAM (``fastslam.plain``) with the default FastSLAM
+    parameters on the first ``steps`` steps (None: all): a row with particles, steps, seconds
+    and us_per_particle_step (predict + correct + estimate per step, as the runner times)."""
+    from comparisons.config import RunConfig, build_params
+    from fastslam.plain import PlainFastSLAM
+
+    cut = log if steps is None else head(log, steps)
+    params = build_params(cut, RunConfig(), "fastslam", particles=int(particles))
+    filt = PlainFastSLAM(params, np.random.default_rng(seed))
+    total = 0.0
+    for k in range(cut.num_steps):
+        z = cut.observations(k)
+        t0 = time.perf_counter()
+        filt.predict(cut.controls[k])
+        filt.correct(z)
+        filt.estimate()
+        total += time.perf_counter() - t0
+    return {"particles": int(particles), "steps": cut.num_steps, "seconds": total,
+            "us_per_particle_step": 1e6 * total / (cut.num_steps * int(particles))}
 
 
 def bench(log: Log, particles: list[int], repeat: int = 1, seed: int = 1,
-          estimators: tuple[str, ...] = PARTICLE_ESTIMATORS) -> list[dict]:
-    """One row per particle estimator and count: estimator, particles, ms_per_step,
-    log_seconds, us_per_particle_step, speedup (against PLAIN_MS_PER_PARTICLE_STEP)."""
+          estimators: tuple[str, ...] = PARTICLE_ESTIMATORS,
+          kernels: tuple[str, ...] = KERNELS, plain_us: float | None = None) -> list[dict]:
+    """One row per particle estimator, kernel and count: estimator, kernel, particles,
+    ms_per_step, log_seconds, us_per_particle_step and speedup (plain_us over the row's
+    us_per_particle_step; NaN without plain_us). FastSLAM 1.0 runs once per kernel; the other
+    particle filters have the numpy path only."""
     from comparisons.config import RunConfig, build_params
     from comparisons.runner import run_estimator
 
     rows = []
     for name in estimators:
-        for P in particles:
-            params = build_params(log, RunConfig(), name, particles=int(P))
-            best = min(run_estimator(log, name, params, np.random.default_rng(seed)).runtime_s
-                       for _ in range(max(repeat, 1)))
-            ms = 1000.0 * best / log.num_steps
-            per = 1000.0 * ms / P
-            rows.append({"estimator": name, "particles": int(P), "ms_per_step": ms,
-                         "log_seconds": best, "us_per_particle_step": per,
-                         "speedup": 1000.0 * PLAIN_MS_PER_PARTICLE_STEP / per})
+        for kernel in (kernels if name == "fastslam" else ("numpy",)):
+            for P in particles:
+                extra = {"kernel": kernel} if name == "fastslam" else {}
+                params = build_params(log, RunConfig(), name, particles=int(P), **extra)
+                best = min(run_estimator(log, name, params,
+                                         np.random.default_rng(seed)).runtime_s
+                           for _ in range(max(repeat, 1)))
+                ms = 1000.0 * best / log.num_steps
+                per = 1000.0 * ms / P
+                rows.append({"estimator": name, "kernel": kernel, "particles": int(P),
+                             "ms_per_step": ms, "log_seconds": best,
+                             "us_per_particle_step": per,
+                             "speedup": float("nan") if plain_us is None else plain_us / per})
+    return rows
+
+
+def per_step_bench(log: Log, estimators: tuple[str, ...] = PER_STEP_ESTIMATORS,
+                   repeat: int = 1, seed: int = 1) -> list[dict]:
+    """One row per estimator with its default parameters: estimator, ms_per_step (fastest of
+    ``repeat`` runs of the step loop), log_seconds, finish_s (of that run) and status."""
+    from comparisons.config import RunConfig, build_params
+    from comparisons.harness import stream_rng
+    from comparisons.runner import run_estimator
+
+    rows = []
+    for name in estimators:
+        params = build_params(log, RunConfig(), name)
+        traces = [run_estimator(log, name, params, stream_rng(seed, name))
+                  for _ in range(max(repeat, 1))]
+        best = min(traces, key=lambda t: t.runtime_s)
+        rows.append({"estimator": name, "ms_per_step": 1000.0 * best.runtime_s / log.num_steps,
+                     "log_seconds": best.runtime_s, "finish_s": best.finish_seconds,
+                     "status": best.final.status})
     return rows
 
 
@@ -126,10 +230,23 @@ def format_clutter_table(rows: list[dict]) -> str:
 
 
 def format_table(rows: list[dict]) -> str:
-    return _columns(rows, [("estimator", "estimator", ""), ("particles", "particles", "d"),
+    return _columns(rows, [("estimator", "estimator", ""), ("kernel", "kernel", ""),
+                           ("particles", "particles", "d"),
                            ("ms_per_step", "ms/step", ".2f"), ("log_seconds", "log s", ".2f"),
                            ("us_per_particle_step", "us/particle-step", ".2f"),
                            ("speedup", "x plain", ".0f")])
+
+
+def format_plain(row: dict) -> str:
+    return (f"plain per-particle FastSLAM (fastslam/plain.py): {row['particles']} particles, "
+            f"{row['steps']} steps, {row['seconds']:.2f} s: "
+            f"{row['us_per_particle_step']:.1f} us per particle-step")
+
+
+def format_per_step_table(rows: list[dict]) -> str:
+    return _columns(rows, [("estimator", "estimator", ""), ("ms_per_step", "ms/step", ".3f"),
+                           ("log_seconds", "log s", ".2f"), ("finish_s", "finish s", ".3f"),
+                           ("status", "status", "")])
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -148,6 +265,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--estimators", help="comma-separated names (default: "
                    f"{','.join(PARTICLE_ESTIMATORS)}; with --clutter: "
                    f"{','.join(CLUTTER_ESTIMATORS)})")
+    p.add_argument("--kernels", nargs="+", choices=KERNELS, default=list(KERNELS),
+                   help="FastSLAM 1.0's kernels to measure (default: numba numpy)")
+    p.add_argument("--plain-particles", type=int, default=PLAIN_PARTICLES,
+                   help=f"particles of the plain per-particle reference (default "
+                   f"{PLAIN_PARTICLES}; 0: no reference)")
+    p.add_argument("--plain-steps", type=int,
+                   help="steps of the log the plain reference runs (default: all)")
+    p.add_argument("--per-step", nargs="*", default=list(PER_STEP_ESTIMATORS),
+                   help="estimators whose ms per step the bench also measures (default: "
+                   f"{' '.join(PER_STEP_ESTIMATORS)}; none: --per-step alone)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -170,16 +297,50 @@ def main(args: argparse.Namespace) -> int:
             if not uses_particles(name):
                 raise ConfigError("bench", "--estimators", f"{name} has no particles; the "
                                   "particle benchmark takes particle filters (or use --clutter)")
+    for flag, value, least in (("--plain-particles", args.plain_particles, 0),
+                               ("--plain-steps", args.plain_steps, 1)):
+        if value is not None and value < least:
+            raise ConfigError("bench", flag, f"must be >= {least}, got {value}")
+    per_step = tuple(parse_per_step(args.per_step))
     log = build_log(LogSpec(path=str(args.log or DEFAULT_LOG), format=args.format), args.seed)
-    rows = bench(log, args.particles, repeat=args.repeat, seed=args.seed, estimators=names)
     print(f"{', '.join(names)} on {log.name}: {log.num_steps} steps, "
           f"{log.num_observations} observations")
+    warm = None
+    if "fastslam" in names and "numba" in args.kernels:
+        warm = warm_up(log, args.seed)
+        print(f"numba kernel warm-up (compilation or on-disk cache load, first "
+              f"{min(WARMUP_STEPS, log.num_steps)} steps): {warm:.2f} s, not in the figures")
+    plain = None
+    if args.plain_particles:
+        plain = plain_bench(log, args.plain_particles, args.plain_steps, args.seed)
+        print(format_plain(plain))
+    rows = bench(log, args.particles, repeat=args.repeat, seed=args.seed, estimators=names,
+                 kernels=tuple(args.kernels),
+                 plain_us=None if plain is None else plain["us_per_particle_step"])
     print(format_table(rows))
+    others = per_step_bench(log, per_step, repeat=args.repeat, seed=args.seed)
+    if others:
+        print(format_per_step_table(others))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"log": log.name, "steps": log.num_steps,
-                                         "rows": rows}, indent=2) + "\n")
+                                         "warm_up_s": warm, "plain": plain, "rows": rows,
+                                         "per_step": others}, indent=2) + "\n")
     return 0
+
+
+def parse_per_step(names: list[str]) -> list[str]:
+    """--per-step's names, checked: known estimators without particles."""
+    from comparisons.errors import ConfigError
+    from comparisons.harness import parse_estimators
+    from estimators import uses_particles
+
+    out = parse_estimators(",".join(names)) if names else []
+    for name in out:
+        if uses_particles(name):
+            raise ConfigError("bench", "--per-step", f"{name} has particles: the particle "
+                              "table measures it (--estimators)")
+    return out
 
 
 def clutter_main(args: argparse.Namespace) -> int:

@@ -1,0 +1,183 @@
+"""FastSLAM 1.0's numba kernel (fastslam/kernel.py) against the vectorised numpy path it replaces:
+with one seed, the same numbers to 1e-12 at every step (poses, weights, landmark means and
+covariances, landmark states, associations), on the Lego log and on a simulated log, in both
+assignment modes."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+from conftest import LEGO, require
+from pydantic import ValidationError
+
+from comparisons.harness import LogSpec, build_log
+from comparisons.logs import read_log
+from comparisons.logs.log import Log
+from estimators import FastSLAM2Params, FastSLAMParams, make_estimator
+from fastslam import kernel as kn
+
+TOL = 1e-12
+
+
+@pytest.fixture(scope="module")
+def lego() -> Log:
+    require(LEGO)
+    return read_log(LEGO, format="lego")
+
+
+@pytest.fixture(scope="module")
+def cluttered() -> Log:
+    """The simulated arena's first 60 steps with 5 false detections per step: contested
+    observations in most steps, landmarks started and pruned."""
+    return build_log(LogSpec(scenario="arena", scenario_seed=1,
+                             scenario_changes={"scenario.steps": 60},
+                             perturb={"clutter_rate": 5.0}), 1)
+
+
+def assert_same(a: Any, b: Any, what: str) -> None:
+    """a and b equal to TOL of the larger of 1 and a's largest magnitude."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    assert a.shape == b.shape, what
+    scale = max(float(np.max(np.abs(a[np.isfinite(a)]), initial=0.0)), 1.0)
+    np.testing.assert_allclose(a, b, rtol=0.0, atol=TOL * scale, equal_nan=True, err_msg=what)
+
+
+def lockstep(log: Log, steps: int | None = None, oracle: bool = False,
+             **overrides: Any) -> dict[str, int]:
+    """Run FastSLAM with kernel "numpy" and "numba" side by side (same parameters, same seed)
+    and compare everything after every step and at the end. Returns counts of what the run
+    exercised: updates, new landmarks, resampled steps."""
+    runs = {}
+    for kernel in ("numpy", "numba"):
+        params = FastSLAMParams.from_log(log, kernel=kernel, **overrides)
+        est = make_estimator("fastslam", params, np.random.default_rng(7))
+        weights: list[np.ndarray] = []
+
+        def recording(w: np.ndarray, rng: np.random.Generator, resample=est._resample,
+                      weights: list[np.ndarray] = weights) -> np.ndarray:
+            weights.append(w.copy())
+            return resample(w, rng)
+
+        est._resample = recording
+        runs[kernel] = (est, weights)
+    (a, wa), (b, wb) = runs["numpy"], runs["numba"]
+    updates = 0
+    for k in range(log.num_steps if steps is None else steps):
+        z = log.observations(k)
+        out = {}
+        for kernel, (est, _) in runs.items():
+            est.predict(log.controls[k])
+            out[kernel] = (est.correct_known(z, log.observation_truth(k)) if oracle else est.correct(z),
+                           est.estimate())
+        (ra, ea), (rb, eb) = out["numpy"], out["numba"]
+        at = f"step {k}"
+        np.testing.assert_array_equal(ra.landmark_ids, rb.landmark_ids, err_msg=at)
+        np.testing.assert_array_equal(ra.is_new, rb.is_new, err_msg=at)
+        assert_same(ra.nis, rb.nis, at + ": nis")
+        for key in ra.extras:
+            assert_same(ra.extras[key], rb.extras[key], f"{at}: {key}")
+        np.testing.assert_array_equal(a._choice_hist[-1], b._choice_hist[-1], err_msg=at)
+        np.testing.assert_array_equal(a._parent_hist[-1], b._parent_hist[-1], err_msg=at)
+        assert_same(a._pose_hist[-1], b._pose_hist[-1], at + ": poses before resampling")
+        assert len(wa) == len(wb), at
+        if wa:
+            assert_same(wa[-1], wb[-1], at + ": weights before resampling")
+        pa, pb = a.ps, b.ps
+        assert (pa.used, pa.capacity) == (pb.used, pb.capacity), at
+        assert_same(pa.poses, pb.poses, at + ": poses")
+        assert_same(pa.log_weights, pb.log_weights, at + ": log weights")
+        np.testing.assert_array_equal(pa.active, pb.active, err_msg=at)
+        on = pa.active
+        np.testing.assert_array_equal(pa.ids[on], pb.ids[on], err_msg=at)
+        np.testing.assert_array_equal(pa.tracks[on], pb.tracks[on], err_msg=at)
+        assert_same(pa.means[on], pb.means[on], at + ": landmark means")
+        assert_same(pa.covs[on], pb.covs[on], at + ": landmark covariances")
+        for name in ("pose", "pose_cov", "landmark_ids", "landmarks", "landmark_covs"):
+            assert_same(getattr(ea, name), getattr(eb, name), f"{at}: estimate {name}")
+        updates += int(np.isfinite(ra.nis).sum())
+    fa, fb = a.finish(), b.finish()
+    for name in ("trajectory", "landmark_ids", "landmarks", "landmark_covs", "associations"):
+        assert_same(getattr(fa, name), getattr(fb, name), f"finish {name}")
+    assert {k: v for k, v in fa.info.items() if k != "updates"} == \
+        {k: v for k, v in fb.info.items() if k != "updates"}
+    if overrides.get("record_updates"):
+        ua, ub = a.recorded_updates(), b.recorded_updates()
+        assert len(ua["z"]) > 50
+        for key in ua:
+            assert_same(ua[key], ub[key], f"recorded {key}")
+    return {"updates": updates, "created": fa.info["landmarks_created"],
+            "resampled": fa.info["resampled_steps"]}
+
+
+@pytest.mark.parametrize(("assignment", "particles"), [("sequential", 25), ("exclusive", 100)])
+def test_kernel_equals_numpy_on_the_lego_log(lego: Log, assignment: str, particles: int) -> None:
+    # sequential with 25 particles: the lecture set-up of the seed reproduction
+    done = lockstep(lego, particles=particles, assignment=assignment)
+    assert done["updates"] > 500 and done["resampled"] == lego.num_steps
+
+
+class _Counting:
+    """Wraps kernel.apply_rows to count the particles the shared exclusive rule decided."""
+
+    def __init__(self, fn: Any) -> None:
+        self.fn, self.rows = fn, 0
+
+    def __call__(self, rows: np.ndarray, *args: Any) -> None:
+        self.rows += len(rows)
+        self.fn(rows, *args)
+
+
+@pytest.mark.parametrize("assignment", ["sequential", "exclusive"])
+def test_kernel_equals_numpy_on_a_cluttered_simulated_log(
+        cluttered: Log, assignment: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    counting = _Counting(kn.apply_rows)
+    monkeypatch.setattr(kn, "apply_rows", counting)
+    done = lockstep(cluttered, particles=30, assignment=assignment)
+    assert done["updates"] > 100 and done["created"] > 100
+    # exclusive: contested observations went through the shared rule and back to the kernel
+    assert (counting.rows > 50) if assignment == "exclusive" else counting.rows == 0
+
+
+@pytest.mark.parametrize("overrides", [
+    {"association": "mahalanobis", "outlier_probability": 0.99, "track_confirmation": (2, 4)},
+    {"initial_capacity": 1, "resample_threshold": 0.5, "resampling": "residual",
+     "record_updates": True},
+    {"assignment": "sequential", "existence_counters": False, "resampling": "multinomial",
+     "record_updates": True},
+])
+def test_kernel_equals_numpy_with_other_settings(cluttered: Log, overrides: dict) -> None:
+    done = lockstep(cluttered, steps=40, particles=20, **overrides)
+    assert done["updates"] > 50
+
+
+def test_kernel_equals_numpy_in_oracle_steps(cluttered: Log) -> None:
+    # correct_known stays on the numpy path; the resampling gather is the kernel's
+    lockstep(cluttered, steps=30, oracle=True, particles=10)
+
+
+def test_kernel_is_a_validated_choice(lego: Log) -> None:
+    assert FastSLAMParams.from_log(lego).kernel == "numba"
+    with pytest.raises(ValidationError, match="kernel"):
+        FastSLAMParams.from_log(lego, kernel="fortran")
+    # FastSLAM 2.0's proposal has no kernel
+    assert FastSLAM2Params.from_log(lego).kernel == "numpy"
+    with pytest.raises(ValidationError, match="kernel"):
+        FastSLAM2Params.from_log(lego, kernel="numba")
+
+
+def test_log_norm_and_directions_follow_the_numpy_path() -> None:
+    rng = np.random.default_rng(3)
+    P, M, U = 4, 5, 3
+    sensor = rng.normal(size=(3, P))
+    lm = rng.normal(size=(6, P, M)) * 10
+    b = kn.landmark_directions(sensor, lm, U)
+    np.testing.assert_array_equal(
+        b, np.arctan2(lm[1, :, :U] - sensor[1][:, None], lm[0, :, :U] - sensor[0][:, None]))
+    planes = np.empty((kn.NS, P, U))
+    det = np.abs(rng.normal(size=(P, U))) + 0.1
+    planes[kn.S_LN] = det
+    kn.finish_log_norm(planes)
+    np.testing.assert_allclose(planes[kn.S_LN], -np.log(2 * np.pi) - 0.5 * np.log(det),
+                               rtol=1e-15)
