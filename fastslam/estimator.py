@@ -124,6 +124,9 @@ class FastSLAM(Estimator):
         # choose_landmark's threshold, computed as it computes it (math.log, not np.log)
         self._accept_log = math.log(params.min_likelihood)
         self._scratch = np.empty(0)
+        # particle-steps whose observations contested a landmark (the kernel's exclusive
+        # assignment solved them)
+        self._contested = 0
         # A landmark's id is the log-wide index of the observation that started it: unique within
         # a particle, never reused, and the same in every particle that started a landmark from
         # that observation -- so ids compare association hypotheses across particles.
@@ -204,11 +207,10 @@ class FastSLAM(Estimator):
         return self._finish_step(z, chosen, new, nis)
 
     def _correct_compiled(self, z: np.ndarray) -> StepAssociations:
-        """:meth:`correct` through the numba kernels (``fastslam/kernel.py``): the step cache,
-        the association, the landmark EKF updates, the weights and the new landmarks in loops
-        over the particles; the landmark policy's events, the exclusive assignment of the
-        particles where observations contest a landmark, and the step's end stay here, shared
-        with the numpy path."""
+        """:meth:`correct` through the numba kernels (``fastslam/kernel.py``): the score
+        planes, the association (the exclusive assignment included), the landmark EKF updates,
+        the landmark policy's events, the weights and the new landmarks in loops over the
+        particles; the step's end (:meth:`_finish_step`) is shared with the numpy path."""
         from . import kernel as kn  # numba loads only where the kernel is used
 
         z = np.ascontiguousarray(z)
@@ -226,36 +228,18 @@ class FastSLAM(Estimator):
                             policy.expected_delta, ps.tracks, planes)
             kn.finish_log_norm(planes)
 
-        # Exclusive: the kernel applies the per-observation choice where no two observations
-        # contest a landmark (there it is the exclusive assignment) and leaves the other
-        # particles to the shared rule.
-        exclusive = self._exclusive and n >= 2 and U > 0
-        choice = np.empty((P, n), dtype=np.int64)
-        # the scores of the contested particles, for the shared rule (written only for them)
-        ll, d2 = (np.empty((P, n, U)), np.empty((P, n, U))) if exclusive else \
-            (np.empty((0, 0, 0)), np.empty((0, 0, 0)))
-        conflict = np.zeros(P, dtype=bool)
         chosen = np.empty((n, P), dtype=np.int64)
         new = np.empty((n, P), dtype=bool)
         nis = np.full((n, P), np.nan)
         updated = np.empty((n, P), dtype=np.int64)
         shape = (n, 6, P) if self._record else (0, 6, 0)
         prior, post = np.empty(shape), np.empty(shape)
-        likelihood = self.params.association == "likelihood"
-        common = (planes, sensor, ps.lm, ps.active, ps.ids, ps.tracks, ps.log_weights, z,
-                  self._obs_seen)
-        tail = (self._log_min_lik, self._q, policy.observed_delta)
-        update_gate = float(self._update_gate)
-        if kn.correct_particles(*common, exclusive, likelihood, self._accept_log, self._gate,
-                                update_gate, *tail,
-                                choice, ll, d2, conflict, chosen, new, nis, updated,
-                                self._record, prior, post):
-            rows = np.flatnonzero(conflict)
-            got = assign_exclusive(ll[rows], d2[rows], self.params.association,
-                                   self.params.min_likelihood, self._gate)
-            kn.apply_rows(rows, *common, np.ascontiguousarray(got.landmark, dtype=np.int64),
-                          np.ascontiguousarray(got.displaced), update_gate, *tail, chosen, new,
-                          nis, updated, self._record, prior, post)
+        self._contested += kn.correct_particles(
+            planes, sensor, ps.lm, ps.active, ps.ids, ps.tracks, ps.log_weights, z,
+            self._obs_seen, self._exclusive and n >= 2 and U > 0,
+            self.params.association == "likelihood", self._accept_log, self._gate,
+            float(self._update_gate), self._log_min_lik, self._q, policy.observed_delta, chosen,
+            new, nis, updated, self._record, prior, post)
         if self._record:
             for i in range(n):
                 rows = np.flatnonzero(updated[i] >= 0)

@@ -13,11 +13,6 @@ seed both paths give the same numbers up to the round-off of the transcendental 
 What the kernels do not do, and where it stays:
 
 * prediction (the motion model's draws and ``move``): numpy, shared, one call per step;
-* the exclusive assignment's conflict step: :func:`score_observations` applies the
-  per-observation rule of ``estimators.association.choose_landmark`` and flags the particles
-  where two observations chose one landmark; only those go to the shared
-  ``estimators.association.assign_exclusive`` (the estimator calls it), whose answer for the
-  other particles is that same per-observation choice;
 * the landmark policy's events (``estimators/landmarks.py``): the kernels return what the
   policy needs (the visible landmarks, the updated slots, the new slots) and the estimator
   applies it;
@@ -218,6 +213,161 @@ def _clash(choice_p: np.ndarray) -> bool:
     return False
 
 
+@njit(cache=True, error_model="numpy")
+def lsap(cost: np.ndarray) -> np.ndarray:
+    """Minimum-cost assignment of each row of cost (r, c), r <= c, to a distinct column:
+    the column of each row (r,). The shortest augmenting path method of
+    ``scipy.optimize.linear_sum_assignment`` (Crouse 2016, "On implementing 2D rectangular
+    assignment algorithms"; its tie rule: among equally short columns, a free one ends the
+    search), as ``estimators.association._assign_rows`` vectorises it."""
+    nr, nc = cost.shape
+    u = np.zeros(nr)
+    v = np.zeros(nc)
+    shortest = np.empty(nc)
+    path = np.full(nc, -1)
+    col4row = np.full(nr, -1)
+    row4col = np.full(nc, -1)
+    SR = np.empty(nr, dtype=np.bool_)
+    SC = np.empty(nc, dtype=np.bool_)
+    remaining = np.empty(nc, dtype=np.int64)
+    for cur in range(nr):
+        min_val = 0.0
+        for it in range(nc):
+            remaining[it] = nc - it - 1
+        SR[:] = False
+        SC[:] = False
+        shortest[:] = np.inf
+        num_remaining = nc
+        sink = -1
+        i = cur
+        while sink == -1:
+            index = -1
+            lowest = np.inf
+            SR[i] = True
+            for it in range(num_remaining):
+                j = remaining[it]
+                r = min_val + cost[i, j] - u[i] - v[j]
+                if r < shortest[j]:
+                    path[j] = i
+                    shortest[j] = r
+                if shortest[j] < lowest or (shortest[j] == lowest and row4col[j] == -1):
+                    lowest = shortest[j]
+                    index = it
+            min_val = lowest
+            j = remaining[index]
+            if row4col[j] == -1:
+                sink = j
+            else:
+                i = row4col[j]
+            SC[j] = True
+            num_remaining -= 1
+            remaining[index] = remaining[num_remaining]
+        u[cur] += min_val
+        for i in range(nr):
+            if SR[i] and i != cur:
+                u[i] += min_val - shortest[col4row[i]]
+        for j in range(nc):
+            if SC[j]:
+                v[j] -= min_val - shortest[j]
+        j = sink
+        while True:
+            i = path[j]
+            row4col[j] = i
+            col4row[i], j = j, col4row[i]
+            if i == cur:
+                break
+    return col4row
+
+
+@njit(cache=True, error_model="numpy")
+def _root(parent: np.ndarray, i: int) -> int:
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
+
+
+@njit(cache=True, error_model="numpy")
+def exclusive_assignment(ll: np.ndarray, d2: np.ndarray, active_p: np.ndarray,
+                         choice_p: np.ndarray, likelihood: bool, accept_log: float, gate: float,
+                         landmark: np.ndarray, displaced: np.ndarray) -> None:
+    """``estimators.association.assign_exclusive`` for one particle's step: its n observations
+    against its U slots, scores ll and d2 (n, U), the slots ``active_p`` (U,) the candidates,
+    choice_p (n,) the per-observation choice. Writes landmark (n,) (the slot of each
+    observation, -1 for none) and displaced (n,) (-1 although an acceptable slot exists).
+
+    The criterion is the shared rule's: the most accepted pairings with no slot taken twice,
+    then the largest total log likelihood (smallest total squared distance). As there, it
+    decomposes over the connected parts of the graph of acceptable pairings; a part without two
+    observations on one slot keeps the per-observation choice, every other part is solved by
+    :func:`lsap` on ``gated_costs``'s matrix for that part (dummy columns of cost W for
+    "unpaired", a pairing that is not acceptable also W)."""
+    n, U = ll.shape
+    ok = np.empty((n, U), dtype=np.bool_)
+    for i in range(n):
+        for s in range(U):
+            ok[i, s] = active_p[s] and ((ll[i, s] >= accept_log) if likelihood
+                                        else (d2[i, s] <= gate))
+    parent = np.arange(n)
+    for s in range(U):
+        first = -1
+        for i in range(n):
+            if ok[i, s]:
+                if first < 0:
+                    first = i
+                else:
+                    a, b = _root(parent, first), _root(parent, i)
+                    if a != b:
+                        parent[b] = a
+    for i in range(n):
+        landmark[i] = choice_p[i]
+        displaced[i] = False
+    part = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        part[i] = _root(parent, i)
+    obs = np.empty(n, dtype=np.int64)
+    cands = np.empty(U, dtype=np.int64)
+    for root in range(n):
+        m = 0
+        for i in range(n):
+            if part[i] == root:
+                obs[m] = i
+                m += 1
+        if m < 2 or not _clash(choice_p[obs[:m]]):
+            continue
+        k = 0
+        for s in range(U):
+            for a in range(m):
+                if ok[obs[a], s]:
+                    cands[k] = s
+                    k += 1
+                    break
+        # gated_costs: accepted pairings c - lo in [0, hi - lo], the rest W = m (hi - lo) + 1
+        lo, hi = np.inf, -np.inf
+        for a in range(m):
+            for b in range(k):
+                if ok[obs[a], cands[b]]:
+                    c = -ll[obs[a], cands[b]] if likelihood else d2[obs[a], cands[b]]
+                    lo = min(lo, c)
+                    hi = max(hi, c)
+        W = m * (hi - lo) + 1.0
+        cost = np.full((m, k + m), W)
+        for a in range(m):
+            for b in range(k):
+                if ok[obs[a], cands[b]]:
+                    c = -ll[obs[a], cands[b]] if likelihood else d2[obs[a], cands[b]]
+                    cost[a, b] = c - lo
+        col = lsap(cost)
+        for a in range(m):
+            i = obs[a]
+            paired = col[a] < k and ok[i, cands[col[a]]]
+            landmark[i] = cands[col[a]] if paired else -1
+            if not paired:
+                for s in range(U):
+                    if ok[i, s]:
+                        displaced[i] = True
+
+
 @njit(cache=True, error_model="numpy", inline="always")
 def _apply_particle(p: int, planes: np.ndarray, sensor: np.ndarray, lm: np.ndarray,
                     active: np.ndarray, ids: np.ndarray, tracks: np.ndarray,
@@ -227,8 +377,9 @@ def _apply_particle(p: int, planes: np.ndarray, sensor: np.ndarray, lm: np.ndarr
                     observed_delta: np.ndarray, chosen: np.ndarray, new: np.ndarray,
                     nis: np.ndarray, updated: np.ndarray, record: bool, prior_out: np.ndarray,
                     post_out: np.ndarray, ll_s: np.ndarray, d2_s: np.ndarray) -> None:
-    """The step's observations, in order, for particle p (see :func:`correct_particles`);
-    ll_s, d2_s (U,) scratch."""
+    """The step's observations, in order, for particle p (see :func:`correct_particles`):
+    with ``use_plan`` the slot plan_p (n,) of each observation (-1: none) and dropped_p (n,),
+    else the sequential rule; ll_s, d2_s (U,) scratch."""
     M = lm.shape[2]
     n = z.shape[0]
     U = planes.shape[2]
@@ -316,21 +467,18 @@ def correct_particles(planes: np.ndarray, sensor: np.ndarray, lm: np.ndarray,
                       log_weights: np.ndarray, z: np.ndarray, first_id: int, exclusive: bool,
                       likelihood: bool, accept_log: float, gate: float, update_gate: float,
                       log_min: float, q: np.ndarray, observed_delta: np.ndarray,
-                      choice: np.ndarray, ll_out: np.ndarray, d2_out: np.ndarray,
-                      conflict: np.ndarray, chosen: np.ndarray, new: np.ndarray,
-                      nis: np.ndarray, updated: np.ndarray, record: bool,
-                      prior_out: np.ndarray, post_out: np.ndarray) -> int:
+                      chosen: np.ndarray, new: np.ndarray, nis: np.ndarray,
+                      updated: np.ndarray, record: bool, prior_out: np.ndarray,
+                      post_out: np.ndarray) -> int:
     """The step's observations for every particle, against the score planes of the step's
     start.
 
-    Association: with ``exclusive``, every observation is scored first and chosen by the
-    per-observation rule (``choose_landmark``: accept_log = log(min_likelihood) as it computes
-    it, gate its Mahalanobis gate), into choice (P, n); a particle where two observations chose
-    one landmark is flagged in ``conflict`` (P,), its scores go to ll_out and d2_out (P, n, U)
-    (-inf and +inf for slots that are no candidate: what ``assign_exclusive`` needs) and it is
-    left for :func:`apply_rows`; every other particle applies its choice (for it the exclusive
-    assignment is that choice). Without ``exclusive``, each observation is chosen in turn
-    against the landmarks as the earlier ones left them (the lecture's order).
+    Association (accept_log = log(min_likelihood) as ``choose_landmark`` computes it, gate its
+    Mahalanobis gate): with ``exclusive``, every observation is scored first and chosen by the
+    per-observation rule; where two observations chose one landmark, the step's assignment is
+    :func:`exclusive_assignment` (that of ``assign_exclusive``), and a displaced observation
+    is dropped. Without ``exclusive``, each observation is chosen in turn against the landmarks
+    as the earlier ones left them (the lecture's order).
 
     Then, per observation in order: the outlier gate ``update_gate`` on the update's NIS (a
     refused update counts as dropped), the landmark EKF update (into lm), the landmark policy's
@@ -342,53 +490,33 @@ def correct_particles(planes: np.ndarray, sensor: np.ndarray, lm: np.ndarray,
     updated) and updated (n, P) (the flat slot index p M + s of the update, -1 for none). With
     ``record``, prior_out and post_out (n, 6, P) receive the landmark entries before and after
     each update. New landmarks are not started here (:func:`start_landmarks`). Returns the
-    number of conflicting particles."""
+    number of particles whose observations contested a landmark."""
     P, U = planes.shape[1], planes.shape[2]
     n = z.shape[0]
     ll = np.empty((n, U))
     d2 = np.empty((n, U))
-    none = np.zeros(n, dtype=np.bool_)
+    ll_s, d2_s = np.empty(U), np.empty(U)  # the sequential rule's scratch
+    choice = np.empty(n, dtype=np.int64)
+    plan = np.empty(n, dtype=np.int64)
+    dropped = np.zeros(n, dtype=np.bool_)
     count = 0
     for p in range(P):
         if exclusive:
             for i in range(n):
                 _scores(planes, p, z[i, 0], z[i, 1], ll[i], d2[i])
-                choice[p, i] = _choose(active[p], ll[i], d2[i], likelihood, accept_log, gate)
-            clash = _clash(choice[p])
-            conflict[p] = clash
-            if clash:
+                choice[i] = _choose(active[p], ll[i], d2[i], likelihood, accept_log, gate)
+            if _clash(choice):
                 count += 1
-                for i in range(n):
-                    for s in range(U):
-                        on = active[p, s]
-                        ll_out[p, i, s] = ll[i, s] if on else -np.inf
-                        d2_out[p, i, s] = d2[i, s] if on else np.inf
-                continue
+                exclusive_assignment(ll, d2, active[p], choice, likelihood, accept_log, gate,
+                                     plan, dropped)
+            else:
+                plan[:] = choice
+                dropped[:] = False
         _apply_particle(p, planes, sensor, lm, active, ids, tracks, log_weights, z, first_id,
-                        choice[p], none, exclusive, likelihood, accept_log, gate, update_gate,
+                        plan, dropped, exclusive, likelihood, accept_log, gate, update_gate,
                         log_min, q, observed_delta, chosen, new, nis, updated, record,
-                        prior_out, post_out, ll[0], d2[0])
+                        prior_out, post_out, ll_s, d2_s)
     return count
-
-
-@njit(cache=True, error_model="numpy")
-def apply_rows(rows: np.ndarray, planes: np.ndarray, sensor: np.ndarray, lm: np.ndarray,
-               active: np.ndarray, ids: np.ndarray, tracks: np.ndarray,
-               log_weights: np.ndarray, z: np.ndarray, first_id: int, plan: np.ndarray,
-               dropped: np.ndarray, update_gate: float, log_min: float, q: np.ndarray,
-               observed_delta: np.ndarray, chosen: np.ndarray, new: np.ndarray,
-               nis: np.ndarray, updated: np.ndarray, record: bool, prior_out: np.ndarray,
-               post_out: np.ndarray) -> None:
-    """:func:`correct_particles` for the particles ``rows`` (K,) that it left for the
-    exclusive assignment: plan (K, n) the landmark slot of each observation (-1: none) and
-    dropped (K, n) the displaced observations, as ``assign_exclusive`` decided."""
-    U = planes.shape[2]
-    scratch = np.empty(U)
-    for k in range(rows.shape[0]):
-        _apply_particle(rows[k], planes, sensor, lm, active, ids, tracks, log_weights, z,
-                        first_id, plan[k], dropped[k], True, True, 0.0, 0.0, update_gate,
-                        log_min, q, observed_delta, chosen, new, nis, updated, record,
-                        prior_out, post_out, scratch, scratch)
 
 
 @njit(cache=True, error_model="numpy")

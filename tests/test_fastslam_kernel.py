@@ -5,6 +5,7 @@ assignment modes."""
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -16,6 +17,7 @@ from comparisons.harness import LogSpec, build_log
 from comparisons.logs import read_log
 from comparisons.logs.log import Log
 from estimators import FastSLAM2Params, FastSLAMParams, make_estimator
+from estimators.association import assign_exclusive, choose_landmark
 from fastslam import kernel as kn
 
 TOL = 1e-12
@@ -108,7 +110,7 @@ def lockstep(log: Log, steps: int | None = None, oracle: bool = False,
         for key in ua:
             assert_same(ua[key], ub[key], f"recorded {key}")
     return {"updates": updates, "created": fa.info["landmarks_created"],
-            "resampled": fa.info["resampled_steps"]}
+            "resampled": fa.info["resampled_steps"], "contested": b._contested}
 
 
 @pytest.mark.parametrize(("assignment", "particles"), [("sequential", 25), ("exclusive", 100)])
@@ -118,26 +120,14 @@ def test_kernel_equals_numpy_on_the_lego_log(lego: Log, assignment: str, particl
     assert done["updates"] > 500 and done["resampled"] == lego.num_steps
 
 
-class _Counting:
-    """Wraps kernel.apply_rows to count the particles the shared exclusive rule decided."""
-
-    def __init__(self, fn: Any) -> None:
-        self.fn, self.rows = fn, 0
-
-    def __call__(self, rows: np.ndarray, *args: Any) -> None:
-        self.rows += len(rows)
-        self.fn(rows, *args)
-
-
 @pytest.mark.parametrize("assignment", ["sequential", "exclusive"])
-def test_kernel_equals_numpy_on_a_cluttered_simulated_log(
-        cluttered: Log, assignment: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    counting = _Counting(kn.apply_rows)
-    monkeypatch.setattr(kn, "apply_rows", counting)
+def test_kernel_equals_numpy_on_a_cluttered_simulated_log(cluttered: Log, assignment: str
+                                                          ) -> None:
     done = lockstep(cluttered, particles=30, assignment=assignment)
     assert done["updates"] > 100 and done["created"] > 100
-    # exclusive: contested observations went through the shared rule and back to the kernel
-    assert (counting.rows > 50) if assignment == "exclusive" else counting.rows == 0
+    # exclusive: many particle-steps with contested observations, which the kernel's own
+    # exclusive assignment decided
+    assert (done["contested"] > 100) if assignment == "exclusive" else done["contested"] == 0
 
 
 @pytest.mark.parametrize("overrides", [
@@ -181,3 +171,42 @@ def test_log_norm_and_directions_follow_the_numpy_path() -> None:
     kn.finish_log_norm(planes)
     np.testing.assert_allclose(planes[kn.S_LN], -np.log(2 * np.pi) - 0.5 * np.log(det),
                                rtol=1e-15)
+
+
+@pytest.mark.parametrize("criterion", ["likelihood", "mahalanobis"])
+def test_exclusive_assignment_is_the_shared_rule(criterion: str) -> None:
+    """The kernel's exclusive assignment against ``assign_exclusive`` on random steps of 2-9
+    observations and 1-8 slots (some empty), most of them contested."""
+    rng = np.random.default_rng(11)
+    gate = 9.21  # chi2(2) at 0.99
+    min_likelihood = 1e-3
+    accept_log = math.log(min_likelihood)
+    contested = 0
+    for _ in range(3000):
+        n, U = int(rng.integers(2, 10)), int(rng.integers(1, 9))
+        d2 = rng.chisquare(2, size=(n, U)) * rng.choice([0.3, 1.0, 4.0], size=(n, U))
+        ll = rng.normal(-3.0, 1.0, size=(1, U)) - 0.5 * d2
+        active = rng.random(U) < 0.85
+        ll_c = np.where(active, ll, -np.inf)
+        d2_c = np.where(active, d2, np.inf)
+        choice = choose_landmark(ll_c, d2_c, criterion, min_likelihood, gate)
+        landmark = np.empty(n, dtype=np.int64)
+        displaced = np.empty(n, dtype=bool)
+        kn.exclusive_assignment(ll, d2, active, choice.astype(np.int64),
+                                criterion == "likelihood", accept_log, gate, landmark, displaced)
+        got = assign_exclusive(ll_c[None], d2_c[None], criterion, min_likelihood, gate)
+        contested += bool(got.displaced.any() or (got.landmark[0] != choice).any())
+        np.testing.assert_array_equal(landmark, got.landmark[0])
+        np.testing.assert_array_equal(displaced, got.displaced[0])
+    assert contested > 300
+
+
+def test_lsap_is_scipys() -> None:
+    from scipy.optimize import linear_sum_assignment
+
+    rng = np.random.default_rng(4)
+    for _ in range(300):
+        r = int(rng.integers(1, 8))
+        cost = rng.random((r, r + int(rng.integers(0, 6))))
+        rows, cols = linear_sum_assignment(cost)
+        np.testing.assert_array_equal(kn.lsap(cost)[rows], cols)
