@@ -50,6 +50,10 @@ History: per step the particles' poses before resampling, the resampling ancesto
 landmark ids each particle chose, so that :meth:`FastSLAM.finish` recovers the best particle's
 whole path and association sequence by walking back its ancestry (no path copying per step).
 
+``params.kernel``: "numba" (default) runs the correction and resampling's gather in the compiled
+kernels of ``fastslam/kernel.py`` (:meth:`FastSLAM._correct_compiled`), "numpy" the vectorised
+path of this module, the kernels' reference: the same numbers to round-off, the same decisions.
+
 ``params.record_updates`` (default False) keeps every landmark EKF
 update (prior, pose, z, posterior) for :mod:`fastslam.validate` (``finish().info["updates"]``);
 ``initial_capacity`` (int, default 8) landmark slots per particle before the first doubling.

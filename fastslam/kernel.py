@@ -1,30 +1,38 @@
-"""FastSLAM 1.0's correction and resampling gather, compiled with numba: one loop over particles.
+"""FastSLAM 1.0's correction and resampling gather, compiled with numba: loops over particles.
 
 The vectorised numpy path of :class:`fastslam.estimator.FastSLAM` spends most of a step in the
 per-call overhead of numpy (a few dozen elementwise calls per observation on (P, U) planes of a
-few landmarks each). These kernels walk the particles one by one and each particle's landmark
-slots one by one, with the same arithmetic in the same order as the numpy path (the formulas of
-``estimators.models.measurement.measurement_entries``, ``landmark_covariance_entries``,
-``inverse_measurement_entries``, ``fastslam.landmark_ekf.ekf_update_stacked`` and
-``new_landmark_entries``, and ``estimators.models.angles.wrap_angle``), so that with the same
-seed both paths give the same numbers up to the round-off of the transcendental functions
-(tests/test_fastslam_kernel.py holds them to 1e-12). The numpy path stays the reference.
+few landmarks each, and per-row work for the particles whose observations contest a landmark).
+These kernels walk the particles one by one and each particle's landmark slots one by one, with
+the arithmetic of the numpy path in its order (``estimators.models.measurement``'s
+``measurement_entries`` and ``landmark_covariance_entries``, ``fastslam.landmark_ekf``'s
+``ekf_update_stacked`` and ``new_landmark_entries``, ``estimators.models.angles.wrap_angle``),
+so that with one seed both paths give the same numbers up to the round-off of the
+transcendental functions (tests/test_fastslam_kernel.py holds them to 1e-12). The numpy path
+stays the reference.
 
-What the kernels do not do, and where it stays:
+Per step, :func:`score_planes` scores every (particle, slot) once (with numpy's vectorised
+arctan2 and log around it: :func:`landmark_directions`, :func:`finish_log_norm`) and applies
+the landmark policy's "expected" event; :func:`correct_particles` associates each particle's
+observations (the rule of ``estimators.association.choose_landmark``, and for a step whose
+observations contest a landmark :func:`exclusive_assignment`, the criterion of
+``assign_exclusive``), updates the landmark EKFs, applies the "observed" event and the weight
+factors; :func:`start_landmarks` starts the new landmarks; :func:`take_particles` is
+resampling's gather. The landmark policy's numbers come from ``LandmarkPolicy.expected_delta``
+and ``observed_delta``.
 
-* prediction (the motion model's draws and ``move``): numpy, shared, one call per step;
-* the landmark policy's events (``estimators/landmarks.py``): the kernels return what the
-  policy needs (the visible landmarks, the updated slots, the new slots) and the estimator
-  applies it;
-* normalisation, the choice of the best particle, the resampling indices: numpy, shared.
+What stays in numpy, shared with the numpy path: the prediction (the motion model's draws and
+``move``), the step's end (pruning by the landmark policy, normalisation, the best particle, the
+resampling indices), the estimate, oracle steps (``correct_known``).
 
 Layouts (P particles, M landmark slots, U = the used slots, n observations):
 
     sensor   (3, P)      sensor x, y and robot heading of each particle
     lm       (6, P, M)   landmark entries: mean x, mean y, Sigma00, Sigma01, Sigma10, Sigma11
     active   (P, M)      slot holds a landmark;  ids (P, M) its landmark id
-    cache    (P, U, NC)  per (particle, slot) the planes below, computed at the step's start and
-                         refreshed where an update changed a landmark
+    tracks   (P, M, 3)   the landmark policy's state of each slot
+    planes   (NS, P, U)  the score planes below, at the step's start (refreshed where an update
+                         changed a landmark that a later observation of the step may choose)
     z        (n, 2)      the step's observations (range, bearing)
 
 Numba compiles each kernel on its first call and keeps the machine code on disk
