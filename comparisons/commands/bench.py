@@ -125,7 +125,7 @@ def bench(log: Log, particles: list[int], repeat: int = 1, seed: int = 1,
           kernels: tuple[str, ...] = KERNELS, plain_us: float | None = None) -> list[dict]:
     """One row per particle estimator, kernel and count: estimator, kernel, particles,
     ms_per_step, log_seconds, us_per_particle_step and speedup (plain_us over the row's
-    us_per_particle_step; NaN without plain_us). FastSLAM 1.0 runs once per kernel; the other
+    us_per_particle_step; None without plain_us). FastSLAM 1.0 runs once per kernel; the other
     particle filters have the numpy path only."""
     from comparisons.config import RunConfig, build_params
     from comparisons.runner import run_estimator
@@ -144,7 +144,7 @@ def bench(log: Log, particles: list[int], repeat: int = 1, seed: int = 1,
                 rows.append({"estimator": name, "kernel": kernel, "particles": int(P),
                              "ms_per_step": ms, "log_seconds": best,
                              "us_per_particle_step": per,
-                             "speedup": float("nan") if plain_us is None else plain_us / per})
+                             "speedup": None if plain_us is None else plain_us / per})
     return rows
 
 
@@ -214,9 +214,10 @@ def clutter_bench(clutter: float, steps: int = CLUTTER_STEPS,
 
 
 def _columns(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
-    """Rows as right-aligned columns: (key, header, format spec) each."""
+    """Rows as right-aligned columns: (key, header, format spec) each; None shows as "-"."""
     cells = [[h for _, h, _ in columns]]
-    cells += [[format(r[k], spec) for k, _, spec in columns] for r in rows]
+    cells += [["-" if r[k] is None else format(r[k], spec) for k, _, spec in columns]
+              for r in rows]
     widths = [max(len(row[i]) for row in cells) for i in range(len(columns))]
     return "\n".join("  ".join(c.rjust(w) for c, w in zip(row, widths, strict=True))
                      for row in cells)
