@@ -223,8 +223,8 @@ class FastSLAMParams(EstimatorParams):
     initial_capacity: landmark slots per particle allocated at the start (the arrays grow).
     record_updates: keep every landmark EKF update, for the replay through filterpy.
     kernel: "numba" (the default: compiled loops over particles and landmarks,
-        ``fastslam/kernel.py``; several times faster at every particle count measured) or
-        "numpy" (the vectorised reference; the same numbers to round-off).
+        ``fastslam/kernel.py``; on the Lego log two to five times faster than numpy from 25 to
+        10 000 particles) or "numpy" (the vectorised reference; the same numbers to round-off).
     """
 
     particles: Count = Field(default=25, le=MAX_PARTICLES, description="number of particles")

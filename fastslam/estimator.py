@@ -121,8 +121,8 @@ class FastSLAM(Estimator):
         self._update_gate = self._outlier_gate
         self._record = params.record_updates
         self._recorded: list[dict[str, np.ndarray]] = []
-        # The compiled kernel (fastslam/kernel.py) in place of the numpy correction; its scratch
-        # buffer for the step cache is kept between steps (a fresh one costs page faults).
+        # The compiled kernel (fastslam/kernel.py) in place of the numpy correction; the buffer
+        # of its score planes is kept between steps (a fresh one costs page faults).
         self._compiled = params.kernel == "numba"
         self._q = np.ascontiguousarray(self._Q, dtype=float).reshape(4)
         # choose_landmark's threshold, computed as it computes it (math.log, not np.log)
