@@ -210,3 +210,41 @@ def test_lsap_is_scipys() -> None:
         cost = rng.random((r, r + int(rng.integers(0, 6))))
         rows, cols = linear_sum_assignment(cost)
         np.testing.assert_array_equal(kn.lsap(cost)[rows], cols)
+
+
+def test_compiled_take_equals_numpy_take_as_the_used_slots_shrink() -> None:
+    """Resampling's compiled gather reuses the set's previous arrays: slots a particle of them
+    still holds above the current high-water mark must come out empty."""
+    from fastslam.particles import ParticleSet
+
+    rng = np.random.default_rng(9)
+    P, M = 7, 6
+
+    def fill(ps: ParticleSet, used: int) -> None:
+        ps.lm[...] = rng.normal(size=ps.lm.shape)
+        ps.tracks[...] = rng.integers(-1, 5, ps.tracks.shape)
+        ps.active[...] = False
+        ps.active[:, :used] = rng.random((P, used)) < 0.7
+        ps.active[0, used - 1] = True  # used is the high-water mark
+        ps.ids[...] = np.where(ps.active, rng.integers(0, 99, (P, M)), -1)
+        ps.used = used
+
+    sets = [ParticleSet.create(rng.normal(size=(P, 3)), capacity=M) for _ in range(2)]
+    for used in (6, 5, 2, 4, 1, 6, 3):
+        for ps in sets:
+            fill(ps, used)
+        sets[1].lm[...], sets[1].tracks[...] = sets[0].lm, sets[0].tracks
+        sets[1].active[...], sets[1].ids[...] = sets[0].active, sets[0].ids
+        sets[1].poses = sets[0].poses.copy()
+        index = rng.integers(0, P, P)
+        sets[0].take(index)
+        sets[1].take(index, compiled=True)
+        a, b = sets
+        np.testing.assert_array_equal(a.poses, b.poses)
+        np.testing.assert_array_equal(a.active, b.active)
+        np.testing.assert_array_equal(a.ids, b.ids)
+        on = a.active
+        np.testing.assert_array_equal(a.lm[:, on], b.lm[:, on])
+        np.testing.assert_array_equal(a.tracks[on], b.tracks[on])
+        np.testing.assert_array_equal(a.log_weights, b.log_weights)
+    assert sets[1]._spare is not None  # the compiled set alternates between two sets of arrays
