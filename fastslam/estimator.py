@@ -124,6 +124,10 @@ class FastSLAM(Estimator):
         # The compiled kernel (fastslam/kernel.py) in place of the numpy correction; the buffer
         # of its score planes is kept between steps (a fresh one costs page faults).
         self._compiled = params.kernel == "numba"
+        if self._compiled:
+            from . import kernel  # numba loads only where the kernel is used
+
+            kernel.warm_up()  # here, not in a step that the runner times
         self._q = np.ascontiguousarray(self._Q, dtype=float).reshape(4)
         # choose_landmark's threshold, computed as it computes it (math.log, not np.log)
         self._accept_log = math.log(params.min_likelihood)

@@ -615,3 +615,42 @@ def take_particles(index: np.ndarray, used: int, stale: int, poses: np.ndarray, 
         for s in range(used, stale):
             active_out[j, s] = False
             ids_out[j, s] = -1
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Compile every kernel (or load it from numba's on-disk cache) with the argument types the
+    estimator passes, once per process: FastSLAM calls it when it is built, so that no step of
+    a run, whose time the runner measures, pays for the compilation."""
+    global _warm
+    if _warm:
+        return
+    P, M, U, n = 2, 4, 2, 2
+    sensor = np.zeros((3, P))
+    lm = np.zeros((6, P, M))
+    lm[0] = 1.0 + np.arange(M)
+    lm[2] = lm[5] = 1.0
+    active = np.zeros((P, M), dtype=bool)
+    active[:, :U] = True
+    ids = np.arange(P * M, dtype=np.int64).reshape(P, M)
+    tracks = np.zeros((P, M, 3), dtype=np.int64)
+    delta = np.zeros(3, dtype=np.int64)
+    q = np.array([1.0, 0.0, 0.0, 1.0])
+    planes = np.empty(NS * P * U).reshape(NS, P, U)
+    score_planes(sensor, lm, active, landmark_directions(sensor, lm, U), q, -math.pi, math.pi,
+                 math.inf, True, delta, tracks, planes)
+    finish_log_norm(planes)
+    z = np.array([[1.0, 0.0], [1.0, 0.0]])  # both on slot 0: the exclusive assignment runs
+    chosen, updated = np.empty((n, P), dtype=np.int64), np.empty((n, P), dtype=np.int64)
+    new, nis = np.empty((n, P), dtype=bool), np.full((n, P), np.nan)
+    none = np.empty((0, 6, 0))
+    correct_particles(planes, sensor, lm, active, ids, tracks, np.zeros(P), z, 0, True, True,
+                      -10.0, math.inf, math.inf, -10.0, q, delta, chosen, new, nis, updated,
+                      False, none, none)
+    start_landmarks(sensor, lm, active, ids, z, new, 0, q, np.empty(n * P, dtype=np.int64))
+    take_particles(np.zeros(P, dtype=np.int64), U, M, np.zeros((P, 3)), lm, tracks, active, ids,
+                   np.zeros((P, 3)), np.empty_like(lm), np.empty_like(tracks),
+                   np.empty_like(active), np.empty_like(ids))
+    _warm = True

@@ -13,6 +13,7 @@ import pytest
 from conftest import LEGO, require
 from pydantic import ValidationError
 
+from comparisons.commands.bench import head as head_of
 from comparisons.harness import LogSpec, build_log
 from comparisons.logs import read_log
 from comparisons.logs.log import Log
@@ -248,3 +249,20 @@ def test_compiled_take_equals_numpy_take_as_the_used_slots_shrink() -> None:
         np.testing.assert_array_equal(a.tracks[on], b.tracks[on])
         np.testing.assert_array_equal(a.log_weights, b.log_weights)
     assert sets[1]._spare is not None  # the compiled set alternates between two sets of arrays
+
+
+def test_warm_up_compiles_what_the_estimator_calls(lego: Log) -> None:
+    """The warm-up (run when a FastSLAM with the numba kernel is built) passes the estimator's
+    argument types: the run's steps then use the kernels it compiled, and compile none."""
+    kn.warm_up()
+    kernels = (kn.score_planes, kn.correct_particles, kn.start_landmarks, kn.take_particles)
+    before = [list(k.signatures) for k in kernels]
+    assert all(len(s) >= 1 for s in before)
+    short = head_of(lego, 40)
+    for overrides in ({}, {"assignment": "sequential", "record_updates": True}):
+        params = FastSLAMParams.from_log(short, particles=5, initial_capacity=1, **overrides)
+        est = make_estimator("fastslam", params, np.random.default_rng(0))
+        for k in range(short.num_steps):
+            est.predict(short.controls[k])
+            est.correct(short.observations(k))
+    assert [list(k.signatures) for k in kernels] == before
