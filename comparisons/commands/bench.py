@@ -75,16 +75,18 @@ def head(log: Log, steps: int) -> Log:
     cut = {"timestamps": log.timestamps[:steps], "controls": log.controls[:steps],
            "obs_start": log.obs_start[: steps + 1], "obs_z": log.obs_z[:n]}
     for name in ("truth_xy", "truth_heading"):
-        if getattr(log, name, None) is not None:
-            cut[name] = getattr(log, name)[:steps]
-    if getattr(log, "truth_ids", None) is not None:
+        value = getattr(log, name)
+        if value is not None:
+            cut[name] = value[:steps]
+    if log.truth_ids is not None:
         cut["truth_ids"] = log.truth_ids[:n]
     return replace(log, **cut)
 
 
 def warm_up(log: Log, seed: int = 1) -> float:
     """Run FastSLAM's numba kernel on the log's first steps, so that numba compiles it (or loads
-    it from its on-disk cache) before anything is timed. Returns the seconds it took."""
+    it from its on-disk cache) before anything is timed; FastSLAM warms the kernel up when it
+    is built, and this run also takes every path of a step once. Returns the seconds it took."""
     from comparisons.config import RunConfig, build_params
     from comparisons.runner import run_estimator
 
