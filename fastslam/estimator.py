@@ -50,6 +50,10 @@ History: per step the particles' poses before resampling, the resampling ancesto
 landmark ids each particle chose, so that :meth:`FastSLAM.finish` recovers the best particle's
 whole path and association sequence by walking back its ancestry (no path copying per step).
 
+``params.kernel``: "numba" (default) runs the correction and resampling's gather in the compiled
+kernels of ``fastslam/kernel.py`` (:meth:`FastSLAM._correct_compiled`), "numpy" the vectorised
+path of this module, the kernels' reference: the same numbers to round-off, the same decisions.
+
 ``params.record_updates`` (default False) keeps every landmark EKF
 update (prior, pose, z, posterior) for :mod:`fastslam.validate` (``finish().info["updates"]``);
 ``initial_capacity`` (int, default 8) landmark slots per particle before the first doubling.
@@ -57,6 +61,7 @@ update (prior, pose, z, posterior) for :mod:`fastslam.validate` (``finish().info
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -116,6 +121,20 @@ class FastSLAM(Estimator):
         self._update_gate = self._outlier_gate
         self._record = params.record_updates
         self._recorded: list[dict[str, np.ndarray]] = []
+        # The compiled kernel (fastslam/kernel.py) in place of the numpy correction; the buffer
+        # of its score planes is kept between steps (a fresh one costs page faults).
+        self._compiled = params.kernel == "numba"
+        if self._compiled:
+            from . import kernel  # numba loads only where the kernel is used
+
+            kernel.warm_up()  # here, not in a step that the runner times
+        self._q = np.ascontiguousarray(self._Q, dtype=float).reshape(4)
+        # choose_landmark's threshold, computed as it computes it (math.log, not np.log)
+        self._accept_log = math.log(params.min_likelihood)
+        self._scratch = np.empty(0)
+        # particle-steps whose observations contested a landmark (the kernel's exclusive
+        # assignment solved them)
+        self._contested = 0
         # A landmark's id is the log-wide index of the observation that started it: unique within
         # a particle, never reused, and the same in every particle that started a landmark from
         # that observation -- so ids compare association hypotheses across particles.
@@ -144,6 +163,8 @@ class FastSLAM(Estimator):
     # ------------------------------------------------------------------ correct
     def correct(self, z: np.ndarray) -> StepAssociations:
         z = np.asarray(z, dtype=float).reshape(-1, 2)
+        if self._compiled:
+            return self._correct_compiled(z)
         ps = self.ps
         P, n = ps.num_particles, len(z)
         cache = _StepCache(ps, self._Q, self._offset)
@@ -191,6 +212,65 @@ class FastSLAM(Estimator):
             new[i] = is_new
         cache.write_back(ps)
         self._start_landmarks(z, new, cache.sensor)
+        return self._finish_step(z, chosen, new, nis)
+
+    def _correct_compiled(self, z: np.ndarray) -> StepAssociations:
+        """:meth:`correct` through the numba kernels (``fastslam/kernel.py``): the score
+        planes, the association (the exclusive assignment included), the landmark EKF updates,
+        the landmark policy's events, the weights and the new landmarks in loops over the
+        particles; the step's end (:meth:`_finish_step`) is shared with the numpy path."""
+        from . import kernel as kn  # numba loads only where the kernel is used
+
+        z = np.ascontiguousarray(z)
+        ps = self.ps
+        P, n, U = ps.num_particles, len(z), ps.used
+        sensor = _sensor_planes(ps.poses, self._offset)
+        if self._scratch.size < P * U * kn.NS:
+            self._scratch = np.empty(P * max(U, ps.capacity) * kn.NS)
+        planes = self._scratch[:P * U * kn.NS].reshape(kn.NS, P, U)
+        policy, sensor_model = self.policy, self.params.sensor
+        if U:
+            kn.score_planes(sensor, ps.lm, ps.active, kn.landmark_directions(sensor, ps.lm, U),
+                            self._q, float(sensor_model.fov_min), float(sensor_model.fov_max),
+                            float(sensor_model.max_range), policy.needs_visibility,
+                            policy.expected_delta, ps.tracks, planes)
+            kn.finish_log_norm(planes)
+
+        chosen = np.empty((n, P), dtype=np.int64)
+        new = np.empty((n, P), dtype=bool)
+        nis = np.full((n, P), np.nan)
+        updated = np.empty((n, P), dtype=np.int64)
+        shape = (n, 6, P) if self._record else (0, 6, 0)
+        prior, post = np.empty(shape), np.empty(shape)
+        self._contested += kn.correct_particles(
+            planes, sensor, ps.lm, ps.active, ps.ids, ps.tracks, ps.log_weights, z,
+            self._obs_seen, self._exclusive and n >= 2 and U > 0,
+            self.params.association == "likelihood", self._accept_log, self._gate,
+            float(self._update_gate), self._log_min_lik, self._q, policy.observed_delta, chosen,
+            new, nis, updated, self._record, prior, post)
+        if self._record:
+            for i in range(n):
+                rows = np.flatnonzero(updated[i] >= 0)
+                if len(rows):
+                    self._recorded.append({
+                        "pose": ps.poses[rows], "prior_mean": prior[i, 0:2, rows].copy(),
+                        "prior_cov": prior[i, 2:6, rows].reshape(-1, 2, 2).copy(),
+                        "z": np.broadcast_to(z[i], (len(rows), 2)).copy(),
+                        "mean": post[i, 0:2, rows].copy(),
+                        "cov": post[i, 2:6, rows].reshape(-1, 2, 2).copy()})
+
+        started = np.empty(n * P, dtype=np.int64)
+        while (count := kn.start_landmarks(sensor, ps.lm, ps.active, ps.ids, z, new,
+                                           self._obs_seen, self._q, started)) < 0:
+            short = -count
+            while short > 0:  # doubling, as ParticleSet.nth_free_slots grows
+                short -= ps.capacity
+                ps.grow()
+        if count:
+            f = started[:count]
+            ps.tracks.reshape(-1, STATE_SIZE)[f] = self.policy.started(count)
+            ps.used = max(ps.used, int((f % ps.capacity).max()) + 1)
+            self._created += count
         return self._finish_step(z, chosen, new, nis)
 
     def _plan(self, z: np.ndarray, cache: _StepCache) -> tuple[np.ndarray, np.ndarray] | None:
@@ -430,7 +510,7 @@ class FastSLAM(Estimator):
         threshold = self.params.resample_threshold
         if threshold >= 1.0 or effective_sample_size(w) / P < threshold:
             index = self._resample(w, self.rng)
-            ps.take(index)
+            ps.take(index, compiled=self._compiled)
             if self._oracle.shape[1]:
                 self._oracle = self._oracle[index]
             self._pending_parent = index
