@@ -43,6 +43,9 @@ import numpy as np
 CRITERIA = ("likelihood", "mahalanobis")
 ASSIGNMENT_MODES = ("sequential", "exclusive")
 NEW_LANDMARK = -1
+# Steps with at least this many observations are solved row by row on their contested parts
+# (assign_exclusive); fewer go to the vectorised solver, which is faster there (measured).
+CONTESTED_MIN_OBSERVATIONS = 8
 
 
 def chi2_gate(probability: float, dof: int = 2) -> float:
@@ -161,8 +164,9 @@ def assign_exclusive(log_likelihood: np.ndarray, mahalanobis2: np.ndarray, crite
     ok = acceptable(log_likelihood, mahalanobis2, criterion, min_likelihood,
                     gate).reshape(-1, m, K)
     flat = flat.copy()
-    if len(rows) <= m * m:
-        # few rows of many observations (a filter's one row, heavy clutter): each row alone
+    if m >= CONTESTED_MIN_OBSERVATIONS and 4 * len(rows) <= m * m:
+        # few rows of many observations (heavy clutter): each row alone, where the vectorised
+        # solver's m (m + 1) / 2 passes would cost more than a loop over the rows
         flat[rows] = _assign_contested(score[rows], ok[rows], flat[rows], likelihood)
     else:
         # candidates acceptable in none of these rows cannot be paired: leave them out
@@ -223,10 +227,13 @@ def _assign_contested(score: np.ndarray, ok: np.ndarray, choice: np.ndarray,
             continue
         cands = np.flatnonzero(okb[obs].any(axis=0))
         sub_ok = okb[np.ix_(obs, cands)]
-        i, k = np.nonzero(sub_ok)
         n_o, n_c = len(obs), len(cands)
-        graph = coo_matrix((np.ones(len(i)), (i, n_o + k)), shape=(n_o + n_c, n_o + n_c))
-        _, part = connected_components(graph, directed=False)
+        if n_o < CONTESTED_MIN_OBSERVATIONS:   # one small problem: not worth splitting
+            part = np.zeros(n_o + n_c, dtype=int)
+        else:
+            i, k = np.nonzero(sub_ok)
+            graph = coo_matrix((np.ones(len(i)), (i, n_o + k)), shape=(n_o + n_c, n_o + n_c))
+            _, part = connected_components(graph, directed=False)
         sub = score[b][np.ix_(obs, cands)]
         c_all = -sub if likelihood else sub
         out[b, obs] = NEW_LANDMARK

@@ -182,3 +182,28 @@ def test_one_row_of_many_observations_matches_scipy_on_the_whole_problem():
         assert len(used) == best_pairs
         assert sum(d2[0, i, k] for i, k in enumerate(got) if k >= 0) == pytest.approx(best_total)
         assert (ok[0].sum(axis=0) >= 2).any()  # some candidates are contested
+
+
+def test_row_by_row_and_vectorised_solvers_reach_the_same_optimum():
+    # both exact methods of assign_exclusive on problems either could get: same pairings, same
+    # total (ties may pick different but equally good assignments)
+    from estimators.association import _assign_contested, _assign_rows, gated_costs
+
+    rng = np.random.default_rng(11)
+    for m, K in ((8, 6), (10, 12), (12, 5), (9, 20)):
+        ll, d2 = random_scores(rng, (40, m, K))
+        d2[..., :3] *= 0.2
+        ll = -0.5 * d2 - 1.0
+        ok = acceptable(ll, d2, "mahalanobis", MIN_LIK, GATE)
+        greedy = choose_landmark(ll, d2, "mahalanobis", MIN_LIK, GATE)
+        a = _assign_contested(d2, ok, greedy, likelihood=False)
+        b = _assign_rows(gated_costs(d2, ok, likelihood=False), ok)
+        for r in range(40):
+            for got in (a[r], b[r]):
+                used = got[got >= 0]
+                assert len(used) == len(set(used.tolist()))
+                assert all(ok[r, i, k] for i, k in enumerate(got) if k >= 0)
+            assert (a[r] >= 0).sum() == (b[r] >= 0).sum()
+            ta = sum(d2[r, i, k] for i, k in enumerate(a[r]) if k >= 0)
+            tb = sum(d2[r, i, k] for i, k in enumerate(b[r]) if k >= 0)
+            assert ta == pytest.approx(tb, rel=1e-12, abs=1e-9)
