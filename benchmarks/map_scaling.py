@@ -43,6 +43,8 @@ def scaling_rows(estimators: list[str], steps: int | None = None, seed: int = 1
         trace = run_estimator(log, name, params, stream_rng(seed, name))
         started = np.cumsum(np.bincount(step_of_obs[trace.is_new], minlength=log.num_steps))
         sec = np.asarray(trace.step_seconds, dtype=float)
+        if trace.final.status != "ok":   # a failed run's later steps did not run: leave them out
+            sec = sec[:max(int(np.count_nonzero(sec)), 1)]
         tenth = max(len(sec) // 10, 1)
         first, last = 1000.0 * sec[:tenth].mean(), 1000.0 * sec[-tenth:].mean()
         rows.append({"estimator": name, "status": trace.final.status,
@@ -50,7 +52,7 @@ def scaling_rows(estimators: list[str], steps: int | None = None, seed: int = 1
                      "ratio": last / first if first > 0 else float("nan"),
                      "landmarks_started": int(started[-1]) if len(started) else 0,
                      "seconds": float(trace.runtime_s),
-                     "step_ms": (1000.0 * sec).tolist(), "map_size": started.tolist()})
+                     "step_ms": (1000.0 * sec).tolist(), "map_size": started[:len(sec)].tolist()})
     return log, rows
 
 

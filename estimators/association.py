@@ -43,9 +43,13 @@ import numpy as np
 CRITERIA = ("likelihood", "mahalanobis")
 ASSIGNMENT_MODES = ("sequential", "exclusive")
 NEW_LANDMARK = -1
-# Steps with at least this many observations are solved row by row on their contested parts
-# (assign_exclusive); fewer go to the vectorised solver, which is faster there (measured).
-CONTESTED_MIN_OBSERVATIONS = 8
+# assign_exclusive solves a step row by row on its contested parts when it has at least this many
+# observations and at most m^2 / 4 conflicting rows; otherwise the vectorised solver, which is
+# faster there (measured).
+ROW_BY_ROW_MIN_OBSERVATIONS = 8
+# A row's contested observations are split into connected parts only from this many on; below,
+# one assignment problem costs less than the split.
+SPLIT_MIN_OBSERVATIONS = 8
 
 
 def chi2_gate(probability: float, dof: int = 2) -> float:
@@ -164,7 +168,7 @@ def assign_exclusive(log_likelihood: np.ndarray, mahalanobis2: np.ndarray, crite
     ok = acceptable(log_likelihood, mahalanobis2, criterion, min_likelihood,
                     gate).reshape(-1, m, K)
     flat = flat.copy()
-    if m >= CONTESTED_MIN_OBSERVATIONS and 4 * len(rows) <= m * m:
+    if m >= ROW_BY_ROW_MIN_OBSERVATIONS and 4 * len(rows) <= m * m:
         # few rows of many observations (heavy clutter): each row alone, where the vectorised
         # solver's m (m + 1) / 2 passes would cost more than a loop over the rows
         flat[rows] = _assign_contested(score[rows], ok[rows], flat[rows], likelihood)
@@ -185,7 +189,7 @@ def gated_costs(score: np.ndarray, ok: np.ndarray, likelihood: bool) -> np.ndarr
     score (B, m, K), ok (B, m, K) the acceptable pairings; likelihood: True when larger scores
     are better. Returns (B, m, K + m) costs >= 0: m dummy columns (cost W, "unpaired") so that
     every observation can be assigned, a pairing that is not acceptable also W, an accepted one
-    c in [0, C], the score turned into a cost and shifted per row, with W = m C + 1. An
+    c in [0, C], the score turned into a cost and shifted per row, with W = m C (1 + 1e-9) + 1. An
     assignment with one accepted pairing more always costs less (the at most m pairings spread
     over less than W); among equally many, the total c decides.
     """
@@ -196,7 +200,7 @@ def gated_costs(score: np.ndarray, ok: np.ndarray, likelihood: bool) -> np.ndarr
     lo = np.where(any_ok, np.where(flat_ok, c.reshape(B, -1), np.inf).min(axis=-1, initial=np.inf), 0.0)
     hi = np.where(any_ok, np.where(flat_ok, c.reshape(B, -1), -np.inf).max(axis=-1, initial=-np.inf),
                   0.0)
-    W = (m * (hi - lo) + 1.0)[:, None, None]
+    W = (m * (hi - lo) * (1.0 + 1e-9) + 1.0)[:, None, None]   # + 1 alone is lost for huge C
     cost = np.empty((B, m, K + m))
     cost[..., :K] = np.where(ok, c - lo[:, None, None], W)
     cost[..., K:] = W
@@ -228,7 +232,7 @@ def _assign_contested(score: np.ndarray, ok: np.ndarray, choice: np.ndarray,
         cands = np.flatnonzero(okb[obs].any(axis=0))
         sub_ok = okb[np.ix_(obs, cands)]
         n_o, n_c = len(obs), len(cands)
-        if n_o < CONTESTED_MIN_OBSERVATIONS:   # one small problem: not worth splitting
+        if n_o < SPLIT_MIN_OBSERVATIONS:   # one small problem: not worth splitting
             part = np.zeros(n_o + n_c, dtype=int)
         else:
             i, k = np.nonzero(sub_ok)
@@ -253,7 +257,8 @@ def _assign_contested(score: np.ndarray, ok: np.ndarray, choice: np.ndarray,
             # surplus rows unpaired, and a pairing at cost W is one too; the same optimum of a
             # smaller problem
             lo, hi = c[p_ok].min(), c[p_ok].max()
-            cost = np.where(p_ok, c - lo, len(po) * (hi - lo) + 1.0)
+            # W > n C also where C is so large that + 1 would be lost in round-off
+            cost = np.where(p_ok, c - lo, len(po) * (hi - lo) * (1.0 + 1e-9) + 1.0)
             r, col = linear_sum_assignment(cost)
             paired = p_ok[r, col]
             out[b, obs[po[r[paired]]]] = cands[pc[col[paired]]]

@@ -12,8 +12,8 @@ zeros, V = dg/du (3, k), M = control covariance (k, k). Landmarks do not move.
 Correction (filterpy ``update``), one observation z = (range, bearing) at a time: H (2, n) is zero
 except dh/dpose (2, 3) in columns 0-2 and dh/dlandmark (2, 2) in the landmark's two columns;
 R = sensor.Q (2, 2); the residual wraps the bearing. The covariance update is filterpy's Joseph
-form, P = (I - K H) P (I - K H)^T + K R K^T, written as the symmetric rank-4 update it is
-(:meth:`SlamEKF.update`), so that P stays exactly symmetric.
+form, P = (I - K H) P (I - K H)^T + K R K^T, written as the symmetric rank-4 update it equals
+algebraically (:meth:`SlamEKF.update`), so that P stays exactly symmetric.
 
 Association (one single sequence), against the landmarks that existed at the start of the step,
 with S = H P H^T + R (2, 2), which includes the pose uncertainty and the pose-landmark
@@ -94,6 +94,17 @@ class SlamEKF(ExtendedKalmanFilter):
     """
 
     @property
+    def P_post(self) -> np.ndarray:
+        """The posterior after the step's updates: P itself, mirrored (between a step's updates
+        and the next prediction P is the posterior; a copy per update would cost an n x n pass
+        each)."""
+        return self.P
+
+    @P_post.setter
+    def P_post(self, value: np.ndarray) -> None:
+        self.P = value
+
+    @property
     def P(self) -> np.ndarray:
         if self._stale:
             n = len(self._P)
@@ -133,8 +144,9 @@ class SlamEKF(ExtendedKalmanFilter):
 
         O(n) where the dense product costs n^3; the same sums, so the same numbers up to
         round-off (tests/test_ekf_slam.py compares it with filterpy's own). Rows 0-2 are then
-        set from columns 0-2, so P stays exactly symmetric. ``P_prior`` is P itself, not a copy
-        (a copy would cost an n x n pass per step)."""
+        set from columns 0-2, so P stays exactly symmetric. O(n) once P is mirrored (reading P
+        mirrors it after a step's updates; the runner's ``estimate`` already did). ``P_prior``
+        is a copy, one n x n pass per step."""
         self.predict_x(u)
         r = POSE_DIM + (0 if self.calibration is None else self.calibration.dim)
         F3 = self.F[:POSE_DIM, :r]
@@ -146,7 +158,7 @@ class SlamEKF(ExtendedKalmanFilter):
         P[:POSE_DIM, POSE_DIM:] = left[POSE_DIM:].T
         P[:POSE_DIM, :POSE_DIM] = 0.5 * (left[:POSE_DIM] + left[:POSE_DIM].T)
         self.x_prior = self.x.copy()
-        self.P_prior = P
+        self.P_prior = P.copy()
 
     def update(self, z: np.ndarray, HJacobian: Any, Hx: Any, R: np.ndarray | None = None,
                args: tuple = (), hx_args: tuple = (), residual: Any = np.subtract) -> None:
@@ -158,11 +170,12 @@ class SlamEKF(ExtendedKalmanFilter):
                = P - K (P H^T)^T - (P H^T) K^T + K S K^T
                = P + K W^T + W K^T,   W = K S / 2 - P H^T   (n, 2)
 
-        The last line is the Joseph form expanded (an identity for any K), a symmetric rank-4
-        update: one BLAS syr2k on P's lower triangle (the class docstring). O(n^2) per update
-        where filterpy's products cost n^3; the same numbers up to round-off
-        (tests/test_ekf_slam.py compares it with filterpy's own update). ``P_post`` is the
-        current P itself, not a copy (a copy would cost another n x n pass per update)."""
+        The last line is the Joseph form expanded (an identity for any K, so algebraically
+        filterpy's Joseph form; in round-off, with the optimal K it evaluates like the short
+        form P - K S K^T, so it does not keep Joseph's guard against an indefinite P), a
+        symmetric rank-4 update: one BLAS syr2k on P's lower triangle (the class docstring).
+        O(n^2) per update where filterpy's products cost n^3; the same numbers up to round-off
+        (tests/test_ekf_slam.py compares it with filterpy's own update)."""
         from scipy.linalg.blas import dsyr2k
 
         R = self.R if R is None else R
@@ -186,7 +199,6 @@ class SlamEKF(ExtendedKalmanFilter):
         self._log_likelihood = self._likelihood = self._mahalanobis = None
         self.z = np.array(z, dtype=float)
         self.x_post = self.x.copy()
-        self.P_post = self._P
 
     def predict_x(self, u: Any = 0) -> None:
         """x_pose <- g(x_pose, u) with the shared model (heading wrapped), calibrated by the
@@ -221,7 +233,7 @@ class SlamEKF(ExtendedKalmanFilter):
         self.Q = np.zeros((n, n))
         self.K = np.zeros((n, self.dim_z))
         self.x_prior, self.x_post = x.copy(), x.copy()
-        self.P_prior = self.P_post = self._P     # P itself (predict, update)
+        self.P_prior = self._P.copy()
 
 
 class EKFSLAM(Estimator):

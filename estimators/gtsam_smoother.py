@@ -72,13 +72,16 @@ is dropped (for "likelihood" the bound uses det S >= det Q). ``prefilter = false
 turns it off. The cached landmark marginals cost no extra marginal computation: a new
 landmark's is that of its first observation, Jx Px Jx^T + Jz Q Jz^T (Jx, Jz the Jacobians of
 h^-1 at the new pose, Px that pose's marginal: exact to first order, since one observation
-tells nothing about the pose), and a candidate's is refreshed from the joint marginal its step
-computes anyway. Every other landmark keeps the marginal of its last refresh, which is no
-smaller than the current one (information only accumulates), so the bound stays conservative
+tells nothing about the pose; with several observations of it in its first step, that of the
+first, larger than the true one), and a candidate's is refreshed from the joint marginal its
+step computes anyway, before the step's update. Every other landmark keeps the marginal of its
+last refresh, no smaller than the current one (information only accumulates, exactly for a
+fixed linearisation), so the bound stays conservative
 and a step's marginals are the newest pose's and the one joint marginal of its candidates,
 whatever the number of landmarks it observes. (Many separate marginals would each pay for the
 Bayes tree's root clique, which holds every landmark the newest pose sees: under heavy clutter
-hundreds.) ``estimate`` reports these.
+hundreds.) ``estimate`` reports these: for a landmark observed in the step, the marginal
+before the step's update, an upper bound (``finish`` computes the final ones).
 
 Revision (``revise = true``): after every ``revise_every`` steps of ``correct`` and once in
 ``finish`` before the batch solve, past associations are re-evaluated against the smoothed

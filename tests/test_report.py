@@ -301,13 +301,13 @@ def test_calibration_has_its_own_table_with_sigma_nominal_and_truth(run, tmp_pat
          "bearing_offset": {"estimate": 0.0347, "sigma": 0.0005, "nominal": 0.0}},
         {"calibration_truth": {"range_scale": 1.03}})
     assert flat["calibration_range_scale_true"] == 1.03
-    assert flat["calibration_bearing_offset_true"] is None       # not injected: unknown
+    assert flat["calibration_bearing_offset_true"] is None       # not in the log's truth
     assert calibration_metrics(None, {}) == {}
     metrics["estimators"][name].update(flat)
     text = write_report(tmp_path, log, traces, metrics, CONFIG).read_text()
     section = text[text.index('<section id="calibration">'):]
     section = section[:section.index("</section>")]
-    for cell in ("range_scale", "1.029", "0.0031", "1.03", "bearing_offset", "0.0347"):
+    for cell in ("range_scale", "1.0289", "0.0031", "1.0300", "bearing_offset", "0.03470"):
         assert f"<td>{cell}</td>" in section, cell
     # the calibration keys are not repeated as columns of the metrics table
     metrics_part = text[text.index('<section id="metrics">'):text.index('<section id="calibration">')]

@@ -25,8 +25,9 @@ Keys (null where not defined; lengths in the log's unit):
     calibration_<p>, calibration_<p>_sigma, calibration_<p>_nominal, calibration_<p>_true
                         per calibration parameter p an estimator estimates (``calibrate``):
                         its estimate, marginal sigma and nominal value, and the true value
-                        where the log knows it (a simulated log's injected calibration, else
-                        null); absent for an estimator that estimates none
+                        where the log knows it (a simulated log: the injected value, or the
+                        nominal one where none is injected; null on a real log); absent for an
+                        estimator that estimates none
     nees_mean, nees_share_in_band   the pose NEES of the online estimates per step (3 degrees
                         of freedom; robot centre, unaligned: runs start in the truth's frame) and
                         the share of the steps with a true pose whose NEES lies in the per-step

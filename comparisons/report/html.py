@@ -144,12 +144,27 @@ def calibration_table(context: ReportContext) -> tuple[list[str], list[list[str]
                   and not k.endswith(("_sigma", "_nominal", "_true"))]
         for p in params:
             key = CALIBRATION_PREFIX + p
-            rows.append([name, p, format_metric(m, key), format_metric(m, key + "_sigma"),
-                         format_value(m.get(key + "_nominal")),
-                         format_value(m.get(key + "_true"))])
+            rows.append([name, p, _to_sigma(m, key), format_metric(m, key + "_sigma"),
+                         format_value(m.get(key + "_nominal")), _to_sigma(m, key + "_true",
+                                                                          key)])
     if not rows:
         return None
     return (["estimator", "parameter", "estimate", "sigma", "nominal", "true"], rows)
+
+
+def _to_sigma(m: dict[str, Any], key: str, of: str | None = None) -> str:
+    """A calibration value with the digits its sigma resolves (two significant digits of the
+    sigma of ``of``, default ``key``): a scale near 1 with sigma 3e-4 needs five decimals."""
+    value, sigma = m.get(key), m.get((of or key) + "_sigma")
+    if not isinstance(value, float) or not math.isfinite(value) or not isinstance(sigma, float) \
+            or not sigma > 0 or not math.isfinite(sigma):
+        return format_metric(m, key)
+    decimals = max(0, 1 - math.floor(math.log10(sigma)))
+    text = f"{value:.{decimals}f}"
+    ci = m.get(key + CI_SUFFIX)
+    if isinstance(ci, list | tuple) and len(ci) == 2 and None not in ci:
+        text += f" ± {(ci[1] - ci[0]) / 2:.2g}"
+    return text
 
 
 def calibration_html(context: ReportContext) -> str:

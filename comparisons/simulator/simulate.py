@@ -13,7 +13,8 @@ log. The generating noise is exactly the noise model the log declares:
 A scenario's ``[calibration]`` makes the robot miscalibrated while the log declares the nominal
 constants: the true pose is x_k = g(x_{k-1}, a(u_k', c)) and the observations are the calibrated
 measurement model's (``estimators/calibration.py``), c the scenario's true values, recorded in
-``info["calibration_truth"]``.
+``info["calibration_truth"]`` (every parameter of the log's models: nominal where none is
+injected).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from dataclasses import replace
 import numpy as np
 
 from comparisons.logs.log import Log
-from estimators.calibration import Calibration
+from estimators.calibration import MOTION_PARAMETERS, SENSOR_PARAMETERS, Calibration, nominal
 
 from .controller import WaypointFollower, command_control
 from .scenario import DEFAULT_SCENARIO, Scenario, load_scenario
@@ -91,8 +92,12 @@ def simulate(scenario: Scenario, rng: np.random.Generator) -> Log:
         "clutter_rate": scenario.clutter_rate,
         "min_range": scenario.min_range,
     }
-    if scenario.calibration is not None:
-        info["calibration_truth"] = dict(scenario.calibration)
+    # every parameter of the robot's models, nominal where no error is injected: on a simulated
+    # log the truth of each is known
+    truth = {n: nominal(n) for n in (*MOTION_PARAMETERS.get(scenario.motion.name, ()),
+                                     *SENSOR_PARAMETERS)}
+    truth.update(scenario.calibration or {})
+    info["calibration_truth"] = truth
     return Log(
         name=scenario.name,
         length_unit=scenario.length_unit,
