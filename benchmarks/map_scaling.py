@@ -5,10 +5,11 @@ measurement, not a test).
 Each estimator runs once with default parameters through ``comparisons.runner.run_estimator``
 (the log and the estimator streams as ``slam-compare run`` builds them). Per step it records
 the step loop's time (predict + correct + estimate) and the landmarks the estimator has started
-so far (the running count of its new-landmark decisions: the map it carries, tentative
-landmarks included). The table gives the ms per step over the first and the last tenth of the
-run and their ratio (the scaling target: at most 2); the plot shows ms per step (a running
-median over 25 steps) against the map size, one line per estimator.
+so far (the running count of its new-landmark decisions, tentative ones included; pruned
+landmarks still count, so it bounds the map the estimator carries from above). The table gives
+the ms per step over the first and the last tenth of the run and their ratio (the scaling
+target: at most 2); the plot shows ms per step (a running median over 25 steps) against the
+landmarks started, one line per estimator.
 
     PYTHONPATH=. python benchmarks/map_scaling.py [--estimators deadreckoning,fastslam,ekf,gtsam]
         [--steps 1400] [--out bench_large]
