@@ -19,16 +19,47 @@ nu_ij^T S_ij^-1 nu_ij <= chi2(2, p) (p the gate probability). Joint compatibilit
 over the observations in order, each either paired with a candidate landmark not yet used or
 left unpaired, and continues from a hypothesis only when D2_H <= chi2(2 |H|, p) (this holds for
 every prefix of the returned hypothesis: the hypotheses of Neira & Tardos' recursion). Among
-those it returns the one with the most pairings; ties go to the smaller D2_H (to the first found
-when equal).
+those it returns the best under one of two objectives:
+
+* likelihood (``null_density`` lambda given): the largest log-likelihood ratio of the hypothesis
+  against leaving every observation unpaired,
+
+      Lambda_H = ln N(nu_H; 0, S_H) - |H| ln lambda
+               = -D2_H / 2 - ln det(2 pi S_H) / 2 - |H| ln lambda,
+
+  where lambda (1 / measurement-space volume) is the density of an observation that is none of
+  the candidates: clutter or a landmark not yet mapped. A pairing is worth making only where it
+  explains its observation better than that density does, so a clutter observation that happens
+  to be jointly compatible with some landmark stays unpaired. Pairings one after the other add
+  to Lambda_H the gain ln N(r; 0, S_c) - ln lambda of each, with r, S_c the innovation and its
+  covariance conditioned on the pairings before it (the factor below), and Lambda_H does not
+  depend on their order. One observation and one candidate: paired exactly when
+  N(nu; 0, S) >= lambda (and inside the gate), the per-observation likelihood rule of
+  estimators/association.py with min_likelihood = lambda. Ties go to the first found.
+* pairings (``null_density`` None; Neira & Tardos' rule): the most pairings, ties to the smaller
+  D2_H (to the first found when equal). It has no model of clutter: a hypothesis that pairs a
+  clutter observation or the first sighting of an unmapped landmark with a jointly compatible
+  landmark beats the one that leaves it out, however unlikely the pairing; with clutter or
+  closely spaced landmarks this forces observations onto wrong landmarks.
+
+Unpaired observations (:attr:`JCBBResult.dropped`). Under the likelihood objective an
+observation left unpaired is, by the returned hypothesis, clutter or a new landmark (pairing it
+with a free landmark explains it worse than lambda; a landmark already paired gives no second
+observation in a step): the estimators start a landmark from it, which the landmark policy
+(estimators/landmarks.py) prunes when it is clutter. Under the pairings objective an observation
+left out although individually compatible is dropped (neither update nor new landmark).
 
 Method. Depth-first branch and bound. Candidates of an observation are tried in order of their
-individual NIS, the null pairing last. A branch is pruned when its pairings plus the observations
-left cannot exceed the best pairings found, or can only equal them with a D2_H already no smaller
-than the best one's (D2_H never decreases as pairings are added). S_H is never inverted:
-the search keeps L^-1 for the Cholesky factor S_H = L L^T of the current hypothesis and extends
-it by the 2x2 block of each new pairing, so a node costs O(|H| (|H| + d)) and its D2_H grows by
-one 2-vector's squared norm.
+individual NIS (likelihood: their individual ln N(nu_ij; 0, S_ij)), the null pairing last.
+Pairings: a branch is pruned when its pairings plus the observations left cannot exceed the best
+pairings found, or can only equal them with a D2_H already no smaller than the best one's (D2_H
+never decreases as pairings are added). Likelihood: a branch is pruned when Lambda_H plus the
+most the observations left can add cannot exceed the best Lambda_H found; an observation i adds
+at most max(0, -ln(2 pi sqrt(det R_i)) - ln lambda), since every conditional S_c >= R_i. S_H is
+never inverted: the search keeps L^-1 for the Cholesky factor S_H = L L^T of the current
+hypothesis and extends it by the 2x2 block of each new pairing, so a node costs
+O(|H| (|H| + d)), its D2_H grows by one 2-vector's squared norm and ln det S_H by
+2 ln det L22.
 
 Complexity. Worst case exponential, O((n + 1)^m) nodes, when everything is compatible with
 everything; with a tight gate few pairings are candidates and a step visits tens of nodes.
@@ -36,14 +67,17 @@ everything; with a tight gate few pairings are candidates and a step visits tens
 Budget. ``max_nodes`` (default :data:`DEFAULT_MAX_NODES`) caps the nodes visited (a node is a
 hypothesis extended by one observation, paired or null; the root counts). When the cap is reached
 the search stops and returns the best hypothesis found so far with ``cut=True``: a jointly
-compatible hypothesis whose number of pairings is a lower bound on the optimum's (and its D2_H
-is not necessarily the smallest among hypotheses with that many pairings).
+compatible hypothesis that is a lower bound on the optimum (pairings: on its number of
+pairings, and its D2_H is not necessarily the smallest among hypotheses with that many;
+likelihood: on Lambda_H). A jointly compatible ``initial`` hypothesis is the first incumbent, so
+a cut search returns one at least as good as it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 
@@ -57,6 +91,7 @@ from .models.measurement import (
 
 DEFAULT_MAX_NODES = 10_000
 POSE_DIM = 3
+_TWO_PI = 2.0 * np.pi
 
 
 @dataclass(frozen=True)
@@ -65,16 +100,21 @@ class JCBBResult:
 
     landmark (m,): the landmark index paired with each observation, NEW_LANDMARK (-1) if none.
     nis: its joint NIS D2_H = nu_H^T S_H^-1 nu_H (0 for no pairing).
+    log_likelihood_ratio: its Lambda_H under the likelihood criterion (module note; 0 for no
+        pairing), NaN under the pairings criterion.
     nodes: nodes visited.
     cut: True when the node budget stopped the search (the result is then a lower bound).
     compatible (m, n): the individually compatible pairings.
+    objective: "likelihood" or "pairings" (module note).
     """
 
     landmark: np.ndarray
     nis: float
+    log_likelihood_ratio: float
     nodes: int
     cut: bool
     compatible: np.ndarray
+    objective: str = "pairings"
 
     @property
     def num_pairings(self) -> int:
@@ -87,10 +127,19 @@ class JCBBResult:
         dropped than started as a new landmark (see estimators/association.py)."""
         return (self.landmark == NEW_LANDMARK) & self.compatible.any(axis=-1)
 
+    @property
+    def dropped(self) -> np.ndarray:
+        """(m,) True for the observations to use neither for an update nor for a new landmark
+        (module note, "Unpaired observations"): the displaced ones under the pairings
+        objective, none under the likelihood objective."""
+        if self.objective == "likelihood":
+            return np.zeros(len(self.landmark), dtype=bool)
+        return self.displaced
+
 
 def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_probability: float,
          max_nodes: int = DEFAULT_MAX_NODES, allowed: np.ndarray | None = None,
-         initial: np.ndarray | None = None) -> JCBBResult:
+         initial: np.ndarray | None = None, null_density: float | None = None) -> JCBBResult:
     """Joint compatibility branch and bound over a step's observations (see the module note).
 
     nu (m, n, 2): innovation nu_ij = z_i - h_j(x) of observation i against landmark j, the
@@ -107,6 +156,9 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
         observation, for example the per-observation choice under mutual exclusion). Where it
         is jointly compatible it is the incumbent the search must beat, so that the bound prunes
         from the first node on and a search cut by the budget returns at least it.
+    null_density: lambda > 0, the density (1 / measurement-space volume, e.g. 1 / (m rad)) of
+        an observation that is none of the candidates (clutter or a landmark not yet mapped):
+        the likelihood criterion (module note). None: the pairings criterion.
     """
     nu = np.asarray(nu, dtype=float)
     if nu.ndim != 3 or nu.shape[-1] != 2:
@@ -122,6 +174,8 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
     R = np.broadcast_to(np.asarray(R, dtype=float), (m, 2, 2))
     if max_nodes < 1:
         raise ValueError(f"max_nodes must be at least 1, got {max_nodes}")
+    if null_density is not None and not null_density > 0.0:
+        raise ValueError(f"null_density must be positive, got {null_density}")
     gate = _chi2(gate_probability, 2)
     thresholds = [0.0, gate] + [_chi2(gate_probability, 2 * k) for k in range(2, m + 1)]
 
@@ -136,10 +190,22 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
     compatible = (det > 0) & (S[..., 0, 0] > 0) & (d2 <= gate)
     if allowed is not None:
         compatible &= np.asarray(allowed, dtype=bool)
-    order = [sorted(np.flatnonzero(compatible[i]).tolist(), key=lambda j, i=i: d2[i, j])
+    log_null = most_gain = None
+    rank = d2
+    if null_density is not None:
+        log_null = float(np.log(null_density))
+        with np.errstate(invalid="ignore"):
+            rank = 0.5 * d2 + 0.5 * np.log(det)   # -ln N(nu_ij; 0, S_ij) up to a constant
+        # S_c >= R_i for every conditional S_c of observation i (module note), so its gain is
+        # at most -ln(2 pi sqrt(det R_i)) - ln lambda, and 0 when it stays unpaired
+        det_R = R[:, 0, 0] * R[:, 1, 1] - R[:, 0, 1] * R[:, 1, 0]
+        gain = np.where(compatible.any(axis=1),
+                        np.maximum(0.0, -np.log(_TWO_PI * np.sqrt(det_R)) - log_null), 0.0)
+        most_gain = np.r_[np.cumsum(gain[::-1])[::-1], 0.0]
+    order = [sorted(np.flatnonzero(compatible[i]).tolist(), key=lambda j, i=i: rank[i, j])
              for i in range(m)]
 
-    search = _Search(nu, H, HP, S, order, thresholds, max_nodes, d)
+    search = _Search(nu, H, HP, S, order, thresholds, max_nodes, d, log_null, most_gain)
     if initial is not None:
         search.seed([(i, int(jj)) for i, jj in enumerate(initial)
                      if jj >= 0 and compatible[i, jj]])
@@ -147,7 +213,11 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
     landmark = np.full(m, NEW_LANDMARK, dtype=int)
     for i, j in search.best:
         landmark[i] = j
-    return JCBBResult(landmark, search.best_nis, search.nodes, search.cut, compatible)
+    if log_null is None:
+        return JCBBResult(landmark, search.best_nis, float("nan"), search.nodes, search.cut,
+                          compatible, "pairings")
+    return JCBBResult(landmark, search.best_nis, search.best_score, search.nodes, search.cut,
+                      compatible, "likelihood")
 
 
 @lru_cache(maxsize=256)
@@ -161,12 +231,18 @@ class _Search:
 
     For the current hypothesis of k pairings: Linv[:2k, :2k] = L^-1 with S_H = L L^T,
     HPpath[:2k] = H_H P (2k, d) and w[:2k] = L^-1 nu_H, so that D2_H = |w|^2.
+
+    A node is (k, nis, score): its pairings, D2_H and Lambda_H (0 for the pairings criterion).
+    ``log_null`` is ln(lambda) for the likelihood criterion, None for the pairings criterion;
+    ``most_gain[i]`` is the largest gain the observations i .. m-1 can still add (the bound).
     """
 
-    def __init__(self, nu, H, HP, S, order, thresholds, max_nodes, d):
+    def __init__(self, nu, H, HP, S, order, thresholds, max_nodes, d, log_null=None,
+                 most_gain=None):
         m = len(order)
         self.nu, self.H, self.HP, self.S = nu, H, HP, S
         self.order, self.thresholds, self.max_nodes, self.m = order, thresholds, max_nodes, m
+        self.log_null, self.most_gain = log_null, most_gain
         self.Linv = np.zeros((2 * m, 2 * m))
         self.HPpath = np.zeros((2 * m, d))
         self.w = np.zeros(2 * m)
@@ -174,62 +250,82 @@ class _Search:
         self.path: list[tuple[int, int]] = []
         self.best: list[tuple[int, int]] = []
         self.best_nis = 0.0
+        self.best_score = 0.0
         self.nodes = 0
         self.cut = False
 
     def run(self) -> None:
-        self._visit(0, 0.0)
+        self._visit(0, 0.0, 0.0)
 
     def seed(self, pairs: list[tuple[int, int]]) -> None:
         """Take ``pairs`` (in observation order, distinct landmarks) as the incumbent when they
-        are jointly compatible at every prefix, as a hypothesis of the search would be."""
-        nis = 0.0
+        are jointly compatible at every prefix, as a hypothesis of the search would be, and
+        better than the empty hypothesis."""
+        nis = score = 0.0
         for k, (i, j) in enumerate(pairs):
             grown = self._extend(k, i, j, nis)
             if grown is None:
                 return
-            nis = grown
-        self.best, self.best_nis = list(pairs), nis
+            nis, gain = grown
+            score += gain
+        if self._better(len(pairs), nis, score):
+            self.best, self.best_nis, self.best_score = list(pairs), nis, score
 
-    def _visit(self, i: int, nis: float) -> None:
-        """Visit the node of the current path (observations before i decided), D2_H = nis."""
+    def _better(self, k: int, nis: float, score: float) -> bool:
+        """Is the hypothesis (k pairings, D2_H = nis, Lambda_H = score) better than the best?"""
+        if self.log_null is not None:
+            return score > self.best_score
+        best = len(self.best)
+        return k > best or (k == best and nis < self.best_nis)
+
+    def _bound_allows(self, i: int, k: int, nis: float, score: float) -> bool:
+        """Can a branch at (k pairings, nis, score) with observations i .. m-1 still to decide
+        beat the best? Pairings: at most k + m - i of them, D2_H >= nis (it never decreases as
+        pairings are added); likelihood: Lambda_H at most score + most_gain[i]."""
+        if self.log_null is not None:
+            return score + self.most_gain[i] > self.best_score
+        most, best = k + self.m - i, len(self.best)
+        return most > best or (most == best and nis < self.best_nis)
+
+    def _visit(self, i: int, nis: float, score: float) -> None:
+        """Visit the node of the current path (observations before i decided), D2_H = nis,
+        Lambda_H = score."""
         if self.nodes >= self.max_nodes:
             self.cut = True
             return
         self.nodes += 1
         k = len(self.path)
-        if k > len(self.best) or (k == len(self.best) and nis < self.best_nis):
-            self.best, self.best_nis = list(self.path), nis
+        if self._better(k, nis, score):
+            self.best, self.best_nis, self.best_score = list(self.path), nis, score
         if i == self.m:
             return
         for j in self.order[i]:
             if self.cut:
                 return
-            if j in self.used or not self._bound_allows(k + self.m - i, nis):
+            if j in self.used or not self._bound_allows(i, k + 1, nis, score):
                 continue
             grown = self._extend(k, i, j, nis)
-            if grown is None or not self._bound_allows(k + self.m - i, grown):
+            if grown is None:
+                continue
+            new_nis, gain = grown
+            if not self._bound_allows(i + 1, k + 1, new_nis, score + gain):
                 continue
             self.path.append((i, j))
             self.used.add(j)
-            self._visit(i + 1, grown)
+            self._visit(i + 1, new_nis, score + gain)
             self.path.pop()
             self.used.discard(j)
-        if not self.cut and self._bound_allows(k + self.m - i - 1, nis):
-            self._visit(i + 1, nis)
+        if not self.cut and self._bound_allows(i + 1, k, nis, score):
+            self._visit(i + 1, nis, score)
 
-    def _bound_allows(self, most_pairings: int, nis: float) -> bool:
-        """Can a branch with at most ``most_pairings`` and D2_H >= nis beat the best?"""
-        best = len(self.best)
-        return most_pairings > best or (most_pairings == best and nis < self.best_nis)
-
-    def _extend(self, k: int, i: int, j: int, nis: float) -> float | None:
-        """D2 of the current hypothesis (k pairings) plus (i, j) if jointly compatible, with the
-        factor rows 2k:2k+2 written for it; None if not compatible.
+    def _extend(self, k: int, i: int, j: int, nis: float) -> tuple[float, float] | None:
+        """(D2, gain) of the current hypothesis (k pairings) plus (i, j) if jointly compatible,
+        with the factor rows 2k:2k+2 written for it; None if not compatible. The gain is the
+        pairing's term of Lambda_H (0 for the pairings criterion).
 
         With S_H' = [[S_H, B], [B^T, S_ij]], B = H_H P H_ij^T and X = L^-1 B, the new factor
         block is L22 = chol(S_ij - X^T X) and the new part of L^-1 nu is
-        L22^-1 (nu_ij - X^T w)."""
+        L22^-1 (nu_ij - X^T w); det S_H' = det S_H (det L22)^2."""
         Sij, nij = self.S[i, j], self.nu[i, j]
         if k:
             B = self.HPpath[:2 * k] @ self.H[i, j].T                     # (2k, 2)
@@ -249,7 +345,8 @@ class _Search:
         c = np.sqrt(c2)
         w0 = r[0] / a
         w1 = (r[1] - b * w0) / c
-        grown = nis + w0 * w0 + w1 * w1
+        step = w0 * w0 + w1 * w1
+        grown = nis + step
         if not grown <= self.thresholds[k + 1]:
             return None
         L22inv = np.array([[1.0 / a, 0.0], [-b / (a * c), 1.0 / c]])
@@ -259,7 +356,18 @@ class _Search:
         self.Linv[rows, rows] = L22inv
         self.HPpath[rows] = self.HP[i, j]
         self.w[2 * k], self.w[2 * k + 1] = w0, w1
-        return float(grown)
+        gain = 0.0
+        if self.log_null is not None:
+            # ln N(r; 0, Sc) - ln lambda, with det Sc = (a c)^2
+            gain = -0.5 * step - float(np.log(_TWO_PI * a * c)) - self.log_null
+        return float(grown), gain
+
+
+def null_density(params: Any) -> float | None:
+    """The ``null_density`` of :func:`jcbb` for an estimator's parameters (``jcbb_objective``
+    and ``min_likelihood``, estimators/params.py): min_likelihood for the likelihood objective,
+    None for the pairings objective."""
+    return params.min_likelihood if params.jcbb_objective == "likelihood" else None
 
 
 def pair_innovations(pose: np.ndarray, landmarks: np.ndarray, z: np.ndarray, offset: float

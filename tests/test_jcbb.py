@@ -32,6 +32,20 @@ def joint_nis(pairs, nu, H, P, R) -> float:
     return float(v @ np.linalg.solve(S, v))
 
 
+def joint_log_likelihood_ratio(pairs, nu, H, P, R, null_density) -> float:
+    """Lambda_H = ln N(nu_H; 0, S_H) - |H| ln(lambda), built from scratch (0 for no pairing)."""
+    if not pairs:
+        return 0.0
+    HH = np.vstack([H[i, j] for i, j in pairs])
+    S = HH @ P @ HH.T
+    for a, (i, _) in enumerate(pairs):
+        S[2 * a:2 * a + 2, 2 * a:2 * a + 2] += R[i]
+    v = np.concatenate([nu[i, j] for i, j in pairs])
+    _, logdet = np.linalg.slogdet(2.0 * np.pi * S)
+    return float(-0.5 * v @ np.linalg.solve(S, v) - 0.5 * logdet
+                 - len(pairs) * np.log(null_density))
+
+
 def brute_force(nu, H, P, R, prob=PROB):
     """Every hypothesis whose pairings are individually compatible and whose every prefix (in
     observation order) is jointly compatible, as (pairings, joint NIS, assignment), best first:
@@ -109,6 +123,53 @@ def check_against_brute_force(got: JCBBResult, ranked, nu, H, P, R):
     unique = len(ranked) == 1 or ranked[1][0] < best_n or ranked[1][1] - best_nis > 1e-7
     if unique:
         assert tuple(got.landmark.tolist()) == best_a
+
+
+def brute_force_likelihood(nu, H, P, R, null_density, prob=PROB):
+    """The hypotheses of :func:`brute_force` as (Lambda_H, assignment), the largest first."""
+    m = nu.shape[0]
+    Hb = np.broadcast_to(H, (m, *H.shape[-3:])) if H.ndim == 3 else H
+    Rb = np.broadcast_to(R, (m, 2, 2))
+    out = []
+    for _, _, a in brute_force(nu, H, P, R, prob):
+        pairs = [(i, j) for i, j in enumerate(a) if j != NEW_LANDMARK]
+        out.append((joint_log_likelihood_ratio(pairs, nu, Hb, P, Rb, null_density), a))
+    out.sort(key=lambda t: -t[0])
+    return out
+
+
+@pytest.mark.parametrize("per_pair_H", [False, True])
+def test_likelihood_objective_matches_brute_force(per_pair_H):
+    """The likelihood objective returns the jointly compatible hypothesis of largest
+    Lambda_H = ln N(nu_H; 0, S_H) - |H| ln(lambda) among all of them, enumerated."""
+    rng = np.random.default_rng(4048 + per_pair_H)
+    differs = unpaired = 0
+    for _ in range(60):
+        m, n = int(rng.integers(1, 6)), int(rng.integers(1, 7))
+        # landmarks as uncertain as the pose too, so that the bound's landmark floor matters
+        nu, H, P, R = random_problem(rng, m, n, per_pair_H,
+                                     landmark_scale=float(rng.choice([0.1, 1.0, 3.0])))
+        # null densities from 1e-6 to 1 times the peak density of N(0, R_0)
+        lam = 10.0 ** rng.uniform(-6.0, 0.0) / (2.0 * np.pi * np.sqrt(np.linalg.det(R[0])))
+        got = jcbb(nu, H, P, R, PROB, null_density=lam)
+        ranked = brute_force_likelihood(nu, H, P, R, lam)
+        best, best_a = ranked[0]
+        assert not got.cut
+        assert got.log_likelihood_ratio == pytest.approx(best, rel=1e-9, abs=1e-9)
+        m_ = len(got.landmark)
+        Hb = np.broadcast_to(H, (m_, *H.shape[-3:])) if H.ndim == 3 else H
+        pairs = [(i, j) for i, j in enumerate(got.landmark) if j != NEW_LANDMARK]
+        Rb = np.broadcast_to(R, (m_, 2, 2))
+        assert joint_log_likelihood_ratio(pairs, nu, Hb, P, Rb, lam) == pytest.approx(
+            got.log_likelihood_ratio, rel=1e-9, abs=1e-9)
+        assert joint_nis(pairs, nu, Hb, P, Rb) == pytest.approx(got.nis, rel=1e-9, abs=1e-9)
+        if len(ranked) == 1 or best - ranked[1][0] > 1e-7:
+            assert tuple(got.landmark.tolist()) == best_a
+        most = jcbb(nu, H, P, R, PROB)
+        differs += tuple(most.landmark.tolist()) != tuple(got.landmark.tolist())
+        unpaired += got.num_pairings < most.num_pairings
+    # the objectives do disagree on these problems, and the likelihood leaves pairings out
+    assert differs >= 8 and unpaired >= 5
 
 
 @pytest.mark.parametrize("per_pair_H", [False, True])
