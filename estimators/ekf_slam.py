@@ -25,8 +25,12 @@ correlation:
   prior and assigned under mutual exclusion (:func:`estimators.association.assign_exclusive`);
   an observation whose acceptable landmarks all went to others is dropped;
 * ``association = "jcbb"``: joint compatibility branch and bound (:func:`estimators.jcbb.jcbb`)
-  on the joint innovation of the step's pairings with the full joint covariance; an observation
-  that was individually compatible but left out of the joint hypothesis is dropped.
+  on the joint innovation of the step's pairings with the full joint covariance, seeded with the
+  choice under mutual exclusion. ``jcbb_objective = "likelihood"`` (the default): the jointly
+  compatible hypothesis of largest likelihood ratio against ``min_likelihood`` as the density of
+  an observation that is no mapped landmark; an observation it leaves unpaired starts a landmark.
+  ``"pairings"``: the most pairings (Neira & Tardos); an observation that was individually
+  compatible but left out of the joint hypothesis is dropped.
 
 The chosen updates are then applied one after the other (each re-linearised at the current
 state). Observations paired with no landmark start new ones, appended to the state (see
@@ -54,7 +58,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from .association import NEW_LANDMARK, assign_exclusive, chi2_gate, choose_landmark
 from .base import Estimate, Estimator, FinalEstimate, StepAssociations
 from .calibration import Calibration, calibration_of
-from .jcbb import jcbb, pair_innovations
+from .jcbb import jcbb, null_density, pair_innovations
 from .landmarks import KEEP_ALL, OracleLandmarks, policy_of
 from .models import (
     MotionModel,
@@ -347,8 +351,8 @@ class EKFSLAM(Estimator):
                                      self.gate).landmark
             result = jcbb(nu, H, self.ekf.P[np.ix_(idx, idx)], self.R,
                           self.params.gate_probability, max_nodes=self.params.jcbb_max_nodes,
-                          initial=start)
-            choice, displaced = result.landmark, result.displaced
+                          initial=start, null_density=null_density(self.params))
+            choice, displaced = result.landmark, result.dropped
         else:
             choice, displaced = assign_exclusive(ll, d2, self.criterion,
                                                  self.params.min_likelihood, self.gate)

@@ -55,8 +55,10 @@ and the step's rule decides, with EKF-SLAM's semantics:
 * ``association = "jcbb"``: :func:`estimators.jcbb.jcbb` with nu, H of the shared model
   (:func:`estimators.jcbb.pair_innovations`) and P = Sigma (3 + 2C, 3 + 2C), the world-frame
   joint covariance of (new pose, candidates) built from the same propagated joint marginal
-  (pose rows and columns rotated by W); displaced or jointly incompatible observations are
-  dropped.
+  (pose rows and columns rotated by W), with the objective ``jcbb_objective``: "likelihood"
+  (the default; ``min_likelihood`` the density of an observation of no candidate, unpaired
+  observations start landmarks) or "pairings" (displaced or jointly incompatible observations
+  are dropped); see the module note of ``estimators/jcbb.py``.
 
 An observation paired with no landmark and not dropped starts a new one at h^-1(pose, z).
 ``outlier_probability`` refuses a pairing whose NIS dz^T S^-1 dz exceeds that chi-square(2)
@@ -129,7 +131,7 @@ from gtsam.symbol_shorthand import L, X
 
 from .association import NEW_LANDMARK, assign_exclusive, chi2_gate, choose_landmark
 from .base import NO_LANDMARK, Estimate, Estimator, FinalEstimate, StepAssociations
-from .jcbb import jcbb, pair_innovations
+from .jcbb import jcbb, null_density, pair_innovations
 from .landmarks import COUNTER, HITS, KEEP_ALL, OracleLandmarks, policy_of
 from .models import (
     MotionModel,
@@ -391,8 +393,9 @@ class GtsamSmoother(Estimator):
         p = self.params
         if self.criterion == "jcbb":
             nu, H = pair_innovations(pose, self.lm_mean[cand], z, 0.0)
-            result = jcbb(nu, H, Sigma, self.Q, p.gate_probability, max_nodes=p.jcbb_max_nodes)
-            return result.landmark, result.displaced
+            result = jcbb(nu, H, Sigma, self.Q, p.gate_probability, max_nodes=p.jcbb_max_nodes,
+                          null_density=null_density(p))
+            return result.landmark, result.dropped
         ll = gaussian_log_likelihood(dz, S)
         if p.assignment == "sequential":
             return (choose_landmark(ll, d2, self.criterion, p.min_likelihood, self.gate),

@@ -47,6 +47,10 @@ MAX_PARTICLES = 1_000_000
 Association = Literal["likelihood", "mahalanobis"]
 # The joint criterion of the Gaussian estimators, which hold the joint covariance it needs.
 JointAssociation = Literal["likelihood", "mahalanobis", "jcbb"]
+# What JCBB maximises (estimators/jcbb.py): the hypothesis' likelihood ratio against
+# min_likelihood as the density of an observation that is none of the landmarks, or the number
+# of pairings (Neira & Tardos' rule, which has no such density).
+JCBBObjective = Literal["likelihood", "pairings"]
 Assignment = Literal["exclusive", "sequential"]
 Resampling = Literal["systematic", "multinomial", "stratified", "residual"]
 
@@ -205,10 +209,15 @@ class EKFParams(EstimatorParams):
     association: also "jcbb": the joint compatibility branch and bound over a step's
         observations (``estimators/jcbb.py``), with the filter's full joint covariance.
     jcbb_max_nodes: the search's node budget (the best hypothesis so far is kept when hit).
+    jcbb_objective: "likelihood" (the jointly compatible hypothesis of largest likelihood ratio
+        against ``min_likelihood``, the density of an observation of none of the candidates:
+        clutter or an unmapped landmark) or "pairings" (the most pairings, then the smallest
+        joint NIS: Neira & Tardos' rule).
     """
 
     association: JointAssociation = Field(default="likelihood", description="association")
     jcbb_max_nodes: Count = Field(default=10_000, le=10_000_000, description="JCBB node budget")
+    jcbb_objective: JCBBObjective = Field(default="likelihood", description="what JCBB maximises")
 
 
 class FastSLAMParams(EstimatorParams):
@@ -244,8 +253,8 @@ class FastSLAM2Params(FastSLAMParams):
 class GtsamParams(EstimatorParams):
     """The GTSAM smoother (``estimators/gtsam_smoother.py`` explains each setting).
 
-    association, jcbb_max_nodes: as for EKF-SLAM ("jcbb" on the joint marginal of the pose and
-        the candidate landmarks).
+    association, jcbb_max_nodes, jcbb_objective: as for EKF-SLAM ("jcbb" on the joint marginal
+        of the pose and the candidate landmarks).
     robust_kernel: Huber threshold, in sigmas of the whitened error, on the observation factors
         (None: plain Gaussian factors).
     odometry_floor: (f_xy, f_theta) added to the odometry sigmas, in the log's length unit and
@@ -268,6 +277,7 @@ class GtsamParams(EstimatorParams):
 
     association: JointAssociation = Field(default="likelihood", description="association")
     jcbb_max_nodes: Count = Field(default=10_000, le=10_000_000, description="JCBB node budget")
+    jcbb_objective: JCBBObjective = Field(default="likelihood", description="what JCBB maximises")
     robust_kernel: Positive | None = Field(default=None, description="Huber threshold (sigmas)")
     odometry_floor: tuple[Positive, Positive] | None = Field(
         default=None, description="(f_xy, f_theta) odometry sigma floor")

@@ -7,13 +7,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from test_ekf_slam import OFFSET, make_params, simulated_log, with_landmarks
 
 from comparisons.logs.log import CLUTTER
 from comparisons.runner import run_estimator
 from estimators.association import assign_exclusive, chi2_gate
 from estimators.ekf_slam import EKFSLAM, POSE_DIM
-from estimators.jcbb import jcbb, pair_innovations
+from estimators.jcbb import jcbb, null_density, pair_innovations
 from estimators.models import expected_measurement, gaussian_log_likelihood, mahalanobis_squared
 
 
@@ -68,9 +69,11 @@ def test_exclusive_choice_is_the_shared_rules_on_the_step_prior():
     assert checked > 10
 
 
-def test_jcbb_decisions_are_those_of_the_joint_test_on_the_full_covariance():
+@pytest.mark.parametrize("objective", ["likelihood", "pairings"])
+def test_jcbb_decisions_are_those_of_the_joint_test_on_the_full_covariance(objective):
     log = simulated_log(seed=7, clutter=0.5)
-    params = make_params(association="jcbb", gate_probability=0.99).replace(
+    params = make_params(association="jcbb", gate_probability=0.99,
+                         jcbb_objective=objective).replace(
         motion=log.motion, sensor=log.sensor, start_pose=log.start_pose, start_cov=log.start_cov)
     est = EKFSLAM(params, np.random.default_rng(0))
     joint_steps = 0
@@ -81,12 +84,17 @@ def test_jcbb_decisions_are_those_of_the_joint_test_on_the_full_covariance():
             cands = np.arange(est.num_landmarks)
             nu, H = pair_innovations(est.pose, est.landmark_means(), z, OFFSET)
             idx = np.r_[0:POSE_DIM, (POSE_DIM + 2 * cands[:, None] + np.arange(2)).ravel()]
-            expect = jcbb(nu, H, est.ekf.P[np.ix_(idx, idx)], est.R, 0.99)
+            dz, S = est.innovations(z, cands)
+            start = assign_exclusive(gaussian_log_likelihood(dz, S[None]),
+                                     mahalanobis_squared(dz, S[None]), "mahalanobis",
+                                     est.params.min_likelihood, est.gate).landmark
+            expect = jcbb(nu, H, est.ekf.P[np.ix_(idx, idx)], est.R, 0.99, initial=start,
+                          null_density=null_density(params))
             ids_before = est.ids.copy()
             out = est.correct(z)
             for i, c in enumerate(expect.landmark):
                 assert out.landmark_ids[i] == (ids_before[c] if c >= 0 else out.landmark_ids[i])
-                assert out.is_new[i] == (c < 0 and not expect.displaced[i])
+                assert out.is_new[i] == (c < 0 and not expect.dropped[i])
             joint_steps += expect.num_pairings > 1
         else:
             est.correct(z)
@@ -140,3 +148,32 @@ def test_tentative_landmarks_are_candidates_but_not_reported():
     est.correct(z)
     assert len(est.estimate().landmarks) == 1                              # confirmed
     assert math.isclose(est.estimate().landmarks[0][0], est.landmark_means()[0][0])
+
+
+def test_jcbb_leaves_a_jointly_compatible_but_unlikely_pairing_out():
+    """A false detection near landmark B, inside B's gate and jointly compatible with the true
+    pairing of landmark A, but less likely under B than under the null density min_likelihood:
+    JCBB (its default, likelihood objective) leaves it unpaired and starts a (prunable) landmark
+    from it, and B keeps its estimate; the pairings objective forces it onto B (one pairing
+    more)."""
+    lm = np.array([[1000.0, 0.0], [1000.0, 600.0]])
+
+    def step(**objective):
+        est = with_landmarks(EKFSLAM(make_params(association="jcbb", **objective),
+                                     np.random.default_rng(0)), lm)
+        z_hat = expected_measurement(est.pose, est.landmark_means(), OFFSET)
+        _, S = est.innovations(z_hat[1], np.array([1]))
+        # 8.7 squared Mahalanobis distances from B along S's first axis: inside the 99 % gate
+        nu = np.linalg.cholesky(S[0]) @ np.array([math.sqrt(8.7), 0.0])
+        assert float(mahalanobis_squared(nu, S[0])) < est.gate
+        assert gaussian_log_likelihood(nu, S[0]) < math.log(est.params.min_likelihood)
+        out = est.correct(np.vstack([z_hat[0], z_hat[1] + nu]))
+        return est, out, np.linalg.norm(est.landmark_means()[1] - lm[1])
+
+    est, out, moved = step()
+    assert out.landmark_ids[0] == 0
+    assert out.is_new[1] and out.landmark_ids[1] == 2 and est.num_landmarks == 3
+    est, out, moved_forced = step(jcbb_objective="pairings")
+    assert out.landmark_ids.tolist() == [0, 1] and est.num_landmarks == 2
+    # B moves only through its correlation with the pose and A, far less than when forced
+    assert moved < 0.1 * moved_forced

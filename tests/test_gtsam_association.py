@@ -16,7 +16,7 @@ from test_gtsam_smoother import LANDMARKS, drive, synthetic_log, synthetic_param
 import estimators.gtsam_smoother as gs
 from comparisons.runner import run_estimator
 from estimators.association import acceptable, choose_landmark
-from estimators.jcbb import jcbb, pair_innovations
+from estimators.jcbb import jcbb, null_density, pair_innovations
 from estimators.models import expected_measurement, gaussian_log_likelihood, mahalanobis_squared
 
 
@@ -125,11 +125,13 @@ def test_sequential_run_follows_the_rule_at_every_step(log):
         assert np.all(out.landmark_ids[out.is_new] >= first)
 
 
-def test_jcbb_path_chooses_what_jcbb_chooses(log):
+@pytest.mark.parametrize("objective", ["likelihood", "pairings"])
+def test_jcbb_path_chooses_what_jcbb_chooses(log, objective):
     """association = "jcbb": the step's choice is jcbb on (nu, H) of the shared model and the
-    world-frame joint marginal of (new pose, candidates); jointly incompatible or displaced
-    observations are dropped."""
-    params = synthetic_params(log, association="jcbb", prefilter=False)
+    world-frame joint marginal of (new pose, candidates), with the objective's null density;
+    under "pairings" jointly incompatible or displaced observations are dropped, under
+    "likelihood" every unpaired observation starts a landmark."""
+    params = synthetic_params(log, association="jcbb", prefilter=False, jcbb_objective=objective)
     est = gs.GtsamSmoother(params, np.random.default_rng(0))
     drive(est, log, steps=30)
     est.predict(log.controls[30])
@@ -139,14 +141,16 @@ def test_jcbb_path_chooses_what_jcbb_chooses(log):
     cand, _, _, Sigma, pose = scores_before_correct(est, z, joint=True)
     nu, H = pair_innovations(pose, est.lm_mean[cand], z, 0.0)
     result = jcbb(nu, H, Sigma, log.sensor.Q, params.gate_probability,
-                  max_nodes=params.jcbb_max_nodes)
+                  max_nodes=params.jcbb_max_nodes, null_density=null_density(params))
+    assert result.objective == objective
     assert result.num_pairings >= 2 and result.displaced.any()
+    assert result.dropped.any() == (objective == "pairings")
     n_before = len(est.tracks)
     out = est.correct(z)
     paired = result.landmark >= 0
     np.testing.assert_array_equal(out.landmark_ids[paired], cand[result.landmark[paired]])
-    np.testing.assert_array_equal(out.landmark_ids[result.displaced], -1)
-    new = ~paired & ~result.displaced
+    np.testing.assert_array_equal(out.landmark_ids[result.dropped], -1)
+    new = ~paired & ~result.dropped
     assert np.all(out.is_new == new)
     assert len(est.tracks) == n_before + int(new.sum())
 
