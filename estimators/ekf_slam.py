@@ -28,9 +28,8 @@ correlation:
   on the joint innovation of the step's pairings with the full joint covariance, seeded with the
   choice under mutual exclusion. ``jcbb_objective = "likelihood"`` (the default): the jointly
   compatible hypothesis of largest likelihood ratio against ``min_likelihood`` as the density of
-  an observation that is no mapped landmark; an observation it leaves unpaired starts a landmark.
-  ``"pairings"``: the most pairings (Neira & Tardos); an observation that was individually
-  compatible but left out of the joint hypothesis is dropped.
+  an observation of no mapped landmark; ``"pairings"``: the most pairings (Neira & Tardos). An
+  observation that was individually compatible but left out of the joint hypothesis is dropped.
 
 The chosen updates are then applied one after the other (each re-linearised at the current
 state). Observations paired with no landmark start new ones, appended to the state (see
@@ -352,7 +351,7 @@ class EKFSLAM(Estimator):
             result = jcbb(nu, H, self.ekf.P[np.ix_(idx, idx)], self.R,
                           self.params.gate_probability, max_nodes=self.params.jcbb_max_nodes,
                           initial=start, null_density=null_density(self.params))
-            choice, displaced = result.landmark, result.dropped
+            choice, displaced = result.landmark, result.displaced
         else:
             choice, displaced = assign_exclusive(ll, d2, self.criterion,
                                                  self.params.min_likelihood, self.gate)

@@ -56,9 +56,8 @@ and the step's rule decides, with EKF-SLAM's semantics:
   (:func:`estimators.jcbb.pair_innovations`) and P = Sigma (3 + 2C, 3 + 2C), the world-frame
   joint covariance of (new pose, candidates) built from the same propagated joint marginal
   (pose rows and columns rotated by W), with the objective ``jcbb_objective``: "likelihood"
-  (the default; ``min_likelihood`` the density of an observation of no candidate, unpaired
-  observations start landmarks) or "pairings" (displaced or jointly incompatible observations
-  are dropped); see the module note of ``estimators/jcbb.py``.
+  (the default; ``min_likelihood`` the density of an observation of no candidate) or
+  "pairings" (estimators/jcbb.py); displaced or jointly incompatible observations are dropped.
 
 An observation paired with no landmark and not dropped starts a new one at h^-1(pose, z).
 ``outlier_probability`` refuses a pairing whose NIS dz^T S^-1 dz exceeds that chi-square(2)
@@ -395,7 +394,7 @@ class GtsamSmoother(Estimator):
             nu, H = pair_innovations(pose, self.lm_mean[cand], z, 0.0)
             result = jcbb(nu, H, Sigma, self.Q, p.gate_probability, max_nodes=p.jcbb_max_nodes,
                           null_density=null_density(p))
-            return result.landmark, result.dropped
+            return result.landmark, result.displaced
         ll = gaussian_log_likelihood(dz, S)
         if p.assignment == "sequential":
             return (choose_landmark(ll, d2, self.criterion, p.min_likelihood, self.gate),

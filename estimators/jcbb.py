@@ -42,13 +42,6 @@ those it returns the best under one of two objectives:
   landmark beats the one that leaves it out, however unlikely the pairing; with clutter or
   closely spaced landmarks this forces observations onto wrong landmarks.
 
-Unpaired observations (:attr:`JCBBResult.dropped`). Under the likelihood objective an
-observation left unpaired is, by the returned hypothesis, clutter or a new landmark (pairing it
-with a free landmark explains it worse than lambda; a landmark already paired gives no second
-observation in a step): the estimators start a landmark from it, which the landmark policy
-(estimators/landmarks.py) prunes when it is clutter. Under the pairings objective an observation
-left out although individually compatible is dropped (neither update nor new landmark).
-
 Method. Depth-first branch and bound. Candidates of an observation are tried in order of their
 individual NIS (likelihood: their individual ln N(nu_ij; 0, S_ij)), the null pairing last.
 Pairings: a branch is pruned when its pairings plus the observations left cannot exceed the best
@@ -126,15 +119,6 @@ class JCBBResult:
         landmark (taken by another observation, or jointly incompatible): ambiguous, better
         dropped than started as a new landmark (see estimators/association.py)."""
         return (self.landmark == NEW_LANDMARK) & self.compatible.any(axis=-1)
-
-    @property
-    def dropped(self) -> np.ndarray:
-        """(m,) True for the observations to use neither for an update nor for a new landmark
-        (module note, "Unpaired observations"): the displaced ones under the pairings
-        objective, none under the likelihood objective."""
-        if self.objective == "likelihood":
-            return np.zeros(len(self.landmark), dtype=bool)
-        return self.displaced
 
 
 def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_probability: float,

@@ -94,7 +94,7 @@ def test_jcbb_decisions_are_those_of_the_joint_test_on_the_full_covariance(objec
             out = est.correct(z)
             for i, c in enumerate(expect.landmark):
                 assert out.landmark_ids[i] == (ids_before[c] if c >= 0 else out.landmark_ids[i])
-                assert out.is_new[i] == (c < 0 and not expect.dropped[i])
+                assert out.is_new[i] == (c < 0 and not expect.displaced[i])
             joint_steps += expect.num_pairings > 1
         else:
             est.correct(z)
@@ -153,9 +153,8 @@ def test_tentative_landmarks_are_candidates_but_not_reported():
 def test_jcbb_leaves_a_jointly_compatible_but_unlikely_pairing_out():
     """A false detection near landmark B, inside B's gate and jointly compatible with the true
     pairing of landmark A, but less likely under B than under the null density min_likelihood:
-    JCBB (its default, likelihood objective) leaves it unpaired and starts a (prunable) landmark
-    from it, and B keeps its estimate; the pairings objective forces it onto B (one pairing
-    more)."""
+    JCBB (its default, likelihood objective) leaves it unpaired (dropped: it is inside B's gate)
+    and B keeps its estimate; the pairings objective forces it onto B (one pairing more)."""
     lm = np.array([[1000.0, 0.0], [1000.0, 600.0]])
 
     def step(**objective):
@@ -171,8 +170,8 @@ def test_jcbb_leaves_a_jointly_compatible_but_unlikely_pairing_out():
         return est, out, np.linalg.norm(est.landmark_means()[1] - lm[1])
 
     est, out, moved = step()
-    assert out.landmark_ids[0] == 0
-    assert out.is_new[1] and out.landmark_ids[1] == 2 and est.num_landmarks == 3
+    assert out.landmark_ids.tolist() == [0, -1] and not out.is_new.any()
+    assert est.num_landmarks == 2
     est, out, moved_forced = step(jcbb_objective="pairings")
     assert out.landmark_ids.tolist() == [0, 1] and est.num_landmarks == 2
     # B moves only through its correlation with the pose and A, far less than when forced

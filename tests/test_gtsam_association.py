@@ -129,8 +129,7 @@ def test_sequential_run_follows_the_rule_at_every_step(log):
 def test_jcbb_path_chooses_what_jcbb_chooses(log, objective):
     """association = "jcbb": the step's choice is jcbb on (nu, H) of the shared model and the
     world-frame joint marginal of (new pose, candidates), with the objective's null density;
-    under "pairings" jointly incompatible or displaced observations are dropped, under
-    "likelihood" every unpaired observation starts a landmark."""
+    jointly incompatible or displaced observations are dropped."""
     params = synthetic_params(log, association="jcbb", prefilter=False, jcbb_objective=objective)
     est = gs.GtsamSmoother(params, np.random.default_rng(0))
     drive(est, log, steps=30)
@@ -144,13 +143,12 @@ def test_jcbb_path_chooses_what_jcbb_chooses(log, objective):
                   max_nodes=params.jcbb_max_nodes, null_density=null_density(params))
     assert result.objective == objective
     assert result.num_pairings >= 2 and result.displaced.any()
-    assert result.dropped.any() == (objective == "pairings")
     n_before = len(est.tracks)
     out = est.correct(z)
     paired = result.landmark >= 0
     np.testing.assert_array_equal(out.landmark_ids[paired], cand[result.landmark[paired]])
-    np.testing.assert_array_equal(out.landmark_ids[result.dropped], -1)
-    new = ~paired & ~result.dropped
+    np.testing.assert_array_equal(out.landmark_ids[result.displaced], -1)
+    new = ~paired & ~result.displaced
     assert np.all(out.is_new == new)
     assert len(est.tracks) == n_before + int(new.sum())
 
