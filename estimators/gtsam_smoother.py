@@ -58,8 +58,9 @@ and the step's rule decides, with EKF-SLAM's semantics:
 * ``association = "jcbb"``: :func:`estimators.jcbb.jcbb` with nu, H of the shared model
   (:func:`estimators.jcbb.pair_innovations`) and P = Sigma (3 + 2C, 3 + 2C), the world-frame
   joint covariance of (new pose, candidates) built from the same propagated joint marginal
-  (pose rows and columns rotated by W); displaced or jointly incompatible observations are
-  dropped.
+  (pose rows and columns rotated by W), with the objective ``jcbb_objective``: "likelihood"
+  (the default; ``min_likelihood`` the density of an observation of no candidate) or
+  "pairings" (estimators/jcbb.py); displaced or jointly incompatible observations are dropped.
 
 An observation paired with no landmark and not dropped starts a new one at h^-1(pose, z).
 ``outlier_probability`` refuses a pairing whose NIS dz^T S^-1 dz exceeds that chi-square(2)
@@ -181,7 +182,7 @@ from .gtsam_frames import (
     sensor_pose,
     sensor_tangent_to_robot_world,
 )
-from .jcbb import jcbb, pair_innovations
+from .jcbb import jcbb, null_density, pair_innovations
 from .landmarks import COUNTER, HITS, KEEP_ALL, OracleLandmarks, policy_of
 from .models import (
     MotionModel,
@@ -476,7 +477,8 @@ class GtsamSmoother(Estimator):
                 nu, H = pair_innovations(pose, self.lm_mean[cand], z, 0.0)
             else:
                 nu, H = self.calib.pair_innovations(step.x, self.lm_mean[cand], z, self.c)
-            result = jcbb(nu, H, Sigma, self.Q, p.gate_probability, max_nodes=p.jcbb_max_nodes)
+            result = jcbb(nu, H, Sigma, self.Q, p.gate_probability, max_nodes=p.jcbb_max_nodes,
+                          null_density=null_density(p))
             return result.landmark, result.displaced
         ll = gaussian_log_likelihood(dz, S)
         if p.assignment == "sequential":
