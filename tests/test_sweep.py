@@ -364,3 +364,15 @@ def test_a_log_can_bring_its_own_run_config(tmp_path):
     with pytest.raises(ConfigError) as info:
         load_sweep(write_sweep(tmp_path, text.replace('"strict.toml"', "3")))
     assert info.value.key == "sweep.logs[1].config"
+
+
+def test_variants_of_one_estimator_get_distinct_styles():
+    from comparisons.sweep.plots import line_colors, line_styles
+
+    lines = ["ekf", "ekf-nn", "ekf-jcbb", "gtsam", "gtsam-jcbb", "fastslam-10", "fastslam-25"]
+    colors, styles = line_colors(lines), line_styles(lines)
+    for a in lines:
+        for b in lines:
+            if a != b and str(colors[a]) == str(colors[b]):
+                assert styles[a] != styles[b], (a, b)
+    assert styles["ekf"] == styles["gtsam"]    # the first line of each colour: the plain style

@@ -42,6 +42,26 @@ def line_colors(lines: list[str]) -> dict[str, str]:
     return out
 
 
+# Lines that share a colour (variants of one estimator: "ekf", "ekf-jcbb", ...) differ in dash,
+# marker and bar hatch, in this order.
+VARIANT_STYLES = (("-", "o", ""), ("--", "s", "//"), (":", "^", ".."), ("-.", "D", "xx"),
+                  ((0, (5, 1, 1, 1)), "v", "\\\\"), ((0, (1, 1)), "P", "++"))
+
+
+def line_styles(lines: list[str]) -> dict[str, tuple[object, str, str]]:
+    """(dash, marker, hatch) per line: the k-th line of a colour (:func:`line_colors`) gets the
+    k-th of VARIANT_STYLES, so that an estimator's variants stay apart."""
+    colors = line_colors(lines)
+    seen: dict[str, int] = {}
+    out = {}
+    for ln in lines:
+        key = str(colors[ln])
+        k = seen.get(key, 0)
+        seen[key] = k + 1
+        out[ln] = VARIANT_STYLES[k % len(VARIANT_STYLES)]
+    return out
+
+
 def safe_stem(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "x"
 
@@ -51,6 +71,7 @@ def curve_figure(curve: Curve, unit: str | None = None) -> Figure:
     fig = Figure(figsize=(13.0, 7.2), layout="constrained")
     axes = fig.subplots(2, 3).ravel()
     colors = line_colors(list(curve.stats))
+    styles = line_styles(list(curve.stats))
     xs = np.asarray(curve.xs, dtype=float)
     for ax, (metric, title) in zip(axes, metrics, strict=True):
         drawn = False
@@ -61,7 +82,9 @@ def curve_figure(curve: Curve, unit: str | None = None) -> Figure:
             if not np.any(np.isfinite(mean)):
                 continue
             drawn = True
-            ax.plot(xs, mean, marker="o", ms=4, lw=1.6, color=colors[line], label=line)
+            dash, marker, _ = styles[line]
+            ax.plot(xs, mean, marker=marker, ms=4, lw=1.6, ls=dash, color=colors[line],
+                    label=line)
             ok = np.isfinite(half) & (metric != "diverged")  # a share: no t-band
             if ok.any():
                 ax.fill_between(xs, np.where(ok, mean - half, np.nan),
@@ -98,6 +121,7 @@ def diverged_figure(rows: list[Overview]) -> Figure | None:
     labels = list(dict.fromkeys(r.label for r in rows))
     lines = list(dict.fromkeys(r.line for r in rows))
     colors = line_colors(lines)
+    styles = line_styles(lines)
     fig = Figure(figsize=(max(6.0, 1.6 * len(labels) + 3), 3.8), layout="constrained")
     ax = fig.add_subplot()
     width = 0.8 / max(len(lines), 1)
@@ -108,7 +132,8 @@ def diverged_figure(rows: list[Overview]) -> Figure | None:
             if match:
                 xs.append(i + (j - (len(lines) - 1) / 2) * width)
                 ys.append(match[0].stats["diverged"].mean)
-        ax.bar(xs, ys, width=width * 0.95, color=colors[line], label=line)
+        ax.bar(xs, ys, width=width * 0.95, color=colors[line], hatch=styles[line][2],
+               edgecolor="white", label=line)
     ax.set_xticks(range(len(labels)), labels)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("share of runs with ATE above the threshold")
@@ -124,11 +149,12 @@ def nees_figure(label: str, nees: list[NeesCurve]) -> Figure:
     fig = Figure(figsize=(10.0, 4.6), layout="constrained")
     ax = fig.add_subplot()
     colors = line_colors([c.line for c in nees])
+    styles = line_styles([c.line for c in nees])
     for c in nees:
         t = c.test
         steps = np.arange(len(t.statistic))
         R = int(t.runs.max())
-        ax.plot(steps, t.statistic, color=colors[c.line], lw=1.0,
+        ax.plot(steps, t.statistic, color=colors[c.line], lw=1.0, ls=styles[c.line][0],
                 label=f"{c.line} (R = {R}: {100 * t.share_inside:.0f} % of steps inside)")
         ax.plot(steps, t.upper, color=colors[c.line], lw=0.6, ls=":")
         ax.plot(steps, t.lower, color=colors[c.line], lw=0.6, ls=":")
