@@ -345,6 +345,8 @@ def build_report(out_dir: str | Path, context: ReportContext) -> Path:
         view_notes.append(f"{len(view['steps'])} of {view['num_steps']} steps shown")
     unit = _esc(log.length_unit)
     title = f"slam-compare report: {log.name}"
+    calibration = calibration_html(context)
+    calibration_link = '<a href="#calibration">Calibration</a>' if calibration else ""
 
     page = f"""<!DOCTYPE html>
 <html lang="en">
@@ -359,8 +361,8 @@ def build_report(out_dir: str | Path, context: ReportContext) -> Path:
 <p class="muted">{_esc(len(traces))} estimators on {_esc(log.num_steps)} steps,
 lengths in {unit}. Everything drawn over the reference is aligned to the ground truth with the
 same rigid alignment as the metrics.</p>
-<nav><a href="#difficulty">Difficulty</a><a href="#metrics">Metrics</a><a href="#run">Run</a>
-<a href="#validation">Validation</a>
+<nav><a href="#difficulty">Difficulty</a><a href="#metrics">Metrics</a>{calibration_link}
+<a href="#run">Run</a><a href="#validation">Validation</a>
 <a href="#step-view">Step through</a><a href="#figures">Figures</a></nav>
 
 <section id="difficulty">
@@ -382,7 +384,7 @@ for a consistent filter); FastSLAM's NIS is conditional on its best particle's p
 shown.</p>
 </section>
 
-{calibration_html(context)}
+{calibration}
 <section id="run">
 <h2>What was run</h2>
 {_kv_table(run_rows(context))}
