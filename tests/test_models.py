@@ -50,8 +50,8 @@ def lecture_g(state, control, w):
     """The IKG lecture's differential-drive model, written as in the lecture."""
     x, y, theta = state
     l, r = control
-    if r != l:
-        alpha = (r - l) / w
+    alpha = (r - l) / w
+    if alpha != 0.0:   # r != l as the lecture writes it, but a subnormal r - l underflows here
         rad = l / alpha
         return np.array([x + (rad + w / 2) * (np.sin(theta + alpha) - np.sin(theta)),
                          y + (rad + w / 2) * (-np.cos(theta + alpha) + np.cos(theta)),
