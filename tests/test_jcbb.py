@@ -20,15 +20,21 @@ from estimators.models import (
 PROB = 0.99
 
 
-def joint_nis(pairs, nu, H, P, R) -> float:
-    """nu_H^T S_H^-1 nu_H built from scratch for the pairings [(i, j), ...]."""
-    if not pairs:
-        return 0.0
+def _joint(pairs, nu, H, P, R) -> tuple[np.ndarray, np.ndarray]:
+    """The joint innovation nu_H and its covariance S_H of the pairings [(i, j), ...], built
+    from scratch."""
     HH = np.vstack([H[i, j] for i, j in pairs])
     S = HH @ P @ HH.T
     for a, (i, _) in enumerate(pairs):
         S[2 * a:2 * a + 2, 2 * a:2 * a + 2] += R[i]
-    v = np.concatenate([nu[i, j] for i, j in pairs])
+    return np.concatenate([nu[i, j] for i, j in pairs]), S
+
+
+def joint_nis(pairs, nu, H, P, R) -> float:
+    """nu_H^T S_H^-1 nu_H built from scratch for the pairings [(i, j), ...]."""
+    if not pairs:
+        return 0.0
+    v, S = _joint(pairs, nu, H, P, R)
     return float(v @ np.linalg.solve(S, v))
 
 
@@ -36,11 +42,7 @@ def joint_log_likelihood_ratio(pairs, nu, H, P, R, null_density) -> float:
     """Lambda_H = ln N(nu_H; 0, S_H) - |H| ln(lambda), built from scratch (0 for no pairing)."""
     if not pairs:
         return 0.0
-    HH = np.vstack([H[i, j] for i, j in pairs])
-    S = HH @ P @ HH.T
-    for a, (i, _) in enumerate(pairs):
-        S[2 * a:2 * a + 2, 2 * a:2 * a + 2] += R[i]
-    v = np.concatenate([nu[i, j] for i, j in pairs])
+    v, S = _joint(pairs, nu, H, P, R)
     _, logdet = np.linalg.slogdet(2.0 * np.pi * S)
     return float(-0.5 * v @ np.linalg.solve(S, v) - 0.5 * logdet
                  - len(pairs) * np.log(null_density))
