@@ -318,15 +318,7 @@ class ReferenceFastSLAM2:
                 if d2_now > self.outlier_gate:
                     chosen[i], displaced[i] = -1, True
                     continue
-                if self.info:
-                    cov = np.linalg.inv(Hx.T @ np.linalg.inv(S) @ Hx + np.linalg.inv(cov))
-                    mu = mu + cov @ Hx.T @ np.linalg.inv(S) @ dz
-                else:
-                    K = cov @ Hx.T @ np.linalg.inv(L)
-                    A = np.eye(3) - K @ Hx
-                    mu, cov = mu + K @ dz, A @ cov @ A.T + K @ S @ K.T
-                mu[2] = wrap_angle(mu[2])
-                cov = 0.5 * (cov + cov.T)
+                mu, cov = self._condition(mu, cov, Hx, S, L, dz)
                 factors[i] = mm.gaussian_log_likelihood(dz, L)
                 part["lw"] += factors[i]
             if any(c >= 0 for c in chosen):
