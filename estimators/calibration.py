@@ -64,8 +64,7 @@ from .models import (
     inverse_jacobian_measurement,
     inverse_jacobian_pose,
     inverse_measurement,
-    jacobian_landmark,
-    jacobian_pose,
+    measurement_with_jacobians,
     wrap_angle,
 )
 
@@ -308,8 +307,8 @@ class Calibration:
         s, _, _ = self._sensor_values(c)
         off = self.sensor.offset
         row = np.array([s, 1.0])[:, None]
-        Hx = row * jacobian_pose(pose, landmark, off)
-        Hm = row * jacobian_landmark(pose, landmark, off)
+        z, Hx0, Hm0 = measurement_with_jacobians(pose, landmark, off)
+        Hx, Hm = row * Hx0, row * Hm0
         shape = Hm.shape[:-2]
         Hc = np.zeros((*shape, 2, self.dim))
         for name, r, val in (("range_scale", 0, None), ("range_offset", 0, 1.0),
@@ -318,7 +317,7 @@ class Calibration:
             if i is None:
                 continue
             if val is None:
-                Hc[..., 0, i] = expected_measurement(pose, landmark, off)[..., 0]
+                Hc[..., 0, i] = z[..., 0]
             else:
                 Hc[..., r, i] = val
         return Hx, Hm, Hc

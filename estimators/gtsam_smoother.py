@@ -191,10 +191,9 @@ from .models import (
     inverse_jacobian_measurement,
     inverse_jacobian_pose,
     inverse_measurement,
-    jacobian_landmark,
-    jacobian_pose,
     mahalanobis_squared,
     measurement_residual,
+    measurement_with_jacobians,
 )
 from .params import GtsamParams
 
@@ -694,12 +693,10 @@ class GtsamSmoother(Estimator):
         _, P = self._predicted_pose_cov(dS, odo_cov)
         W = body_to_world(float(pose[2]))
         Px = W @ P @ W.T                                   # (3, 3) world frame
-        m = self.lm_mean[lms]
-        Hx = jacobian_pose(pose, m, 0.0)                   # (A, 2, 3)
-        Hm = jacobian_landmark(pose, m, 0.0)               # (A, 2, 2)
+        z_hat, Hx, Hm = measurement_with_jacobians(pose, self.lm_mean[lms], 0.0)  # (A, ...)
         S = 2.0 * (Hx @ Px @ np.swapaxes(Hx, 1, 2)
                    + Hm @ self.lm_cov[lms] @ np.swapaxes(Hm, 1, 2)) + self.Q
-        dz = measurement_residual(z[:, None, :], expected_measurement(pose, m, 0.0)[None])
+        dz = measurement_residual(z[:, None, :], z_hat[None])
         return mahalanobis_squared(dz, S[None])
 
     def _innovations(self, z: np.ndarray, pose: np.ndarray, dS: gtsam.Pose2,
@@ -724,14 +721,12 @@ class GtsamSmoother(Estimator):
         Pll = (np.stack([joint_cov[i:i + 2, i:i + 2] for i in idx]) if C
                else np.zeros((0, 2, 2)))
         self.lm_cov[cand] = _sym(Pll)     # the cache's refresh (module docstring)
-        m = self.lm_mean[cand]
-        Hx = jacobian_pose(pose, m, 0.0)
-        Hm = jacobian_landmark(pose, m, 0.0)
+        z_hat, Hx, Hm = measurement_with_jacobians(pose, self.lm_mean[cand], 0.0)
         HmT = np.swapaxes(Hm, 1, 2)
         cross = Hx @ Pxl @ HmT
         S = (Hx @ Pxx @ np.swapaxes(Hx, 1, 2) + cross + np.swapaxes(cross, 1, 2)
              + Hm @ Pll @ HmT + self.Q)
-        dz = measurement_residual(z[:, None, :], expected_measurement(pose, m, 0.0)[None])
+        dz = measurement_residual(z[:, None, :], z_hat[None])
         Sigma = None
         if joint:
             Sigma = np.empty((3 + 2 * C, 3 + 2 * C))
@@ -1150,9 +1145,7 @@ class GtsamSmoother(Estimator):
                 pose = np.array([Sk.x(), Sk.y(), Sk.theta()])
                 W = body_to_world(pose[2])
                 Px = W @ P @ W.T
-                Hx = jacobian_pose(pose, m, 0.0)                  # (T, 2, 3)
-                Hm = jacobian_landmark(pose, m, 0.0)              # (T, 2, 2)
-                z_hat = expected_measurement(pose, m, 0.0)
+                z_hat, Hx, Hm = measurement_with_jacobians(pose, m, 0.0)   # (T, ...)
             else:
                 x = robot_pose(Sk, self.offset)
                 W = np.eye(len(P))

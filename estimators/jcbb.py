@@ -76,10 +76,8 @@ import numpy as np
 
 from .association import NEW_LANDMARK, chi2_gate
 from .models.measurement import (
-    expected_measurement,
-    jacobian_landmark,
-    jacobian_pose,
     measurement_residual,
+    measurement_with_jacobians,
 )
 
 DEFAULT_MAX_NODES = 10_000
@@ -372,11 +370,10 @@ def pair_innovations(pose: np.ndarray, landmarks: np.ndarray, z: np.ndarray, off
     landmarks = np.asarray(landmarks, dtype=float).reshape(-1, 2)
     z = np.asarray(z, dtype=float).reshape(-1, 2)
     n = len(landmarks)
-    z_hat = expected_measurement(pose, landmarks, offset)                # (n, 2)
+    z_hat, Hx, Hm = measurement_with_jacobians(pose, landmarks, offset)  # (n, 2), ...
     nu = measurement_residual(z[:, None, :], z_hat[None, :, :])          # (m, n, 2)
     H = np.zeros((n, 2, POSE_DIM + 2 * n))
-    H[:, :, :POSE_DIM] = jacobian_pose(pose, landmarks, offset)
-    Hm = jacobian_landmark(pose, landmarks, offset)
+    H[:, :, :POSE_DIM] = Hx
     for j in range(n):
         H[j, :, POSE_DIM + 2 * j:POSE_DIM + 2 * j + 2] = Hm[j]
     return nu, H
