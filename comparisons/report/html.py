@@ -87,10 +87,15 @@ def format_metric(m: dict[str, Any], key: str) -> str:
     """A metric of one estimator as table text: the value (the mean over its runs) and, where its
     runs give a 95 % t-interval (``<key>_ci95``), "mean ± half-width"."""
     text = format_value(m.get(key))
+    return text if text == MISSING else text + _half_width(m, key)
+
+
+def _half_width(m: dict[str, Any], key: str) -> str:
+    """" ± half-width" of ``key``'s 95 % t-interval over the runs, "" without one."""
     ci = m.get(key + CI_SUFFIX)
-    if text != MISSING and isinstance(ci, list | tuple) and len(ci) == 2 and None not in ci:
-        text += f" ± {(ci[1] - ci[0]) / 2:.2g}"
-    return text
+    if isinstance(ci, list | tuple) and len(ci) == 2 and None not in ci:
+        return f" ± {(ci[1] - ci[0]) / 2:.2g}"
+    return ""
 
 
 def _is_shown(value: Any) -> bool:
@@ -160,11 +165,7 @@ def _to_sigma(m: dict[str, Any], key: str, of: str | None = None) -> str:
             or not sigma > 0 or not math.isfinite(sigma):
         return format_metric(m, key)
     decimals = max(0, 1 - math.floor(math.log10(sigma)))
-    text = f"{value:.{decimals}f}"
-    ci = m.get(key + CI_SUFFIX)
-    if isinstance(ci, list | tuple) and len(ci) == 2 and None not in ci:
-        text += f" ± {(ci[1] - ci[0]) / 2:.2g}"
-    return text
+    return f"{value:.{decimals}f}" + _half_width(m, key)
 
 
 def calibration_html(context: ReportContext) -> str:
