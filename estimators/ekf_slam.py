@@ -111,9 +111,11 @@ class SlamEKF(ExtendedKalmanFilter):
     def P(self) -> np.ndarray:
         if self._stale:
             n = len(self._P)
-            if self._upper is None or len(self._upper) != n:
-                self._upper = np.triu(np.ones((n, n), dtype=bool), 1)
-            np.copyto(self._P, self._P.T, where=self._upper)
+            # the top-left n x n block of a larger strict upper-triangle mask is this size's:
+            # one mask, grown by doubling, serves a state that grows every few steps
+            if self._upper is None or len(self._upper) < n:
+                self._upper = np.triu(np.ones((2 * n, 2 * n), dtype=bool), 1)
+            np.copyto(self._P, self._P.T, where=self._upper[:n, :n])
             self._stale = False
         return self._P
 
