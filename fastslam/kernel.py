@@ -105,9 +105,11 @@ def landmark_directions(sensor: np.ndarray, lm: np.ndarray, U: int) -> np.ndarra
     """atan2 of every (particle, slot < U) landmark's offset from its particle's sensor, (P, U):
     numpy's arctan2 over the whole plane, as the numpy path computes it; libm's atan2, which
     the kernels would call one pair at a time, costs several times more."""
-    dx = lm[0, :, :U] - sensor[0][:, None]
-    dy = lm[1, :, :U] - sensor[1][:, None]
-    return np.arctan2(dy, dx, out=dy)
+    # empty slots hold whatever their memory held (never read): no warnings for their numbers
+    with np.errstate(over="ignore", invalid="ignore"):
+        dx = lm[0, :, :U] - sensor[0][:, None]
+        dy = lm[1, :, :U] - sensor[1][:, None]
+        return np.arctan2(dy, dx, out=dy)
 
 
 @njit(cache=True, error_model="numpy")
