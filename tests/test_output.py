@@ -135,10 +135,15 @@ def test_target_turned_foreign_during_the_run_keeps_the_results(tmp_path):
 
 def test_sigint_is_held_back_during_the_move():
     done = []
-    with pytest.raises(KeyboardInterrupt), output._sigint_held():
-        os.kill(os.getpid(), signal.SIGINT)
-        time.sleep(0.05)
-        done.append(True)  # reached: the signal waits for the end of the block
+    # Python's own handler, also where pytest was started in the background (SIGINT ignored)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt), output._sigint_held():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+            done.append(True)  # reached: the signal waits for the end of the block
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert done == [True]
 
 
@@ -156,8 +161,11 @@ def test_real_sigint_during_writing_leaves_the_previous_run(tmp_path):
     target = tmp_path / "out"
     write_run(target, {"metrics.json": "complete"})
     before = tree(target)
+    # the child starts with SIGINT's default disposition (Python then raises KeyboardInterrupt),
+    # also where pytest runs in the background, which ignores SIGINT
     proc = subprocess.Popen([sys.executable, "-c", CHILD, str(target)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         tmp = Path(proc.stdout.readline().strip())  # the child is now inside the with body
         assert (tmp / "metrics.json").read_text() == "partial"
