@@ -81,8 +81,12 @@ fixed linearisation), so the bound stays conservative
 and a step's marginals are the newest pose's and the one joint marginal of its candidates,
 whatever the number of landmarks it observes. (Many separate marginals would each pay for the
 Bayes tree's root clique, which holds every landmark the newest pose sees: under heavy clutter
-hundreds.) ``estimate`` reports these: for a landmark observed in the step, the marginal
-before the step's update, an upper bound (``finish`` computes the final ones).
+hundreds.) Every iSAM2 update constrains the newest pose (and the calibration) to be eliminated
+last, so the newest pose's marginal is the last block of the root's conditional, nearly free,
+where otherwise it would cost a partial inverse of the root clique (the order changes the cost
+of elimination and recovery, not the solution). ``estimate`` reports these: for a landmark
+observed in the step, the marginal before the step's update, an upper bound (``finish``
+computes the final ones).
 
 Revision (``revise = true``): after every ``revise_every`` steps of ``correct`` and once in
 ``finish`` before the batch solve, past associations are re-evaluated against the smoothed
@@ -811,7 +815,7 @@ class GtsamSmoother(Estimator):
         values.insert(X(k), S_pred)
         values.insert(new_lms)
         try:
-            self.isam.update(graph, values)
+            self.isam.update(graph, values, [], self._newest_last(k))
         except GTSAM_ERRORS as e:
             self.failures.append(f"step {k - 1}: {_one_line(e)} (its observations dropped)")
             out.landmark_ids[:] = NO_LANDMARK
@@ -854,6 +858,20 @@ class GtsamSmoother(Estimator):
         self.online_history.append(out.landmark_ids.copy())
         self.z_history.append(np.array(z, dtype=float).reshape(-1, 2))
 
+    def _newest_last(self, k: int) -> gtsam.KeyGroupMap:
+        """iSAM2's ordering constraint that eliminates pose X(k) (and the calibration) last.
+
+        The newest pose's marginal, asked for after every update, then sits at the end of the
+        Bayes tree's root and costs one small block instead of a partial inverse of the root
+        clique; the elimination order changes the cost, never the solution. Under heavy
+        clutter, with hundreds of landmarks in the root clique, this is most of a step's
+        time (module docstring, "Association")."""
+        groups = gtsam.KeyGroupMap()
+        groups.insert2(X(k), 1)
+        if self.calib is not None:
+            groups.insert2(CALIBRATION_KEY, 1)
+        return groups
+
     def _rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> bool:
         """A fresh iSAM2 over every accepted factor plus ``graph``; False when that fails too."""
         try:
@@ -863,7 +881,7 @@ class GtsamSmoother(Estimator):
             full.push_back(graph)
             init = self._accepted_values()
             init.insert(values)
-            isam.update(full, init)
+            isam.update(full, init, [], self._newest_last(self.k + 1))
         except GTSAM_ERRORS as e:
             self.failures.append(f"rebuild failed: {_one_line(e)}")
             return False
@@ -1206,7 +1224,7 @@ class GtsamSmoother(Estimator):
             lm.setMaxIterations(REVISION_ITERATIONS)
             result = gtsam.LevenbergMarquardtOptimizer(graph, init, lm).optimize()
             isam = gtsam.ISAM2(self.isam_params)
-            isam.update(graph, result)
+            isam.update(graph, result, [], self._newest_last(self.k))
         except GTSAM_ERRORS as e:
             self.failures.append(f"revision after step {len(assoc) - 1} not applied: "
                                  f"{_one_line(e)}")
