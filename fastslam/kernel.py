@@ -211,16 +211,23 @@ def _choose(active_p: np.ndarray, ll: np.ndarray, d2: np.ndarray, likelihood: bo
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _clash(choice_p: np.ndarray) -> bool:
-    """Whether two observations chose one landmark (choice_p (n,), -1 for none)."""
+def _clash(choice_p: np.ndarray, seen: np.ndarray) -> bool:
+    """Whether two observations chose one landmark (choice_p (n,), -1 for none); seen (U,)
+    all False on entry and on return (scratch)."""
     n = choice_p.shape[0]
+    found = False
     for i in range(n):
-        if choice_p[i] < 0:
+        s = choice_p[i]
+        if s < 0:
             continue
-        for j in range(i + 1, n):
-            if choice_p[j] == choice_p[i]:
-                return True
-    return False
+        if seen[s]:
+            found = True
+            break
+        seen[s] = True
+    for i in range(n):
+        if choice_p[i] >= 0:
+            seen[choice_p[i]] = False
+    return found
 
 
 @njit(cache=True, error_model="numpy")
@@ -298,6 +305,20 @@ def _root(parent: np.ndarray, i: int) -> int:
 
 
 @njit(cache=True, error_model="numpy")
+def lsap_rect(cost: np.ndarray) -> np.ndarray:
+    """:func:`lsap` for any shape (r, c): the column of each row (r,), -1 for the rows left
+    over when r > c, which are solved as scipy solves them (on the transpose)."""
+    nr, nc = cost.shape
+    if nr <= nc:
+        return lsap(cost)
+    row4col = lsap(cost.T.copy())
+    col4row = np.full(nr, -1)
+    for j in range(nc):
+        col4row[row4col[j]] = j
+    return col4row
+
+
+@njit(cache=True, error_model="numpy")
 def exclusive_assignment(ll: np.ndarray, d2: np.ndarray, active_p: np.ndarray,
                          choice_p: np.ndarray, likelihood: bool, accept_log: float, gate: float,
                          landmark: np.ndarray, displaced: np.ndarray) -> None:
@@ -307,19 +328,27 @@ def exclusive_assignment(ll: np.ndarray, d2: np.ndarray, active_p: np.ndarray,
     observation, -1 for none) and displaced (n,) (-1 although an acceptable slot exists).
 
     The criterion is the shared rule's: the most accepted pairings with no slot taken twice,
-    then the largest total log likelihood (smallest total squared distance). As there, it
-    decomposes over the connected parts of the graph of acceptable pairings; a part without two
-    observations on one slot keeps the per-observation choice, every other part is solved by
-    :func:`lsap` on ``gated_costs``'s matrix for that part (dummy columns of cost W for
-    "unpaired", a pairing that is not acceptable also W)."""
+    then the largest total log likelihood (smallest total squared distance). As there
+    (``_assign_contested``), it decomposes over the connected parts of the graph of acceptable
+    pairings, and only the contested observations (an acceptable slot that another observation
+    also accepts) can differ from their choice; a part whose choices do not collide keeps
+    them, every other part is solved by :func:`lsap_rect` on the rectangular cost of its
+    observations and their acceptable slots (an accepted pairing c - lo in [0, hi - lo], any
+    other W = m (hi - lo) (1 + 1e-9) + 1: a pairing at cost W is none). The work is linear in
+    n U outside the parts, so clutter that makes many small parts stays cheap."""
     n, U = ll.shape
     ok = np.empty((n, U), dtype=np.bool_)
+    takers = np.zeros(U, dtype=np.int64)
     for i in range(n):
         for s in range(U):
-            ok[i, s] = active_p[s] and ((ll[i, s] >= accept_log) if likelihood
-                                        else (d2[i, s] <= gate))
+            a = active_p[s] and ((ll[i, s] >= accept_log) if likelihood else (d2[i, s] <= gate))
+            ok[i, s] = a
+            if a:
+                takers[s] += 1
     parent = np.arange(n)
     for s in range(U):
+        if takers[s] < 2:
+            continue
         first = -1
         for i in range(n):
             if ok[i, s]:
@@ -329,30 +358,41 @@ def exclusive_assignment(ll: np.ndarray, d2: np.ndarray, active_p: np.ndarray,
                     a, b = _root(parent, first), _root(parent, i)
                     if a != b:
                         parent[b] = a
+    # the parts as runs of one counting sort by root; a part of two or more observations is
+    # one of contested observations (they are joined only through slots of several takers)
+    start = np.zeros(n + 1, dtype=np.int64)
+    part = np.empty(n, dtype=np.int64)
     for i in range(n):
         landmark[i] = choice_p[i]
         displaced[i] = False
-    part = np.empty(n, dtype=np.int64)
-    for i in range(n):
         part[i] = _root(parent, i)
-    obs = np.empty(n, dtype=np.int64)
+        start[part[i] + 1] += 1
+    for r in range(n):
+        start[r + 1] += start[r]
+    fill = start[:n].copy()
+    members = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        members[fill[part[i]]] = i
+        fill[part[i]] += 1
     cands = np.empty(U, dtype=np.int64)
-    for root in range(n):
-        m = 0
-        for i in range(n):
-            if part[i] == root:
-                obs[m] = i
-                m += 1
-        if m < 2 or not _clash(choice_p[obs[:m]]):
+    mark = np.zeros(U, dtype=np.bool_)
+    for r in range(n):
+        m = start[r + 1] - start[r]
+        if m < 2:
+            continue
+        obs = members[start[r]:start[r + 1]]
+        if not _clash(choice_p[obs], mark):
             continue
         k = 0
-        for s in range(U):
-            for a in range(m):
-                if ok[obs[a], s]:
+        for a in range(m):
+            for s in range(U):
+                if ok[obs[a], s] and not mark[s]:
+                    mark[s] = True
                     cands[k] = s
                     k += 1
-                    break
-        # gated_costs: accepted pairings c - lo in [0, hi - lo], the rest W = m (hi - lo) + 1
+        cands[:k].sort()
+        for b in range(k):
+            mark[cands[b]] = False
         lo, hi = np.inf, -np.inf
         for a in range(m):
             for b in range(k):
@@ -360,22 +400,20 @@ def exclusive_assignment(ll: np.ndarray, d2: np.ndarray, active_p: np.ndarray,
                     c = -ll[obs[a], cands[b]] if likelihood else d2[obs[a], cands[b]]
                     lo = min(lo, c)
                     hi = max(hi, c)
-        W = m * (hi - lo) + 1.0
-        cost = np.full((m, k + m), W)
+        W = m * (hi - lo) * (1.0 + 1e-9) + 1.0
+        cost = np.full((m, k), W)
         for a in range(m):
             for b in range(k):
                 if ok[obs[a], cands[b]]:
                     c = -ll[obs[a], cands[b]] if likelihood else d2[obs[a], cands[b]]
                     cost[a, b] = c - lo
-        col = lsap(cost)
+        col = lsap_rect(cost)
         for a in range(m):
             i = obs[a]
-            paired = col[a] < k and ok[i, cands[col[a]]]
+            paired = col[a] >= 0 and ok[i, cands[col[a]]]
             landmark[i] = cands[col[a]] if paired else -1
             if not paired:
-                for s in range(U):
-                    if ok[i, s]:
-                        displaced[i] = True
+                displaced[i] = True   # contested: it has an acceptable slot
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -507,6 +545,7 @@ def correct_particles(planes: np.ndarray, sensor: np.ndarray, lm: np.ndarray,
     d2 = np.empty((n, U))
     ll_s, d2_s = np.empty(U), np.empty(U)  # the sequential rule's scratch
     choice = np.empty(n, dtype=np.int64)
+    seen = np.zeros(U, dtype=np.bool_)
     plan = np.empty(n, dtype=np.int64)
     dropped = np.zeros(n, dtype=np.bool_)
     count = 0
@@ -515,7 +554,7 @@ def correct_particles(planes: np.ndarray, sensor: np.ndarray, lm: np.ndarray,
             for i in range(n):
                 _scores(planes, p, z[i, 0], z[i, 1], ll[i], d2[i])
                 choice[i] = _choose(active[p], ll[i], d2[i], likelihood, accept_log, gate)
-            if _clash(choice):
+            if _clash(choice, seen):
                 count += 1
                 exclusive_assignment(ll, d2, active[p], choice, likelihood, accept_log, gate,
                                      plan, dropped)

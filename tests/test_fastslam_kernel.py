@@ -202,6 +202,36 @@ def test_exclusive_assignment_is_the_shared_rule(criterion: str) -> None:
     assert contested > 300
 
 
+@pytest.mark.parametrize("criterion", ["likelihood", "mahalanobis"])
+def test_exclusive_assignment_is_the_shared_rule_under_clutter(criterion: str) -> None:
+    """The same on clutter-sized steps (20-80 observations, 20-80 slots, a few acceptable
+    slots per observation): many parts, contested and not, more observations than slots in a
+    part too."""
+    rng = np.random.default_rng(12)
+    gate = 9.21
+    min_likelihood = 1e-3
+    accept_log = math.log(min_likelihood)
+    displaced_seen = 0
+    for _ in range(200):
+        n, U = int(rng.integers(20, 81)), int(rng.integers(20, 81))
+        d2 = rng.chisquare(2, size=(n, U)) * rng.choice([1.0, 8.0, 40.0], size=(n, U),
+                                                        p=[0.05, 0.15, 0.8])
+        ll = rng.normal(-3.0, 1.0, size=(1, U)) - 0.5 * d2
+        active = rng.random(U) < 0.9
+        ll_c = np.where(active, ll, -np.inf)
+        d2_c = np.where(active, d2, np.inf)
+        choice = choose_landmark(ll_c, d2_c, criterion, min_likelihood, gate)
+        landmark = np.empty(n, dtype=np.int64)
+        displaced = np.empty(n, dtype=bool)
+        kn.exclusive_assignment(ll, d2, active, choice.astype(np.int64),
+                                criterion == "likelihood", accept_log, gate, landmark, displaced)
+        got = assign_exclusive(ll_c[None], d2_c[None], criterion, min_likelihood, gate)
+        displaced_seen += int(got.displaced.sum())
+        np.testing.assert_array_equal(landmark, got.landmark[0])
+        np.testing.assert_array_equal(displaced, got.displaced[0])
+    assert displaced_seen > 100
+
+
 def test_lsap_is_scipys() -> None:
     from scipy.optimize import linear_sum_assignment
 
@@ -211,6 +241,18 @@ def test_lsap_is_scipys() -> None:
         cost = rng.random((r, r + int(rng.integers(0, 6))))
         rows, cols = linear_sum_assignment(cost)
         np.testing.assert_array_equal(kn.lsap(cost)[rows], cols)
+
+
+def test_rectangular_lsap_is_scipys_for_either_shape() -> None:
+    from scipy.optimize import linear_sum_assignment
+
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        cost = rng.random((int(rng.integers(1, 9)), int(rng.integers(1, 9))))
+        rows, cols = linear_sum_assignment(cost)
+        got = kn.lsap_rect(cost)
+        np.testing.assert_array_equal(got[rows], cols)
+        assert (np.delete(got, rows) == -1).all()
 
 
 def test_compiled_take_equals_numpy_take_as_the_used_slots_shrink() -> None:
