@@ -202,6 +202,8 @@ from .models import (
 from .params import GtsamParams
 
 REVISION_ITERATIONS = 20   # Levenberg-Marquardt iterations of a revision's re-optimisation
+# Ranges at most this many sensor range sigmas are degenerate (:meth:`GtsamSmoother._degenerate`).
+DEGENERATE_RANGE = 1e-9
 # Errors GTSAM raises through its Python bindings (indeterminate system -> RuntimeError, a key
 # missing from the Bayes tree -> IndexError, a bad value type -> ValueError).
 GTSAM_ERRORS = (RuntimeError, ValueError, IndexError)
@@ -426,7 +428,8 @@ class GtsamSmoother(Estimator):
                          else self.calib.measure(step.x, self.lm_mean[active], self.c))
             self.policy.expected(self.tracks, self.params.sensor.in_field_of_view(z_hat_all),
                                  where=active)
-        dropped = np.zeros(n, dtype=bool)   # displaced or refused: no update, no new landmark
+        # displaced, refused or degenerate: no update, no new landmark
+        dropped = self._degenerate(z)
         if n and len(active):
             cand = active
             if self.prefilter:
@@ -451,6 +454,8 @@ class GtsamSmoother(Estimator):
                         continue
                     out.landmark_ids[i] = int(cand[choice[i]])
                     out.nis[i] = float(d2[i, choice[i]])
+        out.landmark_ids[dropped] = NO_LANDMARK
+        out.nis[dropped] = np.nan
         matched = out.landmark_ids >= 0
         self.policy.observed(self.tracks, out.landmark_ids[matched])
         # Every observation that matched none (and was not dropped) starts its own landmark.
@@ -503,9 +508,10 @@ class GtsamSmoother(Estimator):
         if self.failed is not None:
             return self._dead_reckon(z, S_pred, dS, odo_cov, out, step)
         next_id = len(self.tracks)
+        degenerate = self._degenerate(z)
         for i in range(n):
             t = int(truth_ids[i])
-            if t < 0:
+            if t < 0 or degenerate[i]:
                 continue
             lid = self.oracle.get(t)
             if lid is None:
@@ -533,6 +539,15 @@ class GtsamSmoother(Estimator):
         self.oracle.keep_only(below=len(self.tracks))
         return out
 
+    def _degenerate(self, z: np.ndarray) -> np.ndarray:
+        """(n,) the observations at (next to) zero range: the range's Jacobian is undefined
+        there, so such an observation constrains nothing to first order and a landmark started
+        from it alone is indeterminate (Cholesky refuses the system, QR would accept it). The
+        smoother drops them (the filters start a landmark at the sensor, which later
+        observations from elsewhere determine)."""
+        return np.asarray(z, dtype=float).reshape(-1, 2)[:, 0] <= (
+            DEGENERATE_RANGE * self.params.sensor.sigma_range)
+
     def estimate(self) -> Estimate:
         theta = self.S.theta()
         J = sensor_tangent_to_robot_world(theta, self.offset)
@@ -549,7 +564,7 @@ class GtsamSmoother(Estimator):
         info: dict[str, Any] = {
             "association": self.criterion, "landmarks_started": len(self.tracks),
             "landmarks_pruned": int(np.sum(self.pruned)), "failures": list(self.failures),
-            "factors": int(self.graph.size()),
+            "factors": int(self.graph.size()), "factorization": self.isam_params.getFactorization(),
             "revisions": self.revisions, "merged_landmarks": self.merged,
             "revised_associations": self._revised_count(assoc),
         }
@@ -815,7 +830,7 @@ class GtsamSmoother(Estimator):
         values.insert(X(k), S_pred)
         values.insert(new_lms)
         try:
-            self.isam.update(graph, values, [], self._newest_last(k))
+            self._update(graph, values, k)
         except GTSAM_ERRORS as e:
             self.failures.append(f"step {k - 1}: {_one_line(e)} (its observations dropped)")
             out.landmark_ids[:] = NO_LANDMARK
@@ -857,6 +872,23 @@ class GtsamSmoother(Estimator):
         self.assoc_history.append(out.landmark_ids.copy())
         self.online_history.append(out.landmark_ids.copy())
         self.z_history.append(np.array(z, dtype=float).reshape(-1, 2))
+
+    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int) -> None:
+        """One iSAM2 update with the newest pose X(k) eliminated last (:meth:`_newest_last`).
+
+        Cholesky can meet a pivot it cannot take on an ill-conditioned log (a long chain of
+        tight headings under loose positions: Victoria Park), in any elimination order. Then
+        the run goes on with QR, which is stable there and slower: a fresh iSAM2 over every
+        accepted factor plus this step's, and QR for every later update
+        (``info["factorization"]``). Raises GTSAM's error when QR fails too."""
+        try:
+            self.isam.update(graph, values, [], self._newest_last(k))
+        except GTSAM_ERRORS:
+            if self.isam_params.getFactorization() == "QR":
+                raise
+            self.isam_params.setFactorization("QR")
+            if not self._rebuild(graph, values):
+                raise
 
     def _newest_last(self, k: int) -> gtsam.KeyGroupMap:
         """iSAM2's ordering constraint that eliminates pose X(k) (and the calibration) last.

@@ -56,18 +56,30 @@ def test_failing_estimators_are_recorded_and_the_others_go_on(broken):
     assert len(failed["per_seed"]) == 1
 
 
-def test_cli_records_a_failed_smoother_and_exits_0(tmp_path, capsys):
-    """The case of the issue: GTSAM under a 10^5 noise scale (an IndexError inside it)."""
+def test_cli_records_a_degraded_smoother_and_exits_0(tmp_path):
+    """The case of the issue: GTSAM under a 10^5 noise scale. The smoother goes on (QR where
+    Cholesky gives up) and ends without final marginals; its status says so, in metrics.json
+    and the report, beside the other estimators' metrics (an estimator that raises: the test
+    below)."""
     out = tmp_path / "o"
     code = main(["run", "--estimators", "deadreckoning,gtsam", "--noise-scale", "100000",
                  "--out", str(out)])
     assert code == 0
     metrics = json.loads((out / "metrics.json").read_text())["estimators"]
-    assert metrics["gtsam"]["status"].startswith("failed: ")
+    status = metrics["gtsam"]["status"]
+    assert status != "ok" and "failed" in status
     assert metrics["deadreckoning"]["ate_rmse"] is not None
-    assert "gtsam failed: " in capsys.readouterr().err
-    report = (out / "report.html").read_text()
-    assert "failed: " in report
+    assert status.split(":")[0] in (out / "report.html").read_text()
+
+
+def test_cli_records_a_failed_estimator_and_exits_0(tmp_path, capsys, broken):
+    out = tmp_path / "o"
+    assert main(["run", "--estimators", "deadreckoning,exploding", "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())["estimators"]
+    assert metrics["exploding"]["status"].startswith("failed: ")
+    assert metrics["deadreckoning"]["ate_rmse"] is not None
+    assert "exploding failed: " in capsys.readouterr().err
+    assert "failed: at step 5" in (out / "report.html").read_text()
 
 
 def test_cli_exits_1_when_every_estimator_failed(tmp_path, broken):

@@ -445,15 +445,75 @@ def test_exactly_known_start_pose(log):
 
 
 # --- failures ------------------------------------------------------------------------------
-def test_indeterminate_system_is_recovered(log):
-    """A zero-range observation starts a landmark at the sensor: GTSAM finds the system
-    indeterminate. The step's observations are dropped, the run goes on."""
+def test_zero_range_observation_is_dropped(log):
+    """A zero-range observation would start a landmark at the sensor, where the range's
+    Jacobian is undefined (an indeterminate system): it is dropped, nothing else is."""
     params = synthetic_params(log)
     est = gs.GtsamSmoother(params, np.random.default_rng(0))
     drive(est, log, steps=10)
     est.predict(log.controls[10])
-    out = est.correct(np.array([[0.0, 0.0]]))
-    assert out.landmark_ids.tolist() == [-1]
+    z = np.vstack([[0.0, 0.0], log.observations(10)])
+    out = est.correct(z)
+    assert out.landmark_ids[0] == -1 and not out.is_new[0]
+    assert (out.landmark_ids[1:] >= 0).all() and not est.failures
+    for k in range(11, log.num_steps):
+        est.predict(log.controls[k])
+        est.correct(log.observations(k))
+    final = est.finish()
+    assert final.status == "ok" and final.info["factorization"] == "CHOLESKY"
+    assert len(final.landmarks) == len(LANDMARKS)
+
+
+def test_cholesky_failure_goes_on_with_qr(log, monkeypatch):
+    """An update Cholesky cannot factor (an ill-conditioned log): the run goes on with QR
+    from a rebuilt iSAM2, the step's observations kept."""
+    params = synthetic_params(log)
+    est = gs.GtsamSmoother(params, np.random.default_rng(0))
+    drive(est, log, steps=10)
+    real = est.isam
+
+    class CholeskyFails:
+        def update(self, *args):
+            raise RuntimeError("Indeterminate linear system detected (injected)")
+
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+    est.isam = CholeskyFails()
+    z = log.observations(10)
+    assert len(z)
+    est.predict(log.controls[10])
+    out = est.correct(z)
+    assert (out.landmark_ids >= 0).all() and not est.failures
+    assert est.isam_params.getFactorization() == "QR" and est.isam is not real
+    for k in range(11, log.num_steps):
+        est.predict(log.controls[k])
+        est.correct(log.observations(k))
+    final = est.finish()
+    assert final.status == "ok" and final.info["factorization"] == "QR"
+    assert len(final.landmarks) == len(LANDMARKS)
+
+
+def test_failed_step_is_dropped_and_the_run_goes_on(log, monkeypatch):
+    """An update that fails with either factorisation: the step's observations are dropped,
+    the run goes on from a rebuilt iSAM2."""
+    params = synthetic_params(log)
+    est = gs.GtsamSmoother(params, np.random.default_rng(0))
+    drive(est, log, steps=10)
+    real, failed = est._update, []
+
+    def fail_once(graph, values, k):
+        if not failed:
+            failed.append(k)
+            raise RuntimeError("Indeterminate linear system detected (injected)")
+        return real(graph, values, k)
+
+    monkeypatch.setattr(est, "_update", fail_once)
+    z = log.observations(10)
+    assert len(z)
+    est.predict(log.controls[10])
+    out = est.correct(z)
+    assert (out.landmark_ids == -1).all()
     assert est.failures and est.failures[0].startswith("step 10:")
     for k in range(11, log.num_steps):
         est.predict(log.controls[k])
