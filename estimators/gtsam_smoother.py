@@ -153,7 +153,12 @@ the pose and landmark thresholds.
 shape) from the batch solution and its marginal covariance of C(0). Without ``calibrate`` the
 graph holds GTSAM's own factors only, as described above.
 
-Failures. GTSAM errors (RuntimeError from an indeterminate system, etc.) are caught and
+Failures. An update Cholesky cannot factor (a pivot lost to round-off on an ill-conditioned
+log, such as Victoria Park's long chains of tight headings under loose positions) is redone
+with QR on a fresh iSAM2 over every accepted factor, and the run keeps QR
+(``info["factorization"]``). An observation at zero range is dropped before it reaches the
+graph (:meth:`GtsamSmoother._degenerate`): QR would accept the indeterminate landmark it
+starts. Other GTSAM errors (RuntimeError from an indeterminate system, etc.) are caught and
 recorded with the step in ``info["failures"]``. A failed update is retried without that step's
 observation factors on a rebuilt iSAM2; if that fails too the run continues by dead reckoning
 and ``finish`` reports ``status = "failed at step k: ..."``. A failed batch solve falls back to
