@@ -15,6 +15,15 @@ estimator seeds seed, seed + 1, ..., seed + seeds - 1 (run r draws from the stre
 (seed + r, name), so run 0 is the single run of that seed); a deterministic one runs once. Its
 metrics are the means over the runs with 95 % t-intervals and the runs' own metrics
 (``comparisons.metrics.aggregate.aggregate_runs``).
+
+Uncalibrated twins: an estimator whose parameters estimate a calibration (a non-empty
+``calibrate``, the common field of every parameter type) also runs without it, ``calibrate`` and
+``calibration_sigmas`` emptied and everything else equal, with the same estimator seeds, so that
+one comparison answers what the calibration changed. The twin's metrics, aggregated the same way,
+are the estimator's ``metrics[name]["uncalibrated"]`` (``UNCALIBRATED``), its traces
+``Comparison.uncalibrated[name]``. ``compare(..., uncalibrated=False)`` (``slam-compare run
+--no-uncalibrated``) leaves them out. The rule reads ``calibrate`` only: an estimator whose type
+ignores the calibration (dead reckoning, FastSLAM) gets a twin that repeats its runs.
 """
 
 from __future__ import annotations
@@ -35,7 +44,7 @@ from estimators import ESTIMATORS, EstimatorParams, is_stochastic, nis_includes_
 from .config import RunConfig, build_params
 from .errors import ConfigError
 from .logs.log import Log
-from .metrics.aggregate import PER_SEED, aggregate_runs
+from .metrics.aggregate import PER_SEED, UNCALIBRATED, aggregate_runs
 from .metrics.evaluate import evaluate
 from .resources import check_memory
 from .runner import run_estimator
@@ -154,8 +163,11 @@ class Comparison:
 
     traces: the first run of each estimator (estimator seed ``seed``), the one the report draws.
     runs: every run's trace, in seed order (one for a deterministic estimator).
-    metrics: per estimator the mean over its runs, ``<key>_ci95`` and ``per_seed``.
-    seeds: the estimator seeds of each estimator's runs.
+    metrics: per estimator the mean over its runs, ``<key>_ci95`` and ``per_seed``, and for an
+        estimator that calibrates, ``uncalibrated``: its twin's metrics in the same form (module
+        docstring).
+    seeds: the estimator seeds of each estimator's runs (its twin's too).
+    uncalibrated: the twin's traces, in seed order, of each estimator that calibrates.
     """
 
     log: Log
@@ -166,12 +178,19 @@ class Comparison:
     seed: int = 0
     runs: dict[str, list[Trace]] = field(default_factory=dict)
     seeds: dict[str, list[int]] = field(default_factory=dict)
+    uncalibrated: dict[str, list[Trace]] = field(default_factory=dict)
 
     @property
     def failures(self) -> dict[str, str]:
         """The estimators that failed, with their status line."""
         return {n: m["status"] for n, m in self.metrics.items()
                 if str(m.get("status", "")).startswith("failed")}
+
+    @property
+    def uncalibrated_failures(self) -> dict[str, str]:
+        """The estimators whose uncalibrated twin failed, with the twin's status line."""
+        return {n: m[UNCALIBRATED]["status"] for n, m in self.metrics.items()
+                if str((m.get(UNCALIBRATED) or {}).get("status", "")).startswith("failed")}
 
     def table(self) -> Any:
         """The metrics as a pandas DataFrame, one row per estimator (index: its name)."""
@@ -192,7 +211,7 @@ class Comparison:
 def compare(log: Log | str | Path | LogSpec, estimators: list[str] | None = None,
             config: RunConfig | str | Path | dict | None = None, seed: int = 0, *,
             oracle: bool = False, record_maps: bool = False, progress: bool | None = None,
-            seeds: int | None = None, **params: Any) -> Comparison:
+            seeds: int | None = None, uncalibrated: bool = True, **params: Any) -> Comparison:
     """Run each estimator on one log and evaluate it: the public entry point.
 
     log: a :class:`Log`, a log folder, a shipped scenario's name, or a :class:`LogSpec`.
@@ -201,6 +220,8 @@ def compare(log: Log | str | Path | LogSpec, estimators: list[str] | None = None
     module docstring). params: command-line style overrides of estimator fields (for example
     ``particles=100``; a field applies to the estimators whose parameter type has it).
     record_maps: keep the maps and particles of each estimator's first run (for the report).
+    uncalibrated: also run each estimator that calibrates without its calibration (the module
+    docstring, "Uncalibrated twins"); nothing changes for one that calibrates nothing.
     """
     cfg = _as_config(config)
     if not isinstance(log, Log):
@@ -220,31 +241,59 @@ def compare(log: Log | str | Path | LogSpec, estimators: list[str] | None = None
     traces: dict[str, Trace] = {}
     runs: dict[str, list[Trace]] = {}
     metrics: dict[str, dict[str, Any]] = {}
+    twins: dict[str, list[Trace]] = {}
     for name in names:
-        runs[name] = []
-        per_seed = []
-        for r, s in enumerate(plan[name]):
-            bar = None
-            if progress:
-                from tqdm import tqdm
-
-                label = name if len(plan[name]) == 1 else f"{name} {r + 1}/{len(plan[name])}"
-                bar = tqdm(total=log.num_steps, desc=f"{label:>13}", unit="step", leave=True,
-                           file=sys.stderr)
-            try:
-                trace = run_estimator(log, name, built[name], stream_rng(s, name), oracle=oracle,
-                                      record_maps=record_maps and r == 0,
-                                      on_step=(lambda _k, b=bar: b.update()) if bar else None)
-            finally:
-                if bar is not None:
-                    bar.close()
-            runs[name].append(trace)
-            per_seed.append(score(log, trace, gate, nis_includes_pose=nis_includes_pose(name)))
+        runs[name], metrics[name] = _repeated_runs(
+            log, name, built[name], plan[name], name, oracle=oracle, record_maps=record_maps,
+            progress=progress, gate=gate)
         traces[name] = runs[name][0]
-        metrics[name] = aggregate_runs(per_seed)
-        metrics[name][PER_SEED] = [{"seed": s, **m}
-                                   for s, m in zip(plan[name], per_seed, strict=True)]
-    return Comparison(log, built, traces, metrics, cfg, seed, runs, plan)
+        twin = uncalibrated_params(built[name]) if uncalibrated else None
+        if twin is not None:
+            # The same estimator seeds, hence the same random streams: the twin differs from
+            # its estimator in the calibration alone.
+            twins[name], metrics[name][UNCALIBRATED] = _repeated_runs(
+                log, name, twin, plan[name], f"{name} uncal.", oracle=oracle,
+                record_maps=False, progress=progress, gate=gate)
+    return Comparison(log, built, traces, metrics, cfg, seed, runs, plan, twins)
+
+
+def uncalibrated_params(params: EstimatorParams) -> EstimatorParams | None:
+    """The parameters of an estimator's uncalibrated twin: ``params`` with ``calibrate`` and
+    ``calibration_sigmas`` empty and every other field as it is; None when ``params``
+    calibrates nothing (the module docstring, "Uncalibrated twins")."""
+    if not params.calibrate:
+        return None
+    return params.replace(calibrate=[], calibration_sigmas={})
+
+
+def _repeated_runs(log: Log, name: str, params: EstimatorParams, seeds: list[int], label: str, *,
+                   oracle: bool, record_maps: bool, progress: bool, gate: float | None
+                   ) -> tuple[list[Trace], dict[str, Any]]:
+    """Estimator ``name`` with ``params`` once per estimator seed (the stream (seed, name)):
+    the traces in seed order and the metrics aggregated over them with ``per_seed``.
+    record_maps applies to the first run; label names the runs' progress bars."""
+    traces: list[Trace] = []
+    per_seed = []
+    for r, s in enumerate(seeds):
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            text = label if len(seeds) == 1 else f"{label} {r + 1}/{len(seeds)}"
+            bar = tqdm(total=log.num_steps, desc=f"{text:>13}", unit="step", leave=True,
+                       file=sys.stderr)
+        try:
+            trace = run_estimator(log, name, params, stream_rng(s, name), oracle=oracle,
+                                  record_maps=record_maps and r == 0,
+                                  on_step=(lambda _k, b=bar: b.update()) if bar else None)
+        finally:
+            if bar is not None:
+                bar.close()
+        traces.append(trace)
+        per_seed.append(score(log, trace, gate, nis_includes_pose=nis_includes_pose(name)))
+    metrics = aggregate_runs(per_seed)
+    metrics[PER_SEED] = [{"seed": s, **m} for s, m in zip(seeds, per_seed, strict=True)]
+    return traces, metrics
 
 
 def score(log: Log, trace: Trace, gate: float | None = None, *,

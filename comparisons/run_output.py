@@ -22,9 +22,11 @@ def log_section(log: Log) -> dict[str, Any]:
 
 
 def run_config(result: Any, command: list[str], **source: Any) -> dict[str, Any]:
-    """The effective configuration written as ``config.json``."""
+    """The effective configuration written as ``config.json``. ``uncalibrated``: the estimators
+    that also ran without their calibration (``comparisons/harness.py``, "Uncalibrated twins")."""
     return {"command": command, "seed": result.seed,
-            "estimator_seeds": dict(getattr(result, "seeds", {}) or {}), **source,
+            "estimator_seeds": dict(getattr(result, "seeds", {}) or {}),
+            "uncalibrated": list(getattr(result, "uncalibrated", {}) or {}), **source,
             "config_file": None if result.config.source.startswith("<") else result.config.source,
             "config": result.config.to_dict(),
             "params": {n: p.to_dict() for n, p in result.params.items()}}

@@ -38,6 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clutter", type=float, help="add Poisson clutter, mean per step")
     p.add_argument("--detection-probability", type=float, help="keep each detection with this p")
     p.add_argument("--noise-scale", type=float, help="scale the measurement noise by this factor")
+    p.add_argument("--no-uncalibrated", action="store_true",
+                   help="do not also run each estimator that calibrates (calibrate) without its "
+                   "calibration (default: run it, for the report's with/without table)")
     p.add_argument("--no-report", action="store_true", help="skip plots and report.html")
     p.add_argument("--no-validate", action="store_true",
                    help="skip the landmark-EKF validation against filterpy shown in the report")
@@ -99,13 +102,21 @@ def format_cell(m: dict, key: str) -> str:
 
 
 def format_table(metrics: dict[str, dict], unit: str) -> str:
+    """The metrics table printed after a run: a row per estimator, followed by its uncalibrated
+    twin's row where it has one."""
+    from comparisons.metrics.aggregate import PER_SEED, UNCALIBRATED
+
     head = ["estimator", "runs"] + [f"{label} [{unit}]" if "rmse" in key or "gospa" in key
                                     else label for key, label in TABLE_COLUMNS]
     rows = [head]
-    for name, m in metrics.items():
-        row = [name, str(len(m.get("per_seed") or [None]))]
-        row += [format_cell(m, key) for key, _ in TABLE_COLUMNS]
-        rows.append(row)
+    for name, metric in metrics.items():
+        twin = metric.get(UNCALIBRATED)
+        for label, m in ((name, metric), (f"{name} uncalibrated", twin)):
+            if m is None:
+                continue
+            row = [label, str(len(m.get(PER_SEED) or [None]))]
+            row += [format_cell(m, key) for key, _ in TABLE_COLUMNS]
+            rows.append(row)
     widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
     return "\n".join("  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in rows)
 
@@ -122,7 +133,8 @@ def main(args: argparse.Namespace) -> int:
     estimators = parse_estimators(args.estimators)
     log = build_log(log_spec(args, cfg.perturb), args.seed)
     result = compare(log, estimators, cfg, args.seed, oracle=args.oracle,
-                     record_maps=not args.no_report, seeds=args.seeds, particles=args.particles)
+                     record_maps=not args.no_report, seeds=args.seeds,
+                     uncalibrated=not args.no_uncalibrated, particles=args.particles)
     print(f"log {log.name}: {log.num_steps} steps, {log.num_observations} observations")
     ceiling = log_ceiling(log)
     if ceiling is not None:
@@ -148,6 +160,8 @@ def main(args: argparse.Namespace) -> int:
         print(f"wrote {out / 'report.html'}")
     for name, status in result.failures.items():
         print(f"slam-compare: {name} {status}", file=sys.stderr)
+    for name, status in result.uncalibrated_failures.items():
+        print(f"slam-compare: {name} without calibration {status}", file=sys.stderr)
     # Exit 0 when at least one estimator finished: the others' results are there to read.
     return 1 if len(result.failures) == len(result.metrics) else 0
 

@@ -27,6 +27,9 @@ from scipy import stats
 
 CI_SUFFIX = "_ci95"
 PER_SEED = "per_seed"
+# The metrics of an estimator's uncalibrated twin, in its metrics beside per_seed
+# (comparisons/harness.py, "Uncalibrated twins").
+UNCALIBRATED = "uncalibrated"
 CI_LEVEL = 0.95
 
 

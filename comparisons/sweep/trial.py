@@ -118,9 +118,12 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
                          "has_truth_associations": log.truth_ids is not None,
                          "has_truth_positions": log.truth_xy is not None, **info}
         name = params["estimator"]
-        # One run per trial: the sweep's seeds are its repetitions (scenario and estimator seed).
+        # One run per trial: the sweep's seeds are its repetitions (scenario and estimator seed),
+        # and a sweep compares a calibration by a line of its own ([sweep.variants]), not by
+        # an uncalibrated twin run inside each trial.
         result = compare(log, [name], cfg, int(params["seed"]), oracle=bool(params.get("oracle")),
-                         progress=False, seeds=1, particles=params.get("particles"))
+                         progress=False, seeds=1, uncalibrated=False,
+                         particles=params.get("particles"))
         record["metrics"] = _finite(result.metrics[name])
         if name in result.failures:
             record["status"] = "failed"
