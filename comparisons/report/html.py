@@ -14,7 +14,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from ..metrics.aggregate import CI_SUFFIX, PER_SEED
+from ..metrics.aggregate import CI_SUFFIX, PER_SEED, UNCALIBRATED
 from ..metrics.difficulty import ceiling_summary
 from ..metrics.evaluate import CALIBRATION_PREFIX
 from ..plots import FIGURES, estimator_colors, make_figures, save_figure
@@ -52,6 +52,12 @@ METRIC_COLUMNS: tuple[tuple[str, str, bool], ...] = (
     ("ms_per_step", "ms / step", False),
 )
 MISSING = "–"
+# The rows of the with/without calibration table (keys of METRIC_COLUMNS; LANDMARKS_ROW is the
+# landmarks / spurious pair in one cell), in table order.
+LANDMARKS_ROW = "landmarks / spurious"
+TWIN_ROWS: tuple[str, ...] = ("ate_rmse", "ate_rmse_online", "ate_rmse_scaled",
+                              "association_accuracy", "map_rmse", "map_gospa", LANDMARKS_ROW,
+                              "runtime_s", "finish_s")
 # Headers of further metrics the harness writes (any other key is shown under its own name).
 EXTRA_LABELS: dict[str, str] = {
     "finish_s": "finish [s]",
@@ -137,6 +143,13 @@ def metrics_table(context: ReportContext) -> tuple[list[str], list[list[str]], l
     return headers, rows, names
 
 
+def calibrated_parameters(m: dict[str, Any]) -> list[str]:
+    """The calibration parameters an estimator's metrics report an estimate of."""
+    return [k[len(CALIBRATION_PREFIX):] for k in m
+            if k.startswith(CALIBRATION_PREFIX) and not k.endswith(CI_SUFFIX)
+            and not k.endswith(("_sigma", "_nominal", "_true"))]
+
+
 def calibration_table(context: ReportContext) -> tuple[list[str], list[list[str]]] | None:
     """(headers, rows) of the estimated calibration: one row per estimator and parameter it
     estimates (estimate, its marginal sigma, the nominal value, the true value where the log
@@ -144,10 +157,7 @@ def calibration_table(context: ReportContext) -> tuple[list[str], list[list[str]
     per = per_estimator_metrics(context.metrics)
     rows = []
     for name, m in per.items():
-        params = [k[len(CALIBRATION_PREFIX):] for k in m
-                  if k.startswith(CALIBRATION_PREFIX) and not k.endswith(CI_SUFFIX)
-                  and not k.endswith(("_sigma", "_nominal", "_true"))]
-        for p in params:
+        for p in calibrated_parameters(m):
             key = CALIBRATION_PREFIX + p
             rows.append([name, p, _to_sigma(m, key), format_metric(m, key + "_sigma"),
                          format_value(m.get(key + "_nominal")), _to_sigma(m, key + "_true",
@@ -155,6 +165,40 @@ def calibration_table(context: ReportContext) -> tuple[list[str], list[list[str]
     if not rows:
         return None
     return (["estimator", "parameter", "estimate", "sigma", "nominal", "true"], rows)
+
+
+def uncalibrated_table(context: ReportContext) -> tuple[list[str], list[list[str]]] | None:
+    """(headers, rows) of the with/without calibration table: one row per metric of TWIN_ROWS
+    (then the status where a run did not finish "ok"), two columns per estimator with an
+    uncalibrated twin (``comparisons/harness.py``, "Uncalibrated twins"): with its calibration,
+    then without; None when no estimator has a twin."""
+    per = per_estimator_metrics(context.metrics)
+    params = context.config.get("params") or {}
+    columns: list[tuple[str, dict[str, Any]]] = []
+    for name, m in per.items():
+        twin = m.get(UNCALIBRATED)
+        if not isinstance(twin, dict):
+            continue
+        # the parameters it reports, else (a failed run) those it was configured to estimate
+        names = calibrated_parameters(m) or list((params.get(name) or {}).get("calibrate") or [])
+        columns += [(f"{name}, with {', '.join(names) or 'calibration'}", m),
+                    (f"{name}, without", twin)]
+    if not columns:
+        return None
+    unit = context.metrics.get("length_unit") or context.log.length_unit
+    labels = {k: f"{h} [{unit}]" if is_len else h for k, h, is_len in METRIC_COLUMNS}
+    labels.update(EXTRA_LABELS)
+    rows = []
+    for key in TWIN_ROWS:
+        if key == LANDMARKS_ROW:
+            rows.append([key] + [f"{format_metric(m, 'landmarks')} / "
+                                 f"{format_metric(m, 'spurious')}" for _, m in columns])
+        else:
+            rows.append([labels[key]] + [format_metric(m, key) for _, m in columns])
+    statuses = [str(m.get("status", "ok")) for _, m in columns]
+    if any(st != "ok" for st in statuses):
+        rows.append(["status", *statuses])
+    return ["metric"] + [label for label, _ in columns], rows
 
 
 def _to_sigma(m: dict[str, Any], key: str, of: str | None = None) -> str:
@@ -169,22 +213,47 @@ def _to_sigma(m: dict[str, Any], key: str, of: str | None = None) -> str:
 
 
 def calibration_html(context: ReportContext) -> str:
+    """The Calibration section: the estimates, then each calibrating estimator with and without
+    its calibration; "" when no estimator calibrates."""
     table = calibration_table(context)
-    if table is None:
+    twins = uncalibrated_table(context)
+    if table is None and twins is None:
         return ""
-    headers, rows = table
-    head = "".join(f"<th>{_esc(h)}</th>" for h in headers)
-    body = "".join("<tr>" + "".join(f"<td>{_esc(c)}</td>" for c in r) + "</tr>" for r in rows)
-    return f"""<section id="calibration">
-<h2>Calibration</h2>
-<table class="metrics"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>
-<p class="muted">The calibration each estimator estimated with the path and the map
-(<code>calibrate</code>): the estimate (mean ± half-width of the 95 % t-interval over the runs
-where there are several), its marginal sigma, the nominal value the log declares and, on a
-simulated log, the value the simulator used. The metrics above are those of the calibrating
-estimators; run without <code>calibrate</code> to compare.</p>
-</section>
-"""
+    parts = ['<section id="calibration">', "<h2>Calibration</h2>"]
+    if table is not None:
+        headers, rows = table
+        head = "".join(f"<th>{_esc(h)}</th>" for h in headers)
+        body = "".join("<tr>" + "".join(f"<td>{_esc(c)}</td>" for c in r) + "</tr>"
+                       for r in rows)
+        parts.append(f'<table class="metrics"><thead><tr>{head}</tr></thead><tbody>{body}'
+                     "</tbody></table>")
+        parts.append("""<p class="muted">The calibration each estimator estimated with the path
+and the map (<code>calibrate</code>): the estimate (mean ± half-width of the 95 % t-interval over
+the runs where there are several), its marginal sigma, the nominal value the log declares and, on
+a simulated log, the value the simulator used. The metrics above are those of the calibrating
+estimators.</p>""")
+    if twins is None:
+        parts.append("""<p class="muted">This run did not also run the calibrating estimators
+without their calibration (<code>--no-uncalibrated</code>).</p>""")
+    else:
+        headers, rows = twins
+        head = "".join(f'<th scope="col">{_esc(h)}</th>' for h in headers)
+        body = "".join(f'<tr><th scope="row">{_esc(r[0])}</th>'
+                       + "".join(f'<td class="num">{_esc(c)}</td>' for c in r[1:]) + "</tr>"
+                       for r in rows)
+        parts.append(f"<h3>With and without calibration</h3>"
+                     f'<table class="metrics" id="uncalibrated-table"><thead><tr>{head}</tr>'
+                     f"</thead><tbody>{body}</tbody></table>")
+        parts.append("""<p class="muted">Each calibrating estimator beside its second run in
+this comparison, without the calibration (<code>calibrate</code> and
+<code>calibration_sigmas</code> empty, every other setting and the estimator seeds the same): the
+difference is the calibration's. metrics.json has the second run's metrics as the estimator's
+<code>uncalibrated</code> block. Lengths in the log's unit; ATE after the rigid alignment, the
+scale-aligned ATE after one that also fits a uniform scale (what is left when a scale mismatch
+is taken out); map RMSE and GOSPA as in the metrics table; run time of the step loop, finish
+of the final solve. <code>--no-uncalibrated</code> leaves the second runs out.</p>""")
+    parts.append("</section>\n")
+    return "\n".join(parts)
 
 
 def _esc(value: Any) -> str:
@@ -226,6 +295,7 @@ def run_rows(context: ReportContext) -> list[tuple[str, Any]]:
         ("true landmarks", None if log.landmarks is None else len(log.landmarks)),
         ("true associations", log.truth_ids is not None),
         ("estimators", ", ".join(context.traces)),
+        ("also run without calibration", ", ".join(cfg.get("uncalibrated") or []) or None),
         ("oracle associations", any(t.oracle for t in context.traces.values())),
         ("seed", cfg.get("seed")),
         ("estimator seeds", ", ".join(f"{n}: {', '.join(map(str, v))}"
@@ -450,6 +520,13 @@ def summary_markdown(context: ReportContext, versions: dict[str, str] | None = N
     lines.append("| " + " | ".join(cell(h) for h in headers) + " |")
     lines.append("|---" + "|---:" * (len(headers) - 1) + "|")
     lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
+    twins = uncalibrated_table(context)
+    if twins is not None:
+        t_headers, t_rows = twins
+        lines += ["", "With and without calibration (the same estimator seeds):", "",
+                  "| " + " | ".join(cell(h) for h in t_headers) + " |",
+                  "|---" + "|---:" * (len(t_headers) - 1) + "|"]
+        lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in t_rows]
     _, v_text = validation_status(context.validation)
     lines += ["", f"Landmark EKF against filterpy: {v_text}.", "",
               "Versions: " + ", ".join(f"{k} {v}" for k, v in versions.items()) + ".", ""]
