@@ -22,8 +22,8 @@ Uncalibrated twins: an estimator whose parameters estimate a calibration (a non-
 one comparison answers what the calibration changed. The twin's metrics, aggregated the same way,
 are the estimator's ``metrics[name]["uncalibrated"]`` (``UNCALIBRATED``), its traces
 ``Comparison.uncalibrated[name]``. ``compare(..., uncalibrated=False)`` (``slam-compare run
---no-uncalibrated``) leaves them out. The rule reads ``calibrate`` only: an estimator whose type
-ignores the calibration (dead reckoning, FastSLAM) gets a twin that repeats its runs.
+--no-uncalibrated``) leaves them out. The rule reads ``calibrate`` only; the estimator types
+that estimate no calibration (dead reckoning, FastSLAM) refuse a non-empty one.
 """
 
 from __future__ import annotations

@@ -121,8 +121,16 @@ class EstimatorParams(BaseModel):
     calibration_sigmas: dict[str, Sigma] = Field(default_factory=dict,
                                                  description="prior sigmas of calibrate's names")
 
+    # Whether the estimator estimates ``calibrate`` (the common table's schema allows it; an
+    # estimator type that cannot refuses it rather than ignoring it).
+    ESTIMATES_CALIBRATION: ClassVar[bool] = True
+
     @model_validator(mode="after")
     def _calibration_well_posed(self) -> EstimatorParams:
+        if self.calibrate and not self.ESTIMATES_CALIBRATION:
+            raise error_at("calibrate", "this estimator does not estimate a calibration "
+                           "(EKF-SLAM and the GTSAM smoother do): set calibrate under "
+                           "[estimators.ekf] or [estimators.gtsam]")
         for name in self.calibrate:
             if name not in PARAMETERS:
                 raise error_at("calibrate", f"unknown calibration parameter {name!r}; known: "
@@ -205,6 +213,8 @@ class EstimatorParams(BaseModel):
 class DeadReckoningParams(EstimatorParams):
     """Dead reckoning integrates the controls: it reads only motion, start_pose and start_cov."""
 
+    ESTIMATES_CALIBRATION: ClassVar[bool] = False
+
 
 class EKFParams(EstimatorParams):
     """EKF-SLAM (filterpy).
@@ -242,6 +252,8 @@ class FastSLAMParams(EstimatorParams):
     initial_capacity: Count = Field(default=8, le=100_000, description="landmark slots at start")
     record_updates: bool = Field(default=False, description="keep every landmark EKF update")
     kernel: Kernel = Field(default="numba", description="correction kernel: numba or numpy")
+
+    ESTIMATES_CALIBRATION: ClassVar[bool] = False   # no particle carries a calibration
 
     def memory_bytes(self, steps: int, observations: int, landmarks: int) -> int:
         # Per particle: ~25 numbers per landmark slot (mean, covariance, counters, ids and the

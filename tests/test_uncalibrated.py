@@ -119,7 +119,11 @@ def test_no_uncalibrated_leaves_the_twin_out(tmp_path):
     assert "uncalibrated-table" not in section and "did not also run" in section
 
 
-def test_a_stochastic_twin_runs_on_the_same_estimator_seeds(cal_log):
+def test_a_stochastic_twin_runs_on_the_same_estimator_seeds(cal_log, monkeypatch):
+    # no stochastic estimator calibrates: FastSLAM made to accept (and ignore) calibrate
+    from estimators.params import FastSLAMParams
+
+    monkeypatch.setattr(FastSLAMParams, "ESTIMATES_CALIBRATION", True)
     cfg = {"estimators": {"fastslam": {"calibrate": ["range_scale"], "particles": 10}}}
     log = cal_log
     result = compare(log, ["fastslam"], cfg, seed=5, seeds=2, progress=False)
