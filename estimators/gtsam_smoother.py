@@ -736,7 +736,7 @@ class GtsamSmoother(Estimator):
             return self._calibrated_innovations(z, step, cand, joint)
         C = len(cand)
         keys = [X(self.k), *[L(int(j)) for j in cand]]
-        joint_cov = self.isam.jointMarginalCovariance(keys).fullMatrix()   # (3 + 2C, 3 + 2C)
+        joint_cov = self._joint_marginal(keys)                              # (3 + 2C, 3 + 2C)
         A, P_new = self._predicted_pose_cov(dS, odo_cov)
         W = body_to_world(float(pose[2]))
         Pxx = W @ P_new @ W.T                                           # (3, 3)
@@ -775,7 +775,7 @@ class GtsamSmoother(Estimator):
         cal, C = self.calib, len(cand)
         r = 3 + cal.dim
         keys = [X(self.k), CALIBRATION_KEY, *[L(int(j)) for j in cand]]
-        J = self.isam.jointMarginalCovariance(keys).fullMatrix()          # (r + 2C, r + 2C)
+        J = self._joint_marginal(keys)                                     # (r + 2C, r + 2C)
         P_rr = step.robot_cov(J[:r, :r])
         P_rl = step.A @ J[:r, r:]                                          # (r, 2C)
         Prl = P_rl.reshape(r, C, 2).transpose(1, 0, 2)                     # (C, r, 2)
@@ -847,7 +847,7 @@ class GtsamSmoother(Estimator):
             graph.add(odo)
             values = gtsam.Values()
             values.insert(X(k), S_pred)
-            if not self._rebuild(graph, values):
+            if not self._rebuild(graph, values, k):
                 self.failed = f"failed at step {k - 1}: {_one_line(e)}"
                 self.k = k
                 self._dead_reckon_state(S_pred, dS, odo_cov, step)
@@ -889,11 +889,26 @@ class GtsamSmoother(Estimator):
         try:
             self.isam.update(graph, values, [], self._newest_last(k))
         except GTSAM_ERRORS:
-            if self.isam_params.getFactorization() == "QR":
+            if not self._to_qr(graph, values, k):
                 raise
-            self.isam_params.setFactorization("QR")
-            if not self._rebuild(graph, values):
+
+    def _to_qr(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int) -> bool:
+        """Go on with QR (:meth:`_update`): a fresh iSAM2 over every accepted factor plus
+        ``graph`` (newest pose X(k)); False if the run is on QR already or the rebuild fails."""
+        if self.isam_params.getFactorization() == "QR":
+            return False
+        self.isam_params.setFactorization("QR")
+        return self._rebuild(graph, values, k)
+
+    def _joint_marginal(self, keys: list[int]) -> np.ndarray:
+        """iSAM2's joint marginal covariance of ``keys``; where Cholesky gives up on it (the
+        same ill-conditioning as in :meth:`_update`), from the QR iSAM2 instead."""
+        try:
+            return self.isam.jointMarginalCovariance(keys).fullMatrix()
+        except GTSAM_ERRORS:
+            if not self._to_qr(gtsam.NonlinearFactorGraph(), gtsam.Values(), self.k):
                 raise
+            return self.isam.jointMarginalCovariance(keys).fullMatrix()
 
     def _newest_last(self, k: int) -> gtsam.KeyGroupMap:
         """iSAM2's ordering constraint that eliminates pose X(k) (and the calibration) last.
@@ -909,8 +924,10 @@ class GtsamSmoother(Estimator):
             groups.insert2(CALIBRATION_KEY, 1)
         return groups
 
-    def _rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> bool:
-        """A fresh iSAM2 over every accepted factor plus ``graph``; False when that fails too."""
+    def _rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                 k: int) -> bool:
+        """A fresh iSAM2 over every accepted factor plus ``graph`` (newest pose X(k)); False
+        when that fails too."""
         try:
             isam = gtsam.ISAM2(self.isam_params)
             full = gtsam.NonlinearFactorGraph()
@@ -918,7 +935,7 @@ class GtsamSmoother(Estimator):
             full.push_back(graph)
             init = self._accepted_values()
             init.insert(values)
-            isam.update(full, init, [], self._newest_last(self.k + 1))
+            isam.update(full, init, [], self._newest_last(k))
         except GTSAM_ERRORS as e:
             self.failures.append(f"rebuild failed: {_one_line(e)}")
             return False
@@ -946,7 +963,13 @@ class GtsamSmoother(Estimator):
                  step: _CalibratedStep | None = None) -> None:
         """Cache the iSAM2 estimate and the marginals of the newest pose and active landmarks."""
         try:
-            self._cache()
+            try:
+                self._cache()
+            except GTSAM_ERRORS:
+                # Cholesky giving up on a marginal: the QR iSAM2's (:meth:`_joint_marginal`)
+                if not self._to_qr(gtsam.NonlinearFactorGraph(), gtsam.Values(), self.k):
+                    raise
+                self._cache()
         except GTSAM_ERRORS as e:
             self.failed = f"failed at step {self.k - 1}: {_one_line(e)}"
             self.failures.append(self.failed)

@@ -494,6 +494,35 @@ def test_cholesky_failure_goes_on_with_qr(log, monkeypatch):
     assert len(final.landmarks) == len(LANDMARKS)
 
 
+def test_cholesky_failure_in_a_marginal_goes_on_with_qr(log):
+    """The same for a joint marginal that Cholesky cannot take: the step's association uses
+    the QR iSAM2's."""
+    params = synthetic_params(log)
+    est = gs.GtsamSmoother(params, np.random.default_rng(0))
+    ref = gs.GtsamSmoother(params, np.random.default_rng(0))
+    drive(est, log, steps=10)
+    drive(ref, log, steps=10)
+    real = est.isam
+
+    class MarginalFails:
+        def jointMarginalCovariance(self, *args):
+            raise RuntimeError("Indeterminate linear system detected (injected)")
+
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+    est.isam = MarginalFails()
+    z = log.observations(10)
+    for e in (est, ref):
+        e.predict(log.controls[10])
+    out, expected = est.correct(z), ref.correct(z)
+    assert est.isam_params.getFactorization() == "QR" and not est.failures
+    assert out.landmark_ids.tolist() == expected.landmark_ids.tolist()
+    # the rebuild linearises every factor at the current estimate, iSAM2 only where the
+    # estimate moved past its thresholds: close, not equal
+    np.testing.assert_allclose(out.nis, expected.nis, rtol=0.05)
+
+
 def test_failed_step_is_dropped_and_the_run_goes_on(log, monkeypatch):
     """An update that fails with either factorisation: the step's observations are dropped,
     the run goes on from a rebuilt iSAM2."""
