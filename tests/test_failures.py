@@ -97,3 +97,15 @@ def test_sweep_trial_records_the_failure(broken, tmp_path):
     (trial,) = sweep.trials()
     rec = run_trial(job_of(trial, cwd=tmp_path))
     assert rec["status"] == "failed" and rec["error"].startswith("failed: at step 5")
+
+
+def test_a_run_whose_only_estimator_failed_plots_without_warnings(tmp_path, broken):
+    """The report's figures with no successful estimator: no legend of nothing (matplotlib's
+    UserWarning), the report written."""
+    import warnings
+
+    out = tmp_path / "o"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        assert main(["run", "--estimators", "exploding", "--out", str(out)]) == 1
+    assert (out / "report.html").exists()

@@ -8,6 +8,7 @@ trajectory and map with the final trajectory's alignment, online estimates with 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 from matplotlib.collections import EllipseCollection
@@ -33,6 +34,12 @@ OUTCOME_STYLE = {
     NOT_USED: ("not used", "#9e9e9e"),
     TRUTH_UNKNOWN: ("truth unknown", "#1f77b4"),
 }
+
+
+def _legend(ax: Any, **kwargs: Any) -> None:
+    """The axes' legend, if anything on them has a label (every estimator may have failed)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kwargs)
 
 
 def _unit(log: Log) -> str:
@@ -97,7 +104,7 @@ def plot_trajectories(log: Log, traces: Mapping[str, Trace],
                 label="start", zorder=6)
     _xy_axes(ax, log, has_truth_positions(log))
     ax.set_title(f"Trajectories of the {log.truth_point} over the reference ({log.name})")
-    ax.legend(fontsize=8, loc="best", framealpha=0.85)
+    _legend(ax, fontsize=8, loc="best", framealpha=0.85)
     return fig
 
 
@@ -136,7 +143,7 @@ def plot_map(log: Log, traces: Mapping[str, Trace],
             title += (f"\nGOSPA {g.total:.4g} {_unit(log)} (localisation "
                       f"{g.localisation ** 0.5:.4g}, missed {g.missed}, false {g.false})")
         ax.set_title(title, fontsize=10)
-        ax.legend(fontsize=7, loc="best", framealpha=0.85)
+        _legend(ax, fontsize=7, loc="best", framealpha=0.85)
     for ax in list(axes.flat)[n:]:
         ax.set_axis_off()
     return fig
@@ -169,7 +176,7 @@ def plot_position_error(log: Log, traces: Mapping[str, Trace],
     ax.set_ylim(bottom=0.0)
     ax.grid(True, alpha=0.3)
     ax.set_title(f"Position error of the {log.truth_point} (aligned to the ground truth)")
-    ax.legend(fontsize=8, loc="upper left", ncol=2, framealpha=0.85)
+    _legend(ax, fontsize=8, loc="upper left", ncol=2, framealpha=0.85)
     return fig
 
 
@@ -323,7 +330,7 @@ def plot_association_diversity(log: Log, traces: Mapping[str, Trace],
         else:
             ax.set_ylim(bottom=0.0)
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8, loc="best")
+        _legend(ax, fontsize=8, loc="best")
     axes[0].set_title("Association diversity (mean over each step's observations)")
     axes[-1].set_xlabel("step")
     return fig
@@ -384,7 +391,7 @@ def plot_consistency(log: Log, traces: Mapping[str, Trace],
             ax_nees.fill_between(steps, band.lower, band.upper, color="#000000", alpha=0.12,
                                  lw=0, label="95 % band of chi2(3)")
         ax_nees.set_yscale("log")
-        ax_nees.legend(fontsize=8, loc="upper left", framealpha=0.85)
+        _legend(ax_nees, fontsize=8, loc="upper left", framealpha=0.85)
     else:
         ax_nees.text(0.5, 0.5, "the log has no true poses with headings: no NEES",
                      ha="center", va="center", transform=ax_nees.transAxes, color="#777777")
@@ -405,7 +412,7 @@ def plot_consistency(log: Log, traces: Mapping[str, Trace],
             ax_nis.plot(steps, test.upper / d, color=colors[name], lw=0.6, ls=":")
     if drawn:
         ax_nis.set_yscale("log")
-        ax_nis.legend(fontsize=8, loc="upper left", framealpha=0.85)
+        _legend(ax_nis, fontsize=8, loc="upper left", framealpha=0.85)
     else:
         ax_nis.text(0.5, 0.5, "no estimator's NIS includes the pose uncertainty",
                     ha="center", va="center", transform=ax_nis.transAxes, color="#777777")
