@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -165,3 +166,15 @@ sigma_bearing = 0.5
     assert (ekf.sensor.sigma_range, ekf.sensor.sigma_bearing) == (300.0, 0.5)
     assert gtsam.sensor.sigma_range == 300.0
     assert gtsam.sensor.sigma_bearing == lego_log.sensor.sigma_bearing
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "data" / "configs")
+                                        .glob("*.toml")), ids=lambda p: p.name)
+def test_every_shipped_configuration_parses(path):
+    """Each file of data/configs is a valid run configuration for every estimator it names."""
+    from comparisons.simulator import simulate_seeded
+
+    cfg = load_config(path)
+    log = simulate_seeded("arena", 1)
+    for name in cfg.estimators or ["ekf"]:
+        build_params(log, cfg, name)
