@@ -685,6 +685,11 @@ class _StepCache:
         np.subtract(e[LOG_NORM], ll, out=ll)
         return dr, db, d2, ll
 
+    def planes_at(self, flat: np.ndarray) -> np.ndarray:
+        """The score planes and landmark entries (planes ZR .. LM + 5, (LM + 6, K)) of the slots
+        at the flat indices (K,), in one gather."""
+        return self.e.reshape(-1).take(flat + self._plane[:LM + 6])
+
     def update_inputs(self, flat: np.ndarray) -> np.ndarray:
         """What an update of the slots at the flat indices (K,) needs, in one gather: (17, K),
         rows U_HQ (H and Ql entries), U_LM (landmark entries), U_DZ (the last score's residual)

@@ -89,7 +89,9 @@ from estimators.models import measurement as mm
 from estimators.models import wrap_angle
 from estimators.params import FastSLAM2Params
 
-from .estimator import FastSLAM, _StepCache
+from . import estimator as fs1
+from .estimator import NEW, FastSLAM, _StepCache
+from .landmark_ekf import ekf_update_stacked
 
 # The one-point hypotheses of a step rescore every observation against every slot, n * U
 # pairings per hypothesis: with n seeds per particle, n^2 U per particle and step. Each particle
@@ -162,7 +164,71 @@ class FastSLAM2(FastSLAM):
     def correct(self, z: np.ndarray) -> StepAssociations:
         z = np.asarray(z, dtype=float).reshape(-1, 2)
         self._propose(z)
-        return super().correct(z)
+        if self._record or self.ps.used == 0:
+            return super().correct(z)
+        return self._correct_planned(z)
+
+    def _correct_planned(self, z: np.ndarray) -> StepAssociations:
+        """Step 4 for the proposal's associations, every update of the step at once: the
+        numbers of FastSLAM 1.0's correction (``FastSLAM.correct`` with this plan), which takes
+        the observations one by one.
+
+        An update depends only on its landmark, the drawn pose and the observation, so the
+        updates of distinct landmarks commute. Only a landmark that two observations of the
+        step update (the "sequential" assignment) needs the order: its k-th update of the step
+        goes in round k, against the landmark as round k - 1 left it, as in observation order.
+        The weight factors are added observation by observation, in 1.0's order."""
+        assert self.proposal is not None
+        ps = self.ps
+        P, n = ps.num_particles, len(z)
+        cache = _StepCache(ps, self._Q, self._offset)
+        self._decrement_visible(cache)
+        U = cache.size
+        choice, dropped = self.proposal.choice, self.proposal.dropped
+        paired = choice >= 0
+        obs, rows = np.nonzero(paired)                # observation-major: 1.0's order
+        slots = choice[obs, rows]
+        nis = np.full((n, P), np.nan)
+        if len(obs):
+            flat = rows * U + slots                   # (particle, slot) in the step cache
+            # the how-many-th update of its landmark in this step each pair is
+            order = np.lexsort((obs, flat))
+            fs = flat[order]
+            first = np.r_[True, fs[1:] != fs[:-1]]
+            at = np.arange(len(fs))
+            rank = np.empty(len(fs), dtype=np.int64)
+            rank[order] = at - np.maximum.accumulate(np.where(first, at, 0))
+            rounds = int(rank.max()) + 1
+            for k in range(rounds):
+                sel = np.flatnonzero(rank == k)
+                f, i, r, s = flat[sel], obs[sel], rows[sel], slots[sel]
+                g = cache.planes_at(f)
+                # the residual and NIS as _StepCache.score computes them
+                dr = z[i, 0] - g[fs1.ZR]
+                db = wrap_angle(z[i, 1] - g[fs1.ZB])
+                d2 = (g[fs1.I00] * dr + g[fs1.I01X2] * db) * dr
+                d2 += (g[fs1.I11] * db) * db
+                K = len(sel)
+                post = np.empty((6, K))
+                hq = g[fs1.H00:fs1.Q11 + 1]
+                prior = g[fs1.LM:fs1.LM + 6]
+                ekf_update_stacked(prior[0:2], prior[2:6].reshape(2, 2, K),
+                                   hq[0:4].reshape(2, 2, K), hq[4:8].reshape(2, 2, K),
+                                   np.stack((dr, db)), out=post)
+                self.policy.observed(ps.tracks, r * ps.capacity + s, unique=True)
+                cache.store(f, r, post, refresh=k + 1 < rounds)
+                nis[i, r] = d2
+        cache.write_back(ps)
+        lid = self._obs_seen + np.arange(n)[:, None]
+        chosen = np.where(paired, ps.ids[np.arange(P), np.maximum(choice, 0)],
+                          np.where(dropped, NEW, lid))
+        factor = np.where(paired, self.proposal.log_factor, self._log_min_lik)
+        lw = ps.log_weights
+        for f_i in factor:  # one observation after the other, as 1.0 adds them
+            lw += f_i
+        new = ~paired & ~dropped
+        self._start_landmarks(z, new, cache.sensor)
+        return self._finish_step(z, chosen, new, nis)
 
     def correct_known(self, z: np.ndarray, truth_ids: np.ndarray) -> StepAssociations:
         z = np.asarray(z, dtype=float).reshape(-1, 2)
