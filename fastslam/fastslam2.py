@@ -135,6 +135,10 @@ class FastSLAM2(FastSLAM):
         self._predicted = self.ps.poses.copy()
         self._R = np.zeros((P, 3, 3))
         self._motion_sample = self.ps.poses.copy()
+        # the particle each particle is an exact copy of (itself where none): resampling's
+        # copies until the next prediction; _step_copies: those of the step's prediction
+        self._copies = np.arange(P)
+        self._step_copies = self._copies
         self.proposal: Proposal | None = None
         # the proposal applies the outlier gate, on L; the landmark step takes its decisions
         self._update_gate = np.inf
@@ -159,6 +163,10 @@ class FastSLAM2(FastSLAM):
         self._R = 0.5 * (R + np.swapaxes(R, -1, -2))
         super().predict(control)
         self._motion_sample = self.ps.poses
+        # copies predict alike (x_hat and R_t come from the prior pose); their motion samples
+        # differ, so after this prediction no particle is a copy of another any more
+        self._step_copies = self._copies
+        self._copies = np.arange(self.ps.num_particles)
 
     # ------------------------------------------------------------------ correct
     def correct(self, z: np.ndarray) -> StepAssociations:
@@ -280,11 +288,12 @@ class FastSLAM2(FastSLAM):
                                mode=self.params.assignment)
         return got.landmark.T
 
-    def _plan_step(self, z: np.ndarray, mu: np.ndarray, cov: np.ndarray
+    def _plan_step(self, z: np.ndarray, rows: np.ndarray, mu: np.ndarray, cov: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
-        """Step 2a: the step's associations per particle, from every observation z (n, 2)
-        against every slot at the predicted pose mu (P, 3) with Sigma_x = cov (P, 3, 3) = R_t.
-        Returns the slots (n, P) (-1: none) and the displaced observations (n, P).
+        """Step 2a: the step's associations of the particles ``rows`` (R,), from every
+        observation z (n, 2) against every slot at the predicted pose mu (R, 3) with
+        Sigma_x = cov (R, 3, 3) = R_t. Returns the slots (n, R) (-1: none) and the displaced
+        observations (n, R).
 
         The plain plan decides every observation on its own L (:meth:`_decide`). The step's
         observations share one pose error, though: where the predicted pose is off by more
@@ -299,8 +308,8 @@ class FastSLAM2(FastSLAM):
         hypotheses: the most pairs, then the largest total log-likelihood. Under clutter
         only the seeds within the budget HYPOTHESIS_PAIRINGS take part."""
         ps = self.ps
-        P, n, U = ps.num_particles, len(z), ps.used
-        d2, loglik, ok = self._scores(z, mu, cov, np.arange(P))
+        P, n, U = len(rows), len(z), ps.used
+        d2, loglik, ok = self._scores(z, mu, cov, rows)
         plan = self._decide(d2, np.where(ok, loglik, -np.inf), ok)
         displaced = (plan < 0) & ok.any(axis=-1)
         if n < 2:
@@ -320,11 +329,11 @@ class FastSLAM2(FastSLAM):
             return plan, displaced
         obs, part = np.divmod(hyp, P)
         slot = seed.ravel()[hyp]
-        e = proposal_entries(mu[part], ps.lm[:, part, slot][:, :, None], cov[part], self._Q,
-                             self._offset)[..., 0]
+        e = proposal_entries(mu[part], ps.lm[:, rows[part], slot][:, :, None], cov[part],
+                             self._Q, self._offset)[..., 0]
         dz, _, seed_ll = _score(z[obs].T, e)
         m_h, c_h = pose_update(mu[part], cov[part], e[HX], e[L_ENTRIES], e[S_ENTRIES], dz)
-        d2_h, ll_h, ok_h = self._scores(z, m_h, c_h, part)             # (n, H, U)
+        d2_h, ll_h, ok_h = self._scores(z, m_h, c_h, rows[part])       # (n, H, U)
         H = len(hyp)
         out = np.zeros((n, H, U), dtype=bool)
         out[obs, np.arange(H)] = True                                  # the seed observation
@@ -388,28 +397,34 @@ class FastSLAM2(FastSLAM):
         weight factors (all kept in ``proposal``) and the drawn poses (into the particle set).
         ``known`` (n, P): the slots of an oracle step (-1: none); else :meth:`_plan_step`.
         Each round scores every particle's remaining pairs at its proposal as it stands (one
-        vectorised pass) and applies the pair of smallest d2."""
+        vectorised pass) and applies the pair of smallest d2.
+
+        Particles that resampling copied from one parent (``_step_copies``) hold the same
+        predicted pose, R_t and map, hence the same plan and proposal: each group is computed
+        once (for its first particle) and shared; only the draw differs."""
         ps = self.ps
         P, n, U = ps.num_particles, len(z), ps.used
-        mu = self._predicted.copy()
-        cov = self._R.copy()
-        choice = np.full((n, P), NEW_LANDMARK, dtype=np.int64)
-        dropped = np.zeros((n, P), dtype=bool)
-        log_factor = np.zeros((n, P))
+        _, reps, group = np.unique(self._step_copies, return_index=True, return_inverse=True)
+        R = len(reps)
+        mu = self._predicted[reps]
+        cov = self._R[reps]
+        choice = np.full((n, R), NEW_LANDMARK, dtype=np.int64)
+        dropped = np.zeros((n, R), dtype=bool)
+        log_factor = np.zeros((n, R))
         if U and n:
-            done = np.zeros((n, P), dtype=bool)       # paired or refused
-            act = np.arange(P)                        # particles with pairs left
+            done = np.zeros((n, R), dtype=bool)       # paired or refused
+            act = np.arange(R)                        # groups with pairs left
             plan = None
             while len(act):
                 A = len(act)
                 if plan is None:
                     if known is None:
-                        plan, dropped = self._plan_step(z, mu, cov)
+                        plan, dropped = self._plan_step(z, reps, mu, cov)
                     else:
-                        plan = known
+                        plan = known[:, reps]
                 # the remaining pairs, scored at the particles' proposal as it stands
                 c = np.where(done[:, act], NEW_LANDMARK, plan[:, act]).T      # (A, n)
-                lm = ps.lm[:, act[:, None], np.maximum(c, 0)]                  # (6, A, n)
+                lm = ps.lm[:, reps[act][:, None], np.maximum(c, 0)]            # (6, A, n)
                 with np.errstate(divide="ignore", invalid="ignore"):
                     e = proposal_entries(mu[act], lm, cov[act], self._Q, self._offset)
                     dz, d2, loglik = _score(z.T[:, None, :], e)             # (A, n)
@@ -433,6 +448,8 @@ class FastSLAM2(FastSLAM):
                 log_factor[obs, rows] = llk
                 mu[rows], cov[rows] = pose_update(mu[rows], cov[rows], g[HX], g[L_ENTRIES],
                                                   g[S_ENTRIES], dzk)
+        mu, cov = mu[group], cov[group]
+        choice, dropped, log_factor = choice[:, group], dropped[:, group], log_factor[:, group]
         noise = self.rng.standard_normal((P, 3))
         drawn = (choice >= 0).any(axis=0)
         poses = self._motion_sample.copy()
@@ -443,6 +460,12 @@ class FastSLAM2(FastSLAM):
             poses[rows] = x
         ps.poses = poses
         self.proposal = Proposal(mu, cov, choice, dropped, log_factor, drawn, noise)
+
+    def _finish_step(self, z: np.ndarray, chosen: np.ndarray, new: np.ndarray, nis: np.ndarray
+                     ) -> StepAssociations:
+        out = super()._finish_step(z, chosen, new, nis)
+        self._copies = self._pending_parent   # resampling's ancestors (arange: no resampling)
+        return out
 
     # ------------------------------------------------------------------ weights
     def _plan(self, z: np.ndarray, cache: _StepCache) -> tuple[np.ndarray, np.ndarray]:
