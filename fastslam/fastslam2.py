@@ -54,6 +54,23 @@ Step t:
       ``outlier_probability``, a pair whose d^2 there exceeds the chi-square(2) quantile is
       refused (dropped: no pose update, no landmark update, no new landmark). An unpaired
       observation's factor is min_likelihood (the book's p0), as in 1.0.
+      Budget PROPOSAL_SEQUENTIAL_PAIRS (32): one pair at a time costs m rounds of up to m
+      scorings. A particle with more pairs in the step (heavy clutter) takes them in batches
+      instead: its k-th round (k = 0, 1, ...) scores the r pairs left against the proposal
+      as it stands and takes the min(2^k, ceil(r / 2)) of smallest d^2 (one, two, four, ...
+      pairs, so that the first pairs narrow a wide proposal before larger batches are
+      linearised at it; at most half of those left, so that the less certain half is
+      scored again), in that order, all linearised at the proposal of the round's start
+      (``batch_chain``): pair j meets
+      Sigma_{j-1} = (Sigma_x^-1 + sum_{k<j} H_k^T S_k^-1 H_k)^-1 (computed as
+      C (I + C^T Lambda C)^-1 C^T with C C^T = Sigma_x, which needs no inverse of the
+      rank-deficient R_t) and the mean the pairs before it moved, so its factor
+      N(nu_j; 0, L_j) and its d^2 for the outlier gate are those of the one-at-a-time update
+      of a measurement linear about the round's start, and the factors still multiply to the
+      joint marginal likelihood. A refused pair ends
+      its round; the pairs after it wait for the next. About 2 log2(m) rounds of O(m)
+      scorings; given up: the re-linearisation after every pair and the most-certain-first
+      order inside a round.
 3. draw: a particle with at least one associated observation takes x_t = mu_x + Sigma_x^{1/2} e,
    e ~ N(0, I_3) (the symmetric square root: defined for the rank-deficient Sigma_x, and a
    continuous function of it); the others keep their motion sample.
@@ -100,6 +117,14 @@ from .landmark_ekf import ekf_update_stacked
 # pairings per particle however much clutter it holds. Logs with a few observations per step
 # (Lego: n U <= 60, MRCLAM: a few hundred) stay far below it: there every observation seeds.
 HYPOTHESIS_PAIRINGS = 16384
+
+# A particle with at most this many associated pairs in a step takes them one at a time, each
+# the most certain left against the proposal as it stands: m rounds of up to m pair scorings,
+# O(m^2) per particle and step. With more (heavy clutter: ~200 pairs a step), its pairs go in
+# batches (step 2b of the module docstring): O(m) scorings in about 2 log2(m) rounds.
+# The shipped logs and scenarios stay at or below it (Lego, MRCLAM, arena: at most 7
+# observations a step, dense: 30), so there every pair is re-scored.
+PROPOSAL_SEQUENTIAL_PAIRS = 32
 
 
 @dataclass
@@ -397,7 +422,8 @@ class FastSLAM2(FastSLAM):
         weight factors (all kept in ``proposal``) and the drawn poses (into the particle set).
         ``known`` (n, P): the slots of an oracle step (-1: none); else :meth:`_plan_step`.
         Each round scores every particle's remaining pairs at its proposal as it stands (one
-        vectorised pass) and applies the pair of smallest d2.
+        vectorised pass) and applies the pair of smallest d2, or, past the budget
+        PROPOSAL_SEQUENTIAL_PAIRS, a batch of the most certain (:meth:`_batch_round`).
 
         Particles that resampling copied from one parent (``_step_copies``) hold the same
         predicted pose, R_t and map, hence the same plan and proposal: each group is computed
@@ -415,21 +441,42 @@ class FastSLAM2(FastSLAM):
             done = np.zeros((n, R), dtype=bool)       # paired or refused
             act = np.arange(R)                        # groups with pairs left
             plan = None
+            batched = np.zeros(R, dtype=bool)
+            batches = np.zeros(R, dtype=np.int64)     # batch rounds so far, per group
             while len(act):
-                A = len(act)
                 if plan is None:
                     if known is None:
                         plan, dropped = self._plan_step(z, reps, mu, cov)
                     else:
                         plan = known[:, reps]
+                    # the budget PROPOSAL_SEQUENTIAL_PAIRS: many pairs go in batches
+                    batched = (plan >= 0).sum(axis=0) > PROPOSAL_SEQUENTIAL_PAIRS
                 # the remaining pairs, scored at the particles' proposal as it stands
                 c = np.where(done[:, act], NEW_LANDMARK, plan[:, act]).T      # (A, n)
                 lm = ps.lm[:, reps[act][:, None], np.maximum(c, 0)]            # (6, A, n)
                 with np.errstate(divide="ignore", invalid="ignore"):
                     e = proposal_entries(mu[act], lm, cov[act], self._Q, self._offset)
                     dz, d2, loglik = _score(z.T[:, None, :], e)             # (A, n)
-                k = np.arange(A)
                 key = np.where((c >= 0) & ~np.isnan(d2), d2, np.inf)
+                half = batched[act]
+                if half.any():
+                    kb = np.flatnonzero(half)
+                    left = self._batch_round(act[kb], batches[act[kb]], key[kb], c[kb],
+                                               e[:, kb], dz[:, kb], mu, cov, choice, dropped,
+                                               done, log_factor)
+                    batches[act[kb]] += 1
+                    if not half.all():
+                        keep = np.flatnonzero(~half)
+                        act, key, c, e, dz, d2, loglik = (act[keep], key[keep], c[keep],
+                                                          e[:, keep], dz[:, keep], d2[keep],
+                                                          loglik[keep])
+                    else:
+                        act = left
+                        continue
+                else:
+                    left = act[:0]
+                A = len(act)
+                k = np.arange(A)
                 obs = np.argmin(key, axis=1)               # the most certain pair left
                 has = key[k, obs] < np.inf
                 act, obs, k = act[has], obs[has], k[has]
@@ -448,6 +495,7 @@ class FastSLAM2(FastSLAM):
                 log_factor[obs, rows] = llk
                 mu[rows], cov[rows] = pose_update(mu[rows], cov[rows], g[HX], g[L_ENTRIES],
                                                   g[S_ENTRIES], dzk)
+                act = np.sort(np.concatenate([left, act]))
         mu, cov = mu[group], cov[group]
         choice, dropped, log_factor = choice[:, group], dropped[:, group], log_factor[:, group]
         noise = self.rng.standard_normal((P, 3))
@@ -460,6 +508,46 @@ class FastSLAM2(FastSLAM):
             poses[rows] = x
         ps.poses = poses
         self.proposal = Proposal(mu, cov, choice, dropped, log_factor, drawn, noise)
+
+    def _batch_round(self, act: np.ndarray, before: np.ndarray, key: np.ndarray,
+                       c: np.ndarray,
+                       e: np.ndarray, dz: np.ndarray, mu: np.ndarray, cov: np.ndarray,
+                       choice: np.ndarray, dropped: np.ndarray, done: np.ndarray,
+                       log_factor: np.ndarray) -> np.ndarray:
+        """One batch round (step 2b) of the groups ``act`` (A,), which had ``before`` (A,)
+        batch rounds in this step, whose pairs left have the squared distances key (A, n)
+        (+inf: none) against the proposal as it stands, the slots c (A, n), the planes
+        e (N_PROPOSAL, A, n) of :func:`proposal_entries` and the residuals dz (2, A, n) there.
+        The round takes the min(2^before, ceil(r / 2)) most certain of a group's r pairs, in
+        order of key, with :func:`batch_chain`, and writes the proposal (mu, cov), the
+        associations (choice, dropped, log_factor) and ``done`` of the groups (all indexed by
+        group). Returns the groups that have pairs left."""
+        A = len(act)
+        left = np.isfinite(key).sum(axis=1)
+        take = np.minimum((left + 1) // 2, 2 ** np.minimum(before, 62))
+        width = int(take.max())
+        order = np.argsort(key, axis=1, kind="stable")[:, :width]     # (A, B)
+        valid = np.arange(width) < take[:, None]
+        k = np.arange(A)[:, None]
+        g = e[:, k, order]                                            # (N_PROPOSAL, A, B)
+        _, loglik, stop, m_new, c_new = batch_chain(mu[act], sqrt_psd(cov[act]), g[HX],
+                                                    g[S_ENTRIES], dz[:, k, order], valid,
+                                                    self._outlier_gate)
+        obs = order
+        slots = c[k, order]
+        applied = valid & (np.arange(width) < stop[:, None])
+        refused = valid & (np.arange(width) == stop[:, None])
+        rows = np.broadcast_to(act[:, None], obs.shape)
+        i, r = obs[applied], rows[applied]
+        choice[i, r] = slots[applied]
+        log_factor[i, r] = loglik[applied]
+        done[i, r] = True
+        i, r = obs[refused], rows[refused]
+        dropped[i, r] = True
+        done[i, r] = True
+        moved = stop > 0
+        mu[act[moved]], cov[act[moved]] = m_new[moved], c_new[moved]
+        return act[left - applied.sum(axis=1) - refused.sum(axis=1) > 0]
 
     def _finish_step(self, z: np.ndarray, chosen: np.ndarray, new: np.ndarray, nis: np.ndarray
                      ) -> StepAssociations:
@@ -587,6 +675,98 @@ def pose_update(mean: np.ndarray, cov: np.ndarray, hx: np.ndarray, L: np.ndarray
             new_cov[:, a, b] = v
             new_cov[:, b, a] = v
     return new_mean, new_cov
+
+
+def batch_chain(mean: np.ndarray, root: np.ndarray, hx: np.ndarray, S: np.ndarray,
+                dz: np.ndarray, valid: np.ndarray, gate: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The proposal's update with a batch of B pairs in a given order, all linearised at the
+    batch's start, for A particles (step 2b's batch rounds).
+
+    mean (A, 3): mu_0; root (A, 3, 3): C with C C^T = Sigma_0 (:func:`sqrt_psd`); hx (6, A, B):
+    the pairs' H_x entries (row-major 2 x 3) at mu_0; S (3, A, B): the entries 00, 01, 11 of
+    S = H_m Sigma_m H_m^T + Q; dz (2, A, B) = z - h(mu_0) (bearing wrapped); valid (A, B): the
+    pairs of the batch (a particle's first ones), the rest padding; gate: the outlier gate.
+
+    Pair j meets the proposal after pairs 1 .. j-1: with Lambda = sum_k H_k^T S_k^-1 H_k and
+    eta = sum_k H_k^T S_k^-1 dz_k over them, Sigma_{j-1} = (Sigma_0^-1 + Lambda)^-1
+    = C (I + C^T Lambda C)^-1 C^T (which needs no inverse of Sigma_0, so that it holds for the
+    differential drive's rank-2 Sigma_0, and is symmetric positive semi-definite by
+    construction), mu_{j-1} = mu_0 + Sigma_{j-1} eta; its residual there
+    nu_j = dz_j - H_j (mu_{j-1} - mu_0) and L_j = H_j Sigma_{j-1} H_j^T + S_j give
+    d2_j = nu_j^T L_j^-1 nu_j and the factor log N(nu_j; 0, L_j): the chain rule of the
+    batch's joint marginal likelihood, as the one-at-a-time update gives it for a measurement
+    linear about mu_0. The first pair beyond ``gate`` stops the batch: it is refused, the
+    pairs after it are not taken.
+
+    Returns d2, loglik (A, B), stop (A,) (the position of the refused pair, or the batch's
+    length), and the proposal after the pairs before ``stop``: mean (A, 3) (heading wrapped)
+    and covariance (A, 3, 3)."""
+    A, B = valid.shape
+    h = [[hx[3 * r + a] for a in range(3)] for r in range(2)]
+    s00, s01, s11 = S
+    det = s00 * s11 - s01 * s01
+    with np.errstate(divide="ignore", invalid="ignore"):
+        i00 = np.where(valid, s11 / det, 0.0)
+        i01 = np.where(valid, -s01 / det, 0.0)
+        i11 = np.where(valid, s00 / det, 0.0)
+    # G = H^T S^-1 (3 x 2); each pair's information H^T S^-1 H and H^T S^-1 dz
+    G = [(h[0][a] * i00 + h[1][a] * i01, h[0][a] * i01 + h[1][a] * i11) for a in range(3)]
+    dz0, dz1 = np.where(valid, dz[0], 0.0), np.where(valid, dz[1], 0.0)
+    UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+    info = np.zeros((9, A, B + 1))   # Lambda (upper entries) and eta before each position
+    for q, (a, b) in enumerate(UPPER):
+        np.cumsum(G[a][0] * h[0][b] + G[a][1] * h[1][b], axis=1, out=info[q, :, 1:])
+    for a in range(3):
+        np.cumsum(G[a][0] * dz0 + G[a][1] * dz1, axis=1, out=info[6 + a, :, 1:])
+    lam = _symmetric(info[:6])
+    C = [[root[:, a, b][:, None] for b in range(3)] for a in range(3)]
+    # T = C^T Lambda C, N = I + T, Sigma = C N^-1 C^T (upper entries), each (A, B + 1)
+    X = [[sum(lam[a][j] * C[j][b] for j in range(3)) for b in range(3)] for a in range(3)]
+    T = {(a, b): sum(C[j][a] * X[j][b] for j in range(3)) for a, b in UPPER}
+    n00, n01, n02 = T[0, 0] + 1.0, T[0, 1], T[0, 2]
+    n11, n12, n22 = T[1, 1] + 1.0, T[1, 2], T[2, 2] + 1.0
+    c00 = n11 * n22 - n12 * n12
+    c01 = n02 * n12 - n01 * n22
+    c02 = n01 * n12 - n02 * n11
+    c11 = n00 * n22 - n02 * n02
+    c12 = n01 * n02 - n00 * n12
+    c22 = n00 * n11 - n01 * n01
+    dN = n00 * c00 + n01 * c01 + n02 * c02          # >= 1: N's eigenvalues are >= 1
+    inv = _symmetric([c00 / dN, c01 / dN, c02 / dN, c11 / dN, c12 / dN, c22 / dN])
+    Y = [[sum(C[a][j] * inv[j][b] for j in range(3)) for b in range(3)] for a in range(3)]
+    sig = _symmetric([sum(Y[a][j] * C[b][j] for j in range(3)) for a, b in UPPER])
+    eta = info[6:]
+    delta = [sig[a][0] * eta[0] + sig[a][1] * eta[1] + sig[a][2] * eta[2] for a in range(3)]
+    # pair j against the proposal before it (position j of the prefixes)
+    pre = [[x[:, :B] for x in row] for row in sig]
+    nu0 = dz[0] - (h[0][0] * delta[0][:, :B] + h[0][1] * delta[1][:, :B]
+                   + h[0][2] * delta[2][:, :B])
+    nu1 = dz[1] - (h[1][0] * delta[0][:, :B] + h[1][1] * delta[1][:, :B]
+                   + h[1][2] * delta[2][:, :B])
+    HS = [[h[r][0] * pre[0][b] + h[r][1] * pre[1][b] + h[r][2] * pre[2][b] for b in range(3)]
+          for r in range(2)]
+    l00 = HS[0][0] * h[0][0] + HS[0][1] * h[0][1] + HS[0][2] * h[0][2] + s00
+    l01 = HS[0][0] * h[1][0] + HS[0][1] * h[1][1] + HS[0][2] * h[1][2] + s01
+    l11 = HS[1][0] * h[1][0] + HS[1][1] * h[1][1] + HS[1][2] * h[1][2] + s11
+    with np.errstate(divide="ignore", invalid="ignore"):
+        detL = l00 * l11 - l01 * l01
+        d2 = (l11 * nu0 * nu0 - 2.0 * l01 * nu0 * nu1 + l00 * nu1 * nu1) / detL
+        loglik = -0.5 * d2 - np.log(2.0 * np.pi) - 0.5 * np.log(detL)
+    refused = valid & (d2 > gate)
+    stop = np.where(refused.any(axis=1), np.argmax(refused, axis=1), valid.sum(axis=1))
+    k = np.arange(A)
+    new_mean = mean + np.stack([d[k, stop] for d in delta], axis=1)
+    new_mean[:, 2] = wrap_angle(new_mean[:, 2])
+    new_cov = np.stack([np.stack([x[k, stop] for x in row], axis=1) for row in sig], axis=1)
+    return d2, loglik, stop, new_mean, new_cov
+
+
+def _symmetric(upper: list[np.ndarray] | np.ndarray) -> list[list[np.ndarray]]:
+    """The 3 x 3 nested list of a symmetric matrix from its upper entries 00, 01, 02, 11, 12,
+    22."""
+    u00, u01, u02, u11, u12, u22 = upper
+    return [[u00, u01, u02], [u01, u11, u12], [u02, u12, u22]]
 
 
 def sqrt_psd(cov: np.ndarray) -> np.ndarray:

@@ -13,6 +13,7 @@ from finite_differences import numeric_jacobian
 from scipy.special import logsumexp
 from test_fastslam_estimator import synthetic_log
 
+import fastslam.fastslam2 as fs2
 from comparisons.logs.log import Log
 from comparisons.runner import run_estimator
 from comparisons.simulator import load_scenario
@@ -21,7 +22,16 @@ from estimators import FastSLAM2Params, make_estimator
 from estimators.association import chi2_gate
 from estimators.models import DifferentialDrive, OdometryIncrement, wrap_angle
 from estimators.models import measurement as mm
-from fastslam.fastslam2 import HX, L_ENTRIES, FastSLAM2, pose_update, proposal_entries
+from fastslam.fastslam2 import (
+    HX,
+    L_ENTRIES,
+    PROPOSAL_SEQUENTIAL_PAIRS,
+    FastSLAM2,
+    batch_chain,
+    pose_update,
+    proposal_entries,
+    sqrt_psd,
+)
 from fastslam.landmark_ekf import ekf_update, jacobian_and_measurement_covariance, new_landmark
 from fastslam.resampling import resampler
 
@@ -494,3 +504,147 @@ def test_oracle_associations_weigh_with_the_proposal() -> None:
     assert len(trace.final.landmark_ids) == len(np.unique(log.truth_ids[log.truth_ids >= 0]))
     err = np.linalg.norm(trace.poses[:, :2] - log.truth_xy, axis=1)
     assert np.sqrt(np.mean(err**2)) < 60.0
+
+
+# ---------------------------------------------------------------- the budgets
+@pytest.mark.parametrize("rank", [3, 2])
+def test_batch_chain_is_the_one_at_a_time_update_linear_about_the_start(rank: int) -> None:
+    """Each pair of a batch round meets the proposal after the pairs before it, all
+    linearised at the round's start: the Kalman (Joseph) update one pair at a time with
+    h(x) = h(mu_0) + H (x - mu_0), for a full-rank and a rank-2 (differential drive) Sigma_0;
+    the first pair beyond the gate stops the batch."""
+    rng = np.random.default_rng(rank)
+    A, B = 4, 7
+    mean = rng.normal(size=(A, 3)) * [100.0, 100.0, 0.3]
+    covs = np.array([V @ V.T for V in rng.normal(size=(A, 3, rank)) * [[30.0], [30.0], [0.05]]])
+    hx = rng.normal(size=(6, A, B)) * np.array([1.0, 1.0, 500.0, 1e-3, 1e-3, 1.0])[:, None, None]
+    X = rng.normal(size=(A, B, 2, 2)) * [[200.0], [0.05]]
+    S = X @ np.swapaxes(X, -1, -2) + np.diag([100.0, 1e-4])
+    dz = rng.normal(size=(2, A, B)) * np.array([150.0, 0.05])[:, None, None]
+    valid = np.arange(B) < np.array([7, 5, 1, 3])[:, None]
+    entries = np.stack([S[..., 0, 0], S[..., 0, 1], S[..., 1, 1]])
+    for gate in (np.inf, 3.0):
+        d2, ll, stop, m, c = batch_chain(mean, sqrt_psd(covs), hx, entries, dz, valid, gate)
+        for a in range(A):
+            mu, cov = mean[a].copy(), covs[a].copy()
+            end = int(valid[a].sum())
+            for j in range(end):
+                H = hx[:, a, j].reshape(2, 3)
+                nu = dz[:, a, j] - H @ (mu - mean[a])
+                L = H @ cov @ H.T + S[a, j]
+                want = nu @ np.linalg.solve(L, nu)
+                np.testing.assert_allclose(d2[a, j], want, rtol=1e-8)
+                np.testing.assert_allclose(ll[a, j], -0.5 * want - np.log(2 * np.pi)
+                                           - 0.5 * np.log(np.linalg.det(L)), rtol=1e-10)
+                if want > gate:
+                    end = j
+                    break
+                K = cov @ H.T @ np.linalg.inv(L)
+                A_ = np.eye(3) - K @ H
+                mu, cov = mu + K @ nu, A_ @ cov @ A_.T + K @ S[a, j] @ K.T
+            assert stop[a] == end
+            mu[2] = wrap_angle(mu[2])
+            np.testing.assert_allclose(m[a], mu, rtol=0, atol=1e-9)
+            scale = np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
+            np.testing.assert_allclose(c[a] / scale, cov / scale, rtol=0, atol=1e-12)
+
+
+def _log_of(est_log: Log, params: FastSLAM2Params, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    trace = run_estimator(est_log, "fastslam2", params, np.random.default_rng(seed))
+    return trace.poses, trace.associations
+
+
+def test_within_the_proposal_budget_nothing_changes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Steps of at most PROPOSAL_SEQUENTIAL_PAIRS pairs per particle take them one at a time:
+    lifting the budget changes no number."""
+    log = close_clutter_log(steps=40, seed=4)
+    assert np.diff(log.obs_start).max() <= PROPOSAL_SEQUENTIAL_PAIRS
+    params = FastSLAM2Params.from_log(log, particles=8, outlier_probability=0.95)
+    budgeted = _log_of(log, params, 3)
+    monkeypatch.setattr(fs2, "PROPOSAL_SEQUENTIAL_PAIRS", 10**9)
+    lifted = _log_of(log, params, 3)
+    np.testing.assert_array_equal(budgeted[0], lifted[0])
+    np.testing.assert_array_equal(budgeted[1], lifted[1])
+
+
+def test_batch_rounds_follow_the_one_at_a_time_proposal(monkeypatch: pytest.MonkeyPatch
+                                                        ) -> None:
+    """Budget 0, every step in batch rounds, against the one-at-a-time path from the same
+    state: the same associations; up to three pairs (batches of one) the same update to
+    round-off; beyond, the difference of the linearisation at the round's start: a small
+    fraction of the proposal's standard deviation, also for the odometry log's predicted
+    headings that are up to 2 rad uncertain (the first pairs go one by one)."""
+    for log, tol_sigma, tol_log in ((close_clutter_log(steps=60, seed=4), 1e-3, 1e-3),
+                                    (odometry_log(steps=40, seed=3), 0.1, 0.5)):
+        params = FastSLAM2Params.from_log(log, particles=6)
+        est = make_estimator("fastslam2", params, np.random.default_rng(3))
+        batched = 0
+        for k in range(log.num_steps):
+            est.predict(log.controls[k])
+            other = deepcopy(est)
+            monkeypatch.setattr(fs2, "PROPOSAL_SEQUENTIAL_PAIRS", 0)
+            other.correct(log.observations(k))
+            monkeypatch.setattr(fs2, "PROPOSAL_SEQUENTIAL_PAIRS", PROPOSAL_SEQUENTIAL_PAIRS)
+            est.correct(log.observations(k))
+            a, b = est.proposal, other.proposal
+            np.testing.assert_array_equal(a.choice, b.choice)
+            np.testing.assert_array_equal(a.dropped, b.dropped)
+            pairs = (a.choice >= 0).sum(axis=0)
+            few = pairs <= 3
+            np.testing.assert_allclose(b.mean[few], a.mean[few], rtol=0, atol=1e-9)
+            np.testing.assert_allclose(b.log_factor[:, few], a.log_factor[:, few], atol=1e-9)
+            sigma = np.sqrt(np.diagonal(a.cov, axis1=1, axis2=2))
+            off = np.abs(b.mean - a.mean)
+            off[:, 2] = np.abs(wrap_angle(off[:, 2]))
+            assert np.all(off <= tol_sigma * sigma + 1e-9)
+            np.testing.assert_allclose(b.log_factor.sum(axis=0), a.log_factor.sum(axis=0),
+                                       rtol=0, atol=tol_log)
+            batched += int((pairs > 3).sum())
+        assert batched > 10
+
+
+def wide_dense_log(steps: int, clutter: float) -> Log:
+    """The dense scenario with 100 landmarks at least 0.6 m apart, a +-90 deg field of view
+    and 4.5 m range: about 50 observations a step, past PROPOSAL_SEQUENTIAL_PAIRS."""
+    scenario = load_scenario("dense")
+    sensor = replace(scenario.sensor, fov_min=-np.pi / 2, fov_max=np.pi / 2, max_range=4.5)
+    layout = replace(scenario.layout, count=100, min_spacing=0.6)
+    return simulate_seeded(replace(scenario, sensor=sensor, layout=layout, steps=steps,
+                                   clutter_rate=clutter), 1)
+
+
+def test_a_clutter_step_past_the_budget_still_associates_the_true_landmarks(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """About 70 observations a step (20 of them clutter), past PROPOSAL_SEQUENTIAL_PAIRS: the
+    best particle associates the true detections with the landmarks their earlier
+    detections started (as the one-at-a-time path: the associations come before the
+    proposal), and each step's proposal stays within a small fraction of its standard
+    deviation of the one-at-a-time proposal from the same state."""
+    log = wide_dense_log(steps=14, clutter=20.0)
+    params = FastSLAM2Params.from_log(log, particles=10)
+    est = make_estimator("fastslam2", params, np.random.default_rng(1))
+    truth = log.truth_ids
+    right = wrong = batched = 0
+    for k in range(log.num_steps):
+        est.predict(log.controls[k])
+        exact = deepcopy(est)
+        monkeypatch.setattr(fs2, "PROPOSAL_SEQUENTIAL_PAIRS", 10**9)
+        exact.correct(log.observations(k))
+        monkeypatch.setattr(fs2, "PROPOSAL_SEQUENTIAL_PAIRS", PROPOSAL_SEQUENTIAL_PAIRS)
+        out = est.correct(log.observations(k))
+        a, b = est.proposal, exact.proposal
+        np.testing.assert_array_equal(a.choice, b.choice)
+        batched += int(((a.choice >= 0).sum(axis=0) > PROPOSAL_SEQUENTIAL_PAIRS).sum())
+        sigma = np.sqrt(np.diagonal(b.cov, axis1=1, axis2=2))
+        off = np.abs(a.mean - b.mean)
+        off[:, 2] = np.abs(wrap_angle(off[:, 2]))
+        assert np.all(off <= 0.05 * sigma)
+        lo = log.obs_start[k]
+        t = truth[lo:log.obs_start[k + 1]]
+        old = (t >= 0) & (out.landmark_ids >= 0) & (out.landmark_ids < lo)
+        same = truth[out.landmark_ids[old]] == t[old]
+        right, wrong = right + int(same.sum()), wrong + int((~same).sum())
+    assert batched > 50
+    assert right > 0.8 * (right + wrong)
+
+
