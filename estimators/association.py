@@ -11,7 +11,8 @@ covariance S, however the method builds S) and then applies the same rule:
 
 :func:`choose_landmark` decides each observation alone ("sequential": two observations of one
 step may pick the same landmark). :func:`assign_exclusive` decides a step's observations
-together under mutual exclusion ("exclusive"):
+together under mutual exclusion ("exclusive"); :func:`assign_pairs` does the same for a problem
+given as its list of acceptable pairings, where most pairings are not (heavy clutter):
 
 * Criterion: among the assignments in which no two observations share a landmark and every
   pairing passes the acceptance rule above, the one with the most pairings; among those, the
@@ -35,6 +36,7 @@ together under mutual exclusion ("exclusive"):
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import NamedTuple
 
@@ -181,6 +183,143 @@ def assign_exclusive(log_likelihood: np.ndarray, mahalanobis2: np.ndarray, crite
     flat_displaced = displaced.reshape(-1, m)
     flat_displaced[rows] = (flat[rows] == NEW_LANDMARK) & ok[rows].any(axis=-1)
     return Assignment(flat.reshape(choice.shape), flat_displaced.reshape(choice.shape))
+
+
+def assign_pairs(row: np.ndarray, obs: np.ndarray, cand: np.ndarray, score: np.ndarray,
+                 shape: tuple[int, int, int], criterion: str, mode: str = "exclusive"
+                 ) -> Assignment:
+    """:func:`assign_exclusive` for B rows of m observations and K candidates given as the
+    acceptable pairings alone: pairing t of observation obs[t] with candidate cand[t] in row
+    row[t], of score score[t] (log-likelihood or squared distance, as the criterion ranks;
+    finite), each (T,), at most once each; shape = (B, m, K). Every pairing not listed is
+    unacceptable. The result equals that of :func:`assign_exclusive` on the dense scores
+    (the listed ones, and elsewhere any unacceptable value): the same per-observation
+    choice (the first candidate on a tie), the same solver for the rows with a conflict (row
+    by row on the contested parts, or the vectorised one, by the same rule), on the same
+    cost matrices. The work is O(T) plus the conflicting rows' parts instead of O(B m K).
+    Returns an :class:`Assignment` of (B, m) arrays."""
+    if mode not in ASSIGNMENT_MODES:
+        raise ValueError(f"unknown assignment mode {mode!r}; known: {ASSIGNMENT_MODES}")
+    if criterion not in CRITERIA:
+        raise ValueError(f"unknown association criterion {criterion!r}; known: {CRITERIA}")
+    B, m, K = shape
+    likelihood = criterion == "likelihood"
+    row, obs, cand = (np.asarray(a, dtype=np.int64) for a in (row, obs, cand))
+    score = np.asarray(score, dtype=float)
+    choice = np.full((B, m), NEW_LANDMARK, dtype=np.int64)
+    displaced = np.zeros((B, m), dtype=bool)
+    if len(row) == 0:
+        return Assignment(choice, displaced)
+    # the pairings in order of (row, observation, candidate)
+    key = row * m + obs
+    order = np.argsort(key * K + cand, kind="stable")
+    row, obs, cand, score, key = row[order], obs[order], cand[order], score[order], key[order]
+    # choose_landmark: per (row, observation) the best score, the first candidate on a tie
+    start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    best = (np.maximum if likelihood else np.minimum).reduceat(score, start)
+    size = np.diff(np.r_[start, len(key)])
+    at = np.flatnonzero(score == np.repeat(best, size))
+    group = np.repeat(np.arange(len(start)), size)[at]
+    first = at[np.r_[True, group[1:] != group[:-1]]]
+    choice.reshape(-1)[key[first]] = cand[first]
+    if mode == "sequential" or m < 2 or K == 0:
+        return Assignment(choice, displaced)
+    # a row conflicts when two observations chose one candidate
+    taken = np.bincount(row[first] * K + cand[first], minlength=B * K).reshape(B, K)
+    rows = np.flatnonzero((taken >= 2).any(axis=1))
+    if len(rows) == 0:
+        return Assignment(choice, displaced)
+    has = np.zeros(B * m, dtype=bool)
+    has[key] = True
+    hit = np.zeros(B, dtype=bool)
+    hit[rows] = True
+    in_rows = hit[row]
+    if m >= ROW_BY_ROW_MIN_OBSERVATIONS and 4 * len(rows) <= m * m:
+        pick = np.flatnonzero(in_rows)
+        _assign_contested_pairs(row[pick], obs[pick], cand[pick],
+                                -score[pick] if likelihood else score[pick], choice, K)
+    else:
+        # the vectorised solver on the dense problem of these rows, as assign_exclusive
+        local = np.searchsorted(rows, row[in_rows])
+        ok = np.zeros((len(rows), m, K), dtype=bool)
+        sc = np.zeros((len(rows), m, K))
+        ok[local, obs[in_rows], cand[in_rows]] = True
+        sc[local, obs[in_rows], cand[in_rows]] = score[in_rows]
+        cols = np.flatnonzero(ok.any(axis=(0, 1)))
+        sub_ok = ok[..., cols]
+        got = _assign_rows(gated_costs(sc[..., cols], sub_ok, likelihood), sub_ok)
+        choice[rows] = np.where(got >= 0, cols[np.maximum(got, 0)], NEW_LANDMARK)
+    displaced[rows] = (choice[rows] == NEW_LANDMARK) & has.reshape(B, m)[rows]
+    return Assignment(choice, displaced)
+
+
+def _assign_contested_pairs(row: np.ndarray, obs: np.ndarray, cand: np.ndarray,
+                            cost: np.ndarray, choice: np.ndarray, K: int) -> None:
+    """:func:`_assign_contested` on the acceptable pairings of the conflicting rows (row, obs,
+    cand in order of (row, obs, cand), and cost = -score or score, each (T,)), into choice
+    (B, m), K candidates: per row, the observations with an acceptable candidate that
+    another observation also accepts, in connected parts (from SPLIT_MIN_OBSERVATIONS of
+    them on), each part's observations and candidates in ascending order, the same gated
+    cost matrix for ``scipy.optimize.linear_sum_assignment``."""
+    from scipy.optimize import linear_sum_assignment
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    B, m = choice.shape
+    # candidates accepted by two or more observations of their row, and the observations
+    # with such a candidate
+    rc = row * K + cand
+    contested = np.bincount(rc, minlength=B * K)[rc] >= 2
+    ro = row * m + obs
+    hot = np.zeros(B * m, dtype=bool)
+    hot[ro[contested]] = True
+    keep = hot[ro]
+    row, obs, cand, cost = row[keep], obs[keep], cand[keep], cost[keep]
+    if len(row) == 0:
+        return
+    bounds = np.r_[np.flatnonzero(np.r_[True, row[1:] != row[:-1]]), len(row)]
+    seen = np.zeros(K, dtype=bool)
+    for a, b in itertools.pairwise(bounds):
+        r = int(row[a])
+        o = obs[a:b]
+        new_o = np.r_[True, o[1:] != o[:-1]]          # sorted within the row
+        o_ids = o[new_o]
+        if len(o_ids) < 2:
+            continue
+        o_of = np.cumsum(new_o) - 1
+        c = cand[a:b]
+        seen[:] = False
+        seen[c] = True
+        c_ids = np.flatnonzero(seen)
+        c_of = (np.cumsum(seen) - 1)[c]
+        n_o, n_c = len(o_ids), len(c_ids)
+        if n_o < SPLIT_MIN_OBSERVATIONS:
+            part = np.zeros(n_o + n_c, dtype=int)
+        else:
+            graph = coo_matrix((np.ones(b - a), (o_of, n_o + c_of)),
+                               shape=(n_o + n_c, n_o + n_c))
+            _, part = connected_components(graph, directed=False)
+        choice[r, o_ids] = NEW_LANDMARK
+        single = not part.any()
+        pair_part = part[o_of]
+        for p in range(int(part[:n_o].max()) + 1):
+            if single:
+                po, pc, t = np.arange(n_o), np.arange(n_c), np.arange(b - a)
+            else:
+                po = np.flatnonzero(part[:n_o] == p)
+                if len(po) == 0:
+                    continue
+                pc = np.flatnonzero(part[n_o:] == p)
+                t = np.flatnonzero(pair_part == p)
+            ct = cost[a + t]
+            lo, hi = ct.min(), ct.max()
+            # gated_costs' W; every accepted cost c - lo <= hi - lo lies below it
+            W = len(po) * (hi - lo) * (1.0 + 1e-9) + 1.0
+            gated = np.full((len(po), len(pc)), W)
+            gated[np.searchsorted(po, o_of[t]), np.searchsorted(pc, c_of[t])] = ct - lo
+            rr, col = linear_sum_assignment(gated)
+            paired = gated[rr, col] < W
+            choice[r, o_ids[po[rr[paired]]]] = c_ids[pc[col[paired]]]
 
 
 def gated_costs(score: np.ndarray, ok: np.ndarray, likelihood: bool) -> np.ndarray:

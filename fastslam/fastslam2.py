@@ -40,7 +40,8 @@ Step t:
       other observations decided against it by the same rule. A hypothesis replaces the plain
       decision where it pairs more observations and its m pairs are jointly compatible (the
       sum of their squared distances within chi2.ppf(gate_probability, 2 m)); the most pairs
-      win, then the largest total log-likelihood (``FastSLAM2._plan_step``).
+      win, then the largest total log-likelihood (``FastSLAM2._plan_step``; under clutter
+      the same plan from the acceptable pairings alone, ``FastSLAM2._plan_step_gated``).
    b. the proposal over the associated pairs, each time the pair of smallest d^2 against the
       proposal as it stands (the most certain first: a doubtful pair then meets a proposal
       already narrowed by the sure ones, and pulls it less): the measurement linearised at
@@ -100,7 +101,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimators.association import NEW_LANDMARK, assign_exclusive, chi2_gate
+from estimators.association import NEW_LANDMARK, assign_exclusive, assign_pairs, chi2_gate
 from estimators.base import StepAssociations
 from estimators.models import measurement as mm
 from estimators.models import wrap_angle
@@ -113,9 +114,11 @@ from .landmark_ekf import ekf_update_stacked
 # The one-point hypotheses of a step rescore every observation against every slot, n * U
 # pairings per hypothesis: with n seeds per particle, n^2 U per particle and step. Each particle
 # seeds from at most HYPOTHESIS_PAIRINGS // (n U) observations (at least one), those nearest
-# their landmark (the most likely true pairs), so a step costs at most about this many
-# pairings per particle however much clutter it holds. Logs with a few observations per step
-# (Lego: n U <= 60, MRCLAM: a few hundred) stay far below it: there every observation seeds.
+# their landmark (the most likely true pairs), so a step costs at most about
+# max(HYPOTHESIS_PAIRINGS, n U) pairings per particle however much clutter it holds (and where
+# the budget holds the seeds below n, only the acceptable ones are scored:
+# FastSLAM2._plan_step_gated). Logs with a few observations per step (Lego: n U <= 60,
+# MRCLAM: a few hundred) stay far below it: there every observation seeds.
 HYPOTHESIS_PAIRINGS = 16384
 
 # A particle with at most this many associated pairs in a step takes them one at a time, each
@@ -125,6 +128,12 @@ HYPOTHESIS_PAIRINGS = 16384
 # The shipped logs and scenarios stay at or below it (Lego, MRCLAM, arena: at most 7
 # observations a step, dense: 30), so there every pair is re-scored.
 PROPOSAL_SEQUENTIAL_PAIRS = 32
+
+# The gated plan (FastSLAM2._gated_pairs) searches each observation's bearing window among the
+# slots of half-width (sqrt(d2* L_11)) up to this (rad); wider slots meet every observation.
+GATED_WINDOW = 0.4
+# The span of one row's keys in that search, beyond its bearings lifted into [0, 6 pi + 1].
+_ROW_SPAN = 8.0 * math.pi
 
 
 @dataclass
@@ -331,7 +340,23 @@ class FastSLAM2(FastSLAM):
         their squared distances (the seed's on L, the others' on the conditioned L) within
         the chi-square(2 m) quantile of ``gate_probability`` for m pairs. Among such
         hypotheses: the most pairs, then the largest total log-likelihood. Under clutter
-        only the seeds within the budget HYPOTHESIS_PAIRINGS take part."""
+        only the seeds within the budget HYPOTHESIS_PAIRINGS take part.
+
+        Where that budget holds each particle to fewer seeds than observations (n^2 U above
+        HYPOTHESIS_PAIRINGS), :meth:`_plan_step_gated` finds the same plan from the
+        acceptable pairings alone; else, and where the gated path cannot tell the seeds,
+        every pairing is scored (:meth:`_plan_step_dense`)."""
+        n, U = len(z), self.ps.used
+        per = max(1, HYPOTHESIS_PAIRINGS // (n * max(U, 1)))
+        if n >= 2 and U and per < n:
+            got = self._plan_step_gated(z, rows, mu, cov, per)
+            if got is not None:
+                return got
+        return self._plan_step_dense(z, rows, mu, cov)
+
+    def _plan_step_dense(self, z: np.ndarray, rows: np.ndarray, mu: np.ndarray,
+                         cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_plan_step` with every observation scored against every slot, (n, R, U)."""
         ps = self.ps
         P, n, U = len(rows), len(z), ps.used
         d2, loglik, ok = self._scores(z, mu, cov, rows)
@@ -376,20 +401,182 @@ class FastSLAM2(FastSLAM):
         valid = nis <= self._joint_gate(count)
         plain = (plan >= 0).sum(axis=0)                                # (P,)
         better = valid & (count > plain[part])
-        if not better.any():
-            return plan, displaced
-        # per particle the best of its better hypotheses: most pairs, then total likelihood
-        score = np.where(better, count * 1e6 + np.clip(total, -1e5, 1e5), -np.inf)
-        best = np.full(P, -np.inf)
-        np.maximum.at(best, part, score)
-        win = np.flatnonzero(better & (score == best[part]))
-        win = win[np.unique(part[win], return_index=True)[1]]          # first on ties
-        p_w = part[win]
-        plan[:, p_w] = rest[:, win]
-        plan[obs[win], p_w] = slot[win]
-        displaced[:, p_w] = (rest[:, win] < 0) & ok_h[:, win].any(axis=-1)
-        displaced[obs[win], p_w] = False
+        _adopt(plan, displaced, better, count, total, part, obs, slot, rest,
+               ok_h.any(axis=-1))
         return plan, displaced
+
+    def _plan_step_gated(self, z: np.ndarray, rows: np.ndarray, mu: np.ndarray,
+                         cov: np.ndarray, per: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """:meth:`_plan_step` from the acceptable pairings alone (:meth:`_gated_pairs`), for
+        steps where each particle seeds at most ``per`` < n hypotheses: the same plan as
+        :meth:`_plan_step_dense`, or None where it cannot be told so.
+
+        The plain plan and every hypothesis' decisions need only the acceptable pairings
+        (``estimators.association.assign_pairs``). A seed is an observation's nearest slot,
+        acceptable or not; but the ``per`` seeds of a particle are its observations nearest
+        their slots, and where at least ``per`` of them have an acceptable slot (d2 within
+        the acceptance contour), those are the seeds and their nearest slots are acceptable
+        ones (else None). A hypothesis can only replace the plain plan by pairing more
+        observations: 1 + the size of a maximum matching of its free pairings
+        (``scipy.sparse.csgraph.maximum_bipartite_matching``; in "sequential" mode the
+        observations with a free pairing), which the lexicographic assignment attains; only
+        the hypotheses above their particle's plain count are assigned.
+        """
+        from scipy.sparse import csr_matrix
+        from scipy.sparse.csgraph import maximum_bipartite_matching
+
+        ps = self.ps
+        R, n, U = len(rows), len(z), ps.used
+        likelihood = self.params.association == "likelihood"
+        exclusive = self.params.assignment == "exclusive"
+        k, i, s, d2, ll = self._gated_pairs(z, mu, cov, rows)
+        if len(k) == 0:   # no acceptable pairing: the seeds lie outside every contour
+            return None
+        got = assign_pairs(k, i, s, ll if likelihood else d2, (R, n, U),
+                           self.params.association, self.params.assignment)
+        plan = got.landmark.T
+        has = np.zeros((R, n), dtype=bool)
+        has[k, i] = True
+        displaced = (plan < 0) & has.T
+        # each observation's nearest acceptable slot (the first on a tie) and its d2
+        key = i * R + k
+        order = np.lexsort((s, d2, key))
+        first = order[np.r_[True, key[order][1:] != key[order][:-1]]]
+        seed = np.zeros(n * R, dtype=np.int64)
+        seed_d2 = np.full(n * R, np.inf)
+        seed[key[first]], seed_d2[key[first]] = s[first], d2[first]
+        seed, seed_d2 = seed.reshape(n, R), seed_d2.reshape(n, R)
+        if (np.isfinite(seed_d2).sum(axis=0) < per).any():
+            return None
+        rank = np.empty((n, R), dtype=np.int64)
+        np.put_along_axis(rank, np.argsort(seed_d2, axis=0, kind="stable"),
+                          np.arange(n)[:, None], axis=0)
+        hyp = np.flatnonzero(rank.ravel() < per)                       # h = i R + p
+        obs, part = np.divmod(hyp, R)
+        slot = seed.ravel()[hyp]
+        e = proposal_entries(mu[part], ps.lm[:, rows[part], slot][:, :, None], cov[part],
+                             self._Q, self._offset)[..., 0]
+        dz, _, seed_ll = _score(z[obs].T, e)
+        m_h, c_h = pose_update(mu[part], cov[part], e[HX], e[L_ENTRIES], e[S_ENTRIES], dz)
+        H = len(hyp)
+        kh, ih, sh, d2h, llh = self._gated_pairs(z, m_h, c_h, rows[part])
+        has_h = np.zeros((n, H), dtype=bool)
+        has_h[ih, kh] = True
+        free = ih != obs[kh]
+        if exclusive:
+            free &= sh != slot[kh]
+        kh, ih, sh, d2h, llh = kh[free], ih[free], sh[free], d2h[free], llh[free]
+        plain = (plan >= 0).sum(axis=0)                                # (R,)
+        # the most pairs a hypothesis can reach: bounds first, then the maximum matching
+        obs_free = np.zeros((H, n), dtype=bool)
+        obs_free[kh, ih] = True
+        reach = 1 + obs_free.sum(axis=1)
+        if exclusive:
+            slot_free = np.zeros((H, U), dtype=bool)
+            slot_free[kh, sh] = True
+            reach = np.minimum(reach, 1 + slot_free.sum(axis=1))
+            open_ = np.flatnonzero(reach > plain[part])
+            if len(open_):
+                pick = np.isin(kh, open_)
+                graph = csr_matrix((np.ones(int(pick.sum()), dtype=np.int8),
+                                    (kh[pick] * n + ih[pick], kh[pick] * U + sh[pick])),
+                                   shape=(H * n, H * U))
+                matched = maximum_bipartite_matching(graph, perm_type="column") >= 0
+                reach[open_] = 1 + matched.reshape(H, n)[open_].sum(axis=1)
+        cand = np.flatnonzero(reach > plain[part])
+        better = np.zeros(H, dtype=bool)
+        if len(cand) == 0:
+            return plan, displaced
+        local = np.full(H, -1, dtype=np.int64)
+        local[cand] = np.arange(len(cand))
+        pick = local[kh] >= 0
+        rest_c = assign_pairs(local[kh[pick]], ih[pick], sh[pick],
+                              (llh if likelihood else d2h)[pick], (len(cand), n, U),
+                              self.params.association, self.params.assignment).landmark.T
+        rest = np.full((n, H), NEW_LANDMARK, dtype=np.int64)
+        rest[:, cand] = rest_c
+        # the chosen pairings' d2 and log-likelihoods, laid out as the dense path sums them
+        chosen = rest[ih, kh] == sh
+        d2_at = np.zeros((n, H))
+        ll_at = np.zeros((n, H))
+        d2_at[ih[chosen], kh[chosen]] = d2h[chosen]
+        ll_at[ih[chosen], kh[chosen]] = llh[chosen]
+        paired = rest >= 0
+        count = paired.sum(axis=0) + 1
+        nis = seed_d2.ravel()[hyp] + np.where(paired, d2_at, 0.0).sum(axis=0)
+        total = seed_ll + np.where(paired, ll_at, 0.0).sum(axis=0)
+        valid = nis <= self._joint_gate(count)
+        better[cand] = (valid & (count > plain[part]))[cand]
+        _adopt(plan, displaced, better, count, total, part, obs, slot, rest, has_h)
+        return plan, displaced
+
+    def _gated_pairs(self, z: np.ndarray, mu: np.ndarray, cov: np.ndarray, part: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The acceptable pairings (:meth:`_accept`) of the observations z (n, 2) with the
+        slots of particles ``part`` (K,) at the proposals mu (K, 3), cov (K, 3, 3), without
+        scoring the others: row k (into part), observation i, slot s, d2 and log-likelihood,
+        each (T,), with the numbers of :meth:`_scores`.
+
+        A pairing within the contour d2 <= d2* has its bearing residual within
+        sqrt(d2* L_11) (d2 >= dz_b^2 / L_11 for any L). So each row's slots, sorted by their
+        expected bearing (and copied 2 pi below and above, for the wrap), are searched for
+        the window of each observation's bearing, as wide as the row's widest slot; slots
+        wider than GATED_WINDOW (near ones, or new ones seen from afar) are paired with every
+        observation. Only the pairings so found are scored."""
+        ps = self.ps
+        U, n, K = ps.used, len(z), len(part)
+        likelihood = self.params.association == "likelihood"
+        contour = self._d2_star if likelihood else self._gate
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = proposal_entries(mu, ps.lm[:, part, :U], cov, self._Q, self._offset)
+            half = np.sqrt(contour * e[L_ENTRIES][2]) * (1.0 + 1e-9) + 1e-9
+        usable = ps.active[part, :U] & np.isfinite(half) & np.isfinite(e[ZB])
+        narrow = usable & (half <= GATED_WINDOW)
+        width = np.where(narrow, half, 0.0).max(axis=1)                # (K,)
+        # per row: the narrow slots' bearings in [0, 6 pi) (three copies), sorted; the rest
+        # beyond every window
+        lifted = np.concatenate([e[ZB] + np.pi, e[ZB] + 3.0 * np.pi, e[ZB] + 5.0 * np.pi],
+                                axis=1)
+        lifted = np.where(np.tile(narrow, 3), lifted, 6.0 * np.pi + 1.0)
+        order = np.argsort(lifted, axis=1, kind="stable")
+        keys = (np.take_along_axis(lifted, order, axis=1)
+                + _ROW_SPAN * np.arange(K)[:, None]).ravel()
+        slot_at = (order % U).ravel()
+        centre = (wrap_angle(z[:, 1]) + 3.0 * np.pi)[None, :] + _ROW_SPAN * np.arange(K)[:, None]
+        lo = np.searchsorted(keys, (centre - width[:, None]).ravel(), side="left")
+        hi = np.searchsorted(keys, (centre + width[:, None]).ravel(), side="right")
+        count = hi - lo
+        T = int(count.sum())
+        query = np.repeat(np.arange(K * n), count)
+        start = np.cumsum(count) - count
+        pos = np.arange(T) - np.repeat(start - lo, count)
+        row, i = np.divmod(query, n)
+        flat = row * U + slot_at[pos]                                  # (row, slot) in e
+        kw, sw = np.nonzero(usable & ~narrow)                          # the wide slots
+        if len(kw):
+            flat = np.concatenate([flat, np.repeat(kw * U + sw, n)])
+            i = np.concatenate([i, np.tile(np.arange(n), len(kw))])
+        # the pairings found, scored as _score scores them; first the range's bound
+        # (d2 >= dz_r^2 / L_00), which is cheaper
+        planes = np.stack([e[ZR], e[ZB], *e[L_ENTRIES]]).reshape(5, -1)
+        l00 = planes[2].take(flat)
+        dr = z[:, 0].take(i) - planes[0].take(flat)
+        with np.errstate(invalid="ignore"):
+            near = np.flatnonzero(dr * dr <= (contour * (1.0 + 1e-6)) * l00)
+        flat, i, dr, l00 = flat[near], i[near], dr[near], l00[near]
+        db = wrap_angle(z[:, 1].take(i) - planes[1].take(flat))
+        l01, l11 = planes[3].take(flat), planes[4].take(flat)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            det = l00 * l11 - l01 * l01
+            d2 = (l11 * dr * dr - 2.0 * l01 * dr * db + l00 * db * db) / det
+            ok = d2 <= contour                       # _accept's rule
+            d2, det, flat, i = d2[ok], det[ok], flat[ok], i[ok]
+            loglik = -0.5 * d2 - np.log(2.0 * np.pi) - 0.5 * np.log(det)
+        if likelihood:   # as _decide's rule (acceptance above log(tiny), never reached)
+            keep = loglik >= math.log(np.finfo(float).tiny)
+            flat, i, d2, loglik = flat[keep], i[keep], d2[keep], loglik[keep]
+        k, s = np.divmod(flat, U)
+        return k, i, s, d2, loglik
 
     def _scores(self, z: np.ndarray, mu: np.ndarray, cov: np.ndarray, part: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -574,6 +761,28 @@ class FastSLAM2(FastSLAM):
     def _refused_known(self, i: int, rows: np.ndarray, d2: np.ndarray) -> np.ndarray:
         assert self.proposal is not None
         return self.proposal.dropped[i, rows]
+
+
+def _adopt(plan: np.ndarray, displaced: np.ndarray, better: np.ndarray, count: np.ndarray,
+           total: np.ndarray, part: np.ndarray, obs: np.ndarray, slot: np.ndarray,
+           rest: np.ndarray, acceptable: np.ndarray) -> None:
+    """Per particle the best of its better hypotheses (H,) (the most pairs ``count``, then the
+    largest ``total`` log-likelihood, the first on ties) replaces its plan (n, P) and
+    displaced flags (n, P): hypothesis h of particle part[h] pairs observation obs[h] with
+    slot[h] and the others as rest (n, H); acceptable (n, H): the observations with an
+    acceptable slot at the hypothesis' pose."""
+    if not better.any():
+        return
+    score = np.where(better, count * 1e6 + np.clip(total, -1e5, 1e5), -np.inf)
+    best = np.full(plan.shape[1], -np.inf)
+    np.maximum.at(best, part, score)
+    win = np.flatnonzero(better & (score == best[part]))
+    win = win[np.unique(part[win], return_index=True)[1]]          # first on ties
+    p_w = part[win]
+    plan[:, p_w] = rest[:, win]
+    plan[obs[win], p_w] = slot[win]
+    displaced[:, p_w] = (rest[:, win] < 0) & acceptable[:, win]
+    displaced[obs[win], p_w] = False
 
 
 # Planes of proposal_entries.

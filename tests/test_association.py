@@ -1,4 +1,5 @@
-"""Mutual exclusion within a step (estimators/association.py: assign_exclusive)."""
+"""Mutual exclusion within a step (estimators/association.py: assign_exclusive, and
+assign_pairs on the acceptable pairings alone)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,14 @@ import math
 import numpy as np
 import pytest
 
-from estimators.association import NEW_LANDMARK, acceptable, assign_exclusive, choose_landmark
+import estimators.association as association
+from estimators.association import (
+    NEW_LANDMARK,
+    acceptable,
+    assign_exclusive,
+    assign_pairs,
+    choose_landmark,
+)
 
 MIN_LIK = math.exp(-4.0)
 GATE = 3.0
@@ -207,3 +215,41 @@ def test_row_by_row_and_vectorised_solvers_reach_the_same_optimum():
             ta = sum(d2[r, i, k] for i, k in enumerate(a[r]) if k >= 0)
             tb = sum(d2[r, i, k] for i, k in enumerate(b[r]) if k >= 0)
             assert ta == pytest.approx(tb, rel=1e-12, abs=1e-9)
+
+
+@pytest.mark.parametrize("criterion", ["likelihood", "mahalanobis"])
+@pytest.mark.parametrize("mode", ["exclusive", "sequential"])
+def test_assign_pairs_is_assign_exclusive_on_the_acceptable_pairings(criterion, mode,
+                                                                      monkeypatch):
+    """The same assignment, element for element, from the list of acceptable pairings as from
+    the dense scores: small and large rows, few and many conflicting rows (both solvers of
+    assign_exclusive, and the contested parts split or whole), ties included."""
+    rng = np.random.default_rng(3)
+    solvers = {"_assign_contested_pairs": 0, "_assign_rows": 0}
+    inside = [False]    # count the solvers that assign_pairs calls, not assign_exclusive's
+    for name in solvers:
+        inner = getattr(association, name)
+
+        def spy(*args, _inner=inner, _name=name, **kwargs):
+            solvers[_name] += inside[0]
+            return _inner(*args, **kwargs)
+
+        monkeypatch.setattr(association, name, spy)
+    for _ in range(150):
+        B, m, K = int(rng.integers(1, 30)), int(rng.integers(1, 40)), int(rng.integers(0, 40))
+        d2 = rng.uniform(0.0, 6.0, (B, m, K))
+        if rng.random() < 0.3:
+            d2 = np.round(d2, 1)      # ties
+        ll = -0.5 * d2 - 1.0
+        ok = acceptable(ll, d2, criterion, MIN_LIK, GATE) & (rng.random((B, m, K)) < 0.5)
+        ll, d2 = np.where(ok, ll, -np.inf), np.where(ok, d2, np.inf)
+        want = assign_exclusive(ll, d2, criterion, MIN_LIK, GATE, mode=mode)
+        b, i, k = np.nonzero(ok)
+        inside[0] = True
+        got = assign_pairs(b, i, k, (ll if criterion == "likelihood" else d2)[b, i, k],
+                           (B, m, K), criterion, mode)
+        inside[0] = False
+        np.testing.assert_array_equal(got.landmark, want.landmark)
+        np.testing.assert_array_equal(got.displaced, want.displaced)
+    if mode == "exclusive":
+        assert solvers["_assign_contested_pairs"] > 10 and solvers["_assign_rows"] > 10

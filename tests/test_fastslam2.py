@@ -648,3 +648,73 @@ def test_a_clutter_step_past_the_budget_still_associates_the_true_landmarks(
     assert right > 0.8 * (right + wrong)
 
 
+
+
+def accurate_arena_log(steps: int, clutter: float, seed: int = 2) -> Log:
+    """The arena with a sensor far more accurate than the motion (predicted poses off by more
+    than the gate, where one-point hypotheses matter) and ``clutter`` false detections a
+    step."""
+    scenario = load_scenario("arena")
+    sensor = replace(scenario.sensor, sigma_range=18.0, sigma_bearing=np.radians(2.0))
+    motion = replace(scenario.motion, motion_factor=0.35, turn_factor=0.6)
+    return simulate_seeded(replace(scenario, sensor=sensor, motion=motion, steps=steps,
+                                   clutter_rate=clutter), seed)
+
+
+def _plans_agree(log: Log, params: FastSLAM2Params) -> dict[str, int]:
+    """Run the log; at each step where the gated plan applies, compare it with the dense plan
+    from the same state. Returns how often the gated path decided, fell back, and where it
+    decided, how often a hypothesis replaced a particle's plain plan."""
+    est = make_estimator("fastslam2", params, np.random.default_rng(2))
+    seen = {"gated": 0, "fallback": 0, "replaced": 0}
+    for k in range(log.num_steps):
+        est.predict(log.controls[k])
+        z = log.observations(k)
+        n, U = len(z), est.ps.used
+        per = max(1, fs2.HYPOTHESIS_PAIRINGS // max(n * U, 1))
+        if n >= 2 and U and per < n:
+            rows = np.arange(est.ps.num_particles)
+            mu, cov = est._predicted.copy(), est._R.copy()
+            gated = est._plan_step_gated(z, rows, mu, cov, per)
+            dense = est._plan_step_dense(z, rows, mu, cov)
+            if gated is None:
+                seen["fallback"] += 1
+            else:
+                seen["gated"] += 1
+                np.testing.assert_array_equal(gated[0], dense[0])
+                np.testing.assert_array_equal(gated[1], dense[1])
+                d2, ll, ok = est._scores(z, mu, cov, rows)
+                plain = est._decide(d2, np.where(ok, ll, -np.inf), ok)
+                seen["replaced"] += int((gated[0] != plain).any(axis=0).sum())
+        est.correct(z)
+    return seen
+
+
+@pytest.mark.parametrize("association", ["likelihood", "mahalanobis"])
+@pytest.mark.parametrize("assignment", ["exclusive", "sequential"])
+def test_the_gated_plan_is_the_dense_plan(association: str, assignment: str) -> None:
+    """About 35 observations a step (30 of them clutter): past HYPOTHESIS_PAIRINGS, the plan
+    from the acceptable pairings alone is the plan from every pairing."""
+    log = accurate_arena_log(steps=25, clutter=30.0)
+    params = FastSLAM2Params.from_log(log, particles=5, association=association,
+                                      assignment=assignment)
+    seen = _plans_agree(log, params)
+    assert seen["gated"] >= 20
+
+
+@pytest.mark.parametrize("association", ["likelihood", "mahalanobis"])
+@pytest.mark.parametrize("assignment", ["exclusive", "sequential"])
+def test_the_gated_plan_adopts_the_hypotheses_of_the_dense_plan(
+        association: str, assignment: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A small budget (one seed per particle) on a quiet log, and every hypothesis jointly
+    compatible: hypotheses that pair more replace plain plans in both paths alike; where no
+    observation has an acceptable slot, the gated path cannot tell the seeds and leaves the
+    step to the dense one."""
+    monkeypatch.setattr(fs2, "HYPOTHESIS_PAIRINGS", 64)
+    monkeypatch.setattr(FastSLAM2, "_joint_gate", lambda self, m: np.full(np.shape(m), np.inf))
+    log = accurate_arena_log(steps=80, clutter=3.0)
+    params = FastSLAM2Params.from_log(log, particles=6, association=association,
+                                      assignment=assignment)
+    seen = _plans_agree(log, params)
+    assert seen["gated"] >= 50 and seen["fallback"] >= 1
+    assert seen["replaced"] >= 3
