@@ -129,12 +129,6 @@ HYPOTHESIS_PAIRINGS = 16384
 # observations a step, dense: 30), so there every pair is re-scored.
 PROPOSAL_SEQUENTIAL_PAIRS = 32
 
-# The gated plan (FastSLAM2._gated_pairs) searches each observation's bearing window among the
-# slots of half-width (sqrt(d2* L_11)) up to this (rad); wider slots meet every observation.
-GATED_WINDOW = 0.4
-# The span of one row's keys in that search, beyond its bearings lifted into [0, 6 pi + 1].
-_ROW_SPAN = 8.0 * math.pi
-
 
 @dataclass
 class Proposal:
@@ -438,13 +432,18 @@ class FastSLAM2(FastSLAM):
         has = np.zeros((R, n), dtype=bool)
         has[k, i] = True
         displaced = (plan < 0) & has.T
-        # each observation's nearest acceptable slot (the first on a tie) and its d2
-        key = i * R + k
-        order = np.lexsort((s, d2, key))
-        first = order[np.r_[True, key[order][1:] != key[order][:-1]]]
+        # each observation's nearest acceptable slot (the first on a tie) and its d2: the
+        # pairings come in order of (row, observation, slot)
+        group = k * n + i
+        start = np.flatnonzero(np.r_[True, group[1:] != group[:-1]])
+        size = np.diff(np.r_[start, len(group)])
+        at = np.flatnonzero(d2 == np.repeat(np.minimum.reduceat(d2, start), size))
+        of = np.repeat(np.arange(len(start)), size)[at]
+        first = at[np.r_[True, of[1:] != of[:-1]]]
         seed = np.zeros(n * R, dtype=np.int64)
         seed_d2 = np.full(n * R, np.inf)
-        seed[key[first]], seed_d2[key[first]] = s[first], d2[first]
+        where = i[first] * R + k[first]
+        seed[where], seed_d2[where] = s[first], d2[first]
         seed, seed_d2 = seed.reshape(n, R), seed_d2.reshape(n, R)
         if (np.isfinite(seed_d2).sum(axis=0) < per).any():
             return None
@@ -477,10 +476,14 @@ class FastSLAM2(FastSLAM):
             reach = np.minimum(reach, 1 + slot_free.sum(axis=1))
             open_ = np.flatnonzero(reach > plain[part])
             if len(open_):
-                pick = np.isin(kh, open_)
-                graph = csr_matrix((np.ones(int(pick.sum()), dtype=np.int8),
-                                    (kh[pick] * n + ih[pick], kh[pick] * U + sh[pick])),
-                                   shape=(H * n, H * U))
+                # one block per open hypothesis, its pairings in order of (row, column)
+                on = np.zeros(H, dtype=bool)
+                on[open_] = True
+                pick = on[kh]
+                rows_m = kh[pick] * n + ih[pick]
+                indptr = np.r_[0, np.cumsum(np.bincount(rows_m, minlength=H * n))]
+                graph = csr_matrix((np.ones(len(rows_m), dtype=np.int8),
+                                    kh[pick] * U + sh[pick], indptr), shape=(H * n, H * U))
                 matched = maximum_bipartite_matching(graph, perm_type="column") >= 0
                 reach[open_] = 1 + matched.reshape(H, n)[open_].sum(axis=1)
         cand = np.flatnonzero(reach > plain[part])
@@ -515,47 +518,38 @@ class FastSLAM2(FastSLAM):
         """The acceptable pairings (:meth:`_accept`) of the observations z (n, 2) with the
         slots of particles ``part`` (K,) at the proposals mu (K, 3), cov (K, 3, 3), without
         scoring the others: row k (into part), observation i, slot s, d2 and log-likelihood,
-        each (T,), with the numbers of :meth:`_scores`.
+        each (T,), in order of (k, i, s), with the numbers of :meth:`_scores`.
 
         A pairing within the contour d2 <= d2* has its bearing residual within
-        sqrt(d2* L_11) (d2 >= dz_b^2 / L_11 for any L). So each row's slots, sorted by their
-        expected bearing (and copied 2 pi below and above, for the wrap), are searched for
-        the window of each observation's bearing, as wide as the row's widest slot; slots
-        wider than GATED_WINDOW (near ones, or new ones seen from afar) are paired with every
-        observation. Only the pairings so found are scored."""
+        sqrt(d2* L_11) and its range residual within sqrt(d2* L_00) (d2 >= dz_b^2 / L_11
+        and d2 >= dz_r^2 / L_00 for any L). So each slot looks up the observations in its
+        bearing window among the observations sorted by bearing (copied 2 pi below and
+        above, for the wrap), drops those outside its range window, and scores the rest."""
         ps = self.ps
-        U, n, K = ps.used, len(z), len(part)
+        U, n = ps.used, len(z)
         likelihood = self.params.association == "likelihood"
         contour = self._d2_star if likelihood else self._gate
         with np.errstate(divide="ignore", invalid="ignore"):
             e = proposal_entries(mu, ps.lm[:, part, :U], cov, self._Q, self._offset)
             half = np.sqrt(contour * e[L_ENTRIES][2]) * (1.0 + 1e-9) + 1e-9
-        usable = ps.active[part, :U] & np.isfinite(half) & np.isfinite(e[ZB])
-        narrow = usable & (half <= GATED_WINDOW)
-        width = np.where(narrow, half, 0.0).max(axis=1)                # (K,)
-        # per row: the narrow slots' bearings in [0, 6 pi) (three copies), sorted; the rest
-        # beyond every window
-        lifted = np.concatenate([e[ZB] + np.pi, e[ZB] + 3.0 * np.pi, e[ZB] + 5.0 * np.pi],
-                                axis=1)
-        lifted = np.where(np.tile(narrow, 3), lifted, 6.0 * np.pi + 1.0)
-        order = np.argsort(lifted, axis=1, kind="stable")
-        keys = (np.take_along_axis(lifted, order, axis=1)
-                + _ROW_SPAN * np.arange(K)[:, None]).ravel()
-        slot_at = (order % U).ravel()
-        centre = (wrap_angle(z[:, 1]) + 3.0 * np.pi)[None, :] + _ROW_SPAN * np.arange(K)[:, None]
-        lo = np.searchsorted(keys, (centre - width[:, None]).ravel(), side="left")
-        hi = np.searchsorted(keys, (centre + width[:, None]).ravel(), side="right")
+        usable = np.flatnonzero((ps.active[part, :U] & np.isfinite(half)
+                                 & np.isfinite(e[ZB])).ravel())      # flat (row, slot)
+        half = half.ravel()[usable]
+        by_bearing = np.argsort(wrap_angle(z[:, 1]), kind="stable")
+        sorted_b = wrap_angle(z[:, 1])[by_bearing]
+        lifted = np.concatenate([sorted_b + np.pi, sorted_b + 3.0 * np.pi,
+                                 sorted_b + 5.0 * np.pi])             # (3 n,), sorted
+        centre = e[ZB].ravel()[usable] + 3.0 * np.pi
+        lo = np.searchsorted(lifted, centre - half, side="left")
+        hi = np.searchsorted(lifted, centre + half, side="right")
+        whole = half >= np.pi - 1e-6          # a window of a whole turn: every observation once
+        lo[whole], hi[whole] = n, 2 * n
         count = hi - lo
         T = int(count.sum())
-        query = np.repeat(np.arange(K * n), count)
         start = np.cumsum(count) - count
         pos = np.arange(T) - np.repeat(start - lo, count)
-        row, i = np.divmod(query, n)
-        flat = row * U + slot_at[pos]                                  # (row, slot) in e
-        kw, sw = np.nonzero(usable & ~narrow)                          # the wide slots
-        if len(kw):
-            flat = np.concatenate([flat, np.repeat(kw * U + sw, n)])
-            i = np.concatenate([i, np.tile(np.arange(n), len(kw))])
+        flat = np.repeat(usable, count)                                # (row, slot) in e
+        i = np.tile(by_bearing, 3)[pos]
         # the pairings found, scored as _score scores them; first the range's bound
         # (d2 >= dz_r^2 / L_00), which is cheaper
         planes = np.stack([e[ZR], e[ZB], *e[L_ENTRIES]]).reshape(5, -1)
@@ -576,7 +570,8 @@ class FastSLAM2(FastSLAM):
             keep = loglik >= math.log(np.finfo(float).tiny)
             flat, i, d2, loglik = flat[keep], i[keep], d2[keep], loglik[keep]
         k, s = np.divmod(flat, U)
-        return k, i, s, d2, loglik
+        order = np.argsort((k * n + i) * U + s)       # distinct keys: any sort will do
+        return k[order], i[order], s[order], d2[order], loglik[order]
 
     def _scores(self, z: np.ndarray, mu: np.ndarray, cov: np.ndarray, part: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
