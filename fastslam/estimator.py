@@ -725,13 +725,17 @@ def _diversity(values: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarra
         return np.zeros(0), np.zeros(0)
     lo = values.min(axis=1)
     R = int((values.max(axis=1) - lo).max()) + 1
-    if R > 4 * P:  # choices spread over a wide id range: per observation, sort-based
-        choices, top = np.zeros(n), np.zeros(n)
-        for i in range(n):
-            _, inverse = np.unique(values[i], return_inverse=True)
-            share = np.bincount(inverse.reshape(-1), weights=w)
-            choices[i], top[i] = len(share), share.max()
-        return choices, top
+    if R > 4 * P:
+        # choices spread over a wide id range (clutter's landmarks): each observation's ids
+        # ranked among its own (at most P distinct), then binned as below
+        order = np.argsort(values, axis=1, kind="stable")
+        ranked = np.take_along_axis(values, order, axis=1)
+        step = np.ones((n, P), dtype=np.int64)
+        step[:, 0] = 0
+        step[:, 1:] = ranked[:, 1:] != ranked[:, :-1]
+        rank = np.empty((n, P), dtype=np.int64)
+        np.put_along_axis(rank, order, np.cumsum(step, axis=1), axis=1)
+        values, lo, R = rank, np.zeros(n, dtype=np.int64), P
     # ids are small ints: one bin per id in a window of R per observation, all in one bincount
     label = (values - (lo - np.arange(n) * R)[:, None]).ravel()
     share = np.bincount(label, weights=np.tile(w, n), minlength=n * R).reshape(n, R)
