@@ -68,10 +68,9 @@ Step t:
       rank-deficient R_t) and the mean the pairs before it moved, so its factor
       N(nu_j; 0, L_j) and its d^2 for the outlier gate are those of the one-at-a-time update
       of a measurement linear about the round's start, and the factors still multiply to the
-      joint marginal likelihood. A refused pair ends
-      its round; the pairs after it wait for the next. About 2 log2(m) rounds of O(m)
-      scorings; given up: the re-linearisation after every pair and the most-certain-first
-      order inside a round.
+      joint marginal likelihood. A refused pair ends its round; the pairs after it wait for
+      the next. About 2 log2(m) rounds of O(m) scorings; given up: the re-linearisation
+      after every pair and the most-certain-first order inside a round.
 3. draw: a particle with at least one associated observation takes x_t = mu_x + Sigma_x^{1/2} e,
    e ~ N(0, I_3) (the symmetric square root: defined for the rank-deficient Sigma_x, and a
    continuous function of it); the others keep their motion sample.
@@ -124,7 +123,7 @@ HYPOTHESIS_PAIRINGS = 16384
 # A particle with at most this many associated pairs in a step takes them one at a time, each
 # the most certain left against the proposal as it stands: m rounds of up to m pair scorings,
 # O(m^2) per particle and step. With more (heavy clutter: ~200 pairs a step), its pairs go in
-# batches (step 2b of the module docstring): O(m) scorings in about 2 log2(m) rounds.
+# batches (step 2b of the module docstring): about 2 log2(m) rounds of O(m) scorings.
 # The shipped logs and scenarios stay at or below it (Lego, MRCLAM, arena: at most 7
 # observations a step, dense: 30), so there every pair is re-scored.
 PROPOSAL_SEQUENTIAL_PAIRS = 32
@@ -164,7 +163,8 @@ class FastSLAM2(FastSLAM):
         self._R = np.zeros((P, 3, 3))
         self._motion_sample = self.ps.poses.copy()
         # the particle each particle is an exact copy of (itself where none): resampling's
-        # copies until the next prediction; _step_copies: those of the step's prediction
+        # copies until the next prediction; _step_copies: those that the step's prediction
+        # found, for the step's proposal
         self._copies = np.arange(P)
         self._step_copies = self._copies
         self.proposal: Proposal | None = None
@@ -640,15 +640,15 @@ class FastSLAM2(FastSLAM):
                     e = proposal_entries(mu[act], lm, cov[act], self._Q, self._offset)
                     dz, d2, loglik = _score(z.T[:, None, :], e)             # (A, n)
                 key = np.where((c >= 0) & ~np.isnan(d2), d2, np.inf)
-                half = batched[act]
-                if half.any():
-                    kb = np.flatnonzero(half)
+                in_batches = batched[act]
+                if in_batches.any():
+                    kb = np.flatnonzero(in_batches)
                     left = self._batch_round(act[kb], batches[act[kb]], key[kb], c[kb],
-                                               e[:, kb], dz[:, kb], mu, cov, choice, dropped,
-                                               done, log_factor)
+                                             e[:, kb], dz[:, kb], mu, cov, choice, dropped,
+                                             done, log_factor)
                     batches[act[kb]] += 1
-                    if not half.all():
-                        keep = np.flatnonzero(~half)
+                    if not in_batches.all():
+                        keep = np.flatnonzero(~in_batches)
                         act, key, c, e, dz, d2, loglik = (act[keep], key[keep], c[keep],
                                                           e[:, keep], dz[:, keep], d2[keep],
                                                           loglik[keep])
@@ -692,10 +692,9 @@ class FastSLAM2(FastSLAM):
         self.proposal = Proposal(mu, cov, choice, dropped, log_factor, drawn, noise)
 
     def _batch_round(self, act: np.ndarray, before: np.ndarray, key: np.ndarray,
-                       c: np.ndarray,
-                       e: np.ndarray, dz: np.ndarray, mu: np.ndarray, cov: np.ndarray,
-                       choice: np.ndarray, dropped: np.ndarray, done: np.ndarray,
-                       log_factor: np.ndarray) -> np.ndarray:
+                     c: np.ndarray, e: np.ndarray, dz: np.ndarray, mu: np.ndarray,
+                     cov: np.ndarray, choice: np.ndarray, dropped: np.ndarray,
+                     done: np.ndarray, log_factor: np.ndarray) -> np.ndarray:
         """One batch round (step 2b) of the groups ``act`` (A,), which had ``before`` (A,)
         batch rounds in this step, whose pairs left have the squared distances key (A, n)
         (+inf: none) against the proposal as it stands, the slots c (A, n), the planes
@@ -735,6 +734,9 @@ class FastSLAM2(FastSLAM):
                      ) -> StepAssociations:
         out = super()._finish_step(z, chosen, new, nis)
         self._copies = self._pending_parent   # resampling's ancestors (arange: no resampling)
+        # x_hat and R_t are those of the particles before resampling until the next
+        # prediction: no step shares a plan before it
+        self._step_copies = np.arange(self.ps.num_particles)
         return out
 
     # ------------------------------------------------------------------ weights

@@ -718,3 +718,27 @@ def test_the_gated_plan_adopts_the_hypotheses_of_the_dense_plan(
     seen = _plans_agree(log, params)
     assert seen["gated"] >= 50 and seen["fallback"] >= 1
     assert seen["replaced"] >= 3
+
+
+def test_copies_share_one_proposal() -> None:
+    """Particles that resampling copied from one parent get the plan and proposal computed
+    for the first of them: the same numbers as computing each particle's own, and a
+    correction without a prediction before it shares nothing."""
+    log = close_clutter_log(steps=30, seed=4)
+    params = FastSLAM2Params.from_log(log, particles=12, outlier_probability=0.95)
+    est = make_estimator("fastslam2", params, np.random.default_rng(5))
+    shared = 0
+    for k in range(log.num_steps):
+        est.predict(log.controls[k])
+        shared += 12 - len(np.unique(est._step_copies))
+        own = deepcopy(est)
+        own._step_copies = np.arange(12)
+        est.correct(log.observations(k))
+        own.correct(log.observations(k))
+        for name in ("mean", "cov", "choice", "dropped", "log_factor", "drawn", "noise"):
+            np.testing.assert_array_equal(getattr(est.proposal, name),
+                                          getattr(own.proposal, name))
+        np.testing.assert_array_equal(est.ps.poses, own.ps.poses)
+        np.testing.assert_array_equal(est.ps.log_weights, own.ps.log_weights)
+    assert shared > 20
+    np.testing.assert_array_equal(est._step_copies, np.arange(12))
