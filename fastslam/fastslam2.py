@@ -411,7 +411,9 @@ class FastSLAM2(FastSLAM):
         their slots, and where at least ``per`` of them have an acceptable slot (d2 within
         the acceptance contour), those are the seeds and their nearest slots are acceptable
         ones (else None). A hypothesis can only replace the plain plan by pairing more
-        observations: 1 + the size of a maximum matching of its free pairings
+        observations: at most all n (and, exclusive, all U slots), so particles whose plain
+        plan pairs that many seed none; and at most 1 + the size of a maximum matching of its
+        free pairings
         (``scipy.sparse.csgraph.maximum_bipartite_matching``; in "sequential" mode the
         observations with a free pairing), which the lexicographic assignment attains; only
         the hypotheses above their particle's plain count are assigned.
@@ -445,12 +447,18 @@ class FastSLAM2(FastSLAM):
         where = i[first] * R + k[first]
         seed[where], seed_d2[where] = s[first], d2[first]
         seed, seed_d2 = seed.reshape(n, R), seed_d2.reshape(n, R)
-        if (np.isfinite(seed_d2).sum(axis=0) < per).any():
+        # a hypothesis pairs at most every observation (and, exclusive, every slot once): a
+        # particle whose plain plan does so already keeps it, whatever its seeds
+        plain = (plan >= 0).sum(axis=0)                                # (R,)
+        open_ = plain < (min(n, U) if exclusive else n)
+        if not open_.any():
+            return plan, displaced
+        if (np.isfinite(seed_d2).sum(axis=0)[open_] < per).any():
             return None
         rank = np.empty((n, R), dtype=np.int64)
         np.put_along_axis(rank, np.argsort(seed_d2, axis=0, kind="stable"),
                           np.arange(n)[:, None], axis=0)
-        hyp = np.flatnonzero(rank.ravel() < per)                       # h = i R + p
+        hyp = np.flatnonzero(((rank < per) & open_).ravel())          # h = i R + p
         obs, part = np.divmod(hyp, R)
         slot = seed.ravel()[hyp]
         e = proposal_entries(mu[part], ps.lm[:, rows[part], slot][:, :, None], cov[part],
@@ -465,7 +473,6 @@ class FastSLAM2(FastSLAM):
         if exclusive:
             free &= sh != slot[kh]
         kh, ih, sh, d2h, llh = kh[free], ih[free], sh[free], d2h[free], llh[free]
-        plain = (plan >= 0).sum(axis=0)                                # (R,)
         # the most pairs a hypothesis can reach: bounds first, then the maximum matching
         obs_free = np.zeros((H, n), dtype=bool)
         obs_free[kh, ih] = True
@@ -474,18 +481,18 @@ class FastSLAM2(FastSLAM):
             slot_free = np.zeros((H, U), dtype=bool)
             slot_free[kh, sh] = True
             reach = np.minimum(reach, 1 + slot_free.sum(axis=1))
-            open_ = np.flatnonzero(reach > plain[part])
-            if len(open_):
-                # one block per open hypothesis, its pairings in order of (row, column)
+            unsure = np.flatnonzero(reach > plain[part])
+            if len(unsure):
+                # one block per such hypothesis, its pairings in order of (row, column)
                 on = np.zeros(H, dtype=bool)
-                on[open_] = True
+                on[unsure] = True
                 pick = on[kh]
                 rows_m = kh[pick] * n + ih[pick]
                 indptr = np.r_[0, np.cumsum(np.bincount(rows_m, minlength=H * n))]
                 graph = csr_matrix((np.ones(len(rows_m), dtype=np.int8),
                                     kh[pick] * U + sh[pick], indptr), shape=(H * n, H * U))
                 matched = maximum_bipartite_matching(graph, perm_type="column") >= 0
-                reach[open_] = 1 + matched.reshape(H, n)[open_].sum(axis=1)
+                reach[unsure] = 1 + matched.reshape(H, n)[unsure].sum(axis=1)
         cand = np.flatnonzero(reach > plain[part])
         better = np.zeros(H, dtype=bool)
         if len(cand) == 0:
