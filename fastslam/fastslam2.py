@@ -411,8 +411,8 @@ class FastSLAM2(FastSLAM):
         their slots, and where at least ``per`` of them have an acceptable slot (d2 within
         the acceptance contour), those are the seeds and their nearest slots are acceptable
         ones (else None). A hypothesis can only replace the plain plan by pairing more
-        observations: at most all n (and, exclusive, all U slots), so particles whose plain
-        plan pairs that many seed none; and at most 1 + the size of a maximum matching of its
+        observations: at most all n (and, exclusive, each landmark once), so particles whose
+        plain plan pairs that many seed none; and at most 1 + the size of a maximum matching of its
         free pairings
         (``scipy.sparse.csgraph.maximum_bipartite_matching``; in "sequential" mode the
         observations with a free pairing), which the lexicographic assignment attains; only
@@ -450,7 +450,8 @@ class FastSLAM2(FastSLAM):
         # a hypothesis pairs at most every observation (and, exclusive, every slot once): a
         # particle whose plain plan does so already keeps it, whatever its seeds
         plain = (plan >= 0).sum(axis=0)                                # (R,)
-        open_ = plain < (min(n, U) if exclusive else n)
+        most = np.minimum(n, ps.active[rows, :U].sum(axis=1)) if exclusive else n
+        open_ = plain < most
         if not open_.any():
             return plan, displaced
         if (np.isfinite(seed_d2).sum(axis=0)[open_] < per).any():
