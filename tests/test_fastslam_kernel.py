@@ -174,31 +174,39 @@ def test_log_norm_and_directions_follow_the_numpy_path() -> None:
                                rtol=1e-15)
 
 
+def _kernel_against_shared_rule(ll: np.ndarray, d2: np.ndarray, active: np.ndarray,
+                                criterion: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The kernel's exclusive assignment of one step checked against ``assign_exclusive``
+    (gate chi2(2) at 0.99, min_likelihood 1e-3); returns the per-observation choice and the
+    shared rule's landmark and displaced (n,)."""
+    gate, min_likelihood = 9.21, 1e-3
+    ll_c = np.where(active, ll, -np.inf)
+    d2_c = np.where(active, d2, np.inf)
+    choice = choose_landmark(ll_c, d2_c, criterion, min_likelihood, gate)
+    n = len(ll)
+    landmark = np.empty(n, dtype=np.int64)
+    displaced = np.empty(n, dtype=bool)
+    kn.exclusive_assignment(ll, d2, active, choice.astype(np.int64), criterion == "likelihood",
+                            math.log(min_likelihood), gate, landmark, displaced)
+    got = assign_exclusive(ll_c[None], d2_c[None], criterion, min_likelihood, gate)
+    np.testing.assert_array_equal(landmark, got.landmark[0])
+    np.testing.assert_array_equal(displaced, got.displaced[0])
+    return choice, got.landmark[0], got.displaced[0]
+
+
 @pytest.mark.parametrize("criterion", ["likelihood", "mahalanobis"])
 def test_exclusive_assignment_is_the_shared_rule(criterion: str) -> None:
     """The kernel's exclusive assignment against ``assign_exclusive`` on random steps of 2-9
     observations and 1-8 slots (some empty), most of them contested."""
     rng = np.random.default_rng(11)
-    gate = 9.21  # chi2(2) at 0.99
-    min_likelihood = 1e-3
-    accept_log = math.log(min_likelihood)
     contested = 0
     for _ in range(3000):
         n, U = int(rng.integers(2, 10)), int(rng.integers(1, 9))
         d2 = rng.chisquare(2, size=(n, U)) * rng.choice([0.3, 1.0, 4.0], size=(n, U))
         ll = rng.normal(-3.0, 1.0, size=(1, U)) - 0.5 * d2
-        active = rng.random(U) < 0.85
-        ll_c = np.where(active, ll, -np.inf)
-        d2_c = np.where(active, d2, np.inf)
-        choice = choose_landmark(ll_c, d2_c, criterion, min_likelihood, gate)
-        landmark = np.empty(n, dtype=np.int64)
-        displaced = np.empty(n, dtype=bool)
-        kn.exclusive_assignment(ll, d2, active, choice.astype(np.int64),
-                                criterion == "likelihood", accept_log, gate, landmark, displaced)
-        got = assign_exclusive(ll_c[None], d2_c[None], criterion, min_likelihood, gate)
-        contested += bool(got.displaced.any() or (got.landmark[0] != choice).any())
-        np.testing.assert_array_equal(landmark, got.landmark[0])
-        np.testing.assert_array_equal(displaced, got.displaced[0])
+        choice, landmark, displaced = _kernel_against_shared_rule(ll, d2, rng.random(U) < 0.85,
+                                                                  criterion)
+        contested += bool(displaced.any() or (landmark != choice).any())
     assert contested > 300
 
 
@@ -208,27 +216,14 @@ def test_exclusive_assignment_is_the_shared_rule_under_clutter(criterion: str) -
     slots per observation): many parts, contested and not, more observations than slots in a
     part too."""
     rng = np.random.default_rng(12)
-    gate = 9.21
-    min_likelihood = 1e-3
-    accept_log = math.log(min_likelihood)
     displaced_seen = 0
     for _ in range(200):
         n, U = int(rng.integers(20, 81)), int(rng.integers(20, 81))
         d2 = rng.chisquare(2, size=(n, U)) * rng.choice([1.0, 8.0, 40.0], size=(n, U),
                                                         p=[0.05, 0.15, 0.8])
         ll = rng.normal(-3.0, 1.0, size=(1, U)) - 0.5 * d2
-        active = rng.random(U) < 0.9
-        ll_c = np.where(active, ll, -np.inf)
-        d2_c = np.where(active, d2, np.inf)
-        choice = choose_landmark(ll_c, d2_c, criterion, min_likelihood, gate)
-        landmark = np.empty(n, dtype=np.int64)
-        displaced = np.empty(n, dtype=bool)
-        kn.exclusive_assignment(ll, d2, active, choice.astype(np.int64),
-                                criterion == "likelihood", accept_log, gate, landmark, displaced)
-        got = assign_exclusive(ll_c[None], d2_c[None], criterion, min_likelihood, gate)
-        displaced_seen += int(got.displaced.sum())
-        np.testing.assert_array_equal(landmark, got.landmark[0])
-        np.testing.assert_array_equal(displaced, got.displaced[0])
+        _, _, displaced = _kernel_against_shared_rule(ll, d2, rng.random(U) < 0.9, criterion)
+        displaced_seen += int(displaced.sum())
     assert displaced_seen > 100
 
 
