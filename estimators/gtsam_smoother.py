@@ -84,7 +84,7 @@ Bayes tree's root clique, which holds every landmark the newest pose sees: under
 hundreds.) Every iSAM2 update constrains the newest pose (and the calibration) to be eliminated
 last, so the newest pose's marginal is the last block of the root's conditional, nearly free,
 where otherwise it would cost a partial inverse of the root clique (the order changes the cost
-of elimination and recovery, not the solution). ``estimate`` reports these: for a landmark
+of elimination and recovery, not the solution beyond round-off). ``estimate`` reports these: for a landmark
 observed in the step, the marginal before the step's update, an upper bound (``finish``
 computes the final ones).
 
@@ -212,6 +212,12 @@ DEGENERATE_RANGE = 1e-9
 # Errors GTSAM raises through its Python bindings (indeterminate system -> RuntimeError, a key
 # missing from the Bayes tree -> IndexError, a bad value type -> ValueError).
 GTSAM_ERRORS = (RuntimeError, ValueError, IndexError)
+
+
+def _cholesky_gave_up(error: Exception) -> bool:
+    """Whether GTSAM's error is the indeterminate-system one (a pivot Cholesky cannot take),
+    the one a switch to QR can mend."""
+    return isinstance(error, RuntimeError) and "ndeterminate" in str(error)
 
 
 def odometry_jacobian(motion: MotionModel, control: np.ndarray, offset: float) -> np.ndarray:
@@ -835,7 +841,7 @@ class GtsamSmoother(Estimator):
         values.insert(X(k), S_pred)
         values.insert(new_lms)
         try:
-            self._update(graph, values, k)
+            rebuilt = self._update(graph, values, k)
         except GTSAM_ERRORS as e:
             self.failures.append(f"step {k - 1}: {_one_line(e)} (its observations dropped)")
             out.landmark_ids[:] = NO_LANDMARK
@@ -854,7 +860,8 @@ class GtsamSmoother(Estimator):
                 self._record(z, out)
                 return
         else:
-            self.graph.push_back(graph)
+            if not rebuilt:   # a rebuild holds the step's factors already
+                self.graph.push_back(graph)
         self.tracks = np.concatenate([self.tracks, self.policy.started(len(new_ids))])
         self.pruned = np.append(self.pruned, np.zeros(len(new_ids), dtype=bool))
         self.gone = np.append(self.gone, np.zeros(len(new_ids), dtype=bool))
@@ -878,19 +885,23 @@ class GtsamSmoother(Estimator):
         self.online_history.append(out.landmark_ids.copy())
         self.z_history.append(np.array(z, dtype=float).reshape(-1, 2))
 
-    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int) -> None:
+    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int) -> bool:
         """One iSAM2 update with the newest pose X(k) eliminated last (:meth:`_newest_last`).
+        Returns whether the step went into a rebuilt iSAM2 (whose graph then holds it).
 
         Cholesky can meet a pivot it cannot take on an ill-conditioned log (a long chain of
         tight headings under loose positions: Victoria Park), in any elimination order. Then
         the run goes on with QR, which is stable there and slower: a fresh iSAM2 over every
         accepted factor plus this step's, and QR for every later update
-        (``info["factorization"]``). Raises GTSAM's error when QR fails too."""
+        (``info["factorization"]``). Raises GTSAM's error when QR fails too, and any other
+        error as it is."""
         try:
             self.isam.update(graph, values, [], self._newest_last(k))
-        except GTSAM_ERRORS:
-            if not self._to_qr(graph, values, k):
+        except GTSAM_ERRORS as e:
+            if not _cholesky_gave_up(e) or not self._to_qr(graph, values, k):
                 raise
+            return True
+        return False
 
     def _to_qr(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int) -> bool:
         """Go on with QR (:meth:`_update`): a fresh iSAM2 over every accepted factor plus
@@ -905,8 +916,9 @@ class GtsamSmoother(Estimator):
         same ill-conditioning as in :meth:`_update`), from the QR iSAM2 instead."""
         try:
             return self.isam.jointMarginalCovariance(keys).fullMatrix()
-        except GTSAM_ERRORS:
-            if not self._to_qr(gtsam.NonlinearFactorGraph(), gtsam.Values(), self.k):
+        except GTSAM_ERRORS as e:
+            if not _cholesky_gave_up(e) or not self._to_qr(gtsam.NonlinearFactorGraph(),
+                                                           gtsam.Values(), self.k):
                 raise
             return self.isam.jointMarginalCovariance(keys).fullMatrix()
 
@@ -915,9 +927,9 @@ class GtsamSmoother(Estimator):
 
         The newest pose's marginal, asked for after every update, then sits at the end of the
         Bayes tree's root and costs one small block instead of a partial inverse of the root
-        clique; the elimination order changes the cost, never the solution. Under heavy
-        clutter, with hundreds of landmarks in the root clique, this is most of a step's
-        time (module docstring, "Association")."""
+        clique; the elimination order changes the cost, not the solution beyond round-off.
+        Under heavy clutter, with hundreds of landmarks in the root clique, this is most of a
+        step's time (module docstring, "Association")."""
         groups = gtsam.KeyGroupMap()
         groups.insert2(X(k), 1)
         if self.calib is not None:
@@ -965,9 +977,10 @@ class GtsamSmoother(Estimator):
         try:
             try:
                 self._cache()
-            except GTSAM_ERRORS:
+            except GTSAM_ERRORS as e:
                 # Cholesky giving up on a marginal: the QR iSAM2's (:meth:`_joint_marginal`)
-                if not self._to_qr(gtsam.NonlinearFactorGraph(), gtsam.Values(), self.k):
+                if not _cholesky_gave_up(e) or not self._to_qr(gtsam.NonlinearFactorGraph(),
+                                                               gtsam.Values(), self.k):
                     raise
                 self._cache()
         except GTSAM_ERRORS as e:

@@ -486,6 +486,7 @@ def test_cholesky_failure_goes_on_with_qr(log, monkeypatch):
     out = est.correct(z)
     assert (out.landmark_ids >= 0).all() and not est.failures
     assert est.isam_params.getFactorization() == "QR" and est.isam is not real
+    assert est.graph.size() == est.isam.getFactorsUnsafe().size()   # the step's factors once
     for k in range(11, log.num_steps):
         est.predict(log.controls[k])
         est.correct(log.observations(k))
