@@ -129,8 +129,9 @@ class EstimatorParams(BaseModel):
     def _calibration_well_posed(self) -> EstimatorParams:
         if self.calibrate and not self.ESTIMATES_CALIBRATION:
             raise error_at("calibrate", "this estimator does not estimate a calibration "
-                           "(EKF-SLAM and the GTSAM smoother do): set calibrate under "
-                           "[estimators.ekf] or [estimators.gtsam]")
+                           "(EKF-SLAM and the GTSAM smoother do): set calibrate (from [params] "
+                           "or this estimator's table) under [estimators.ekf] or "
+                           "[estimators.gtsam] only")
         for name in self.calibrate:
             if name not in PARAMETERS:
                 raise error_at("calibrate", f"unknown calibration parameter {name!r}; known: "

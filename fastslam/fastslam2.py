@@ -412,11 +412,11 @@ class FastSLAM2(FastSLAM):
         the acceptance contour), those are the seeds and their nearest slots are acceptable
         ones (else None). A hypothesis can only replace the plain plan by pairing more
         observations: at most all n (and, exclusive, each landmark once), so particles whose
-        plain plan pairs that many seed none; and at most 1 + the size of a maximum matching of its
-        free pairings
-        (``scipy.sparse.csgraph.maximum_bipartite_matching``; in "sequential" mode the
-        observations with a free pairing), which the lexicographic assignment attains; only
-        the hypotheses above their particle's plain count are assigned.
+        plain plan pairs that many seed none; and at most 1 + the size of a maximum matching
+        of its free pairings (``scipy.sparse.csgraph.maximum_bipartite_matching``; in
+        "sequential" mode the observations with a free pairing), which the lexicographic
+        assignment attains; only the hypotheses above their particle's plain count are
+        assigned.
         """
         from scipy.sparse import csr_matrix
         from scipy.sparse.csgraph import maximum_bipartite_matching

@@ -335,7 +335,10 @@ def exclusive_assignment(ll: np.ndarray, d2: np.ndarray, active_p: np.ndarray,
     them, every other part is solved by :func:`lsap_rect` on the rectangular cost of its
     observations and their acceptable slots (an accepted pairing c - lo in [0, hi - lo], any
     other W = m (hi - lo) (1 + 1e-9) + 1: a pairing at cost W is none). The work is linear in
-    n U outside the parts, so clutter that makes many small parts stays cheap."""
+    n U outside the parts, so clutter that makes many small parts stays cheap. The optimum is
+    the shared rule's; where two assignments tie exactly (equal pairings and total score), the
+    one chosen may differ from that of the shared rule's vectorised solver (its path for fewer
+    than ROW_BY_ROW_MIN_OBSERVATIONS observations), which scores of real data do not meet."""
     n, U = ll.shape
     ok = np.empty((n, U), dtype=np.bool_)
     takers = np.zeros(U, dtype=np.int64)

@@ -171,10 +171,11 @@ sigma_bearing = 0.5
 @pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "data" / "configs")
                                         .glob("*.toml")), ids=lambda p: p.name)
 def test_every_shipped_configuration_parses(path):
-    """Each file of data/configs is a valid run configuration for every estimator it names."""
+    """Each file of data/configs is a valid run configuration for every estimator."""
     from comparisons.simulator import simulate_seeded
+    from estimators import ESTIMATORS
 
     cfg = load_config(path)
     log = simulate_seeded("arena", 1)
-    for name in cfg.estimators or ["ekf"]:
+    for name in ESTIMATORS:
         build_params(log, cfg, name)

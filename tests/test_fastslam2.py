@@ -649,7 +649,6 @@ def test_a_clutter_step_past_the_budget_still_associates_the_true_landmarks(
 
 
 
-
 def accurate_arena_log(steps: int, clutter: float, seed: int = 2) -> Log:
     """The arena with a sensor far more accurate than the motion (predicted poses off by more
     than the gate, where one-point hypotheses matter) and ``clutter`` false detections a
@@ -727,7 +726,7 @@ def test_copies_share_one_proposal() -> None:
     log = close_clutter_log(steps=30, seed=4)
     params = FastSLAM2Params.from_log(log, particles=12, outlier_probability=0.95)
     est = make_estimator("fastslam2", params, np.random.default_rng(5))
-    shared = 0
+    shared, resampled = 0, None
     for k in range(log.num_steps):
         est.predict(log.controls[k])
         shared += 12 - len(np.unique(est._step_copies))
@@ -740,5 +739,15 @@ def test_copies_share_one_proposal() -> None:
                                           getattr(own.proposal, name))
         np.testing.assert_array_equal(est.ps.poses, own.ps.poses)
         np.testing.assert_array_equal(est.ps.log_weights, own.ps.log_weights)
+        if len(np.unique(est._copies)) < 12 and len(log.observations(k)):
+            resampled = (deepcopy(est), log.observations(k))
     assert shared > 20
+    # after a resampling that made copies, a correction with no prediction before it shares
+    # nothing: the copies' x_hat and R_t are still those of the particles before resampling
+    est, z = resampled
     np.testing.assert_array_equal(est._step_copies, np.arange(12))
+    own = deepcopy(est)
+    own._copies = np.arange(12)
+    est.correct(z)
+    own.correct(z)
+    np.testing.assert_array_equal(est.proposal.mean, own.proposal.mean)

@@ -212,19 +212,29 @@ def test_exclusive_assignment_is_the_shared_rule(criterion: str) -> None:
 
 @pytest.mark.parametrize("criterion", ["likelihood", "mahalanobis"])
 def test_exclusive_assignment_is_the_shared_rule_under_clutter(criterion: str) -> None:
-    """The same on clutter-sized steps (20-80 observations, 20-80 slots, a few acceptable
-    slots per observation): many parts, contested and not, more observations than slots in a
-    part too."""
+    """The same on clutter-sized steps (20-80 observations, 20-80 slots), each observation with
+    1-3 acceptable slots near its place along the field of view: many parts per step, some
+    contested, some not, some with more observations than slots."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     rng = np.random.default_rng(12)
-    displaced_seen = 0
-    for _ in range(200):
+    displaced_seen = multi_part = 0
+    for _ in range(300):
         n, U = int(rng.integers(20, 81)), int(rng.integers(20, 81))
-        d2 = rng.chisquare(2, size=(n, U)) * rng.choice([1.0, 8.0, 40.0], size=(n, U),
-                                                        p=[0.05, 0.15, 0.8])
+        d2 = np.full((n, U), 400.0)
+        for i in range(n):
+            centre = int(rng.integers(0, U))
+            near = np.clip(centre + rng.integers(-2, 3, size=int(rng.integers(1, 4))), 0, U - 1)
+            d2[i, near] = rng.chisquare(2, size=len(near))
         ll = rng.normal(-3.0, 1.0, size=(1, U)) - 0.5 * d2
         _, _, displaced = _kernel_against_shared_rule(ll, d2, rng.random(U) < 0.9, criterion)
         displaced_seen += int(displaced.sum())
-    assert displaced_seen > 100
+        i, k = np.nonzero(d2 <= 9.21)
+        graph = coo_matrix((np.ones(len(i)), (i, n + k)), shape=(n + U, n + U))
+        parts = connected_components(graph, directed=False)[1][:n]
+        multi_part += np.sum(np.bincount(parts) >= 2) >= 2
+    assert displaced_seen > 100 and multi_part > 200
 
 
 def test_lsap_is_scipys() -> None:
