@@ -439,32 +439,35 @@ class GtsamSmoother(Estimator):
                          else self.calib.measure(step.x, self.lm_mean[active], self.c))
             self.policy.expected(self.tracks, self.params.sensor.in_field_of_view(z_hat_all),
                                  where=active)
-        # displaced, refused or degenerate: no update, no new landmark
+        # displaced, refused or degenerate: no update, no new landmark; the degenerate ones
+        # take no part in the association either
         dropped = self._degenerate(z)
-        if n and len(active):
+        use = np.flatnonzero(~dropped)
+        za = z[use]
+        if len(use) and len(active):
             cand = active
             if self.prefilter:
-                d2 = self._pregate_distances(z, pose, dS, odo_cov, active, step)   # (n, A)
+                d2 = self._pregate_distances(za, pose, dS, odo_cov, active, step)   # (n, A)
                 passed = d2 <= self.pregate
-                out.extras["candidates"] = passed.sum(axis=1).astype(float)
+                out.extras["candidates"][use] = passed.sum(axis=1)
                 cand = active[np.any(passed, axis=0)]
             else:
-                out.extras["candidates"] = np.full(n, float(len(active)))
+                out.extras["candidates"][use] = len(active)
             if len(cand):
                 joint = self.criterion == "jcbb"
-                dz, S, Sigma = self._innovations(z, pose, dS, odo_cov, cand, joint=joint,
+                dz, S, Sigma = self._innovations(za, pose, dS, odo_cov, cand, joint=joint,
                                                  step=step)
                 d2 = mahalanobis_squared(dz, S)                  # (n, C)
-                choice, displaced = self._choose(z, pose, cand, dz, S, d2, Sigma, step)
-                dropped |= displaced
-                for i in range(n):
-                    if choice[i] == NEW_LANDMARK:
+                choice, displaced = self._choose(za, pose, cand, dz, S, d2, Sigma, step)
+                dropped[use] |= displaced
+                for a, i in enumerate(use):
+                    if choice[a] == NEW_LANDMARK:
                         continue
-                    if d2[i, choice[i]] > self.outlier_gate:     # refused as an outlier
+                    if d2[a, choice[a]] > self.outlier_gate:     # refused as an outlier
                         dropped[i] = True
                         continue
-                    out.landmark_ids[i] = int(cand[choice[i]])
-                    out.nis[i] = float(d2[i, choice[i]])
+                    out.landmark_ids[i] = int(cand[choice[a]])
+                    out.nis[i] = float(d2[a, choice[a]])
         out.landmark_ids[dropped] = NO_LANDMARK
         out.nis[dropped] = np.nan
         matched = out.landmark_ids >= 0
