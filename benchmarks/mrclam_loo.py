@@ -52,8 +52,10 @@ COMMON = {"association": "mahalanobis", "gate_probability": 0.99, "existence_cou
 # Per estimator: axes of candidate settings (every combination is a candidate).
 AXES: dict[str, dict[str, list[Any]]] = {
     "ekf": {"sensor": list(SENSORS), "association": ["mahalanobis", "jcbb"],
+            "jcbb_objective": ["pairings", "likelihood"],
             "track_confirmation": [None, [2, 4]], "outlier_probability": [None, 0.9999]},
     "gtsam": {"sensor": list(SENSORS), "association": ["mahalanobis", "jcbb"],
+              "jcbb_objective": ["pairings", "likelihood"],
               "track_confirmation": [None, [2, 4]], "robust_kernel": [1.345],
               "revise": [False, True]},
     "fastslam": {"sensor": list(SENSORS), "track_confirmation": [None, [2, 4]],
@@ -69,7 +71,11 @@ def candidates(estimator: str) -> list[dict[str, Any]]:
     axes = {k: v for k, v in AXES[estimator].items() if k == "sensor" or k in fields}
     out = []
     for values in itertools.product(*axes.values()):
-        out.append(dict(zip(axes, values, strict=True)))
+        setting = dict(zip(axes, values, strict=True))
+        if setting.get("association", "jcbb") != "jcbb":
+            setting.pop("jcbb_objective", None)   # JCBB's alone: no duplicate runs
+        if setting not in out:
+            out.append(setting)
     return out
 
 
