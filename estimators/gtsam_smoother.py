@@ -84,9 +84,9 @@ Bayes tree's root clique, which holds every landmark the newest pose sees: under
 hundreds.) Every iSAM2 update constrains the newest pose (and the calibration) to be eliminated
 last, so the newest pose's marginal is the last block of the root's conditional, nearly free,
 where otherwise it would cost a partial inverse of the root clique (the order changes the cost
-of elimination and recovery, not the solution beyond round-off). ``estimate`` reports these: for a landmark
-observed in the step, the marginal before the step's update, an upper bound (``finish``
-computes the final ones).
+of elimination and recovery, not the solution beyond round-off). ``estimate`` reports these:
+for a landmark observed in the step, the marginal before the step's update, an upper bound
+(``finish`` computes the final ones).
 
 Revision (``revise = true``): after every ``revise_every`` steps of ``correct`` and once in
 ``finish`` before the batch solve, past associations are re-evaluated against the smoothed
@@ -578,7 +578,8 @@ class GtsamSmoother(Estimator):
         info: dict[str, Any] = {
             "association": self.criterion, "landmarks_started": len(self.tracks),
             "landmarks_pruned": int(np.sum(self.pruned)), "failures": list(self.failures),
-            "factors": int(self.graph.size()), "factorization": self.isam_params.getFactorization(),
+            "factors": int(self.graph.size()),
+            "factorization": self.isam_params.getFactorization(),
             "revisions": self.revisions, "merged_landmarks": self.merged,
             "revised_associations": self._revised_count(assoc),
         }
