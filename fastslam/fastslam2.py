@@ -364,19 +364,13 @@ class FastSLAM2(FastSLAM):
         seeding = np.isfinite(seed_d2)
         per = max(1, HYPOTHESIS_PAIRINGS // (n * max(U, 1)))
         if per < n:   # the budget (HYPOTHESIS_PAIRINGS): each particle's nearest seeds only
-            rank = np.empty((n, P), dtype=np.int64)
-            np.put_along_axis(rank, np.argsort(seed_d2, axis=0, kind="stable"),
-                              np.arange(n)[:, None], axis=0)
-            seeding &= rank < per
+            seeding &= _nearest_rank(seed_d2) < per
         hyp = np.flatnonzero(seeding.ravel())
         if len(hyp) == 0:
             return plan, displaced
         obs, part = np.divmod(hyp, P)
         slot = seed.ravel()[hyp]
-        e = proposal_entries(mu[part], ps.lm[:, rows[part], slot][:, :, None], cov[part],
-                             self._Q, self._offset)[..., 0]
-        dz, _, seed_ll = _score(z[obs].T, e)
-        m_h, c_h = pose_update(mu[part], cov[part], e[HX], e[L_ENTRIES], e[S_ENTRIES], dz)
+        seed_ll, m_h, c_h = self._seeded(z, rows, mu, cov, obs, part, slot)
         d2_h, ll_h, ok_h = self._scores(z, m_h, c_h, rows[part])       # (n, H, U)
         H = len(hyp)
         out = np.zeros((n, H, U), dtype=bool)
@@ -456,16 +450,10 @@ class FastSLAM2(FastSLAM):
             return plan, displaced
         if (np.isfinite(seed_d2).sum(axis=0)[open_] < per).any():
             return None
-        rank = np.empty((n, R), dtype=np.int64)
-        np.put_along_axis(rank, np.argsort(seed_d2, axis=0, kind="stable"),
-                          np.arange(n)[:, None], axis=0)
-        hyp = np.flatnonzero(((rank < per) & open_).ravel())          # h = i R + p
+        hyp = np.flatnonzero(((_nearest_rank(seed_d2) < per) & open_).ravel())  # h = i R + p
         obs, part = np.divmod(hyp, R)
         slot = seed.ravel()[hyp]
-        e = proposal_entries(mu[part], ps.lm[:, rows[part], slot][:, :, None], cov[part],
-                             self._Q, self._offset)[..., 0]
-        dz, _, seed_ll = _score(z[obs].T, e)
-        m_h, c_h = pose_update(mu[part], cov[part], e[HX], e[L_ENTRIES], e[S_ENTRIES], dz)
+        seed_ll, m_h, c_h = self._seeded(z, rows, mu, cov, obs, part, slot)
         H = len(hyp)
         kh, ih, sh, d2h, llh = self._gated_pairs(z, m_h, c_h, rows[part])
         has_h = np.zeros((n, H), dtype=bool)
@@ -520,6 +508,18 @@ class FastSLAM2(FastSLAM):
         better[cand] = (valid & (count > plain[part]))[cand]
         _adopt(plan, displaced, better, count, total, part, obs, slot, rest, has_h)
         return plan, displaced
+
+    def _seeded(self, z: np.ndarray, rows: np.ndarray, mu: np.ndarray, cov: np.ndarray,
+                obs: np.ndarray, part: np.ndarray, slot: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The one-point hypotheses (H,): observation ``obs`` of particle row ``part`` paired
+        with slot ``slot``. Returns the seed pair's log likelihood (H,) and the proposal
+        conditioned on it, mean (H, 3) and covariance (H, 3, 3)."""
+        e = proposal_entries(mu[part], self.ps.lm[:, rows[part], slot][:, :, None], cov[part],
+                             self._Q, self._offset)[..., 0]
+        dz, _, seed_ll = _score(z[obs].T, e)
+        m_h, c_h = pose_update(mu[part], cov[part], e[HX], e[L_ENTRIES], e[S_ENTRIES], dz)
+        return seed_ll, m_h, c_h
 
     def _gated_pairs(self, z: np.ndarray, mu: np.ndarray, cov: np.ndarray, part: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -796,6 +796,16 @@ HX = slice(2, 8)          # H_x entries 00, 01, 02, 10, 11, 12
 L_ENTRIES = slice(8, 11)  # L entries 00, 01 (= 10), 11
 S_ENTRIES = slice(11, 14)  # S = H_m Sigma_m H_m^T + Q entries 00, 01 (= 10), 11
 N_PROPOSAL = 14
+
+
+def _nearest_rank(d2: np.ndarray) -> np.ndarray:
+    """(n, R) each observation's rank by d2 (n, R) within its column (0: nearest; ties in
+    observation order)."""
+    n = len(d2)
+    rank = np.empty(d2.shape, dtype=np.int64)
+    np.put_along_axis(rank, np.argsort(d2, axis=0, kind="stable"), np.arange(n)[:, None],
+                      axis=0)
+    return rank
 
 
 def proposal_entries(pose: np.ndarray, lm: np.ndarray, pose_cov: np.ndarray, Q: np.ndarray,
