@@ -464,6 +464,31 @@ def test_zero_range_observation_is_dropped(log):
     assert len(final.landmarks) == len(LANDMARKS)
 
 
+INDETERMINATE = "Indeterminate linear system detected (injected)"
+
+
+class Failing:
+    """An iSAM2 whose method ``method`` raises GTSAM's indeterminate-system error; anything
+    else is asked of the real one (if any). ``Failing.making(method)``: the class, for
+    monkeypatching gtsam.ISAM2 itself."""
+
+    method = "update"
+
+    def __init__(self, real=None):
+        self.real = real
+
+    def __getattr__(self, name):
+        if name == self.method:
+            def fail(*args):
+                raise RuntimeError(INDETERMINATE)
+            return fail
+        return getattr(self.real, name)
+
+    @classmethod
+    def making(cls, method: str) -> type:
+        return type(f"Failing_{method}", (cls,), {"method": method})
+
+
 def test_cholesky_failure_goes_on_with_qr(log, monkeypatch):
     """An update Cholesky cannot factor (an ill-conditioned log): the run goes on with QR
     from a rebuilt iSAM2, the step's observations kept."""
@@ -471,15 +496,7 @@ def test_cholesky_failure_goes_on_with_qr(log, monkeypatch):
     est = gs.GtsamSmoother(params, np.random.default_rng(0))
     drive(est, log, steps=10)
     real = est.isam
-
-    class CholeskyFails:
-        def update(self, *args):
-            raise RuntimeError("Indeterminate linear system detected (injected)")
-
-        def __getattr__(self, name):
-            return getattr(real, name)
-
-    est.isam = CholeskyFails()
+    est.isam = Failing(real)
     z = log.observations(10)
     assert len(z)
     est.predict(log.controls[10])
@@ -503,16 +520,7 @@ def test_cholesky_failure_in_a_marginal_goes_on_with_qr(log):
     ref = gs.GtsamSmoother(params, np.random.default_rng(0))
     drive(est, log, steps=10)
     drive(ref, log, steps=10)
-    real = est.isam
-
-    class MarginalFails:
-        def jointMarginalCovariance(self, *args):
-            raise RuntimeError("Indeterminate linear system detected (injected)")
-
-        def __getattr__(self, name):
-            return getattr(real, name)
-
-    est.isam = MarginalFails()
+    est.isam = Failing.making("jointMarginalCovariance")(est.isam)
     z = log.observations(10)
     for e in (est, ref):
         e.predict(log.controls[10])
@@ -535,7 +543,7 @@ def test_failed_step_is_dropped_and_the_run_goes_on(log, monkeypatch):
     def fail_once(graph, values, k):
         if not failed:
             failed.append(k)
-            raise RuntimeError("Indeterminate linear system detected (injected)")
+            raise RuntimeError(INDETERMINATE)
         return real(graph, values, k)
 
     monkeypatch.setattr(est, "_update", fail_once)
@@ -560,20 +568,8 @@ def test_unrecoverable_failure_ends_with_a_status(log, monkeypatch):
     est = gs.GtsamSmoother(params, np.random.default_rng(0))
     drive(est, log, steps=5)
 
-    class Broken:
-        """An iSAM2 whose updates fail; anything else is asked of the real one (if any)."""
-
-        def __init__(self, real=None):
-            self.real = real
-
-        def update(self, *args):
-            raise RuntimeError("Indeterminate linear system detected (injected)")
-
-        def __getattr__(self, name):
-            return getattr(self.real, name)
-
-    est.isam = Broken(est.isam)
-    monkeypatch.setattr(gs.gtsam, "ISAM2", Broken)     # the rebuild fails too
+    est.isam = Failing(est.isam)
+    monkeypatch.setattr(gs.gtsam, "ISAM2", Failing)     # the rebuild fails too
     for k in range(5, log.num_steps):
         est.predict(log.controls[k])
         est.correct(log.observations(k))
