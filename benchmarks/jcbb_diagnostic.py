@@ -38,13 +38,12 @@ if str(ROOT) not in sys.path:  # run as a script from anywhere
 
 from comparisons.config import RunConfig, build_params  # noqa: E402
 from comparisons.harness import LogSpec, build_log, stream_rng  # noqa: E402
+from comparisons.metrics.consistency import pose_nees  # noqa: E402
 from estimators import make_estimator  # noqa: E402
-from estimators.models import wrap_angle  # noqa: E402
 
 RULES = {"nn": {"association": "mahalanobis", "assignment": "exclusive"},
          "likelihood": {"association": "jcbb", "jcbb_objective": "likelihood"},
          "pairings": {"association": "jcbb", "jcbb_objective": "pairings"}}
-KINDS = ("right", "wrong", "unmapped", "clutter paired", "dropped", "new")
 
 
 def classify(slots: np.ndarray, dropped: np.ndarray, truth: np.ndarray,
@@ -112,9 +111,9 @@ def main(argv: list[str] | None = None) -> int:
         out = est.correct(z)
         for i in np.flatnonzero(out.is_new):
             label[int(out.landmark_ids[i])] = int(truth[i])
-        e = np.r_[est.pose[:2] - log.truth_xy[k], wrap_angle(est.pose[2] - log.truth_heading[k])]
-        context.append((float(np.hypot(*e[:2])),
-                        float(e @ np.linalg.solve(est.ekf.P[:3, :3], e))))
+        nees = pose_nees(est.pose[None], est.ekf.P[None, :3, :3], log.truth_xy[k:k + 1],
+                         log.truth_heading[k:k + 1])[0]
+        context.append((float(np.hypot(*(est.pose[:2] - log.truth_xy[k]))), float(nees)))
         if (k + 1) % args.window == 0 or k + 1 == steps:
             lo = k + 1 - len(context)
             cells = []

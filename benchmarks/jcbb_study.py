@@ -60,8 +60,9 @@ def parse_cell(cell: str) -> tuple[str, float]:
     return scenario, float(clutter or 0.0)
 
 
-def run_cell(cell: str, seeds: list[int], variants: list[str]) -> dict[str, list[dict]]:
-    """The metrics of every variant on every seed of one cell."""
+def run_cell(cell: str, seeds: list[int], variants: list[str]
+             ) -> tuple[dict[str, list[dict]], str]:
+    """The metrics of every variant on every seed of one cell, and the logs' length unit."""
     scenario, clutter = parse_cell(cell)
     out: dict[str, list[dict]] = {v: [] for v in variants}
     for s in seeds:
@@ -75,7 +76,7 @@ def run_cell(cell: str, seeds: list[int], variants: list[str]) -> dict[str, list
             print(f"  {cell} seed {s} {v}: accuracy {m['association_accuracy']:.3f}, "
                   f"ATE {m['ate_rmse']:.4g}, {m['ms_per_step']:.1f} ms/step",
                   file=sys.stderr, flush=True)
-    return out
+    return out, log.length_unit
 
 
 def fmt(values: list[float], digits: int = 3) -> str:
@@ -121,10 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     seeds = list(range(1, args.seeds + 1))
     t0 = time.perf_counter()
     for cell in args.cells.split(","):
-        from comparisons.simulator import load_scenario
-
-        unit = load_scenario(parse_cell(cell)[0]).length_unit
-        print(table(cell, run_cell(cell, seeds, variants), unit), flush=True)
+        print(table(cell, *run_cell(cell, seeds, variants)), flush=True)
     print(f"\n({time.perf_counter() - t0:.0f} s)")
     return 0
 

@@ -37,12 +37,11 @@ def scaling_rows(estimators: list[str], steps: int | None = None, seed: int = 1
 
     changes = {} if steps is None else {"scenario.steps": int(steps)}
     log = build_log(LogSpec(scenario="large", scenario_seed=seed, scenario_changes=changes), seed)
-    step_of_obs = np.repeat(np.arange(log.num_steps), np.diff(log.obs_start))
     rows = []
     for name in estimators:
         params = build_params(log, RunConfig(), name)
         trace = run_estimator(log, name, params, stream_rng(seed, name))
-        started = np.cumsum(np.bincount(step_of_obs[trace.is_new], minlength=log.num_steps))
+        started = np.cumsum(np.bincount(log.obs_step[trace.is_new], minlength=log.num_steps))
         sec = np.asarray(trace.step_seconds, dtype=float)
         if trace.final.status != "ok":   # a failed run's later steps did not run: leave them out
             sec = sec[:max(int(np.count_nonzero(sec)), 1)]
