@@ -108,7 +108,6 @@ from estimators.params import FastSLAM2Params
 
 from . import estimator as fs1
 from .estimator import NEW, FastSLAM, _StepCache
-from .landmark_ekf import ekf_update_stacked
 
 # The one-point hypotheses of a step rescore every observation against every slot, n * U
 # pairings per hypothesis: with n seeds per particle, n^2 U per particle and step. Each particle
@@ -244,14 +243,8 @@ class FastSLAM2(FastSLAM):
                 db = wrap_angle(z[i, 1] - g[fs1.ZB])
                 d2 = (g[fs1.I00] * dr + g[fs1.I01X2] * db) * dr
                 d2 += (g[fs1.I11] * db) * db
-                K = len(sel)
-                post = np.empty((6, K))
-                hq = g[fs1.H00:fs1.Q11 + 1]
-                prior = g[fs1.LM:fs1.LM + 6]
-                ekf_update_stacked(prior[0:2], prior[2:6].reshape(2, 2, K),
-                                   hq[0:4].reshape(2, 2, K), hq[4:8].reshape(2, 2, K),
-                                   np.stack((dr, db)), out=post)
-                self.policy.observed(ps.tracks, r * ps.capacity + s, unique=True)
+                post = self._update_slots(r, s, z[i], np.stack((dr, db)),
+                                          g[fs1.H00:fs1.Q11 + 1], g[fs1.LM:fs1.LM + 6])
                 cache.store(f, r, post, refresh=k + 1 < rounds)
                 nis[i, r] = d2
         cache.write_back(ps)
