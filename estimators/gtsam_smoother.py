@@ -169,6 +169,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -468,8 +469,6 @@ class GtsamSmoother(Estimator):
                         continue
                     out.landmark_ids[i] = int(cand[choice[a]])
                     out.nis[i] = float(d2[a, choice[a]])
-        out.landmark_ids[dropped] = NO_LANDMARK
-        out.nis[dropped] = np.nan
         matched = out.landmark_ids >= 0
         self.policy.observed(self.tracks, out.landmark_ids[matched])
         # Every observation that matched none (and was not dropped) starts its own landmark.
@@ -915,16 +914,20 @@ class GtsamSmoother(Estimator):
         self.isam_params.setFactorization("QR")
         return self._rebuild(graph, values, k)
 
-    def _joint_marginal(self, keys: list[int]) -> np.ndarray:
-        """iSAM2's joint marginal covariance of ``keys``; where Cholesky gives up on it (the
-        same ill-conditioning as in :meth:`_update`), from the QR iSAM2 instead."""
+    def _on_qr_if_needed(self, query: Callable[[], Any]) -> Any:
+        """``query()`` of the iSAM2 (a marginal); where Cholesky gives up on it (the same
+        ill-conditioning as in :meth:`_update`), asked again of the QR iSAM2."""
         try:
-            return self.isam.jointMarginalCovariance(keys).fullMatrix()
+            return query()
         except GTSAM_ERRORS as e:
             if not _cholesky_gave_up(e) or not self._to_qr(gtsam.NonlinearFactorGraph(),
                                                            gtsam.Values(), self.k):
                 raise
-            return self.isam.jointMarginalCovariance(keys).fullMatrix()
+            return query()
+
+    def _joint_marginal(self, keys: list[int]) -> np.ndarray:
+        """iSAM2's joint marginal covariance of ``keys`` (:meth:`_on_qr_if_needed`)."""
+        return self._on_qr_if_needed(lambda: self.isam.jointMarginalCovariance(keys).fullMatrix())
 
     def _newest_last(self, k: int) -> gtsam.KeyGroupMap:
         """iSAM2's ordering constraint that eliminates pose X(k) (and the calibration) last.
@@ -979,14 +982,7 @@ class GtsamSmoother(Estimator):
                  step: _CalibratedStep | None = None) -> None:
         """Cache the iSAM2 estimate and the marginals of the newest pose and active landmarks."""
         try:
-            try:
-                self._cache()
-            except GTSAM_ERRORS as e:
-                # Cholesky giving up on a marginal: the QR iSAM2's (:meth:`_joint_marginal`)
-                if not _cholesky_gave_up(e) or not self._to_qr(gtsam.NonlinearFactorGraph(),
-                                                               gtsam.Values(), self.k):
-                    raise
-                self._cache()
+            self._on_qr_if_needed(self._cache)
         except GTSAM_ERRORS as e:
             self.failed = f"failed at step {self.k - 1}: {_one_line(e)}"
             self.failures.append(self.failed)
