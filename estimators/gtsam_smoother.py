@@ -739,66 +739,45 @@ class GtsamSmoother(Estimator):
         """dz (n, C, 2) and S (C, 2, 2) of the observations against landmarks ``cand`` (C,),
         with the exact joint covariance of (new pose, landmark) (module docstring); with
         ``joint`` also Sigma (3 + 2C, 3 + 2C), the world-frame joint covariance of (new sensor
-        pose (x, y, theta), m_cand[0], ..., m_cand[C-1]) (JCBB's P), else None. With a
-        calibration (``step``): :meth:`_calibrated_innovations`."""
-        if step is not None:
-            return self._calibrated_innovations(z, step, cand, joint)
-        C = len(cand)
-        keys = [X(self.k), *[L(int(j)) for j in cand]]
-        joint_cov = self._joint_marginal(keys)                              # (3 + 2C, 3 + 2C)
-        A, P_new = self._predicted_pose_cov(dS, odo_cov)
-        W = body_to_world(float(pose[2]))
-        Pxx = W @ P_new @ W.T                                           # (3, 3)
-        Pxl = (W @ A @ joint_cov[:3, 3:]).reshape(3, C, 2).transpose(1, 0, 2)  # (C, 3, 2)
-        idx = 3 + 2 * np.arange(C)
-        Pll = (np.stack([joint_cov[i:i + 2, i:i + 2] for i in idx]) if C
-               else np.zeros((0, 2, 2)))
-        self.lm_cov[cand] = _sym(Pll)     # the cache's refresh (module docstring)
-        z_hat, Hx, Hm = measurement_with_jacobians(pose, self.lm_mean[cand], 0.0)
-        HmT = np.swapaxes(Hm, 1, 2)
-        cross = Hx @ Pxl @ HmT
-        S = (Hx @ Pxx @ np.swapaxes(Hx, 1, 2) + cross + np.swapaxes(cross, 1, 2)
-             + Hm @ Pll @ HmT + self.Q)
-        dz = measurement_residual(z[:, None, :], z_hat[None])
-        Sigma = None
-        if joint:
-            Sigma = np.empty((3 + 2 * C, 3 + 2 * C))
-            Sigma[:3, :3] = Pxx
-            Sigma[:3, 3:] = W @ A @ joint_cov[:3, 3:]
-            Sigma[3:, :3] = Sigma[:3, 3:].T
-            Sigma[3:, 3:] = joint_cov[3:, 3:]
-            Sigma = _sym(Sigma)
-        return dz, _sym(S), Sigma
+        pose (x, y, theta), m_cand[0], ..., m_cand[C-1]) (JCBB's P), else None.
 
-    def _calibrated_innovations(self, z: np.ndarray, step: _CalibratedStep, cand: np.ndarray,
-                                joint: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """:meth:`_innovations` with the calibrated measurement model h_c (module docstring):
-        from iSAM2's joint marginal of (X(k), C(0), candidates), propagated through the
-        calibrated motion, the covariance of (new robot-centre pose, c, candidates) (world
-        frame), and with Hr = [dh_c/dx, dh_c/dc] (2, r), r = 3 + p::
+        With a calibration (``step``), the calibrated model h_c (module docstring): from
+        iSAM2's joint marginal of (X(k), C(0), candidates), propagated through the calibrated
+        motion, the covariance of (new robot-centre pose, c, candidates) (world frame), with
+        Hr = [dh_c/dx, dh_c/dc] (2, r), r = 3 + p, in place of Hx::
 
             S = Hr Prr Hr^T + Hr Prl Hm^T + (Hr Prl Hm^T)^T + Hm Pll Hm^T + Q
 
-        Sigma (r + 2C, r + 2C) with ``joint``: JCBB's P on the state (pose, c, candidates)
-        of :meth:`estimators.calibration.Calibration.pair_innovations`."""
-        cal, C = self.calib, len(cand)
-        r = 3 + cal.dim
-        keys = [X(self.k), CALIBRATION_KEY, *[L(int(j)) for j in cand]]
-        J = self._joint_marginal(keys)                                     # (r + 2C, r + 2C)
-        P_rr = step.robot_cov(J[:r, :r])
-        P_rl = step.A @ J[:r, r:]                                          # (r, 2C)
+        and Sigma (r + 2C, r + 2C) JCBB's P on the state (pose, c, candidates) of
+        :meth:`estimators.calibration.Calibration.pair_innovations`."""
+        C = len(cand)
+        lms = [L(int(j)) for j in cand]
+        if step is None:
+            r = 3
+            J = self._joint_marginal([X(self.k), *lms])                    # (3 + 2C, 3 + 2C)
+            A, P_new = self._predicted_pose_cov(dS, odo_cov)
+            W = body_to_world(float(pose[2]))
+            P_rr, T = W @ P_new @ W.T, W @ A                                # world frame
+            z_hat, Hr, Hm = measurement_with_jacobians(pose, self.lm_mean[cand], 0.0)
+        else:
+            cal = self.calib
+            r = 3 + cal.dim
+            J = self._joint_marginal([X(self.k), CALIBRATION_KEY, *lms])   # (r + 2C, r + 2C)
+            P_rr, T = step.robot_cov(J[:r, :r]), step.A
+            m = self.lm_mean[cand]
+            Hx, Hm, Hc = cal.measurement_jacobians(step.x, m, self.c)
+            Hr = np.concatenate([Hx, Hc], axis=-1)                         # (C, 2, r)
+            z_hat = cal.measure(step.x, m, self.c)
+        P_rl = T @ J[:r, r:]                                               # (r, 2C)
         Prl = P_rl.reshape(r, C, 2).transpose(1, 0, 2)                     # (C, r, 2)
         idx = r + 2 * np.arange(C)
         Pll = np.stack([J[i:i + 2, i:i + 2] for i in idx]) if C else np.zeros((0, 2, 2))
         self.lm_cov[cand] = _sym(Pll)     # the cache's refresh (module docstring)
-        m = self.lm_mean[cand]
-        Hx, Hm, Hc = cal.measurement_jacobians(step.x, m, self.c)
-        Hr = np.concatenate([Hx, Hc], axis=-1)                             # (C, 2, r)
         HmT = np.swapaxes(Hm, 1, 2)
         cross = Hr @ Prl @ HmT
         S = (Hr @ P_rr @ np.swapaxes(Hr, 1, 2) + cross + np.swapaxes(cross, 1, 2)
              + Hm @ Pll @ HmT + self.Q)
-        dz = measurement_residual(z[:, None, :], cal.measure(step.x, m, self.c)[None])
+        dz = measurement_residual(z[:, None, :], z_hat[None])
         Sigma = None
         if joint:
             Sigma = np.empty((r + 2 * C, r + 2 * C))
