@@ -536,8 +536,9 @@ class FastSLAM2(FastSLAM):
         usable = np.flatnonzero((ps.active[part, :U] & np.isfinite(half)
                                  & np.isfinite(e[ZB])).ravel())      # flat (row, slot)
         half = half.ravel()[usable]
-        by_bearing = np.argsort(wrap_angle(z[:, 1]), kind="stable")
-        sorted_b = wrap_angle(z[:, 1])[by_bearing]
+        zb = wrap_angle(z[:, 1])
+        by_bearing = np.argsort(zb, kind="stable")
+        sorted_b = zb[by_bearing]
         lifted = np.concatenate([sorted_b + np.pi, sorted_b + 3.0 * np.pi,
                                  sorted_b + 5.0 * np.pi])             # (3 n,), sorted
         centre = e[ZB].ravel()[usable] + 3.0 * np.pi
@@ -553,14 +554,15 @@ class FastSLAM2(FastSLAM):
         i = np.tile(by_bearing, 3)[pos]
         # the pairings found, scored as _score scores them; first the range's bound
         # (d2 >= dz_r^2 / L_00), which is cheaper
-        planes = np.stack([e[ZR], e[ZB], *e[L_ENTRIES]]).reshape(5, -1)
-        l00 = planes[2].take(flat)
-        dr = z[:, 0].take(i) - planes[0].take(flat)
+        fe = e.reshape(len(e), -1)                  # (entries, rows x slots), no copy
+        l00_plane, l01_plane, l11_plane = fe[L_ENTRIES]
+        l00 = l00_plane.take(flat)
+        dr = z[:, 0].take(i) - fe[ZR].take(flat)
         with np.errstate(invalid="ignore"):
             near = np.flatnonzero(dr * dr <= (contour * (1.0 + 1e-6)) * l00)
         flat, i, dr, l00 = flat[near], i[near], dr[near], l00[near]
-        db = wrap_angle(z[:, 1].take(i) - planes[1].take(flat))
-        l01, l11 = planes[3].take(flat), planes[4].take(flat)
+        db = wrap_angle(z[:, 1].take(i) - fe[ZB].take(flat))
+        l01, l11 = l01_plane.take(flat), l11_plane.take(flat)
         with np.errstate(divide="ignore", invalid="ignore"):
             det = l00 * l11 - l01 * l01
             d2 = (l11 * dr * dr - 2.0 * l01 * dr * db + l00 * db * db) / det
