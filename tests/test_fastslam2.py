@@ -39,16 +39,6 @@ OFFSET = 30.0
 Q = np.diag([30.0**2, 0.03**2])
 
 
-def head(log: Log, steps: int) -> Log:
-    """The first ``steps`` steps of a log."""
-    n = int(log.obs_start[steps])
-    truth_ids = None if log.truth_ids is None else log.truth_ids[:n]
-    heading = None if log.truth_heading is None else log.truth_heading[:steps]
-    return replace(log, timestamps=log.timestamps[:steps], controls=log.controls[:steps],
-                   obs_start=log.obs_start[: steps + 1], obs_z=log.obs_z[:n],
-                   truth_xy=log.truth_xy[:steps], truth_heading=heading, truth_ids=truth_ids)
-
-
 def odometry_log(steps: int, seed: int) -> Log:
     """The arena scenario driven with pose-increment odometry (full-rank R_t)."""
     scenario = replace(load_scenario("arena"), motion=OdometryIncrement(), steps=steps)
@@ -58,7 +48,7 @@ def odometry_log(steps: int, seed: int) -> Log:
 def close_clutter_log(steps: int, seed: int) -> Log:
     """The synthetic circle log with a second detection beside most true ones (30-60 mm off in
     range): under mutual exclusion one of the two is displaced."""
-    log = head(synthetic_log(steps=steps + 1, seed=seed), steps)
+    log = synthetic_log(steps=steps + 1, seed=seed).head(steps)
     rng = np.random.default_rng(seed)
     obs, ids, starts = [], [], [0]
     for k in range(steps):
@@ -413,7 +403,7 @@ def _compare_with_reference(log: Log, params: FastSLAM2Params, information_form:
 @pytest.mark.parametrize("assignment", ["exclusive", "sequential"])
 def test_matches_the_reference_on_the_lego_log(lego: Log, assignment: str) -> None:
     """Differential drive (rank-2 R_t): the Kalman form of the reference."""
-    short = head(lego, 40)
+    short = lego.head(40)
     params = FastSLAM2Params.from_log(short, particles=6, assignment=assignment)
     associated, _, _ = _compare_with_reference(short, params, information_form=False,
                                                seed=2)

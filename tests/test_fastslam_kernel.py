@@ -13,7 +13,6 @@ import pytest
 from conftest import LEGO, require
 from pydantic import ValidationError
 
-from comparisons.commands.bench import head as head_of
 from comparisons.harness import LogSpec, build_log
 from comparisons.logs import read_log
 from comparisons.logs.log import Log
@@ -305,7 +304,7 @@ def test_warm_up_compiles_what_the_estimator_calls(lego: Log) -> None:
     kernels = (kn.score_planes, kn.correct_particles, kn.start_landmarks, kn.take_particles)
     before = [list(k.signatures) for k in kernels]
     assert all(len(s) >= 1 for s in before)
-    short = head_of(lego, 40)
+    short = lego.head(40)
     for overrides in ({}, {"assignment": "sequential", "record_updates": True}):
         params = FastSLAMParams.from_log(short, particles=5, initial_capacity=1, **overrides)
         est = make_estimator("fastslam", params, np.random.default_rng(0))

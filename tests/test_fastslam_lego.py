@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,14 +25,6 @@ SEEDS = (1, 2, 3, 4, 5)
 def lego() -> Log:
     require(LEGO)
     return read_log(LEGO, format="lego")
-
-
-def head(log: Log, steps: int) -> Log:
-    """The first ``steps`` steps of a log."""
-    n = int(log.obs_start[steps])
-    return replace(log, timestamps=log.timestamps[:steps], controls=log.controls[:steps],
-                   obs_start=log.obs_start[: steps + 1], obs_z=log.obs_z[:n],
-                   truth_xy=log.truth_xy[:steps])
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +63,7 @@ def test_lecture_figures(lecture_runs: list[tuple[dict, float]]) -> None:
 
 
 def test_validate_ekf_on_a_short_log(lego: Log) -> None:
-    result = validate_landmark_ekf(head(lego, 60), particles=10, seed=3)
+    result = validate_landmark_ekf(lego.head(60), particles=10, seed=3)
     assert result.updates > 100
     assert result.ok and result.max_rel <= 1e-9
 
@@ -80,7 +71,7 @@ def test_validate_ekf_on_a_short_log(lego: Log) -> None:
 def test_validation_detects_a_wrong_update(lego: Log) -> None:
     from comparisons.runner import run_estimator as run
 
-    short = head(lego, 40)
+    short = lego.head(40)
     params = FastSLAMParams.from_log(short, particles=5, record_updates=True)
     updates = run(short, "fastslam", params, np.random.default_rng(0)).final.info["updates"]
     assert compare_updates(updates, params.sensor.Q, params.sensor.offset).ok
@@ -91,7 +82,7 @@ def test_validation_detects_a_wrong_update(lego: Log) -> None:
 
 
 def test_updates_are_recorded_only_on_request(lego: Log) -> None:
-    short = head(lego, 10)
+    short = lego.head(10)
     trace = run_estimator(short, "fastslam", FastSLAMParams.from_log(short, particles=3),
                           np.random.default_rng(0))
     assert "updates" not in trace.final.info

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 from conftest import LEGO, require
 
-from comparisons.commands.bench import head
 from comparisons.harness import LogSpec, build_log
 from comparisons.logs import read_log
 from comparisons.logs.log import Log
@@ -67,7 +66,7 @@ def follow(log: Log, steps: int, **overrides: object) -> int:
 @pytest.mark.parametrize("assignment", ["sequential", "exclusive"])
 def test_plain_follows_the_vectorised_filter_on_the_lego_log(assignment: str) -> None:
     require(LEGO)
-    log = head(read_log(LEGO, format="lego"), 60)
+    log = read_log(LEGO, format="lego").head(60)
     assert follow(log, 60, particles=10, assignment=assignment) > 100
 
 

@@ -66,23 +66,6 @@ PER_STEP_ESTIMATORS = ("ekf", "gtsam")
 WARMUP_STEPS, WARMUP_PARTICLES = 30, 5
 
 
-def head(log: Log, steps: int) -> Log:
-    """The first ``steps`` steps of a log (all of it when it has fewer)."""
-    from dataclasses import replace
-
-    steps = min(int(steps), log.num_steps)
-    n = int(log.obs_start[steps])
-    cut = {"timestamps": log.timestamps[:steps], "controls": log.controls[:steps],
-           "obs_start": log.obs_start[: steps + 1], "obs_z": log.obs_z[:n]}
-    for name in ("truth_xy", "truth_heading"):
-        value = getattr(log, name)
-        if value is not None:
-            cut[name] = value[:steps]
-    if log.truth_ids is not None:
-        cut["truth_ids"] = log.truth_ids[:n]
-    return replace(log, **cut)
-
-
 def warm_up(log: Log, seed: int = 1) -> float:
     """Run FastSLAM's numba kernel on the log's first steps, so that numba compiles it (or loads
     it from its on-disk cache) before anything is timed; FastSLAM warms the kernel up when it
@@ -91,7 +74,7 @@ def warm_up(log: Log, seed: int = 1) -> float:
     from comparisons.runner import run_estimator
 
     start = time.perf_counter()
-    short = head(log, WARMUP_STEPS)
+    short = log.head(WARMUP_STEPS)
     for assignment in ("exclusive", "sequential"):
         params = build_params(short, RunConfig(), "fastslam", particles=WARMUP_PARTICLES,
                               kernel="numba", assignment=assignment)
@@ -107,7 +90,7 @@ def plain_bench(log: Log, particles: int = PLAIN_PARTICLES, steps: int | None = 
     from comparisons.config import RunConfig, build_params
     from fastslam.plain import PlainFastSLAM
 
-    cut = log if steps is None else head(log, steps)
+    cut = log if steps is None else log.head(steps)
     params = build_params(cut, RunConfig(), "fastslam", particles=int(particles))
     filt = PlainFastSLAM(params, np.random.default_rng(seed))
     total = 0.0

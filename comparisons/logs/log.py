@@ -92,6 +92,21 @@ class Log:
             return sensor_position(poses, self.sensor.offset)
         return np.asarray(poses, dtype=float)[..., :2]
 
+    def head(self, steps: int) -> Log:
+        """The first ``steps`` steps (all of the log when it has fewer)."""
+        steps = min(int(steps), self.num_steps)
+        n = int(self.obs_start[steps])
+        cut: dict[str, Any] = {"timestamps": self.timestamps[:steps],
+                               "controls": self.controls[:steps],
+                               "obs_start": self.obs_start[: steps + 1], "obs_z": self.obs_z[:n]}
+        for name in ("truth_xy", "truth_heading"):
+            value = getattr(self, name)
+            if value is not None:
+                cut[name] = value[:steps]
+        if self.truth_ids is not None:
+            cut["truth_ids"] = self.truth_ids[:n]
+        return replace(self, **cut)
+
     def with_observations(self, obs_start: np.ndarray, obs_z: np.ndarray,
                           truth_ids: np.ndarray | None, **info: Any) -> Log:
         """A copy with other observations (used by perturbations), info updated."""
