@@ -183,14 +183,13 @@ class Comparison:
     @property
     def failures(self) -> dict[str, str]:
         """The estimators that failed, with their status line."""
-        return {n: m["status"] for n, m in self.metrics.items()
-                if str(m.get("status", "")).startswith("failed")}
+        return _failed(self.metrics)
 
     @property
     def uncalibrated_failures(self) -> dict[str, str]:
         """The estimators whose uncalibrated twin failed, with the twin's status line."""
-        return {n: m[UNCALIBRATED]["status"] for n, m in self.metrics.items()
-                if str((m.get(UNCALIBRATED) or {}).get("status", "")).startswith("failed")}
+        return _failed({n: m[UNCALIBRATED] for n, m in self.metrics.items()
+                        if UNCALIBRATED in m})
 
     def table(self) -> Any:
         """The metrics as a pandas DataFrame, one row per estimator (index: its name)."""
@@ -206,6 +205,12 @@ class Comparison:
 
         return write_run(Path(out), self, report=report, validation=validation,
                          command=command or [])
+
+
+def _failed(metrics: dict[str, dict[str, Any]]) -> dict[str, str]:
+    """The status lines of the metrics blocks whose run failed."""
+    return {n: m["status"] for n, m in metrics.items()
+            if str(m.get("status", "")).startswith("failed")}
 
 
 def compare(log: Log | str | Path | LogSpec, estimators: list[str] | None = None,

@@ -98,7 +98,7 @@ def calibration_metrics(report: dict[str, dict[str, float]] | None,
         out[key] = _finite(r.get("estimate"))
         out[key + "_sigma"] = _finite(r.get("sigma"))
         out[key + "_nominal"] = _finite(r.get("nominal"))
-        out[key + "_true"] = _finite(truth.get(name)) if name in truth else None
+        out[key + "_true"] = _finite(truth.get(name))
     return out
 
 
