@@ -80,8 +80,18 @@ from .landmark_ekf import (
 )
 from .particles import ParticleSet
 from .resampling import effective_sample_size, resampler
+from .slot_grid import (
+    SlotGrid,
+    acceptance_bound,
+    candidate_radius,
+    largest_eigenvalue,
+    max_landmark_variance,
+)
 
 ASSOCIATIONS = ("likelihood", "mahalanobis")
+# The compiled correction queries the slot grid (fastslam/slot_grid.py) once the map has this
+# many used slots; below it, scoring every slot costs less than the query.
+GRID_MIN_SLOTS = 64
 NEW = -1  # the "start a new landmark" choice in the association diversity
 
 
@@ -132,6 +142,13 @@ class FastSLAM(Estimator):
         # choose_landmark's threshold, computed as it computes it (math.log, not np.log)
         self._accept_log = math.log(params.min_likelihood)
         self._scratch = np.empty(0)
+        # The slot grid of the compiled correction (None until the map is large enough, and
+        # after anything else changed the landmarks), and the squared distance beyond which no
+        # observation accepts a landmark (fastslam/slot_grid.py): the Mahalanobis gate, or the
+        # likelihood rule's bound 2 (log N_max - log min_likelihood).
+        self._grid: SlotGrid | None = None
+        self._d2_max = acceptance_bound(params.association == "likelihood", self._gate,
+                                        params.min_likelihood, self._Q)
         # particle-steps whose observations contested a landmark (the kernel's exclusive
         # assignment solved them)
         self._contested = 0
@@ -165,6 +182,7 @@ class FastSLAM(Estimator):
         z = np.asarray(z, dtype=float).reshape(-1, 2)
         if self._compiled:
             return self._correct_compiled(z)
+        self._grid = None  # the slot grid follows the compiled correction only
         ps = self.ps
         P, n = ps.num_particles, len(z)
         cache = _StepCache(ps, self._Q, self._offset)
@@ -223,17 +241,27 @@ class FastSLAM(Estimator):
 
         z = np.ascontiguousarray(z)
         ps = self.ps
-        P, n, U = ps.num_particles, len(z), ps.used
+        P, n = ps.num_particles, len(z)
         sensor = _sensor_planes(ps.poses, self._offset)
+        # The slots the step can touch (fastslam/slot_grid.py), gathered into compact arrays
+        # that the kernels work on in place of the whole set; None: all used slots.
+        slots, queried = self._candidate_slots(z, sensor)
+        if slots is None:
+            lm, active, ids, tracks, U = ps.lm, ps.active, ps.ids, ps.tracks, ps.used
+        else:
+            # np.take: C-ordered copies, the layout the kernels are compiled for
+            lm, active = np.take(ps.lm, slots, axis=2), np.take(ps.active, slots, axis=1)
+            ids, tracks = np.take(ps.ids, slots, axis=1), np.take(ps.tracks, slots, axis=1)
+            U = len(slots)
         if self._scratch.size < P * U * kn.NS:
             self._scratch = np.empty(P * max(U, ps.capacity) * kn.NS)
         planes = self._scratch[:P * U * kn.NS].reshape(kn.NS, P, U)
         policy, sensor_model = self.policy, self.params.sensor
         if U:
-            kn.score_planes(sensor, ps.lm, ps.active, kn.landmark_directions(sensor, ps.lm, U),
+            kn.score_planes(sensor, lm, active, kn.landmark_directions(sensor, lm, U),
                             self._q, float(sensor_model.fov_min), float(sensor_model.fov_max),
                             float(sensor_model.max_range), policy.needs_visibility,
-                            policy.expected_delta, ps.tracks, planes)
+                            policy.expected_delta, tracks, planes)
             kn.finish_log_norm(planes)
 
         chosen = np.empty((n, P), dtype=np.int64)
@@ -243,7 +271,7 @@ class FastSLAM(Estimator):
         shape = (n, 6, P) if self._record else (0, 6, 0)
         prior, post = np.empty(shape), np.empty(shape)
         self._contested += kn.correct_particles(
-            planes, sensor, ps.lm, ps.active, ps.ids, ps.tracks, ps.log_weights, z,
+            planes, sensor, lm, active, ids, tracks, ps.log_weights, z,
             self._obs_seen, self._exclusive and n >= 2 and U > 0,
             self.params.association == "likelihood", self._accept_log, self._gate,
             float(self._update_gate), self._log_min_lik, self._q, policy.observed_delta, chosen,
@@ -259,6 +287,11 @@ class FastSLAM(Estimator):
                         "mean": post[i, 0:2, rows].copy(),
                         "cov": post[i, 2:6, rows].reshape(-1, 2, 2).copy()})
 
+        if slots is not None:  # the kernels wrote the landmarks and their policy state
+            ps.lm[:, :, slots] = lm
+            ps.tracks[:, slots] = tracks
+            self._grid.refresh(lm, active, slots, queried)
+
         started = np.empty(n * P, dtype=np.int64)
         while (count := kn.start_landmarks(sensor, ps.lm, ps.active, ps.ids, z, new,
                                            self._obs_seen, self._q, started)) < 0:
@@ -271,7 +304,36 @@ class FastSLAM(Estimator):
             ps.tracks.reshape(-1, STATE_SIZE)[f] = self.policy.started(count)
             ps.used = max(ps.used, int((f % ps.capacity).max()) + 1)
             self._created += count
+            if self._grid is not None:
+                e = ps.entries_at(f)
+                self._grid.add(e[0], e[1], f % ps.capacity,
+                               largest_eigenvalue(e[2], e[3], e[5]))
         return self._finish_step(z, chosen, new, nis)
+
+    def _candidate_slots(self, z: np.ndarray, sensor: np.ndarray
+                         ) -> tuple[np.ndarray | None, list[tuple[int, int]]]:
+        """The sorted slots whose landmarks this step can associate or count as expected, from
+        the slot grid (``fastslam/slot_grid.py``), and the grid cells queried; (None, []) for
+        all used slots: a map of fewer than GRID_MIN_SLOTS slots, or no finite radius."""
+        ps = self.ps
+        radius = math.inf
+        if ps.used >= GRID_MIN_SLOTS:
+            radius = candidate_radius(
+                float(z[:, 0].max()) if len(z) else 0.0,
+                float(self.params.sensor.max_range) if self.policy.needs_visibility else 0.0,
+                self._d2_max,
+                (self._grid.max_variance if self._grid is not None
+                 else max_landmark_variance(ps.lm, ps.active, ps.used)),
+                float(self._Q[0, 0]))
+        if not math.isfinite(radius):
+            self._grid = None  # the full path moves landmarks without telling the grid
+            return None, []
+        if self._grid is None:
+            self._grid = SlotGrid(radius)
+            self._grid.build(ps.lm, ps.active, ps.used)
+        return self._grid.query(float(sensor[0].min()) - radius, float(sensor[0].max()) + radius,
+                                float(sensor[1].min()) - radius, float(sensor[1].max()) + radius,
+                                ps.used)
 
     def _plan(self, z: np.ndarray, cache: _StepCache) -> tuple[np.ndarray, np.ndarray] | None:
         """The step's associations decided before any update, or None to decide each
@@ -360,6 +422,7 @@ class FastSLAM(Estimator):
         ps = self.ps
         P, n = ps.num_particles, len(z)
         self.policy = KEEP_ALL   # oracle runs confirm and prune nothing (estimators/landmarks.py)
+        self._grid = None        # the slot grid follows the compiled correction only
         # No existence counters here: with the true associations nothing spurious can arise, and
         # pruning a real landmark that went undetected would only cut its history (as in the
         # EKF-SLAM and the smoother, which do not prune in oracle runs either).

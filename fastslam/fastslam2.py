@@ -201,6 +201,7 @@ class FastSLAM2(FastSLAM):
         self._propose(z)
         if self._record or self.ps.used == 0:
             return super().correct(z)
+        self._grid = None  # FastSLAM 1.0's slot grid follows its compiled correction only
         return self._correct_planned(z)
 
     def _correct_planned(self, z: np.ndarray) -> StepAssociations:

@@ -11,7 +11,9 @@ so that with one seed both paths give the same numbers up to the round-off of th
 transcendental functions (tests/test_fastslam_kernel.py holds them to 1e-12). The numpy path
 stays the reference.
 
-Per step, :func:`score_planes` scores every (particle, slot) once (with numpy's vectorised
+Per step, :func:`score_planes` scores every (particle, slot) once (the slots near the sensor
+once the map is large: the caller gathers them into compact arrays, ``fastslam/slot_grid.py``;
+with numpy's vectorised
 arctan2 and log around it: :func:`landmark_directions`, :func:`finish_log_norm`) and applies
 the landmark policy's "expected" event; :func:`correct_particles` associates each particle's
 observations (the rule of ``estimators.association.choose_landmark``, and for a step whose

@@ -1,0 +1,128 @@
+"""FastSLAM's slot grid (fastslam/slot_grid.py): the compiled correction on the slots near the
+sensor gives the numbers of the numpy path on every slot, the grid's invariant holds, and the
+query radius bounds every landmark an observation can accept."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from test_fastslam_kernel import lockstep
+
+import fastslam.estimator as fe
+from comparisons.harness import LogSpec, build_log
+from estimators.association import chi2_gate
+from estimators.models import RangeBearingSensor, measurement_with_jacobians, wrap_angle
+from fastslam.slot_grid import SlotGrid, acceptance_bound, candidate_radius, largest_eigenvalue
+
+
+@pytest.fixture
+def query_sizes(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int, int]]:
+    """(candidates, used slots) of every grid query of the run."""
+    sizes: list[tuple[int, int]] = []
+    query = SlotGrid.query
+
+    def recording(self, *args):
+        slots, cells = query(self, *args)
+        sizes.append((len(slots), args[-1]))
+        return slots, cells
+
+    monkeypatch.setattr(SlotGrid, "query", recording)
+    return sizes
+
+
+def test_the_grid_gives_the_numpy_paths_numbers_on_a_large_map(query_sizes) -> None:
+    # `large`'s first 300 steps: a few hundred landmarks, of which the sensor sees a few dozen
+    log = build_log(LogSpec(scenario="large", scenario_seed=1,
+                            scenario_changes={"scenario.steps": 300}), 1)
+    done = lockstep(log, particles=20)
+    assert done["updates"] > 1000
+    late = [(k, u) for k, u in query_sizes if u >= 200]
+    assert len(late) > 50 and all(k < u / 2 for k, u in late)
+
+
+@pytest.mark.parametrize("overrides", [
+    {"association": "mahalanobis", "outlier_probability": 0.99},
+    {"assignment": "sequential", "existence_counters": False},
+])
+def test_the_grid_from_the_first_landmark_gives_the_numpy_paths_numbers(
+        monkeypatch: pytest.MonkeyPatch, query_sizes, overrides: dict) -> None:
+    # the arena under heavy clutter: landmarks started and pruned in most steps
+    monkeypatch.setattr(fe, "GRID_MIN_SLOTS", 1)
+    log = build_log(LogSpec(scenario="arena", scenario_seed=2,
+                            scenario_changes={"scenario.steps": 60},
+                            perturb={"clutter_rate": 5.0}), 2)
+    done = lockstep(log, particles=15, **overrides)
+    assert done["created"] > 100 and len(query_sizes) > 50
+
+
+def test_query_holds_every_slot_with_a_landmark_in_the_box() -> None:
+    rng = np.random.default_rng(3)
+    P, M = 6, 40
+    lm = np.zeros((6, P, M))
+    lm[2] = lm[5] = 0.01
+    active = rng.random((P, M)) < 0.5
+    lm[0:2] = rng.uniform(-20.0, 20.0, (2, P, M))
+    grid = SlotGrid(5.0)
+    grid.build(lm, active, M)
+    for _ in range(30):
+        # a step: the candidates of a random box move (some out of it), then new landmarks
+        lo = rng.uniform(-20.0, 10.0, 2)
+        hi = lo + rng.uniform(1.0, 12.0, 2)
+        slots, cells = grid.query(lo[0], hi[0], lo[1], hi[1], M)
+        inside = active & (lm[0] >= lo[0]) & (lm[0] <= hi[0]) & (lm[1] >= lo[1]) & (lm[1] <= hi[1])
+        assert set(np.flatnonzero(inside.any(axis=0))) <= set(slots.tolist())
+        compact = np.take(lm, slots, axis=2)
+        compact[0:2] += rng.normal(0.0, 2.0, compact[0:2].shape)
+        lm[:, :, slots] = compact
+        grid.refresh(compact, np.take(active, slots, axis=1), slots, cells)
+        p, s = rng.integers(0, P, 3), rng.integers(0, M, 3)
+        active[p, s] = True
+        lm[0:2, p, s] = rng.uniform(-20.0, 20.0, (2, 3))
+        grid.add(lm[0, p, s], lm[1, p, s], s, np.full(3, 0.01))
+        # the invariant: every active landmark's slot is in its cell
+        for pp, ss in zip(*np.nonzero(active), strict=True):
+            key = (math.floor(lm[0, pp, ss] / 5.0), math.floor(lm[1, pp, ss] / 5.0))
+            assert ss in grid.cells[key]
+
+
+def test_largest_eigenvalue_is_numpys() -> None:
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(50, 2, 2))
+    C = A @ np.swapaxes(A, 1, 2)
+    np.testing.assert_allclose(largest_eigenvalue(C[:, 0, 0], C[:, 0, 1], C[:, 1, 1]),
+                               np.linalg.eigvalsh(C)[:, -1], rtol=1e-12)
+
+
+@pytest.mark.parametrize("likelihood", [False, True])
+def test_no_landmark_beyond_the_radius_is_accepted(likelihood: bool) -> None:
+    # landmarks at the radius's edge: the accepted ones must all lie inside it, and some must
+    # lie near it (the bound is tight enough to mean something)
+    rng = np.random.default_rng(5)
+    sensor = RangeBearingSensor(offset=0.0, sigma_range=0.15, sigma_bearing=0.03)
+    gate, min_likelihood = chi2_gate(0.99), 0.05
+    d2_max = acceptance_bound(likelihood, gate, min_likelihood, sensor.Q)
+    pose = np.zeros(3)
+    worst, accepted = 0.0, 0
+    for _ in range(3000):
+        A = rng.normal(size=(2, 2)) * rng.uniform(0.01, 0.5)
+        Sigma = A @ A.T + 1e-6 * np.eye(2)
+        z = np.array([rng.uniform(1.0, 8.0), rng.uniform(-1.0, 1.0)])
+        radius = candidate_radius(z[0], 0.0, d2_max, float(np.linalg.eigvalsh(Sigma)[-1]),
+                                  sensor.sigma_range**2)
+        # a landmark beyond the observed one along its ray, at up to 1.2 x the radius
+        r = rng.uniform(z[0], 1.2 * radius)
+        b = z[1] + rng.normal(0.0, 0.01)
+        m = np.array([r * math.cos(b), r * math.sin(b)])
+        z_hat, _, Hm = measurement_with_jacobians(pose, m, 0.0)
+        S = Hm @ Sigma @ Hm.T + sensor.Q
+        dz = np.array([z[0] - z_hat[0], wrap_angle(z[1] - z_hat[1])])
+        d2 = float(dz @ np.linalg.solve(S, dz))
+        log_density = -math.log(2.0 * math.pi) - 0.5 * math.log(np.linalg.det(S)) - 0.5 * d2
+        if (log_density >= math.log(min_likelihood)) if likelihood else (d2 <= gate):
+            accepted += 1
+            dist = float(np.hypot(*m))
+            assert dist <= radius
+            worst = max(worst, (dist - z[0]) / (radius - z[0]))
+    assert accepted > 100 and worst > 0.8
