@@ -64,6 +64,14 @@ def chi2_gate(probability: float, dof: int = 2) -> float:
     return float(chi2.ppf(probability, dof))
 
 
+def likelihood_contour(min_likelihood: float, Q: np.ndarray) -> float:
+    """The squared Mahalanobis distance d2 at which N(0, Q) has the density ``min_likelihood``:
+    -2 log(2 pi sqrt(det Q) min_likelihood). No observation passes the likelihood rule
+    N(dz; 0, S) >= min_likelihood with dz^T S^-1 dz beyond it when S >= Q (det S >= det Q
+    lowers the density)."""
+    return -2.0 * math.log(2.0 * math.pi * math.sqrt(float(np.linalg.det(Q))) * min_likelihood)
+
+
 def choose_landmark(log_likelihood: np.ndarray, mahalanobis2: np.ndarray, criterion: str,
                     min_likelihood: float, gate: float) -> np.ndarray:
     """Which candidate each observation is associated with, or NEW_LANDMARK (-1).

@@ -177,7 +177,13 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 
-from .association import NEW_LANDMARK, assign_exclusive, chi2_gate, choose_landmark
+from .association import (
+    NEW_LANDMARK,
+    assign_exclusive,
+    chi2_gate,
+    choose_landmark,
+    likelihood_contour,
+)
 from .base import NO_LANDMARK, Estimate, Estimator, FinalEstimate, StepAssociations
 from .calibration import calibration_of
 from .gtsam_calibration import CALIBRATION_KEY, odometry_covariance, predict_chain
@@ -325,8 +331,7 @@ class GtsamSmoother(Estimator):
         self.merge_gate = chi2_gate(params.merge_probability)
         # Squared-distance bound of the pre-gate (module docstring).
         if self.criterion == "likelihood":
-            self.pregate = (-2.0 * math.log(params.min_likelihood) - 2.0 * math.log(2.0 * math.pi)
-                            - math.log(float(np.linalg.det(self.Q))))
+            self.pregate = likelihood_contour(params.min_likelihood, self.Q)
         else:
             self.pregate = self.gate
         self.obs_noise = observation_noise(sensor.sigma_range, sensor.sigma_bearing,

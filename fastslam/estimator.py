@@ -66,7 +66,13 @@ from typing import Any
 
 import numpy as np
 
-from estimators.association import NEW_LANDMARK, assign_exclusive, chi2_gate, choose_landmark
+from estimators.association import (
+    NEW_LANDMARK,
+    assign_exclusive,
+    chi2_gate,
+    choose_landmark,
+    likelihood_contour,
+)
 from estimators.base import Estimate, Estimator, FinalEstimate, StepAssociations
 from estimators.landmarks import KEEP_ALL, STATE_SIZE, policy_of
 from estimators.models import circular_mean, wrap_angle
@@ -82,7 +88,6 @@ from .particles import ParticleSet
 from .resampling import effective_sample_size, resampler
 from .slot_grid import (
     SlotGrid,
-    acceptance_bound,
     candidate_radius,
     largest_eigenvalue,
     max_landmark_variance,
@@ -92,6 +97,9 @@ ASSOCIATIONS = ("likelihood", "mahalanobis")
 # The compiled correction queries the slot grid (fastslam/slot_grid.py) once the map has this
 # many used slots; below it, scoring every slot costs less than the query.
 GRID_MIN_SLOTS = 64
+# ... and builds it again, with cells of the step's radius, when the radius exceeds its cells
+# this many times.
+GRID_REBUILD_RATIO = 4.0
 NEW = -1  # the "start a new landmark" choice in the association diversity
 
 
@@ -143,12 +151,12 @@ class FastSLAM(Estimator):
         self._accept_log = math.log(params.min_likelihood)
         self._scratch = np.empty(0)
         # The slot grid of the compiled correction (None until the map is large enough, and
-        # after anything else changed the landmarks), and the squared distance beyond which no
-        # observation accepts a landmark (fastslam/slot_grid.py): the Mahalanobis gate, or the
-        # likelihood rule's bound 2 (log N_max - log min_likelihood).
+        # after an oracle step changed the landmarks), and the squared distance beyond which
+        # no observation accepts a landmark (fastslam/slot_grid.py): the Mahalanobis gate, or
+        # the likelihood rule's contour (Ql >= Q).
         self._grid: SlotGrid | None = None
-        self._d2_max = acceptance_bound(params.association == "likelihood", self._gate,
-                                        params.min_likelihood, self._Q)
+        self._d2_max = (likelihood_contour(params.min_likelihood, self._Q)
+                        if params.association == "likelihood" else float(self._gate))
         # particle-steps whose observations contested a landmark (the kernel's exclusive
         # assignment solved them)
         self._contested = 0
@@ -182,7 +190,6 @@ class FastSLAM(Estimator):
         z = np.asarray(z, dtype=float).reshape(-1, 2)
         if self._compiled:
             return self._correct_compiled(z)
-        self._grid = None  # the slot grid follows the compiled correction only
         ps = self.ps
         P, n = ps.num_particles, len(z)
         cache = _StepCache(ps, self._Q, self._offset)
@@ -316,24 +323,27 @@ class FastSLAM(Estimator):
         the slot grid (``fastslam/slot_grid.py``), and the grid cells queried; (None, []) for
         all used slots: a map of fewer than GRID_MIN_SLOTS slots, or no finite radius."""
         ps = self.ps
-        radius = math.inf
+        grid = self._grid
+        radius = math.nan
         if ps.used >= GRID_MIN_SLOTS:
+            max_var = (grid.max_variance if grid is not None
+                       else max_landmark_variance(ps.lm, ps.active, ps.used))
             radius = candidate_radius(
                 float(z[:, 0].max()) if len(z) else 0.0,
                 float(self.params.sensor.max_range) if self.policy.needs_visibility else 0.0,
-                self._d2_max,
-                (self._grid.max_variance if self._grid is not None
-                 else max_landmark_variance(ps.lm, ps.active, ps.used)),
-                float(self._Q[0, 0]))
-        if not math.isfinite(radius):
-            self._grid = None  # the full path moves landmarks without telling the grid
+                self._d2_max, max_var, float(self._Q[0, 0]))
+        if not (0.0 < radius < math.inf):
+            # a small map, an unbounded radius, or one of 0 (nothing acceptable, nothing
+            # counted as expected): every used slot, and no grid, which would miss the moves
+            self._grid = None
             return None, []
-        if self._grid is None:
-            self._grid = SlotGrid(radius)
-            self._grid.build(ps.lm, ps.active, ps.used)
-        return self._grid.query(float(sensor[0].min()) - radius, float(sensor[0].max()) + radius,
-                                float(sensor[1].min()) - radius, float(sensor[1].max()) + radius,
-                                ps.used)
+        if grid is None or radius > GRID_REBUILD_RATIO * grid.cell:
+            # cells of about the radius: a query meets a few cells, not hundreds
+            grid = self._grid = SlotGrid(radius)
+            grid.build(ps.lm, ps.active, ps.used, max_var)
+        return grid.query(float(sensor[0].min()) - radius, float(sensor[0].max()) + radius,
+                          float(sensor[1].min()) - radius, float(sensor[1].max()) + radius,
+                          ps.used)
 
     def _plan(self, z: np.ndarray, cache: _StepCache) -> tuple[np.ndarray, np.ndarray] | None:
         """The step's associations decided before any update, or None to decide each

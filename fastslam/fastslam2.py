@@ -100,7 +100,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimators.association import NEW_LANDMARK, assign_exclusive, assign_pairs, chi2_gate
+from estimators.association import (
+    NEW_LANDMARK,
+    assign_exclusive,
+    assign_pairs,
+    chi2_gate,
+    likelihood_contour,
+)
 from estimators.base import StepAssociations
 from estimators.models import measurement as mm
 from estimators.models import wrap_angle
@@ -170,10 +176,8 @@ class FastSLAM2(FastSLAM):
         # the proposal applies the outlier gate, on L; the landmark step takes its decisions
         self._update_gate = np.inf
         self._joint_gates: list[float] = []
-        # the likelihood rule's threshold as a Mahalanobis contour (see _associate):
-        # N(0, Q) has the density min_likelihood where d2 = -2 log(2 pi sqrt(det Q) min_lik)
-        self._d2_star = -2.0 * math.log(2.0 * math.pi * math.sqrt(np.linalg.det(self._Q))
-                                        * params.min_likelihood)
+        # the likelihood rule's threshold as a Mahalanobis contour (see _associate)
+        self._d2_star = likelihood_contour(params.min_likelihood, self._Q)
 
     # ------------------------------------------------------------------ predict
     def predict(self, control: np.ndarray) -> None:
@@ -201,7 +205,6 @@ class FastSLAM2(FastSLAM):
         self._propose(z)
         if self._record or self.ps.used == 0:
             return super().correct(z)
-        self._grid = None  # FastSLAM 1.0's slot grid follows its compiled correction only
         return self._correct_planned(z)
 
     def _correct_planned(self, z: np.ndarray) -> StepAssociations:

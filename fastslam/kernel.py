@@ -11,9 +11,7 @@ so that with one seed both paths give the same numbers up to the round-off of th
 transcendental functions (tests/test_fastslam_kernel.py holds them to 1e-12). The numpy path
 stays the reference.
 
-Per step, :func:`score_planes` scores every (particle, slot) once (the slots near the sensor
-once the map is large: the caller gathers them into compact arrays, ``fastslam/slot_grid.py``;
-with numpy's vectorised
+Per step, :func:`score_planes` scores every (particle, slot) once (with numpy's vectorised
 arctan2 and log around it: :func:`landmark_directions`, :func:`finish_log_norm`) and applies
 the landmark policy's "expected" event; :func:`correct_particles` associates each particle's
 observations (the rule of ``estimators.association.choose_landmark``, and for a step whose
@@ -22,6 +20,10 @@ observations contest a landmark :func:`exclusive_assignment`, the criterion of
 factors; :func:`start_landmarks` starts the new landmarks; :func:`take_particles` is
 resampling's gather. The landmark policy's numbers come from ``LandmarkPolicy.expected_delta``
 and ``observed_delta``.
+
+Once the map is large, the caller passes compact copies of the slots near the sensor in place
+of the whole arrays (``fastslam/slot_grid.py``): "slot" below is then a slot of those copies, M
+and U their number.
 
 What stays in numpy, shared with the numpy path: the prediction (the motion model's draws and
 ``move``), the step's end (pruning by the landmark policy, normalisation, the best particle, the

@@ -25,7 +25,7 @@ The query radius (:func:`candidate_radius`) bounds how far from a particle's sen
 landmark can be and still matter: at most the sensor's ``max_range`` (the landmark policy's
 visibility) or inside some observation's acceptance region. An observation z accepts a
 landmark only if d^2 = dz^T Ql^-1 dz <= d2_max (the Mahalanobis gate, or for the likelihood rule
-2 (log N_max - log min_likelihood) with N_max = 1 / (2 pi sqrt(det Q)) >= N(0, Ql)), and then
+``estimators.association.likelihood_contour``, since det Ql >= det Q), and then
 |z_range - r| <= sqrt(d2_max (Ql)_rr) <= sqrt(d2_max (lambda_max(Sigma) + Q_rr)), since the range
 row of H is a unit vector. Landmark covariances only shrink under the EKF update, so the largest
 eigenvalue of any landmark covariance ever started (:attr:`SlotGrid.max_variance`) bounds
@@ -52,17 +52,6 @@ def candidate_radius(z_range_max: float, max_range: float, d2_max: float, max_va
     return (1.0 + RADIUS_SLACK) * max(max_range, z_range_max + margin)
 
 
-def acceptance_bound(likelihood: bool, gate: float, min_likelihood: float, Q: np.ndarray
-                     ) -> float:
-    """d2_max (module docstring): the squared Mahalanobis distance dz^T Ql^-1 dz beyond which no
-    observation accepts a landmark, for the Mahalanobis ``gate`` or (``likelihood``) the rule
-    N(dz; 0, Ql) >= min_likelihood, whose peak density is at most that of Q."""
-    if not likelihood:
-        return float(gate)
-    log_peak = -math.log(2.0 * math.pi) - 0.5 * math.log(float(np.linalg.det(Q)))
-    return 2.0 * (log_peak - math.log(min_likelihood))
-
-
 def largest_eigenvalue(c00: np.ndarray, c01: np.ndarray, c11: np.ndarray) -> np.ndarray:
     """lambda_max of symmetric 2 x 2 matrices [[c00, c01], [c01, c11]] (elementwise)."""
     half = 0.5 * (c00 - c11)
@@ -80,6 +69,8 @@ class SlotGrid:
     """The slot index (module docstring). cell: the side of a grid cell (> 0)."""
 
     def __init__(self, cell: float) -> None:
+        if not 0.0 < cell < math.inf:
+            raise ValueError(f"a grid cell must be positive and finite, got {cell}")
         self.cell = float(cell)
         self.cells: dict[tuple[int, int], np.ndarray] = {}
         self.max_variance = 0.0
@@ -117,12 +108,15 @@ class SlotGrid:
         if variance is not None and len(variance):
             self.max_variance = max(self.max_variance, float(np.max(variance)))
 
-    def build(self, lm: np.ndarray, active: np.ndarray, used: int) -> None:
-        """The grid of every active (particle, slot < used) landmark of lm (6, P, M)."""
+    def build(self, lm: np.ndarray, active: np.ndarray, used: int,
+              max_variance: float | None = None) -> None:
+        """The grid of every active (particle, slot < used) landmark of lm (6, P, M);
+        max_variance: :func:`max_landmark_variance` of the same, if already known."""
         self.cells = {}
         p, s = np.nonzero(active[:, :used])
         self.add(lm[0, p, s], lm[1, p, s], s)
-        self.max_variance = max_landmark_variance(lm, active, used)
+        self.max_variance = (max_landmark_variance(lm, active, used) if max_variance is None
+                             else max_variance)
 
     def query(self, xmin: float, xmax: float, ymin: float, ymax: float, used: int
               ) -> tuple[np.ndarray, list[tuple[int, int]]]:

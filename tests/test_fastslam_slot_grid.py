@@ -12,9 +12,10 @@ from test_fastslam_kernel import lockstep
 
 import fastslam.estimator as fe
 from comparisons.harness import LogSpec, build_log
-from estimators.association import chi2_gate
+from estimators import FastSLAMParams, make_estimator
+from estimators.association import chi2_gate, likelihood_contour
 from estimators.models import RangeBearingSensor, measurement_with_jacobians, wrap_angle
-from fastslam.slot_grid import SlotGrid, acceptance_bound, candidate_radius, largest_eigenvalue
+from fastslam.slot_grid import SlotGrid, candidate_radius, largest_eigenvalue
 
 
 @pytest.fixture
@@ -102,7 +103,7 @@ def test_no_landmark_beyond_the_radius_is_accepted(likelihood: bool) -> None:
     rng = np.random.default_rng(5)
     sensor = RangeBearingSensor(offset=0.0, sigma_range=0.15, sigma_bearing=0.03)
     gate, min_likelihood = chi2_gate(0.99), 0.05
-    d2_max = acceptance_bound(likelihood, gate, min_likelihood, sensor.Q)
+    d2_max = likelihood_contour(min_likelihood, sensor.Q) if likelihood else gate
     pose = np.zeros(3)
     worst, accepted = 0.0, 0
     for _ in range(3000):
@@ -126,3 +127,57 @@ def test_no_landmark_beyond_the_radius_is_accepted(likelihood: bool) -> None:
             assert dist <= radius
             worst = max(worst, (dist - z[0]) / (radius - z[0]))
     assert accepted > 100 and worst > 0.8
+
+
+def _encoded(ix: np.ndarray, iy: np.ndarray, slot: np.ndarray) -> np.ndarray:
+    return (ix.astype(np.int64) * 1_000_003 + iy) * 1_000_000 + slot
+
+
+def test_the_estimators_grid_keeps_its_invariant_and_its_numbers(monkeypatch) -> None:
+    # Grid on and off, bit for bit, on `large` under clutter; after every step of the grid run
+    # every active (particle, slot) landmark's slot is listed in the cell it lies in.
+    log = build_log(LogSpec(scenario="large", scenario_seed=3,
+                            scenario_changes={"scenario.steps": 250},
+                            perturb={"clutter_rate": 2.0}), 3)
+    runs = {}
+    for label, smallest in (("grid", 1), ("full", 10**9)):
+        monkeypatch.setattr(fe, "GRID_MIN_SLOTS", smallest)
+        est = make_estimator("fastslam", FastSLAMParams.from_log(log, particles=12),
+                             np.random.default_rng(11))
+        checked = 0
+        for k in range(log.num_steps):
+            est.predict(log.controls[k])
+            est.correct(log.observations(k))
+            grid = est._grid
+            if label == "full" or grid is None:
+                continue
+            p, s = np.nonzero(est.ps.active)
+            cells = np.floor(est.ps.lm[0:2, p, s] / grid.cell).astype(np.int64)
+            listed = np.concatenate([_encoded(np.full(len(v), i), np.full(len(v), j), v)
+                                     for (i, j), v in grid.cells.items()])
+            assert np.isin(_encoded(cells[0], cells[1], s), listed).all(), f"step {k}"
+            checked += len(s)
+        runs[label] = (est.finish(), checked)
+    (a, checked), (b, _) = runs["grid"], runs["full"]
+    assert checked > 100_000
+    for name in ("trajectory", "associations", "landmark_ids", "landmarks", "landmark_covs"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_a_radius_of_zero_scores_every_slot(monkeypatch) -> None:
+    # min_likelihood above N(0, Q)'s peak accepts nothing; without existence counters nothing
+    # is counted as expected: the radius is 0, and the step goes to the full path
+    monkeypatch.setattr(fe, "GRID_MIN_SLOTS", 1)
+    log = build_log(LogSpec(scenario="arena", scenario_seed=1,
+                            scenario_changes={"scenario.steps": 20}), 1)
+    params = FastSLAMParams.from_log(log, particles=5, existence_counters=False,
+                                     min_likelihood=1e9)
+    est = make_estimator("fastslam", params, np.random.default_rng(1))
+    gridded = []
+    for k in range(log.num_steps):  # every other step without observations, the last one too
+        est.predict(log.controls[k])
+        est.correct(log.observations(k) if k % 2 == 0 else np.zeros((0, 2)))
+        gridded.append(est._grid is not None)
+    assert gridded[-1] is False and any(gridded) and est.ps.used > 0
+    with pytest.raises(ValueError, match="positive"):
+        SlotGrid(0.0)
