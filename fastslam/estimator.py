@@ -315,7 +315,8 @@ class FastSLAM(Estimator):
                 e = ps.entries_at(f)
                 self._grid.add(e[0], e[1], f % ps.capacity,
                                largest_eigenvalue(e[2], e[3], e[5]))
-        return self._finish_step(z, chosen, new, nis)
+                slots = np.union1d(slots, f % ps.capacity)
+        return self._finish_step(z, chosen, new, nis, touched=slots)
 
     def _candidate_slots(self, z: np.ndarray, sensor: np.ndarray
                          ) -> tuple[np.ndarray | None, list[tuple[int, int]]]:
@@ -552,15 +553,22 @@ class FastSLAM(Estimator):
         ps.log_weights[rows] += self._log_min_lik
         return np.full(len(rows), lid, dtype=np.int64)
 
-    def _finish_step(self, z: np.ndarray, chosen: np.ndarray, new: np.ndarray, nis: np.ndarray
-                     ) -> StepAssociations:
+    def _finish_step(self, z: np.ndarray, chosen: np.ndarray, new: np.ndarray, nis: np.ndarray,
+                     touched: np.ndarray | None = None) -> StepAssociations:
+        """The step's end: pruning, normalisation, the best particle, resampling. touched: the
+        only slots whose landmark policy state the step changed (None: any), the only ones a
+        prune can then remove."""
         ps = self.ps
         P, n = ps.num_particles, len(z)
         self._obs_seen += n
         if self.policy.needs_visibility and ps.used:
             U = ps.used
             active = ps.active[:, :U]
-            gone = active & self.policy.removed(ps.tracks[:, :U])
+            if touched is None:
+                gone = active & self.policy.removed(ps.tracks[:, :U])
+            else:
+                gone = np.zeros_like(active)
+                gone[:, touched] = active[:, touched] & self.policy.removed(ps.tracks[:, touched])
             if gone.any():  # most steps remove nothing
                 active &= ~gone
                 ps.ids[:, :U][gone] = -1

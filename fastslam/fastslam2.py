@@ -737,9 +737,9 @@ class FastSLAM2(FastSLAM):
         mu[act[moved]], cov[act[moved]] = m_new[moved], c_new[moved]
         return act[left - applied.sum(axis=1) - refused.sum(axis=1) > 0]
 
-    def _finish_step(self, z: np.ndarray, chosen: np.ndarray, new: np.ndarray, nis: np.ndarray
-                     ) -> StepAssociations:
-        out = super()._finish_step(z, chosen, new, nis)
+    def _finish_step(self, z: np.ndarray, chosen: np.ndarray, new: np.ndarray, nis: np.ndarray,
+                     touched: np.ndarray | None = None) -> StepAssociations:
+        out = super()._finish_step(z, chosen, new, nis, touched)
         self._copies = self._pending_parent   # resampling's ancestors (arange: no resampling)
         # x_hat and R_t are those of the particles before resampling until the next
         # prediction: no step shares a plan before it

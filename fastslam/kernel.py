@@ -21,9 +21,9 @@ factors; :func:`start_landmarks` starts the new landmarks; :func:`take_particles
 resampling's gather. The landmark policy's numbers come from ``LandmarkPolicy.expected_delta``
 and ``observed_delta``.
 
-Once the map is large, the caller passes compact copies of the slots near the sensor in place
-of the whole arrays (``fastslam/slot_grid.py``): "slot" below is then a slot of those copies, M
-and U their number.
+Once the map is large, the caller passes :func:`score_planes` and :func:`correct_particles`
+compact copies of the slots near the sensor in place of the whole arrays
+(``fastslam/slot_grid.py``): there "slot" is a slot of those copies, M and U their number.
 
 What stays in numpy, shared with the numpy path: the prediction (the motion model's draws and
 ``move``), the step's end (pruning by the landmark policy, normalisation, the best particle, the
