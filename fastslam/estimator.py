@@ -252,7 +252,7 @@ class FastSLAM(Estimator):
         sensor = _sensor_planes(ps.poses, self._offset)
         # The slots the step can touch (fastslam/slot_grid.py), gathered into compact arrays
         # that the kernels work on in place of the whole set; None: all used slots.
-        slots, queried = self._candidate_slots(z, sensor)
+        slots = self._candidate_slots(z, sensor)
         if slots is None:
             lm, active, ids, tracks, U = ps.lm, ps.active, ps.ids, ps.tracks, ps.used
         else:
@@ -297,7 +297,7 @@ class FastSLAM(Estimator):
         if slots is not None:  # the kernels wrote the landmarks and their policy state
             ps.lm[:, :, slots] = lm
             ps.tracks[:, slots] = tracks
-            self._grid.refresh(lm, active, slots, queried)
+            self._grid.refresh(lm, active, slots)
 
         started = np.empty(n * P, dtype=np.int64)
         while (count := kn.start_landmarks(sensor, ps.lm, ps.active, ps.ids, z, new,
@@ -318,11 +318,10 @@ class FastSLAM(Estimator):
                 slots = np.union1d(slots, f % ps.capacity)
         return self._finish_step(z, chosen, new, nis, touched=slots)
 
-    def _candidate_slots(self, z: np.ndarray, sensor: np.ndarray
-                         ) -> tuple[np.ndarray | None, list[tuple[int, int]]]:
+    def _candidate_slots(self, z: np.ndarray, sensor: np.ndarray) -> np.ndarray | None:
         """The sorted slots whose landmarks this step can associate or count as expected, from
-        the slot grid (``fastslam/slot_grid.py``), and the grid cells queried; (None, []) for
-        all used slots: a map of fewer than GRID_MIN_SLOTS slots, or no finite radius."""
+        the slot grid (``fastslam/slot_grid.py``); None for all used slots: a map of fewer
+        than GRID_MIN_SLOTS slots, or no finite positive radius."""
         ps = self.ps
         grid = self._grid
         radius = math.nan
@@ -337,7 +336,7 @@ class FastSLAM(Estimator):
             # a small map, an unbounded radius, or one of 0 (nothing acceptable, nothing
             # counted as expected): every used slot, and no grid, which would miss the moves
             self._grid = None
-            return None, []
+            return None
         if grid is None or radius > GRID_REBUILD_RATIO * grid.cell:
             # cells of about the radius: a query meets a few cells, not hundreds
             grid = self._grid = SlotGrid(radius)

@@ -638,6 +638,57 @@ def start_landmarks(sensor: np.ndarray, lm: np.ndarray, active: np.ndarray, ids:
     return count
 
 
+# The distinct grid cells per slot that slot_cells reports; more: the caller finds them itself.
+SLOT_CELLS_MAX = 4
+
+
+@njit(cache=True, error_model="numpy")
+def slot_cells(lm: np.ndarray, active: np.ndarray, cell: float, slots: np.ndarray,
+               home: np.ndarray, listed: np.ndarray, changed: np.ndarray, cells: np.ndarray,
+               ncells: np.ndarray) -> int:
+    """The slot grid's refresh scan (``fastslam/slot_grid.py``) over the compact slots
+    ``slots`` (K,) (lm (6, P, K), active (P, K): every particle's version of each): the grid
+    cells (side ``cell``) that slot k's landmarks lie in, into cells[k, :ncells[k]] (K,
+    SLOT_CELLS_MAX, 2; ncells[k] = SLOT_CELLS_MAX + 1 where there are more). A slot stays as
+    it is where no particle holds it and it is listed nowhere, or where its landmarks lie in one
+    cell that is its one listed cell (home (2, M) that cell, listed (M,) the number of cells,
+    per slot); the positions k of the others go to changed (K,) in order. Returns their
+    number."""
+    P, K = active.shape
+    count = 0
+    for k in range(K):
+        s = slots[k]
+        n = 0
+        for p in range(P):
+            if not active[p, k]:
+                continue
+            cx = np.int64(math.floor(lm[0, p, k] / cell))
+            cy = np.int64(math.floor(lm[1, p, k] / cell))
+            known = False
+            for j in range(min(n, SLOT_CELLS_MAX)):
+                if cells[k, j, 0] == cx and cells[k, j, 1] == cy:
+                    known = True
+                    break
+            if not known:
+                if n < SLOT_CELLS_MAX:
+                    cells[k, n, 0] = cx
+                    cells[k, n, 1] = cy
+                    n += 1
+                else:
+                    n = SLOT_CELLS_MAX + 1
+                    break
+        ncells[k] = n
+        if n == 0:
+            same = listed[s] == 0
+        else:
+            same = (n == 1 and listed[s] == 1 and home[0, s] == cells[k, 0, 0]
+                    and home[1, s] == cells[k, 0, 1])
+        if not same:
+            changed[count] = k
+            count += 1
+    return count
+
+
 @njit(cache=True, error_model="numpy")
 def take_particles(index: np.ndarray, used: int, stale: int, poses: np.ndarray, lm: np.ndarray,
                    tracks: np.ndarray, active: np.ndarray, ids: np.ndarray,
@@ -698,6 +749,9 @@ def warm_up() -> None:
                       -10.0, math.inf, math.inf, -10.0, q, delta, chosen, new, nis, updated,
                       False, none, none)
     start_landmarks(sensor, lm, active, ids, z, new, 0, q, np.empty(n * P, dtype=np.int64))
+    slot_cells(lm, active, 1.0, np.arange(M, dtype=np.int64), np.zeros((2, M), dtype=np.int64),
+               np.zeros(M, dtype=np.int64), np.empty(M, dtype=np.int64),
+               np.empty((M, SLOT_CELLS_MAX, 2), dtype=np.int64), np.empty(M, dtype=np.int64))
     take_particles(np.zeros(P, dtype=np.int64), U, M, np.zeros((P, 3)), lm, tracks, active, ids,
                    np.zeros((P, 3)), np.empty_like(lm), np.empty_like(tracks),
                    np.empty_like(active), np.empty_like(ids))

@@ -12,10 +12,9 @@ for which some particle has, or had, an active landmark in slot s inside c: a su
 slots whose landmark lies in c in some particle now (the invariant). What keeps it:
 
 * a new landmark adds its slot to its cell (:meth:`add`);
-* after a step the slots that were candidates are written again (:meth:`refresh`): every queried
-  cell gets exactly the candidates whose landmark lies in it in some particle (by the invariant,
-  no other slot can have a landmark there), and a cell outside the query that a landmark moved
-  into gets its slot added;
+* after a step each candidate slot is listed in exactly the cells its landmarks now lie in
+  (:meth:`refresh`): the step holds that slot of every particle, so what it finds is exact,
+  and a slot no particle holds any more leaves the grid;
 * resampling and pruning only remove (particle, slot) landmarks, which keeps a superset.
 
 Anything else that changes the landmarks (an oracle step, the numpy path) drops the grid; it is
@@ -66,45 +65,73 @@ def max_landmark_variance(lm: np.ndarray, active: np.ndarray, used: int) -> floa
 
 
 class SlotGrid:
-    """The slot index (module docstring). cell: the side of a grid cell (> 0)."""
+    """The slot index (module docstring). cell: the side of a grid cell (> 0).
+
+    cells: {cell (i, j): set of slots listed there}; ``where``: {slot: the cells it is listed
+    in}. A slot's landmark lies in one cell in every particle as a rule, so ``home`` (2, M)
+    holds that cell per slot (NOWHERE where it is listed in none or in several) and ``listed``
+    (M,) the number of its cells, and a refresh compares whole arrays with them: only the slots
+    whose cells changed cost a dictionary update.
+    """
+
+    NOWHERE = np.iinfo(np.int64).min
 
     def __init__(self, cell: float) -> None:
         if not 0.0 < cell < math.inf:
             raise ValueError(f"a grid cell must be positive and finite, got {cell}")
         self.cell = float(cell)
-        self.cells: dict[tuple[int, int], np.ndarray] = {}
+        self.cells: dict[tuple[int, int], set[int]] = {}
+        self.where: dict[int, set[tuple[int, int]]] = {}
+        self.home = np.full((2, 0), self.NOWHERE, dtype=np.int64)
+        self.listed = np.zeros(0, dtype=np.int64)
         self.max_variance = 0.0
 
-    def _keys(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """(K, 2) int64 cell coordinates of the points (x, y)."""
-        return np.stack([np.floor(x / self.cell), np.floor(y / self.cell)], axis=-1).astype(
-            np.int64)
+    def _cells_of(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        with np.errstate(invalid="ignore"):  # inactive entries may hold anything
+            return np.floor(x / self.cell), np.floor(y / self.cell)
 
-    def _insert(self, keys: np.ndarray, slots: np.ndarray) -> dict[tuple[int, int], np.ndarray]:
-        """The slots grouped by cell: {cell: sorted unique slots}."""
-        out: dict[tuple[int, int], np.ndarray] = {}
-        if not len(slots):
-            return out
-        # sorted by cell, then slot (lexsort: np.unique(axis=0) sorts rows as bytes, slowly)
-        order = np.lexsort((slots, keys[:, 1], keys[:, 0]))
-        ix, iy, s = keys[order, 0], keys[order, 1], slots[order]
-        new_cell = np.ones(len(s), dtype=bool)
-        new_cell[1:] = (ix[1:] != ix[:-1]) | (iy[1:] != iy[:-1])
-        keep = new_cell.copy()
-        keep[1:] |= s[1:] != s[:-1]
-        starts = np.flatnonzero(new_cell)
-        ends = np.append(starts[1:], len(s))
-        for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
-            out[(int(ix[a]), int(iy[a]))] = s[a:b][keep[a:b]]
-        return out
+    def _room(self, slots: np.ndarray) -> None:
+        """``home`` long enough for every slot in ``slots``."""
+        need = int(slots.max()) + 1 if len(slots) else 0
+        if need > self.home.shape[1]:
+            size = max(need, 2 * self.home.shape[1])
+            home = np.full((2, size), self.NOWHERE, dtype=np.int64)
+            home[:, :self.home.shape[1]] = self.home
+            listed = np.zeros(size, dtype=np.int64)
+            listed[:len(self.listed)] = self.listed
+            self.home, self.listed = home, listed
+
+    def _list(self, slot: int, new: set[tuple[int, int]]) -> None:
+        """Slot ``slot`` listed in exactly the cells ``new``."""
+        old = self.where.get(slot, set())
+        for key in old - new:
+            members = self.cells[key]
+            members.discard(slot)
+            if not members:
+                del self.cells[key]
+        for key in new - old:
+            self.cells.setdefault(key, set()).add(slot)
+        if new:
+            self.where[slot] = new
+        else:
+            self.where.pop(slot, None)
+        self.home[:, slot] = next(iter(new)) if len(new) == 1 else (self.NOWHERE, self.NOWHERE)
+        self.listed[slot] = len(new)
 
     def add(self, x: np.ndarray, y: np.ndarray, slots: np.ndarray,
             variance: np.ndarray | None = None) -> None:
-        """Landmarks at (x, y) (K,) in ``slots`` (K,) int: their slots join their cells;
-        ``variance`` (K,): their covariances' largest eigenvalues (new landmarks)."""
-        for key, s in self._insert(self._keys(x, y), np.asarray(slots, dtype=np.int64)).items():
-            old = self.cells.get(key)
-            self.cells[key] = s if old is None else np.union1d(old, s)
+        """Landmarks at (x, y) (K,) in ``slots`` (K,) int (new landmarks; other particles may
+        hold other landmarks in the same slots): each slot is also listed in its landmark's
+        cell. ``variance`` (K,): their covariances' largest eigenvalues."""
+        slots = np.asarray(slots, dtype=np.int64)
+        self._room(slots)
+        cx, cy = self._cells_of(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+        pairs = {(int(s), (int(i), int(j)))
+                 for s, i, j in zip(slots.tolist(), cx.tolist(), cy.tolist(), strict=True)}
+        for slot, key in pairs:
+            listed = self.where.get(slot, set())
+            if key not in listed:
+                self._list(slot, listed | {key})
         if variance is not None and len(variance):
             self.max_variance = max(self.max_variance, float(np.max(variance)))
 
@@ -112,15 +139,17 @@ class SlotGrid:
               max_variance: float | None = None) -> None:
         """The grid of every active (particle, slot < used) landmark of lm (6, P, M);
         max_variance: :func:`max_landmark_variance` of the same, if already known."""
-        self.cells = {}
-        p, s = np.nonzero(active[:, :used])
-        self.add(lm[0, p, s], lm[1, p, s], s)
+        self.cells, self.where = {}, {}
+        self.home = np.full((2, 0), self.NOWHERE, dtype=np.int64)
+        self.listed = np.zeros(0, dtype=np.int64)
+        self.refresh(np.ascontiguousarray(lm[:, :, :used]),
+                     np.ascontiguousarray(active[:, :used]), np.arange(used, dtype=np.int64))
         self.max_variance = (max_landmark_variance(lm, active, used) if max_variance is None
                              else max_variance)
 
     def query(self, xmin: float, xmax: float, ymin: float, ymax: float, used: int
-              ) -> tuple[np.ndarray, list[tuple[int, int]]]:
-        """The sorted slots (< used) of every cell that meets the box, and those cells."""
+              ) -> np.ndarray:
+        """The sorted slots (< used) listed in any cell that meets the box."""
         c = self.cell
         ix = range(math.floor(xmin / c), math.floor(xmax / c) + 1)
         iy = range(math.floor(ymin / c), math.floor(ymax / c) + 1)
@@ -128,24 +157,32 @@ class SlotGrid:
             keys = [k for k in self.cells if k[0] in ix and k[1] in iy]
         else:
             keys = [(i, j) for i in ix for j in iy if (i, j) in self.cells]
-        if not keys:
-            return np.zeros(0, dtype=np.int64), keys
-        slots = np.unique(np.concatenate([self.cells[k] for k in keys]))
-        return slots[slots < used], keys
+        found = set().union(*(self.cells[k] for k in keys))
+        return np.array(sorted(s for s in found if s < used), dtype=np.int64)
 
-    def refresh(self, lm: np.ndarray, active: np.ndarray, slots: np.ndarray,
-                queried: list[tuple[int, int]]) -> None:
-        """After a step on the candidate ``slots`` (K,), whose compact arrays are lm (6, P, K)
-        and active (P, K): the queried cells hold exactly the candidates now inside them, and a
-        candidate that moved outside the query joins its new cell."""
-        p, k = np.nonzero(active)
-        grouped = self._insert(self._keys(lm[0, p, k], lm[1, p, k]), slots[k])
-        for key in queried:
-            fresh = grouped.pop(key, None)
-            if fresh is None:
-                del self.cells[key]
-            else:
-                self.cells[key] = fresh
-        for key, s in grouped.items():
-            old = self.cells.get(key)
-            self.cells[key] = s if old is None else np.union1d(old, s)
+    def refresh(self, lm: np.ndarray, active: np.ndarray, slots: np.ndarray) -> None:
+        """After a step on the candidate ``slots`` (K,), whose arrays are lm (6, P, K) and
+        active (P, K) in every particle (C-ordered, as the compiled correction gathers them):
+        each candidate is listed in exactly the cells its landmarks now lie in (none where no
+        particle holds it)."""
+        from .kernel import SLOT_CELLS_MAX, slot_cells  # numba loads only where it is used
+
+        slots = np.ascontiguousarray(slots, dtype=np.int64)
+        self._room(slots)
+        K = len(slots)
+        changed, ncells = np.empty(K, dtype=np.int64), np.empty(K, dtype=np.int64)
+        cells = np.empty((K, SLOT_CELLS_MAX, 2), dtype=np.int64)
+        count = slot_cells(lm, active, self.cell, slots, self.home, self.listed, changed, cells,
+                           ncells)
+        for k in changed[:count].tolist():
+            n = int(ncells[k])
+            if n <= SLOT_CELLS_MAX:
+                new = {(int(i), int(j)) for i, j in cells[k, :n].tolist()}
+            else:  # landmarks spread over many cells: every entry's
+                p = np.flatnonzero(active[:, k])
+                cx, cy = self._cells_of(lm[0, p, k], lm[1, p, k])
+                new = set(zip(cx.astype(np.int64).tolist(), cy.astype(np.int64).tolist(),
+                              strict=True))
+            slot = int(slots[k])
+            if new != self.where.get(slot, set()):
+                self._list(slot, new)

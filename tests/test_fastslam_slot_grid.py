@@ -25,9 +25,9 @@ def query_sizes(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int, int]]:
     query = SlotGrid.query
 
     def recording(self, *args):
-        slots, cells = query(self, *args)
+        slots = query(self, *args)
         sizes.append((len(slots), args[-1]))
-        return slots, cells
+        return slots
 
     monkeypatch.setattr(SlotGrid, "query", recording)
     return sizes
@@ -71,13 +71,13 @@ def test_query_holds_every_slot_with_a_landmark_in_the_box() -> None:
         # a step: the candidates of a random box move (some out of it), then new landmarks
         lo = rng.uniform(-20.0, 10.0, 2)
         hi = lo + rng.uniform(1.0, 12.0, 2)
-        slots, cells = grid.query(lo[0], hi[0], lo[1], hi[1], M)
+        slots = grid.query(lo[0], hi[0], lo[1], hi[1], M)
         inside = active & (lm[0] >= lo[0]) & (lm[0] <= hi[0]) & (lm[1] >= lo[1]) & (lm[1] <= hi[1])
         assert set(np.flatnonzero(inside.any(axis=0))) <= set(slots.tolist())
         compact = np.take(lm, slots, axis=2)
         compact[0:2] += rng.normal(0.0, 2.0, compact[0:2].shape)
         lm[:, :, slots] = compact
-        grid.refresh(compact, np.take(active, slots, axis=1), slots, cells)
+        grid.refresh(compact, np.take(active, slots, axis=1), slots)
         p, s = rng.integers(0, P, 3), rng.integers(0, M, 3)
         active[p, s] = True
         lm[0:2, p, s] = rng.uniform(-20.0, 20.0, (2, 3))
@@ -153,8 +153,9 @@ def test_the_estimators_grid_keeps_its_invariant_and_its_numbers(monkeypatch) ->
                 continue
             p, s = np.nonzero(est.ps.active)
             cells = np.floor(est.ps.lm[0:2, p, s] / grid.cell).astype(np.int64)
-            listed = np.concatenate([_encoded(np.full(len(v), i), np.full(len(v), j), v)
-                                     for (i, j), v in grid.cells.items()])
+            listed = np.concatenate([
+                _encoded(np.full(len(v), i), np.full(len(v), j), np.fromiter(v, np.int64))
+                for (i, j), v in grid.cells.items()])
             assert np.isin(_encoded(cells[0], cells[1], s), listed).all(), f"step {k}"
             checked += len(s)
         runs[label] = (est.finish(), checked)
