@@ -150,8 +150,9 @@ class FastSLAM(Estimator):
         # choose_landmark's threshold, computed as it computes it (math.log, not np.log)
         self._accept_log = math.log(params.min_likelihood)
         self._scratch = np.empty(0)
-        # The slot grid of the compiled correction (None until the map is large enough, and
-        # after an oracle step changed the landmarks), and the squared distance beyond which
+        # The slot grid of the compiled correction (None until the map is large enough, after
+        # a step whose radius is 0 or unbounded, and after an oracle step changed the
+        # landmarks), and the squared distance beyond which
         # no observation accepts a landmark (fastslam/slot_grid.py): the Mahalanobis gate, or
         # the likelihood rule's contour (Ql >= Q).
         self._grid: SlotGrid | None = None

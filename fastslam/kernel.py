@@ -1,4 +1,4 @@
-"""FastSLAM 1.0's correction and resampling gather, compiled with numba: loops over particles.
+"""FastSLAM 1.0's correction, resampling gather and slot-grid scan, compiled with numba: loops over particles.
 
 The vectorised numpy path of :class:`fastslam.estimator.FastSLAM` spends most of a step in the
 per-call overhead of numpy (a few dozen elementwise calls per observation on (P, U) planes of a
@@ -18,7 +18,8 @@ observations (the rule of ``estimators.association.choose_landmark``, and for a 
 observations contest a landmark :func:`exclusive_assignment`, the criterion of
 ``assign_exclusive``), updates the landmark EKFs, applies the "observed" event and the weight
 factors; :func:`start_landmarks` starts the new landmarks; :func:`take_particles` is
-resampling's gather. The landmark policy's numbers come from ``LandmarkPolicy.expected_delta``
+resampling's gather; :func:`slot_cells` is the slot grid's refresh scan
+(``fastslam/slot_grid.py``). The landmark policy's numbers come from ``LandmarkPolicy.expected_delta``
 and ``observed_delta``.
 
 Once the map is large, the caller passes :func:`score_planes` and :func:`correct_particles`

@@ -17,8 +17,9 @@ slots whose landmark lies in c in some particle now (the invariant). What keeps 
   and a slot no particle holds any more leaves the grid;
 * resampling and pruning only remove (particle, slot) landmarks, which keeps a superset.
 
-Anything else that changes the landmarks (an oracle step, the numpy path) drops the grid; it is
-built again from all slots when next needed (:meth:`build`).
+Only the compiled correction builds a grid; an oracle step, which changes the landmarks in the
+numpy path, drops it, and it is built again from all slots when next needed (:meth:`build`).
+The numpy path (``kernel = "numpy"``, and so FastSLAM 2.0) never builds one.
 
 The query radius (:func:`candidate_radius`) bounds how far from a particle's sensor a slot's
 landmark can be and still matter: at most the sensor's ``max_range`` (the landmark policy's
@@ -91,7 +92,7 @@ class SlotGrid:
             return np.floor(x / self.cell), np.floor(y / self.cell)
 
     def _room(self, slots: np.ndarray) -> None:
-        """``home`` long enough for every slot in ``slots``."""
+        """``home`` and ``listed`` long enough for every slot in ``slots``."""
         need = int(slots.max()) + 1 if len(slots) else 0
         if need > self.home.shape[1]:
             size = max(need, 2 * self.home.shape[1])

@@ -15,6 +15,7 @@ from comparisons.harness import LogSpec, build_log
 from estimators import FastSLAMParams, make_estimator
 from estimators.association import chi2_gate, likelihood_contour
 from estimators.models import RangeBearingSensor, measurement_with_jacobians, wrap_angle
+from fastslam import kernel as kn
 from fastslam.slot_grid import SlotGrid, candidate_radius, largest_eigenvalue
 
 
@@ -182,3 +183,78 @@ def test_a_radius_of_zero_scores_every_slot(monkeypatch) -> None:
     assert gridded[-1] is False and any(gridded) and est.ps.used > 0
     with pytest.raises(ValueError, match="positive"):
         SlotGrid(0.0)
+
+
+def _check_grid(grid: SlotGrid, lm: np.ndarray, active: np.ndarray, tag: tuple) -> None:
+    """The invariant (every active landmark's slot listed in its cell) and the agreement of
+    cells, where, home and listed."""
+    for p, s in zip(*np.nonzero(active), strict=True):
+        key = (math.floor(lm[0, p, s] / grid.cell), math.floor(lm[1, p, s] / grid.cell))
+        assert s in grid.cells.get(key, ()), (tag, p, s, key)
+    for key, members in grid.cells.items():
+        assert members and all(key in grid.where[s] for s in members), (tag, key)
+    for s, keys in grid.where.items():
+        assert keys and all(s in grid.cells[k] for k in keys), (tag, s)
+        assert grid.listed[s] == len(keys), (tag, s)
+        home = next(iter(keys)) if len(keys) == 1 else (grid.NOWHERE, grid.NOWHERE)
+        assert tuple(grid.home[:, s]) == home, (tag, s)
+    unlisted = [s for s in range(grid.home.shape[1]) if s not in grid.where]
+    assert not grid.listed[unlisted].any(), tag
+
+
+def test_random_operations_keep_the_grid_exact_and_consistent() -> None:
+    # random starts, steps (refresh with every particle's version of the candidates), moves
+    # across many cells, pruning (inactive entries left as NaN or huge numbers), resampling and
+    # slots beyond the grid's arrays
+    most_cells = 0
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        P, M = int(rng.integers(1, 8)), int(rng.integers(1, 6))
+        grid = SlotGrid(float(rng.choice([0.5, 1.0, 3.0, 7.3])))
+        lm, active = np.full((6, P, M), np.nan), np.zeros((P, M), dtype=bool)
+        built = False
+        for t in range(150):
+            op = int(rng.integers(0, 4))
+            if op == 0 or not built:  # new landmarks, in slots that may need more room
+                p, s = rng.integers(0, P, 4), rng.integers(0, M + 3, 4)
+                if s.max() >= M:
+                    grown = max(2 * M, int(s.max()) + 1)
+                    lm2, act2 = np.full((6, P, grown), np.nan), np.zeros((P, grown), dtype=bool)
+                    lm2[:, :, :M], act2[:, :M] = lm, active
+                    lm, active, M = lm2, act2, grown
+                free = ~active[p, s]
+                _, first = np.unique(p[free] * 1000 + s[free], return_index=True)
+                p, s = p[free][first], s[free][first]
+                lm[0:2, p, s] = rng.uniform(-30.0, 30.0, (2, len(p)))
+                lm[2:6, p, s] = 0.1
+                active[p, s] = True
+                if built:
+                    grid.add(lm[0, p, s], lm[1, p, s], s, np.full(len(s), 0.1))
+                else:
+                    grid.build(lm, active, M)
+                    built = True
+            elif op == 1:  # a step on some slots
+                if rng.random() < 0.5:
+                    lo = rng.uniform(-35.0, 20.0, 2)
+                    hi = lo + rng.uniform(0.0, 20.0, 2)
+                    slots = grid.query(lo[0], hi[0], lo[1], hi[1], M)
+                else:
+                    slots = np.flatnonzero(rng.random(M) < 0.5).astype(np.int64)
+                compact = np.take(lm, slots, axis=2)
+                on = np.take(active, slots, axis=1)
+                moved = compact[0:2] + rng.normal(0.0, rng.choice([0.01, 1.0, 10.0]),
+                                                  compact[0:2].shape)
+                compact[0:2] = np.where(on, moved, compact[0:2])
+                lm[:, :, slots] = compact
+                grid.refresh(compact, on, slots)
+            elif op == 2:  # pruning
+                gone = active & (rng.random(active.shape) < 0.1)
+                active &= ~gone
+                lm[:, gone] = np.nan if rng.random() < 0.5 else 1e300
+            else:  # resampling
+                index = rng.integers(0, P, P)
+                lm, active = lm[:, index].copy(), active[index].copy()
+            _check_grid(grid, lm, active, (seed, t, op))
+            most_cells = max(most_cells, int(grid.listed.max(initial=0)))
+    # slots listed in more cells than the compiled scan reports: its overflow path ran
+    assert most_cells > kn.SLOT_CELLS_MAX
