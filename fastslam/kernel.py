@@ -1,4 +1,4 @@
-"""FastSLAM 1.0's correction, resampling gather and slot-grid scan, compiled with numba: loops over particles.
+"""FastSLAM 1.0's correction, resampling gather and slot-grid scan, compiled with numba.
 
 The vectorised numpy path of :class:`fastslam.estimator.FastSLAM` spends most of a step in the
 per-call overhead of numpy (a few dozen elementwise calls per observation on (P, U) planes of a
@@ -19,8 +19,8 @@ observations contest a landmark :func:`exclusive_assignment`, the criterion of
 ``assign_exclusive``), updates the landmark EKFs, applies the "observed" event and the weight
 factors; :func:`start_landmarks` starts the new landmarks; :func:`take_particles` is
 resampling's gather; :func:`slot_cells` is the slot grid's refresh scan
-(``fastslam/slot_grid.py``). The landmark policy's numbers come from ``LandmarkPolicy.expected_delta``
-and ``observed_delta``.
+(``fastslam/slot_grid.py``). The landmark policy's numbers come from
+``LandmarkPolicy.expected_delta`` and ``observed_delta``.
 
 Once the map is large, the caller passes :func:`score_planes` and :func:`correct_particles`
 compact copies of the slots near the sensor in place of the whole arrays
