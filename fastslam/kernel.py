@@ -640,20 +640,20 @@ def start_landmarks(sensor: np.ndarray, lm: np.ndarray, active: np.ndarray, ids:
 
 
 # The distinct grid cells per slot that slot_cells reports; more: the caller finds them itself.
-SLOT_CELLS_MAX = 4
+SLOT_CELLS_MAX = 16
 
 
 @njit(cache=True, error_model="numpy")
 def slot_cells(lm: np.ndarray, active: np.ndarray, cell: float, slots: np.ndarray,
-               home: np.ndarray, listed: np.ndarray, changed: np.ndarray, cells: np.ndarray,
+               stored: np.ndarray, listed: np.ndarray, changed: np.ndarray, cells: np.ndarray,
                ncells: np.ndarray) -> int:
     """The slot grid's refresh scan (``fastslam/slot_grid.py``) over the compact slots
     ``slots`` (K,) (lm (6, P, K), active (P, K): every particle's version of each): the grid
     cells (side ``cell``) that slot k's landmarks lie in, into cells[k, :ncells[k]] (K,
     SLOT_CELLS_MAX, 2; ncells[k] = SLOT_CELLS_MAX + 1 where there are more). A slot stays as
-    it is where no particle holds it and it is listed nowhere, or where its landmarks lie in one
-    cell that is its one listed cell (home (2, M) that cell, listed (M,) the number of cells,
-    per slot); the positions k of the others go to changed (K,) in order. Returns their
+    it is where those are exactly the cells it is listed in (stored (M, SLOT_CELLS_MAX, 2) and
+    listed (M,) per slot: its cells and their number, which may exceed SLOT_CELLS_MAX, and then
+    it never stays); the positions k of the others go to changed (K,) in order. Returns their
     number."""
     P, K = active.shape
     count = 0
@@ -679,11 +679,16 @@ def slot_cells(lm: np.ndarray, active: np.ndarray, cell: float, slots: np.ndarra
                     n = SLOT_CELLS_MAX + 1
                     break
         ncells[k] = n
-        if n == 0:
-            same = listed[s] == 0
-        else:
-            same = (n == 1 and listed[s] == 1 and home[0, s] == cells[k, 0, 0]
-                    and home[1, s] == cells[k, 0, 1])
+        same = n <= SLOT_CELLS_MAX and listed[s] == n
+        for j in range(n if same else 0):   # n distinct cells, each among the n listed ones
+            hit = False
+            for i in range(n):
+                if stored[s, i, 0] == cells[k, j, 0] and stored[s, i, 1] == cells[k, j, 1]:
+                    hit = True
+                    break
+            if not hit:
+                same = False
+                break
         if not same:
             changed[count] = k
             count += 1
@@ -750,9 +755,10 @@ def warm_up() -> None:
                       -10.0, math.inf, math.inf, -10.0, q, delta, chosen, new, nis, updated,
                       False, none, none)
     start_landmarks(sensor, lm, active, ids, z, new, 0, q, np.empty(n * P, dtype=np.int64))
-    slot_cells(lm, active, 1.0, np.arange(M, dtype=np.int64), np.zeros((2, M), dtype=np.int64),
-               np.zeros(M, dtype=np.int64), np.empty(M, dtype=np.int64),
-               np.empty((M, SLOT_CELLS_MAX, 2), dtype=np.int64), np.empty(M, dtype=np.int64))
+    slot_cells(lm, active, 1.0, np.arange(M, dtype=np.int64),
+               np.zeros((M, SLOT_CELLS_MAX, 2), dtype=np.int64), np.zeros(M, dtype=np.int64),
+               np.empty(M, dtype=np.int64), np.empty((M, SLOT_CELLS_MAX, 2), dtype=np.int64),
+               np.empty(M, dtype=np.int64))
     take_particles(np.zeros(P, dtype=np.int64), U, M, np.zeros((P, 3)), lm, tracks, active, ids,
                    np.zeros((P, 3)), np.empty_like(lm), np.empty_like(tracks),
                    np.empty_like(active), np.empty_like(ids))

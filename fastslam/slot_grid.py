@@ -69,13 +69,11 @@ class SlotGrid:
     """The slot index (module docstring). cell: the side of a grid cell (> 0).
 
     cells: {cell (i, j): set of slots listed there}; ``where``: {slot: the cells it is listed
-    in}. A slot's landmark lies in one cell in every particle as a rule, so ``home`` (2, M)
-    holds that cell per slot (NOWHERE where it is listed in none or in several) and ``listed``
-    (M,) the number of its cells, and a refresh compares whole arrays with them: only the slots
+    in}; the same per slot in arrays for the compiled scan: ``stored`` (M, SLOT_CELLS_MAX, 2)
+    its cells (the first ``listed`` (M,) rows; where it has more, they are not stored). A
+    refresh compares every candidate's cells with them in one compiled pass: only the slots
     whose cells changed cost a dictionary update.
     """
-
-    NOWHERE = np.iinfo(np.int64).min
 
     def __init__(self, cell: float) -> None:
         if not 0.0 < cell < math.inf:
@@ -83,24 +81,29 @@ class SlotGrid:
         self.cell = float(cell)
         self.cells: dict[tuple[int, int], set[int]] = {}
         self.where: dict[int, set[tuple[int, int]]] = {}
-        self.home = np.full((2, 0), self.NOWHERE, dtype=np.int64)
-        self.listed = np.zeros(0, dtype=np.int64)
+        self._reset_arrays()
         self.max_variance = 0.0
+
+    def _reset_arrays(self) -> None:
+        from .kernel import SLOT_CELLS_MAX  # numba loads only where the grid is used
+
+        self.stored = np.zeros((0, SLOT_CELLS_MAX, 2), dtype=np.int64)
+        self.listed = np.zeros(0, dtype=np.int64)
 
     def _cells_of(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         with np.errstate(invalid="ignore"):  # inactive entries may hold anything
             return np.floor(x / self.cell), np.floor(y / self.cell)
 
     def _room(self, slots: np.ndarray) -> None:
-        """``home`` and ``listed`` long enough for every slot in ``slots``."""
+        """``stored`` and ``listed`` long enough for every slot in ``slots``."""
         need = int(slots.max()) + 1 if len(slots) else 0
-        if need > self.home.shape[1]:
-            size = max(need, 2 * self.home.shape[1])
-            home = np.full((2, size), self.NOWHERE, dtype=np.int64)
-            home[:, :self.home.shape[1]] = self.home
+        if need > len(self.listed):
+            size = max(need, 2 * len(self.listed))
+            stored = np.zeros((size, *self.stored.shape[1:]), dtype=np.int64)
+            stored[:len(self.stored)] = self.stored
             listed = np.zeros(size, dtype=np.int64)
             listed[:len(self.listed)] = self.listed
-            self.home, self.listed = home, listed
+            self.stored, self.listed = stored, listed
 
     def _list(self, slot: int, new: set[tuple[int, int]]) -> None:
         """Slot ``slot`` listed in exactly the cells ``new``."""
@@ -116,8 +119,9 @@ class SlotGrid:
             self.where[slot] = new
         else:
             self.where.pop(slot, None)
-        self.home[:, slot] = next(iter(new)) if len(new) == 1 else (self.NOWHERE, self.NOWHERE)
         self.listed[slot] = len(new)
+        if len(new) <= self.stored.shape[1]:
+            self.stored[slot, :len(new)] = sorted(new) if new else 0
 
     def add(self, x: np.ndarray, y: np.ndarray, slots: np.ndarray,
             variance: np.ndarray | None = None) -> None:
@@ -127,9 +131,14 @@ class SlotGrid:
         slots = np.asarray(slots, dtype=np.int64)
         self._room(slots)
         cx, cy = self._cells_of(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
-        pairs = {(int(s), (int(i), int(j)))
-                 for s, i, j in zip(slots.tolist(), cx.tolist(), cy.tolist(), strict=True)}
-        for slot, key in pairs:
+        # each distinct (slot, cell) once: the particles that start a landmark from one
+        # observation mostly share its slot and cell (lexsort: np.unique(axis=0) is slow)
+        table = np.stack([slots, cx.astype(np.int64), cy.astype(np.int64)], axis=1)
+        table = table[np.lexsort(table.T[::-1])]
+        first = np.ones(len(table), dtype=bool)
+        first[1:] = np.any(table[1:] != table[:-1], axis=1)
+        for slot, i, j in table[first].tolist():
+            key = (i, j)
             listed = self.where.get(slot, set())
             if key not in listed:
                 self._list(slot, listed | {key})
@@ -141,8 +150,7 @@ class SlotGrid:
         """The grid of every active (particle, slot < used) landmark of lm (6, P, M);
         max_variance: :func:`max_landmark_variance` of the same, if already known."""
         self.cells, self.where = {}, {}
-        self.home = np.full((2, 0), self.NOWHERE, dtype=np.int64)
-        self.listed = np.zeros(0, dtype=np.int64)
+        self._reset_arrays()
         self.refresh(np.ascontiguousarray(lm[:, :, :used]),
                      np.ascontiguousarray(active[:, :used]), np.arange(used, dtype=np.int64))
         self.max_variance = (max_landmark_variance(lm, active, used) if max_variance is None
@@ -173,8 +181,8 @@ class SlotGrid:
         K = len(slots)
         changed, ncells = np.empty(K, dtype=np.int64), np.empty(K, dtype=np.int64)
         cells = np.empty((K, SLOT_CELLS_MAX, 2), dtype=np.int64)
-        count = slot_cells(lm, active, self.cell, slots, self.home, self.listed, changed, cells,
-                           ncells)
+        count = slot_cells(lm, active, self.cell, slots, self.stored, self.listed, changed,
+                           cells, ncells)
         for k in changed[:count].tolist():
             n = int(ncells[k])
             if n <= SLOT_CELLS_MAX:

@@ -187,7 +187,7 @@ def test_a_radius_of_zero_scores_every_slot(monkeypatch) -> None:
 
 def _check_grid(grid: SlotGrid, lm: np.ndarray, active: np.ndarray, tag: tuple) -> None:
     """The invariant (every active landmark's slot listed in its cell) and the agreement of
-    cells, where, home and listed."""
+    cells, where, stored and listed."""
     for p, s in zip(*np.nonzero(active), strict=True):
         key = (math.floor(lm[0, p, s] / grid.cell), math.floor(lm[1, p, s] / grid.cell))
         assert s in grid.cells.get(key, ()), (tag, p, s, key)
@@ -196,9 +196,9 @@ def _check_grid(grid: SlotGrid, lm: np.ndarray, active: np.ndarray, tag: tuple) 
     for s, keys in grid.where.items():
         assert keys and all(s in grid.cells[k] for k in keys), (tag, s)
         assert grid.listed[s] == len(keys), (tag, s)
-        home = next(iter(keys)) if len(keys) == 1 else (grid.NOWHERE, grid.NOWHERE)
-        assert tuple(grid.home[:, s]) == home, (tag, s)
-    unlisted = [s for s in range(grid.home.shape[1]) if s not in grid.where]
+        if len(keys) <= kn.SLOT_CELLS_MAX:
+            assert {tuple(c) for c in grid.stored[s, :len(keys)].tolist()} == keys, (tag, s)
+    unlisted = [s for s in range(len(grid.listed)) if s not in grid.where]
     assert not grid.listed[unlisted].any(), tag
 
 
@@ -209,7 +209,9 @@ def test_random_operations_keep_the_grid_exact_and_consistent() -> None:
     most_cells = 0
     for seed in range(40):
         rng = np.random.default_rng(seed)
-        P, M = int(rng.integers(1, 8)), int(rng.integers(1, 6))
+        # up to 24 particles: a slot's landmarks can then lie in more cells than the compiled
+        # scan reports
+        P, M = int(rng.integers(1, 25)), int(rng.integers(1, 6))
         grid = SlotGrid(float(rng.choice([0.5, 1.0, 3.0, 7.3])))
         lm, active = np.full((6, P, M), np.nan), np.zeros((P, M), dtype=bool)
         built = False
