@@ -152,9 +152,9 @@ class FastSLAM(Estimator):
         self._scratch = np.empty(0)
         # The slot grid of the compiled correction (None until the map is large enough, after
         # a step whose radius is 0 or unbounded, and after an oracle step changed the
-        # landmarks), and the squared distance beyond which
-        # no observation accepts a landmark (fastslam/slot_grid.py): the Mahalanobis gate, or
-        # the likelihood rule's contour (Ql >= Q).
+        # landmarks), and the squared distance beyond which no observation accepts a landmark
+        # (fastslam/slot_grid.py; FastSLAM 2.0's acceptance on its pose-inclusive scores): the
+        # Mahalanobis gate, or the likelihood rule's contour (Ql >= Q).
         self._grid: SlotGrid | None = None
         self._d2_max = (likelihood_contour(params.min_likelihood, self._Q)
                         if params.association == "likelihood" else float(self._gate))
@@ -309,14 +309,14 @@ class FastSLAM(Estimator):
                 ps.grow()
         if count:
             f = started[:count]
+            new_slots = f % ps.capacity
             ps.tracks.reshape(-1, STATE_SIZE)[f] = self.policy.started(count)
-            ps.used = max(ps.used, int((f % ps.capacity).max()) + 1)
+            ps.used = max(ps.used, int(new_slots.max()) + 1)
             self._created += count
             if self._grid is not None:
                 e = ps.entries_at(f)
-                self._grid.add(e[0], e[1], f % ps.capacity,
-                               largest_eigenvalue(e[2], e[3], e[5]))
-                slots = np.union1d(slots, f % ps.capacity)
+                self._grid.add(e[0], e[1], new_slots, largest_eigenvalue(e[2], e[3], e[5]))
+                slots = np.union1d(slots, new_slots)
         return self._finish_step(z, chosen, new, nis, touched=slots)
 
     def _candidate_slots(self, z: np.ndarray, sensor: np.ndarray) -> np.ndarray | None:

@@ -105,7 +105,6 @@ from estimators.association import (
     assign_exclusive,
     assign_pairs,
     chi2_gate,
-    likelihood_contour,
 )
 from estimators.base import StepAssociations
 from estimators.models import measurement as mm
@@ -176,8 +175,6 @@ class FastSLAM2(FastSLAM):
         # the proposal applies the outlier gate, on L; the landmark step takes its decisions
         self._update_gate = np.inf
         self._joint_gates: list[float] = []
-        # the likelihood rule's threshold as a Mahalanobis contour (see _associate)
-        self._d2_star = likelihood_contour(params.min_likelihood, self._Q)
 
     # ------------------------------------------------------------------ predict
     def predict(self, control: np.ndarray) -> None:
@@ -286,15 +283,12 @@ class FastSLAM2(FastSLAM):
 
         The likelihood rule's threshold is min_likelihood scaled by sqrt(det Q / det L): a
         pairing is acceptable where d2 <= d2*, the Mahalanobis contour on which N(0, Q) has the
-        density min_likelihood (``self._d2_star``). The density N(dz; 0, L) itself falls as the
-        pose uncertainty widens L, so an unscaled threshold would reject true matches more
-        often the less certain the pose is; the scaled one keeps the acceptance region at the
-        same probability of L whatever the pose uncertainty. The Mahalanobis rule's chi-square
-        gate on L has that meaning already."""
-        if self.params.association == "likelihood":
-            ok = d2 <= self._d2_star
-        else:
-            ok = d2 <= self._gate
+        density min_likelihood (``self._d2_max``, FastSLAM 1.0's). The density N(dz; 0, L)
+        itself falls as the pose uncertainty widens L, so an unscaled threshold would reject
+        true matches more often the less certain the pose is; the scaled one keeps the
+        acceptance region at the same probability of L whatever the pose uncertainty. The
+        Mahalanobis rule's chi-square gate on L has that meaning already."""
+        ok = d2 <= self._d2_max   # d2* or the chi-square gate
         return ok, np.where(ok, loglik, -np.inf)
 
     def _decide(self, d2: np.ndarray, loglik: np.ndarray, ok: np.ndarray) -> np.ndarray:
@@ -533,7 +527,7 @@ class FastSLAM2(FastSLAM):
         ps = self.ps
         U, n = ps.used, len(z)
         likelihood = self.params.association == "likelihood"
-        contour = self._d2_star if likelihood else self._gate
+        contour = self._d2_max
         with np.errstate(divide="ignore", invalid="ignore"):
             e = proposal_entries(mu, ps.lm[:, part, :U], cov, self._Q, self._offset)
             half = np.sqrt(contour * e[L_ENTRIES][2]) * (1.0 + 1e-9) + 1e-9

@@ -666,7 +666,7 @@ def slot_cells(lm: np.ndarray, active: np.ndarray, cell: float, slots: np.ndarra
             cx = np.int64(math.floor(lm[0, p, k] / cell))
             cy = np.int64(math.floor(lm[1, p, k] / cell))
             known = False
-            for j in range(min(n, SLOT_CELLS_MAX)):
+            for j in range(n):
                 if cells[k, j, 0] == cx and cells[k, j, 1] == cy:
                     known = True
                     break

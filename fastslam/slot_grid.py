@@ -184,14 +184,14 @@ class SlotGrid:
         count = slot_cells(lm, active, self.cell, slots, self.stored, self.listed, changed,
                            cells, ncells)
         for k in changed[:count].tolist():
-            n = int(ncells[k])
-            if n <= SLOT_CELLS_MAX:
-                new = {(int(i), int(j)) for i, j in cells[k, :n].tolist()}
-            else:  # landmarks spread over many cells: every entry's
-                p = np.flatnonzero(active[:, k])
-                cx, cy = self._cells_of(lm[0, p, k], lm[1, p, k])
-                new = set(zip(cx.astype(np.int64).tolist(), cy.astype(np.int64).tolist(),
-                              strict=True))
-            slot = int(slots[k])
+            n, slot = int(ncells[k]), int(slots[k])
+            if n <= SLOT_CELLS_MAX:   # the scan found these cells differ from the listed ones
+                self._list(slot, {(int(i), int(j)) for i, j in cells[k, :n].tolist()})
+                continue
+            # landmarks spread over more cells than the scan holds: every entry's, and a
+            # dictionary update only where they differ
+            p = np.flatnonzero(active[:, k])
+            cx, cy = self._cells_of(lm[0, p, k], lm[1, p, k])
+            new = set(zip(cx.astype(np.int64).tolist(), cy.astype(np.int64).tolist(), strict=True))
             if new != self.where.get(slot, set()):
                 self._list(slot, new)
