@@ -19,6 +19,29 @@ from fastslam import kernel as kn
 from fastslam.slot_grid import SlotGrid, candidate_radius, largest_eigenvalue
 
 
+def _check_grid(grid: SlotGrid, lm: np.ndarray, active: np.ndarray, tag: object) -> int:
+    """The invariant (every active landmark's slot listed in its cell) and the agreement of
+    cells, where, stored and listed; returns the number of active landmarks checked."""
+    p, s = np.nonzero(active)
+    with np.errstate(invalid="ignore"):
+        held = np.stack([np.floor(lm[0, p, s] / grid.cell), np.floor(lm[1, p, s] / grid.cell),
+                         s], axis=1).astype(np.int64)
+    listed = np.array([(i, j, slot) for (i, j), members in grid.cells.items()
+                       for slot in members], dtype=np.int64).reshape(-1, 3)
+    _, ids = np.unique(np.concatenate([held, listed]), axis=0, return_inverse=True)
+    assert np.isin(ids[:len(held)], ids[len(held):]).all(), tag
+    for key, members in grid.cells.items():
+        assert members and all(key in grid.where[s] for s in members), (tag, key)
+    for slot, keys in grid.where.items():
+        assert keys and all(slot in grid.cells[k] for k in keys), (tag, slot)
+        assert grid.listed[slot] == len(keys), (tag, slot)
+        if len(keys) <= kn.SLOT_CELLS_MAX:
+            assert {tuple(c) for c in grid.stored[slot, :len(keys)].tolist()} == keys, (tag, slot)
+    unlisted = [slot for slot in range(len(grid.listed)) if slot not in grid.where]
+    assert not grid.listed[unlisted].any(), tag
+    return len(held)
+
+
 @pytest.fixture
 def query_sizes(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int, int]]:
     """(candidates, used slots) of every grid query of the run."""
@@ -83,10 +106,7 @@ def test_query_holds_every_slot_with_a_landmark_in_the_box() -> None:
         active[p, s] = True
         lm[0:2, p, s] = rng.uniform(-20.0, 20.0, (2, 3))
         grid.add(lm[0, p, s], lm[1, p, s], s, np.full(3, 0.01))
-        # the invariant: every active landmark's slot is in its cell
-        for pp, ss in zip(*np.nonzero(active), strict=True):
-            key = (math.floor(lm[0, pp, ss] / 5.0), math.floor(lm[1, pp, ss] / 5.0))
-            assert ss in grid.cells[key]
+        _check_grid(grid, lm, active, "query test")
 
 
 def test_largest_eigenvalue_is_numpys() -> None:
@@ -130,10 +150,6 @@ def test_no_landmark_beyond_the_radius_is_accepted(likelihood: bool) -> None:
     assert accepted > 100 and worst > 0.8
 
 
-def _encoded(ix: np.ndarray, iy: np.ndarray, slot: np.ndarray) -> np.ndarray:
-    return (ix.astype(np.int64) * 1_000_003 + iy) * 1_000_000 + slot
-
-
 def test_the_estimators_grid_keeps_its_invariant_and_its_numbers(monkeypatch) -> None:
     # Grid on and off, bit for bit, on `large` under clutter; after every step of the grid run
     # every active (particle, slot) landmark's slot is listed in the cell it lies in.
@@ -152,13 +168,7 @@ def test_the_estimators_grid_keeps_its_invariant_and_its_numbers(monkeypatch) ->
             grid = est._grid
             if label == "full" or grid is None:
                 continue
-            p, s = np.nonzero(est.ps.active)
-            cells = np.floor(est.ps.lm[0:2, p, s] / grid.cell).astype(np.int64)
-            listed = np.concatenate([
-                _encoded(np.full(len(v), i), np.full(len(v), j), np.fromiter(v, np.int64))
-                for (i, j), v in grid.cells.items()])
-            assert np.isin(_encoded(cells[0], cells[1], s), listed).all(), f"step {k}"
-            checked += len(s)
+            checked += _check_grid(grid, est.ps.lm, est.ps.active, f"step {k}")
         runs[label] = (est.finish(), checked)
     (a, checked), (b, _) = runs["grid"], runs["full"]
     assert checked > 100_000
@@ -183,23 +193,6 @@ def test_a_radius_of_zero_scores_every_slot(monkeypatch) -> None:
     assert gridded[-1] is False and any(gridded) and est.ps.used > 0
     with pytest.raises(ValueError, match="positive"):
         SlotGrid(0.0)
-
-
-def _check_grid(grid: SlotGrid, lm: np.ndarray, active: np.ndarray, tag: tuple) -> None:
-    """The invariant (every active landmark's slot listed in its cell) and the agreement of
-    cells, where, stored and listed."""
-    for p, s in zip(*np.nonzero(active), strict=True):
-        key = (math.floor(lm[0, p, s] / grid.cell), math.floor(lm[1, p, s] / grid.cell))
-        assert s in grid.cells.get(key, ()), (tag, p, s, key)
-    for key, members in grid.cells.items():
-        assert members and all(key in grid.where[s] for s in members), (tag, key)
-    for s, keys in grid.where.items():
-        assert keys and all(s in grid.cells[k] for k in keys), (tag, s)
-        assert grid.listed[s] == len(keys), (tag, s)
-        if len(keys) <= kn.SLOT_CELLS_MAX:
-            assert {tuple(c) for c in grid.stored[s, :len(keys)].tolist()} == keys, (tag, s)
-    unlisted = [s for s in range(len(grid.listed)) if s not in grid.where]
-    assert not grid.listed[unlisted].any(), tag
 
 
 def test_random_operations_keep_the_grid_exact_and_consistent() -> None:
