@@ -1,0 +1,104 @@
+"""Range-bearing noise against ground truth, by range: how a log's sensor errors grow with
+distance (a measurement, not a test).
+
+For every observation with a known landmark, the residual z - h(x_true, m_true) of the shared
+measurement model (estimators/models/measurement.py; bearing wrapped) at the true robot-centre
+pose (comparisons.metrics.difficulty.true_centre_poses) and the true landmark. Per range bin
+(the measured range) the table gives the count, and for range and bearing the median (a bias),
+the robust spread 1.4826 MAD about it and the RMS (what a Gaussian with the plain standard
+deviation assumes).
+
+    PYTHONPATH=. python benchmarks/camera_noise.py [--mrclam ../shared/data/mrclam_dataset6]
+        [--robots 1 2 4] [--bins 0 1 1.5 2 2.5 3 3.5 4 4.5 5 6 8]
+
+(from the repository root). The residuals of all the given robots are pooled; ``--per-robot``
+prints one table per robot as well. The shipped estimators assume one (range, bearing) sigma
+pair whatever the range (data/configs/mrclam.toml); this table is what such a constant stands
+in for.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+from pathlib import Path
+
+import numpy as np
+
+BINS = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0, 6.0, 8.0)
+MAD_TO_SIGMA = 1.4826  # robust spread of a Gaussian from its median absolute deviation
+MIN_COUNT = 10          # bins with fewer residuals are left out
+
+
+def truth_residuals(log: object) -> tuple[np.ndarray, np.ndarray]:
+    """(N_k,) measured ranges and (N_k, 2) residuals (range, bearing) of the observations whose
+    true landmark is known and mapped."""
+    from comparisons.metrics.difficulty import true_centre_poses
+    from estimators.models.measurement import expected_measurement, measurement_residual
+
+    known = np.flatnonzero(np.isin(log.truth_ids, log.landmark_ids))
+    where = {int(j): i for i, j in enumerate(log.landmark_ids)}
+    m = log.landmarks[[where[int(j)] for j in log.truth_ids[known]]]          # (N_k, 2)
+    poses = true_centre_poses(log)[log.obs_step[known]]                       # (N_k, 3)
+    z = log.obs_z[known]
+    dz = measurement_residual(z, expected_measurement(poses, m, log.sensor.offset))
+    ok = np.all(np.isfinite(dz), axis=1)
+    return z[ok, 0], dz[ok]
+
+
+def range_table(ranges: np.ndarray, residuals: np.ndarray, bins: tuple[float, ...] = BINS
+                ) -> list[dict[str, float]]:
+    """Per range bin [lo, hi) with at least MIN_COUNT residuals: count, and for range (r_) and
+    bearing (b_) the median, the robust spread (1.4826 MAD about the median) and the RMS."""
+    rows = []
+    for lo, hi in itertools.pairwise(bins):
+        sel = (ranges >= lo) & (ranges < hi)
+        if np.count_nonzero(sel) < MIN_COUNT:
+            continue
+        row = {"lo": lo, "hi": hi, "count": float(np.count_nonzero(sel))}
+        for key, e in (("r", residuals[sel, 0]), ("b", residuals[sel, 1])):
+            med = float(np.median(e))
+            row[f"{key}_median"] = med
+            row[f"{key}_robust"] = MAD_TO_SIGMA * float(np.median(np.abs(e - med)))
+            row[f"{key}_rms"] = float(np.sqrt(np.mean(e * e)))
+        rows.append(row)
+    return rows
+
+
+def markdown(rows: list[dict[str, float]]) -> str:
+    out = ["| range [m] | n | range median | range robust sd | range RMS | bearing median "
+           "[rad] | bearing robust sd | bearing RMS |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['lo']:g}-{r['hi']:g} | {r['count']:.0f} | {r['r_median']:+.3f} | "
+                   f"{r['r_robust']:.3f} | {r['r_rms']:.3f} | {r['b_median']:+.4f} | "
+                   f"{r['b_robust']:.4f} | {r['b_rms']:.4f} |")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--mrclam", type=Path, default=Path("../shared/data/mrclam_dataset6"),
+                    help="MRCLAM dataset folder")
+    ap.add_argument("--robots", type=int, nargs="+", default=[1, 2, 4])
+    ap.add_argument("--bins", type=float, nargs="+", default=list(BINS),
+                    help="range bin edges (m), increasing")
+    ap.add_argument("--per-robot", action="store_true", help="a table per robot as well")
+    args = ap.parse_args()
+    from comparisons.logs import read_log
+
+    bins = tuple(args.bins)
+    pooled_r, pooled_e = [], []
+    for robot in args.robots:
+        r, e = truth_residuals(read_log(str(args.mrclam), robot=robot))
+        pooled_r.append(r)
+        pooled_e.append(e)
+        if args.per_robot:
+            print(f"\nrobot {robot} ({len(r)} observations)\n")
+            print(markdown(range_table(r, e, bins)))
+    r, e = np.concatenate(pooled_r), np.concatenate(pooled_e)
+    print(f"\nrobots {', '.join(map(str, args.robots))} pooled ({len(r)} observations)\n")
+    print(markdown(range_table(r, e, bins)))
+
+
+if __name__ == "__main__":
+    main()
