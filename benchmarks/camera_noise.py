@@ -3,13 +3,15 @@ distance (a measurement, not a test).
 
 For every observation with a known landmark, the residual z - h(x_true, m_true) of the shared
 measurement model (estimators/models/measurement.py; bearing wrapped) at the true robot-centre
-pose (comparisons.metrics.difficulty.true_centre_poses) and the true landmark. Per range bin
-(the measured range) the table gives the count, and for range and bearing the median (a bias),
-the robust spread 1.4826 MAD about it and the RMS (what a Gaussian with the plain standard
-deviation assumes).
+pose (comparisons.metrics.difficulty.true_centre_poses) and the true landmark. The bins are by
+the true range h(x_true, m_true)[0], not the measured one: binning by a noisy quantity would
+move residuals into the neighbouring bins by their own sign and bias the medians. Per bin the
+table gives the count, and for range and bearing the median (a bias), the robust spread
+1.4826 MAD about the median and the RMS about zero (bias included, the rule of the MRCLAM
+reader's sensor constants).
 
     PYTHONPATH=. python benchmarks/camera_noise.py [--mrclam ../shared/data/mrclam_dataset6]
-        [--robots 1 2 4] [--bins 0 1 1.5 2 2.5 3 3.5 4 4.5 5 6 8]
+        [--robots 1 2 4] [--bins 0 1 1.5 2 2.5 3 3.5 4 4.5 5 6 8 inf] [--per-robot]
 
 (from the repository root). The residuals of all the given robots are pooled; ``--per-robot``
 prints one table per robot as well. The shipped estimators assume one (range, bearing) sigma
@@ -21,35 +23,42 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import math
 from pathlib import Path
 
 import numpy as np
 
-BINS = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0, 6.0, 8.0)
+from comparisons.logs import read_log
+from comparisons.logs.log import Log
+from comparisons.metrics.difficulty import true_centre_poses
+from estimators.models.measurement import expected_measurement, measurement_residual
+
+BINS = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0, 6.0, 8.0, math.inf)
 MAD_TO_SIGMA = 1.4826  # robust spread of a Gaussian from its median absolute deviation
-MIN_COUNT = 10          # bins with fewer residuals are left out
+# A bin with fewer residuals is left out: its median and MAD would say little.
+MIN_COUNT = 10
 
 
-def truth_residuals(log: object) -> tuple[np.ndarray, np.ndarray]:
-    """(N_k,) measured ranges and (N_k, 2) residuals (range, bearing) of the observations whose
-    true landmark is known and mapped."""
-    from comparisons.metrics.difficulty import true_centre_poses
-    from estimators.models.measurement import expected_measurement, measurement_residual
-
+def truth_residuals(log: Log) -> tuple[np.ndarray, np.ndarray]:
+    """(N_k,) true ranges and (N_k, 2) residuals (range, bearing) of the observations whose
+    true landmark is known and mapped (observations where the true pose is unknown left out)."""
     known = np.flatnonzero(np.isin(log.truth_ids, log.landmark_ids))
     where = {int(j): i for i, j in enumerate(log.landmark_ids)}
     m = log.landmarks[[where[int(j)] for j in log.truth_ids[known]]]          # (N_k, 2)
     poses = true_centre_poses(log)[log.obs_step[known]]                       # (N_k, 3)
-    z = log.obs_z[known]
-    dz = measurement_residual(z, expected_measurement(poses, m, log.sensor.offset))
+    z_true = expected_measurement(poses, m, log.sensor.offset)
+    dz = measurement_residual(log.obs_z[known], z_true)
     ok = np.all(np.isfinite(dz), axis=1)
-    return z[ok, 0], dz[ok]
+    return z_true[ok, 0], dz[ok]
 
 
 def range_table(ranges: np.ndarray, residuals: np.ndarray, bins: tuple[float, ...] = BINS
                 ) -> list[dict[str, float]]:
-    """Per range bin [lo, hi) with at least MIN_COUNT residuals: count, and for range (r_) and
-    bearing (b_) the median, the robust spread (1.4826 MAD about the median) and the RMS."""
+    """Per range bin [lo, hi) (increasing edges) with at least MIN_COUNT residuals: count, and
+    for range (r_) and bearing (b_) the median, the robust spread (1.4826 MAD about the median)
+    and the RMS about zero."""
+    if len(bins) < 2 or np.any(np.diff(bins) <= 0):
+        raise ValueError(f"range bins must be at least two increasing edges, got {list(bins)}")
     rows = []
     for lo, hi in itertools.pairwise(bins):
         sel = (ranges >= lo) & (ranges < hi)
@@ -66,7 +75,8 @@ def range_table(ranges: np.ndarray, residuals: np.ndarray, bins: tuple[float, ..
 
 
 def markdown(rows: list[dict[str, float]]) -> str:
-    out = ["| range [m] | n | range median | range robust sd | range RMS | bearing median "
+    """The rows of :func:`range_table` as a Markdown table (lengths in the log's unit)."""
+    out = ["| true range | n | range median | range robust sd | range RMS | bearing median "
            "[rad] | bearing robust sd | bearing RMS |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         out.append(f"| {r['lo']:g}-{r['hi']:g} | {r['count']:.0f} | {r['r_median']:+.3f} | "
@@ -75,29 +85,38 @@ def markdown(rows: list[dict[str, float]]) -> str:
     return "\n".join(out)
 
 
+def _print_table(title: str, ranges: np.ndarray, residuals: np.ndarray,
+                 bins: tuple[float, ...]) -> None:
+    rows = range_table(ranges, residuals, bins)
+    shown = int(sum(r["count"] for r in rows))
+    print(f"\n{title}: {len(ranges)} observations, {len(ranges) - shown} in no bin shown "
+          f"(outside the edges or in a bin of fewer than {MIN_COUNT})\n")
+    print(markdown(rows))
+
+
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    """The command line (module docstring)."""
+    ap = argparse.ArgumentParser(description="MRCLAM range-bearing residuals against ground "
+                                 "truth, by true range")
     ap.add_argument("--mrclam", type=Path, default=Path("../shared/data/mrclam_dataset6"),
                     help="MRCLAM dataset folder")
     ap.add_argument("--robots", type=int, nargs="+", default=[1, 2, 4])
     ap.add_argument("--bins", type=float, nargs="+", default=list(BINS),
-                    help="range bin edges (m), increasing")
+                    help="range bin edges (the log's length unit), increasing; inf allowed")
     ap.add_argument("--per-robot", action="store_true", help="a table per robot as well")
     args = ap.parse_args()
-    from comparisons.logs import read_log
-
     bins = tuple(args.bins)
+    if len(bins) < 2 or np.any(np.diff(bins) <= 0):
+        ap.error(f"--bins: at least two increasing edges, got {' '.join(map(str, bins))}")
     pooled_r, pooled_e = [], []
     for robot in args.robots:
         r, e = truth_residuals(read_log(str(args.mrclam), robot=robot))
         pooled_r.append(r)
         pooled_e.append(e)
         if args.per_robot:
-            print(f"\nrobot {robot} ({len(r)} observations)\n")
-            print(markdown(range_table(r, e, bins)))
-    r, e = np.concatenate(pooled_r), np.concatenate(pooled_e)
-    print(f"\nrobots {', '.join(map(str, args.robots))} pooled ({len(r)} observations)\n")
-    print(markdown(range_table(r, e, bins)))
+            _print_table(f"robot {robot}", r, e, bins)
+    _print_table(f"robots {', '.join(map(str, args.robots))} pooled",
+                 np.concatenate(pooled_r), np.concatenate(pooled_e), bins)
 
 
 if __name__ == "__main__":
