@@ -2,7 +2,8 @@
 
 Reads ``victoria-park`` (the reference comes from the cache when it is there; ``--fresh`` puts
 the cache in a temporary folder so that the solve is timed) and prints: the reference's solve
-times and iterations, its cost per factor against the file-noise start, the derived noise and
+times and iterations, its cost per factor against the file-noise start, which start the
+file-noise solve kept and each start's error, the derived noise and
 one more round of the rule (to show its drift), the nearest-neighbour ceiling of the
 association (smallest Mahalanobis distance under Q, and smallest world-frame distance, given the
 reference's poses and map), and dead reckoning's ATE against the reference.
@@ -41,6 +42,8 @@ def main() -> None:
           f"{info['reference_iterations']} iterations of the final solve; chi-square per factor "
           f"{info['reference_chi2_per_factor']:.2f} (file-noise start "
           f"{info['file_noise_chi2_per_factor']:.2f})")
+    print(f"file-noise solve: kept the {info['reference_start']} start; final error per start "
+          f"{json.dumps(info['reference_start_errors'])}")
     print("motion:", json.dumps(log.motion.to_dict()))
     print("sensor:", json.dumps(log.sensor.to_dict()))
     print("figures:", json.dumps(info["noise_figures"]))

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from comparisons.errors import LogFormatError
-from comparisons.logs import detect_format, read_log
+from comparisons.logs import detect_format, isam, read_log
 from comparisons.logs.isam import (
     DATASETS,
     REFERENCE_TEXT,
@@ -353,3 +353,65 @@ def test_victoria_park_named_dataset(tmp_path, monkeypatch):
     # the derived noise fits the reference better than the file's own noise fits its optimum
     assert log.info["reference_chi2_per_factor"] < log.info["file_noise_chi2_per_factor"]
     assert read_log("victoria-park").info["reference_from_cache"] is True
+
+
+# --- the reference's starts ---------------------------------------------------------------------
+
+
+def _file_noise_of(path: Path) -> tuple[IsamFile, list, list]:
+    f = parse_isam(path)
+    return (f, *isam._file_noise(f))
+
+
+def test_incremental_start_is_the_exact_path_and_map(tmp_path):
+    f, odo, sig = _file_noise_of(write(tmp_path, LINES))
+    poses, ids, lms = isam.incremental_start(f, odo, sig)
+    np.testing.assert_allclose(poses[:, :2], TRUE_POSES[:, :2], atol=1e-6)
+    np.testing.assert_allclose(wrap_angle(poses[:, 2] - TRUE_POSES[:, 2]), 0.0, atol=1e-6)
+    assert ids.tolist() == [7, 100]
+    np.testing.assert_allclose(lms, [[0.0, 3.0], [4.0, 4.0]], atol=1e-6)
+
+
+_DEAD_RECKONING_START = isam.dead_reckoning_start
+
+
+def _far_start(f: IsamFile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A start far from the optimum: dead reckoning turned by 2 rad, its poses moved by 5 m and
+    its landmarks by -5 m."""
+    poses, ids, lms = _DEAD_RECKONING_START(f)
+    c, s = math.cos(2.0), math.sin(2.0)
+    R = np.array([[c, -s], [s, c]])
+    poses = np.column_stack([poses[:, :2] @ R.T + 5.0, poses[:, 2] + 2.0])
+    return poses, ids, lms @ R.T - 5.0
+
+
+@pytest.mark.parametrize("bad", ["dead reckoning", "incremental"])
+def test_solve_reference_keeps_the_start_of_lower_error(tmp_path, monkeypatch, bad):
+    f, odo, sig = _file_noise_of(write(tmp_path, LINES))
+    if bad == "dead reckoning":
+        monkeypatch.setattr(isam, "dead_reckoning_start", _far_start)
+    else:
+        monkeypatch.setattr(isam, "incremental_start", lambda f, o, s: _far_start(f))
+    poses, _, lms, stats = isam.solve_reference(f, odo, sig)
+    errors = stats["start_errors"]
+    np.testing.assert_allclose(lms, [[0.0, 3.0], [4.0, 4.0]], atol=1e-4)
+    assert set(errors) == {"dead reckoning", "incremental"}
+    good = "incremental" if bad == "dead reckoning" else "dead reckoning"
+    assert errors[good] < errors[bad]                # the far start ends in a worse place
+    assert stats["start"] == good and stats["error"] == errors[good]
+    np.testing.assert_allclose(poses[:, :2], TRUE_POSES[:, :2], atol=1e-4)
+
+
+def test_solve_reference_without_a_refused_incremental_start(tmp_path, monkeypatch):
+    f, odo, sig = _file_noise_of(write(tmp_path, LINES))
+
+    def refuse(*args: object) -> None:
+        raise RuntimeError("Indeterminate linear system detected\n near variable x3")
+
+    monkeypatch.setattr(isam, "incremental_start", refuse)
+    poses, _, _, stats = isam.solve_reference(f, odo, sig)
+    assert stats["start"] == "dead reckoning"
+    assert stats["start_errors"]["incremental"].startswith("refused: Indeterminate linear")
+    np.testing.assert_allclose(poses[:, :2], TRUE_POSES[:, :2], atol=1e-4)
+    assert read_isam(write(tmp_path, LINES, "again.txt")).info["reference_start"] in (
+        "dead reckoning", "incremental")

@@ -35,18 +35,28 @@ Reference instead of ground truth
     BearingRangeFactor2D with a Huber kernel (HUBER_K whitened sigmas) per LANDMARK line). It is
     a known-association optimum, not a measurement, and ``info["reference"]`` says so.
 
+    The graph has local minima far apart. Levenberg-Marquardt runs from two starts, dead
+    reckoning and an incremental solve (iSAM2 over the graph in time order, each landmark
+    started where its first sighting puts it), and the solution of the lower error is kept
+    (``info["reference_start"]``; both errors in ``info["reference_start_errors"]``). On
+    Victoria Park with the file's noise, dead reckoning's start ends at an error of 24 947
+    (4.70 chi-square per factor) after 176 iterations, the incremental start at 2 261 (0.43):
+    the reference built on the first lies 61 m (RMS over the poses) from the one built on the
+    second, and given it nearest neighbour agrees with the file's association for only 85 % of
+    the sightings, against 99 % given the second.
+
 Noise model (derived from the data, not taken from the file)
-    The file's covariances are not consistent with its data (on Victoria Park the optimum with
-    them costs 4.7 chi-square per factor even with the Huber kernel, where consistent noise
-    gives the redundancy per factor, 0.66), so they serve only to start: solve with
-    them (GTSAM's reading: the ODOMETRY covariance as written; for a LANDMARK line with
-    c11 = c22 the sigmas sqrt(c11) in range and sqrt(c11 / 10) in bearing, else 1 and 1),
-    derive the noise from that optimum's residuals (:func:`derive_noise`), then solve again with
-    the derived noise. The second optimum is the log's reference and the derived noise the
-    log's noise model: the reference is the optimum under the log's own noise model. The rule is
-    applied once, not iterated: residuals against an optimum shrink where the optimum can absorb
-    them (a pose seen by few sightings follows them), so iterating drifts towards ever smaller
-    sigmas (``info["noise_rederived"]`` shows one more round).
+    The file's covariances are not the sensor's (sightings 0.63 m and 0.2 rad, where the
+    residuals at the optimum have a robust spread of 0.14 m and 0.033 rad), so they serve only
+    to start: solve with them (GTSAM's reading: the ODOMETRY covariance as written; for a
+    LANDMARK line with c11 = c22 the sigmas sqrt(c11) in range and sqrt(c11 / 10) in bearing,
+    else 1 and 1), derive the noise from that optimum's residuals (:func:`derive_noise`), then
+    solve again with the derived noise from that optimum. The second optimum is the log's
+    reference and the derived noise the log's noise model: the reference is the optimum under
+    the log's own noise model. The rule is applied once, not iterated: residuals against an
+    optimum shrink where the optimum can absorb them (a pose seen by few sightings follows
+    them), so iterating drifts towards ever smaller sigmas (``info["noise_rederived"]`` shows
+    one more round).
 
     Sensor: the residuals z - h(x_ref, m_ref) of all sightings; sigma_range and sigma_bearing
     are their robust spreads 1.4826 * MAD (median absolute deviation about the median), so that
@@ -107,7 +117,7 @@ from .log import Log
 from .textio import parse_floats, read_lines
 
 TAGS = {"ODOMETRY": 11, "LANDMARK": 7}  # numeric fields after the tag
-REFERENCE_VERSION = 1  # bump when the reference or noise rule changes: invalidates the cache
+REFERENCE_VERSION = 2  # bump when the reference or noise rule changes: invalidates the cache
 REFERENCE_TEXT = "batch optimum with the file's associations (not a measurement)"
 START_COV = np.diag([1e-6, 1e-6, 1e-8])  # the start pose defines the frame: a tight prior
 HUBER_K = 1.345  # Huber threshold in whitened sigmas (95 % efficiency for Gaussian noise)
@@ -305,6 +315,89 @@ def _model_noise(f: IsamFile, motion: OdometryIncrement, sensor: RangeBearingSen
     return list(M), list(sig)
 
 
+def _factors(f: IsamFile, odometry_cov: list[np.ndarray], sighting_sigmas: list[np.ndarray]
+             ) -> tuple[Any, list[Any], list[list[Any]]]:
+    """The file's graph as factors: the start prior, per step its BetweenFactorPose2 and the
+    BearingRangeFactor2D (Huber-wrapped) of the sightings made at its end."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+
+    prior = gtsam.PriorFactorPose2(X(0), gtsam.Pose2(0.0, 0.0, 0.0),
+                                   gtsam.noiseModel.Gaussian.Covariance(START_COV))
+    T = len(f.controls)
+    odometry = [gtsam.BetweenFactorPose2(X(k), X(k + 1), gtsam.Pose2(*f.controls[k]),
+                                         gtsam.noiseModel.Gaussian.Covariance(odometry_cov[k]))
+                for k in range(T)]
+    huber = gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K)
+    sightings: list[list[Any]] = [[] for _ in range(T)]
+    for n in range(len(f.obs_z)):
+        noise = gtsam.noiseModel.Robust.Create(
+            huber, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sighting_sigmas[n], dtype=float)))
+        k = int(f.obs_step[n])
+        sightings[k].append(gtsam.BearingRangeFactor2D(
+            X(k + 1), L(int(f.obs_ids[n])), gtsam.Rot2(float(f.obs_z[n, 1])),
+            float(f.obs_z[n, 0]), noise))
+    return prior, odometry, sightings
+
+
+def dead_reckoning_start(f: IsamFile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(poses (T + 1, 3), landmark ids (L,), landmarks (L, 2)): the odometry composed from the
+    start, each landmark at its first sighting."""
+    motion = OdometryIncrement()
+    T = len(f.controls)
+    poses = np.zeros((T + 1, 3))
+    for k in range(T):
+        poses[k + 1] = motion.move(poses[k], f.controls[k])
+    ids, first = np.unique(f.obs_ids, return_index=True)
+    lms = inverse_measurement(poses[f.obs_step[first] + 1], f.obs_z[first], 0.0)
+    return poses, ids, lms.reshape(-1, 2)
+
+
+def incremental_start(f: IsamFile, odometry_cov: list[np.ndarray],
+                      sighting_sigmas: list[np.ndarray]
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(poses (T + 1, 3), landmark ids (L,), landmarks (L, 2)): iSAM2 over the file's graph in
+    time order, one update per step, each new pose predicted from the last estimate and each new
+    landmark started at its first sighting from it. QR factorisation: Victoria Park's long
+    chains of tight headings under loose positions defeat Cholesky. Raises GTSAM's errors."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+
+    prior, odometry, sightings = _factors(f, odometry_cov, sighting_sigmas)
+    params = gtsam.ISAM2Params()
+    params.setFactorization("QR")
+    isam = gtsam.ISAM2(params)
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    graph.add(prior)
+    values.insert(X(0), gtsam.Pose2(0.0, 0.0, 0.0))
+    isam.update(graph, values)
+    order = np.argsort(f.obs_step, kind="stable")
+    bounds = np.searchsorted(f.obs_step[order], np.arange(len(f.controls) + 1))
+    pose = gtsam.Pose2(0.0, 0.0, 0.0)
+    started: set[int] = set()
+    for k, between in enumerate(odometry):
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        graph.add(between)
+        pose = pose.compose(gtsam.Pose2(*f.controls[k]))
+        values.insert(X(k + 1), pose)
+        xk = np.array([pose.x(), pose.y(), pose.theta()])
+        for n in order[bounds[k]:bounds[k + 1]]:
+            j = int(f.obs_ids[n])
+            if j not in started:
+                values.insert(L(j), gtsam.Point2(*inverse_measurement(xk, f.obs_z[n], 0.0)))
+                started.add(j)
+        for factor in sightings[k]:
+            graph.add(factor)
+        isam.update(graph, values)
+        pose = isam.calculateEstimatePose2(X(k + 1))
+    est = isam.calculateEstimate()
+    poses = np.array([[q.x(), q.y(), q.theta()] for q in
+                      (est.atPose2(X(k)) for k in range(len(f.controls) + 1))])
+    ids = np.unique(f.obs_ids)
+    lms = np.array([est.atPoint2(L(int(j))) for j in ids]).reshape(-1, 2)
+    return poses, ids, lms
+
+
 def solve_reference(f: IsamFile, odometry_cov: list[np.ndarray], sighting_sigmas: list[np.ndarray],
                     initial: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
@@ -312,41 +405,59 @@ def solve_reference(f: IsamFile, odometry_cov: list[np.ndarray], sighting_sigmas
 
     odometry_cov: per step the (3, 3) covariance of the BetweenFactorPose2.
     sighting_sigmas: per sighting the (2,) sigmas (bearing, range), Huber-wrapped.
-    initial: (poses (T + 1, 3), landmark ids (L,), landmarks (L, 2)) to start from; default the
-        dead-reckoning poses and each landmark at its first sighting.
-    Returns (poses (T + 1, 3), landmark ids (L,), landmarks (L, 2), stats).
+    initial: (poses (T + 1, 3), landmark ids (L,), landmarks (L, 2)) to start from. Default:
+        Levenberg-Marquardt from both :func:`dead_reckoning_start` and
+        :func:`incremental_start`, keeping the solution of the lower error (a start that GTSAM
+        refuses is left out).
+    Returns (poses (T + 1, 3), landmark ids (L,), landmarks (L, 2), stats); stats["start"]
+    names the start of the solution and stats["start_errors"] each start's final error.
     """
+    if initial is not None:
+        return _levenberg_marquardt(f, odometry_cov, sighting_sigmas, initial, "given")
+    best = _levenberg_marquardt(f, odometry_cov, sighting_sigmas, dead_reckoning_start(f),
+                                "dead reckoning")
+    errors = {"dead reckoning": best[3]["error"]}
+    t0 = time.perf_counter()
+    try:
+        start = incremental_start(f, odometry_cov, sighting_sigmas)
+    except (RuntimeError, ValueError) as e:   # GTSAM's errors: that start is left out
+        errors["incremental"] = f"refused: {' '.join(str(e).split())[:200]}"
+    else:
+        seconds = time.perf_counter() - t0
+        other = _levenberg_marquardt(f, odometry_cov, sighting_sigmas, start, "incremental")
+        other[3]["seconds"] += seconds
+        errors["incremental"] = other[3]["error"]
+        if other[3]["error"] < best[3]["error"]:
+            other[3]["seconds"] += best[3]["seconds"]
+            best = other
+        else:
+            best[3]["seconds"] += other[3]["seconds"]
+    best[3]["start_errors"] = errors
+    return best
+
+
+def _levenberg_marquardt(f: IsamFile, odometry_cov: list[np.ndarray],
+                         sighting_sigmas: list[np.ndarray],
+                         initial: tuple[np.ndarray, np.ndarray, np.ndarray], start: str
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+    """Levenberg-Marquardt on the file's graph from ``initial``; see :func:`solve_reference`."""
     import gtsam
     from gtsam.symbol_shorthand import L, X
 
-    motion = OdometryIncrement()
     T = len(f.controls)
     ids = np.unique(f.obs_ids)
-    if initial is None:
-        poses = np.zeros((T + 1, 3))
-        for k in range(T):
-            poses[k + 1] = motion.move(poses[k], f.controls[k])
-        first = np.unique(f.obs_ids, return_index=True)[1]
-        lms = inverse_measurement(poses[f.obs_step[first] + 1], f.obs_z[first], 0.0)
-    else:
-        poses, init_ids, lms = initial
-        if not np.array_equal(init_ids, ids):
-            raise ValueError("initial landmark ids differ from the file's")
+    poses, init_ids, lms = initial
+    if not np.array_equal(init_ids, ids):
+        raise ValueError("initial landmark ids differ from the file's")
+    prior, odometry, sightings = _factors(f, odometry_cov, sighting_sigmas)
     graph = gtsam.NonlinearFactorGraph()
+    graph.add(prior)
+    for factor in odometry:
+        graph.add(factor)
+    for step in sightings:
+        for factor in step:
+            graph.add(factor)
     values = gtsam.Values()
-    graph.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(0.0, 0.0, 0.0),
-                                     gtsam.noiseModel.Gaussian.Covariance(START_COV)))
-    for k in range(T):
-        u = f.controls[k]
-        graph.add(gtsam.BetweenFactorPose2(X(k), X(k + 1), gtsam.Pose2(*u),
-                                           gtsam.noiseModel.Gaussian.Covariance(odometry_cov[k])))
-    huber = gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K)
-    for n in range(len(f.obs_z)):
-        noise = gtsam.noiseModel.Robust.Create(
-            huber, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sighting_sigmas[n], dtype=float)))
-        graph.add(gtsam.BearingRangeFactor2D(X(int(f.obs_step[n]) + 1), L(int(f.obs_ids[n])),
-                                             gtsam.Rot2(float(f.obs_z[n, 1])),
-                                             float(f.obs_z[n, 0]), noise))
     for k in range(T + 1):
         values.insert(X(k), gtsam.Pose2(*poses[k]))
     for j, lm in zip(ids, lms, strict=True):
@@ -362,7 +473,7 @@ def solve_reference(f: IsamFile, odometry_cov: list[np.ndarray], sighting_sigmas
     out_poses[:, 2] = wrap_angle(out_poses[:, 2])
     out_lms = np.array([result.atPoint2(L(int(j))) for j in ids]).reshape(-1, 2)
     stats = {"seconds": seconds, "iterations": int(opt.iterations()),
-             "error": float(graph.error(result)), "factors": int(graph.size())}
+             "error": float(graph.error(result)), "factors": int(graph.size()), "start": start}
     return out_poses, ids, out_lms, stats
 
 
@@ -588,6 +699,8 @@ def read_isam(path: str | Path, *, name: str | None = None, length_unit: str = "
         "reference_from_cache": cached,
         "reference_cache": str(cache_path(f.sha256)),
         "file_noise_chi2_per_factor": ref.stats["file_noise_solve"]["chi2_per_factor"],
+        "reference_start": ref.stats["file_noise_solve"].get("start"),
+        "reference_start_errors": ref.stats["file_noise_solve"].get("start_errors"),
         "noise_figures": ref.stats["noise_figures"],
         "noise_rederived": ref.stats["rederived"],
         "timestamps": "step numbers (the file has no times)",
