@@ -38,7 +38,7 @@ def main() -> None:
     info = log.info
     print(f"steps {log.num_steps}, sightings {log.num_observations}, "
           f"landmarks {len(log.landmark_ids)}, from cache: {info['reference_from_cache']}")
-    print(f"reference: {info['reference_solve_seconds']:.1f} s in all (two solves), "
+    print(f"reference: {info['reference_solve_seconds']:.1f} s in all (an iSAM2 pass and three solves), "
           f"{info['reference_iterations']} iterations of the final solve; chi-square per factor "
           f"{info['reference_chi2_per_factor']:.2f} (file-noise start "
           f"{info['file_noise_chi2_per_factor']:.2f})")

@@ -303,6 +303,8 @@ def test_cache_second_read_and_changed_file(tmp_path):
     np.testing.assert_array_equal(second.landmarks, first.landmarks)
     assert second.motion == first.motion and second.sensor == first.sensor
     assert second.info["reference_solve_seconds"] == first.info["reference_solve_seconds"]
+    assert second.info["reference_start"] == first.info["reference_start"]
+    assert second.info["reference_start_errors"] == first.info["reference_start_errors"]
     path.write_text(path.read_text() + "# changed\n")
     third = read_isam(path)
     assert third.info["sha256"] != first.info["sha256"]
@@ -352,6 +354,10 @@ def test_victoria_park_named_dataset(tmp_path, monkeypatch):
     assert log.info["reference_solve_seconds"] > 0
     # the derived noise fits the reference better than the file's own noise fits its optimum
     assert log.info["reference_chi2_per_factor"] < log.info["file_noise_chi2_per_factor"]
+    # dead reckoning's start ends in a poorer local minimum (module docstring of isam.py)
+    errors = log.info["reference_start_errors"]
+    assert log.info["reference_start"] == "incremental"
+    assert errors["incremental"] < 0.2 * errors["dead reckoning"]
     assert read_log("victoria-park").info["reference_from_cache"] is True
 
 
@@ -372,6 +378,22 @@ def test_incremental_start_is_the_exact_path_and_map(tmp_path):
     np.testing.assert_allclose(lms, [[0.0, 3.0], [4.0, 4.0]], atol=1e-6)
 
 
+def test_incremental_start_follows_the_sightings_not_the_odometry(tmp_path):
+    """Third step's odometry 0.3 m long: dead reckoning keeps the error, the incremental solve
+    (like the batch optimum) pulls the path back towards the sightings."""
+    lines = [line.replace("ODOMETRY 2 3 1 0 0", "ODOMETRY 2 3 1.3 0 0")
+             .replace(ODO_COV, "0.01 0 0 0.0004 0 0.0004").replace(LM_COV, "0.0001 0 0.0001")
+             for line in LINES]             # odometry 0.1 m, sightings 0.01 m: they correct it
+    f, odo, sig = _file_noise_of(write(tmp_path, lines))
+    dr = isam.dead_reckoning_start(f)
+    inc = isam.incremental_start(f, odo, sig)
+    opt = isam._levenberg_marquardt(f, odo, sig, dr, "dead reckoning")
+    far = np.abs(dr[0] - opt[0])[:, :2].max()
+    assert far > 0.1                                   # dead reckoning is off the optimum
+    assert np.abs(inc[0] - opt[0])[:, :2].max() < 0.2 * far
+    np.testing.assert_allclose(inc[2], opt[2], atol=0.2 * far)
+
+
 _DEAD_RECKONING_START = isam.dead_reckoning_start
 
 
@@ -388,6 +410,8 @@ def _far_start(f: IsamFile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("bad", ["dead reckoning", "incremental"])
 def test_solve_reference_keeps_the_start_of_lower_error(tmp_path, monkeypatch, bad):
     f, odo, sig = _file_noise_of(write(tmp_path, LINES))
+    # two iterations: the far start stays far, the good ones (exact data) converge in one
+    monkeypatch.setattr(isam, "MAX_ITERATIONS", 2)
     if bad == "dead reckoning":
         monkeypatch.setattr(isam, "dead_reckoning_start", _far_start)
     else:
@@ -397,7 +421,7 @@ def test_solve_reference_keeps_the_start_of_lower_error(tmp_path, monkeypatch, b
     np.testing.assert_allclose(lms, [[0.0, 3.0], [4.0, 4.0]], atol=1e-4)
     assert set(errors) == {"dead reckoning", "incremental"}
     good = "incremental" if bad == "dead reckoning" else "dead reckoning"
-    assert errors[good] < errors[bad]                # the far start ends in a worse place
+    assert errors[good] < 1e-6 < errors[bad]         # the far start ends in a worse place
     assert stats["start"] == good and stats["error"] == errors[good]
     np.testing.assert_allclose(poses[:, :2], TRUE_POSES[:, :2], atol=1e-4)
 
@@ -413,5 +437,6 @@ def test_solve_reference_without_a_refused_incremental_start(tmp_path, monkeypat
     assert stats["start"] == "dead reckoning"
     assert stats["start_errors"]["incremental"].startswith("refused: Indeterminate linear")
     np.testing.assert_allclose(poses[:, :2], TRUE_POSES[:, :2], atol=1e-4)
-    assert read_isam(write(tmp_path, LINES, "again.txt")).info["reference_start"] in (
-        "dead reckoning", "incremental")
+    info = read_isam(write(tmp_path, LINES, "again.txt")).info
+    assert info["reference_start"] == "dead reckoning"
+    assert info["reference_start_errors"]["incremental"].startswith("refused: Indeterminate")

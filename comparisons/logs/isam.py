@@ -35,15 +35,16 @@ Reference instead of ground truth
     BearingRangeFactor2D with a Huber kernel (HUBER_K whitened sigmas) per LANDMARK line). It is
     a known-association optimum, not a measurement, and ``info["reference"]`` says so.
 
-    The graph has local minima far apart. Levenberg-Marquardt runs from two starts, dead
-    reckoning and an incremental solve (iSAM2 over the graph in time order, each landmark
-    started where its first sighting puts it), and the solution of the lower error is kept
-    (``info["reference_start"]``; both errors in ``info["reference_start_errors"]``). On
+    The graph has local minima far apart. The first solve (with the file's noise) runs
+    Levenberg-Marquardt from two starts, dead reckoning and an incremental solve (iSAM2 over the
+    graph in time order, each landmark started where its first sighting puts it), and keeps the
+    solution of the lower error (``info["reference_start"]``; both errors in
+    ``info["reference_start_errors"]``); the second starts from the first's optimum. On
     Victoria Park with the file's noise, dead reckoning's start ends at an error of 24 947
-    (4.70 chi-square per factor) after 176 iterations, the incremental start at 2 261 (0.43):
+    (4.70 chi-square per factor) after 176 iterations, the incremental start at 2 261 (0.43);
     the reference built on the first lies 61 m (RMS over the poses) from the one built on the
-    second, and given it nearest neighbour agrees with the file's association for only 85 % of
-    the sightings, against 99 % given the second.
+    second, and the residuals at the second's optimum have an RMS of 0.24 m and 0.047 rad, where
+    the first's had 2.6 m and 0.46 rad.
 
 Noise model (derived from the data, not taken from the file)
     The file's covariances are not the sensor's (sightings 0.63 m and 0.2 rad, where the
@@ -125,6 +126,7 @@ CHI2_1_MEDIAN = 0.454936423119572  # median of chi-square with 1 degree of freed
 S_FLOOR = 1e-4  # floor of s_xy (length unit) and s_theta (rad)
 SIGMA_FLOOR = 1e-4  # floor of the sensor sigmas (length unit, rad)
 MAX_ITERATIONS = 500
+START_TIE = 1e-9  # relative error difference below which two starts count as equal
 ODOMETRY_WINDOW = 20  # steps per window of the odometry fit (module docstring)
 DATASETS = {"victoria-park": "victoria_park.txt"}  # name -> GTSAM example data file
 
@@ -371,8 +373,7 @@ def incremental_start(f: IsamFile, odometry_cov: list[np.ndarray],
     graph.add(prior)
     values.insert(X(0), gtsam.Pose2(0.0, 0.0, 0.0))
     isam.update(graph, values)
-    order = np.argsort(f.obs_step, kind="stable")
-    bounds = np.searchsorted(f.obs_step[order], np.arange(len(f.controls) + 1))
+    bounds = np.searchsorted(f.obs_step, np.arange(len(f.controls) + 1))  # in time order
     pose = gtsam.Pose2(0.0, 0.0, 0.0)
     started: set[int] = set()
     for k, between in enumerate(odometry):
@@ -381,7 +382,7 @@ def incremental_start(f: IsamFile, odometry_cov: list[np.ndarray],
         pose = pose.compose(gtsam.Pose2(*f.controls[k]))
         values.insert(X(k + 1), pose)
         xk = np.array([pose.x(), pose.y(), pose.theta()])
-        for n in order[bounds[k]:bounds[k + 1]]:
+        for n in range(bounds[k], bounds[k + 1]):
             j = int(f.obs_ids[n])
             if j not in started:
                 values.insert(L(j), gtsam.Point2(*inverse_measurement(xk, f.obs_z[n], 0.0)))
@@ -407,31 +408,35 @@ def solve_reference(f: IsamFile, odometry_cov: list[np.ndarray], sighting_sigmas
     sighting_sigmas: per sighting the (2,) sigmas (bearing, range), Huber-wrapped.
     initial: (poses (T + 1, 3), landmark ids (L,), landmarks (L, 2)) to start from. Default:
         Levenberg-Marquardt from both :func:`dead_reckoning_start` and
-        :func:`incremental_start`, keeping the solution of the lower error (a start that GTSAM
-        refuses is left out).
+        :func:`incremental_start`, keeping the solution of the lower error (the incremental one
+        only when lower by more than START_TIE, relatively; an iSAM2 pass that GTSAM refuses is
+        left out).
     Returns (poses (T + 1, 3), landmark ids (L,), landmarks (L, 2), stats); stats["start"]
-    names the start of the solution and stats["start_errors"] each start's final error.
+    names the start of the solution, stats["start_errors"] each start's final error (or why
+    it was refused), stats["seconds"] the time of every start, stats["iterations"] those of
+    the kept solve.
     """
     if initial is not None:
         return _levenberg_marquardt(f, odometry_cov, sighting_sigmas, initial, "given")
     best = _levenberg_marquardt(f, odometry_cov, sighting_sigmas, dead_reckoning_start(f),
                                 "dead reckoning")
-    errors = {"dead reckoning": best[3]["error"]}
+    errors: dict[str, float | str] = {"dead reckoning": best[3]["error"]}
     t0 = time.perf_counter()
     try:
         start = incremental_start(f, odometry_cov, sighting_sigmas)
-    except (RuntimeError, ValueError) as e:   # GTSAM's errors: that start is left out
+    except RuntimeError as e:   # GTSAM's errors (an indeterminate system): that start is left out
+        best[3]["seconds"] += time.perf_counter() - t0
         errors["incremental"] = f"refused: {' '.join(str(e).split())[:200]}"
     else:
         seconds = time.perf_counter() - t0
         other = _levenberg_marquardt(f, odometry_cov, sighting_sigmas, start, "incremental")
-        other[3]["seconds"] += seconds
         errors["incremental"] = other[3]["error"]
-        if other[3]["error"] < best[3]["error"]:
-            other[3]["seconds"] += best[3]["seconds"]
+        # lower by more than round-off: exact data end both starts at zero error
+        if other[3]["error"] < best[3]["error"] * (1.0 - START_TIE):
+            other[3]["seconds"] += seconds + best[3]["seconds"]
             best = other
         else:
-            best[3]["seconds"] += other[3]["seconds"]
+            best[3]["seconds"] += seconds + other[3]["seconds"]
     best[3]["start_errors"] = errors
     return best
 
@@ -688,8 +693,10 @@ def read_isam(path: str | Path, *, name: str | None = None, length_unit: str = "
         "path": str(path),
         "sha256": f.sha256,
         "reference": REFERENCE_TEXT,
-        "reference_rule": ("GTSAM Levenberg-Marquardt over the whole graph: prior on the start "
-                           "pose, BetweenFactorPose2 per ODOMETRY line, BearingRangeFactor2D with a "
+        "reference_rule": ("GTSAM Levenberg-Marquardt over the whole graph, from the lower-error "
+                           "of two starts (dead reckoning, an incremental iSAM2 solve): prior on "
+                           "the start pose, BetweenFactorPose2 per ODOMETRY line, "
+                           "BearingRangeFactor2D with a "
                            f"Huber kernel (k = {HUBER_K}) per LANDMARK line; noise derived from the "
                            "residuals (1.4826 MAD for the sensor, median regression for the "
                            "odometry), not the file's"),
