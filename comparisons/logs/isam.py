@@ -391,12 +391,19 @@ def incremental_start(f: IsamFile, odometry_cov: list[np.ndarray],
             graph.add(factor)
         isam.update(graph, values)
         pose = isam.calculateEstimatePose2(X(k + 1))
-    est = isam.calculateEstimate()
-    poses = np.array([[q.x(), q.y(), q.theta()] for q in
-                      (est.atPose2(X(k)) for k in range(len(f.controls) + 1))])
+    return _solution(isam.calculateEstimate(), f)
+
+
+def _solution(values: Any, f: IsamFile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(poses (T + 1, 3), landmark ids (L,), landmarks (L, 2)) of GTSAM values over the file's
+    variables, headings wrapped."""
+    from gtsam.symbol_shorthand import L, X
+
+    poses = np.array([[p.x(), p.y(), p.theta()] for p in
+                      (values.atPose2(X(k)) for k in range(len(f.controls) + 1))])
+    poses[:, 2] = wrap_angle(poses[:, 2])
     ids = np.unique(f.obs_ids)
-    lms = np.array([est.atPoint2(L(int(j))) for j in ids]).reshape(-1, 2)
-    return poses, ids, lms
+    return poses, ids, np.array([values.atPoint2(L(int(j))) for j in ids]).reshape(-1, 2)
 
 
 def solve_reference(f: IsamFile, odometry_cov: list[np.ndarray], sighting_sigmas: list[np.ndarray],
@@ -473,10 +480,7 @@ def _levenberg_marquardt(f: IsamFile, odometry_cov: list[np.ndarray],
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     result = opt.optimize()
     seconds = time.perf_counter() - t0
-    out_poses = np.array([[p.x(), p.y(), p.theta()] for p in
-                          (result.atPose2(X(k)) for k in range(T + 1))])
-    out_poses[:, 2] = wrap_angle(out_poses[:, 2])
-    out_lms = np.array([result.atPoint2(L(int(j))) for j in ids]).reshape(-1, 2)
+    out_poses, _, out_lms = _solution(result, f)
     stats = {"seconds": seconds, "iterations": int(opt.iterations()),
              "error": float(graph.error(result)), "factors": int(graph.size()), "start": start}
     return out_poses, ids, out_lms, stats
