@@ -3,7 +3,8 @@ distance (a measurement, not a test).
 
 For every observation with a known landmark, the residual z - h(x_true, m_true) of the shared
 measurement model (estimators/models/measurement.py; bearing wrapped) at the true robot-centre
-pose (comparisons.metrics.difficulty.true_centre_poses) and the true landmark. The bins are by
+pose and the true landmark (comparisons.logs.log.truth_residuals, the residuals the MRCLAM
+reader derives its noise constants from). The bins are by
 the true range h(x_true, m_true)[0], not the measured one: binning by a noisy quantity would
 move residuals into the neighbouring bins by their own sign and bias the medians. Per bin the
 table gives the count, and for range and bearing the median (a bias), the robust spread
@@ -27,14 +28,13 @@ import math
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import median_abs_deviation
 
 from comparisons.logs import read_log
 from comparisons.logs.log import Log
-from comparisons.metrics.difficulty import true_centre_poses
-from estimators.models.measurement import expected_measurement, measurement_residual
+from comparisons.logs.log import truth_residuals as _residuals
 
 BINS = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0, 6.0, 8.0, math.inf)
-MAD_TO_SIGMA = 1.4826  # robust spread of a Gaussian from its median absolute deviation
 # A bin with fewer residuals is left out: its median and MAD would say little.
 MIN_COUNT = 10
 
@@ -42,14 +42,14 @@ MIN_COUNT = 10
 def truth_residuals(log: Log) -> tuple[np.ndarray, np.ndarray]:
     """(N_k,) true ranges and (N_k, 2) residuals (range, bearing) of the observations whose
     true landmark is known and mapped (observations where the true pose is unknown left out)."""
-    known = np.flatnonzero(np.isin(log.truth_ids, log.landmark_ids))
-    where = {int(j): i for i, j in enumerate(log.landmark_ids)}
-    m = log.landmarks[[where[int(j)] for j in log.truth_ids[known]]]          # (N_k, 2)
-    poses = true_centre_poses(log)[log.obs_step[known]]                       # (N_k, 3)
-    z_true = expected_measurement(poses, m, log.sensor.offset)
-    dz = measurement_residual(log.obs_z[known], z_true)
-    ok = np.all(np.isfinite(dz), axis=1)
-    return z_true[ok, 0], dz[ok]
+    _, z_true, dz = _residuals(log)
+    return z_true[:, 0], dz
+
+
+def check_bins(bins: tuple[float, ...]) -> None:
+    """Raise ValueError unless ``bins`` are at least two increasing edges."""
+    if len(bins) < 2 or np.any(np.diff(bins) <= 0):
+        raise ValueError(f"range bins must be at least two increasing edges, got {list(bins)}")
 
 
 def range_table(ranges: np.ndarray, residuals: np.ndarray, bins: tuple[float, ...] = BINS
@@ -57,8 +57,7 @@ def range_table(ranges: np.ndarray, residuals: np.ndarray, bins: tuple[float, ..
     """Per range bin [lo, hi) (increasing edges) with at least MIN_COUNT residuals: count, and
     for range (r_) and bearing (b_) the median, the robust spread (1.4826 MAD about the median)
     and the RMS about zero."""
-    if len(bins) < 2 or np.any(np.diff(bins) <= 0):
-        raise ValueError(f"range bins must be at least two increasing edges, got {list(bins)}")
+    check_bins(bins)
     rows = []
     for lo, hi in itertools.pairwise(bins):
         sel = (ranges >= lo) & (ranges < hi)
@@ -68,7 +67,7 @@ def range_table(ranges: np.ndarray, residuals: np.ndarray, bins: tuple[float, ..
         for key, e in (("r", residuals[sel, 0]), ("b", residuals[sel, 1])):
             med = float(np.median(e))
             row[f"{key}_median"] = med
-            row[f"{key}_robust"] = MAD_TO_SIGMA * float(np.median(np.abs(e - med)))
+            row[f"{key}_robust"] = float(median_abs_deviation(e, scale="normal"))
             row[f"{key}_rms"] = float(np.sqrt(np.mean(e * e)))
         rows.append(row)
     return rows
@@ -106,8 +105,10 @@ def main() -> None:
     ap.add_argument("--per-robot", action="store_true", help="a table per robot as well")
     args = ap.parse_args()
     bins = tuple(args.bins)
-    if len(bins) < 2 or np.any(np.diff(bins) <= 0):
-        ap.error(f"--bins: at least two increasing edges, got {' '.join(map(str, bins))}")
+    try:
+        check_bins(bins)
+    except ValueError as e:
+        ap.error(f"--bins: {e}")
     pooled_r, pooled_e = [], []
     for robot in args.robots:
         r, e = truth_residuals(read_log(str(args.mrclam), robot=robot))

@@ -19,7 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from estimators.models import MotionModel, RangeBearingSensor, sensor_position
+from estimators.models import (
+    MotionModel,
+    RangeBearingSensor,
+    expected_measurement,
+    measurement_residual,
+    sensor_position,
+)
 
 CLUTTER = -1
 UNKNOWN = -2
@@ -128,3 +134,34 @@ class Log:
             "has_truth_associations": self.truth_ids is not None,
             **self.info,
         }
+
+
+def true_centre_poses(log: Log) -> np.ndarray:
+    """The true robot-centre poses (T, 3) of a log (NaN where unknown).
+
+    A log whose truth measures the sensor point gets the centre x - d (cos theta, sin theta),
+    d the sensor offset; that needs the true heading, as every pose here does.
+    """
+    if log.truth_xy is None or not log.has_truth_heading:
+        raise ValueError(f"log {log.name!r} has no true positions and headings")
+    heading = np.asarray(log.truth_heading, dtype=float)
+    xy = np.asarray(log.truth_xy, dtype=float)
+    if log.truth_point == "sensor":
+        xy = xy - log.sensor.offset * np.column_stack([np.cos(heading), np.sin(heading)])
+    return np.column_stack([xy, heading])
+
+
+def truth_residuals(log: Log) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The residuals against the truth of the observations of a known, mapped landmark at a
+    step with a finite true pose: (rows (K,) their indices among the log's observations,
+    z_true (K, 2) = h(x_true, m_true) of the shared measurement model, dz (K, 2) = z - z_true,
+    bearing wrapped), x_true the robot-centre pose (:func:`true_centre_poses`)."""
+    if log.landmarks is None or log.landmark_ids is None or log.truth_ids is None:
+        raise ValueError(f"log {log.name!r} has no true landmarks or associations")
+    poses = true_centre_poses(log)[log.obs_step]
+    rows = np.flatnonzero(np.isin(log.truth_ids, log.landmark_ids)
+                          & np.all(np.isfinite(poses), axis=1))
+    order = np.argsort(log.landmark_ids)
+    m = log.landmarks[order[np.searchsorted(log.landmark_ids[order], log.truth_ids[rows])]]
+    z_true = expected_measurement(poses[rows], m, log.sensor.offset)
+    return rows, z_true, measurement_residual(log.obs_z[rows], z_true)

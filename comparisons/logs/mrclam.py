@@ -83,12 +83,10 @@ from comparisons.errors import LogFormatError
 from estimators.models import (
     OdometryIncrement,
     RangeBearingSensor,
-    expected_measurement,
-    measurement_residual,
     wrap_angle,
 )
 
-from .log import UNKNOWN, Log
+from .log import UNKNOWN, Log, truth_residuals
 from .textio import check_bounds, check_file, plain, read_table
 
 BARCODES = "Barcodes.dat"
@@ -499,15 +497,8 @@ def derive_noise_constants(folder: str | Path, robot: int = 1) -> dict[str, floa
     out: dict[str, float] = {}
 
     # Sensor residuals.
-    step = log.obs_step
-    truth_pose = np.column_stack([log.truth_xy, log.truth_heading])[step]
-    lm_index = {int(i): j for j, i in enumerate(log.landmark_ids)}
-    known = log.truth_ids >= 0
-    ok = known & np.all(np.isfinite(truth_pose), axis=1)
-    lm = log.landmarks[[lm_index[int(i)] for i in log.truth_ids[ok]]]
-    z_hat = expected_measurement(truth_pose[ok], lm, log.sensor.offset)
-    res = measurement_residual(log.obs_z[ok], z_hat)
-    out["observations_used"] = int(ok.sum())
+    used, _, res = truth_residuals(log)
+    out["observations_used"] = len(used)
     for j, name in enumerate(("range", "bearing")):
         out[f"sigma_{name}"] = float(np.sqrt(np.mean(res[:, j] ** 2)))
         out[f"std_{name}"] = float(np.std(res[:, j]))

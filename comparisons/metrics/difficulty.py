@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from comparisons.logs.log import CLUTTER, Log
+from comparisons.logs.log import CLUTTER, Log, true_centre_poses
 from estimators.association import chi2_gate, choose_landmark
 from estimators.models import (
     RangeBearingSensor,
@@ -159,21 +159,6 @@ def association_ceiling(poses: np.ndarray, landmarks: np.ndarray, landmark_ids: 
         clutter_gated=share(clutter_gated, n_clutter), unknown=unknown, no_pose=no_pose,
         min_likelihood=float(min_likelihood), gate_probability=float(gate_probability),
         gate=gate)
-
-
-def true_centre_poses(log: Log) -> np.ndarray:
-    """The true robot-centre poses (T, 3) of a log (NaN where unknown).
-
-    A log whose truth measures the sensor point gets the centre x - d (cos theta, sin theta),
-    d the sensor offset; that needs the true heading, as every pose here does.
-    """
-    if log.truth_xy is None or not log.has_truth_heading:
-        raise ValueError(f"log {log.name!r} has no true positions and headings")
-    heading = np.asarray(log.truth_heading, dtype=float)
-    xy = np.asarray(log.truth_xy, dtype=float)
-    if log.truth_point == "sensor":
-        xy = xy - log.sensor.offset * np.column_stack([np.cos(heading), np.sin(heading)])
-    return np.column_stack([xy, heading])
 
 
 def log_association_ceiling(log: Log, gate_probability: float = 0.99,

@@ -55,13 +55,12 @@ from typing import Any
 
 import numpy as np
 
-from comparisons.logs.log import Log
+from comparisons.logs.log import Log, true_centre_poses
 from comparisons.trace import Trace
 
 from .alignment import RigidTransform2D, align_rigid
 from .association import association_scores
 from .consistency import normalised_error_squared
-from .difficulty import true_centre_poses
 from .gospa import map_gospa
 from .mapping import match_map
 from .monte_carlo import (
