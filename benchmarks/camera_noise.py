@@ -18,6 +18,13 @@ reader's sensor constants).
 prints one table per robot as well. The shipped estimators assume one (range, bearing) sigma
 pair whatever the range (data/configs/mrclam.toml); this table is what such a constant stands
 in for.
+
+Then, per robot, the bearing residuals against the true yaw rate (the derivative of the
+unwrapped true heading over the step times): the least-squares line b = tau omega + b0 over the
+residuals within MAX_BEARING_RESIDUAL. A camera image taken tau before its timestamp sees a
+landmark at the heading theta(t - tau) ~ theta(t) - tau omega, its bearing larger by tau omega:
+tau is the camera's latency against the logged times, b0 a fixed bearing bias (the camera's
+mounting), and the RMS about the line what is left once both are known.
 """
 
 from __future__ import annotations
@@ -31,10 +38,13 @@ import numpy as np
 from scipy.stats import median_abs_deviation
 
 from comparisons.logs import read_log
-from comparisons.logs.log import Log
+from comparisons.logs.log import Log, true_centre_poses
 from comparisons.logs.log import truth_residuals as _residuals
 
 BINS = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0, 6.0, 8.0, math.inf)
+# Bearing residuals beyond this (rad) are outliers (wrong detections), left out of the yaw-rate
+# line; the robust spread is 0.01-0.02 rad.
+MAX_BEARING_RESIDUAL = 0.2
 # A bin with fewer residuals is left out: its median and MAD would say little.
 MIN_COUNT = 10
 
@@ -44,6 +54,31 @@ def truth_residuals(log: Log) -> tuple[np.ndarray, np.ndarray]:
     true landmark is known and mapped (observations where the true pose is unknown left out)."""
     _, z_true, dz = _residuals(log)
     return z_true[:, 0], dz
+
+
+def bearing_against_yaw_rate(log: Log) -> dict[str, float]:
+    """The line b = tau omega + b0 of the bearing residuals b against the true yaw rate omega
+    (rad/s) at their steps (module docstring): tau (s), b0 (rad), the count, the RMS of the
+    residuals about zero and about the line, and their correlation."""
+    rows, _, dz = _residuals(log)
+    heading = true_centre_poses(log)[:, 2]
+    ok = np.isfinite(heading)
+    omega = np.full(len(heading), np.nan)
+    if np.count_nonzero(ok) >= 2:
+        t = np.asarray(log.timestamps, dtype=float)[ok]
+        omega[ok] = np.gradient(np.unwrap(heading[ok]), t)
+    w = omega[log.obs_step[rows]]
+    b = dz[:, 1]
+    use = np.isfinite(w) & (np.abs(b) <= MAX_BEARING_RESIDUAL)
+    if np.count_nonzero(use) < 3:
+        raise ValueError(f"log {log.name!r}: fewer than 3 bearing residuals with a yaw rate")
+    A = np.column_stack([w[use], np.ones(np.count_nonzero(use))])
+    (tau, b0), *_ = np.linalg.lstsq(A, b[use], rcond=None)
+    left = b[use] - A @ np.array([tau, b0])
+    return {"count": float(np.count_nonzero(use)), "tau": float(tau), "b0": float(b0),
+            "rms": float(np.sqrt(np.mean(b[use] ** 2))),
+            "rms_about_line": float(np.sqrt(np.mean(left ** 2))),
+            "correlation": float(np.corrcoef(w[use], b[use])[0, 1])}
 
 
 def check_bins(bins: tuple[float, ...]) -> None:
@@ -109,15 +144,23 @@ def main() -> None:
         check_bins(bins)
     except ValueError as e:
         ap.error(f"--bins: {e}")
-    pooled_r, pooled_e = [], []
+    pooled_r, pooled_e, lines = [], [], []
     for robot in args.robots:
-        r, e = truth_residuals(read_log(str(args.mrclam), robot=robot))
+        log = read_log(str(args.mrclam), robot=robot)
+        r, e = truth_residuals(log)
         pooled_r.append(r)
         pooled_e.append(e)
+        lines.append((robot, bearing_against_yaw_rate(log)))
         if args.per_robot:
             _print_table(f"robot {robot}", r, e, bins)
     _print_table(f"robots {', '.join(map(str, args.robots))} pooled",
                  np.concatenate(pooled_r), np.concatenate(pooled_e), bins)
+    print("\nbearing residual against the true yaw rate, b = tau omega + b0\n")
+    print("| robot | n | tau [s] | b0 [rad] | correlation | bearing RMS | RMS about the line |")
+    print("|---|---|---|---|---|---|---|")
+    for robot, f in lines:
+        print(f"| {robot} | {f['count']:.0f} | {f['tau']:+.4f} | {f['b0']:+.4f} | "
+              f"{f['correlation']:.2f} | {f['rms']:.4f} | {f['rms_about_line']:.4f} |")
 
 
 if __name__ == "__main__":

@@ -87,3 +87,32 @@ def test_range_table_bins_are_half_open_and_sparse_bins_left_out() -> None:
     assert [(row["lo"], row["count"]) for row in rows] == [(2.0, k)]
     with pytest.raises(ValueError, match="increasing"):
         camera_noise.range_table(r, e, (1.0, 1.0, 3.0))
+
+
+def test_bearing_line_recovers_a_latency_and_a_bias() -> None:
+    """Bearings written as tau omega + b0 + noise against the true heading's rate: the line
+    finds tau and b0, and an outlier beyond MAX_BEARING_RESIDUAL does not move it."""
+    rng = np.random.default_rng(2)
+    log = simulate(load_scenario("arena"), rng)
+    centre = np.column_stack([log.truth_xy, log.truth_heading])
+    assert log.truth_point == "centre"
+    omega = np.gradient(np.unwrap(log.truth_heading), log.timestamps)
+    assert np.std(omega) > 0.05                        # the arena turns
+    mapped = np.flatnonzero(log.truth_ids >= 0)
+    order = {int(j): i for i, j in enumerate(log.landmark_ids)}
+    m = log.landmarks[[order[int(t)] for t in log.truth_ids[mapped]]]
+    z_true = expected_measurement(centre[log.obs_step[mapped]], m, log.sensor.offset)
+    tau, b0 = 0.04, -0.012
+    z = log.obs_z.copy()
+    z[mapped] = z_true
+    z[mapped, 1] += tau * omega[log.obs_step[mapped]] + b0 + rng.normal(0, 0.002, len(mapped))
+    z[mapped[5], 1] += 1.0                             # an outlier
+    fit = camera_noise.bearing_against_yaw_rate(replace(log, obs_z=z))
+    assert fit["count"] == len(mapped) - 1
+    assert abs(fit["tau"] - tau) < 0.004 and abs(fit["b0"] - b0) < 0.001
+    assert fit["rms_about_line"] < 0.0025 < fit["rms"]
+    exact = log.obs_z.copy()
+    exact[mapped] = z_true
+    exact[mapped, 1] += b0                             # a bias and no latency
+    flat = camera_noise.bearing_against_yaw_rate(replace(log, obs_z=exact))
+    assert abs(flat["tau"]) < 1e-9 and abs(flat["b0"] - b0) < 1e-9
