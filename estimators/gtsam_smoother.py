@@ -118,6 +118,28 @@ associations (hits and counter). ``FinalEstimate.associations`` is the revised s
 whose final landmark differs from the one ``correct`` returned (merged ids read as the
 survivor), ``info["revisions"]`` the revisions run. Oracle runs are never revised.
 
+Final re-association (``reassociate = true``): in ``finish``, after any revision and before the
+batch solve, every observation is associated again against the smoothed estimate, in rounds
+(hard expectation-maximisation over the associations, with the map's set of landmarks fixed):
+
+(a) from iSAM2's estimate, each observation's squared distance dz^T Q^-1 dz to each *reported*
+    landmark, seen from its step's smoothed pose (with a calibration, the calibrated h_c at the
+    estimated c). Tentative and pruned landmarks are no candidates: their observations go to a
+    reported landmark or to none, and a landmark left without observations leaves the graph;
+(b) a step's observations assigned under mutual exclusion
+    (:func:`estimators.association.assign_exclusive`, Mahalanobis, the gate chi2(2,
+    ``reassociate_probability``); None: no gate); one left without a landmark is dropped.
+    Observations dropped online take part (the smoothed estimate may now explain them); those
+    at zero range and those of steps GTSAM refused do not;
+(c) a round that changes an association rebuilds the graph and re-optimises it, as a revision
+    round does; rounds repeat to a fixed point, at most ``max_reassociation_rounds``.
+
+The distance uses Q alone, not the smoothed marginals: the question is which landmark explains
+an observation at the estimate, and the marginals' S would widen the gates of the least certain
+landmarks (duplicates seen a few times) and draw observations to them.
+``info["reassociation_rounds"]`` counts the rounds that changed something; the observations
+they changed count in ``revised_associations``. Oracle runs are never re-associated.
+
 Landmark management is the shared policy of ``estimators/landmarks.py`` (existence counters,
 M-of-N confirmation). A smoother cannot cheaply delete a variable, so a landmark the policy drops
 stays in the graph with its factors but is *pruned*: no longer a candidate, never reported in a
@@ -329,6 +351,8 @@ class GtsamSmoother(Estimator):
         self.outlier_gate = (math.inf if params.outlier_probability is None
                              else chi2_gate(params.outlier_probability))
         self.merge_gate = chi2_gate(params.merge_probability)
+        self.reassociation_gate = (math.inf if params.reassociate_probability is None
+                                   else chi2_gate(params.reassociate_probability))
         # Squared-distance bound of the pre-gate (module docstring).
         if self.criterion == "likelihood":
             self.pregate = likelihood_contour(params.min_likelihood, self.Q)
@@ -379,6 +403,7 @@ class GtsamSmoother(Estimator):
         self.failed_steps: set[int] = set()         # steps whose observations GTSAM refused
         self.merged = 0                             # landmarks merged into others
         self.revisions = 0
+        self.reassociation_rounds = 0               # final re-association rounds that changed
         self.oracle_run = False
         self.failures: list[str] = []
         self.failed: str | None = None
@@ -576,6 +601,8 @@ class GtsamSmoother(Estimator):
     def finish(self) -> FinalEstimate:
         if self.params.revise and not self.oracle_run and self.failed is None:
             self._revise()
+        if self.params.reassociate and not self.oracle_run and self.failed is None:
+            self._reassociate()
         assoc = (np.concatenate(self.assoc_history) if self.assoc_history
                  else np.zeros(0, dtype=int))
         keep = self._reported()
@@ -585,6 +612,7 @@ class GtsamSmoother(Estimator):
             "factors": int(self.graph.size()),
             "factorization": self.isam_params.getFactorization(),
             "revisions": self.revisions, "merged_landmarks": self.merged,
+            "reassociation_rounds": self.reassociation_rounds,
             "revised_associations": self._revised_count(assoc),
         }
         if self.failed is None:
@@ -1100,25 +1128,79 @@ class GtsamSmoother(Estimator):
         used = self._rebuild_from(assoc, values)
         if used is None:
             return False
-        # bookkeeping: the policy state follows the associations each landmark now has
-        before, after = _counts(self.assoc_history, M), _counts(assoc, M)
-        delta = after - before
-        self.tracks[:, HITS] += delta
-        self.tracks[:, COUNTER] += self.policy.HIT * delta
         for a, b in merges:
             self.pruned[a] &= self.pruned[b]
             self.alias[self.alias == b] = a
+        self.merged += len(merges)
+        self._adopt(assoc, used, "a revision")
+        return True
+
+    def _adopt(self, assoc: list[np.ndarray], used: set[int], what: str) -> None:
+        """Bookkeeping after the graph was rebuilt from ``assoc`` (:meth:`_rebuild_from`), whose
+        landmarks are ``used``: the policy state follows the associations each landmark now
+        has, a landmark left without observations leaves (gone and pruned), and the cached
+        estimate follows the new graph (``what`` names the change in a failure)."""
+        M = len(self.tracks)
+        delta = _counts(assoc, M) - _counts(self.assoc_history, M)
+        self.tracks[:, HITS] += delta
+        self.tracks[:, COUNTER] += self.policy.HIT * delta
         empty = np.ones(M, dtype=bool)
         empty[list(used)] = False
         self.gone |= empty
         self.pruned |= empty
-        self.merged += len(merges)
         self.assoc_history = assoc
         try:
             self._cache(full=True)
         except GTSAM_ERRORS as e:
-            self.failed = f"failed after a revision at step {self.k - 1}: {_one_line(e)}"
+            self.failed = f"failed after {what} at step {self.k - 1}: {_one_line(e)}"
             self.failures.append(self.failed)
+
+    def _reassociate(self) -> None:
+        """The final re-association (module docstring): rounds to a fixed point, at most
+        ``max_reassociation_rounds``."""
+        for _ in range(self.params.max_reassociation_rounds):
+            if self.failed is not None or not self._reassociation_round():
+                break
+            self.reassociation_rounds += 1
+
+    def _reassociation_round(self) -> bool:
+        """One round of the final re-association; True when it changed (and re-optimised)
+        something."""
+        try:
+            values = self.isam.calculateEstimate()
+        except GTSAM_ERRORS as e:
+            self.failures.append(f"final re-association skipped: {_one_line(e)}")
+            return False
+        targets = self._reported()
+        if not len(targets):
+            return False
+        m = np.array([values.atPoint2(L(int(j))) for j in targets]).reshape(-1, 2)
+        c = None if self.calib is None else values.atVector(CALIBRATION_KEY)
+        assoc = [ids.copy() for ids in self.assoc_history]
+        changed = 0
+        for s, ids in enumerate(assoc):
+            if not len(ids) or s in self.failed_steps:
+                continue
+            z = self.z_history[s]
+            use = np.flatnonzero(~self._degenerate(z))
+            Sk = values.atPose2(X(s + 1))
+            if c is None:
+                z_hat = expected_measurement(np.array([Sk.x(), Sk.y(), Sk.theta()]), m, 0.0)
+            else:
+                z_hat = self.calib.measure(robot_pose(Sk, self.offset), m, c)
+            d2 = mahalanobis_squared(measurement_residual(z[use, None, :], z_hat[None]), self.Q)
+            got = assign_exclusive(-0.5 * d2, d2, "mahalanobis", 1.0,
+                                   self.reassociation_gate).landmark
+            new = np.full(len(ids), NO_LANDMARK, dtype=ids.dtype)
+            new[use] = np.where(got >= 0, targets[np.maximum(got, 0)], NO_LANDMARK)
+            changed += int(np.count_nonzero(new != ids))
+            assoc[s] = new
+        if not changed:
+            return False
+        used = self._rebuild_from(assoc, values)
+        if used is None:
+            return False
+        self._adopt(assoc, used, "the final re-association")
         return True
 
     def _merges(self, marg: gtsam.Marginals, mean: np.ndarray, cov: np.ndarray,

@@ -296,6 +296,14 @@ class GtsamParams(EstimatorParams):
         (their joint marginal) that decides a merge.
     max_revision_rounds: rounds of (decide, rebuild, re-optimise) per revision at most; a
         revision stops earlier at a fixed point (a round that changes nothing).
+    reassociate: at the end, after any revision and before the batch solve, associate every
+        observation again with the smoothed estimate (module docstring of
+        ``estimators/gtsam_smoother.py``, "Final re-association"): the nearest reported
+        landmark under mutual exclusion, then rebuild the graph and re-optimise, in rounds.
+    reassociate_probability: p of the chi-square(2) gate of the final re-association, on
+        dz^T Q^-1 dz (None: no gate, every observation goes to its nearest free landmark).
+    max_reassociation_rounds: rounds of the final re-association at most; it stops earlier at
+        a fixed point.
     """
 
     association: JointAssociation = Field(default="likelihood", description="association")
@@ -313,3 +321,8 @@ class GtsamParams(EstimatorParams):
     merge_probability: OpenProbability = Field(default=0.99,
                                                description="chi-square(2) merge test probability")
     max_revision_rounds: Count = Field(default=3, le=100, description="revision rounds at most")
+    reassociate: bool = Field(default=False, description="re-associate everything at the end")
+    reassociate_probability: OpenProbability | None = Field(
+        default=0.9999, description="chi-square(2) gate of the final re-association")
+    max_reassociation_rounds: Count = Field(default=20, le=100,
+                                            description="final re-association rounds at most")

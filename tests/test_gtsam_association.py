@@ -14,8 +14,9 @@ from gtsam.symbol_shorthand import L, X
 from test_gtsam_smoother import LANDMARKS, drive, synthetic_log, synthetic_params, with_outlier
 
 import estimators.gtsam_smoother as gs
+from comparisons.logs.log import CLUTTER
 from comparisons.runner import run_estimator
-from estimators.association import acceptable, choose_landmark
+from estimators.association import acceptable, chi2_gate, choose_landmark
 from estimators.jcbb import jcbb, null_density, pair_innovations
 from estimators.models import expected_measurement, gaussian_log_likelihood, mahalanobis_squared
 
@@ -322,3 +323,120 @@ def test_revision_parameters_are_checked():
         with pytest.raises(ValidationError):
             GtsamParams(**bad)
     assert math.isclose(GtsamParams().merge_probability, 0.99)
+
+
+# --- final re-association --------------------------------------------------------------------
+def corrupted_run(log, count: int = 8, **overrides):
+    """A smoother driven through ``log`` whose graph then holds ``count`` wrong associations
+    (each moved to another reported landmark that its step leaves free), as if ``correct`` had
+    made them; returns the estimator and the corrupted observations' indices. Online, with the
+    wide gate, every true landmark gets one landmark of the map."""
+    params = synthetic_params(log, association="mahalanobis", existence_counters=False,
+                              gate_probability=0.9999, **overrides)
+    est = gs.GtsamSmoother(params, np.random.default_rng(0))
+    drive(est, log)
+    assoc = [ids.copy() for ids in est.assoc_history]
+    reported = est._reported()
+    rng = np.random.default_rng(3)
+    bad = []
+    for s in rng.choice(np.arange(5, log.num_steps), size=count, replace=False):
+        ids = assoc[s]
+        free = np.setdiff1d(reported, ids)
+        i = int(rng.integers(len(ids)))
+        if ids[i] < 0 or not len(free):
+            continue
+        ids[i] = int(rng.choice(free))
+        bad.append(int(log.obs_start[s]) + i)
+    used = est._rebuild_from(assoc, est.isam.calculateEstimate())
+    assert used is not None
+    est._adopt(assoc, used, "the test's corruption")
+    return est, np.array(bad)
+
+
+def test_reassociation_restores_wrong_associations():
+    log = synthetic_log()          # no clutter: every observation is of a true landmark
+    truth = log.truth_ids
+    est, bad = corrupted_run(log, reassociate=True)
+    assert len(bad) >= 5
+    corrupted = np.concatenate(est.assoc_history)
+    final = est.finish()
+    assert final.status == "ok" and final.info["reassociation_rounds"] >= 1
+    a = final.associations
+    # each true landmark's observations all point at one landmark of the map again, the
+    # corrupted ones included
+    for t in range(len(LANDMARKS)):
+        values = np.unique(a[truth == t])
+        assert len(values) == 1 and values[0] in final.landmark_ids
+    # back to what ``correct`` returned (so none counts as revised)
+    np.testing.assert_array_equal(a[bad], np.concatenate(est.online_history)[bad])
+    assert np.all(a[bad] != corrupted[bad])
+    assert final.info["revised_associations"] == 0
+    # a step's observations never share a landmark (mutual exclusion)
+    for s in range(log.num_steps):
+        ids = a[log.obs_start[s]:log.obs_start[s + 1]]
+        ids = ids[ids >= 0]
+        assert len(np.unique(ids)) == len(ids)
+    # the graph holds exactly the re-associated sequence
+    from test_gtsam_smoother import observation_factor_keys
+    steps = log.obs_step + 1
+    used = a >= 0
+    want = sorted(zip(steps[used].tolist(), a[used].tolist(), strict=True))
+    assert sorted(observation_factor_keys(est.graph)) == want
+
+
+def test_without_reassociation_the_wrong_associations_stay():
+    log = synthetic_log()
+    est, bad = corrupted_run(log, reassociate=False)
+    corrupted = np.concatenate(est.assoc_history)
+    final = est.finish()
+    assert final.info["reassociation_rounds"] == 0
+    np.testing.assert_array_equal(final.associations[bad], corrupted[bad])
+
+
+def test_reassociation_gate_drops_what_no_landmark_explains():
+    """Clutter far from every landmark: each starts a tentative landmark online (seen once, never
+    confirmed), which is no candidate at the end; then the gate drops it, and without a gate an
+    observation that its step's others leave a landmark goes to its nearest one."""
+    log = synthetic_log(clutter_every=3)
+    clutter = log.truth_ids == CLUTTER
+    finals = {}
+    for p in (0.99, None):
+        params = synthetic_params(log, association="mahalanobis", existence_counters=False,
+                                  track_confirmation=(2, 4), reassociate=True,
+                                  reassociate_probability=p)
+        finals[p] = run_estimator(log, "gtsam", params, np.random.default_rng(0)).final
+    gated, ungated = finals[0.99], finals[None]
+    # every association the gated pass keeps lies inside the gate at the smoothed estimate
+    est_pose = gated.trajectory[log.obs_step]
+    lm = dict(zip(gated.landmark_ids.tolist(), gated.landmarks, strict=True))
+    kept = np.flatnonzero(gated.associations >= 0)
+    m = np.array([lm[int(j)] for j in gated.associations[kept]])
+    z_hat = expected_measurement(est_pose[kept], m, log.sensor.offset)
+    from estimators.models.measurement import measurement_residual
+    d2 = mahalanobis_squared(measurement_residual(log.obs_z[kept], z_hat), log.sensor.Q)
+    assert np.all(d2 <= chi2_gate(0.99) + 1e-9)
+    assert np.count_nonzero(gated.associations[clutter] < 0) > 0.8 * np.count_nonzero(clutter)
+    for final in (gated, ungated):   # only reported landmarks hold observations
+        assert set(final.associations[final.associations >= 0].tolist()) <= set(
+            final.landmark_ids.tolist())
+    assert (np.count_nonzero(ungated.associations[clutter] >= 0)
+            > np.count_nonzero(gated.associations[clutter] >= 0))
+
+
+def test_oracle_runs_are_not_reassociated(log):
+    params = synthetic_params(log, reassociate=True)
+    trace = run_estimator(log, "gtsam", params, np.random.default_rng(0), oracle=True)
+    assert trace.final.info["reassociation_rounds"] == 0
+    np.testing.assert_array_equal(trace.final.associations, trace.associations)
+
+
+def test_reassociation_parameters_are_checked():
+    from pydantic import ValidationError
+
+    from estimators import GtsamParams
+    for bad in ({"reassociate_probability": 1.0}, {"reassociate_probability": 0.0},
+                {"max_reassociation_rounds": 0}, {"max_reassociation_rounds": 101}):
+        with pytest.raises(ValidationError):
+            GtsamParams(**bad)
+    assert GtsamParams(reassociate_probability=None).reassociate_probability is None
+    assert not GtsamParams().reassociate
