@@ -7,12 +7,15 @@ and with the true one (``--oracle``). Each run ends at a fixed point of the same
 Levenberg-Marquardt optimum of its own factor graph. Per run the table gives:
 
 * ATE (rigid-aligned, m) and association accuracy, as in ``metrics.json``;
-* the landmarks its association uses, its observation factors and the landmark observations it
-  left without a factor (dropped: displaced, refused as outliers, or jointly incompatible);
+* the landmarks its association uses, its observation factors and the observations it left
+  without a factor (dropped: displaced, refused as outliers, jointly incompatible, or, in the
+  oracle run, without a true landmark; those at zero range, which no run can use, are not
+  counted);
 * its objective: GTSAM's graph error at the optimum (0.5 sum of squared whitened residuals,
-  robust kernel included), and the objective with a dropped observation charged 0.5 chi2(2,
-  ``gate_probability``), the most an accepted observation can add inside the gate (a landmark
-  is charged nothing, which favours the larger map of the own association);
+  the robust kernel's loss where there is one), and the objective with each dropped observation
+  charged what an accepted one costs at the edge of the gate (whitened distance
+  sqrt(chi2(2, ``gate_probability``)) under Q, through the robust kernel: :func:`drop_charge`);
+  a landmark is charged nothing, which favours the larger map of the own association;
 * the heading error at the steps with observations (RMS, after the rigid alignment of the ATE):
   the error that moves an observation's predicted bearing;
 * the accuracy of one nearest-neighbour pass from the run's own fixed point: every
@@ -55,6 +58,7 @@ from comparisons.metrics.association import association_scores  # noqa: E402
 from comparisons.metrics.evaluate import evaluate, trajectory_alignment  # noqa: E402
 from comparisons.runner import run_estimator  # noqa: E402
 from estimators.association import NEW_LANDMARK, chi2_gate, choose_landmark  # noqa: E402
+from estimators.gtsam_smoother import DEGENERATE_RANGE  # noqa: E402
 from estimators.models.angles import wrap_angle  # noqa: E402
 from estimators.models.measurement import (  # noqa: E402
     expected_measurement,
@@ -65,6 +69,15 @@ from estimators.models.measurement import (  # noqa: E402
 from estimators.params import EstimatorParams  # noqa: E402
 
 ESTIMATOR = "gtsam"
+
+
+def drop_charge(params: EstimatorParams) -> float:
+    """What an accepted observation costs at the edge of the gate: the loss at the whitened
+    distance d = sqrt(chi2(2, gate_probability)), d^2 / 2, or with a Huber kernel of threshold
+    k < d, k d - k^2 / 2 (GTSAM's Huber loss)."""
+    d = math.sqrt(chi2_gate(params.gate_probability))
+    k = getattr(params, "robust_kernel", None)
+    return 0.5 * d * d if k is None or d <= k else k * d - 0.5 * k * k
 
 
 def heading_rms_at_observations(log: Log, trajectory: np.ndarray) -> float:
@@ -84,6 +97,8 @@ def nearest_pass_accuracy(log: Log, params: EstimatorParams, poses: np.ndarray,
                           landmarks: np.ndarray, landmark_ids: np.ndarray) -> float | None:
     """The accuracy of one nearest-neighbour pass (module docstring) from robot-centre poses
     (T, 3) and a map (L, 2) with ids (L,); None when nothing is associated (no map)."""
+    if not len(landmark_ids):
+        return None
     z_hat = expected_measurement(poses[log.obs_step][:, None, :], landmarks[None],
                                  params.sensor.offset)                       # (N, L, 2)
     nu = measurement_residual(log.obs_z[:, None, :], z_hat)
@@ -110,10 +125,10 @@ def fixed_point(log: Log, params: EstimatorParams, oracle: bool, seed: int = 1
         return {"run": "oracle" if oracle else "own", "status": final.status}
     m = evaluate(log, trace)
     assoc = final.associations if final.associations is not None else trace.associations
-    is_landmark_obs = log.truth_ids >= 0
-    dropped = int(np.count_nonzero(is_landmark_obs & (assoc < 0)))
+    usable = log.obs_z[:, 0] > DEGENERATE_RANGE * params.sensor.sigma_range
+    dropped = int(np.count_nonzero(usable & (assoc < 0)))
     error = float(final.info["batch_error_after"])
-    charge = 0.5 * chi2_gate(params.gate_probability)
+    charge = drop_charge(params)
     return {
         "run": "oracle" if oracle else "own", "status": final.status,
         "ate": m["ate_rmse"], "accuracy": m["association_accuracy"],

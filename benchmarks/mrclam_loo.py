@@ -2,11 +2,12 @@
 
 For every estimator, a grid of candidate settings (sensor noise the estimator assumes, the
 association criterion, mutual exclusion, track confirmation, the outlier gate, the smoother's
-revision, the robust kernel) is run on each of the logs (MRCLAM dataset 6 robots 1, 2 and 4 by
-default). Then, for each log in turn, the setting with the lowest mean rigid-aligned ATE on the
-*other* logs is chosen and scored on the held-out one: the leave-one-out table says how a setting
-chosen without a log does on it. The shipped configuration (``data/configs/mrclam.toml``) is the
-setting chosen on all the logs together; its figures on each log are the "all" rows.
+revision and final re-association, the robust kernel) is run on each of the logs (MRCLAM
+dataset 6 robots 1, 2 and 4 by default). Then, for each log in turn, the setting with the
+lowest mean rigid-aligned ATE on the *other* logs is chosen and scored on the held-out one: the
+leave-one-out table says how a setting chosen without a log does on it. The shipped
+configuration (``data/configs/mrclam.toml``) is the setting chosen on all the logs together;
+its figures on each log are the "all" rows.
 
 Every run goes through ``comparisons.harness.compare`` with a run configuration, exactly what
 ``slam-compare run --log LOG --robot R --config FILE`` measures; a stochastic estimator is the
@@ -57,7 +58,7 @@ AXES: dict[str, dict[str, list[Any]]] = {
     "gtsam": {"sensor": list(SENSORS), "association": ["mahalanobis", "jcbb"],
               "jcbb_objective": ["pairings", "likelihood"],
               "track_confirmation": [None, [2, 4]], "robust_kernel": [1.345],
-              "revise": [False, True]},
+              "revise": [False, True], "reassociate": [False, True]},
     "fastslam": {"sensor": list(SENSORS), "track_confirmation": [None, [2, 4]],
                  "particles": [300]},
     "fastslam2": {"sensor": list(SENSORS), "track_confirmation": [None, [2, 4]],

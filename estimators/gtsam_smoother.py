@@ -120,12 +120,15 @@ survivor), ``info["revisions"]`` the revisions run. Oracle runs are never revise
 
 Final re-association (``reassociate = true``): in ``finish``, after any revision and before the
 batch solve, every observation is associated again against the smoothed estimate, in rounds
-(hard expectation-maximisation over the associations, with the map's set of landmarks fixed):
+(hard expectation-maximisation over the associations, no landmark started; the set of reported
+landmarks can only shrink):
 
 (a) from iSAM2's estimate, each observation's squared distance dz^T Q^-1 dz to each *reported*
     landmark, seen from its step's smoothed pose (with a calibration, the calibrated h_c at the
     estimated c). Tentative and pruned landmarks are no candidates: their observations go to a
-    reported landmark or to none, and a landmark left without observations leaves the graph;
+    reported landmark or to none. A landmark left without observations leaves the graph, and
+    one whose hits fall below the confirmation's k is tentative again (the landmark policy's
+    state follows the moved associations, as in a revision);
 (b) a step's observations assigned under mutual exclusion
     (:func:`estimators.association.assign_exclusive`, Mahalanobis, the gate chi2(2,
     ``reassociate_probability``); None: no gate); one left without a landmark is dropped.
@@ -137,8 +140,11 @@ batch solve, every observation is associated again against the smoothed estimate
 The distance uses Q alone, not the smoothed marginals: the question is which landmark explains
 an observation at the estimate, and the marginals' S would widen the gates of the least certain
 landmarks (duplicates seen a few times) and draw observations to them.
-``info["reassociation_rounds"]`` counts the rounds that changed something; the observations
-they changed count in ``revised_associations``. Oracle runs are never re-associated.
+``info["reassociation_rounds"]`` counts the rounds that changed something;
+``revised_associations`` counts the observations whose final landmark differs from the one
+``correct`` returned, whichever revision or round changed it. The cached estimate follows the
+new graph once, after the last round (a failure there is recorded, and the batch solve still
+runs). Oracle runs are never re-associated.
 
 Landmark management is the shared policy of ``estimators/landmarks.py`` (existence counters,
 M-of-N confirmation). A smoother cannot cheaply delete a variable, so a landmark the policy drops
@@ -1135,11 +1141,13 @@ class GtsamSmoother(Estimator):
         self._adopt(assoc, used, "a revision")
         return True
 
-    def _adopt(self, assoc: list[np.ndarray], used: set[int], what: str) -> None:
+    def _adopt(self, assoc: list[np.ndarray], used: set[int], what: str,
+               refresh: bool = True) -> None:
         """Bookkeeping after the graph was rebuilt from ``assoc`` (:meth:`_rebuild_from`), whose
         landmarks are ``used``: the policy state follows the associations each landmark now
-        has, a landmark left without observations leaves (gone and pruned), and the cached
-        estimate follows the new graph (``what`` names the change in a failure)."""
+        has, a landmark left without observations leaves (gone and pruned), and with
+        ``refresh`` the cached estimate follows the new graph (``what`` names the change in a
+        failure)."""
         M = len(self.tracks)
         delta = _counts(assoc, M) - _counts(self.assoc_history, M)
         self.tracks[:, HITS] += delta
@@ -1149,6 +1157,8 @@ class GtsamSmoother(Estimator):
         self.gone |= empty
         self.pruned |= empty
         self.assoc_history = assoc
+        if not refresh:
+            return
         try:
             self._cache(full=True)
         except GTSAM_ERRORS as e:
@@ -1157,11 +1167,20 @@ class GtsamSmoother(Estimator):
 
     def _reassociate(self) -> None:
         """The final re-association (module docstring): rounds to a fixed point, at most
-        ``max_reassociation_rounds``."""
+        ``max_reassociation_rounds``, then the cached estimate from the last graph."""
         for _ in range(self.params.max_reassociation_rounds):
-            if self.failed is not None or not self._reassociation_round():
+            if not self._reassociation_round():
                 break
             self.reassociation_rounds += 1
+        if not self.reassociation_rounds:
+            return
+        try:
+            self._cache(full=True)
+        except GTSAM_ERRORS as e:   # the graph is sound: the batch solve goes on from it
+            self.failures.append(f"cache after the final re-association: {_one_line(e)}")
+            return
+        if self.online:
+            self.online[-1] = robot_pose(self.S, self.offset)
 
     def _reassociation_round(self) -> bool:
         """One round of the final re-association; True when it changed (and re-optimised)
@@ -1197,10 +1216,10 @@ class GtsamSmoother(Estimator):
             assoc[s] = new
         if not changed:
             return False
-        used = self._rebuild_from(assoc, values)
+        used = self._rebuild_from(assoc, values, "final re-association round")
         if used is None:
             return False
-        self._adopt(assoc, used, "the final re-association")
+        self._adopt(assoc, used, "the final re-association", refresh=False)
         return True
 
     def _merges(self, marg: gtsam.Marginals, mean: np.ndarray, cov: np.ndarray,
@@ -1335,10 +1354,12 @@ class GtsamSmoother(Estimator):
             ids[movable] = new
         return changed
 
-    def _rebuild_from(self, assoc: list[np.ndarray], values: gtsam.Values) -> set[int] | None:
+    def _rebuild_from(self, assoc: list[np.ndarray], values: gtsam.Values,
+                      what: str = "revision") -> set[int] | None:
         """The graph of the odometry, the prior and one factor per associated observation of
         ``assoc``, re-optimised by Levenberg-Marquardt from ``values`` and loaded into a fresh
-        iSAM2; returns the landmarks it holds (None, nothing changed, when GTSAM fails)."""
+        iSAM2; returns the landmarks it holds (None, nothing changed, when GTSAM fails; the
+        failure recorded as ``what``'s)."""
         graph = gtsam.NonlinearFactorGraph()
         for i in range(self.graph.size()):
             f = self.graph.at(i)
@@ -1365,7 +1386,7 @@ class GtsamSmoother(Estimator):
             isam = gtsam.ISAM2(self.isam_params)
             isam.update(graph, result, [], self._newest_last(self.k))
         except GTSAM_ERRORS as e:
-            self.failures.append(f"revision after step {len(assoc) - 1} not applied: "
+            self.failures.append(f"{what} after step {len(assoc) - 1} not applied: "
                                  f"{_one_line(e)}")
             return None
         self.isam, self.graph = isam, graph

@@ -301,7 +301,7 @@ class GtsamParams(EstimatorParams):
         ``estimators/gtsam_smoother.py``, "Final re-association"): the nearest reported
         landmark under mutual exclusion, then rebuild the graph and re-optimise, in rounds.
     reassociate_probability: p of the chi-square(2) gate of the final re-association, on
-        dz^T Q^-1 dz (None: no gate, every observation goes to its nearest free landmark).
+        dz^T Q^-1 dz (None: no gate; a step's observations still take distinct landmarks).
     max_reassociation_rounds: rounds of the final re-association at most; it stops earlier at
         a fixed point.
     """

@@ -62,14 +62,16 @@ def test_oracle_fixed_point_row(log):
     params = GtsamParams.from_log(log)
     row = objective.fixed_point(log, params, oracle=True)
     assert row["status"] == "ok" and row["run"] == "oracle"
-    assert row["accuracy"] == 1.0 and row["dropped"] == 0
-    assert row["penalised"] == row["objective"] > 0
+    # the oracle gives no factor to the observations of no landmark (clutter), only to them
+    assert row["accuracy"] == 1.0 and row["dropped"] == np.count_nonzero(log.truth_ids < 0)
+    assert math.isclose(row["penalised"] - row["objective"],
+                        objective.drop_charge(params) * row["dropped"])
     assert row["landmarks"] == len(np.unique(log.truth_ids[log.truth_ids >= 0]))
     own = objective.fixed_point(log, params, oracle=False)
     assert own["run"] == "own"
     assert own["penalised"] >= own["objective"]
     assert math.isclose(own["penalised"] - own["objective"],
-                        0.5 * objective.chi2_gate(params.gate_probability) * own["dropped"])
+                        objective.drop_charge(params) * own["dropped"])
     text = objective.markdown([{"log": "arena", **row}, {"log": "arena", **own},
                                {"log": "arena", "run": "truth", "nearest_pass": 0.9}])
     assert text.count("\n") == 4 and "| arena | oracle | " in text
@@ -78,3 +80,20 @@ def test_oracle_fixed_point_row(log):
 def test_a_failed_run_is_a_row_of_its_own(log):
     text = objective.markdown([{"log": "x", "run": "own", "status": "failed at step 3: boom"}])
     assert "failed: failed at step 3: boom" in text
+
+
+def test_drop_charge_is_the_loss_at_the_gate_edge(log):
+    gate = objective.chi2_gate(0.99)
+    plain = GtsamParams.from_log(log, gate_probability=0.99)
+    assert math.isclose(objective.drop_charge(plain), 0.5 * gate)
+    huber = GtsamParams.from_log(log, gate_probability=0.99, robust_kernel=1.345)
+    assert math.isclose(objective.drop_charge(huber),
+                        1.345 * math.sqrt(gate) - 0.5 * 1.345 ** 2)
+    wide = GtsamParams.from_log(log, gate_probability=0.99, robust_kernel=10.0)
+    assert math.isclose(objective.drop_charge(wide), 0.5 * gate)   # the edge below k
+
+
+def test_nearest_pass_of_an_empty_map_is_none(log):
+    params = GtsamParams.from_log(log)
+    assert objective.nearest_pass_accuracy(log, params, true_centre_poses(log),
+                                           np.zeros((0, 2)), np.zeros(0, dtype=int)) is None

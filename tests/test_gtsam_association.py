@@ -18,6 +18,7 @@ from comparisons.logs.log import CLUTTER
 from comparisons.runner import run_estimator
 from estimators.association import acceptable, chi2_gate, choose_landmark
 from estimators.jcbb import jcbb, null_density, pair_innovations
+from estimators.landmarks import HITS
 from estimators.models import expected_measurement, gaussian_log_likelihood, mahalanobis_squared
 
 
@@ -353,10 +354,11 @@ def corrupted_run(log, count: int = 8, **overrides):
     return est, np.array(bad)
 
 
-def test_reassociation_restores_wrong_associations():
+@pytest.mark.parametrize("calibrate", [[], ["bearing_offset"]])
+def test_reassociation_restores_wrong_associations(calibrate):
     log = synthetic_log()          # no clutter: every observation is of a true landmark
     truth = log.truth_ids
-    est, bad = corrupted_run(log, reassociate=True)
+    est, bad = corrupted_run(log, reassociate=True, calibrate=calibrate)
     assert len(bad) >= 5
     corrupted = np.concatenate(est.assoc_history)
     final = est.finish()
@@ -371,17 +373,20 @@ def test_reassociation_restores_wrong_associations():
     np.testing.assert_array_equal(a[bad], np.concatenate(est.online_history)[bad])
     assert np.all(a[bad] != corrupted[bad])
     assert final.info["revised_associations"] == 0
+    # the policy state follows: a landmark's hits are its associations after the first
+    counts = np.bincount(a[a >= 0], minlength=len(est.tracks))
+    np.testing.assert_array_equal(est.tracks[:, HITS], counts - 1)
     # a step's observations never share a landmark (mutual exclusion)
     for s in range(log.num_steps):
         ids = a[log.obs_start[s]:log.obs_start[s + 1]]
         ids = ids[ids >= 0]
         assert len(np.unique(ids)) == len(ids)
-    # the graph holds exactly the re-associated sequence
-    from test_gtsam_smoother import observation_factor_keys
-    steps = log.obs_step + 1
-    used = a >= 0
-    want = sorted(zip(steps[used].tolist(), a[used].tolist(), strict=True))
-    assert sorted(observation_factor_keys(est.graph)) == want
+    if not calibrate:   # the graph holds exactly the re-associated sequence
+        from test_gtsam_smoother import observation_factor_keys
+        steps = log.obs_step + 1
+        used = a >= 0
+        want = sorted(zip(steps[used].tolist(), a[used].tolist(), strict=True))
+        assert sorted(observation_factor_keys(est.graph)) == want
 
 
 def test_without_reassociation_the_wrong_associations_stay():
@@ -399,13 +404,21 @@ def test_reassociation_gate_drops_what_no_landmark_explains():
     observation that its step's others leave a landmark goes to its nearest one."""
     log = synthetic_log(clutter_every=3)
     clutter = log.truth_ids == CLUTTER
-    finals = {}
+    finals, ests = {}, {}
     for p in (0.99, None):
         params = synthetic_params(log, association="mahalanobis", existence_counters=False,
                                   track_confirmation=(2, 4), reassociate=True,
                                   reassociate_probability=p)
-        finals[p] = run_estimator(log, "gtsam", params, np.random.default_rng(0)).final
+        ests[p] = gs.GtsamSmoother(params, np.random.default_rng(0))
+        drive(ests[p], log)
+        finals[p] = ests[p].finish()
     gated, ungated = finals[0.99], finals[None]
+    # the policy state follows the moves: a landmark's hits are its associations after the
+    # first (a clutter landmark that lost its one observation: -1)
+    counts = np.bincount(gated.associations[gated.associations >= 0],
+                         minlength=len(ests[0.99].tracks))
+    np.testing.assert_array_equal(ests[0.99].tracks[:, HITS], counts - 1)
+    assert np.any(counts == 0)
     # every association the gated pass keeps lies inside the gate at the smoothed estimate
     est_pose = gated.trajectory[log.obs_step]
     lm = dict(zip(gated.landmark_ids.tolist(), gated.landmarks, strict=True))
@@ -423,11 +436,34 @@ def test_reassociation_gate_drops_what_no_landmark_explains():
             > np.count_nonzero(gated.associations[clutter] >= 0))
 
 
+def test_reassociation_keeps_mutual_exclusion():
+    """One detection logged twice in a step: the two never share a landmark. Inside the gate
+    only one keeps it; without a gate the other takes the nearest landmark left free."""
+    log = synthetic_log()
+    s, n = 20, int(log.obs_start[20])
+    z = np.insert(log.obs_z, n, log.obs_z[n], axis=0)
+    truth = np.insert(log.truth_ids, n, log.truth_ids[n])
+    start = log.obs_start + (np.arange(len(log.obs_start)) > s)
+    doubled = log.with_observations(start, z, truth)
+    pairs = {}
+    for p in (0.9999, None):
+        params = synthetic_params(doubled, association="mahalanobis", existence_counters=False,
+                                  reassociate=True, reassociate_probability=p)
+        final = run_estimator(doubled, "gtsam", params, np.random.default_rng(0)).final
+        pairs[p] = final.associations[[n, n + 1]]
+    assert np.count_nonzero(pairs[0.9999] >= 0) == 1
+    assert np.all(pairs[None] >= 0) and pairs[None][0] != pairs[None][1]
+
+
 def test_oracle_runs_are_not_reassociated(log):
-    params = synthetic_params(log, reassociate=True)
-    trace = run_estimator(log, "gtsam", params, np.random.default_rng(0), oracle=True)
+    """A gross outlier given as its true landmark stays with it (re-association would drop it:
+    26 range sigmas out)."""
+    bad, i = with_outlier(log)
+    params = synthetic_params(bad, reassociate=True)
+    trace = run_estimator(bad, "gtsam", params, np.random.default_rng(0), oracle=True)
     assert trace.final.info["reassociation_rounds"] == 0
     np.testing.assert_array_equal(trace.final.associations, trace.associations)
+    assert trace.final.associations[i] >= 0
 
 
 def test_reassociation_parameters_are_checked():
