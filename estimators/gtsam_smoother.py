@@ -242,6 +242,7 @@ from .models import (
 from .params import GtsamParams
 
 REVISION_ITERATIONS = 20   # Levenberg-Marquardt iterations of a revision's re-optimisation
+REASSOCIATION_BLOCK = 256   # steps the final re-association scores at once (bounds its memory)
 # Ranges at most this many sensor range sigmas are degenerate (:meth:`GtsamSmoother._degenerate`).
 DEGENERATE_RANGE = 1e-9
 # Errors GTSAM raises through its Python bindings (indeterminate system -> RuntimeError, a key
@@ -1184,7 +1185,10 @@ class GtsamSmoother(Estimator):
 
     def _reassociation_round(self) -> bool:
         """One round of the final re-association; True when it changed (and re-optimised)
-        something."""
+        something. The steps are scored REASSOCIATION_BLOCK at a time, each block's
+        observations padded to its largest step with NaN (never accepted: also the zero-range
+        ones), and assigned together (:func:`estimators.association.assign_exclusive` decides
+        each step apart)."""
         try:
             values = self.isam.calculateEstimate()
         except GTSAM_ERRORS as e:
@@ -1196,24 +1200,30 @@ class GtsamSmoother(Estimator):
         m = np.array([values.atPoint2(L(int(j))) for j in targets]).reshape(-1, 2)
         c = None if self.calib is None else values.atVector(CALIBRATION_KEY)
         assoc = [ids.copy() for ids in self.assoc_history]
+        steps = [s for s, ids in enumerate(assoc) if len(ids) and s not in self.failed_steps]
         changed = 0
-        for s, ids in enumerate(assoc):
-            if not len(ids) or s in self.failed_steps:
-                continue
-            z = self.z_history[s]
-            use = np.flatnonzero(~self._degenerate(z))
-            Sk = values.atPose2(X(s + 1))
+        for a in range(0, len(steps), REASSOCIATION_BLOCK):
+            block = steps[a:a + REASSOCIATION_BLOCK]
+            z = np.full((len(block), max(len(assoc[s]) for s in block), 2), np.nan)
+            for b, s in enumerate(block):
+                zs = self.z_history[s]
+                z[b, :len(zs)] = np.where(self._degenerate(zs)[:, None], np.nan, zs)
+            sensor = [values.atPose2(X(s + 1)) for s in block]
             if c is None:
-                z_hat = expected_measurement(np.array([Sk.x(), Sk.y(), Sk.theta()]), m, 0.0)
+                pose = np.array([[Sk.x(), Sk.y(), Sk.theta()] for Sk in sensor])
+                z_hat = expected_measurement(pose[:, None, :], m[None], 0.0)   # (B, T, 2)
             else:
-                z_hat = self.calib.measure(robot_pose(Sk, self.offset), m, c)
-            d2 = mahalanobis_squared(measurement_residual(z[use, None, :], z_hat[None]), self.Q)
+                pose = np.array([robot_pose(Sk, self.offset) for Sk in sensor])
+                z_hat = self.calib.measure(pose[:, None, :], m[None], c)
+            d2 = mahalanobis_squared(measurement_residual(z[:, :, None, :], z_hat[:, None]),
+                                     self.Q)                                  # (B, n, T)
             got = assign_exclusive(-0.5 * d2, d2, "mahalanobis", 1.0,
                                    self.reassociation_gate).landmark
-            new = np.full(len(ids), NO_LANDMARK, dtype=ids.dtype)
-            new[use] = np.where(got >= 0, targets[np.maximum(got, 0)], NO_LANDMARK)
-            changed += int(np.count_nonzero(new != ids))
-            assoc[s] = new
+            for b, s in enumerate(block):
+                pick = got[b, :len(assoc[s])]
+                new = np.where(pick >= 0, targets[np.maximum(pick, 0)], NO_LANDMARK)
+                changed += int(np.count_nonzero(new != assoc[s]))
+                assoc[s] = new.astype(assoc[s].dtype)
         if not changed:
             return False
         used = self._rebuild_from(assoc, values, "final re-association round")
