@@ -49,18 +49,22 @@ MAX_BEARING_RESIDUAL = 0.2
 MIN_COUNT = 10
 
 
-def truth_residuals(log: Log) -> tuple[np.ndarray, np.ndarray]:
+def truth_residuals(log: Log, residuals: tuple[np.ndarray, ...] | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """(N_k,) true ranges and (N_k, 2) residuals (range, bearing) of the observations whose
-    true landmark is known and mapped (observations where the true pose is unknown left out)."""
-    _, z_true, dz = _residuals(log)
+    true landmark is known and mapped (observations where the true pose is unknown left out);
+    ``residuals``: comparisons.logs.log.truth_residuals(log), when already computed."""
+    _, z_true, dz = _residuals(log) if residuals is None else residuals
     return z_true[:, 0], dz
 
 
-def bearing_against_yaw_rate(log: Log) -> dict[str, float]:
+def bearing_against_yaw_rate(log: Log, residuals: tuple[np.ndarray, ...] | None = None
+                             ) -> dict[str, float]:
     """The line b = tau omega + b0 of the bearing residuals b against the true yaw rate omega
     (rad/s) at their steps (module docstring): tau (s), b0 (rad), the count, the RMS of the
-    residuals about zero and about the line, and their correlation."""
-    rows, _, dz = _residuals(log)
+    residuals about zero and about the line, and their correlation. ``residuals`` as for
+    :func:`truth_residuals`."""
+    rows, _, dz = _residuals(log) if residuals is None else residuals
     heading = true_centre_poses(log)[:, 2]
     ok = np.isfinite(heading)
     omega = np.full(len(heading), np.nan)
@@ -147,10 +151,11 @@ def main() -> None:
     pooled_r, pooled_e, lines = [], [], []
     for robot in args.robots:
         log = read_log(str(args.mrclam), robot=robot)
-        r, e = truth_residuals(log)
+        residuals = _residuals(log)
+        r, e = truth_residuals(log, residuals)
         pooled_r.append(r)
         pooled_e.append(e)
-        lines.append((robot, bearing_against_yaw_rate(log)))
+        lines.append((robot, bearing_against_yaw_rate(log, residuals)))
         if args.per_robot:
             _print_table(f"robot {robot}", r, e, bins)
     _print_table(f"robots {', '.join(map(str, args.robots))} pooled",
