@@ -374,14 +374,14 @@ def incremental_start(f: IsamFile, odometry_cov: list[np.ndarray],
     values.insert(X(0), gtsam.Pose2(0.0, 0.0, 0.0))
     isam.update(graph, values)
     bounds = np.searchsorted(f.obs_step, np.arange(len(f.controls) + 1))  # in time order
-    pose = gtsam.Pose2(0.0, 0.0, 0.0)
+    motion = OdometryIncrement()
+    xk = np.zeros(3)
     started: set[int] = set()
     for k, between in enumerate(odometry):
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         graph.add(between)
-        pose = pose.compose(gtsam.Pose2(*f.controls[k]))
-        values.insert(X(k + 1), pose)
-        xk = np.array([pose.x(), pose.y(), pose.theta()])
+        xk = motion.move(xk, f.controls[k])
+        values.insert(X(k + 1), gtsam.Pose2(*xk))
         for n in range(bounds[k], bounds[k + 1]):
             j = int(f.obs_ids[n])
             if j not in started:
@@ -391,6 +391,7 @@ def incremental_start(f: IsamFile, odometry_cov: list[np.ndarray],
             graph.add(factor)
         isam.update(graph, values)
         pose = isam.calculateEstimatePose2(X(k + 1))
+        xk = np.array([pose.x(), pose.y(), pose.theta()])
     return _solution(isam.calculateEstimate(), f)
 
 
@@ -425,25 +426,21 @@ def solve_reference(f: IsamFile, odometry_cov: list[np.ndarray], sighting_sigmas
     """
     if initial is not None:
         return _levenberg_marquardt(f, odometry_cov, sighting_sigmas, initial, "given")
+    t0 = time.perf_counter()
     best = _levenberg_marquardt(f, odometry_cov, sighting_sigmas, dead_reckoning_start(f),
                                 "dead reckoning")
     errors: dict[str, float | str] = {"dead reckoning": best[3]["error"]}
-    t0 = time.perf_counter()
     try:
         start = incremental_start(f, odometry_cov, sighting_sigmas)
     except RuntimeError as e:   # GTSAM's errors (an indeterminate system): that start is left out
-        best[3]["seconds"] += time.perf_counter() - t0
         errors["incremental"] = f"refused: {' '.join(str(e).split())[:200]}"
     else:
-        seconds = time.perf_counter() - t0
         other = _levenberg_marquardt(f, odometry_cov, sighting_sigmas, start, "incremental")
         errors["incremental"] = other[3]["error"]
         # lower by more than round-off: exact data end both starts at zero error
         if other[3]["error"] < best[3]["error"] * (1.0 - START_TIE):
-            other[3]["seconds"] += seconds + best[3]["seconds"]
             best = other
-        else:
-            best[3]["seconds"] += seconds + other[3]["seconds"]
+    best[3]["seconds"] = time.perf_counter() - t0   # every start's, as documented
     best[3]["start_errors"] = errors
     return best
 
