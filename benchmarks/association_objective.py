@@ -14,8 +14,10 @@ Levenberg-Marquardt optimum of its own factor graph. Per run the table gives:
 * its objective: GTSAM's graph error at the optimum (0.5 sum of squared whitened residuals,
   the robust kernel's loss where there is one), and the objective with each dropped observation
   charged what an accepted one costs at the edge of the gate (whitened distance
-  sqrt(chi2(2, ``gate_probability``)) under Q, through the robust kernel: :func:`drop_charge`);
-  a landmark is charged nothing, which favours the larger map of the own association;
+  sqrt(chi2(2, ``gate_probability``)) under Q, through the robust kernel:
+  :func:`estimators.gtsam_hypotheses.drop_charge`); a landmark is charged nothing here, which
+  favours the larger map of the own association (the multi-hypothesis smoother's objective
+  charges ln N per landmark);
 * the heading error at the steps with observations (RMS, after the rigid alignment of the ATE):
   the error that moves an observation's predicted bearing;
 * the accuracy of one nearest-neighbour pass from the run's own fixed point: every
@@ -57,7 +59,8 @@ from comparisons.logs.log import Log, true_centre_poses  # noqa: E402
 from comparisons.metrics.association import association_scores  # noqa: E402
 from comparisons.metrics.evaluate import evaluate, trajectory_alignment  # noqa: E402
 from comparisons.runner import run_estimator  # noqa: E402
-from estimators.association import NEW_LANDMARK, chi2_gate, choose_landmark  # noqa: E402
+from estimators.association import NEW_LANDMARK, choose_landmark  # noqa: E402
+from estimators.gtsam_hypotheses import drop_charge  # noqa: E402
 from estimators.gtsam_smoother import DEGENERATE_RANGE  # noqa: E402
 from estimators.models.angles import wrap_angle  # noqa: E402
 from estimators.models.measurement import (  # noqa: E402
@@ -69,15 +72,6 @@ from estimators.models.measurement import (  # noqa: E402
 from estimators.params import EstimatorParams  # noqa: E402
 
 ESTIMATOR = "gtsam"
-
-
-def drop_charge(params: EstimatorParams) -> float:
-    """What an accepted observation costs at the edge of the gate: the loss at the whitened
-    distance d = sqrt(chi2(2, gate_probability)), d^2 / 2, or with a Huber kernel of threshold
-    k < d, k d - k^2 / 2 (GTSAM's Huber loss)."""
-    d = math.sqrt(chi2_gate(params.gate_probability))
-    k = getattr(params, "robust_kernel", None)
-    return 0.5 * d * d if k is None or d <= k else k * d - 0.5 * k * k
 
 
 def heading_rms_at_observations(log: Log, trajectory: np.ndarray) -> float:

@@ -58,12 +58,38 @@ AXES: dict[str, dict[str, list[Any]]] = {
     "gtsam": {"sensor": list(SENSORS), "association": ["mahalanobis", "jcbb"],
               "jcbb_objective": ["pairings", "likelihood"],
               "track_confirmation": [None, [2, 4]], "robust_kernel": [1.345],
-              "revise": [False, True], "reassociate": [False, True]},
+              "revise": [False, True], "reassociate": [False, True],
+              "hypotheses": [False, True]},
     "fastslam": {"sensor": list(SENSORS), "track_confirmation": [None, [2, 4]],
                  "particles": [300]},
     "fastslam2": {"sensor": list(SENSORS), "track_confirmation": [None, [2, 4]],
                   "particles": [100]},
 }
+
+
+# The association settings of a multi-hypothesis candidate (``hypotheses = true``): the first is
+# the smoother's own, the others its ``hypotheses`` (estimators/gtsam_hypotheses.py). Together
+# they are the association axes above, so such a candidate has no association axes of its own;
+# it is run with the final re-association (which brings every hypothesis to a fixed point of
+# the same model) and without revision.
+ASSOCIATION_SETTINGS: list[dict[str, Any]] = [
+    {"association": a, **({"jcbb_objective": o} if a == "jcbb" else {}),
+     "track_confirmation": c}
+    for a, o in (("jcbb", "pairings"), ("jcbb", "likelihood"), ("mahalanobis", None))
+    for c in ([2, 4], None)]
+MULTI_HYPOTHESIS_FIXED = {"revise": False, "reassociate": True}
+
+
+def hypotheses_table() -> list[dict[str, Any]]:
+    """ASSOCIATION_SETTINGS[1:] as ``hypotheses`` entries relative to the first."""
+    own = ASSOCIATION_SETTINGS[0]
+    out = []
+    for h in ASSOCIATION_SETTINGS[1:]:
+        entry = {k: v for k, v in h.items() if own.get(k) != v and v is not None}
+        if h.get("track_confirmation") is None:
+            entry["track_confirmation"] = "none"
+        out.append(entry)
+    return out
 
 
 def candidates(estimator: str) -> list[dict[str, Any]]:
@@ -73,6 +99,11 @@ def candidates(estimator: str) -> list[dict[str, Any]]:
     out = []
     for values in itertools.product(*axes.values()):
         setting = dict(zip(axes, values, strict=True))
+        if setting.get("hypotheses") is False:
+            del setting["hypotheses"]
+        elif setting.get("hypotheses"):
+            setting = {k: v for k, v in setting.items() if k not in ASSOCIATION_SETTINGS[0]}
+            setting.update(MULTI_HYPOTHESIS_FIXED)
         if setting.get("association", "jcbb") != "jcbb":
             setting.pop("jcbb_objective", None)   # JCBB's alone: no duplicate runs
         if setting not in out:
@@ -85,7 +116,9 @@ def label(setting: dict[str, Any]) -> str:
 
 
 def run_config(estimator: str, setting: dict[str, Any]) -> dict[str, Any]:
-    own = {k: v for k, v in setting.items() if k != "sensor"}
+    own = {k: v for k, v in setting.items() if k not in ("sensor", "hypotheses")}
+    if setting.get("hypotheses"):
+        own = {**ASSOCIATION_SETTINGS[0], **own, "hypotheses": hypotheses_table()}
     table = {**{k: v for k, v in COMMON.items() if k not in own}, **own,
              "sensor": SENSORS[setting["sensor"]]}
     return {"estimators": {estimator: table}, "metrics": {"map_gate": MAP_GATE}}

@@ -99,6 +99,12 @@ class Estimator:
         self.params = params
         self.rng = rng
 
+    @classmethod
+    def build(cls, params: EstimatorParams, rng: np.random.Generator) -> Estimator:
+        """The estimator for ``params``: an instance of the class, or a composite of several
+        (the multi-hypothesis smoother); what :func:`estimators.registry.make_estimator` calls."""
+        return cls(params, rng)
+
     def predict(self, control: np.ndarray) -> None:
         """Move the belief with one control (k,)."""
         raise NotImplementedError

@@ -103,7 +103,7 @@ def describe(error: dict[str, Any]) -> str:
     return message
 
 
-def error_at(key: str | Sequence[str], message: str) -> PydanticCustomError:
+def error_at(key: str | Sequence[str | int], message: str) -> PydanticCustomError:
     """A validation error of the object being validated, located at its field ``key``."""
     at = (key,) if isinstance(key, str) else tuple(key)
     return PydanticCustomError(AT_KEY, "{reason}", {"reason": message, "at": at})

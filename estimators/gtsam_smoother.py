@@ -344,6 +344,15 @@ class GtsamSmoother(Estimator):
 
     name = "gtsam"
 
+    @classmethod
+    def build(cls, params: GtsamParams, rng: np.random.Generator) -> Estimator:
+        """One smoother, or with ``hypotheses`` the multi-hypothesis smoother around it
+        (``estimators/gtsam_hypotheses.py``)."""
+        if params.hypotheses:
+            from .gtsam_hypotheses import MultiHypothesisSmoother
+            return MultiHypothesisSmoother(params, rng)
+        return cls(params, rng)
+
     def __init__(self, params: GtsamParams, rng: np.random.Generator) -> None:
         super().__init__(params, rng)
         sensor = params.sensor
@@ -408,6 +417,7 @@ class GtsamSmoother(Estimator):
         self.online_history: list[np.ndarray] = []  # per step (n,) the ids correct returned
         self.z_history: list[np.ndarray] = []       # per step (n, 2) observations
         self.failed_steps: set[int] = set()         # steps whose observations GTSAM refused
+        self._batch_result: gtsam.Values | None = None   # finish's batch solution
         self.merged = 0                             # landmarks merged into others
         self.revisions = 0
         self.reassociation_rounds = 0               # final re-association rounds that changed
@@ -589,6 +599,13 @@ class GtsamSmoother(Estimator):
         self.oracle.keep_only(below=len(self.tracks))
         return out
 
+    def usable_observations(self) -> np.ndarray:
+        """(N,) over every observation so far, in order: not at (next to) zero range, i.e. one
+        that an association may give a factor (:meth:`_degenerate`)."""
+        if not self.z_history:
+            return np.zeros(0, dtype=bool)
+        return ~self._degenerate(np.concatenate(self.z_history))
+
     def _degenerate(self, z: np.ndarray) -> np.ndarray:
         """(n,) the observations at (next to) zero range: the range's Jacobian is undefined
         there, so such an observation constrains nothing to first order and a landmark started
@@ -653,25 +670,50 @@ class GtsamSmoother(Estimator):
         traj_cov: np.ndarray | None = None
         lm_cov = self.lm_cov[keep]
         marg: gtsam.Marginals | None = None
+        self._batch_result = result
         if self.final_covariances:
-            t1 = time.perf_counter()
-            try:
-                marg = gtsam.Marginals(self.graph, result)
-                traj_cov = np.empty((T, 3, 3))
-                for k in range(1, T + 1):
-                    J = sensor_tangent_to_robot_world(result.atPose2(X(k)).theta(), self.offset)
-                    traj_cov[k - 1] = _sym(J @ marg.marginalCovariance(X(k)) @ J.T)
-                lm_cov = np.array([marg.marginalCovariance(L(int(j))) for j in keep]
-                                  ).reshape(-1, 2, 2)
-            except GTSAM_ERRORS as e:
-                traj_cov = None
-                if status == "ok":
-                    status = f"final marginals failed: {_one_line(e)}"
-            info["marginals_seconds"] = time.perf_counter() - t1
+            traj_cov, lm_cov, marg, status = self._final_marginals(result, keep, status, info)
         if self.calib is not None:
             info["calibration"] = self._calibration_report(result, marg, info)
         return FinalEstimate(traj.reshape(-1, 3), traj_cov, keep, lms, lm_cov, assoc,
                              status=status, info=info)
+
+    def add_final_covariances(self, final: FinalEstimate) -> FinalEstimate:
+        """``final``, this smoother's :meth:`finish` with ``final_covariances = false``, with the
+        smoothed marginals of its poses and landmarks (the multi-hypothesis smoother computes
+        them for the hypothesis it keeps only); ``final`` itself when there is no batch
+        solution."""
+        result = self._batch_result
+        if result is None or final.trajectory_cov is not None:
+            return final
+        info = dict(final.info)
+        traj_cov, lm_cov, _, status = self._final_marginals(result, final.landmark_ids,
+                                                            final.status, info)
+        return FinalEstimate(final.trajectory, traj_cov, final.landmark_ids, final.landmarks,
+                             lm_cov, final.associations, status=status, info=info)
+
+    def _final_marginals(self, result: gtsam.Values, keep: np.ndarray, status: str,
+                         info: dict[str, Any]
+                         ) -> tuple[np.ndarray | None, np.ndarray, gtsam.Marginals | None, str]:
+        """(trajectory covariances (T, 3, 3), landmark covariances (M, 2, 2) of ``keep``, the
+        marginals, status) at the batch solution; on a GTSAM failure no trajectory covariances,
+        the cached landmark ones and the failure in the status (if it was "ok")."""
+        t1 = time.perf_counter()
+        T = self.k
+        try:
+            marg = gtsam.Marginals(self.graph, result)
+            traj_cov = np.empty((T, 3, 3))
+            for k in range(1, T + 1):
+                J = sensor_tangent_to_robot_world(result.atPose2(X(k)).theta(), self.offset)
+                traj_cov[k - 1] = _sym(J @ marg.marginalCovariance(X(k)) @ J.T)
+            lm_cov = np.array([marg.marginalCovariance(L(int(j))) for j in keep]
+                              ).reshape(-1, 2, 2)
+        except GTSAM_ERRORS as e:
+            marg, traj_cov, lm_cov = None, None, self.lm_cov[keep]
+            if status == "ok":
+                status = f"final marginals failed: {_one_line(e)}"
+        info["marginals_seconds"] = time.perf_counter() - t1
+        return traj_cov, lm_cov, marg, status
 
     def _calibration_report(self, values: gtsam.Values, marg: gtsam.Marginals | None,
                             info: dict[str, Any]) -> dict[str, dict[str, float]]:

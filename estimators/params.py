@@ -18,7 +18,7 @@ import math
 from typing import Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, Field, model_validator
+from pydantic import BaseModel, Field, ValidationError, model_validator
 
 from .calibration import PARAMETERS, CalibrationError, check_observability
 from .fields import (
@@ -30,6 +30,7 @@ from .fields import (
     Positive,
     Probability,
     Sigma,
+    describe,
     error_at,
 )
 from .models import MotionModel, RangeBearingSensor
@@ -207,6 +208,8 @@ class EstimatorParams(BaseModel):
                 v = v.tolist()
             elif isinstance(v, tuple):
                 v = list(v)
+            elif isinstance(v, list):
+                v = [x.model_dump(exclude_none=True) if isinstance(x, BaseModel) else x for x in v]
             out[name] = v
         return out
 
@@ -273,6 +276,32 @@ class FastSLAM2Params(FastSLAMParams):
     kernel: Literal["numpy"] = Field(default="numpy", description="correction kernel: numpy")
 
 
+class AssociationHypothesis(BaseModel):
+    """One alternative association setting of the multi-hypothesis smoother
+    (``GtsamParams.hypotheses``; ``estimators/gtsam_hypotheses.py``). A field it sets replaces
+    the smoother's own; ``track_confirmation = "none"`` switches the confirmation off (TOML has
+    no null)."""
+
+    model_config = STRICT
+
+    association: JointAssociation | None = Field(default=None, description="association")
+    jcbb_objective: JCBBObjective | None = Field(default=None, description="what JCBB maximises")
+    track_confirmation: tuple[Count, Count] | Literal["none"] | None = Field(
+        default=None, description="(k, n) M-of-N confirmation, or \"none\"")
+
+    def overrides(self) -> dict[str, Any]:
+        """The fields it sets, as overrides of a :class:`GtsamParams`."""
+        out = {k: getattr(self, k) for k in type(self).model_fields
+               if getattr(self, k) is not None}
+        if out.get("track_confirmation") == "none":
+            out["track_confirmation"] = None
+        return out
+
+    def label(self) -> str:
+        return " ".join(f"{k}={getattr(self, k)}" for k in type(self).model_fields
+                        if getattr(self, k) is not None) or "as given"
+
+
 class GtsamParams(EstimatorParams):
     """The GTSAM smoother (``estimators/gtsam_smoother.py`` explains each setting).
 
@@ -304,6 +333,10 @@ class GtsamParams(EstimatorParams):
         dz^T Q^-1 dz (None: no gate; a step's observations still take distinct landmarks).
     max_reassociation_rounds: rounds of the final re-association at most; it stops earlier at
         a fixed point.
+    hypotheses: alternative association settings (:class:`AssociationHypothesis`), each run
+        as a smoother of its own next to the one these parameters describe; ``finish`` reports
+        the one of lowest penalised objective (``estimators/gtsam_hypotheses.py``). Empty: one
+        smoother.
     """
 
     association: JointAssociation = Field(default="likelihood", description="association")
@@ -326,3 +359,17 @@ class GtsamParams(EstimatorParams):
         default=0.9999, description="chi-square(2) gate of the final re-association")
     max_reassociation_rounds: Count = Field(default=20, le=100,
                                             description="final re-association rounds at most")
+    hypotheses: list[AssociationHypothesis] = Field(
+        default_factory=list, max_length=16,
+        description="alternative association settings, the best kept at the end")
+
+    @model_validator(mode="after")
+    def _hypotheses_valid(self) -> GtsamParams:
+        # Each alternative must be a valid setting itself (for example k <= n of its
+        # confirmation): said at the configuration, not when the run starts.
+        for i, h in enumerate(self.hypotheses):
+            try:
+                self.replace(hypotheses=[], **h.overrides())
+            except ValidationError as exc:
+                raise error_at(("hypotheses", i), describe(exc.errors()[0])) from None
+        return self

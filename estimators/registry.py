@@ -98,4 +98,4 @@ def make_estimator(name: str, params: EstimatorParams, rng: np.random.Generator)
     if not isinstance(params, expected):
         raise TypeError(f"estimator {name!r} takes {expected.__name__}, "
                         f"got {type(params).__name__}")
-    return estimator_class(name)(params, rng)
+    return estimator_class(name).build(params, rng)

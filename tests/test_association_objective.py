@@ -82,17 +82,6 @@ def test_a_failed_run_is_a_row_of_its_own(log):
     assert "failed: failed at step 3: boom" in text
 
 
-def test_drop_charge_is_the_loss_at_the_gate_edge(log):
-    gate = objective.chi2_gate(0.99)
-    plain = GtsamParams.from_log(log, gate_probability=0.99)
-    assert math.isclose(objective.drop_charge(plain), 0.5 * gate)
-    huber = GtsamParams.from_log(log, gate_probability=0.99, robust_kernel=1.345)
-    assert math.isclose(objective.drop_charge(huber),
-                        1.345 * math.sqrt(gate) - 0.5 * 1.345 ** 2)
-    wide = GtsamParams.from_log(log, gate_probability=0.99, robust_kernel=10.0)
-    assert math.isclose(objective.drop_charge(wide), 0.5 * gate)   # the edge below k
-
-
 def test_nearest_pass_of_an_empty_map_is_none(log):
     params = GtsamParams.from_log(log)
     assert objective.nearest_pass_accuracy(log, params, true_centre_poses(log),

@@ -64,6 +64,7 @@ EXTRA_LABELS: dict[str, str] = {
     "ate_scale": "scale of the scale-aligned ATE",
     "false_new": "false new landmarks", "wrong_merges": "wrong merges",
     "clutter_merged": "clutter merged", "clutter_landmarks": "clutter landmarks",
+    "hypothesis": "association hypothesis kept",
 }
 
 

@@ -1,0 +1,121 @@
+"""The multi-hypothesis smoother: several association settings side by side, the MAP kept.
+
+A smoother's online association is one path through a search space with many local optima: on
+a real log, settings that differ only in the association rule (nearest neighbour or JCBB, with
+or without track confirmation) end at fixed points whose ATE differs by a factor of 2-15, and no
+single setting is best on every log. What a smoother can do, and a filter cannot, is compare the
+candidates afterwards under one model. With ``GtsamParams.hypotheses`` the estimator runs one
+:class:`estimators.gtsam_smoother.GtsamSmoother` for its own parameters (hypothesis 0) and one
+per alternative setting (hypothesis h, its fields replacing the own ones), on the same steps;
+each finishes as it would alone (revision, final re-association, batch solve), and ``finish``
+reports the one of lowest penalised objective::
+
+    J = E + c_drop * n_dropped + ln(N) * n_landmarks
+
+* E: the graph's error at the batch optimum (GTSAM's 0.5 * sum of whitened squared errors, robust
+  loss included): every hypothesis shares the noise models, the prior and the odometry, so
+  the E of different hypotheses are the same function of their associations;
+* c_drop (:func:`drop_charge`): what an accepted observation costs at the edge of the gate, for
+  each of the n_dropped usable observations a hypothesis leaves without a factor (otherwise
+  dropping everything hard would be the cheapest explanation);
+* ln(N) per landmark, N the log's usable observations: the Bayesian information criterion's
+  (k / 2) ln N for the k = 2 coordinates a landmark adds, in E's units (a negative
+  log-likelihood). Without it, splitting a landmark into two always lowers E: each copy
+  absorbs the residuals of the viewpoints it is seen from.
+
+The online estimate (``correct``'s associations, ``estimate``) is hypothesis 0's: which
+hypothesis wins is known only at the end. The other hypotheses cost what a smoother costs, each.
+Oracle runs (``correct_known``) use hypothesis 0 alone: the associations are given.
+``info["hypothesis"]`` is the index kept (0 = the estimator's own settings, h = the h-th entry
+of ``hypotheses``), ``info["hypothesis_objectives"]`` every J (None for a failed one); a
+hypothesis that fails is never kept unless every one fails (then hypothesis 0's result).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from .association import chi2_gate
+from .base import Estimate, Estimator, FinalEstimate, StepAssociations
+from .gtsam_smoother import GtsamSmoother
+from .params import EstimatorParams, GtsamParams
+
+
+def drop_charge(params: EstimatorParams) -> float:
+    """What an accepted observation costs at the edge of the gate: the loss at the whitened
+    distance d = sqrt(chi2(2, gate_probability)), d^2 / 2, or with a Huber kernel of threshold
+    k < d, k d - k^2 / 2 (GTSAM's Huber loss)."""
+    d = math.sqrt(chi2_gate(params.gate_probability))
+    k = getattr(params, "robust_kernel", None)
+    return 0.5 * d * d if k is None or d <= k else k * d - 0.5 * k * k
+
+
+def penalised_objective(error: float, dropped: int, landmarks: int, observations: int,
+                        params: EstimatorParams) -> float:
+    """J of the module docstring: the batch error plus the charges for dropped observations and
+    for landmarks (ln of the number of usable observations each)."""
+    return error + drop_charge(params) * dropped + math.log(max(observations, 1)) * landmarks
+
+
+class MultiHypothesisSmoother(Estimator):
+    """GTSAM smoothers for the estimator's own and each alternative association setting, the
+    one of lowest penalised objective reported (module docstring).
+
+    Parameters: :class:`estimators.params.GtsamParams` with non-empty ``hypotheses``.
+    """
+
+    name = "gtsam"
+
+    def __init__(self, params: GtsamParams, rng: np.random.Generator) -> None:
+        super().__init__(params, rng)
+        # The final marginals only for the hypothesis kept (add_final_covariances).
+        own = params.replace(hypotheses=[], final_covariances=False)
+        self.settings = [own] + [own.replace(**h.overrides()) for h in params.hypotheses]
+        self.members = [GtsamSmoother(p, rng) for p in self.settings]
+
+    def predict(self, control: np.ndarray) -> None:
+        for m in self.members:
+            m.predict(control)
+
+    def correct(self, z: np.ndarray) -> StepAssociations:
+        out = [m.correct(z) for m in self.members]
+        return out[0]
+
+    def correct_known(self, z: np.ndarray, truth_ids: np.ndarray) -> StepAssociations:
+        del self.members[1:]         # given associations: one smoother is enough
+        return self.members[0].correct_known(z, truth_ids)
+
+    def estimate(self) -> Estimate:
+        return self.members[0].estimate()
+
+    def finish(self) -> FinalEstimate:
+        finals = [m.finish() for m in self.members]
+        scores = [self._objective(m, f) for m, f in zip(self.members, finals, strict=True)]
+        ok = [h for h, s in enumerate(scores) if s is not None]
+        best = min(ok, key=lambda h: scores[h]) if ok else 0
+        final = finals[best]
+        if self.params.final_covariances:
+            final = self.members[best].add_final_covariances(final)
+        info: dict[str, Any] = dict(final.info)
+        info["hypothesis"] = best
+        info["hypothesis_objectives"] = scores
+        info["hypothesis_labels"] = ["as given"] + [h.label() for h in self.params.hypotheses]
+        return FinalEstimate(final.trajectory, final.trajectory_cov, final.landmark_ids,
+                             final.landmarks, final.landmark_covs, final.associations,
+                             status=final.status, info=info)
+
+    @staticmethod
+    def _objective(member: GtsamSmoother, final: FinalEstimate) -> float | None:
+        """J of one finished smoother; None when it failed or has no batch error."""
+        error = final.info.get("batch_error_after")
+        if final.status != "ok" or error is None or final.associations is None:
+            return None
+        usable = member.usable_observations()
+        assoc = np.asarray(final.associations)
+        dropped = int(np.count_nonzero(usable & (assoc < 0)))
+        landmarks = len(np.unique(assoc[assoc >= 0]))
+        return penalised_objective(float(error), dropped, landmarks,
+                                   int(np.count_nonzero(usable)), member.params)

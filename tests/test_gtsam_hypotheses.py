@@ -1,0 +1,160 @@
+"""Tests of the multi-hypothesis smoother (estimators/gtsam_hypotheses.py): the hypothesis it
+keeps is exactly that smoother run alone, chosen by the penalised objective of every
+hypothesis; failed hypotheses are never kept; oracle runs are one smoother; the parameters are
+checked where they are written."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from test_gtsam_smoother import synthetic_log, synthetic_params
+
+import estimators.gtsam_hypotheses as gh
+from comparisons.config import build_params, parse_config
+from comparisons.errors import ConfigError
+from comparisons.runner import run_estimator
+from estimators import make_estimator
+from estimators.association import chi2_gate
+from estimators.gtsam_smoother import DEGENERATE_RANGE, GtsamSmoother
+from estimators.params import AssociationHypothesis, GtsamParams
+
+HYPOTHESES = [{"association": "likelihood"}, {"track_confirmation": (2, 3)}]
+
+
+@pytest.fixture(scope="module")
+def log():
+    return synthetic_log(clutter_every=3)
+
+
+def base(log, **overrides) -> GtsamParams:
+    return synthetic_params(log, **{"association": "mahalanobis", "reassociate": True,
+                                    "robust_kernel": 1.345, **overrides})
+
+
+def objective_of(trace, params: GtsamParams, log) -> float:
+    """J of the module docstring, from a run's final estimate and the log (not the estimator)."""
+    final = trace.final
+    usable = log.obs_z[:, 0] > DEGENERATE_RANGE * params.sensor.sigma_range
+    assoc = final.associations
+    dropped = int(np.count_nonzero(usable & (assoc < 0)))
+    landmarks = len(np.unique(assoc[assoc >= 0]))
+    d = math.sqrt(chi2_gate(params.gate_probability))
+    k = params.robust_kernel
+    charge = k * d - 0.5 * k * k if d > k else 0.5 * d * d
+    return (final.info["batch_error_after"] + charge * dropped
+            + math.log(int(np.count_nonzero(usable))) * landmarks)
+
+
+@pytest.fixture(scope="module")
+def runs(log):
+    """The multi-hypothesis run and each hypothesis run alone."""
+    params = base(log, hypotheses=HYPOTHESES)
+    multi = run_estimator(log, "gtsam", params, np.random.default_rng(0))
+    alone = [run_estimator(log, "gtsam", base(log, **AssociationHypothesis(**h).overrides()),
+                           np.random.default_rng(0)) for h in [{}, *HYPOTHESES]]
+    return params, multi, alone
+
+
+def test_built_through_the_registry(log):
+    assert isinstance(make_estimator("gtsam", base(log, hypotheses=HYPOTHESES),
+                                     np.random.default_rng(0)), gh.MultiHypothesisSmoother)
+    assert isinstance(make_estimator("gtsam", base(log), np.random.default_rng(0)), GtsamSmoother)
+
+
+def test_objectives_are_each_hypothesis_run_alone(log, runs):
+    params, multi, alone = runs
+    want = [objective_of(t, params, log) for t in alone]
+    np.testing.assert_allclose(multi.final.info["hypothesis_objectives"], want, rtol=1e-9)
+    assert multi.final.info["hypothesis"] == int(np.argmin(want))
+
+
+def test_kept_hypothesis_is_that_smoother_alone(log, runs):
+    _, multi, alone = runs
+    h = multi.final.info["hypothesis"]
+    # The case must discriminate: the confirmation keeps the clutter out of the map, and that
+    # landmark's charge decides (the errors alone are nearly equal).
+    assert h == 2
+    kept, other = alone[h].final, alone[0].final
+    assert len(kept.landmark_ids) < len(other.landmark_ids)
+    f = multi.final
+    np.testing.assert_allclose(f.trajectory, kept.trajectory, atol=1e-9)
+    np.testing.assert_allclose(f.trajectory_cov, kept.trajectory_cov, atol=1e-9)
+    np.testing.assert_array_equal(f.associations, kept.associations)
+    np.testing.assert_array_equal(f.landmark_ids, kept.landmark_ids)
+    np.testing.assert_allclose(f.landmarks, kept.landmarks, atol=1e-9)
+    np.testing.assert_allclose(f.landmark_covs, kept.landmark_covs, atol=1e-9)
+
+
+def test_online_estimate_is_hypothesis_zero(runs):
+    _, multi, alone = runs
+    np.testing.assert_array_equal(multi.associations, alone[0].associations)
+    np.testing.assert_allclose(multi.poses, alone[0].poses, atol=1e-9)
+
+
+def test_a_failed_hypothesis_is_never_kept(log, monkeypatch):
+    params = base(log, hypotheses=HYPOTHESES)
+    finish = GtsamSmoother.finish
+
+    def failing(self):
+        final = finish(self)
+        if self.params.track_confirmation is not None:      # the one that would win
+            final.status = "batch solve failed (test)"
+        return final
+
+    monkeypatch.setattr(GtsamSmoother, "finish", failing)
+    trace = run_estimator(log, "gtsam", params, np.random.default_rng(0))
+    objectives = trace.final.info["hypothesis_objectives"]
+    assert objectives[2] is None and trace.final.info["hypothesis"] in (0, 1)
+    assert trace.final.status == "ok"
+
+
+def test_oracle_run_is_one_smoother(log):
+    multi = run_estimator(log, "gtsam", base(log, hypotheses=HYPOTHESES),
+                          np.random.default_rng(0), oracle=True)
+    plain = run_estimator(log, "gtsam", base(log), np.random.default_rng(0), oracle=True)
+    assert multi.final.info["hypothesis"] == 0
+    assert multi.final.info["hypothesis_objectives"][1:] == []
+    np.testing.assert_allclose(multi.final.trajectory, plain.final.trajectory, atol=1e-9)
+    np.testing.assert_array_equal(multi.final.associations, plain.final.associations)
+
+
+def test_drop_charge_is_the_loss_at_the_gate_edge(log):
+    gate = chi2_gate(0.99)
+    plain = GtsamParams.from_log(log, gate_probability=0.99)
+    assert math.isclose(gh.drop_charge(plain), 0.5 * gate)
+    huber = GtsamParams.from_log(log, gate_probability=0.99, robust_kernel=1.345)
+    assert math.isclose(gh.drop_charge(huber), 1.345 * math.sqrt(gate) - 0.5 * 1.345 ** 2)
+    wide = GtsamParams.from_log(log, gate_probability=0.99, robust_kernel=10.0)
+    assert math.isclose(gh.drop_charge(wide), 0.5 * gate)   # the edge below k
+
+
+def test_hypothesis_fields():
+    h = AssociationHypothesis(association="jcbb", track_confirmation="none")
+    assert h.overrides() == {"association": "jcbb", "track_confirmation": None}
+    assert AssociationHypothesis().overrides() == {}
+    with pytest.raises(ValueError):
+        AssociationHypothesis(gate_probability=0.5)    # it would change the objective's charge
+
+
+@pytest.mark.parametrize(("table", "where"), [
+    ({"hypotheses": [{"association": "mahalanobis"}, {"track_confirmation": [3, 2]}]},
+     "estimators.gtsam.hypotheses[1]"),
+    ({"hypotheses": [{"association": "nearest"}]}, "estimators.gtsam.hypotheses[0].association"),
+])
+def test_bad_hypotheses_name_their_entry(log, table, where):
+    with pytest.raises(ConfigError) as err:
+        build_params(log, parse_config({"estimators": {"gtsam": table}}), "gtsam")
+    assert where in str(err.value)
+
+
+def test_hypotheses_round_trip_through_the_written_configuration(log):
+    table = {"hypotheses": [{"association": "likelihood", "track_confirmation": "none"}]}
+    params = build_params(log, parse_config({"estimators": {"gtsam": table}}), "gtsam")
+    written = json.loads(json.dumps(params.to_dict()))["hypotheses"]
+    assert written == [{"association": "likelihood", "track_confirmation": "none"}]
+    again = build_params(log, parse_config({"estimators": {"gtsam": {"hypotheses": written}}}),
+                         "gtsam")
+    assert again.hypotheses == params.hypotheses
