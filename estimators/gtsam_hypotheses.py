@@ -13,27 +13,38 @@ reports the one of lowest penalised objective::
     J = E + c_drop * n_dropped + ln(N) * n_landmarks
 
 * E: the graph's error at the batch optimum (GTSAM's 0.5 * sum of whitened squared errors, robust
-  loss included): every hypothesis shares the noise models, the prior and the odometry, so
-  the E of different hypotheses are the same function of their associations;
-* c_drop (:func:`drop_charge`): what an accepted observation costs at the edge of the gate, for
-  each of the n_dropped usable observations a hypothesis leaves without a factor (otherwise
-  dropping everything hard would be the cheapest explanation);
+  loss included). A hypothesis sets association fields only (:class:`AssociationHypothesis`):
+  every one shares the noise models, gates, prior and odometry, so the E of different
+  hypotheses are the same function of their associations;
+* c_drop (:func:`drop_charge`): what an accepted observation costs at the edge of the gate that
+  decides last, for each of the n_dropped usable observations a hypothesis leaves without a
+  factor (otherwise dropping everything hard would be the cheapest explanation);
 * ln(N) per landmark, N the log's usable observations: the Bayesian information criterion's
   (k / 2) ln N for the k = 2 coordinates a landmark adds, in E's units (a negative
   log-likelihood). Without it, splitting a landmark into two always lowers E: each copy
-  absorbs the residuals of the viewpoints it is seen from.
+  absorbs the residuals of the viewpoints it is seen from. The landmarks counted are those
+  holding an observation in the final sequence, tentative and pruned ones included (their
+  factors are in E); after a final re-association these are the reported map.
 
-The online estimate (``correct``'s associations, ``estimate``) is hypothesis 0's: which
-hypothesis wins is known only at the end. The other hypotheses cost what a smoother costs, each.
-Oracle runs (``correct_known``) use hypothesis 0 alone: the associations are given.
+The online estimate (``correct``'s associations, ``estimate``; the metrics "ATE online", NIS,
+new landmarks) is hypothesis 0's: which hypothesis wins is known only at the end. The final
+trajectory, map and association sequence are the kept hypothesis', and so is
+``info["revised_associations"]``, counted against that hypothesis' own online decisions. Each
+hypothesis costs what a smoother costs. Oracle runs (``correct_known``) use hypothesis 0 alone:
+the associations are given.
+
 ``info["hypothesis"]`` is the index kept (0 = the estimator's own settings, h = the h-th entry
-of ``hypotheses``), ``info["hypothesis_objectives"]`` every J (None for a failed one); a
-hypothesis that fails is never kept unless every one fails (then hypothesis 0's result).
+of ``hypotheses``), ``info["hypothesis_objectives"]`` every J (None for a failed one),
+``info["hypothesis_labels"]`` their settings. A hypothesis whose finish fails is never kept
+unless every one fails (then hypothesis 0's result, with its status); an alternative that
+raises ends alone (``info["hypothesis_failures"]``), while hypothesis 0's errors are the
+estimator's.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -45,10 +56,15 @@ from .params import EstimatorParams, GtsamParams
 
 
 def drop_charge(params: EstimatorParams) -> float:
-    """What an accepted observation costs at the edge of the gate: the loss at the whitened
-    distance d = sqrt(chi2(2, gate_probability)), d^2 / 2, or with a Huber kernel of threshold
-    k < d, k d - k^2 / 2 (GTSAM's Huber loss)."""
-    d = math.sqrt(chi2_gate(params.gate_probability))
+    """What an accepted observation costs at the edge of the gate that decides the final
+    associations: the loss at the whitened distance d = sqrt(chi2(2, p)), d^2 / 2, or with a
+    Huber kernel of threshold k < d, k d - k^2 / 2 (GTSAM's Huber loss). p is
+    ``reassociate_probability`` when the final re-association runs with a gate (it decides every
+    observation last), otherwise ``gate_probability``."""
+    p = params.gate_probability
+    if getattr(params, "reassociate", False) and params.reassociate_probability is not None:
+        p = params.reassociate_probability
+    d = math.sqrt(chi2_gate(p))
     k = getattr(params, "robust_kernel", None)
     return 0.5 * d * d if k is None or d <= k else k * d - 0.5 * k * k
 
@@ -71,47 +87,70 @@ class MultiHypothesisSmoother(Estimator):
 
     def __init__(self, params: GtsamParams, rng: np.random.Generator) -> None:
         super().__init__(params, rng)
-        # The final marginals only for the hypothesis kept (add_final_covariances).
+        # The final marginals only for the hypothesis kept (add_final_covariances). The members
+        # share the generator: a GTSAM smoother draws nothing from it.
         own = params.replace(hypotheses=[], final_covariances=False)
-        self.settings = [own] + [own.replace(**h.overrides()) for h in params.hypotheses]
-        self.members = [GtsamSmoother(p, rng) for p in self.settings]
+        self.labels = ["as given"] + [h.label() for h in params.hypotheses]
+        settings = [own] + [own.replace(**h.overrides()) for h in params.hypotheses]
+        self.members: list[GtsamSmoother | None] = [GtsamSmoother(p, rng) for p in settings]
+        self.failures: dict[int, str] = {}     # hypothesis -> why it stopped
+
+    def _each(self, call: Callable[[GtsamSmoother], Any]) -> list[Any]:
+        """``call`` on every live member; an alternative that raises is dropped (recorded),
+        hypothesis 0's exception is the estimator's."""
+        out: list[Any] = []
+        for h, m in enumerate(self.members):
+            if m is None:
+                out.append(None)
+                continue
+            if h == 0:
+                out.append(call(m))
+                continue
+            try:       # any error of an alternative ends that hypothesis alone
+                out.append(call(m))
+            except Exception as e:
+                self.members[h] = None
+                self.failures[h] = f"{type(e).__name__}: {e}".splitlines()[0]
+                out.append(None)
+        return out
 
     def predict(self, control: np.ndarray) -> None:
-        for m in self.members:
-            m.predict(control)
+        self._each(lambda m: m.predict(control))
 
     def correct(self, z: np.ndarray) -> StepAssociations:
-        out = [m.correct(z) for m in self.members]
-        return out[0]
+        return self._each(lambda m: m.correct(z))[0]
 
     def correct_known(self, z: np.ndarray, truth_ids: np.ndarray) -> StepAssociations:
-        del self.members[1:]         # given associations: one smoother is enough
+        del self.members[1:], self.labels[1:]   # given associations: one smoother is enough
         return self.members[0].correct_known(z, truth_ids)
 
     def estimate(self) -> Estimate:
         return self.members[0].estimate()
 
     def finish(self) -> FinalEstimate:
-        finals = [m.finish() for m in self.members]
-        scores = [self._objective(m, f) for m, f in zip(self.members, finals, strict=True)]
+        finals = self._each(lambda m: m.finish())
+        scores = [None if f is None else self._objective(m, f)
+                  for m, f in zip(self.members, finals, strict=True)]
         ok = [h for h, s in enumerate(scores) if s is not None]
         best = min(ok, key=lambda h: scores[h]) if ok else 0
-        final = finals[best]
+        final, member = finals[best], self.members[best]
         if self.params.final_covariances:
-            final = self.members[best].add_final_covariances(final)
+            final = member.add_final_covariances(final)
         info: dict[str, Any] = dict(final.info)
         info["hypothesis"] = best
         info["hypothesis_objectives"] = scores
-        info["hypothesis_labels"] = ["as given"] + [h.label() for h in self.params.hypotheses]
+        info["hypothesis_labels"] = list(self.labels)
+        info["hypothesis_failures"] = {str(h): why for h, why in sorted(self.failures.items())}
         return FinalEstimate(final.trajectory, final.trajectory_cov, final.landmark_ids,
                              final.landmarks, final.landmark_covs, final.associations,
                              status=final.status, info=info)
 
     @staticmethod
     def _objective(member: GtsamSmoother, final: FinalEstimate) -> float | None:
-        """J of one finished smoother; None when it failed or has no batch error."""
+        """J of one finished smoother; None when it failed or has no finite batch error."""
         error = final.info.get("batch_error_after")
-        if final.status != "ok" or error is None or final.associations is None:
+        if (final.status != "ok" or error is None or not math.isfinite(error)
+                or final.associations is None):
             return None
         usable = member.usable_observations()
         assoc = np.asarray(final.associations)

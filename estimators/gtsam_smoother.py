@@ -354,6 +354,9 @@ class GtsamSmoother(Estimator):
         return cls(params, rng)
 
     def __init__(self, params: GtsamParams, rng: np.random.Generator) -> None:
+        if params.hypotheses:
+            raise ValueError("GtsamSmoother is one hypothesis: build it with "
+                             "GtsamSmoother.build (make_estimator) to run hypotheses")
         super().__init__(params, rng)
         sensor = params.sensor
         self.offset = float(sensor.offset)
@@ -600,8 +603,9 @@ class GtsamSmoother(Estimator):
         return out
 
     def usable_observations(self) -> np.ndarray:
-        """(N,) over every observation so far, in order: not at (next to) zero range, i.e. one
-        that an association may give a factor (:meth:`_degenerate`)."""
+        """(N,) over every observation so far, in order: not at (next to) zero range
+        (:meth:`_degenerate`), the observations an association can use; those of steps GTSAM
+        refused count too (they are dropped, whatever the association)."""
         if not self.z_history:
             return np.zeros(0, dtype=bool)
         return ~self._degenerate(np.concatenate(self.z_history))

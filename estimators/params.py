@@ -209,7 +209,8 @@ class EstimatorParams(BaseModel):
             elif isinstance(v, tuple):
                 v = list(v)
             elif isinstance(v, list):
-                v = [x.model_dump(exclude_none=True) if isinstance(x, BaseModel) else x for x in v]
+                v = [x.model_dump(mode="json", exclude_none=True) if isinstance(x, BaseModel)
+                     else x for x in v]
             out[name] = v
         return out
 
@@ -284,6 +285,8 @@ class AssociationHypothesis(BaseModel):
 
     model_config = STRICT
 
+    # Association fields only: the hypotheses share every noise model and gate, so that their
+    # objectives are the same function of their associations.
     association: JointAssociation | None = Field(default=None, description="association")
     jcbb_objective: JCBBObjective | None = Field(default=None, description="what JCBB maximises")
     track_confirmation: tuple[Count, Count] | Literal["none"] | None = Field(
@@ -367,9 +370,17 @@ class GtsamParams(EstimatorParams):
     def _hypotheses_valid(self) -> GtsamParams:
         # Each alternative must be a valid setting itself (for example k <= n of its
         # confirmation): said at the configuration, not when the run starts.
+        fields = list(AssociationHypothesis.model_fields)
+        seen = [tuple(getattr(self, f) for f in fields)]
         for i, h in enumerate(self.hypotheses):
             try:
-                self.replace(hypotheses=[], **h.overrides())
+                alternative = self.replace(hypotheses=[], **h.overrides())
             except ValidationError as exc:
                 raise error_at(("hypotheses", i), describe(exc.errors()[0])) from None
+            setting = tuple(getattr(alternative, f) for f in fields)
+            if setting in seen:     # it would run an identical smoother again, at full cost
+                raise error_at(("hypotheses", i), "the same association setting as the "
+                               + ("smoother's own" if setting == seen[0] else
+                                  f"entry {seen.index(setting) - 1}"))
+            seen.append(setting)
         return self

@@ -41,7 +41,7 @@ def objective_of(trace, params: GtsamParams, log) -> float:
     assoc = final.associations
     dropped = int(np.count_nonzero(usable & (assoc < 0)))
     landmarks = len(np.unique(assoc[assoc >= 0]))
-    d = math.sqrt(chi2_gate(params.gate_probability))
+    d = math.sqrt(chi2_gate(params.reassociate_probability))   # the final gate
     k = params.robust_kernel
     charge = k * d - 0.5 * k * k if d > k else 0.5 * d * d
     return (final.info["batch_error_after"] + charge * dropped
@@ -107,8 +107,43 @@ def test_a_failed_hypothesis_is_never_kept(log, monkeypatch):
     monkeypatch.setattr(GtsamSmoother, "finish", failing)
     trace = run_estimator(log, "gtsam", params, np.random.default_rng(0))
     objectives = trace.final.info["hypothesis_objectives"]
-    assert objectives[2] is None and trace.final.info["hypothesis"] in (0, 1)
+    assert objectives[2] is None
+    assert trace.final.info["hypothesis"] == int(np.argmin(objectives[:2]))
     assert trace.final.status == "ok"
+
+
+def test_when_every_hypothesis_fails_hypothesis_zero_is_reported(log, monkeypatch):
+    finish = GtsamSmoother.finish
+
+    def failing(self):
+        final = finish(self)
+        final.status = "batch solve failed (test)"
+        return final
+
+    monkeypatch.setattr(GtsamSmoother, "finish", failing)
+    trace = run_estimator(log, "gtsam", base(log, hypotheses=HYPOTHESES), np.random.default_rng(0))
+    assert trace.final.info["hypothesis"] == 0
+    assert trace.final.info["hypothesis_objectives"] == [None, None, None]
+    assert trace.final.status == "batch solve failed (test)"
+
+
+def test_an_alternative_that_raises_ends_alone(log, runs, monkeypatch):
+    _, multi, _ = runs
+    correct = GtsamSmoother.correct
+
+    def raising(self, z):
+        if self.params.track_confirmation is not None and len(self.z_history) == 40:
+            raise FloatingPointError("boom")
+        return correct(self, z)
+
+    monkeypatch.setattr(GtsamSmoother, "correct", raising)
+    trace = run_estimator(log, "gtsam", base(log, hypotheses=HYPOTHESES), np.random.default_rng(0))
+    info = trace.final.info
+    assert trace.final.status == "ok"
+    assert info["hypothesis_failures"] == {"2": "FloatingPointError: boom"}
+    assert info["hypothesis_objectives"][2] is None
+    np.testing.assert_allclose(info["hypothesis_objectives"][:2],
+                               multi.final.info["hypothesis_objectives"][:2], rtol=1e-12)
 
 
 def test_oracle_run_is_one_smoother(log):
@@ -116,7 +151,8 @@ def test_oracle_run_is_one_smoother(log):
                           np.random.default_rng(0), oracle=True)
     plain = run_estimator(log, "gtsam", base(log), np.random.default_rng(0), oracle=True)
     assert multi.final.info["hypothesis"] == 0
-    assert multi.final.info["hypothesis_objectives"][1:] == []
+    assert len(multi.final.info["hypothesis_objectives"]) == 1
+    assert multi.final.info["hypothesis_labels"] == ["as given"]
     np.testing.assert_allclose(multi.final.trajectory, plain.final.trajectory, atol=1e-9)
     np.testing.assert_array_equal(multi.final.associations, plain.final.associations)
 
@@ -129,6 +165,12 @@ def test_drop_charge_is_the_loss_at_the_gate_edge(log):
     assert math.isclose(gh.drop_charge(huber), 1.345 * math.sqrt(gate) - 0.5 * 1.345 ** 2)
     wide = GtsamParams.from_log(log, gate_probability=0.99, robust_kernel=10.0)
     assert math.isclose(gh.drop_charge(wide), 0.5 * gate)   # the edge below k
+    # the final re-association decides last: its gate
+    final = GtsamParams.from_log(log, gate_probability=0.99, reassociate=True,
+                                 reassociate_probability=0.9999)
+    assert math.isclose(gh.drop_charge(final), 0.5 * chi2_gate(0.9999))
+    ungated = final.replace(reassociate_probability=None)
+    assert math.isclose(gh.drop_charge(ungated), 0.5 * gate)
 
 
 def test_hypothesis_fields():
@@ -151,10 +193,27 @@ def test_bad_hypotheses_name_their_entry(log, table, where):
 
 
 def test_hypotheses_round_trip_through_the_written_configuration(log):
-    table = {"hypotheses": [{"association": "likelihood", "track_confirmation": "none"}]}
-    params = build_params(log, parse_config({"estimators": {"gtsam": table}}), "gtsam")
-    written = json.loads(json.dumps(params.to_dict()))["hypotheses"]
-    assert written == [{"association": "likelihood", "track_confirmation": "none"}]
+    entries = [{"association": "mahalanobis", "track_confirmation": "none"},
+               {"track_confirmation": [2, 3]}]
+    params = build_params(log, parse_config({"estimators": {"gtsam": {"hypotheses": entries}}}),
+                          "gtsam")
+    written = params.to_dict()["hypotheses"]
+    assert written == entries and json.loads(json.dumps(written)) == entries
     again = build_params(log, parse_config({"estimators": {"gtsam": {"hypotheses": written}}}),
                          "gtsam")
     assert again.hypotheses == params.hypotheses
+
+
+@pytest.mark.parametrize("entries", [
+    [{}],                                                   # the own setting again
+    [{"association": "mahalanobis"}],                       # what base() already is
+    [{"association": "likelihood"}, {"association": "likelihood", "track_confirmation": "none"}],
+])
+def test_a_hypothesis_that_repeats_a_setting_is_refused(log, entries):
+    with pytest.raises(ValueError, match="the same association setting"):
+        base(log, hypotheses=entries)
+
+
+def test_a_single_smoother_refuses_hypotheses(log):
+    with pytest.raises(ValueError, match="build"):
+        GtsamSmoother(base(log, hypotheses=HYPOTHESES), np.random.default_rng(0))
