@@ -14,6 +14,10 @@ Variants (``--variants``, default nn-exclusive, nn-sequential, jcbb):
     jcbb-pairings   EKF-SLAM, JCBB maximising the number of pairings (Neira & Tardos' rule)
     gtsam-nn        the GTSAM smoother, nearest neighbour, mutual exclusion
     gtsam-jcbb      the GTSAM smoother, JCBB (likelihood ratio)
+    gtsam-mrclam    the smoother's association settings of data/configs/mrclam.toml (criterion,
+                    confirmation, robust kernel, final re-association, its hypotheses) with the
+                    scenario's own noise: the multi-hypothesis smoother
+    gtsam-mrclam-1  the same without the hypotheses (its hypothesis 0 alone)
 
 Each table gives the mean over the seeds with the half-width of its 95 % Student-t interval
 (``comparisons.metrics.aggregate.mean_ci``), the per-seed accuracies, and for every variant
@@ -40,6 +44,21 @@ if str(ROOT) not in sys.path:  # run as a script from anywhere
 
 from comparisons.harness import LogSpec, build_log, compare  # noqa: E402
 from comparisons.metrics.aggregate import mean_ci  # noqa: E402
+from comparisons.schema import read_toml  # noqa: E402
+
+# The fields of the shipped MRCLAM smoother that are association settings, not noise.
+MRCLAM_FIELDS = ("association", "jcbb_objective", "track_confirmation", "robust_kernel",
+                 "reassociate", "hypotheses")
+
+
+def shipped_smoother(hypotheses: bool = True) -> dict[str, Any]:
+    """data/configs/mrclam.toml's [estimators.gtsam] association fields (MRCLAM_FIELDS)."""
+    table = read_toml(ROOT / "data" / "configs" / "mrclam.toml")["estimators"]["gtsam"]
+    out = {k: table[k] for k in MRCLAM_FIELDS if k in table}
+    if not hypotheses:
+        out.pop("hypotheses", None)
+    return out
+
 
 CELLS = ("dense+1", "arena+0", "arena+1", "arena_hard+0", "arena_hard+1")
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -49,6 +68,8 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "jcbb-pairings": ("ekf", {"association": "jcbb", "jcbb_objective": "pairings"}),
     "gtsam-nn": ("gtsam", {"association": "mahalanobis", "assignment": "exclusive"}),
     "gtsam-jcbb": ("gtsam", {"association": "jcbb"}),
+    "gtsam-mrclam": ("gtsam", shipped_smoother()),
+    "gtsam-mrclam-1": ("gtsam", shipped_smoother(hypotheses=False)),
 }
 DEFAULT_VARIANTS = ("nn-exclusive", "nn-sequential", "jcbb")
 KEYS = ("association_accuracy", "ate_rmse", "false_new", "wrong_merges", "clutter_merged")
