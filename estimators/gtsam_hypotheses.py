@@ -10,7 +10,7 @@ per alternative setting (hypothesis h, its fields replacing the own ones), on th
 each finishes as it would alone (revision, final re-association, batch solve), and ``finish``
 reports the one of lowest penalised objective::
 
-    J = E + c_drop * n_dropped + ln(N) * n_landmarks
+    J = E + c_drop * n_dropped + ln(N) * n_landmarks - (D ln p + M ln(1 - p))
 
 * E: the graph's error at the batch optimum (GTSAM's 0.5 * sum of whitened squared errors, robust
   loss included). A hypothesis sets association fields only (:class:`AssociationHypothesis`):
@@ -24,7 +24,14 @@ reports the one of lowest penalised objective::
   log-likelihood). Without it, splitting a landmark into two always lowers E: each copy
   absorbs the residuals of the viewpoints it is seen from. The landmarks counted are those
   holding an observation in the final sequence, tentative and pruned ones included (their
-  factors are in E); after a final re-association these are the reported map.
+  factors are in E); after a final re-association these are the reported map;
+* the detection events (:func:`detection_charge`): every (step, reported landmark) where the
+  landmark lies in the sensor's field of view from the step's smoothed pose, or is observed
+  there, is a chance; D of them are detections, M misses, and p = D / (D + M) the one detection
+  probability that explains them best. A map that splits a landmark into duplicates, or keeps a
+  landmark made of false detections, has chances it rarely takes: it pays for its misses. E
+  and the landmark charge alone prefer such maps under clutter (an extra landmark absorbs false
+  detections for less than dropping them costs).
 
 The online estimate (``correct``'s associations, ``estimate``; the metrics "ATE online", NIS,
 new landmarks) is hypothesis 0's: which hypothesis wins is known only at the end. The final
@@ -52,6 +59,7 @@ import numpy as np
 from .association import chi2_gate
 from .base import Estimate, Estimator, FinalEstimate, StepAssociations
 from .gtsam_smoother import GtsamSmoother
+from .models import RangeBearingSensor, expected_measurement
 from .params import EstimatorParams, GtsamParams
 
 
@@ -74,6 +82,34 @@ def penalised_objective(error: float, dropped: int, landmarks: int, observations
     """J of the module docstring: the batch error plus the charges for dropped observations and
     for landmarks (ln of the number of usable observations each)."""
     return error + drop_charge(params) * dropped + math.log(max(observations, 1)) * landmarks
+
+
+def detection_charge(trajectory: np.ndarray, landmarks: np.ndarray, landmark_ids: np.ndarray,
+                     obs_step: np.ndarray, associations: np.ndarray,
+                     sensor: RangeBearingSensor) -> float:
+    """-ln of the detection events' likelihood at its maximum: over every (step, landmark) of
+    the map that is a chance (the landmark in the field of view from the step's pose, or
+    observed there), D detections and M misses with one detection probability p = D / (D + M),
+    -(D ln p + M ln(1 - p)). trajectory (T, 3) robot-centre poses, landmarks (L, 2) with ids
+    (L,), obs_step (N,) the step of each observation, associations (N,) landmark ids (< 0:
+    none)."""
+    if not len(landmark_ids):
+        return 0.0
+    z_hat = expected_measurement(trajectory[:, None, :], landmarks[None], sensor.offset)
+    chance = sensor.in_field_of_view(z_hat) & np.all(np.isfinite(trajectory), axis=1)[:, None]
+    col = {int(j): c for c, j in enumerate(landmark_ids)}
+    seen = np.zeros_like(chance)
+    for k, j in zip(obs_step, associations, strict=True):
+        c = col.get(int(j))
+        if c is not None:
+            seen[k, c] = True
+    chance |= seen
+    D, total = int(seen.sum()), int(chance.sum())
+    M = total - D
+    if D == 0 or M == 0:
+        return 0.0
+    p = D / total
+    return -(D * math.log(p) + M * math.log(1.0 - p))
 
 
 class MultiHypothesisSmoother(Estimator):
@@ -156,5 +192,9 @@ class MultiHypothesisSmoother(Estimator):
         assoc = np.asarray(final.associations)
         dropped = int(np.count_nonzero(usable & (assoc < 0)))
         landmarks = len(np.unique(assoc[assoc >= 0]))
-        return penalised_objective(float(error), dropped, landmarks,
-                                   int(np.count_nonzero(usable)), member.params)
+        obs_step = np.repeat(np.arange(len(member.z_history)),
+                             [len(z) for z in member.z_history])
+        return (penalised_objective(float(error), dropped, landmarks,
+                                    int(np.count_nonzero(usable)), member.params)
+                + detection_charge(final.trajectory, final.landmarks, final.landmark_ids,
+                                   obs_step, assoc, member.params.sensor))

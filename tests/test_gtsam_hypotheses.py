@@ -19,6 +19,7 @@ from comparisons.runner import run_estimator
 from estimators import make_estimator
 from estimators.association import chi2_gate
 from estimators.gtsam_smoother import DEGENERATE_RANGE, GtsamSmoother
+from estimators.models import RangeBearingSensor, expected_measurement
 from estimators.params import AssociationHypothesis, GtsamParams
 
 HYPOTHESES = [{"association": "likelihood"}, {"track_confirmation": (2, 3)}]
@@ -44,8 +45,21 @@ def objective_of(trace, params: GtsamParams, log) -> float:
     d = math.sqrt(chi2_gate(params.reassociate_probability))   # the final gate
     k = params.robust_kernel
     charge = k * d - 0.5 * k * k if d > k else 0.5 * d * d
+    # detections and misses over the reported map, landmark by landmark and step by step
+    hits = misses = 0
+    for c, j in enumerate(final.landmark_ids):
+        for k in range(log.num_steps):
+            observed = bool(np.any(assoc[log.obs_step == k] == j))
+            z = expected_measurement(final.trajectory[k], final.landmarks[c],
+                                     params.sensor.offset)
+            if observed:
+                hits += 1
+            elif params.sensor.in_field_of_view(z):
+                misses += 1
+    p = hits / (hits + misses)
+    detection = -(hits * math.log(p) + misses * math.log(1 - p)) if 0 < p < 1 else 0.0
     return (final.info["batch_error_after"] + charge * dropped
-            + math.log(int(np.count_nonzero(usable))) * landmarks)
+            + math.log(int(np.count_nonzero(usable))) * landmarks + detection)
 
 
 @pytest.fixture(scope="module")
@@ -171,6 +185,37 @@ def test_drop_charge_is_the_loss_at_the_gate_edge(log):
     assert math.isclose(gh.drop_charge(final), 0.5 * chi2_gate(0.9999))
     ungated = final.replace(reassociate_probability=None)
     assert math.isclose(gh.drop_charge(ungated), 0.5 * gate)
+
+
+def test_detection_charge_counts_chances_and_misses():
+    """Two landmarks in view at 4 steps: 3 + 1 detections, so p = 1/2 and the charge is
+    -(4 ln 1/2 + 4 ln 1/2); a landmark out of view and never observed is no chance."""
+    sensor = RangeBearingSensor(0.0, 1.0, 0.1, -1.0, 1.0, 10.0)
+    trajectory = np.zeros((4, 3))
+    landmarks = np.array([[5.0, 0.0], [5.0, 1.0], [-5.0, 0.0]])   # the last one behind
+    obs_step = np.array([0, 0, 1, 2, 3])
+    assoc = np.array([0, 1, 0, 0, -1])
+    got = gh.detection_charge(trajectory, landmarks, np.array([0, 1, 2]), obs_step, assoc, sensor)
+    assert math.isclose(got, -8 * math.log(0.5))
+    # every chance taken: nothing to pay; a landmark observed from behind is a chance taken
+    full = gh.detection_charge(trajectory[:1], landmarks, np.array([0, 1, 2]),
+                               np.array([0, 0, 0]), np.array([0, 1, 2]), sensor)
+    assert full == 0.0
+
+
+def test_a_duplicate_pays_for_its_misses():
+    """The same detections split between a landmark and its copy cost more than on one."""
+    sensor = RangeBearingSensor(0.0, 1.0, 0.1, -1.0, 1.0, 10.0)
+    trajectory = np.zeros((10, 3))
+    obs_step = np.arange(10)
+    one = gh.detection_charge(trajectory, np.array([[5.0, 0.0], [5.0, 2.0]]), np.array([0, 1]),
+                              np.concatenate([obs_step, obs_step[:5]]),
+                              np.concatenate([np.zeros(10, int), np.ones(5, int)]), sensor)
+    split = gh.detection_charge(trajectory, np.array([[5.0, 0.0], [5.0, 2.0], [5.0, 0.1]]),
+                                np.array([0, 1, 2]), np.concatenate([obs_step, obs_step[:5]]),
+                                np.concatenate([np.where(obs_step < 5, 0, 2), np.ones(5, int)]),
+                                sensor)
+    assert split > one
 
 
 def test_hypothesis_fields():
