@@ -13,11 +13,12 @@ Levenberg-Marquardt optimum of its own factor graph. Per run the table gives:
   counted);
 * its objective: GTSAM's graph error at the optimum (0.5 sum of squared whitened residuals,
   the robust kernel's loss where there is one), and the objective with each dropped observation
-  charged what an accepted one costs at the edge of the gate (whitened distance
-  sqrt(chi2(2, ``gate_probability``)) under Q, through the robust kernel:
+  charged what an accepted one costs at the edge of the gate that decides last (whitened
+  distance sqrt(chi2(2, p)) under Q, through the robust kernel, p = ``reassociate_probability``
+  with the final re-association, otherwise ``gate_probability``:
   :func:`estimators.gtsam_hypotheses.drop_charge`); a landmark is charged nothing here, which
   favours the larger map of the own association (the multi-hypothesis smoother's objective
-  charges ln N per landmark);
+  also charges ln N per landmark and the detection events' negative log-likelihood);
 * the heading error at the steps with observations (RMS, after the rigid alignment of the ATE):
   the error that moves an observation's predicted bearing;
 * the accuracy of one nearest-neighbour pass from the run's own fixed point: every

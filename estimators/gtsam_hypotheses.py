@@ -24,11 +24,12 @@ reports the one of lowest penalised objective::
   log-likelihood). Without it, splitting a landmark into two always lowers E: each copy
   absorbs the residuals of the viewpoints it is seen from. The landmarks counted are those
   holding an observation in the final sequence, tentative and pruned ones included (their
-  factors are in E); after a final re-association these are the reported map;
-* the detection events (:func:`detection_charge`): every (step, reported landmark) where the
-  landmark lies in the sensor's field of view from the step's smoothed pose, or is observed
-  there, is a chance; D of them are detections, M misses, and p = D / (D + M) the one detection
-  probability that explains them best. A map that splits a landmark into duplicates, or keeps a
+  factors are in E);
+* the detection events (:func:`detection_charge`) of the same landmarks, at their batch
+  positions: every (step, landmark) where the landmark lies in the sensor's field of view from
+  the step's smoothed pose (the nominal sensor model), or is observed there, is a chance; D of
+  them are detections, M misses, and p = D / (D + M) the one detection probability that
+  explains them best. A map that splits a landmark into duplicates, or keeps a
   landmark made of false detections, has chances it rarely takes: it pays for its misses. E
   and the landmark charge alone prefer such maps under clutter (an extra landmark absorbs false
   detections for less than dropping them costs).
@@ -191,10 +192,13 @@ class MultiHypothesisSmoother(Estimator):
         usable = member.usable_observations()
         assoc = np.asarray(final.associations)
         dropped = int(np.count_nonzero(usable & (assoc < 0)))
-        landmarks = len(np.unique(assoc[assoc >= 0]))
+        ids = np.unique(assoc[assoc >= 0])
+        positions = member.batch_landmarks(ids)
+        if positions is None:
+            return None
         obs_step = np.repeat(np.arange(len(member.z_history)),
                              [len(z) for z in member.z_history])
-        return (penalised_objective(float(error), dropped, landmarks,
+        return (penalised_objective(float(error), dropped, len(ids),
                                     int(np.count_nonzero(usable)), member.params)
-                + detection_charge(final.trajectory, final.landmarks, final.landmark_ids,
-                                   obs_step, assoc, member.params.sensor))
+                + detection_charge(final.trajectory, positions, ids, obs_step, assoc,
+                                   member.params.sensor))

@@ -682,6 +682,14 @@ class GtsamSmoother(Estimator):
         return FinalEstimate(traj.reshape(-1, 3), traj_cov, keep, lms, lm_cov, assoc,
                              status=status, info=info)
 
+    def batch_landmarks(self, ids: np.ndarray) -> np.ndarray | None:
+        """Positions (n, 2) of landmarks ``ids`` (n,) in the batch solution of :meth:`finish`,
+        reported or not (tentative and pruned landmarks keep their factors); None before a
+        batch solution exists."""
+        if self._batch_result is None:
+            return None
+        return np.array([self._batch_result.atPoint2(L(int(j))) for j in ids]).reshape(-1, 2)
+
     def add_final_covariances(self, final: FinalEstimate) -> FinalEstimate:
         """``final``, this smoother's :meth:`finish` with ``final_covariances = false``, with the
         smoothed marginals of its poses and landmarks (the multi-hypothesis smoother computes

@@ -8,9 +8,10 @@ from __future__ import annotations
 import json
 import math
 
+import gtsam
 import numpy as np
 import pytest
-from test_gtsam_smoother import synthetic_log, synthetic_params
+from test_gtsam_smoother import drive, synthetic_log, synthetic_params
 
 import estimators.gtsam_hypotheses as gh
 from comparisons.config import build_params, parse_config
@@ -35,22 +36,25 @@ def base(log, **overrides) -> GtsamParams:
                                     "robust_kernel": 1.345, **overrides})
 
 
-def objective_of(trace, params: GtsamParams, log) -> float:
-    """J of the module docstring, from a run's final estimate and the log (not the estimator)."""
+def objective_of(trace, params: GtsamParams, log, positions: dict[int, np.ndarray]) -> float:
+    """J of the module docstring, from a run's final estimate, the log and the landmarks' batch
+    positions (not the estimator's code)."""
     final = trace.final
     usable = log.obs_z[:, 0] > DEGENERATE_RANGE * params.sensor.sigma_range
     assoc = final.associations
     dropped = int(np.count_nonzero(usable & (assoc < 0)))
     landmarks = len(np.unique(assoc[assoc >= 0]))
-    d = math.sqrt(chi2_gate(params.reassociate_probability))   # the final gate
+    last = params.reassociate_probability if params.reassociate else params.gate_probability
+    d = math.sqrt(chi2_gate(last))                               # the gate that decides last
     k = params.robust_kernel
     charge = k * d - 0.5 * k * k if d > k else 0.5 * d * d
-    # detections and misses over the reported map, landmark by landmark and step by step
+    # detections and misses of every landmark holding an observation, step by step, at its
+    # position in the batch solution (positions: id -> (2,))
     hits = misses = 0
-    for c, j in enumerate(final.landmark_ids):
-        for k in range(log.num_steps):
-            observed = bool(np.any(assoc[log.obs_step == k] == j))
-            z = expected_measurement(final.trajectory[k], final.landmarks[c],
+    for j in np.unique(assoc[assoc >= 0]):
+        for step in range(log.num_steps):
+            observed = bool(np.any(assoc[log.obs_step == step] == j))
+            z = expected_measurement(final.trajectory[step], positions[int(j)],
                                      params.sensor.offset)
             if observed:
                 hits += 1
@@ -62,14 +66,27 @@ def objective_of(trace, params: GtsamParams, log) -> float:
             + math.log(int(np.count_nonzero(usable))) * landmarks + detection)
 
 
+def batch_positions(log, params: GtsamParams) -> dict[int, np.ndarray]:
+    """Every landmark's position in the batch solution of a smoother run alone on ``log``,
+    read from GTSAM's values (tentative and pruned landmarks included)."""
+    est = GtsamSmoother(params, np.random.default_rng(0))
+    drive(est, log)
+    est.finish()
+    values = est._batch_result
+    keys = values.keys()           # a gtsam KeyVector, not a dict
+    return {int(gtsam.Symbol(key).index()): values.atPoint2(key) for key in keys
+            if gtsam.Symbol(key).chr() == ord("l")}
+
+
 @pytest.fixture(scope="module")
 def runs(log):
-    """The multi-hypothesis run and each hypothesis run alone."""
+    """The multi-hypothesis run, each hypothesis run alone, and their landmarks' positions."""
     params = base(log, hypotheses=HYPOTHESES)
     multi = run_estimator(log, "gtsam", params, np.random.default_rng(0))
-    alone = [run_estimator(log, "gtsam", base(log, **AssociationHypothesis(**h).overrides()),
-                           np.random.default_rng(0)) for h in [{}, *HYPOTHESES]]
-    return params, multi, alone
+    settings = [base(log, **AssociationHypothesis(**h).overrides()) for h in [{}, *HYPOTHESES]]
+    alone = [run_estimator(log, "gtsam", p, np.random.default_rng(0)) for p in settings]
+    positions = [batch_positions(log, p) for p in settings]
+    return params, multi, alone, positions
 
 
 def test_built_through_the_registry(log):
@@ -79,14 +96,30 @@ def test_built_through_the_registry(log):
 
 
 def test_objectives_are_each_hypothesis_run_alone(log, runs):
-    params, multi, alone = runs
-    want = [objective_of(t, params, log) for t in alone]
+    params, multi, alone, positions = runs
+    want = [objective_of(t, params, log, lm) for t, lm in zip(alone, positions, strict=True)]
     np.testing.assert_allclose(multi.final.info["hypothesis_objectives"], want, rtol=1e-9)
     assert multi.final.info["hypothesis"] == int(np.argmin(want))
 
 
+def test_objectives_count_tentative_landmarks_too(log):
+    """Without the final re-association tentative landmarks keep their observations: they are
+    charged like the reported ones (ln N each, and their misses)."""
+    params = base(log, reassociate=False, hypotheses=HYPOTHESES)
+    multi = run_estimator(log, "gtsam", params, np.random.default_rng(0))
+    settings = [params.replace(hypotheses=[], **AssociationHypothesis(**h).overrides())
+                for h in [{}, *HYPOTHESES]]
+    alone = [run_estimator(log, "gtsam", p, np.random.default_rng(0)) for p in settings]
+    confirmed = alone[2].final
+    held = np.unique(confirmed.associations[confirmed.associations >= 0])
+    assert len(held) > len(confirmed.landmark_ids), "the case needs tentative landmarks"
+    want = [objective_of(t, params, log, batch_positions(log, p))
+            for t, p in zip(alone, settings, strict=True)]
+    np.testing.assert_allclose(multi.final.info["hypothesis_objectives"], want, rtol=1e-9)
+
+
 def test_kept_hypothesis_is_that_smoother_alone(log, runs):
-    _, multi, alone = runs
+    _, multi, alone, _ = runs
     h = multi.final.info["hypothesis"]
     # The case must discriminate: the confirmation keeps the clutter out of the map, and that
     # landmark's charge decides (the errors alone are nearly equal).
@@ -103,7 +136,7 @@ def test_kept_hypothesis_is_that_smoother_alone(log, runs):
 
 
 def test_online_estimate_is_hypothesis_zero(runs):
-    _, multi, alone = runs
+    _, multi, alone, _ = runs
     np.testing.assert_array_equal(multi.associations, alone[0].associations)
     np.testing.assert_allclose(multi.poses, alone[0].poses, atol=1e-9)
 
@@ -142,7 +175,7 @@ def test_when_every_hypothesis_fails_hypothesis_zero_is_reported(log, monkeypatc
 
 
 def test_an_alternative_that_raises_ends_alone(log, runs, monkeypatch):
-    _, multi, _ = runs
+    _, multi, _, _ = runs
     correct = GtsamSmoother.correct
 
     def raising(self, z):
