@@ -2,9 +2,10 @@
 
 A smoother's online association is one path through a search space with many local optima: on
 a real log, settings that differ only in the association rule (nearest neighbour or JCBB, with
-or without track confirmation) end at fixed points whose ATE differs by a factor of 2-15, and no
-single setting is best on every log. What a smoother can do, and a filter cannot, is compare the
-candidates afterwards under one model. With ``GtsamParams.hypotheses`` the estimator runs one
+or without track confirmation) end at fixed points whose ATE differs by a factor of 5-16 (MRCLAM
+dataset 6, data/configs/README.md), and no single setting is best on every log. What a
+smoother can do, and a filter cannot, is compare the candidates afterwards under one model.
+With ``GtsamParams.hypotheses`` the estimator runs one
 :class:`estimators.gtsam_smoother.GtsamSmoother` for its own parameters (hypothesis 0) and one
 per alternative setting (hypothesis h, its fields replacing the own ones), on the same steps;
 each finishes as it would alone (revision, final re-association, batch solve), and ``finish``
