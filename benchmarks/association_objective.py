@@ -61,8 +61,8 @@ from comparisons.metrics.association import association_scores  # noqa: E402
 from comparisons.metrics.evaluate import evaluate, trajectory_alignment  # noqa: E402
 from comparisons.runner import run_estimator  # noqa: E402
 from estimators.association import NEW_LANDMARK, choose_landmark  # noqa: E402
-from estimators.gtsam_hypotheses import drop_charge  # noqa: E402
-from estimators.gtsam_smoother import DEGENERATE_RANGE  # noqa: E402
+from estimators.gtsam_hypotheses import association_counts, drop_charge  # noqa: E402
+from estimators.gtsam_smoother import degenerate_observations  # noqa: E402
 from estimators.models.angles import wrap_angle  # noqa: E402
 from estimators.models.measurement import (  # noqa: E402
     expected_measurement,
@@ -120,14 +120,14 @@ def fixed_point(log: Log, params: EstimatorParams, oracle: bool, seed: int = 1
         return {"run": "oracle" if oracle else "own", "status": final.status}
     m = evaluate(log, trace)
     assoc = final.associations if final.associations is not None else trace.associations
-    usable = log.obs_z[:, 0] > DEGENERATE_RANGE * params.sensor.sigma_range
-    dropped = int(np.count_nonzero(usable & (assoc < 0)))
+    usable = ~degenerate_observations(log.obs_z, params.sensor.sigma_range)
+    dropped, landmarks = association_counts(assoc, usable)
     error = float(final.info["batch_error_after"])
     charge = drop_charge(params)
     return {
         "run": "oracle" if oracle else "own", "status": final.status,
         "ate": m["ate_rmse"], "accuracy": m["association_accuracy"],
-        "landmarks": len(np.unique(assoc[assoc >= 0])),
+        "landmarks": landmarks,
         "observation_factors": int(np.count_nonzero(assoc >= 0)), "dropped": dropped,
         "objective": error, "penalised": error + charge * dropped,
         "heading_rms": heading_rms_at_observations(log, final.trajectory),

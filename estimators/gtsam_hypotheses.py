@@ -79,6 +79,15 @@ def drop_charge(params: EstimatorParams) -> float:
     return 0.5 * d * d if k is None or d <= k else k * d - 0.5 * k * k
 
 
+def association_counts(associations: np.ndarray, usable: np.ndarray) -> tuple[int, int]:
+    """(usable observations left without a landmark, landmarks holding an observation) of an
+    association sequence (N,) of landmark ids (< 0: none), ``usable`` (N,) the observations an
+    association can use."""
+    assoc = np.asarray(associations)
+    return (int(np.count_nonzero(usable & (assoc < 0))),
+            len(np.unique(assoc[assoc >= 0])))
+
+
 def penalised_objective(error: float, dropped: int, landmarks: int, observations: int,
                         params: EstimatorParams) -> float:
     """J of the module docstring: the batch error plus the charges for dropped observations and
@@ -99,12 +108,14 @@ def detection_charge(trajectory: np.ndarray, landmarks: np.ndarray, landmark_ids
         return 0.0
     z_hat = expected_measurement(trajectory[:, None, :], landmarks[None], sensor.offset)
     chance = sensor.in_field_of_view(z_hat) & np.all(np.isfinite(trajectory), axis=1)[:, None]
-    col = {int(j): c for c, j in enumerate(landmark_ids)}
+    # each observation's column in the map (an id not in it: none)
+    order = np.argsort(landmark_ids)
+    at = np.minimum(np.searchsorted(landmark_ids, associations, sorter=order),
+                    len(landmark_ids) - 1)
+    col = order[at]
+    mapped = landmark_ids[col] == associations
     seen = np.zeros_like(chance)
-    for k, j in zip(obs_step, associations, strict=True):
-        c = col.get(int(j))
-        if c is not None:
-            seen[k, c] = True
+    seen[np.asarray(obs_step)[mapped], col[mapped]] = True
     chance |= seen
     D, total = int(seen.sum()), int(chance.sum())
     M = total - D
@@ -192,14 +203,14 @@ class MultiHypothesisSmoother(Estimator):
             return None
         usable = member.usable_observations()
         assoc = np.asarray(final.associations)
-        dropped = int(np.count_nonzero(usable & (assoc < 0)))
+        dropped, landmarks = association_counts(assoc, usable)
         ids = np.unique(assoc[assoc >= 0])
         positions = member.batch_landmarks(ids)
         if positions is None:
             return None
         obs_step = np.repeat(np.arange(len(member.z_history)),
                              [len(z) for z in member.z_history])
-        return (penalised_objective(float(error), dropped, len(ids),
+        return (penalised_objective(float(error), dropped, landmarks,
                                     int(np.count_nonzero(usable)), member.params)
                 + detection_charge(final.trajectory, positions, ids, obs_step, assoc,
                                    member.params.sensor))

@@ -243,7 +243,7 @@ from .params import GtsamParams
 
 REVISION_ITERATIONS = 20   # Levenberg-Marquardt iterations of a revision's re-optimisation
 REASSOCIATION_BLOCK = 256   # steps the final re-association scores at once (bounds its memory)
-# Ranges at most this many sensor range sigmas are degenerate (:meth:`GtsamSmoother._degenerate`).
+# Ranges at most this many sensor range sigmas are degenerate (:func:`degenerate_observations`).
 DEGENERATE_RANGE = 1e-9
 # Errors GTSAM raises through its Python bindings (indeterminate system -> RuntimeError, a key
 # missing from the Bayes tree -> IndexError, a bad value type -> ValueError).
@@ -336,6 +336,16 @@ def _sym(A: np.ndarray) -> np.ndarray:
 
 
 # --- the estimator ----------------------------------------------------------------------------
+def degenerate_observations(z: np.ndarray, sigma_range: float) -> np.ndarray:
+    """(n,) which of the observations ``z`` (n, 2) are at (next to) zero range, at most
+    DEGENERATE_RANGE range sigmas: the range's Jacobian is undefined there, so such an
+    observation constrains nothing to first order and a landmark started from it alone is
+    indeterminate (Cholesky refuses the system, QR would accept it). The smoother drops them
+    (the filters start a landmark at the sensor, which later observations from elsewhere
+    determine)."""
+    return np.asarray(z, dtype=float).reshape(-1, 2)[:, 0] <= DEGENERATE_RANGE * sigma_range
+
+
 class GtsamSmoother(Estimator):
     """Factor-graph SLAM on GTSAM (see the module docstring for the graph and the frames).
 
@@ -611,13 +621,8 @@ class GtsamSmoother(Estimator):
         return ~self._degenerate(np.concatenate(self.z_history))
 
     def _degenerate(self, z: np.ndarray) -> np.ndarray:
-        """(n,) the observations at (next to) zero range: the range's Jacobian is undefined
-        there, so such an observation constrains nothing to first order and a landmark started
-        from it alone is indeterminate (Cholesky refuses the system, QR would accept it). The
-        smoother drops them (the filters start a landmark at the sensor, which later
-        observations from elsewhere determine)."""
-        return np.asarray(z, dtype=float).reshape(-1, 2)[:, 0] <= (
-            DEGENERATE_RANGE * self.params.sensor.sigma_range)
+        """:func:`degenerate_observations` of ``z`` (n, 2) with this smoother's range sigma."""
+        return degenerate_observations(z, self.params.sensor.sigma_range)
 
     def estimate(self) -> Estimate:
         theta = self.S.theta()
