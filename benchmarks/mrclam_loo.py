@@ -2,10 +2,11 @@
 
 For every estimator, a grid of candidate settings (sensor noise the estimator assumes, the
 association criterion, mutual exclusion, track confirmation, the outlier gate, the smoother's
-revision and final re-association, the robust kernel) is run on each of the logs (MRCLAM
-dataset 6 robots 1, 2 and 4 by default). Then, for each log in turn, the setting with the
-lowest mean rigid-aligned ATE on the *other* logs is chosen and scored on the held-out one: the
-leave-one-out table says how a setting chosen without a log does on it. The shipped
+revision and final re-association, the robust kernel, the particle filters' particle count and
+resampling threshold) is run on each of the logs (MRCLAM dataset 6 robots 1, 2 and 4 by
+default). Then, for each log in turn, the setting with the lowest mean rigid-aligned ATE on the
+*other* logs is chosen and scored on the held-out one: the leave-one-out table says how a
+setting chosen without a log does on it. The shipped
 configuration (``data/configs/mrclam.toml``) is the setting chosen on all the logs together;
 its figures on each log are the "all" rows.
 
@@ -43,7 +44,7 @@ from estimators import REGISTRY
 SENSORS = {"x1.5": {"sigma_range": 0.18, "sigma_bearing": 0.03},
            "x2": {"sigma_range": 0.24, "sigma_bearing": 0.04},
            "x2.5": {"sigma_range": 0.30, "sigma_bearing": 0.05}}
-SEEDS = (1, 2, 3)
+SEEDS = (1, 2, 3, 4, 5)
 MAP_GATE = 0.12
 # Settings every candidate shares: the chi-square gate, no existence counters (the camera misses
 # landmarks in view too often for the "-1 whenever expected" rule).
@@ -61,9 +62,9 @@ AXES: dict[str, dict[str, list[Any]]] = {
               "revise": [False, True], "reassociate": [False, True],
               "hypotheses": [False, True]},
     "fastslam": {"sensor": list(SENSORS), "track_confirmation": [None, [2, 4]],
-                 "particles": [300]},
+                 "particles": [300, 1000], "resample_threshold": [1.0, 0.5]},
     "fastslam2": {"sensor": list(SENSORS), "track_confirmation": [None, [2, 4]],
-                  "particles": [100]},
+                  "particles": [100], "resample_threshold": [1.0, 0.5]},
 }
 
 
