@@ -99,7 +99,11 @@ class RunConfig:
 
 
 def _table(source: str, prefix: tuple[str, ...], model: type[EstimatorParams],
-           table: dict[str, Any], own_sensor: bool = False) -> dict[str, Any]:
+           table: dict[str, Any], own_sensor: bool = False,
+           inherited: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A table's keys and values checked against ``model``; ``inherited`` (the checked
+    ``[params]``) is validated with it, because a rule across fields (a hypothesis that repeats
+    the estimator's own setting) depends on what the estimator inherits."""
     table = dict(table)
     sensor = table.pop("sensor", None) if own_sensor else None
     for key in table:
@@ -109,7 +113,7 @@ def _table(source: str, prefix: tuple[str, ...], model: type[EstimatorParams],
         if key not in model.model_fields:
             raise ConfigError(source, ".".join((*prefix, key)),
                               f"unknown key; known: {', '.join(model.config_fields())}")
-    check(model, table, source, prefix)
+    check(model, {**(inherited or {}), **table}, source, prefix)
     if sensor is not None:
         table["sensor"] = check(SensorTable, sensor, source, (*prefix, "sensor")
                                 ).model_dump(exclude_unset=True)
@@ -119,14 +123,17 @@ def _table(source: str, prefix: tuple[str, ...], model: type[EstimatorParams],
 def parse_config(data: dict[str, Any], source: str = "<config>") -> RunConfig:
     """A run configuration from its plain (TOML or JSON) form."""
     raw = check(ConfigFile, data, source)
+    params = _table(source, ("params",), EstimatorParams, raw.params)
     estimators: dict[str, dict[str, Any]] = {}
     for name, table in raw.estimators.items():
         if name not in ESTIMATORS:
             raise ConfigError(source, f"estimators.{name}",
                               f"unknown estimator; known: {', '.join(ESTIMATORS)}")
-        estimators[name] = _table(source, ("estimators", name), params_class(name), table,
-                                  own_sensor=True)
-    return RunConfig(params=_table(source, ("params",), EstimatorParams, raw.params),
+        cls = params_class(name)
+        inherited = {k: v for k, v in params.items() if k in cls.model_fields}
+        estimators[name] = _table(source, ("estimators", name), cls, table,
+                                  own_sensor=True, inherited=inherited)
+    return RunConfig(params=params,
                      sensor=raw.sensor.model_dump(exclude_unset=True),
                      motion=dict(raw.motion), estimators=estimators,
                      perturb=raw.perturb.model_dump(exclude_unset=True),

@@ -270,6 +270,22 @@ def test_bad_hypotheses_name_their_entry(log, table, where):
     assert where in str(err.value)
 
 
+def test_hypotheses_are_judged_against_the_setting_inherited_from_params(log):
+    # [params] sets the confirmation the smoother inherits: switching it off is an alternative,
+    # repeating it is not, and both are said when the configuration is read.
+    inherited = {"params": {"track_confirmation": [2, 5]}}
+    cfg = parse_config({**inherited, "estimators": {"gtsam": {
+        "hypotheses": [{"track_confirmation": "none"}]}}})
+    params = build_params(log, cfg, "gtsam")
+    assert params.track_confirmation == (2, 5)
+    assert [h.track_confirmation for h in params.hypotheses] == ["none"]
+    with pytest.raises(ConfigError) as err:
+        parse_config({**inherited, "estimators": {"gtsam": {
+            "hypotheses": [{"track_confirmation": [2, 5]}]}}})
+    assert "estimators.gtsam.hypotheses[0]" in str(err.value)
+    assert "smoother's own" in str(err.value)
+
+
 def test_hypotheses_round_trip_through_the_written_configuration(log):
     entries = [{"association": "mahalanobis", "track_confirmation": "none"},
                {"track_confirmation": [2, 3]}]
