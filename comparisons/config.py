@@ -101,9 +101,8 @@ class RunConfig:
 def _table(source: str, prefix: tuple[str, ...], model: type[EstimatorParams],
            table: dict[str, Any], own_sensor: bool = False,
            inherited: dict[str, Any] | None = None) -> dict[str, Any]:
-    """A table's keys and values checked against ``model``; ``inherited`` (the checked
-    ``[params]``) is validated with it, because a rule across fields (a hypothesis that repeats
-    the estimator's own setting) depends on what the estimator inherits."""
+    """A table's keys and values checked against ``model``, and with ``inherited`` (the checked
+    ``[params]``) under it (:func:`_check_inherited`)."""
     table = dict(table)
     sensor = table.pop("sensor", None) if own_sensor else None
     for key in table:
@@ -113,11 +112,28 @@ def _table(source: str, prefix: tuple[str, ...], model: type[EstimatorParams],
         if key not in model.model_fields:
             raise ConfigError(source, ".".join((*prefix, key)),
                               f"unknown key; known: {', '.join(model.config_fields())}")
-    check(model, {**(inherited or {}), **table}, source, prefix)
+    _check_inherited(source, prefix, model, table, inherited or {})
     if sensor is not None:
         table["sensor"] = check(SensorTable, sensor, source, (*prefix, "sensor")
                                 ).model_dump(exclude_unset=True)
     return table
+
+
+def _check_inherited(source: str, prefix: tuple[str, ...], model: type[EstimatorParams],
+                     table: dict[str, Any], inherited: dict[str, Any]) -> None:
+    """The table on top of what it inherits: a rule across fields (a hypothesis that repeats the
+    estimator's own association setting) depends on both. A problem of ``[params]`` alone for
+    this estimator (``calibrate`` for FastSLAM) is left to :func:`build_params`, which says it
+    when that estimator runs, whether or not it has a table; the table is then checked alone."""
+    try:
+        check(model, {**inherited, **table}, source, prefix)
+    except ConfigError:
+        try:
+            check(model, inherited, source, prefix)
+        except ConfigError:
+            check(model, table, source, prefix)
+            return
+        raise
 
 
 def parse_config(data: dict[str, Any], source: str = "<config>") -> RunConfig:

@@ -366,6 +366,26 @@ def test_a_log_can_bring_its_own_run_config(tmp_path):
     assert info.value.key == "sweep.logs[1].config"
 
 
+@pytest.mark.parametrize(("where", "config_line"), [("sweep", 'config = "tc.toml"\n'),
+                                                    ("log", "")])
+def test_a_variant_is_checked_in_the_run_configs_it_goes_into(tmp_path, where, config_line):
+    # The run configuration's [params] sets the confirmation the smoother inherits, in the
+    # sweep's own configuration or in a log's: switching it off is a variant, repeating it
+    # is refused at the variant's key.
+    (tmp_path / "tc.toml").write_text("[params]\ntrack_confirmation = [2, 4]\n")
+    log_config = 'config = "tc.toml"\n' if where == "log" else ""
+    text = ('[sweep]\nname = "v"\nseeds = 1\nestimators = ["gtsam"]\n' + config_line
+            + '[[sweep.logs]]\nscenario = "arena"\nlabel = "a"\n' + log_config
+            + '[sweep.variants.gtsam-mh]\nestimator = "gtsam"\n'
+            'hypotheses = [{ track_confirmation = "none" }]\n')
+    sweep = load_sweep(write_sweep(tmp_path, text))
+    assert sweep.variants["gtsam-mh"][0] == "gtsam"
+    with pytest.raises(ConfigError) as info:
+        load_sweep(write_sweep(tmp_path, text.replace('"none"', "[2, 4]")))
+    assert info.value.key == "sweep.variants.gtsam-mh.hypotheses[0]"
+    assert "smoother's own" in info.value.message
+
+
 def test_variants_of_one_estimator_get_distinct_styles():
     from comparisons.sweep.plots import line_colors, line_styles
 

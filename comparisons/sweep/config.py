@@ -473,28 +473,36 @@ def parse_sweep(data: dict[str, Any], source: str = "<sweep>",
             cells=tuple(cells), grid=raw["logs"][i].get("grid", raw.get("grid", {})),
             run_config=_run_config(entry.config, base_dir)))
     variants = {}
+    # each log runs with its own configuration, else the sweep's
+    run_configs = list({id(c): c for c in [lg.run_config or run_config for lg in logs]
+                        or [run_config]}.values())
     for name, table in sw.variants.items():
         fields = {k: v for k, v in table.items() if k != "estimator"}
         est = table["estimator"]
-        variants[name] = (est, _variant_table(source, name, est, fields))
+        variants[name] = (est, _variant_table(source, name, est, fields, run_configs))
     return SweepConfig(name=sw.name.strip(), source=source, seeds=sw.seeds,
                        estimators=sw.estimators, particles=tuple(particles), oracle=sw.oracle,
                        diverged_ate=sw.diverged_ate, run_config=run_config, logs=tuple(logs),
                        variants=variants)
 
 
-def _variant_table(source: str, name: str, estimator: str, fields: dict[str, Any]
-                   ) -> dict[str, Any]:
-    """A variant's fields, checked by its estimator's parameter type (as a run config's
-    ``[estimators.<estimator>]`` table would be)."""
+def _variant_table(source: str, name: str, estimator: str, fields: dict[str, Any],
+                   run_configs: list[RunConfig]) -> dict[str, Any]:
+    """A variant's fields, checked by its estimator's parameter type in every run configuration
+    it goes into (the sweep's and each log's own), as :func:`trial_params` merges them: over the
+    configuration's ``[estimators.<estimator>]`` table and under its ``[params]``."""
     from comparisons.config import parse_config
 
     prefix = f"sweep.variants.{name}."
-    try:
-        parse_config({"estimators": {estimator: fields}}, source)
-    except ConfigError as exc:
-        key = exc.key.removeprefix(f"estimators.{estimator}.")
-        raise ConfigError(source, prefix + key, exc.message) from None
+    for run in run_configs:
+        data = run.to_dict()
+        data["estimators"] = {**data["estimators"],
+                              estimator: {**data["estimators"].get(estimator, {}), **fields}}
+        try:
+            parse_config(data, source)
+        except ConfigError as exc:
+            key = exc.key.removeprefix(f"estimators.{estimator}.")
+            raise ConfigError(source, prefix + key, exc.message) from None
     return dict(fields)
 
 
