@@ -67,6 +67,17 @@ AXES: dict[str, dict[str, list[Any]]] = {
                   "particles": [100], "resample_threshold": [1.0, 0.5]},
 }
 
+# Candidates beyond the grids' products, per estimator: more particles, run for the grid's best
+# region only (FastSLAM: 3 000 at 2 x and 2.5 x the camera noise without confirmation, where
+# 1 000 beat 300; FastSLAM 2.0: 300 at its two best settings); each costs 10-30 s per seed and
+# log.
+EXTRA: dict[str, list[dict[str, Any]]] = {
+    "fastslam": [{"sensor": s, "track_confirmation": None, "particles": 3000,
+                  "resample_threshold": t} for s in ("x2", "x2.5") for t in (1.0, 0.5)],
+    "fastslam2": [{"sensor": s, "track_confirmation": None, "particles": 300,
+                   "resample_threshold": 0.5} for s in ("x1.5", "x2")],
+}
+
 
 # The association settings of a multi-hypothesis candidate (``hypotheses = true``): the first is
 # the smoother's own, the others its ``hypotheses`` (estimators/gtsam_hypotheses.py). Together
@@ -109,7 +120,7 @@ def candidates(estimator: str) -> list[dict[str, Any]]:
             setting.pop("jcbb_objective", None)   # JCBB's alone: no duplicate runs
         if setting not in out:
             out.append(setting)
-    return out
+    return out + [e for e in EXTRA.get(estimator, []) if e not in out]
 
 
 def label(setting: dict[str, Any]) -> str:

@@ -14,7 +14,7 @@ Factors (groups, run with ``--groups``; default all):
     resampling FastSLAM resampling threshold (every step vs N_eff / N < 0.5), 25 / 100 particles
     motion     the odometry's yaw noise constants scaled by 1 / 1.5 / 2 (the odometry overstates
                the yaw rate by 7-14 %: a bias the fitted noise only partly covers)
-    fastslam_final  FastSLAM with the shipped configuration at 25 / 100 / 300 / 1000 particles
+    fastslam_final  FastSLAM with the shipped configuration at 25 / 100 / 300 / 3000 particles
     tuned      around the recommended setting (plain x2.5): FastSLAM particles and resampling,
                GTSAM Huber kernel, yaw noise x1.5
     oracle     sensor sigmas with the true associations (every estimator)
@@ -230,7 +230,7 @@ def experiments(groups: Iterable[str]) -> list[Experiment]:
             out.append(Experiment("tuned", "plain x2.5 yaw noise x1.5", est, sensor="plain x2.5",
                                   motion_scale=1.5, params=base))
     if "fastslam_final" in groups:  # the shipped configuration at four particle counts
-        for n in (25, 100, 300, 1000):
+        for n in (25, 100, 300, 3000):
             for oracle in (False, True):
                 out.append(Experiment("fastslam_final", f"data/configs/mrclam.toml N={n}",
                                       "fastslam", oracle=oracle, particles=n,
