@@ -11,7 +11,7 @@ estimators' random streams are ``stream_rng(seed, name)``). Groups (``--groups``
             association (likelihood against min_likelihood) and with the Mahalanobis gate.
     lego    the Lego log, 25 particles, seeds 1-5, the log's own constants.
     mrclam  MRCLAM dataset 6 robots 1, 2, 4 with data/configs/mrclam.toml, seeds 1-5, both
-            FastSLAM versions at the same particle count (``--mrclam-particles``, default 300,
+            FastSLAM versions at the same particle count (``--mrclam-particles``, default 1000,
             the configuration's FastSLAM 2.0 setting; its FastSLAM 1.0 runs 3000).
     speed   ms per step on the Lego log at 25 / 100 / 1000 particles (seed 1; a shared machine
             makes these noisy: the median of ``--repeats`` runs).
@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data",
                    help="folder with lego_robot/ and mrclam_dataset6/")
     p.add_argument("--groups", default=",".join(GROUPS), help=f"comma-separated: {GROUPS}")
-    p.add_argument("--mrclam-particles", type=int, default=300)
+    p.add_argument("--mrclam-particles", type=int, default=1000)
     p.add_argument("--mrclam-robots", default="1,2,4", help="comma-separated robot numbers")
     p.add_argument("--mrclam-seeds", type=int, default=len(SEEDS), help="seeds 1 .. this")
     p.add_argument("--repeats", type=int, default=3)
