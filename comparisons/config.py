@@ -145,10 +145,9 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> RunConfig:
         if name not in ESTIMATORS:
             raise ConfigError(source, f"estimators.{name}",
                               f"unknown estimator; known: {', '.join(ESTIMATORS)}")
-        cls = params_class(name)
-        inherited = {k: v for k, v in params.items() if k in cls.model_fields}
-        estimators[name] = _table(source, ("estimators", name), cls, table,
-                                  own_sensor=True, inherited=inherited)
+        # every parameter type extends EstimatorParams, so each has every [params] field
+        estimators[name] = _table(source, ("estimators", name), params_class(name), table,
+                                  own_sensor=True, inherited=params)
     return RunConfig(params=params,
                      sensor=raw.sensor.model_dump(exclude_unset=True),
                      motion=dict(raw.motion), estimators=estimators,
