@@ -146,6 +146,26 @@ landmarks (duplicates seen a few times) and draw observations to them.
 new graph once, after the last round (a failure there is recorded, and the batch solve still
 runs). Oracle runs are never re-associated.
 
+Loop closure by map matching (``loop_closure = true``): after every ``loop_closure_every``
+steps of ``correct`` and once in ``finish`` (before any revision), the landmarks started in the
+last ``loop_closure_window`` steps (young) are matched against the older ones
+(:func:`estimators.map_matching.match_maps`, on the cached means) under one rigid motion T,
+with the tolerance ``loop_closure_tolerance`` sensor range sigmas, hypotheses built on young
+pairs at least LOOP_SEPARATION tolerances apart, no landmark moved further than
+``loop_closure_shift``, and no young landmark paired with an old one seen in the same step; the
+young set is the LOOP_YOUNG_MAX most recently started ones at most, and the old set those within
+reach (``loop_closure_shift`` plus the tolerance) of a young one, which bounds the search's
+cost. A match of at least ``loop_closure_matches`` pairs whose expected number of chance matches
+(``false_alarms``, :mod:`estimators.map_matching`) is at most ``loop_closure_false_alarms``
+merges each young landmark
+into its partner (every association of it reads as the partner's, as a revision's merge) and
+rebuilds and re-optimises the graph, starting Levenberg-Marquardt from the match: the poses from
+the first merged landmark's start on and the unmerged young landmarks moved by T. Why: coming
+back to a place mapped long ago, the drifted pose puts no old landmark inside a gate, so each
+re-observed one starts again; one duplicate cannot be told from a new landmark, but several
+keep their old constellation, displaced by the drift. ``info["loop_closures"]`` counts the
+matches applied; their merges count in ``merged_landmarks``. Oracle runs never close loops.
+
 Landmark management is the shared policy of ``estimators/landmarks.py`` (existence counters,
 M-of-N confirmation). A smoother cannot cheaply delete a variable, so a landmark the policy drops
 stays in the graph with its factors but is *pruned*: no longer a candidate, never reported in a
@@ -228,6 +248,7 @@ from .gtsam_frames import (
 )
 from .jcbb import jcbb, null_density, pair_innovations
 from .landmarks import COUNTER, HITS, KEEP_ALL, OracleLandmarks, policy_of
+from .map_matching import match_maps
 from .models import (
     MotionModel,
     expected_measurement,
@@ -243,6 +264,10 @@ from .params import GtsamParams
 
 REVISION_ITERATIONS = 20   # Levenberg-Marquardt iterations of a revision's re-optimisation
 REASSOCIATION_BLOCK = 256   # steps the final re-association scores at once (bounds its memory)
+# A loop-closure hypothesis is built on two young landmarks at least this many tolerances
+# apart: closer pairs fix the rotation too poorly to test the others.
+LOOP_SEPARATION = 3.0
+LOOP_YOUNG_MAX = 30         # young landmarks a loop-closure search takes at most (its cost)
 # Ranges at most this many sensor range sigmas are degenerate (:func:`degenerate_observations`).
 DEGENERATE_RANGE = 1e-9
 # Errors GTSAM raises through its Python bindings (indeterminate system -> RuntimeError, a key
@@ -420,6 +445,7 @@ class GtsamSmoother(Estimator):
         self.pruned = np.zeros(0, dtype=bool)     # (M,) no longer a candidate nor reported
         self.gone = np.zeros(0, dtype=bool)       # (M,) merged away or left without factors
         self.alias = np.zeros(0, dtype=int)       # (M,) the id each landmark was merged into
+        self.born = np.zeros(0, dtype=int)        # (M,) the step each landmark started at
         self.oracle = OracleLandmarks()
         self.lm_mean = np.zeros((0, 2))        # (M, 2) after the last update
         self.lm_cov = np.zeros((0, 2, 2))      # (M, 2, 2) marginals after the last update
@@ -434,6 +460,7 @@ class GtsamSmoother(Estimator):
         self.merged = 0                             # landmarks merged into others
         self.revisions = 0
         self.reassociation_rounds = 0               # final re-association rounds that changed
+        self.loop_closures = 0                      # map matches applied (loop closure)
         self.oracle_run = False
         self.failures: list[str] = []
         self.failed: str | None = None
@@ -541,6 +568,9 @@ class GtsamSmoother(Estimator):
         if (self.params.revise and every is not None and self.failed is None
                 and len(self.assoc_history) % every == 0):
             self._revise()
+        if (self.params.loop_closure and self.failed is None
+                and len(self.assoc_history) % self.params.loop_closure_every == 0):
+            self._close_loop()
         return out
 
     def _choose(self, z: np.ndarray, pose: np.ndarray, cand: np.ndarray, dz: np.ndarray,
@@ -632,6 +662,8 @@ class GtsamSmoother(Estimator):
                         keep.copy(), self.lm_mean[keep].copy(), self.lm_cov[keep].copy())
 
     def finish(self) -> FinalEstimate:
+        if self.params.loop_closure and not self.oracle_run and self.failed is None:
+            self._close_loop()
         if self.params.revise and not self.oracle_run and self.failed is None:
             self._revise()
         if self.params.reassociate and not self.oracle_run and self.failed is None:
@@ -646,6 +678,7 @@ class GtsamSmoother(Estimator):
             "factorization": self.isam_params.getFactorization(),
             "revisions": self.revisions, "merged_landmarks": self.merged,
             "reassociation_rounds": self.reassociation_rounds,
+            "loop_closures": self.loop_closures,
             "revised_associations": self._revised_count(assoc),
         }
         if self.failed is None:
@@ -947,6 +980,7 @@ class GtsamSmoother(Estimator):
         self.pruned = np.append(self.pruned, np.zeros(len(new_ids), dtype=bool))
         self.gone = np.append(self.gone, np.zeros(len(new_ids), dtype=bool))
         self.alias = np.append(self.alias, np.array(new_ids, dtype=int))
+        self.born = np.append(self.born, np.full(len(new_ids), k - 1, dtype=int))
         self.k = k
         self._record(z, out)
         self._refresh(S_pred, dS, odo_cov, step)
@@ -1224,6 +1258,75 @@ class GtsamSmoother(Estimator):
         except GTSAM_ERRORS as e:
             self.failed = f"failed after {what} at step {self.k - 1}: {_one_line(e)}"
             self.failures.append(self.failed)
+
+    def _close_loop(self) -> bool:
+        """Loop closure by map matching (module docstring); True when a match was applied."""
+        p = self.params
+        k = len(self.assoc_history)
+        live = np.flatnonzero(~self.gone & ~self.pruned)
+        is_young = self.born[live] > k - 1 - p.loop_closure_window
+        young, old = live[is_young][-LOOP_YOUNG_MAX:], live[~is_young]
+        need = p.loop_closure_matches
+        if len(young) < need or len(old) < need:
+            return False
+        tol = p.loop_closure_tolerance * p.sensor.sigma_range
+        shift = float(p.loop_closure_shift)
+        Y, O = self.lm_mean[young], self.lm_mean[old]
+        # an old landmark no young one can reach cannot pair
+        reach = np.linalg.norm(O[:, None] - Y[None], axis=2).min(axis=1) <= shift + tol
+        old, O = old[reach], O[reach]
+        if len(old) < need:
+            return False
+        # Two landmarks seen in one step are two (mutual exclusion); a young landmark is seen
+        # only inside the window, so only its steps can hold both.
+        allowed = np.ones((len(young), len(old)), dtype=bool)
+        y_index = {int(j): a for a, j in enumerate(young)}
+        o_index = {int(j): b for b, j in enumerate(old)}
+        for ids in self.assoc_history[max(k - 1 - p.loop_closure_window, 0):]:
+            ys = [y_index[j] for j in ids.tolist() if j in y_index]
+            os_ = [o_index[j] for j in ids.tolist() if j in o_index]
+            if ys and os_:
+                allowed[np.ix_(ys, os_)] = False
+        match = match_maps(Y, O, tol, LOOP_SEPARATION * tol, shift, allowed)
+        if (match is None or len(match.pairs) < need
+                or match.false_alarms > p.loop_closure_false_alarms):
+            return False
+        merged = young[match.pairs[:, 0]]
+        survivor = old[match.pairs[:, 1]]
+        M = len(self.tracks)
+        mapping = np.arange(M)
+        mapping[merged] = survivor
+        assoc = [ids.copy() for ids in self.assoc_history]
+        for ids in assoc:
+            ids[ids >= 0] = mapping[ids[ids >= 0]]
+        try:
+            values = self.isam.calculateEstimate()
+        except GTSAM_ERRORS as e:
+            self.failures.append(f"loop closure after step {k - 1} skipped: {_one_line(e)}")
+            return False
+        # Start the re-optimisation from the match: the poses since the robot came back (the
+        # first matched landmark's start) and the young landmarks moved by T, so that
+        # Levenberg-Marquardt starts near the closed loop rather than metres from it.
+        init = gtsam.Values(values)
+        R, t, phi = match.R, match.translation, match.rotation
+        for i in range(int(self.born[merged].min()) + 1, self.k + 1):
+            S = values.atPose2(X(i))
+            xy = R @ np.array([S.x(), S.y()]) + t
+            init.update(X(i), gtsam.Pose2(float(xy[0]), float(xy[1]), S.theta() + phi))
+        for j in young[~np.isin(young, merged)]:
+            if values.exists(L(int(j))):
+                init.update(L(int(j)), match.apply(values.atPoint2(L(int(j)))))
+        used = self._rebuild_from(assoc, init, "loop closure")
+        if used is None:
+            return False
+        for a, b in zip(survivor.tolist(), merged.tolist(), strict=True):
+            self.alias[self.alias == b] = a
+        self.merged += len(merged)
+        self.loop_closures += 1
+        self._adopt(assoc, used, "a loop closure")
+        if self.online:
+            self.online[-1] = robot_pose(self.S, self.offset)
+        return True
 
     def _reassociate(self) -> None:
         """The final re-association (module docstring): rounds to a fixed point, at most

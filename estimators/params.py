@@ -336,6 +336,17 @@ class GtsamParams(EstimatorParams):
         dz^T Q^-1 dz (None: no gate; a step's observations still take distinct landmarks).
     max_reassociation_rounds: rounds of the final re-association at most; it stops earlier at
         a fixed point.
+    loop_closure: close loops by map matching (module docstring of
+        ``estimators/gtsam_smoother.py``, "Loop closure"): landmarks started in the last
+        ``loop_closure_window`` steps matched against the older ones under one rigid motion,
+        checked after every ``loop_closure_every`` steps and at the end; a match of at least
+        ``loop_closure_matches`` pairs merges them and re-optimises.
+    loop_closure_tolerance: largest distance of a matched pair after the motion, in sensor
+        range sigmas.
+    loop_closure_shift: largest distance the motion may move a landmark, in the log's length
+        unit; required with ``loop_closure``.
+    loop_closure_false_alarms: a match is applied only when the expected number of matches
+        with as many pairs by chance (``estimators/map_matching.py``) is at most this.
     hypotheses: alternative association settings (:class:`AssociationHypothesis`), each run
         as a smoother of its own next to the one these parameters describe; ``finish`` reports
         the one of lowest penalised objective (``estimators/gtsam_hypotheses.py``). Empty: one
@@ -362,9 +373,31 @@ class GtsamParams(EstimatorParams):
         default=0.9999, description="chi-square(2) gate of the final re-association")
     max_reassociation_rounds: Count = Field(default=20, le=100,
                                             description="final re-association rounds at most")
+    loop_closure: bool = Field(default=False, description="close loops by map matching")
+    loop_closure_every: Count = Field(default=25, description="loop-closure check period, steps")
+    loop_closure_window: Count = Field(default=300,
+                                       description="steps whose new landmarks are young")
+    loop_closure_matches: Count = Field(default=5, ge=3, description="pairs a match needs")
+    loop_closure_tolerance: Positive = Field(default=2.0,
+                                             description="pair distance, sensor range sigmas")
+    loop_closure_shift: Positive | None = Field(default=None,
+                                                description="largest move (length unit)")
+    loop_closure_false_alarms: Positive = Field(
+        default=1.0, description="largest expected number of chance matches a match may have")
     hypotheses: list[AssociationHypothesis] = Field(
         default_factory=list, max_length=16,
         description="alternative association settings, the best kept at the end")
+
+    @model_validator(mode="after")
+    def _loop_closure_bounded(self) -> GtsamParams:
+        # Unbounded, far displacements of a small constellation match by chance somewhere in a
+        # large map (on Victoria Park rotations of 110-170 deg by 160-280 m): how far the
+        # drift can move the map is the log's to say.
+        if self.loop_closure and self.loop_closure_shift is None:
+            raise error_at("loop_closure_shift", "loop_closure needs loop_closure_shift, the "
+                           "largest distance (log's length unit) a loop closure may move a "
+                           "landmark")
+        return self
 
     @model_validator(mode="after")
     def _hypotheses_valid(self) -> GtsamParams:

@@ -22,6 +22,8 @@ Keys (null where not defined; lengths in the log's unit):
     revised_associations, merged_landmarks   a smoother's revisions of its own decisions
                         (observations moved to another landmark, landmarks merged); null for an
                         estimator that does not revise
+    loop_closures       the GTSAM smoother's loop closures by map matching (``loop_closure``;
+                        their merges count in merged_landmarks); null for any other estimator
     hypothesis          the association hypothesis the multi-hypothesis smoother kept (0: its
                         own settings, h: the h-th of ``hypotheses``); null for any other
     calibration_<p>, calibration_<p>_sigma, calibration_<p>_nominal, calibration_<p>_true
@@ -78,7 +80,7 @@ RPE_STEPS = 10
 # Counts an estimator reports in FinalEstimate.info, copied into the metrics (null elsewhere):
 # the observations whose association a smoother revised, the landmarks it merged, and the
 # association hypothesis a multi-hypothesis smoother kept.
-ESTIMATOR_COUNTS = ("revised_associations", "merged_landmarks", "hypothesis")
+ESTIMATOR_COUNTS = ("revised_associations", "merged_landmarks", "loop_closures", "hypothesis")
 MAP_GATE_SIGMAS = 1.5  # map gate = 1.5 range sigmas: 300 mm for the Lego robot's 200 mm
 
 
