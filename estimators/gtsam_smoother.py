@@ -147,8 +147,9 @@ new graph once, after the last round (a failure there is recorded, and the batch
 runs). Oracle runs are never re-associated.
 
 Loop closure by map matching (``loop_closure = true``): after every ``loop_closure_every``
-steps of ``correct`` and once in ``finish`` (before any revision), the landmarks started in the
-last ``loop_closure_window`` steps (young) are matched against the older ones
+steps of ``correct`` and once in ``finish`` (before any revision), the landmarks first observed
+(as the associations stand, revisions included) in the last ``loop_closure_window`` steps
+(young) are matched against the older ones
 (:func:`estimators.map_matching.match_maps`, on the cached means) under one rigid motion T,
 with the tolerance ``loop_closure_tolerance`` sensor range sigmas, hypotheses built on young
 pairs at least LOOP_SEPARATION tolerances apart, no landmark moved further than
@@ -160,7 +161,8 @@ cost. A match of at least ``loop_closure_matches`` pairs whose expected number o
 merges each young landmark
 into its partner (every association of it reads as the partner's, as a revision's merge) and
 rebuilds and re-optimises the graph, starting Levenberg-Marquardt from the match: the poses from
-the first merged landmark's start on and the unmerged young landmarks moved by T. Why: coming
+the first merged landmark's first observation on (the return) and the unmerged young landmarks
+first observed since then moved by T. Why: coming
 back to a place mapped long ago, the drifted pose puts no old landmark inside a gate, so each
 re-observed one starts again; one duplicate cannot be told from a new landmark, but several
 keep their old constellation, displaced by the drift. ``info["loop_closures"]`` counts the
@@ -445,7 +447,6 @@ class GtsamSmoother(Estimator):
         self.pruned = np.zeros(0, dtype=bool)     # (M,) no longer a candidate nor reported
         self.gone = np.zeros(0, dtype=bool)       # (M,) merged away or left without factors
         self.alias = np.zeros(0, dtype=int)       # (M,) the id each landmark was merged into
-        self.born = np.zeros(0, dtype=int)        # (M,) the step each landmark started at
         self.oracle = OracleLandmarks()
         self.lm_mean = np.zeros((0, 2))        # (M, 2) after the last update
         self.lm_cov = np.zeros((0, 2, 2))      # (M, 2, 2) marginals after the last update
@@ -980,7 +981,6 @@ class GtsamSmoother(Estimator):
         self.pruned = np.append(self.pruned, np.zeros(len(new_ids), dtype=bool))
         self.gone = np.append(self.gone, np.zeros(len(new_ids), dtype=bool))
         self.alias = np.append(self.alias, np.array(new_ids, dtype=int))
-        self.born = np.append(self.born, np.full(len(new_ids), k - 1, dtype=int))
         self.k = k
         self._record(z, out)
         self._refresh(S_pred, dS, odo_cov, step)
@@ -1263,8 +1263,16 @@ class GtsamSmoother(Estimator):
         """Loop closure by map matching (module docstring); True when a match was applied."""
         p = self.params
         k = len(self.assoc_history)
-        live = np.flatnonzero(~self.gone & ~self.pruned)
-        is_young = self.born[live] > k - 1 - p.loop_closure_window
+        M = len(self.tracks)
+        # Each landmark's first observation as the associations now stand (a revision may have
+        # moved older observations to a landmark started later).
+        obs_ids = np.concatenate(self.assoc_history) if k else np.zeros(0, dtype=int)
+        obs_steps = np.repeat(np.arange(k), [len(a) for a in self.assoc_history])
+        seen = obs_ids >= 0
+        first = np.full(M, k, dtype=int)
+        np.minimum.at(first, obs_ids[seen], obs_steps[seen])
+        live = np.flatnonzero(~self.gone & ~self.pruned & (first < k))
+        is_young = first[live] >= k - p.loop_closure_window
         young, old = live[is_young][-LOOP_YOUNG_MAX:], live[~is_young]
         need = p.loop_closure_matches
         if len(young) < need or len(old) < need:
@@ -1277,14 +1285,15 @@ class GtsamSmoother(Estimator):
         old, O = old[reach], O[reach]
         if len(old) < need:
             return False
-        # Two landmarks seen in one step are two (mutual exclusion); a young landmark is seen
-        # only inside the window, so only its steps can hold both.
+        # Two landmarks seen in one step are two (mutual exclusion): every step that holds a
+        # young landmark is checked.
         allowed = np.ones((len(young), len(old)), dtype=bool)
         y_index = {int(j): a for a, j in enumerate(young)}
         o_index = {int(j): b for b, j in enumerate(old)}
-        for ids in self.assoc_history[max(k - 1 - p.loop_closure_window, 0):]:
-            ys = [y_index[j] for j in ids.tolist() if j in y_index]
-            os_ = [o_index[j] for j in ids.tolist() if j in o_index]
+        for step in np.unique(obs_steps[np.isin(obs_ids, young)]).tolist():
+            here = self.assoc_history[step].tolist()
+            ys = [y_index[j] for j in here if j in y_index]
+            os_ = [o_index[j] for j in here if j in o_index]
             if ys and os_:
                 allowed[np.ix_(ys, os_)] = False
         match = match_maps(Y, O, tol, LOOP_SEPARATION * tol, shift, allowed)
@@ -1293,7 +1302,6 @@ class GtsamSmoother(Estimator):
             return False
         merged = young[match.pairs[:, 0]]
         survivor = old[match.pairs[:, 1]]
-        M = len(self.tracks)
         mapping = np.arange(M)
         mapping[merged] = survivor
         assoc = [ids.copy() for ids in self.assoc_history]
@@ -1309,11 +1317,12 @@ class GtsamSmoother(Estimator):
         # Levenberg-Marquardt starts near the closed loop rather than metres from it.
         init = gtsam.Values(values)
         R, t, phi = match.R, match.translation, match.rotation
-        for i in range(int(self.born[merged].min()) + 1, self.k + 1):
+        back = int(first[merged].min())      # the step the robot came back at
+        for i in range(back + 1, self.k + 1):
             S = values.atPose2(X(i))
             xy = R @ np.array([S.x(), S.y()]) + t
             init.update(X(i), gtsam.Pose2(float(xy[0]), float(xy[1]), S.theta() + phi))
-        for j in young[~np.isin(young, merged)]:
+        for j in young[~np.isin(young, merged) & (first[young] >= back)]:
             if values.exists(L(int(j))):
                 init.update(L(int(j)), match.apply(values.atPoint2(L(int(j)))))
         used = self._rebuild_from(assoc, init, "loop closure")

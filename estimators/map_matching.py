@@ -34,7 +34,9 @@ with H hypotheses scored, its K pairs, and p the chance that one young landmark 
 
     false_alarms = H * P(Binomial(n - 2, p) >= K - 2)
 
-(the two landmarks the hypothesis is built on pair by construction). p is the old map's local
+(the two landmarks the hypothesis is built on land within tolerance / 2 of their old ones;
+when the partner rule gives one of those to a nearer young landmark, K - 2 counts one chance
+pair too few, which overstates the false alarms). p is the old map's local
 density around the moved young landmarks: the mean over the others of min(1, c (tolerance /
 r)^2), c the old landmarks within r = LOCAL_RADIUS tolerances of T(y) (its own partner
 included, which errs towards more false alarms).

@@ -19,12 +19,12 @@ CLOSE = {"loop_closure": True, "loop_closure_shift": 1000.0, "loop_closure_every
 
 
 def jumped_log():
-    """The synthetic circle with one logged control 400 longer on both wheels than the robot
-    drove (a wheel slip the odometry counts): after it the estimate stands 400 (13 range sigmas)
-    ahead of the truth, and no landmark falls inside its gate."""
+    """The synthetic circle with one logged control 385 and 415 longer on the wheels than the
+    robot drove (a wheel slip the odometry counts): after it the estimate stands 400 (13 range
+    sigmas) ahead of the truth and turned by 0.19 rad, and no landmark falls inside its gate."""
     log = synthetic_log(steps=90)
     controls = log.controls.copy()
-    controls[JUMP_AT] += 400.0
+    controls[JUMP_AT] += [385.0, 415.0]
     return dataclasses.replace(log, controls=controls)
 
 
@@ -74,6 +74,8 @@ def test_loop_closure_merges_the_second_map_into_the_first(log):
         assert len(np.unique(log.truth_ids[final.associations == j])) == 1
     assert ate(final, log) < 40.0 < 150.0 < ate(plain.final, log)
     assert set(np.unique(final.associations)) <= set(final.landmark_ids.tolist())
+    # a merge alone revises no association: the merged ids read as their survivors
+    assert final.info["revised_associations"] == 0
 
 
 def test_the_graph_holds_the_merged_associations(log):
@@ -99,7 +101,77 @@ def test_the_graph_holds_the_merged_associations(log):
     assert np.linalg.norm(now[:2] - log.truth_xy[k]) < 0.3 * before
 
 
-@pytest.mark.parametrize("change", [{"loop_closure_matches": len(LANDMARKS) + 1},
+def test_the_match_starts_the_optimisation_near_the_truth(log, monkeypatch):
+    """The poses since the return and the unmerged young landmarks start where the match's
+    motion puts them: nearer the truth (in position and heading) than where they stood."""
+    seen = {}
+    rebuild = gs.GtsamSmoother._rebuild_from
+
+    def capture(self, assoc, values, what="revision"):
+        if what == "loop closure" and "init" not in seen:
+            seen["init"], seen["before"], seen["k"] = values, self.isam.calculateEstimate(), self.k
+            seen["merged"] = {int(j) for a, b in zip(self.assoc_history, assoc, strict=True)
+                              for j in a[a != b].tolist()}
+            seen["assoc"] = np.concatenate(assoc)
+        return rebuild(self, assoc, values, what)
+
+    monkeypatch.setattr(gs.GtsamSmoother, "_rebuild_from", capture)
+    run(log, **CLOSE)
+    assert "init" in seen
+    steps = range(JUMP_AT + 2, seen["k"] + 1)       # X(i) is the pose after step i - 1
+    offset = float(log.sensor.offset)
+
+    def errors(values):
+        poses = np.array([gs.robot_pose(values.atPose2(gs.X(i)), offset) for i in steps])
+        truth = np.column_stack([log.truth_xy, log.truth_heading])[[i - 1 for i in steps]]
+        heading = np.abs(np.angle(np.exp(1j * (poses[:, 2] - truth[:, 2]))))
+        return np.linalg.norm(poses[:, :2] - truth[:, :2], axis=1).mean(), heading.mean()
+
+    moved, before = errors(seen["init"]), errors(seen["before"])
+    assert before[0] > 300.0 and before[1] > 0.1
+    assert moved[0] < 0.3 * before[0] and moved[1] < 0.3 * before[1]
+    # the unmerged young landmarks first seen since the return move too, towards their truth
+    young = [j for j in range(int(log.num_observations)) if seen["init"].exists(gs.L(j))
+             and j not in seen["merged"]
+             and not np.allclose(seen["init"].atPoint2(gs.L(j)), seen["before"].atPoint2(gs.L(j)))]
+    assert young
+    truth = log.truth_ids[:len(seen["assoc"])]
+    for j in young:
+        true_id = np.bincount(truth[seen["assoc"] == j]).argmax()
+        near = [np.linalg.norm(LANDMARKS[true_id] - v.atPoint2(gs.L(j)))
+                for v in (seen["init"], seen["before"])]
+        assert near[0] < 0.5 * near[1]
+
+
+def test_no_young_landmark_pairs_with_one_seen_in_its_steps(log, monkeypatch):
+    """The search's exclusion mask is exactly 'seen in one step': checked against the
+    associations at every call."""
+    calls = []
+    est_box = {}
+    search = gs.match_maps
+
+    def capture(Y, O, tol, sep, shift, allowed):
+        est = est_box["est"]
+        ids = [[int(np.flatnonzero(np.all(est.lm_mean == q, axis=1))[0]) for q in P]
+               for P in (Y, O)]
+        co = np.array([[any(y in a and o in a for a in map(set, map(np.ndarray.tolist,
+                                                                      est.assoc_history)))
+                        for o in ids[1]] for y in ids[0]], dtype=bool)
+        calls.append((allowed.copy(), ~co))
+        return search(Y, O, tol, sep, shift, allowed)
+
+    monkeypatch.setattr(gs, "match_maps", capture)
+    params = synthetic_params(log, association="mahalanobis", existence_counters=False, **CLOSE)
+    est = est_box["est"] = gs.GtsamSmoother(params, np.random.default_rng(0))
+    for k in range(log.num_steps):
+        est.predict(log.controls[k])
+        est.correct(log.observations(k))
+    assert calls and any((~mask).any() for mask, _ in calls)   # some pairs are excluded
+    for got, want in calls:
+        np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("change", [{"loop_closure_matches": len(LANDMARKS)},
                                     {"loop_closure_shift": 200.0},
                                     {"loop_closure_false_alarms": 1e-12}])
 def test_no_loop_closes_beyond_the_bounds(log, change):

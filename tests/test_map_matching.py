@@ -17,6 +17,7 @@ def brute_force(Y, O, tol, min_sep, max_shift=math.inf, allowed=None):
     n, m = len(Y), len(O)
     ok = np.ones((n, m), bool) if allowed is None else allowed
     best = None
+    tried = 0
     for i, j in itertools.combinations(range(n), 2):
         sep = math.dist(Y[i], Y[j])
         if sep < min_sep:
@@ -33,6 +34,7 @@ def brute_force(Y, O, tol, min_sep, max_shift=math.inf, allowed=None):
             moved = [R @ y + t for y in Y]
             if max(math.dist(p, y) for p, y in zip(moved, Y, strict=True)) > max_shift:
                 continue
+            tried += 1
             choice = {}
             for y in range(n):
                 d = [math.dist(moved[y], O[o]) if ok[y, o] else math.inf for o in range(m)]
@@ -43,8 +45,8 @@ def brute_force(Y, O, tol, min_sep, max_shift=math.inf, allowed=None):
             sq = sum(d * d for d, _ in choice.values())
             if count and (best is None or (count, -sq) > (best[0], -best[1])):
                 pairs = sorted((y, o) for o, (_, y) in choice.items())
-                best = (count, sq, pairs, phi, t)
-    return best
+                best = (count, sq, pairs, phi, t, (i, j))
+    return None if best is None else (*best, tried)
 
 
 @pytest.mark.parametrize("seed", range(40))
@@ -69,6 +71,7 @@ def test_the_search_is_the_plain_enumeration(seed):
     assert got is not None
     assert [tuple(p) for p in got.pairs.tolist()] == want[2]
     assert got.sq_distance == pytest.approx(want[1], abs=1e-9)
+    assert got.hypotheses == want[6]
     np.testing.assert_allclose(got.apply(Y[got.pairs[:, 0]]),
                                Y[got.pairs[:, 0]] @ np.array(
                                    [[math.cos(want[3]), math.sin(want[3])],
@@ -122,3 +125,56 @@ def test_nothing_to_match_gives_none_and_bad_arguments_are_refused():
         match_maps(np.zeros((3, 2)), np.zeros((3, 2)), 0.0, 1.0)
     with pytest.raises(ValueError, match="allowed"):
         match_maps(np.zeros((3, 2)), np.zeros((3, 2)), 1.0, 1.0, allowed=np.ones((2, 3), bool))
+
+
+def test_false_alarms_by_hand():
+    """H * P(Binomial(n - 2, p) >= K - 2), p from the local density, computed by hand."""
+    rng = np.random.default_rng(11)
+    O = rng.uniform(0, 40, (25, 2))
+    Y = O[:6] + np.array([1.5, -0.5]) + rng.normal(0, 0.05, (6, 2))   # a translated subset
+    tol = 0.4
+    got = match_maps(Y, O, tol, 1.0)
+    want = brute_force(Y, O, tol, 1.0)
+    assert len(got.pairs) == 6 and got.hypotheses == want[6]
+    i, j = want[5]
+    others = [y for y in range(6) if y not in (i, j)]
+    r = 10.0 * tol
+    moved = got.apply(Y[others])
+    p = np.mean([min(1.0, np.sum(np.linalg.norm(O - q, axis=1) <= r) * (tol / r) ** 2)
+                 for q in moved])
+    n, extra = len(others), len(got.pairs) - 2
+    tail = sum(math.comb(n, x) * p ** x * (1 - p) ** (n - x) for x in range(extra, n + 1))
+    assert got.false_alarms == pytest.approx(got.hypotheses * tail, rel=1e-9)
+    assert got.false_alarms < 1e-3
+    # a chance pair or two among many hypotheses: many false alarms expected
+    noise = rng.uniform(0, 40, (6, 2))
+    chance = match_maps(noise, O, tol, 1.0)
+    assert chance is not None and chance.false_alarms > 1.0
+
+
+def test_exact_ties_go_to_the_earliest_hypothesis():
+    """The young triangle sits exactly on two copies in the old map, A = old {0, 3, 4} and
+    B = old {1, 2, 5}. The first young pair (0, 1) meets A first (old pair (0, 3) before
+    (1, 2)); the last, (1, 2), meets B first ((2, 5) before (3, 4)). Both copies pair all three
+    at distance 0: the earliest hypothesis, A, is kept."""
+    Y = np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 3.0]])
+    A, B = Y + np.array([10.0, 0.0]), Y + np.array([0.0, 20.0])
+    O = np.array([A[0], B[0], B[1], A[1], A[2], B[2]])
+    got = match_maps(Y, O, 0.1, 1.0)
+    assert got.sq_distance == 0.0
+    assert got.pairs.tolist() == [[0, 0], [1, 3], [2, 4]]
+    want = brute_force(Y, O, 0.1, 1.0)
+    assert want[2] == [(0, 0), (1, 3), (2, 4)]
+
+
+def test_an_old_landmark_equally_near_two_young_ones_keeps_the_lower_index():
+    from estimators.map_matching import _pairs
+
+    # one hypothesis, young 0, 1, 2 and old 0, 1: young 1 and 2 are both 0.5 from old 1
+    D = np.array([[[0.1, 3.0], [2.0, 0.5], [2.0, 0.5]]])
+    partner, sq = _pairs(D, 0.6)
+    assert partner.tolist() == [[0, 1, -1]]
+    assert sq.tolist() == [0.1 ** 2 + 0.25]
+    # the nearer one keeps it whatever its index
+    partner, _ = _pairs(np.array([[[0.1, 3.0], [2.0, 0.5], [2.0, 0.4]]]), 0.6)
+    assert partner.tolist() == [[0, -1, 1]]
