@@ -149,24 +149,23 @@ runs). Oracle runs are never re-associated.
 Loop closure by map matching (``loop_closure = true``): after every ``loop_closure_every``
 steps of ``correct`` and once in ``finish`` (before any revision), the landmarks first observed
 (as the associations stand, revisions included) in the last ``loop_closure_window`` steps
-(young) are matched against the older ones
-(:func:`estimators.map_matching.match_maps`, on the cached means) under one rigid motion T,
-with the tolerance ``loop_closure_tolerance`` sensor range sigmas, hypotheses built on young
-pairs at least LOOP_SEPARATION tolerances apart, no landmark moved further than
-``loop_closure_shift``, and no young landmark paired with an old one seen in the same step; the
-young set is the LOOP_YOUNG_MAX most recently started ones at most, and the old set those within
-reach (``loop_closure_shift`` plus the tolerance) of a young one, which bounds the search's
-cost. A match of at least ``loop_closure_matches`` pairs whose expected number of chance matches
-(``false_alarms``, :mod:`estimators.map_matching`) is at most ``loop_closure_false_alarms``
-merges each young landmark
-into its partner (every association of it reads as the partner's, as a revision's merge) and
-rebuilds and re-optimises the graph, starting Levenberg-Marquardt from the match: the poses from
-the first merged landmark's first observation on (the return) and the unmerged young landmarks
-first observed since then moved by T. Why: coming
-back to a place mapped long ago, the drifted pose puts no old landmark inside a gate, so each
-re-observed one starts again; one duplicate cannot be told from a new landmark, but several
-keep their old constellation, displaced by the drift. ``info["loop_closures"]`` counts the
-matches applied; their merges count in ``merged_landmarks``. Oracle runs never close loops.
+(young) are matched against the older ones (:func:`estimators.map_matching.match_maps`, on the
+cached means) under one rigid motion T, with the tolerance ``loop_closure_tolerance`` sensor
+range sigmas, hypotheses built on young pairs at least LOOP_SEPARATION tolerances apart, no
+landmark moved further than ``loop_closure_shift``, and no young landmark paired with an old one
+seen in the same step; the young set is the LOOP_YOUNG_MAX newest at most, and the old set those
+within reach (``loop_closure_shift`` plus the tolerance) of a young one, which bounds the
+search's cost. A match of at least ``loop_closure_matches`` pairs whose expected number of
+chance matches (``false_alarms``, :mod:`estimators.map_matching`) is at most
+``loop_closure_false_alarms`` merges each young landmark into its partner (every association of
+it reads as the partner's, as a revision's merge) and rebuilds and re-optimises the graph,
+starting Levenberg-Marquardt from the match: the poses from the first merged landmark's first
+observation on (the return) and the unmerged young landmarks first observed since then moved by
+T. Why: coming back to a place mapped long ago, the drifted pose puts no old landmark inside a
+gate, so each re-observed one starts again; one duplicate cannot be told from a new landmark,
+but several keep their old constellation, displaced by the drift. ``info["loop_closures"]``
+counts the matches applied; their merges count in ``merged_landmarks``. Oracle runs never close
+loops.
 
 Landmark management is the shared policy of ``estimators/landmarks.py`` (existence counters,
 M-of-N confirmation). A smoother cannot cheaply delete a variable, so a landmark the policy drops
@@ -1313,8 +1312,9 @@ class GtsamSmoother(Estimator):
             self.failures.append(f"loop closure after step {k - 1} skipped: {_one_line(e)}")
             return False
         # Start the re-optimisation from the match: the poses since the robot came back (the
-        # first matched landmark's start) and the young landmarks moved by T, so that
-        # Levenberg-Marquardt starts near the closed loop rather than metres from it.
+        # first merged landmark's first observation) and the young landmarks seen since then
+        # moved by T, so that Levenberg-Marquardt starts near the closed loop rather than
+        # metres from it.
         init = gtsam.Values(values)
         R, t, phi = match.R, match.translation, match.rotation
         back = int(first[merged].min())      # the step the robot came back at

@@ -337,7 +337,7 @@ class GtsamParams(EstimatorParams):
     max_reassociation_rounds: rounds of the final re-association at most; it stops earlier at
         a fixed point.
     loop_closure: close loops by map matching (module docstring of
-        ``estimators/gtsam_smoother.py``, "Loop closure"): landmarks started in the last
+        ``estimators/gtsam_smoother.py``, "Loop closure"): landmarks first observed in the last
         ``loop_closure_window`` steps matched against the older ones under one rigid motion,
         checked after every ``loop_closure_every`` steps and at the end; a match of at least
         ``loop_closure_matches`` pairs merges them and re-optimises.
@@ -376,7 +376,7 @@ class GtsamParams(EstimatorParams):
     loop_closure: bool = Field(default=False, description="close loops by map matching")
     loop_closure_every: Count = Field(default=25, description="loop-closure check period, steps")
     loop_closure_window: Count = Field(default=300,
-                                       description="steps whose new landmarks are young")
+                                       description="steps whose landmarks are young")
     loop_closure_matches: Count = Field(default=5, ge=3, description="pairs a match needs")
     loop_closure_tolerance: Positive = Field(default=2.0,
                                              description="pair distance, sensor range sigmas")

@@ -65,6 +65,7 @@ EXTRA_LABELS: dict[str, str] = {
     "false_new": "false new landmarks", "wrong_merges": "wrong merges",
     "clutter_merged": "clutter merged", "clutter_landmarks": "clutter landmarks",
     "hypothesis": "association hypothesis kept",
+    "revised_associations": "revised associations", "merged_landmarks": "merged landmarks",
     "loop_closures": "loop closures",
 }
 
