@@ -1265,11 +1265,10 @@ class GtsamSmoother(Estimator):
         M = len(self.tracks)
         # Each landmark's first observation as the associations now stand (a revision may have
         # moved older observations to a landmark started later).
-        obs_ids = np.concatenate(self.assoc_history) if k else np.zeros(0, dtype=int)
-        obs_steps = np.repeat(np.arange(k), [len(a) for a in self.assoc_history])
-        seen = obs_ids >= 0
+        steps = _seen_at(self.assoc_history)
         first = np.full(M, k, dtype=int)
-        np.minimum.at(first, obs_ids[seen], obs_steps[seen])
+        for j, at in steps.items():
+            first[j] = min(at)
         live = np.flatnonzero(~self.gone & ~self.pruned & (first < k))
         is_young = first[live] >= k - p.loop_closure_window
         young, old = live[is_young][-LOOP_YOUNG_MAX:], live[~is_young]
@@ -1284,17 +1283,9 @@ class GtsamSmoother(Estimator):
         old, O = old[reach], O[reach]
         if len(old) < need:
             return False
-        # Two landmarks seen in one step are two (mutual exclusion): every step that holds a
-        # young landmark is checked.
-        allowed = np.ones((len(young), len(old)), dtype=bool)
-        y_index = {int(j): a for a, j in enumerate(young)}
-        o_index = {int(j): b for b, j in enumerate(old)}
-        for step in np.unique(obs_steps[np.isin(obs_ids, young)]).tolist():
-            here = self.assoc_history[step].tolist()
-            ys = [y_index[j] for j in here if j in y_index]
-            os_ = [o_index[j] for j in here if j in o_index]
-            if ys and os_:
-                allowed[np.ix_(ys, os_)] = False
+        # Two landmarks seen in one step are two (mutual exclusion), as for a revision's merge.
+        allowed = np.array([[steps[int(y)].isdisjoint(steps[int(o)]) for o in old]
+                            for y in young], dtype=bool).reshape(len(young), len(old))
         match = match_maps(Y, O, tol, LOOP_SEPARATION * tol, shift, allowed)
         if (match is None or len(match.pairs) < need
                 or match.false_alarms > p.loop_closure_false_alarms):
@@ -1432,10 +1423,7 @@ class GtsamSmoother(Estimator):
         a, b = a[keep], b[keep]
         if not len(a):
             return []
-        steps: dict[int, set[int]] = {}
-        for s, ids in enumerate(assoc):
-            for j in ids[ids >= 0].tolist():
-                steps.setdefault(j, set()).add(s)
+        steps = _seen_at(assoc)
         found = []
         for x, y in zip(a.tolist(), b.tolist(), strict=True):
             if steps.get(x, set()) & steps.get(y, set()):
@@ -1582,6 +1570,16 @@ class GtsamSmoother(Estimator):
         mapped = np.where(online >= 0, self.alias[np.maximum(online, 0)], online) \
             if len(self.alias) else online
         return int(np.count_nonzero(mapped != assoc))
+
+
+def _seen_at(assoc: list[np.ndarray]) -> dict[int, set[int]]:
+    """Landmark id -> the steps whose observations are associated with it (two landmarks seen
+    in one step are two: mutual exclusion)."""
+    steps: dict[int, set[int]] = {}
+    for s, ids in enumerate(assoc):
+        for j in ids[ids >= 0].tolist():
+            steps.setdefault(j, set()).add(s)
+    return steps
 
 
 def _counts(assoc: list[np.ndarray], M: int) -> np.ndarray:
