@@ -89,11 +89,17 @@ class SlamEKF(ExtendedKalmanFilter):
 
     x is kept as a flat (n,) vector (filterpy's update then works in (n,) throughout).
 
-    P is a property over ``_P``: :meth:`update` writes only P's lower triangle (one BLAS syr2k,
-    half the memory traffic of a full n x n pass) and marks the upper one stale, so a step's
-    updates cost O(n^2) each with a small constant; reading P mirrors the lower triangle into
-    the upper one first (once, however many updates came before), so every reader sees the
-    full symmetric matrix. :meth:`take` reads entries without mirroring.
+    P is a property over ``_P`` and a list of pending low-rank terms. Each update's covariance
+    change is the symmetric rank-4 term K W^T + W K^T (:meth:`update`); it is kept, not applied:
+    the step's m updates read the entries they need (a few columns) from ``_P`` plus the pending
+    terms, O(n m) each, and :meth:`flush` applies all of them in one BLAS syr2k of rank 2 m on
+    ``_P``'s lower triangle. That is the same sum as m rank-2 passes (the same numbers up to
+    round-off), but one pass over the n x n matrix instead of m, at BLAS-3 speed: the pass,
+    not the flops, is what an update costs once n is large. Only the lower triangle of ``_P``
+    is kept current (the prediction and the flush write it); reading ``P`` flushes and mirrors
+    the lower triangle into the upper one (once, however many updates came before), so every
+    reader sees the full symmetric matrix. :meth:`take` and :meth:`columns` read entries with
+    neither.
     """
 
     @property
@@ -109,6 +115,7 @@ class SlamEKF(ExtendedKalmanFilter):
 
     @property
     def P(self) -> np.ndarray:
+        self.flush()
         if self._stale:
             n = len(self._P)
             # the top-left n x n block of a larger strict upper-triangle mask is this size's:
@@ -123,12 +130,47 @@ class SlamEKF(ExtendedKalmanFilter):
     def P(self, value: np.ndarray) -> None:
         self._P = np.ascontiguousarray(value, dtype=float)
         self._stale = False
+        self._pending = 0
         if not hasattr(self, "_upper"):
             self._upper = None
+            self._terms = np.zeros((2, 0, 0))
 
     def take(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        """P[rows, cols] for broadcast index arrays, without mirroring a stale upper triangle."""
-        return _sym_take(self._P, np.asarray(rows), np.asarray(cols))
+        """P[rows, cols] for broadcast index arrays, the pending updates included, without
+        flushing them or mirroring a stale upper triangle."""
+        rows, cols = np.asarray(rows), np.asarray(cols)
+        out = _sym_take(self._P, rows, cols)
+        if self._pending:
+            K, W = self._terms[:, :len(self._P), :self._pending]
+            out = out + (np.einsum("...k,...k->...", K[rows], W[cols])
+                         + np.einsum("...k,...k->...", W[rows], K[cols]))
+        return out
+
+    def columns(self, cols: np.ndarray) -> np.ndarray:
+        """P[:, cols] (n, len(cols)), the pending updates included: O(n (len(cols) + m))."""
+        cols = np.asarray(cols)
+        n = len(self._P)
+        out = _sym_take(self._P, np.arange(n)[:, None], cols[None, :])
+        if self._pending:
+            K, W = self._terms[:, :n, :self._pending]
+            out += K @ W[cols].T + W @ K[cols].T
+        return out
+
+    def flush(self) -> None:
+        """Apply the pending update terms to ``_P``'s lower triangle: P += K W^T + W K^T with
+        the terms side by side, K and W (n, 2 m), one BLAS syr2k (the class docstring)."""
+        if not self._pending:
+            return
+        from scipy.linalg.blas import dsyr2k
+
+        K, W = self._terms[:, :len(self._P), :self._pending]
+        # c = P^T is P's memory in Fortran order: syr2k updates c's upper triangle in place,
+        # which is P's lower one
+        out = dsyr2k(1.0, K, W, beta=1.0, c=self._P.T, trans=0, lower=0, overwrite_c=True)
+        if not np.shares_memory(out, self._P):
+            self._P = np.ascontiguousarray(out.T)
+        self._pending = 0
+        self._stale = True
 
     def __init__(self, motion: MotionModel, x: np.ndarray, P: np.ndarray,
                  calibration: Calibration | None = None) -> None:
@@ -148,22 +190,28 @@ class SlamEKF(ExtendedKalmanFilter):
             F P F^T:  columns 0-2 become (F P)[:, :r] F3^T, the others stay  (3 r n)
 
         O(n) where the dense product costs n^3; the same sums, so the same numbers up to
-        round-off (tests/test_ekf_slam.py compares it with filterpy's own). Rows 0-2 are then
-        set from columns 0-2, so P stays exactly symmetric. O(n) once P is mirrored (reading P
-        mirrors it after a step's updates; the runner's ``estimate`` already did). ``P_prior``
-        is a copy, one n x n pass per step."""
+        round-off (tests/test_ekf_slam.py compares it with filterpy's own). Only the lower
+        triangle is written (columns 0-2); the upper one is stale until P is read. The step's
+        pending updates are flushed first. ``x_prior`` is a copy; ``P_prior`` is not kept
+        (an n x n copy per step, which nothing reads)."""
+        self.flush()
         self.predict_x(u)
         r = POSE_DIM + (0 if self.calibration is None else self.calibration.dim)
+        n = len(self._P)
         F3 = self.F[:POSE_DIM, :r]
-        P = self.P
-        P[:POSE_DIM] = F3 @ P[:r]
-        left = P[:, :r] @ F3.T
+        robot = np.arange(r)
+        # (F P)[:, :r]: rows 0-2 are F3 P[:r, :r], the other rows P's own (F leaves them)
+        FP = _sym_take(self._P, np.arange(n)[:, None], robot[None, :])
+        FP[:POSE_DIM] = F3 @ FP[:r]
+        left = FP @ F3.T                                            # (F P F^T)[:, :3]  (n, 3)
         left[:POSE_DIM] += self.Q[:POSE_DIM, :POSE_DIM]
-        P[:, :POSE_DIM] = left
-        P[:POSE_DIM, POSE_DIM:] = left[POSE_DIM:].T
+        # F P F^T + Q differs from P only in rows and columns 0-2: in the lower triangle,
+        # columns 0-2 of rows 3.. and the pose block
+        P = self._P
+        P[POSE_DIM:, :POSE_DIM] = left[POSE_DIM:]
         P[:POSE_DIM, :POSE_DIM] = 0.5 * (left[:POSE_DIM] + left[:POSE_DIM].T)
+        self._stale = True
         self.x_prior = self.x.copy()
-        self.P_prior = P.copy()
 
     def update(self, z: np.ndarray, HJacobian: Any, Hx: Any, R: np.ndarray | None = None,
                args: tuple = (), hx_args: tuple = (), residual: Any = np.subtract) -> None:
@@ -178,16 +226,14 @@ class SlamEKF(ExtendedKalmanFilter):
         The last line is the Joseph form expanded (an identity for any K, so algebraically
         filterpy's Joseph form; in round-off, with the optimal K it evaluates like the short
         form P - K S K^T, so it does not keep Joseph's guard against an indefinite P), a
-        symmetric rank-4 update: one BLAS syr2k on P's lower triangle (the class docstring).
-        O(n^2) per update where filterpy's products cost n^3; the same numbers up to round-off
+        symmetric rank-4 term, kept pending until :meth:`flush` (the class docstring).
+        O(n) per update where filterpy's products cost n^3; the same numbers up to round-off
         (tests/test_ekf_slam.py compares it with filterpy's own update)."""
-        from scipy.linalg.blas import dsyr2k
-
         R = self.R if R is None else R
         H = HJacobian(self.x, *args)
         cols = np.flatnonzero(np.any(H != 0.0, axis=0))
         Hc = H[:, cols]
-        PHT = self.take(np.arange(len(self.x))[:, None], cols[None, :]) @ Hc.T
+        PHT = self.columns(cols) @ Hc.T
         S = Hc @ PHT[cols] + R
         self.S = 0.5 * (S + S.T)
         self.SI = np.linalg.inv(self.S)
@@ -195,12 +241,14 @@ class SlamEKF(ExtendedKalmanFilter):
         self.y = residual(z, Hx(self.x, *hx_args))
         self.x = self.x + self.K @ self.y
         W = 0.5 * self.K @ self.S - PHT
-        # c = P^T is P's memory in Fortran order: syr2k updates c's upper triangle in place,
-        # which is P's lower one
-        out = dsyr2k(1.0, self.K, W, beta=1.0, c=self._P.T, trans=0, lower=0, overwrite_c=True)
-        if not np.shares_memory(out, self._P):
-            self._P = np.ascontiguousarray(out.T)
-        self._stale = True
+        n, m = len(self._P), self._pending
+        if self._terms.shape[1] < n or self._terms.shape[2] < m + 2:
+            grown = np.zeros((2, max(n, self._terms.shape[1]), max(16, 2 * (m + 2))))
+            grown[:, :self._terms.shape[1], :m] = self._terms[:, :, :m]
+            self._terms = grown
+        self._terms[0, :n, m:m + 2] = self.K
+        self._terms[1, :n, m:m + 2] = W
+        self._pending = m + 2
         self._log_likelihood = self._likelihood = self._mahalanobis = None
         self.z = np.array(z, dtype=float)
         self.x_post = self.x.copy()
@@ -216,14 +264,18 @@ class SlamEKF(ExtendedKalmanFilter):
             x[:POSE_DIM] = self.calibration.move(self.x[:POSE_DIM], u, c)
         self.x = x
 
-    def set_state(self, x: np.ndarray, P: np.ndarray) -> None:
-        """Replace the state (n,) and covariance (n, n), with n free to differ from before.
+    def set_state(self, x: np.ndarray, P: np.ndarray, lower_only: bool = False) -> None:
+        """Replace the state (n,) and covariance (n, n), with n free to differ from before;
+        ``lower_only``: only P's lower triangle is given (the upper one is mirrored when P is
+        read).
 
         THE one place where filterpy's size-dependent members are resized: filterpy fixes dim_x,
-        the identity _I (used by update's Joseph form), F, Q, K and the prior / posterior copies
-        at construction; all of them are rebuilt here for the new n. F (the identity) and Q
-        (zero) are built here once per size, and every prediction writes their robot block;
-        the others are outputs that update overwrites.
+        the identity _I, F, Q, K and the prior / posterior copies at construction; all of them
+        are rebuilt here for the new n. _I and F (identities) and Q (zero) are the top-left
+        n x n blocks of buffers grown by doubling, so a state that grows every few steps does
+        not allocate three n x n matrices each time; every prediction writes F's and Q's robot
+        block, the same block at every size, and nothing writes the rest. K and the posterior
+        copy are outputs that update overwrites; ``P_prior`` is not kept (:meth:`predict`).
         """
         x = np.array(x, dtype=float).reshape(-1)
         P = np.array(P, dtype=float)
@@ -233,12 +285,18 @@ class SlamEKF(ExtendedKalmanFilter):
         self.dim_x = n
         self.x = x
         self.P = P
-        self._I = np.eye(n)
-        self.F = np.eye(n)
-        self.Q = np.zeros((n, n))
+        self._stale = lower_only
+        if getattr(self, "_identity", None) is None or len(self._identity) < n:
+            size = max(2 * n, 8)
+            self._identity = np.eye(size)
+            self._f_buffer = np.eye(size)
+            self._q_buffer = np.zeros((size, size))
+        self._I = self._identity[:n, :n]
+        self.F = self._f_buffer[:n, :n]
+        self.Q = self._q_buffer[:n, :n]
         self.K = np.zeros((n, self.dim_z))
         self.x_prior, self.x_post = x.copy(), x.copy()
-        self.P_prior = self._P.copy()
+        self.P_prior = None
 
 
 class EKFSLAM(Estimator):
@@ -292,7 +350,7 @@ class EKFSLAM(Estimator):
     def landmark_covs(self) -> np.ndarray:
         """(M, 2, 2) marginal landmark covariances."""
         idx = self.r + 2 * np.arange(self.num_landmarks)[:, None] + np.arange(2)
-        return self.ekf.P[idx[:, :, None], idx[:, None, :]]
+        return self.ekf.take(idx[:, :, None], idx[:, None, :])
 
     # --- measurement model on the full state (filterpy's HJacobian and Hx) -----------------
     def measurement_blocks(self, x: np.ndarray, lm: np.ndarray
@@ -416,7 +474,7 @@ class EKFSLAM(Estimator):
             # the choice under mutual exclusion is the incumbent the joint search must beat
             start = assign_exclusive(ll, d2, "mahalanobis", self.params.min_likelihood,
                                      self.gate).landmark
-            result = jcbb(nu, H, self.ekf.P[np.ix_(idx, idx)], self.R,
+            result = jcbb(nu, H, self.ekf.take(idx[:, None], idx[None, :]), self.R,
                           self.params.gate_probability, max_nodes=self.params.jcbb_max_nodes,
                           initial=start, null_density=null_density(self.params))
             choice, displaced = result.landmark, result.displaced
@@ -469,7 +527,8 @@ class EKFSLAM(Estimator):
 
     def estimate(self) -> Estimate:
         shown = self.policy.reported(self.tracks)   # tentative landmarks are not in the map
-        return Estimate(self.pose.copy(), self.ekf.P[:POSE_DIM, :POSE_DIM].copy(),
+        pose = np.arange(POSE_DIM)
+        return Estimate(self.pose.copy(), self.ekf.take(pose[:, None], pose[None, :]),
                         self.ids[shown], self.landmark_means()[shown], self.landmark_covs()[shown])
 
     def finish(self) -> FinalEstimate:
@@ -522,16 +581,19 @@ class EKFSLAM(Estimator):
             P_a* = Jx_a P[:r, :]                                  (2, n)   with the old state
 
         the covariance that adding them one after the other gives (the new landmarks are
-        correlated through the pose), built with one copy of P instead of k.
+        correlated through the pose), built with one copy of P's lower triangle instead of k
+        copies of P (the upper one is mirrored when P is next read).
         """
         z = np.asarray(z, dtype=float).reshape(-1, 2)
         k = len(z)
         if k == 0:
             return np.zeros(0, dtype=int)
-        x, P = self.ekf.x, self.ekf.P
+        self.ekf.flush()
+        x, P = self.ekf.x, self.ekf._P       # the lower triangle is current (SlamEKF)
         pose = x[:POSE_DIM]
         off = self.sensor.offset
         r = self.r
+        n = len(x)
         if self.calib is None:
             m = inverse_measurement(pose, z, off)                          # (k, 2)
             Jx = inverse_jacobian_pose(pose, z, off)                       # (k, 2, 3)
@@ -542,18 +604,18 @@ class EKFSLAM(Estimator):
             Jx = np.stack([np.concatenate([q[1], q[3]], axis=-1) for q in parts])
             Jz = np.stack([q[2] for q in parts])
         Jx = Jx.reshape(2 * k, r)
-        P_mx = Jx @ P[:r, :]                                               # (2k, n)
-        P_mm = Jx @ P[:r, :r] @ Jx.T                                       # (2k, 2k)
+        P_rx = self.ekf.take(np.arange(r)[:, None], np.arange(n)[None, :])  # P[:r, :] (r, n)
+        P_mx = Jx @ P_rx                                                   # (2k, n)
+        P_mm = Jx @ P_rx[:, :r] @ Jx.T                                     # (2k, 2k)
         for a in range(k):
             blk = slice(2 * a, 2 * a + 2)
             P_mm[blk, blk] += Jz[a] @ self.R @ Jz[a].T
-        n = len(x)
         P_new = np.empty((n + 2 * k, n + 2 * k))
         P_new[:n, :n] = P
         P_new[n:, :n] = P_mx
-        P_new[:n, n:] = P_mx.T
         P_new[n:, n:] = 0.5 * (P_mm + P_mm.T)
-        self.ekf.set_state(np.concatenate([x, np.asarray(m).reshape(-1)]), P_new)
+        self.ekf.set_state(np.concatenate([x, np.asarray(m).reshape(-1)]), P_new,
+                           lower_only=True)
         lids = self.next_id + np.arange(k)
         self.next_id += k
         self.ids = np.append(self.ids, lids)

@@ -150,7 +150,7 @@ def test_grown_filter_matches_filter_built_at_the_larger_size():
     grown = est.ekf
     built = SlamEKF(MOTION, grown.x.copy(), grown.P.copy())  # constructed with dim_x = 7
     assert grown.dim_x == built.dim_x == 7
-    for name in ("_I", "F", "Q", "K", "x_prior", "P_prior", "x_post", "P_post"):
+    for name in ("_I", "F", "Q", "K", "x_prior", "x_post", "P_post"):
         assert np.shape(getattr(grown, name)) == np.shape(getattr(built, name)), name
 
     def run(ekf: SlamEKF) -> None:
@@ -421,3 +421,48 @@ def test_structured_predict_and_update_equal_filterpys_dense_ones():
         np.testing.assert_allclose(est.ekf.x, ref.x, rtol=1e-12, atol=1e-9)
         np.testing.assert_allclose(est.ekf.P, ref.P, rtol=1e-10, atol=1e-8)
         np.testing.assert_allclose(est.ekf.S, ref.S, rtol=1e-12)
+
+
+def test_a_steps_pending_updates_equal_filterpys_updates_one_after_the_other():
+    """Updates kept pending (read through ``take`` and ``columns``, applied by one rank-2m
+    flush) against filterpy's own dense updates applied one after the other, each on the
+    posterior of the one before; and a prediction that flushes them, against the dense one."""
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    rng = np.random.default_rng(7)
+    n = 3 + 2 * 15
+    A = rng.standard_normal((n, n))
+    P = A @ A.T + n * np.eye(n)
+    x = rng.standard_normal(n) * 500.0
+    x[2] = -0.4
+    est = EKFSLAM(make_params(), np.random.default_rng(0))
+    est.ekf.set_state(x, P)
+    ref = SlamEKF(MOTION, x, P)
+    for k, slot in enumerate((3, 0, 14, 3, 7, 11)):
+        z = np.array([700.0 + 40.0 * k, -1.0 + 0.3 * k])
+        args = dict(R=SENSOR.Q, args=(slot,), hx_args=(slot,), residual=measurement_residual)
+        est.ekf.update(z, est.h_jacobian, est.hx, **args)
+        ExtendedKalmanFilter.update(ref, z, est.h_jacobian, est.hx, **args)
+        assert est.ekf._pending == 2 * (k + 1)          # nothing applied to _P yet
+        np.testing.assert_allclose(est.ekf.x, ref.x, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(est.ekf.S, ref.S, rtol=1e-10)
+        rows = rng.integers(0, n, size=(9, 1))
+        cols = rng.integers(0, n, size=(1, 4))
+        np.testing.assert_allclose(est.ekf.take(rows, cols), ref.P[rows, cols],
+                                   rtol=1e-9, atol=1e-8)
+        np.testing.assert_allclose(est.ekf.columns(np.array([0, 2, n - 1])),
+                                   ref.P[:, [0, 2, n - 1]], rtol=1e-9, atol=1e-8)
+    u = np.array([30.0, 42.0])
+    F = np.eye(n)
+    F[:3, :3] = MOTION.jacobian_state(ref.x[:3], u)
+    V = MOTION.jacobian_control(ref.x[:3], u)
+    Q = np.zeros((n, n))
+    Q[:3, :3] = V @ MOTION.control_covariance(u) @ V.T
+    est.ekf.F[:], est.ekf.Q[:] = F, Q
+    est.ekf.predict(u)
+    assert est.ekf._pending == 0
+    ref.predict_x(u)
+    P_ref = F @ ref.P @ F.T + Q
+    np.testing.assert_allclose(est.ekf.P, P_ref, rtol=1e-9, atol=1e-8)
+    np.testing.assert_array_equal(est.ekf.P, est.ekf.P.T)
+    assert np.all(np.linalg.eigvalsh(est.ekf.P) > 0)
