@@ -13,7 +13,10 @@ Correction (filterpy ``update``), one observation z = (range, bearing) at a time
 except dh/dpose (2, 3) in columns 0-2 and dh/dlandmark (2, 2) in the landmark's two columns;
 R = sensor.Q (2, 2); the residual wraps the bearing. The covariance update is filterpy's Joseph
 form, P = (I - K H) P (I - K H)^T + K R K^T, written as the symmetric rank-4 update it equals
-algebraically (:meth:`SlamEKF.update`), so that P stays exactly symmetric.
+algebraically (:meth:`SlamEKF.update`), so that P stays exactly symmetric. A step's updates are
+applied one after the other in the state and in the entries each of them reads, and to the
+whole of P together, by one product of n x 2m factors (:meth:`SlamEKF.flush`): the same sum,
+one pass over the n x n matrix per step instead of one per update.
 
 Association (one single sequence), against the landmarks that existed at the start of the step,
 with S = H P H^T + R (2, 2), which includes the pose uncertainty and the pose-landmark
@@ -83,17 +86,33 @@ def _sym_take(P: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     return P[np.maximum(rows, cols), np.minimum(rows, cols)]
 
 
+def _kept_lower(P: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """P[keep][:, keep] (m, m) of an (n, n) P whose lower triangle alone is current, for a
+    boolean ``keep`` (n,): the result's lower triangle is current, its upper one is not. It is
+    copied block by block over the runs of consecutive kept indices (a few when a few landmarks
+    are dropped), memory copies where a fancy index gathers entry by entry."""
+    kept = np.flatnonzero(keep)
+    cut = np.flatnonzero(np.diff(kept) != 1) + 1
+    starts, ends = kept[np.r_[0, cut]], kept[np.r_[cut - 1, len(kept) - 1]] + 1
+    at = np.r_[0, np.cumsum(ends - starts)]
+    out = np.empty((len(kept), len(kept)))
+    for i in range(len(starts)):
+        for j in range(i + 1):   # the blocks on and below the diagonal
+            out[at[i]:at[i + 1], at[j]:at[j + 1]] = P[starts[i]:ends[i], starts[j]:ends[j]]
+    return out
+
+
 class SlamEKF(ExtendedKalmanFilter):
     """filterpy's ExtendedKalmanFilter with the motion model's g as the state transition and a
     state that grows and shrinks.
 
     x is kept as a flat (n,) vector (filterpy's update then works in (n,) throughout).
 
-    P is a property over ``_P`` and a list of pending low-rank terms. Each update's covariance
+    P is a property over ``_P`` and the pending low-rank terms. Each update's covariance
     change is the symmetric rank-4 term K W^T + W K^T (:meth:`update`); it is kept, not applied:
     the step's m updates read the entries they need (a few columns) from ``_P`` plus the pending
-    terms, O(n m) each, and :meth:`flush` applies all of them in one BLAS syr2k of rank 2 m on
-    ``_P``'s lower triangle. That is the same sum as m rank-2 passes (the same numbers up to
+    terms, O(n m) each, and :meth:`flush` applies all of them in one BLAS syr2k (K, W: n x 2m) on
+    ``_P``'s lower triangle. That is the same sum as m rank-4 passes (the same numbers up to
     round-off), but one pass over the n x n matrix instead of m, at BLAS-3 speed: the pass,
     not the flops, is what an update costs once n is large. Only the lower triangle of ``_P``
     is kept current (the prediction and the flush write it); reading ``P`` flushes and mirrors
@@ -149,8 +168,13 @@ class SlamEKF(ExtendedKalmanFilter):
     def columns(self, cols: np.ndarray) -> np.ndarray:
         """P[:, cols] (n, len(cols)), the pending updates included: O(n (len(cols) + m))."""
         cols = np.asarray(cols)
-        n = len(self._P)
-        out = _sym_take(self._P, np.arange(n)[:, None], cols[None, :])
+        P = self._P
+        n = len(P)
+        out = np.empty((n, len(cols)))
+        for k, c in enumerate(cols.tolist()):
+            # column c of the lower triangle: row c's start above the diagonal, column c below
+            out[:c, k] = P[c, :c]
+            out[c:, k] = P[c:, c]
         if self._pending:
             K, W = self._terms[:, :n, :self._pending]
             out += K @ W[cols].T + W @ K[cols].T
@@ -197,11 +221,9 @@ class SlamEKF(ExtendedKalmanFilter):
         self.flush()
         self.predict_x(u)
         r = POSE_DIM + (0 if self.calibration is None else self.calibration.dim)
-        n = len(self._P)
         F3 = self.F[:POSE_DIM, :r]
-        robot = np.arange(r)
         # (F P)[:, :r]: rows 0-2 are F3 P[:r, :r], the other rows P's own (F leaves them)
-        FP = _sym_take(self._P, np.arange(n)[:, None], robot[None, :])
+        FP = self.columns(np.arange(r))
         FP[:POSE_DIM] = F3 @ FP[:r]
         left = FP @ F3.T                                            # (F P F^T)[:, :3]  (n, 3)
         left[:POSE_DIM] += self.Q[:POSE_DIM, :POSE_DIM]
@@ -264,10 +286,12 @@ class SlamEKF(ExtendedKalmanFilter):
             x[:POSE_DIM] = self.calibration.move(self.x[:POSE_DIM], u, c)
         self.x = x
 
-    def set_state(self, x: np.ndarray, P: np.ndarray, lower_only: bool = False) -> None:
+    def set_state(self, x: np.ndarray, P: np.ndarray, lower_only: bool = False,
+                  copy: bool = True) -> None:
         """Replace the state (n,) and covariance (n, n), with n free to differ from before;
         ``lower_only``: only P's lower triangle is given (the upper one is mirrored when P is
-        read).
+        read); ``copy=False``: the filter takes P itself (a C-ordered float array nothing else
+        holds), not a copy.
 
         THE one place where filterpy's size-dependent members are resized: filterpy fixes dim_x,
         the identity _I, F, Q, K and the prior / posterior copies at construction; all of them
@@ -278,7 +302,7 @@ class SlamEKF(ExtendedKalmanFilter):
         copy are outputs that update overwrites; ``P_prior`` is not kept (:meth:`predict`).
         """
         x = np.array(x, dtype=float).reshape(-1)
-        P = np.array(P, dtype=float)
+        P = np.array(P, dtype=float) if copy else np.ascontiguousarray(P, dtype=float)
         n = len(x)
         if P.shape != (n, n):
             raise ValueError(f"P must be ({n}, {n}) for a state of {n}, got {P.shape}")
@@ -604,7 +628,7 @@ class EKFSLAM(Estimator):
             Jx = np.stack([np.concatenate([q[1], q[3]], axis=-1) for q in parts])
             Jz = np.stack([q[2] for q in parts])
         Jx = Jx.reshape(2 * k, r)
-        P_rx = self.ekf.take(np.arange(r)[:, None], np.arange(n)[None, :])  # P[:r, :] (r, n)
+        P_rx = self.ekf.columns(np.arange(r)).T                            # P[:r, :] (r, n)
         P_mx = Jx @ P_rx                                                   # (2k, n)
         P_mm = Jx @ P_rx[:, :r] @ Jx.T                                     # (2k, 2k)
         for a in range(k):
@@ -615,7 +639,7 @@ class EKFSLAM(Estimator):
         P_new[n:, :n] = P_mx
         P_new[n:, n:] = 0.5 * (P_mm + P_mm.T)
         self.ekf.set_state(np.concatenate([x, np.asarray(m).reshape(-1)]), P_new,
-                           lower_only=True)
+                           lower_only=True, copy=False)
         lids = self.next_id + np.arange(k)
         self.next_id += k
         self.ids = np.append(self.ids, lids)
@@ -629,7 +653,9 @@ class EKFSLAM(Estimator):
             return
         keep_slot = ~drop
         keep = np.concatenate([np.ones(self.r, dtype=bool), np.repeat(keep_slot, 2)])
-        self.ekf.set_state(self.ekf.x[keep], self.ekf.P[np.ix_(keep, keep)])
+        self.ekf.flush()
+        self.ekf.set_state(self.ekf.x[keep], _kept_lower(self.ekf._P, keep), lower_only=True,
+                           copy=False)
         self.ids = self.ids[keep_slot]
         self.tracks = self.tracks[keep_slot]
         self.removed += int(drop.sum())

@@ -12,7 +12,7 @@ from comparisons.logs.log import CLUTTER, Log
 from comparisons.metrics import align_rigid
 from estimators import EKFParams
 from estimators.association import NEW_LANDMARK, chi2_gate, choose_landmark
-from estimators.ekf_slam import EKFSLAM, SlamEKF
+from estimators.ekf_slam import EKFSLAM, SlamEKF, _kept_lower
 from estimators.landmarks import COUNTER
 from estimators.models import (
     DifferentialDrive,
@@ -466,3 +466,14 @@ def test_a_steps_pending_updates_equal_filterpys_updates_one_after_the_other():
     np.testing.assert_allclose(est.ekf.P, P_ref, rtol=1e-9, atol=1e-8)
     np.testing.assert_array_equal(est.ekf.P, est.ekf.P.T)
     assert np.all(np.linalg.eigvalsh(est.ekf.P) > 0)
+
+
+def test_kept_block_of_a_lower_triangle_equals_the_fancy_index():
+    rng = np.random.default_rng(3)
+    for _ in range(100):
+        n = int(rng.integers(1, 40))
+        P = rng.standard_normal((n, n))
+        keep = rng.random(n) < 0.7
+        keep[int(rng.integers(n))] = True
+        out = _kept_lower(P, keep)
+        np.testing.assert_array_equal(np.tril(out), np.tril(P[np.ix_(keep, keep)]))
