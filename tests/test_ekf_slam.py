@@ -477,3 +477,34 @@ def test_kept_block_of_a_lower_triangle_equals_the_fancy_index():
         keep[int(rng.integers(n))] = True
         out = _kept_lower(P, keep)
         np.testing.assert_array_equal(np.tril(out), np.tril(P[np.ix_(keep, keep)]))
+
+
+@pytest.mark.parametrize("association", ["likelihood", "jcbb"])
+def test_deferred_updates_give_the_run_of_updates_applied_one_by_one(monkeypatch, association):
+    """A whole cluttered run with the step's updates kept pending against the same run with
+    each update applied to P at once (a flush after every update): the same associations,
+    and poses and maps equal up to round-off."""
+    import dataclasses
+
+    from comparisons.config import RunConfig, build_params
+    from comparisons.runner import run_estimator
+    from comparisons.simulator import load_scenario, simulate_seeded
+
+    log = simulate_seeded(dataclasses.replace(load_scenario("clutter"), steps=120), 2)
+    params = build_params(log, RunConfig(), "ekf").replace(association=association)
+    deferred = run_estimator(log, "ekf", params, np.random.default_rng(0))
+    update = SlamEKF.update
+
+    def update_at_once(self, *args, **kwargs):
+        update(self, *args, **kwargs)
+        self.flush()
+
+    monkeypatch.setattr(SlamEKF, "update", update_at_once)
+    at_once = run_estimator(log, "ekf", params, np.random.default_rng(0))
+    assert deferred.final.status == at_once.final.status == "ok"
+    np.testing.assert_array_equal(deferred.associations, at_once.associations)
+    assert len(np.unique(deferred.associations[deferred.associations >= 0])) > 10
+    np.testing.assert_allclose(deferred.poses, at_once.poses, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(deferred.final.landmarks, at_once.final.landmarks, rtol=0,
+                               atol=1e-9)
+    np.testing.assert_allclose(deferred.pose_covs, at_once.pose_covs, rtol=1e-9, atol=1e-12)
