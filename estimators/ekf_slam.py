@@ -78,6 +78,15 @@ from .models import (
 from .params import EKFParams
 
 POSE_DIM = 3
+# SlamEKF keeps at most n / 8 pending columns in each of K and W (n the state size): each update
+# reads all of them (2 n x 2m entries), and at that size they hold a quarter as many entries as
+# P's lower triangle, which a flush passes over once. Under heavy clutter (hundreds of updates
+# per step in a small map) the reads would otherwise cost more than the passes they save.
+PENDING_COLUMNS_PER_STATE = 8
+# Below this state size every update is applied at once: P's lower triangle (about 1 MB) stays
+# in cache, where a pass per update costs less than reading the pending terms (measured on this
+# machine: the crossover is at 400-600 states).
+DEFER_MIN_STATE = 512
 
 
 def _sym_take(P: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -111,10 +120,12 @@ class SlamEKF(ExtendedKalmanFilter):
     P is a property over ``_P`` and the pending low-rank terms. Each update's covariance
     change is the symmetric rank-4 term K W^T + W K^T (:meth:`update`); it is kept, not applied:
     the step's m updates read the entries they need (a few columns) from ``_P`` plus the pending
-    terms, O(n m) each, and :meth:`flush` applies all of them in one BLAS syr2k (K, W: n x 2m) on
-    ``_P``'s lower triangle. That is the same sum as m rank-4 passes (the same numbers up to
-    round-off), but one pass over the n x n matrix instead of m, at BLAS-3 speed: the pass,
-    not the flops, is what an update costs once n is large. Only the lower triangle of ``_P``
+    terms, O(n m) each, and :meth:`flush` applies all of them in one BLAS syr2k (K, W: n x 2m)
+    on ``_P``'s lower triangle (also mid-step, once 2m reaches n / 8:
+    PENDING_COLUMNS_PER_STATE; below DEFER_MIN_STATE states every update is applied at once).
+    That is the same sum as m rank-4 passes (the same numbers up to round-off), but one pass
+    over the n x n matrix instead of m, at BLAS-3 speed: the pass, not the flops, is what an
+    update costs once n is large. Only the lower triangle of ``_P``
     is kept current (the prediction and the flush write it); reading ``P`` flushes and mirrors
     the lower triangle into the upper one (once, however many updates came before), so every
     reader sees the full symmetric matrix. :meth:`take` and :meth:`columns` read entries with
@@ -271,6 +282,8 @@ class SlamEKF(ExtendedKalmanFilter):
         self._terms[0, :n, m:m + 2] = self.K
         self._terms[1, :n, m:m + 2] = W
         self._pending = m + 2
+        if n < DEFER_MIN_STATE or PENDING_COLUMNS_PER_STATE * self._pending >= n:
+            self.flush()
         self._log_likelihood = self._likelihood = self._mahalanobis = None
         self.z = np.array(z, dtype=float)
         self.x_post = self.x.copy()

@@ -430,7 +430,7 @@ def test_a_steps_pending_updates_equal_filterpys_updates_one_after_the_other():
     from filterpy.kalman import ExtendedKalmanFilter
 
     rng = np.random.default_rng(7)
-    n = 3 + 2 * 15
+    n = 3 + 2 * 300         # at least DEFER_MIN_STATE; 12 pending columns stay below n / 8
     A = rng.standard_normal((n, n))
     P = A @ A.T + n * np.eye(n)
     x = rng.standard_normal(n) * 500.0
@@ -466,6 +466,18 @@ def test_a_steps_pending_updates_equal_filterpys_updates_one_after_the_other():
     np.testing.assert_allclose(est.ekf.P, P_ref, rtol=1e-9, atol=1e-8)
     np.testing.assert_array_equal(est.ekf.P, est.ekf.P.T)
     assert np.all(np.linalg.eigvalsh(est.ekf.P) > 0)
+    # the pending columns are flushed mid-step once they reach n / 8 (76 of them here), and a
+    # state below DEFER_MIN_STATE applies every update at once
+    for size, expect in ((n, [2 * k for k in range(1, 38)] + [0, 2]), (23, [0] * 39)):
+        other = EKFSLAM(make_params(), np.random.default_rng(0))
+        other.ekf.set_state(x[:size], P[:size, :size])
+        pending = []
+        for k in range(39):
+            slot = k % ((size - 3) // 2)
+            args = dict(R=SENSOR.Q, args=(slot,), hx_args=(slot,), residual=measurement_residual)
+            other.ekf.update(np.array([700.0, 0.2]), other.h_jacobian, other.hx, **args)
+            pending.append(other.ekf._pending)
+        assert pending == expect, size
 
 
 def test_kept_block_of_a_lower_triangle_equals_the_fancy_index():
@@ -489,9 +501,11 @@ def test_deferred_updates_give_the_run_of_updates_applied_one_by_one(monkeypatch
     from comparisons.config import RunConfig, build_params
     from comparisons.runner import run_estimator
     from comparisons.simulator import load_scenario, simulate_seeded
+    from estimators import ekf_slam
 
     log = simulate_seeded(dataclasses.replace(load_scenario("clutter"), steps=120), 2)
     params = build_params(log, RunConfig(), "ekf").replace(association=association)
+    monkeypatch.setattr(ekf_slam, "DEFER_MIN_STATE", 0)   # this map is smaller than that
     deferred = run_estimator(log, "ekf", params, np.random.default_rng(0))
     update = SlamEKF.update
 
