@@ -14,7 +14,7 @@ landmarks started, one line per estimator.
     PYTHONPATH=. python benchmarks/map_scaling.py [--estimators deadreckoning,fastslam,ekf,gtsam]
         [--steps 1400] [--out bench_large]
 
-EKF-SLAM's step is O(n^2) in its state: on the whole log it takes about 40 s (``--steps`` cuts
+EKF-SLAM's step is O(n^2) in its state: on the whole log it takes about 30 s (``--steps`` cuts
 the log).
 """
 
