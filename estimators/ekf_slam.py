@@ -13,10 +13,11 @@ Correction (filterpy ``update``), one observation z = (range, bearing) at a time
 except dh/dpose (2, 3) in columns 0-2 and dh/dlandmark (2, 2) in the landmark's two columns;
 R = sensor.Q (2, 2); the residual wraps the bearing. The covariance update is filterpy's Joseph
 form, P = (I - K H) P (I - K H)^T + K R K^T, written as the symmetric rank-4 update it equals
-algebraically (:meth:`SlamEKF.update`), so that P stays exactly symmetric. A step's updates are
-applied one after the other in the state and in the entries each of them reads, and to the
-whole of P together, by one product of n x 2m factors (:meth:`SlamEKF.flush`): the same sum,
-one pass over the n x n matrix per step instead of one per update.
+algebraically (:meth:`SlamEKF.update`), so that P stays exactly symmetric. From 512 states on,
+a step's updates are applied one after the other in the state and in the entries each of them
+reads, and to the whole of P together, by one product of n x 2m factors (:meth:`SlamEKF.flush`,
+also before new landmarks are added or old ones pruned): the same sum, one pass over the n x n
+matrix instead of one per update.
 
 Association (one single sequence), against the landmarks that existed at the start of the step,
 with S = H P H^T + R (2, 2), which includes the pose uncertainty and the pose-landmark
@@ -79,8 +80,8 @@ from .params import EKFParams
 
 POSE_DIM = 3
 # SlamEKF keeps at most n / 8 pending columns in each of K and W (n the state size): each update
-# reads all of them (2 n x 2m entries), and at that size they hold a quarter as many entries as
-# P's lower triangle, which a flush passes over once. Under heavy clutter (hundreds of updates
+# reads all of them (2 n x 2m entries), and at that size they hold half as many entries as P's
+# lower triangle, which a flush passes over once. Under heavy clutter (hundreds of updates
 # per step in a small map) the reads would otherwise cost more than the passes they save.
 PENDING_COLUMNS_PER_STATE = 8
 # Below this state size every update is applied at once: P's lower triangle (about 1 MB) stays
@@ -117,7 +118,8 @@ class SlamEKF(ExtendedKalmanFilter):
 
     x is kept as a flat (n,) vector (filterpy's update then works in (n,) throughout).
 
-    P is a property over ``_P`` and the pending low-rank terms. Each update's covariance
+    P is a property over ``_P`` and the pending low-rank terms (setting P, or :meth:`set_state`,
+    replaces the covariance and discards them: flush first to keep them). Each update's covariance
     change is the symmetric rank-4 term K W^T + W K^T (:meth:`update`); it is kept, not applied:
     the step's m updates read the entries they need (a few columns) from ``_P`` plus the pending
     terms, O(n m) each, and :meth:`flush` applies all of them in one BLAS syr2k (K, W: n x 2m)
@@ -221,11 +223,13 @@ class SlamEKF(ExtendedKalmanFilter):
         on the robot rows and columns only, with r the robot block (pose and calibration) and
         F3 = F[:3, :r]:
 
-            F P:      rows 0-2 become F3 P[:r, :], the other rows stay      (3 r n)
+            F P:      rows 0-2 become F3 P[:r, :], the other rows stay
             F P F^T:  columns 0-2 become (F P)[:, :r] F3^T, the others stay  (3 r n)
 
-        O(n) where the dense product costs n^3; the same sums, so the same numbers up to
-        round-off (tests/test_ekf_slam.py compares it with filterpy's own). Only the lower
+        of F P only (F P)[:, :r] is formed, its rows 0-2 F3 P[:r, :r] (3 r r). O(n) where the
+        dense product costs n^3 (after the flush of pending updates, O(n^2 m)); the same sums,
+        so the same numbers up to round-off (tests/test_ekf_slam.py compares it with filterpy's
+        own). Only the lower
         triangle is written (columns 0-2); the upper one is stale until P is read. The step's
         pending updates are flushed first. ``x_prior`` is a copy; ``P_prior`` is not kept
         (an n x n copy per step, which nothing reads)."""
@@ -260,7 +264,8 @@ class SlamEKF(ExtendedKalmanFilter):
         filterpy's Joseph form; in round-off, with the optimal K it evaluates like the short
         form P - K S K^T, so it does not keep Joseph's guard against an indefinite P), a
         symmetric rank-4 term, kept pending until :meth:`flush` (the class docstring).
-        O(n) per update where filterpy's products cost n^3; the same numbers up to round-off
+        O(n m) per update with m pending updates (O(n^2) when it flushes) where filterpy's
+        products cost n^3; the same numbers up to round-off
         (tests/test_ekf_slam.py compares it with filterpy's own update)."""
         R = self.R if R is None else R
         H = HJacobian(self.x, *args)
@@ -441,8 +446,9 @@ class EKFSLAM(Estimator):
         control = np.asarray(control, dtype=float)
         motion = self.params.motion
         pose = self.pose.copy()
-        # F stays the identity and Q zero outside the robot block (set_state builds them once
-        # per state size): only that block is written, so a step costs O(n), not O(n^2)
+        # F stays the identity and Q zero outside the robot block: they are views of buffers
+        # shared by every state size (set_state), so nothing may write them outside that block;
+        # only that block is written, so a step costs O(n), not O(n^2)
         F, Q = self.ekf.F, self.ekf.Q
         if self.calib is None:
             F[:POSE_DIM, :POSE_DIM] = motion.jacobian_state(pose, control)

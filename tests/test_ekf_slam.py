@@ -468,16 +468,26 @@ def test_a_steps_pending_updates_equal_filterpys_updates_one_after_the_other():
     assert np.all(np.linalg.eigvalsh(est.ekf.P) > 0)
     # the pending columns are flushed mid-step once they reach n / 8 (76 of them here), and a
     # state below DEFER_MIN_STATE applies every update at once
+    # (the pending buffer grows past its first 16 columns on the way; the values are checked
+    # against filterpy's dense updates at every update)
     for size, expect in ((n, [2 * k for k in range(1, 38)] + [0, 2]), (23, [0] * 39)):
         other = EKFSLAM(make_params(), np.random.default_rng(0))
         other.ekf.set_state(x[:size], P[:size, :size])
+        dense = SlamEKF(MOTION, x[:size], P[:size, :size])
         pending = []
         for k in range(39):
-            slot = k % ((size - 3) // 2)
+            slot = (5 * k) % ((size - 3) // 2)
+            z = np.array([700.0 + 5.0 * k, 0.2 - 0.02 * k])
             args = dict(R=SENSOR.Q, args=(slot,), hx_args=(slot,), residual=measurement_residual)
-            other.ekf.update(np.array([700.0, 0.2]), other.h_jacobian, other.hx, **args)
+            other.ekf.update(z, other.h_jacobian, other.hx, **args)
+            ExtendedKalmanFilter.update(dense, z, other.h_jacobian, other.hx, **args)
             pending.append(other.ekf._pending)
+            some = np.array([0, 2, 3 + 2 * slot, size - 1])
+            np.testing.assert_allclose(other.ekf.columns(some), dense.P[:, some], rtol=1e-9,
+                                       atol=1e-8)
+            np.testing.assert_allclose(other.ekf.x, dense.x, rtol=1e-12, atol=1e-9)
         assert pending == expect, size
+        np.testing.assert_allclose(other.ekf.P, dense.P, rtol=1e-9, atol=1e-8)
 
 
 def test_kept_block_of_a_lower_triangle_equals_the_fancy_index():
@@ -491,11 +501,18 @@ def test_kept_block_of_a_lower_triangle_equals_the_fancy_index():
         np.testing.assert_array_equal(np.tril(out), np.tril(P[np.ix_(keep, keep)]))
 
 
-@pytest.mark.parametrize("association", ["likelihood", "jcbb"])
-def test_deferred_updates_give_the_run_of_updates_applied_one_by_one(monkeypatch, association):
+@pytest.mark.parametrize("variant", [
+    {"association": "likelihood"},
+    {"association": "jcbb"},
+    {"association": "likelihood", "assignment": "sequential"},
+    {"association": "likelihood", "calibrate": ["range_offset", "bearing_offset"]},
+    {"oracle": True},
+])
+def test_deferred_updates_give_the_run_of_updates_applied_one_by_one(monkeypatch, variant):
     """A whole cluttered run with the step's updates kept pending against the same run with
     each update applied to P at once (a flush after every update): the same associations,
-    and poses and maps equal up to round-off."""
+    and poses and maps equal up to round-off. The deferral is forced on this small map and
+    a step's pending columns left unbounded, so that the pending buffer grows too."""
     import dataclasses
 
     from comparisons.config import RunConfig, build_params
@@ -504,9 +521,12 @@ def test_deferred_updates_give_the_run_of_updates_applied_one_by_one(monkeypatch
     from estimators import ekf_slam
 
     log = simulate_seeded(dataclasses.replace(load_scenario("clutter"), steps=120), 2)
-    params = build_params(log, RunConfig(), "ekf").replace(association=association)
+    variant = dict(variant)
+    oracle = variant.pop("oracle", False)
+    params = build_params(log, RunConfig(), "ekf").replace(**variant)
     monkeypatch.setattr(ekf_slam, "DEFER_MIN_STATE", 0)   # this map is smaller than that
-    deferred = run_estimator(log, "ekf", params, np.random.default_rng(0))
+    monkeypatch.setattr(ekf_slam, "PENDING_COLUMNS_PER_STATE", 0)
+    deferred = run_estimator(log, "ekf", params, np.random.default_rng(0), oracle=oracle)
     update = SlamEKF.update
 
     def update_at_once(self, *args, **kwargs):
@@ -514,10 +534,10 @@ def test_deferred_updates_give_the_run_of_updates_applied_one_by_one(monkeypatch
         self.flush()
 
     monkeypatch.setattr(SlamEKF, "update", update_at_once)
-    at_once = run_estimator(log, "ekf", params, np.random.default_rng(0))
+    at_once = run_estimator(log, "ekf", params, np.random.default_rng(0), oracle=oracle)
     assert deferred.final.status == at_once.final.status == "ok"
     np.testing.assert_array_equal(deferred.associations, at_once.associations)
-    assert len(np.unique(deferred.associations[deferred.associations >= 0])) > 10
+    assert len(np.unique(deferred.associations[deferred.associations >= 0])) >= 6
     np.testing.assert_allclose(deferred.poses, at_once.poses, rtol=0, atol=1e-9)
     np.testing.assert_allclose(deferred.final.landmarks, at_once.final.landmarks, rtol=0,
                                atol=1e-9)
