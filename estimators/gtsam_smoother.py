@@ -1307,12 +1307,11 @@ class GtsamSmoother(Estimator):
         # moved by T, so that Levenberg-Marquardt starts near the closed loop rather than
         # metres from it.
         init = gtsam.Values(values)
-        R, t, phi = match.R, match.translation, match.rotation
         back = int(first[merged].min())      # the step the robot came back at
-        for i in range(back + 1, self.k + 1):
-            S = values.atPose2(X(i))
-            xy = R @ np.array([S.x(), S.y()]) + t
-            init.update(X(i), gtsam.Pose2(float(xy[0]), float(xy[1]), S.theta() + phi))
+        moved = [values.atPose2(X(i)) for i in range(back + 1, self.k + 1)]
+        xy = match.apply(np.array([[S.x(), S.y()] for S in moved]).reshape(-1, 2))
+        for i, S, (x, y) in zip(range(back + 1, self.k + 1), moved, xy.tolist(), strict=True):
+            init.update(X(i), gtsam.Pose2(x, y, S.theta() + match.rotation))
         for j in young[~np.isin(young, merged) & (first[young] >= back)]:
             if values.exists(L(int(j))):
                 init.update(L(int(j)), match.apply(values.atPoint2(L(int(j)))))
