@@ -83,8 +83,10 @@ whatever the number of landmarks it observes. (Many separate marginals would eac
 Bayes tree's root clique, which holds every landmark the newest pose sees: under heavy clutter
 hundreds.) Every iSAM2 update constrains the newest pose (and the calibration) to be eliminated
 last, so the newest pose's marginal is the last block of the root's conditional, nearly free,
-where otherwise it would cost a partial inverse of the root clique (the order changes the cost
-of elimination and recovery, not the solution beyond round-off). ``estimate`` reports these:
+where otherwise it would cost a partial inverse of the root clique, and the landmarks the step
+observed just before it, so that the next step's joint marginal of the pose and those landmarks
+(most of its candidates) comes from the root too (the order changes the cost of elimination
+and recovery, not the solution beyond round-off). ``estimate`` reports these:
 for a landmark observed in the step, the marginal before the step's update, an upper bound
 (``finish`` computes the final ones).
 
@@ -218,7 +220,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -955,7 +957,8 @@ class GtsamSmoother(Estimator):
         values.insert(X(k), S_pred)
         values.insert(new_lms)
         try:
-            rebuilt = self._update(graph, values, k)
+            rebuilt = self._update(graph, values, k,
+                                   [L(int(j)) for j in np.unique(out.landmark_ids[out.landmark_ids >= 0])])
         except GTSAM_ERRORS as e:
             self.failures.append(f"step {k - 1}: {_one_line(e)} (its observations dropped)")
             out.landmark_ids[:] = NO_LANDMARK
@@ -999,9 +1002,11 @@ class GtsamSmoother(Estimator):
         self.online_history.append(out.landmark_ids.copy())
         self.z_history.append(np.array(z, dtype=float).reshape(-1, 2))
 
-    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int) -> bool:
-        """One iSAM2 update with the newest pose X(k) eliminated last (:meth:`_newest_last`).
-        Returns whether the step went into a rebuilt iSAM2 (whose graph then holds it).
+    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int,
+                seen: Sequence[int] = ()) -> bool:
+        """One iSAM2 update with the newest pose X(k) eliminated last and the landmarks ``seen``
+        (keys) by the step just before it (:meth:`_newest_last`). Returns whether the step went
+        into a rebuilt iSAM2 (whose graph then holds it).
 
         Cholesky can meet a pivot it cannot take on an ill-conditioned log (a long chain of
         tight headings under loose positions: Victoria Park), in any elimination order. Then
@@ -1010,7 +1015,7 @@ class GtsamSmoother(Estimator):
         (``info["factorization"]``). Raises GTSAM's error when QR fails too, and any other
         error as it is."""
         try:
-            self.isam.update(graph, values, [], self._newest_last(k))
+            self.isam.update(graph, values, [], self._newest_last(k, seen))
         except GTSAM_ERRORS as e:
             if not _cholesky_gave_up(e) or not self._to_qr(graph, values, k):
                 raise
@@ -1040,18 +1045,27 @@ class GtsamSmoother(Estimator):
         """iSAM2's joint marginal covariance of ``keys`` (:meth:`_on_qr_if_needed`)."""
         return self._on_qr_if_needed(lambda: self.isam.jointMarginalCovariance(keys).fullMatrix())
 
-    def _newest_last(self, k: int) -> gtsam.KeyGroupMap:
-        """iSAM2's ordering constraint that eliminates pose X(k) (and the calibration) last.
+    def _newest_last(self, k: int, landmarks: Sequence[int] = ()) -> gtsam.KeyGroupMap:
+        """iSAM2's ordering constraint that eliminates pose X(k) (and the calibration) last and
+        the ``landmarks`` (keys: the ones the step observed) just before it.
 
         The newest pose's marginal, asked for after every update, then sits at the end of the
         Bayes tree's root and costs one small block instead of a partial inverse of the root
         clique; the elimination order changes the cost, not the solution beyond round-off.
         Under heavy clutter, with hundreds of landmarks in the root clique, this is most of a
-        step's time (module docstring, "Association")."""
+        step's time (module docstring, "Association"). The landmarks the step observed are
+        most of the next step's candidates: in the root with the pose, their joint marginal
+        with it comes from the root's conditional. Left to the unconstrained order, they sit in
+        cliques just below the root whose shortcuts every update invalidates: on ``large``, at
+        the end, the joint marginal of the newest pose and the 15 landmarks seen in the last 5
+        steps took 20 ms that way and 1.2 ms in the root."""
         groups = gtsam.KeyGroupMap()
-        groups.insert2(X(k), 1)
+        for key in landmarks:
+            groups.insert2(key, 1)
+        last = 2 if len(landmarks) else 1   # GTSAM refuses an ordering with an empty group
+        groups.insert2(X(k), last)
         if self.calib is not None:
-            groups.insert2(CALIBRATION_KEY, 1)
+            groups.insert2(CALIBRATION_KEY, last)
         return groups
 
     def _rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,

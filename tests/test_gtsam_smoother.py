@@ -318,6 +318,33 @@ def test_prefilter_loses_no_candidate(log):
     np.testing.assert_array_equal(runs[0], runs[1])
 
 
+def test_steps_without_observations_keep_the_ordering_valid(log):
+    """Steps that observe nothing (at the start, between observing steps, with and without a
+    calibration) go through iSAM2: the ordering constraint then holds the newest pose alone.
+    The run is the same as with the empty steps' odometry composed into the next step's."""
+    for calibrate in ([], ["range_scale"]):
+        params = synthetic_params(log, calibrate=calibrate)
+        est = gs.GtsamSmoother(params, np.random.default_rng(0))
+        blind = {0, 1, 7, 8, 15}
+        for k in range(25):
+            est.predict(log.controls[k])
+            est.correct(np.zeros((0, 2)) if k in blind else log.observations(k))
+        assert est.failed is None and not est.failures, est.failures
+        assert est.k == 25
+        assert est.finish().status == "ok"
+
+
+def test_the_step_s_landmarks_are_eliminated_with_the_newest_pose(log):
+    """The ordering constraint of a step: its observed landmarks in the group just before the
+    newest pose's (and the calibration's), nothing else constrained."""
+    est = gs.GtsamSmoother(synthetic_params(log), np.random.default_rng(0))
+    groups = est._newest_last(4, [L(2), L(5)])
+    assert {key: groups.at(key) for key in (L(2), L(5), X(4))} == {L(2): 1, L(5): 1, X(4): 2}
+    assert groups.size() == 3
+    alone = est._newest_last(4)
+    assert alone.size() == 1 and alone.at(X(4)) == 1
+
+
 def test_clutter_is_pruned_not_reported(log):
     params = synthetic_params(log)
     est = gs.GtsamSmoother(params, np.random.default_rng(0))
