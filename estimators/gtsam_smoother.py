@@ -84,9 +84,9 @@ Bayes tree's root clique, which holds every landmark the newest pose sees: under
 hundreds.) Every iSAM2 update constrains the newest pose (and the calibration) to be eliminated
 last, so the newest pose's marginal is the last block of the root's conditional, nearly free,
 where otherwise it would cost a partial inverse of the root clique, and the landmarks the step
-observed just before it, so that the next step's joint marginal of the pose and those landmarks
-(most of its candidates) comes from the root too (the order changes the cost of elimination
-and recovery, not the solution beyond round-off). ``estimate`` reports these:
+re-observed just before it (up to ``ROOT_LANDMARKS``), so that the next step's joint marginal of
+the pose and those landmarks (most of its candidates) comes from the root too (the order
+changes the cost of elimination and recovery, not the solution beyond round-off). ``estimate`` reports these:
 for a landmark observed in the step, the marginal before the step's update, an upper bound
 (``finish`` computes the final ones).
 
@@ -266,6 +266,11 @@ from .models import (
 from .params import GtsamParams
 
 REVISION_ITERATIONS = 20   # Levenberg-Marquardt iterations of a revision's re-optimisation
+# At most this many re-observed landmarks of a step are eliminated with the newest pose, in the
+# root (:meth:`GtsamSmoother._newest_last`); past it none: under heavy clutter (``bench
+# --clutter 200``, about 200 re-observed per step) a root that dense costs more than the joint
+# marginals it saves (101 against 61 ms per step).
+ROOT_LANDMARKS = 32
 REASSOCIATION_BLOCK = 256   # steps the final re-association scores at once (bounds its memory)
 # A loop-closure hypothesis is built on two young landmarks at least this many tolerances
 # apart: closer pairs fix the rotation too poorly to test the others.
@@ -957,8 +962,10 @@ class GtsamSmoother(Estimator):
         values.insert(X(k), S_pred)
         values.insert(new_lms)
         try:
-            rebuilt = self._update(graph, values, k,
-                                   [L(int(j)) for j in np.unique(out.landmark_ids[out.landmark_ids >= 0])])
+            old = np.unique(out.landmark_ids[(out.landmark_ids >= 0)
+                                             & (out.landmark_ids < first)])
+            rebuilt = self._update(graph, values, k, [L(int(j)) for j in old]
+                                   if len(old) <= ROOT_LANDMARKS else [])
         except GTSAM_ERRORS as e:
             self.failures.append(f"step {k - 1}: {_one_line(e)} (its observations dropped)")
             out.landmark_ids[:] = NO_LANDMARK
@@ -1005,8 +1012,8 @@ class GtsamSmoother(Estimator):
     def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int,
                 seen: Sequence[int] = ()) -> bool:
         """One iSAM2 update with the newest pose X(k) eliminated last and the landmarks ``seen``
-        (keys) by the step just before it (:meth:`_newest_last`). Returns whether the step went
-        into a rebuilt iSAM2 (whose graph then holds it).
+        (keys: those the step re-observed) just before it (:meth:`_newest_last`). Returns
+        whether the step went into a rebuilt iSAM2 (whose graph then holds it).
 
         Cholesky can meet a pivot it cannot take on an ill-conditioned log (a long chain of
         tight headings under loose positions: Victoria Park), in any elimination order. Then
@@ -1047,18 +1054,22 @@ class GtsamSmoother(Estimator):
 
     def _newest_last(self, k: int, landmarks: Sequence[int] = ()) -> gtsam.KeyGroupMap:
         """iSAM2's ordering constraint that eliminates pose X(k) (and the calibration) last and
-        the ``landmarks`` (keys: the ones the step observed) just before it.
+        the ``landmarks`` (keys) just before it: the step's re-observed landmarks, when there
+        are at most ``ROOT_LANDMARKS`` of them.
 
         The newest pose's marginal, asked for after every update, then sits at the end of the
         Bayes tree's root and costs one small block instead of a partial inverse of the root
         clique; the elimination order changes the cost, not the solution beyond round-off.
         Under heavy clutter, with hundreds of landmarks in the root clique, this is most of a
-        step's time (module docstring, "Association"). The landmarks the step observed are
-        most of the next step's candidates: in the root with the pose, their joint marginal
-        with it comes from the root's conditional. Left to the unconstrained order, they sit in
-        cliques just below the root whose shortcuts every update invalidates: on ``large``, at
-        the end, the joint marginal of the newest pose and the 15 landmarks seen in the last 5
-        steps took 20 ms that way and 1.2 ms in the root."""
+        step's time (module docstring, "Association"). The landmarks the step re-observed
+        are most of the next step's candidates: in the root with the pose, their joint
+        marginal with it comes from the root's conditional. Left to the unconstrained order,
+        they sit in cliques just below the root whose shortcuts every update invalidates: on
+        ``large``, at the end, the joint marginal of the newest pose and the 15 landmarks seen
+        in the last 5 steps took 20 ms that way and 1.2 ms in the root. A landmark the step
+        started has one factor, to the newest pose: the unconstrained order makes it a leaf
+        below the root, which costs nothing to read, and constraining the clutter a step
+        starts made heavy clutter slower."""
         groups = gtsam.KeyGroupMap()
         for key in landmarks:
             groups.insert2(key, 1)

@@ -345,6 +345,30 @@ def test_the_step_s_landmarks_are_eliminated_with_the_newest_pose(log):
     assert alone.size() == 1 and alone.at(X(4)) == 1
 
 
+def test_a_step_constrains_the_landmarks_it_re_observed(log, monkeypatch):
+    """Each update puts the landmarks its step re-observed (not those it started) before the
+    newest pose, and none past ROOT_LANDMARKS."""
+    for cap in (gs.ROOT_LANDMARKS, 1):
+        monkeypatch.setattr(gs, "ROOT_LANDMARKS", cap)
+        est = gs.GtsamSmoother(synthetic_params(log), np.random.default_rng(0))
+        calls: list[list[int]] = []
+
+        def spy(g, v, k, seen=(), update=est._update, calls=calls):
+            calls.append(list(seen))
+            return update(g, v, k, seen)
+
+        monkeypatch.setattr(est, "_update", spy)
+        results = drive(est, log, steps=30)
+        several = 0
+        for r, seen in zip(results, calls, strict=True):
+            old = sorted({int(j) for j, new in zip(r.landmark_ids, r.is_new, strict=True)
+                          if j >= 0 and not new})
+            several += len(old) > 1
+            expected = [L(j) for j in old] if len(old) <= cap else []
+            assert sorted(seen) == sorted(expected)
+        assert several > 5
+
+
 def test_clutter_is_pruned_not_reported(log):
     params = synthetic_params(log)
     est = gs.GtsamSmoother(params, np.random.default_rng(0))
