@@ -83,10 +83,11 @@ whatever the number of landmarks it observes. (Many separate marginals would eac
 Bayes tree's root clique, which holds every landmark the newest pose sees: under heavy clutter
 hundreds.) Every iSAM2 update constrains the newest pose (and the calibration) to be eliminated
 last, so the newest pose's marginal is the last block of the root's conditional, nearly free,
-where otherwise it would cost a partial inverse of the root clique, and the landmarks the step
-re-observed just before it (up to ``ROOT_LANDMARKS``), so that the next step's joint marginal of
-the pose and those landmarks (most of its candidates) comes from the root too (the order
-changes the cost of elimination and recovery, not the solution beyond round-off). ``estimate`` reports these:
+where otherwise it would cost a partial inverse of the root clique. Each step's update also
+constrains the landmarks that the step re-observed (up to ``ROOT_LANDMARKS``) to be eliminated
+just before the pose, into the root: they are most of the next step's candidates, and their
+joint marginal with the pose then comes from the root too. The order changes the cost of
+elimination and recovery, not the solution beyond round-off. ``estimate`` reports these:
 for a landmark observed in the step, the marginal before the step's update, an upper bound
 (``finish`` computes the final ones).
 
@@ -269,7 +270,7 @@ REVISION_ITERATIONS = 20   # Levenberg-Marquardt iterations of a revision's re-o
 # At most this many re-observed landmarks of a step are eliminated with the newest pose, in the
 # root (:meth:`GtsamSmoother._newest_last`); past it none: under heavy clutter (``bench
 # --clutter 200``, about 200 re-observed per step) a root that dense costs more than the joint
-# marginals it saves (101 against 61 ms per step).
+# marginals it saves (about 100 against 51-55 ms per step in the unconstrained order).
 ROOT_LANDMARKS = 32
 REASSOCIATION_BLOCK = 256   # steps the final re-association scores at once (bounds its memory)
 # A loop-closure hypothesis is built on two young landmarks at least this many tolerances
@@ -947,10 +948,13 @@ class GtsamSmoother(Estimator):
         obs_graph = gtsam.NonlinearFactorGraph()
         new_lms = gtsam.Values()
         new_ids: list[int] = []
+        seen: list[int] = []           # the landmarks re-observed (keys)
         first = len(self.tracks)
         for i in np.flatnonzero(out.landmark_ids >= 0):
             lid = int(out.landmark_ids[i])
-            if lid >= first and not new_lms.exists(L(lid)):
+            if lid < first:
+                seen.append(L(lid))
+            elif not new_lms.exists(L(lid)):
                 new_lms.insert(L(lid), inverse_measurement(pose, z[i], 0.0) if step is None
                                else self.calib.inverse(step.x, z[i], self.c)[0])
                 new_ids.append(lid)
@@ -962,10 +966,7 @@ class GtsamSmoother(Estimator):
         values.insert(X(k), S_pred)
         values.insert(new_lms)
         try:
-            old = np.unique(out.landmark_ids[(out.landmark_ids >= 0)
-                                             & (out.landmark_ids < first)])
-            rebuilt = self._update(graph, values, k, [L(int(j)) for j in old]
-                                   if len(old) <= ROOT_LANDMARKS else [])
+            rebuilt = self._update(graph, values, k, seen)
         except GTSAM_ERRORS as e:
             self.failures.append(f"step {k - 1}: {_one_line(e)} (its observations dropped)")
             out.landmark_ids[:] = NO_LANDMARK
@@ -1011,9 +1012,9 @@ class GtsamSmoother(Estimator):
 
     def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int,
                 seen: Sequence[int] = ()) -> bool:
-        """One iSAM2 update with the newest pose X(k) eliminated last and the landmarks ``seen``
-        (keys: those the step re-observed) just before it (:meth:`_newest_last`). Returns
-        whether the step went into a rebuilt iSAM2 (whose graph then holds it).
+        """One iSAM2 update under :meth:`_newest_last`'s ordering constraint (``seen``: the
+        keys of the landmarks the step re-observed). Returns whether the step went into a
+        rebuilt iSAM2 (whose graph then holds it).
 
         Cholesky can meet a pivot it cannot take on an ill-conditioned log (a long chain of
         tight headings under loose positions: Victoria Park), in any elimination order. Then
@@ -1052,10 +1053,10 @@ class GtsamSmoother(Estimator):
         """iSAM2's joint marginal covariance of ``keys`` (:meth:`_on_qr_if_needed`)."""
         return self._on_qr_if_needed(lambda: self.isam.jointMarginalCovariance(keys).fullMatrix())
 
-    def _newest_last(self, k: int, landmarks: Sequence[int] = ()) -> gtsam.KeyGroupMap:
+    def _newest_last(self, k: int, seen: Sequence[int] = ()) -> gtsam.KeyGroupMap:
         """iSAM2's ordering constraint that eliminates pose X(k) (and the calibration) last and
-        the ``landmarks`` (keys) just before it: the step's re-observed landmarks, when there
-        are at most ``ROOT_LANDMARKS`` of them.
+        the landmarks ``seen`` (keys: those the step re-observed, which the update
+        re-eliminates) just before it, when there are at most ``ROOT_LANDMARKS`` of them.
 
         The newest pose's marginal, asked for after every update, then sits at the end of the
         Bayes tree's root and costs one small block instead of a partial inverse of the root
@@ -1067,13 +1068,16 @@ class GtsamSmoother(Estimator):
         they sit in cliques just below the root whose shortcuts every update invalidates: on
         ``large``, at the end, the joint marginal of the newest pose and the 15 landmarks seen
         in the last 5 steps took 20 ms that way and 1.2 ms in the root. A landmark the step
-        started has one factor, to the newest pose: the unconstrained order makes it a leaf
-        below the root, which costs nothing to read, and constraining the clutter a step
-        starts made heavy clutter slower."""
+        started has one factor, to the newest pose: it is a leaf below the root already, and
+        constraining it would only widen the root."""
+        root = list(dict.fromkeys(seen))   # a landmark the oracle gave twice counts once
+        root = root if len(root) <= ROOT_LANDMARKS else []
         groups = gtsam.KeyGroupMap()
-        for key in landmarks:
+        for key in root:
             groups.insert2(key, 1)
-        last = 2 if len(landmarks) else 1   # GTSAM refuses an ordering with an empty group
+        # ccolamd needs group numbers below the count of re-eliminated variables: a step that
+        # observes nothing re-eliminates X(k-1) and X(k) alone
+        last = 2 if root else 1
         groups.insert2(X(k), last)
         if self.calib is not None:
             groups.insert2(CALIBRATION_KEY, last)

@@ -320,8 +320,7 @@ def test_prefilter_loses_no_candidate(log):
 
 def test_steps_without_observations_keep_the_ordering_valid(log):
     """Steps that observe nothing (at the start, between observing steps, with and without a
-    calibration) go through iSAM2: the ordering constraint then holds the newest pose alone.
-    The run is the same as with the empty steps' odometry composed into the next step's."""
+    calibration) go through iSAM2: the ordering constraint then holds the newest pose alone."""
     for calibrate in ([], ["range_scale"]):
         params = synthetic_params(log, calibrate=calibrate)
         est = gs.GtsamSmoother(params, np.random.default_rng(0))
@@ -334,39 +333,38 @@ def test_steps_without_observations_keep_the_ordering_valid(log):
         assert est.finish().status == "ok"
 
 
-def test_the_step_s_landmarks_are_eliminated_with_the_newest_pose(log):
-    """The ordering constraint of a step: its observed landmarks in the group just before the
-    newest pose's (and the calibration's), nothing else constrained."""
+def test_the_step_s_landmarks_are_eliminated_with_the_newest_pose(log, monkeypatch):
+    """The ordering constraint of a step: its re-observed landmarks in the group just before
+    the newest pose's, nothing else constrained; none past ROOT_LANDMARKS."""
     est = gs.GtsamSmoother(synthetic_params(log), np.random.default_rng(0))
     groups = est._newest_last(4, [L(2), L(5)])
     assert {key: groups.at(key) for key in (L(2), L(5), X(4))} == {L(2): 1, L(5): 1, X(4): 2}
     assert groups.size() == 3
     alone = est._newest_last(4)
     assert alone.size() == 1 and alone.at(X(4)) == 1
+    monkeypatch.setattr(gs, "ROOT_LANDMARKS", 1)
+    over = est._newest_last(4, [L(2), L(5)])
+    assert over.size() == 1 and over.at(X(4)) == 1
 
 
 def test_a_step_constrains_the_landmarks_it_re_observed(log, monkeypatch):
-    """Each update puts the landmarks its step re-observed (not those it started) before the
-    newest pose, and none past ROOT_LANDMARKS."""
-    for cap in (gs.ROOT_LANDMARKS, 1):
-        monkeypatch.setattr(gs, "ROOT_LANDMARKS", cap)
-        est = gs.GtsamSmoother(synthetic_params(log), np.random.default_rng(0))
-        calls: list[list[int]] = []
+    """Each update is given the landmarks its step re-observed, not those it started."""
+    est = gs.GtsamSmoother(synthetic_params(log), np.random.default_rng(0))
+    calls: list[list[int]] = []
 
-        def spy(g, v, k, seen=(), update=est._update, calls=calls):
-            calls.append(list(seen))
-            return update(g, v, k, seen)
+    def spy(g, v, k, seen=(), update=est._update):
+        calls.append(list(seen))
+        return update(g, v, k, seen)
 
-        monkeypatch.setattr(est, "_update", spy)
-        results = drive(est, log, steps=30)
-        several = 0
-        for r, seen in zip(results, calls, strict=True):
-            old = sorted({int(j) for j, new in zip(r.landmark_ids, r.is_new, strict=True)
-                          if j >= 0 and not new})
-            several += len(old) > 1
-            expected = [L(j) for j in old] if len(old) <= cap else []
-            assert sorted(seen) == sorted(expected)
-        assert several > 5
+    monkeypatch.setattr(est, "_update", spy)
+    results = drive(est, log, steps=30)
+    several = 0
+    for r, seen in zip(results, calls, strict=True):
+        old = sorted({int(j) for j, new in zip(r.landmark_ids, r.is_new, strict=True)
+                      if j >= 0 and not new})
+        several += len(old) > 1
+        assert sorted(seen) == [L(j) for j in old]
+    assert several > 5
 
 
 def test_clutter_is_pruned_not_reported(log):
@@ -591,11 +589,11 @@ def test_failed_step_is_dropped_and_the_run_goes_on(log, monkeypatch):
     drive(est, log, steps=10)
     real, failed = est._update, []
 
-    def fail_once(graph, values, k):
+    def fail_once(graph, values, k, seen=()):
         if not failed:
             failed.append(k)
             raise RuntimeError(INDETERMINATE)
-        return real(graph, values, k)
+        return real(graph, values, k, seen)
 
     monkeypatch.setattr(est, "_update", fail_once)
     z = log.observations(10)
