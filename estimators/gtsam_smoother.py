@@ -268,7 +268,7 @@ from .params import GtsamParams
 
 REVISION_ITERATIONS = 20   # Levenberg-Marquardt iterations of a revision's re-optimisation
 # At most this many re-observed landmarks of a step are eliminated with the newest pose, in the
-# root (:meth:`GtsamSmoother._newest_last`); past it none: under heavy clutter (``bench
+# root (:meth:`GtsamSmoother._root_ordering`); past it none: under heavy clutter (``bench
 # --clutter 200``, about 200 re-observed per step) a root that dense costs more than the joint
 # marginals it saves (about 100 against 51-55 ms per step in the unconstrained order).
 ROOT_LANDMARKS = 32
@@ -1012,7 +1012,7 @@ class GtsamSmoother(Estimator):
 
     def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int,
                 seen: Sequence[int] = ()) -> bool:
-        """One iSAM2 update under :meth:`_newest_last`'s ordering constraint (``seen``: the
+        """One iSAM2 update under :meth:`_root_ordering`'s ordering constraint (``seen``: the
         keys of the landmarks the step re-observed). Returns whether the step went into a
         rebuilt iSAM2 (whose graph then holds it).
 
@@ -1023,7 +1023,7 @@ class GtsamSmoother(Estimator):
         (``info["factorization"]``). Raises GTSAM's error when QR fails too, and any other
         error as it is."""
         try:
-            self.isam.update(graph, values, [], self._newest_last(k, seen))
+            self.isam.update(graph, values, [], self._root_ordering(k, seen))
         except GTSAM_ERRORS as e:
             if not _cholesky_gave_up(e) or not self._to_qr(graph, values, k):
                 raise
@@ -1053,7 +1053,7 @@ class GtsamSmoother(Estimator):
         """iSAM2's joint marginal covariance of ``keys`` (:meth:`_on_qr_if_needed`)."""
         return self._on_qr_if_needed(lambda: self.isam.jointMarginalCovariance(keys).fullMatrix())
 
-    def _newest_last(self, k: int, seen: Sequence[int] = ()) -> gtsam.KeyGroupMap:
+    def _root_ordering(self, k: int, seen: Sequence[int] = ()) -> gtsam.KeyGroupMap:
         """iSAM2's ordering constraint that eliminates pose X(k) (and the calibration) last and
         the landmarks ``seen`` (keys: those the step re-observed, which the update
         re-eliminates) just before it, when there are at most ``ROOT_LANDMARKS`` of them.
@@ -1094,7 +1094,7 @@ class GtsamSmoother(Estimator):
             full.push_back(graph)
             init = self._accepted_values()
             init.insert(values)
-            isam.update(full, init, [], self._newest_last(k))
+            isam.update(full, init, [], self._root_ordering(k))
         except GTSAM_ERRORS as e:
             self.failures.append(f"rebuild failed: {_one_line(e)}")
             return False
@@ -1581,7 +1581,7 @@ class GtsamSmoother(Estimator):
             lm.setMaxIterations(REVISION_ITERATIONS)
             result = gtsam.LevenbergMarquardtOptimizer(graph, init, lm).optimize()
             isam = gtsam.ISAM2(self.isam_params)
-            isam.update(graph, result, [], self._newest_last(self.k))
+            isam.update(graph, result, [], self._root_ordering(self.k))
         except GTSAM_ERRORS as e:
             self.failures.append(f"{what} after step {len(assoc) - 1} not applied: "
                                  f"{_one_line(e)}")

@@ -337,13 +337,13 @@ def test_the_step_s_landmarks_are_eliminated_with_the_newest_pose(log, monkeypat
     """The ordering constraint of a step: its re-observed landmarks in the group just before
     the newest pose's, nothing else constrained; none past ROOT_LANDMARKS."""
     est = gs.GtsamSmoother(synthetic_params(log), np.random.default_rng(0))
-    groups = est._newest_last(4, [L(2), L(5)])
+    groups = est._root_ordering(4, [L(2), L(5)])
     assert {key: groups.at(key) for key in (L(2), L(5), X(4))} == {L(2): 1, L(5): 1, X(4): 2}
     assert groups.size() == 3
-    alone = est._newest_last(4)
+    alone = est._root_ordering(4)
     assert alone.size() == 1 and alone.at(X(4)) == 1
     monkeypatch.setattr(gs, "ROOT_LANDMARKS", 1)
-    over = est._newest_last(4, [L(2), L(5)])
+    over = est._root_ordering(4, [L(2), L(5)])
     assert over.size() == 1 and over.at(X(4)) == 1
 
 
