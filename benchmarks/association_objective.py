@@ -13,12 +13,12 @@ Levenberg-Marquardt optimum of its own factor graph. Per run the table gives:
   counted);
 * its objective: GTSAM's graph error at the optimum (0.5 sum of squared whitened residuals,
   the robust kernel's loss where there is one), and the objective with each dropped observation
-  charged what an accepted one costs at the edge of the gate that decides last (whitened
-  distance sqrt(chi2(2, p)) under Q, through the robust kernel, p = ``reassociate_probability``
-  with the final re-association, otherwise ``gate_probability``:
-  :func:`estimators.gtsam_hypotheses.drop_charge`); a landmark is charged nothing here, which
-  favours the larger map of the own association (the multi-hypothesis smoother's objective
-  also charges ln N per landmark and the detection events' negative log-likelihood);
+  charged as a false detection (:func:`estimators.map_objective.clutter_charge`); a landmark is
+  charged nothing here, which favours the larger map of the own association;
+* J, the penalised objective (``estimators/map_objective.py``), which also charges ln N per
+  landmark and the detection events' negative log-likelihood (``info["hypothesis_objectives"]``
+  of the hypothesis the run keeps, before any map search; "-" for a configuration without
+  ``hypotheses``);
 * the heading error at the steps with observations (RMS, after the rigid alignment of the ATE):
   the error that moves an observation's predicted bearing;
 * the accuracy of one nearest-neighbour pass from the run's own fixed point: every
@@ -61,8 +61,12 @@ from comparisons.metrics.association import association_scores  # noqa: E402
 from comparisons.metrics.evaluate import evaluate, trajectory_alignment  # noqa: E402
 from comparisons.runner import run_estimator  # noqa: E402
 from estimators.association import NEW_LANDMARK, choose_landmark  # noqa: E402
-from estimators.gtsam_hypotheses import association_counts, drop_charge  # noqa: E402
 from estimators.gtsam_smoother import degenerate_observations  # noqa: E402
+from estimators.map_objective import (  # noqa: E402
+    association_counts,
+    clutter_charge,
+    measurement_volume,
+)
 from estimators.models.angles import wrap_angle  # noqa: E402
 from estimators.models.measurement import (  # noqa: E402
     expected_measurement,
@@ -123,13 +127,18 @@ def fixed_point(log: Log, params: EstimatorParams, oracle: bool, seed: int = 1
     usable = ~degenerate_observations(log.obs_z, params.sensor.sigma_range)
     dropped, landmarks = association_counts(assoc, usable)
     error = float(final.info["batch_error_after"])
-    charge = drop_charge(params)
+    clutter = clutter_charge(dropped, log.num_steps,
+                             measurement_volume(params.sensor, log.obs_z[usable]), params.sensor)
+    info = final.info
+    kept = info.get("hypothesis")
+    objectives = info.get("hypothesis_objectives") or []
+    J = objectives[kept] if kept is not None and kept < len(objectives) else None
     return {
         "run": "oracle" if oracle else "own", "status": final.status,
         "ate": m["ate_rmse"], "accuracy": m["association_accuracy"],
         "landmarks": landmarks,
         "observation_factors": int(np.count_nonzero(assoc >= 0)), "dropped": dropped,
-        "objective": error, "penalised": error + charge * dropped,
+        "objective": error, "penalised": error + clutter, "J": J,
         "heading_rms": heading_rms_at_observations(log, final.trajectory),
         "nearest_pass": nearest_pass_accuracy(log, params, final.trajectory, final.landmarks,
                                               final.landmark_ids),
@@ -143,18 +152,19 @@ def _fmt(v: Any, spec: str) -> str:
 def markdown(rows: list[dict[str, Any]]) -> str:
     """Rows of :func:`fixed_point` (plus a "truth" row with only ``nearest_pass``) as Markdown."""
     out = ["| log | association | ATE [m] | accuracy | landmarks | obs factors | dropped | "
-           "objective | penalised | heading RMS at obs [rad] | nearest-neighbour pass |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
+           "objective | penalised | J | heading RMS at obs [rad] | nearest-neighbour pass |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if r.get("status", "ok") != "ok":
             out.append(f"| {r['log']} | {r['run']} | failed: {r['status']} |"
-                       + " |" * 8)
+                       + " |" * 9)
             continue
         out.append(
             f"| {r['log']} | {r['run']} | {_fmt(r.get('ate'), '.3f')} | "
             f"{_fmt(r.get('accuracy'), '.3f')} | {_fmt(r.get('landmarks'), 'd')} | "
             f"{_fmt(r.get('observation_factors'), 'd')} | {_fmt(r.get('dropped'), 'd')} | "
             f"{_fmt(r.get('objective'), '.1f')} | {_fmt(r.get('penalised'), '.1f')} | "
+            f"{_fmt(r.get('J'), '.1f')} | "
             f"{_fmt(r.get('heading_rms'), '.4f')} | {_fmt(r.get('nearest_pass'), '.3f')} |")
     return "\n".join(out)
 

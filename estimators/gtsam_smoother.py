@@ -221,7 +221,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -253,6 +253,8 @@ from .gtsam_frames import (
 from .jcbb import jcbb, null_density, pair_innovations
 from .landmarks import COUNTER, HITS, KEEP_ALL, OracleLandmarks, policy_of
 from .map_matching import match_maps
+from .map_objective import Objective, penalised_objective
+from .map_search import densest_cluster, removal_candidates, split_in_two
 from .models import (
     MotionModel,
     expected_measurement,
@@ -273,6 +275,12 @@ REVISION_ITERATIONS = 20   # Levenberg-Marquardt iterations of a revision's re-o
 # marginals it saves (about 100 against 51-55 ms per step in the unconstrained order).
 ROOT_LANDMARKS = 32
 REASSOCIATION_BLOCK = 256   # steps the final re-association scores at once (bounds its memory)
+# The map search (module docstring, "Map search"): a move is ranked after this many rounds of
+# (re-associate, re-optimise), and the best one settled to a fixed point before it is kept.
+MAP_TRIAL_ROUNDS = 2
+MAP_MIN_OBSERVATIONS = 5    # observations a landmark started by a birth or a split needs
+BIRTH_RADIUS = 2.0          # a birth's group: within this many sensor range sigmas of one point
+REMOVAL_RADIUS = 4.0        # a landmark with another this near (range sigmas) may be removed
 # A loop-closure hypothesis is built on two young landmarks at least this many tolerances
 # apart: closer pairs fix the rotation too poorly to test the others.
 LOOP_SEPARATION = 3.0
@@ -469,6 +477,7 @@ class GtsamSmoother(Estimator):
         self.revisions = 0
         self.reassociation_rounds = 0               # final re-association rounds that changed
         self.loop_closures = 0                      # map matches applied (loop closure)
+        self.map_search_info: dict[str, Any] = {}   # the map search's moves and objective
         self.oracle_run = False
         self.failures: list[str] = []
         self.failed: str | None = None
@@ -676,6 +685,20 @@ class GtsamSmoother(Estimator):
             self._revise()
         if self.params.reassociate and not self.oracle_run and self.failed is None:
             self._reassociate()
+        if self.params.map_search and not self.oracle_run and self.failed is None:
+            self._search_map()
+        return self._final()
+
+    def search_map(self) -> FinalEstimate:
+        """After :meth:`finish` (with ``map_search = false``): the map search run on its fixed
+        point, and the final estimate again (the multi-hypothesis smoother searches from the
+        hypothesis it keeps only)."""
+        if not self.oracle_run and self.failed is None:
+            self._search_map()
+        return self._final()
+
+    def _final(self) -> FinalEstimate:
+        """The batch solve from the current graph and the final estimate (:meth:`finish`)."""
         assoc = (np.concatenate(self.assoc_history) if self.assoc_history
                  else np.zeros(0, dtype=int))
         keep = self._reported()
@@ -688,7 +711,11 @@ class GtsamSmoother(Estimator):
             "reassociation_rounds": self.reassociation_rounds,
             "loop_closures": self.loop_closures,
             "revised_associations": self._revised_count(assoc),
+            "map_search": dict(self.map_search_info) if self.map_search_info else None,
         }
+        for key, move in (("born_landmarks", "births"), ("split_landmarks", "splits"),
+                          ("removed_landmarks", "removals")):
+            info[key] = self.map_search_info.get(move)
         if self.failed is None:
             try:
                 initial = self.isam.calculateEstimate()
@@ -727,6 +754,33 @@ class GtsamSmoother(Estimator):
             info["calibration"] = self._calibration_report(result, marg, info)
         return FinalEstimate(traj.reshape(-1, 3), traj_cov, keep, lms, lm_cov, assoc,
                              status=status, info=info)
+
+    def objective(self) -> Objective | None:
+        """J (``estimators/map_objective.py``) of the batch solution of :meth:`finish` with the
+        final associations; None before a batch solution exists."""
+        if self._batch_result is None:
+            return None
+        return self._objective_at(self.graph, self._batch_result, self.assoc_history)
+
+    def _objective_at(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                      assoc: list[np.ndarray]) -> Objective:
+        """J of the per-step associations ``assoc`` whose graph is ``graph``, at ``values``."""
+        flat = np.concatenate(assoc) if assoc else np.zeros(0, dtype=int)
+        ids = np.unique(flat[flat >= 0])
+        positions = np.array([values.atPoint2(L(int(j))) for j in ids]).reshape(-1, 2)
+        trajectory = np.array([robot_pose(values.atPose2(X(k)), self.offset)
+                               for k in range(1, self.k + 1)]).reshape(-1, 3)
+        return penalised_objective(graph.error(values), flat, self.usable_observations(),
+                                   self._z_flat(), self._obs_step(), self.k, trajectory, ids,
+                                   positions, self.params.sensor)
+
+    def _z_flat(self) -> np.ndarray:
+        """(N, 2) every observation so far, in order."""
+        return np.concatenate(self.z_history) if self.z_history else np.zeros((0, 2))
+
+    def _obs_step(self) -> np.ndarray:
+        """(N,) the step of every observation so far."""
+        return np.repeat(np.arange(len(self.z_history)), [len(z) for z in self.z_history])
 
     def batch_landmarks(self, ids: np.ndarray) -> np.ndarray | None:
         """Positions (n, 2) of landmarks ``ids`` (n,) in the batch solution of :meth:`finish`,
@@ -1375,10 +1429,7 @@ class GtsamSmoother(Estimator):
 
     def _reassociation_round(self) -> bool:
         """One round of the final re-association; True when it changed (and re-optimised)
-        something. The steps are scored REASSOCIATION_BLOCK at a time, each block's
-        observations padded to its largest step with NaN (never accepted: also the zero-range
-        ones), and assigned together (:func:`estimators.association.assign_exclusive` decides
-        each step apart)."""
+        something."""
         try:
             values = self.isam.calculateEstimate()
         except GTSAM_ERRORS as e:
@@ -1387,9 +1438,26 @@ class GtsamSmoother(Estimator):
         targets = self._reported()
         if not len(targets):
             return False
+        assoc, changed = self._reassociation_pass(values, targets, self.assoc_history)
+        if not changed:
+            return False
+        used = self._rebuild_from(assoc, values, "final re-association round")
+        if used is None:
+            return False
+        self._adopt(assoc, used, "the final re-association", refresh=False)
+        return True
+
+    def _reassociation_pass(self, values: gtsam.Values, targets: np.ndarray,
+                            assoc_in: list[np.ndarray]) -> tuple[list[np.ndarray], int]:
+        """Every observation of ``assoc_in`` (per step) associated again with the landmarks
+        ``targets`` at ``values`` (final re-association (a), (b)); returns the new per-step
+        associations and how many changed. The steps are scored REASSOCIATION_BLOCK at a time,
+        each block's observations padded to its largest step with NaN (never accepted: also the
+        zero-range ones), and assigned together
+        (:func:`estimators.association.assign_exclusive` decides each step apart)."""
         m = np.array([values.atPoint2(L(int(j))) for j in targets]).reshape(-1, 2)
         c = None if self.calib is None else values.atVector(CALIBRATION_KEY)
-        assoc = [ids.copy() for ids in self.assoc_history]
+        assoc = [ids.copy() for ids in assoc_in]
         steps = [s for s, ids in enumerate(assoc) if len(ids) and s not in self.failed_steps]
         changed = 0
         for a in range(0, len(steps), REASSOCIATION_BLOCK):
@@ -1414,13 +1482,7 @@ class GtsamSmoother(Estimator):
                 new = np.where(pick >= 0, targets[np.maximum(pick, 0)], NO_LANDMARK)
                 changed += int(np.count_nonzero(new != assoc[s]))
                 assoc[s] = new.astype(assoc[s].dtype)
-        if not changed:
-            return False
-        used = self._rebuild_from(assoc, values, "final re-association round")
-        if used is None:
-            return False
-        self._adopt(assoc, used, "the final re-association", refresh=False)
-        return True
+        return assoc, changed
 
     def _merges(self, marg: gtsam.Marginals, mean: np.ndarray, cov: np.ndarray,
                 live: np.ndarray, assoc: list[np.ndarray]) -> list[tuple[int, int]]:
@@ -1551,12 +1613,136 @@ class GtsamSmoother(Estimator):
             ids[movable] = new
         return changed
 
+    def _search_map(self) -> None:
+        """The map search (module docstring, "Map search"): moves from the current fixed point,
+        the best one kept while it lowers J, then the graph rebuilt from the last one."""
+        t0 = time.perf_counter()
+        try:
+            start = self.isam.calculateEstimate()
+        except GTSAM_ERRORS as e:
+            self.failures.append(f"map search skipped: {_one_line(e)}")
+            return
+        rounds = self.params.max_reassociation_rounds
+        state = self._settle([ids.copy() for ids in self.assoc_history], start,
+                             self._reported(), rounds)
+        if state is None:
+            return
+        before = state.objective.total
+        first_id = next_id = len(self.tracks)
+        moves: dict[str, int] = {"birth": 0, "split": 0, "removal": 0}
+        for _ in range(self.params.max_map_moves):
+            best: tuple[float, str, tuple[Any, ...]] | None = None
+            for kind, trial in self._map_moves(state, next_id):
+                got = self._settle(*trial, MAP_TRIAL_ROUNDS)
+                if got is not None and (best is None or got.objective.total < best[0]):
+                    best = (got.objective.total, kind, trial)
+            if best is None or best[0] >= state.objective.total:
+                break
+            kind, trial = best[1], best[2]
+            settled = self._settle(*trial, rounds)
+            if settled is None or settled.objective.total >= state.objective.total:
+                break
+            state = settled
+            moves[kind] += 1
+            next_id += kind != "removal"
+        self.map_search_info = {
+            "births": moves["birth"], "splits": moves["split"], "removals": moves["removal"],
+            "objective_before": before, "objective_after": state.objective.total,
+            "seconds": time.perf_counter() - t0}
+        if not any(moves.values()):
+            return
+        grown = next_id - first_id
+        self.tracks = np.concatenate([self.tracks, self.policy.started(grown)])
+        self.pruned = np.append(self.pruned, np.zeros(grown, dtype=bool))
+        self.gone = np.append(self.gone, np.zeros(grown, dtype=bool))
+        self.alias = np.append(self.alias, np.arange(first_id, next_id))
+        used = self._rebuild_from(state.assoc, state.values, "the map search")
+        if used is None:
+            return
+        # a removed landmark is left without observations: _adopt makes it gone
+        self._adopt(state.assoc, used, "the map search")
+        if self.online:
+            self.online[-1] = robot_pose(self.S, self.offset)
+
+    def _settle(self, assoc: list[np.ndarray], values: gtsam.Values, targets: np.ndarray,
+                rounds: int) -> _SearchState | None:
+        """Rounds of (re-associate every observation with ``targets`` at ``values``,
+        re-optimise), at most ``rounds``, to a fixed point; None when GTSAM fails."""
+        try:
+            for _ in range(rounds):
+                assoc, changed = self._reassociation_pass(values, targets, assoc)
+                graph, used = self._graph_from(assoc)
+                values = _optimise(graph, self._initial(values, used), REVISION_ITERATIONS)
+                targets = targets[np.isin(targets, list(used))]
+                if not changed:
+                    break
+            return _SearchState(assoc, values, targets, self._objective_at(graph, values, assoc))
+        except GTSAM_ERRORS:
+            return None
+
+    def _map_moves(self, state: _SearchState, new_id: int
+                   ) -> Iterator[tuple[str, tuple[list[np.ndarray], gtsam.Values, np.ndarray]]]:
+        """The moves from ``state`` (``estimators/map_search.py``): (kind, (associations,
+        values, targets)) to settle; a new landmark takes the id ``new_id``."""
+        values, targets = state.values, state.targets
+        flat = np.concatenate(state.assoc)
+        steps = self._obs_step()
+        sensor = np.array([[values.atPose2(X(s + 1)).x(), values.atPose2(X(s + 1)).y(),
+                            values.atPose2(X(s + 1)).theta()] for s in range(self.k)])
+        points = inverse_measurement(sensor[steps], self._z_flat(), 0.0)    # (N, 2)
+        sigma = self.params.sensor.sigma_range
+        refused = np.isin(steps, list(self.failed_steps))
+        free = np.flatnonzero(self.usable_observations() & (flat < 0) & ~refused)
+        born = free[densest_cluster(points[free], steps[free], BIRTH_RADIUS * sigma,
+                                    MAP_MIN_OBSERVATIONS)]
+        if len(born):
+            yield "birth", (self._assigned(state.assoc, born, new_id),
+                            _with_point(values, new_id, points[born].mean(axis=0)),
+                            np.append(targets, new_id))
+        for j in targets.tolist():
+            mine = np.flatnonzero(flat == j)
+            half = split_in_two(points[mine], MAP_MIN_OBSERVATIONS)
+            if half is None:
+                continue
+            moved = _with_point(values, new_id, points[mine[half]].mean(axis=0))
+            moved.update(L(j), gtsam.Point2(*points[mine[~half]].mean(axis=0)))
+            yield "split", (self._assigned(state.assoc, mine[half], new_id), moved,
+                            np.append(targets, new_id))
+        positions = np.array([values.atPoint2(L(int(j))) for j in targets]).reshape(-1, 2)
+        for i in removal_candidates(positions, REMOVAL_RADIUS * sigma).tolist():
+            yield "removal", (state.assoc, values, np.delete(targets, i))
+
+    def _assigned(self, assoc: list[np.ndarray], flat: np.ndarray, j: int) -> list[np.ndarray]:
+        """A copy of the per-step ``assoc`` with the observations at flat indices ``flat``
+        given landmark ``j``."""
+        out = [ids.copy() for ids in assoc]
+        start = np.concatenate([[0], np.cumsum([len(ids) for ids in assoc])])
+        for i in np.asarray(flat).tolist():
+            s = int(np.searchsorted(start, i, side="right")) - 1
+            out[s][i - start[s]] = j
+        return out
+
     def _rebuild_from(self, assoc: list[np.ndarray], values: gtsam.Values,
                       what: str = "revision") -> set[int] | None:
         """The graph of the odometry, the prior and one factor per associated observation of
         ``assoc``, re-optimised by Levenberg-Marquardt from ``values`` and loaded into a fresh
         iSAM2; returns the landmarks it holds (None, nothing changed, when GTSAM fails; the
         failure recorded as ``what``'s)."""
+        graph, used = self._graph_from(assoc)
+        try:
+            result = _optimise(graph, self._initial(values, used), REVISION_ITERATIONS)
+            isam = gtsam.ISAM2(self.isam_params)
+            isam.update(graph, result, [], self._root_ordering(self.k))
+        except GTSAM_ERRORS as e:
+            self.failures.append(f"{what} after step {len(assoc) - 1} not applied: "
+                                 f"{_one_line(e)}")
+            return None
+        self.isam, self.graph = isam, graph
+        return used
+
+    def _graph_from(self, assoc: list[np.ndarray]) -> tuple[gtsam.NonlinearFactorGraph, set[int]]:
+        """(the prior and odometry factors of the graph with one observation factor per
+        associated observation of ``assoc``, the landmarks it holds)."""
         graph = gtsam.NonlinearFactorGraph()
         for i in range(self.graph.size()):
             f = self.graph.at(i)
@@ -1569,6 +1755,11 @@ class GtsamSmoother(Estimator):
                 j = int(ids[i])
                 graph.add(self._observation_factor(X(s + 1), L(j), z[i]))
                 used.add(j)
+        return graph, used
+
+    def _initial(self, values: gtsam.Values, used: set[int]) -> gtsam.Values:
+        """The poses, the landmarks ``used`` and the calibration of ``values``: the start of
+        a re-optimisation."""
         init = gtsam.Values()
         for i in range(self.k + 1):
             init.insert(X(i), values.atPose2(X(i)))
@@ -1576,18 +1767,7 @@ class GtsamSmoother(Estimator):
             init.insert(L(j), values.atPoint2(L(j)))
         if self.calib is not None:
             init.insert(CALIBRATION_KEY, values.atVector(CALIBRATION_KEY))
-        try:
-            lm = gtsam.LevenbergMarquardtParams()
-            lm.setMaxIterations(REVISION_ITERATIONS)
-            result = gtsam.LevenbergMarquardtOptimizer(graph, init, lm).optimize()
-            isam = gtsam.ISAM2(self.isam_params)
-            isam.update(graph, result, [], self._root_ordering(self.k))
-        except GTSAM_ERRORS as e:
-            self.failures.append(f"{what} after step {len(assoc) - 1} not applied: "
-                                 f"{_one_line(e)}")
-            return None
-        self.isam, self.graph = isam, graph
-        return used
+        return init
 
     def _revised_count(self, assoc: np.ndarray) -> int:
         """Observations whose final landmark differs from the one ``correct`` returned (a merged
@@ -1598,6 +1778,37 @@ class GtsamSmoother(Estimator):
         mapped = np.where(online >= 0, self.alias[np.maximum(online, 0)], online) \
             if len(self.alias) else online
         return int(np.count_nonzero(mapped != assoc))
+
+
+@dataclass
+class _SearchState:
+    """A fixed point of the map search: per-step associations, the values at the optimum of
+    their graph, the landmarks observations may go to, and J there."""
+
+    assoc: list[np.ndarray]
+    values: gtsam.Values
+    targets: np.ndarray
+    objective: Objective
+
+
+def _with_point(values: gtsam.Values, j: int, point: np.ndarray) -> gtsam.Values:
+    """A copy of ``values`` with landmark ``j`` at ``point`` (2,)."""
+    out = gtsam.Values(values)
+    if out.exists(L(j)):
+        out.update(L(j), gtsam.Point2(*point))
+    else:
+        out.insert(L(j), gtsam.Point2(*point))
+    return out
+
+
+def _optimise(graph: gtsam.NonlinearFactorGraph, init: gtsam.Values,
+              iterations: int | None = None) -> gtsam.Values:
+    """Levenberg-Marquardt from ``init``, at most ``iterations`` iterations (None: GTSAM's
+    default, to convergence)."""
+    lm = gtsam.LevenbergMarquardtParams()
+    if iterations is not None:
+        lm.setMaxIterations(iterations)
+    return gtsam.LevenbergMarquardtOptimizer(graph, init, lm).optimize()
 
 
 def _seen_at(assoc: list[np.ndarray]) -> dict[int, set[int]]:

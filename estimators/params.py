@@ -347,6 +347,10 @@ class GtsamParams(EstimatorParams):
         unit; required with ``loop_closure``.
     loop_closure_false_alarms: a match is applied only when the expected number of matches
         with as many pairs by chance (``estimators/map_matching.py``) is at most this.
+    map_search: at the end, after any final re-association, remove, split and start
+        landmarks while that lowers the penalised objective (module docstring of
+        ``estimators/gtsam_smoother.py``, "Map search"); oracle runs never search.
+    max_map_moves: moves the map search keeps at most.
     hypotheses: alternative association settings (:class:`AssociationHypothesis`), each run
         as a smoother of its own next to the one these parameters describe; ``finish`` reports
         the one of lowest penalised objective (``estimators/gtsam_hypotheses.py``). Empty: one
@@ -384,6 +388,8 @@ class GtsamParams(EstimatorParams):
                                                 description="largest move (length unit)")
     loop_closure_false_alarms: Positive = Field(
         default=1.0, description="largest expected number of chance matches a match may have")
+    map_search: bool = Field(default=False, description="search the map's landmarks by J")
+    max_map_moves: Count = Field(default=30, le=1000, description="map-search moves at most")
     hypotheses: list[AssociationHypothesis] = Field(
         default_factory=list, max_length=16,
         description="alternative association settings, the best kept at the end")

@@ -13,6 +13,8 @@ import pytest
 from comparisons.logs.log import true_centre_poses
 from comparisons.simulator import load_scenario, simulate
 from estimators import GtsamParams
+from estimators.gtsam_smoother import degenerate_observations
+from estimators.map_objective import clutter_charge, measurement_volume
 
 _SPEC = importlib.util.spec_from_file_location(
     "association_objective",
@@ -24,6 +26,12 @@ _SPEC.loader.exec_module(objective)
 @pytest.fixture(scope="module")
 def log():
     return simulate(load_scenario("arena"), np.random.default_rng(1)).head(120)
+
+
+def clutter(log, params, dropped: int) -> float:
+    usable = ~degenerate_observations(log.obs_z, params.sensor.sigma_range)
+    return clutter_charge(dropped, log.num_steps,
+                          measurement_volume(params.sensor, log.obs_z[usable]), params.sensor)
 
 
 def test_heading_rms_counts_only_steps_with_observations(log):
@@ -64,14 +72,12 @@ def test_oracle_fixed_point_row(log):
     assert row["status"] == "ok" and row["run"] == "oracle"
     # the oracle gives no factor to the observations of no landmark (clutter), only to them
     assert row["accuracy"] == 1.0 and row["dropped"] == np.count_nonzero(log.truth_ids < 0)
-    assert math.isclose(row["penalised"] - row["objective"],
-                        objective.drop_charge(params) * row["dropped"])
+    assert math.isclose(row["penalised"] - row["objective"], clutter(log, params, row["dropped"]))
     assert row["landmarks"] == len(np.unique(log.truth_ids[log.truth_ids >= 0]))
     own = objective.fixed_point(log, params, oracle=False)
     assert own["run"] == "own"
     assert own["penalised"] >= own["objective"]
-    assert math.isclose(own["penalised"] - own["objective"],
-                        objective.drop_charge(params) * own["dropped"])
+    assert math.isclose(own["penalised"] - own["objective"], clutter(log, params, own["dropped"]))
     text = objective.markdown([{"log": "arena", **row}, {"log": "arena", **own},
                                {"log": "arena", "run": "truth", "nearest_pass": 0.9}])
     assert text.count("\n") == 4 and "| arena | oracle | " in text

@@ -14,11 +14,11 @@ import pytest
 from test_gtsam_smoother import drive, synthetic_log, synthetic_params
 
 import estimators.gtsam_hypotheses as gh
+import estimators.map_objective as mo
 from comparisons.config import build_params, parse_config
 from comparisons.errors import ConfigError
 from comparisons.runner import run_estimator
 from estimators import make_estimator
-from estimators.association import chi2_gate
 from estimators.gtsam_smoother import DEGENERATE_RANGE, GtsamSmoother
 from estimators.models import RangeBearingSensor, expected_measurement
 from estimators.params import AssociationHypothesis, GtsamParams
@@ -44,10 +44,14 @@ def objective_of(trace, params: GtsamParams, log, positions: dict[int, np.ndarra
     assoc = final.associations
     dropped = int(np.count_nonzero(usable & (assoc < 0)))
     landmarks = len(np.unique(assoc[assoc >= 0]))
-    last = params.reassociate_probability if params.reassociate else params.gate_probability
-    d = math.sqrt(chi2_gate(last))                               # the gate that decides last
-    k = params.robust_kernel
-    charge = k * d - 0.5 * k * k if d > k else 0.5 * d * d
+    # the dropped ones as false detections, Poisson over the steps, uniform over the range
+    # extent x field of view, priced against an associated observation's Gaussian normaliser
+    sensor = params.sensor
+    volume = (min(sensor.max_range, log.obs_z[usable, 0].max())
+              * (sensor.fov_max - sensor.fov_min))
+    clutter = 0.0 if not dropped else dropped * (
+        1 + math.log(log.num_steps * volume / dropped)
+        - math.log(2 * math.pi * sensor.sigma_range * sensor.sigma_bearing))
     # detections and misses of every landmark holding an observation, step by step, at its
     # position in the batch solution (positions: id -> (2,))
     hits = misses = 0
@@ -62,7 +66,7 @@ def objective_of(trace, params: GtsamParams, log, positions: dict[int, np.ndarra
                 misses += 1
     p = hits / (hits + misses)
     detection = -(hits * math.log(p) + misses * math.log(1 - p)) if 0 < p < 1 else 0.0
-    return (final.info["batch_error_after"] + charge * dropped
+    return (final.info["batch_error_after"] + clutter
             + math.log(int(np.count_nonzero(usable))) * landmarks + detection)
 
 
@@ -204,22 +208,6 @@ def test_oracle_run_is_one_smoother(log):
     np.testing.assert_array_equal(multi.final.associations, plain.final.associations)
 
 
-def test_drop_charge_is_the_loss_at_the_gate_edge(log):
-    gate = chi2_gate(0.99)
-    plain = GtsamParams.from_log(log, gate_probability=0.99)
-    assert math.isclose(gh.drop_charge(plain), 0.5 * gate)
-    huber = GtsamParams.from_log(log, gate_probability=0.99, robust_kernel=1.345)
-    assert math.isclose(gh.drop_charge(huber), 1.345 * math.sqrt(gate) - 0.5 * 1.345 ** 2)
-    wide = GtsamParams.from_log(log, gate_probability=0.99, robust_kernel=10.0)
-    assert math.isclose(gh.drop_charge(wide), 0.5 * gate)   # the edge below k
-    # the final re-association decides last: its gate
-    final = GtsamParams.from_log(log, gate_probability=0.99, reassociate=True,
-                                 reassociate_probability=0.9999)
-    assert math.isclose(gh.drop_charge(final), 0.5 * chi2_gate(0.9999))
-    ungated = final.replace(reassociate_probability=None)
-    assert math.isclose(gh.drop_charge(ungated), 0.5 * gate)
-
-
 def test_detection_charge_counts_chances_and_misses():
     """Two landmarks in view at 4 steps: 3 + 1 detections, so p = 1/2 and the charge is
     -(4 ln 1/2 + 4 ln 1/2); a landmark out of view and never observed is no chance."""
@@ -228,10 +216,10 @@ def test_detection_charge_counts_chances_and_misses():
     landmarks = np.array([[5.0, 0.0], [5.0, 1.0], [-5.0, 0.0]])   # the last one behind
     obs_step = np.array([0, 0, 1, 2, 3])
     assoc = np.array([0, 1, 0, 0, -1])
-    got = gh.detection_charge(trajectory, landmarks, np.array([0, 1, 2]), obs_step, assoc, sensor)
+    got = mo.detection_charge(trajectory, landmarks, np.array([0, 1, 2]), obs_step, assoc, sensor)
     assert math.isclose(got, -8 * math.log(0.5))
     # every chance taken: nothing to pay; a landmark observed from behind is a chance taken
-    full = gh.detection_charge(trajectory[:1], landmarks, np.array([0, 1, 2]),
+    full = mo.detection_charge(trajectory[:1], landmarks, np.array([0, 1, 2]),
                                np.array([0, 0, 0]), np.array([0, 1, 2]), sensor)
     assert full == 0.0
 
@@ -241,10 +229,10 @@ def test_a_duplicate_pays_for_its_misses():
     sensor = RangeBearingSensor(0.0, 1.0, 0.1, -1.0, 1.0, 10.0)
     trajectory = np.zeros((10, 3))
     obs_step = np.arange(10)
-    one = gh.detection_charge(trajectory, np.array([[5.0, 0.0], [5.0, 2.0]]), np.array([0, 1]),
+    one = mo.detection_charge(trajectory, np.array([[5.0, 0.0], [5.0, 2.0]]), np.array([0, 1]),
                               np.concatenate([obs_step, obs_step[:5]]),
                               np.concatenate([np.zeros(10, int), np.ones(5, int)]), sensor)
-    split = gh.detection_charge(trajectory, np.array([[5.0, 0.0], [5.0, 2.0], [5.0, 0.1]]),
+    split = mo.detection_charge(trajectory, np.array([[5.0, 0.0], [5.0, 2.0], [5.0, 0.1]]),
                                 np.array([0, 1, 2]), np.concatenate([obs_step, obs_step[:5]]),
                                 np.concatenate([np.where(obs_step < 5, 0, 2), np.ones(5, int)]),
                                 sensor)

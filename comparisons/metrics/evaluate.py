@@ -26,6 +26,9 @@ Keys (null where not defined; lengths in the log's unit):
                         their merges count in merged_landmarks); null for any other estimator
     hypothesis          the association hypothesis the multi-hypothesis smoother kept (0: its
                         own settings, h: the h-th of ``hypotheses``); null for any other
+    born_landmarks, split_landmarks, removed_landmarks   the GTSAM smoother's map search
+                        (``map_search``): landmarks started from dropped observations, split
+                        in two, removed; null without the search
     calibration_<p>, calibration_<p>_sigma, calibration_<p>_nominal, calibration_<p>_true
                         per calibration parameter p an estimator estimates (``calibrate``):
                         its estimate, marginal sigma and nominal value, and the true value
@@ -80,7 +83,8 @@ RPE_STEPS = 10
 # Counts an estimator reports in FinalEstimate.info, copied into the metrics (null elsewhere):
 # the observations whose association a smoother revised, the landmarks it merged, and the
 # association hypothesis a multi-hypothesis smoother kept.
-ESTIMATOR_COUNTS = ("revised_associations", "merged_landmarks", "loop_closures", "hypothesis")
+ESTIMATOR_COUNTS = ("revised_associations", "merged_landmarks", "loop_closures", "hypothesis",
+                    "born_landmarks", "split_landmarks", "removed_landmarks")
 MAP_GATE_SIGMAS = 1.5  # map gate = 1.5 range sigmas: 300 mm for the Lego robot's 200 mm
 
 

@@ -67,6 +67,8 @@ EXTRA_LABELS: dict[str, str] = {
     "hypothesis": "association hypothesis kept",
     "revised_associations": "revised associations", "merged_landmarks": "merged landmarks",
     "loop_closures": "loop closures",
+    "born_landmarks": "landmarks born (map search)", "split_landmarks": "landmarks split",
+    "removed_landmarks": "landmarks removed",
 }
 
 
