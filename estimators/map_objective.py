@@ -14,10 +14,11 @@ For an association sequence with its batch optimum::
   false detections of a Poisson process of rate lambda per step, uniform over the measurement
   space of volume V (range extent x field-of-view width, :func:`measurement_volume`), at the
   rate that explains them best, lambda = n_dropped / T over T steps:
-  ``n_dropped (1 + ln(T V / n_dropped)) - n_dropped ln(2 pi sigma_r sigma_b)``: the second term
-  takes out the Gaussian normaliser ln(2 pi sigma_r sigma_b) that E leaves out of each
-  associated observation, so that a drop and an association are priced in the same units. A log with few false detections makes each drop dear
-  (about 10 on MRCLAM); one in heavy clutter makes it cheap;
+  ``n_dropped (1 + ln(T V / n_dropped)) - n_dropped ln(2 pi sigma_r sigma_b)``. The second
+  term is the Gaussian normaliser that E leaves out of each associated observation, taken out
+  of every observation alike, so that a drop and an association are priced in the same units
+  (the charge does not depend on the length unit). A log with few false detections makes each
+  drop dear (about 10 on MRCLAM); one in heavy clutter makes it cheap;
 * ln(N) per landmark, N the log's usable observations: the Bayesian information criterion's
   (k / 2) ln N for the k = 2 coordinates a landmark adds. Without it, splitting a landmark into
   two always lowers E: each copy absorbs the residuals of the viewpoints it is seen from. The
