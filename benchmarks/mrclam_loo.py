@@ -3,10 +3,10 @@
 For every estimator, a grid of candidate settings (sensor noise the estimator assumes, the
 association criterion, mutual exclusion, track confirmation, the outlier gate, the smoother's
 revision and final re-association, the robust kernel, the particle filters' particle count and
-resampling threshold) is run on each of the logs (MRCLAM dataset 6 robots 1, 2 and 4 by
-default). Then, for each log in turn, the setting with the lowest mean rigid-aligned ATE on the
-*other* logs is chosen and scored on the held-out one: the leave-one-out table says how a
-setting chosen without a log does on it. The shipped
+resampling threshold; for the multi-hypothesis smoother the map search) is run on each of the logs
+(MRCLAM dataset 6 robots 1, 2 and 4 by default). Then, for each log in turn, the setting with the
+lowest mean rigid-aligned ATE on the *other* logs is chosen and scored on the held-out one: the
+leave-one-out table says how a setting chosen without a log does on it. The shipped
 configuration (``data/configs/mrclam.toml``) is the setting chosen on all the logs together;
 its figures on each log are the "all" rows.
 
@@ -16,6 +16,10 @@ mean over SEEDS. Nothing here names a robot or a dataset inside a setting.
 
     python benchmarks/mrclam_loo.py --log ../shared/data/mrclam_dataset6 --robots 1 2 4 \\
         --out loo-out [--estimators ekf gtsam fastslam fastslam2] [--workers 2]
+
+``--only KEY=VALUE ...`` runs the candidates with those fields only (``--estimators gtsam --only
+hypotheses=true``: the multi-hypothesis smoothers, with and without the map search), and the
+choice is then among them.
 
 Output: ``loo-out/runs.jsonl`` (every run), ``loo-out/loo.md`` (the tables) and
 ``loo-out/chosen.json`` (the setting chosen on all logs, per estimator).
@@ -60,7 +64,7 @@ AXES: dict[str, dict[str, list[Any]]] = {
               "jcbb_objective": ["pairings", "likelihood"],
               "track_confirmation": [None, [2, 4]], "robust_kernel": [1.345],
               "revise": [False, True], "reassociate": [False, True],
-              "hypotheses": [False, True]},
+              "hypotheses": [False, True], "map_search": [False, True]},
     "fastslam": {"sensor": list(SENSORS), "track_confirmation": [None, [2, 4]],
                  "particles": [300, 1000], "resample_threshold": [1.0, 0.5]},
     "fastslam2": {"sensor": list(SENSORS), "track_confirmation": [None, [2, 4]],
@@ -113,6 +117,10 @@ def candidates(estimator: str) -> list[dict[str, Any]]:
     out = []
     for values in itertools.product(*axes.values()):
         setting = dict(zip(axes, values, strict=True))
+        if setting.get("map_search") is False:
+            del setting["map_search"]
+        elif setting.get("map_search") and not setting.get("hypotheses"):
+            continue           # the map search only from a multi-hypothesis fixed point
         if setting.get("hypotheses") is False:
             del setting["hypotheses"]
         elif setting.get("hypotheses"):
@@ -123,6 +131,20 @@ def candidates(estimator: str) -> list[dict[str, Any]]:
         if setting not in out:
             out.append(setting)
     return out + [e for e in EXTRA.get(estimator, []) if e not in out]
+
+
+def selected(settings: list[dict[str, Any]], only: list[str]) -> list[dict[str, Any]]:
+    """The settings whose fields match every ``KEY=VALUE`` of ``only`` (VALUE as JSON: true,
+    2.0, "x2"; an absent key reads as false)."""
+    wanted = []
+    for item in only:
+        key, _, text = item.partition("=")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        wanted.append((key, value))
+    return [s for s in settings if all(s.get(k, False) == v for k, v in wanted)]
 
 
 def label(setting: dict[str, Any]) -> str:
@@ -215,11 +237,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--estimators", nargs="+", default=["ekf", "gtsam", "fastslam", "fastslam2"])
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", type=Path, default=Path("loo-out"))
+    p.add_argument("--only", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="run only the candidates with these fields (e.g. hypotheses=true): "
+                   "the choice is then among them")
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     estimators = [e for e in args.estimators if e in REGISTRY]
-    jobs = [(args.log, r, e, s, False) for e in estimators for s in candidates(e)
-            for r in args.robots]
+    jobs = [(args.log, r, e, s, False) for e in estimators
+            for s in selected(candidates(e), args.only) for r in args.robots]
     jobs += [(args.log, r, "deadreckoning", {"sensor": "x2"}, False) for r in args.robots]
     rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()

@@ -149,6 +149,31 @@ landmarks (duplicates seen a few times) and draw observations to them.
 new graph once, after the last round (a failure there is recorded, and the batch solve still
 runs). Oracle runs are never re-associated.
 
+Map search (``map_search = true``): in ``finish``, after the final re-association, the map is
+searched under the penalised objective J (``estimators/map_objective.py``: the batch error, the
+dropped observations priced as false detections, ln N per landmark, the detection events),
+which is what the association rules cannot weigh one step at a time: whether the map holds the
+right landmarks. From the current fixed point, each round scores every move
+(``estimators/map_search.py``):
+
+* birth: the largest group of dropped observations within BIRTH_RADIUS range sigmas of one of
+  them (one per step, at least MAP_MIN_OBSERVATIONS) starts a landmark at their mean;
+* split: a landmark's observations, as points from their smoothed poses, in two groups by
+  two-means (each of at least MAP_MIN_OBSERVATIONS) become two landmarks;
+* removal: a landmark with another within REMOVAL_RADIUS range sigmas leaves the candidates;
+
+(the birth, and at most MAP_MOVES_PER_KIND splits, those that explain most of their points'
+spread, and removals, the nearest pairs first), each followed by MAP_TRIAL_ROUNDS rounds of (re-
+associate every observation with the candidates as in the final re-association (a), (b), re-
+optimise by Levenberg-Marquardt) and scored by J. The best move is settled to a fixed point (at
+most ``max_reassociation_rounds`` rounds) and kept when its J is below the current one; the search
+stops when no move lowers J or after ``max_map_moves`` moves, and the graph is rebuilt from the
+last fixed point. A removed landmark is left without observations and leaves the graph (gone); a
+new one is reported once it holds observations. Each move costs a few re-optimisations of the
+whole graph. ``info["map_search"]`` has the moves kept (births, splits, removals), J before and
+after and the time; the metrics ``born_landmarks``, ``split_landmarks``, ``removed_landmarks``
+count them. Oracle runs never search.
+
 Loop closure by map matching (``loop_closure = true``): after every ``loop_closure_every``
 steps of ``correct`` and once in ``finish`` (before any revision), the landmarks first observed
 (as the associations stand, revisions included) in the last ``loop_closure_window`` steps
@@ -254,7 +279,7 @@ from .jcbb import jcbb, null_density, pair_innovations
 from .landmarks import COUNTER, HITS, KEEP_ALL, OracleLandmarks, policy_of
 from .map_matching import match_maps
 from .map_objective import Objective, penalised_objective
-from .map_search import densest_cluster, removal_candidates, split_in_two
+from .map_search import densest_cluster, removal_candidates, split_gain, split_in_two
 from .models import (
     MotionModel,
     expected_measurement,
@@ -281,6 +306,9 @@ MAP_TRIAL_ROUNDS = 2
 MAP_MIN_OBSERVATIONS = 5    # observations a landmark started by a birth or a split needs
 BIRTH_RADIUS = 2.0          # a birth's group: within this many sensor range sigmas of one point
 REMOVAL_RADIUS = 4.0        # a landmark with another this near (range sigmas) may be removed
+# Splits and removals a round scores at most, each kind ranked (map_search.py): a round's cost
+# then does not grow with the map.
+MAP_MOVES_PER_KIND = 16
 # A loop-closure hypothesis is built on two young landmarks at least this many tolerances
 # apart: closer pairs fix the rotation too poorly to test the others.
 LOOP_SEPARATION = 3.0
@@ -1699,18 +1727,20 @@ class GtsamSmoother(Estimator):
             yield "birth", (self._assigned(state.assoc, born, new_id),
                             _with_point(values, new_id, points[born].mean(axis=0)),
                             np.append(targets, new_id))
+        splits = []
         for j in targets.tolist():
             mine = np.flatnonzero(flat == j)
             half = split_in_two(points[mine], MAP_MIN_OBSERVATIONS)
-            if half is None:
-                continue
+            if half is not None:
+                splits.append((-split_gain(points[mine], half), j, mine, half))
+        for _, j, mine, half in sorted(splits, key=lambda c: c[0])[:MAP_MOVES_PER_KIND]:
             moved = _with_point(values, new_id, points[mine[half]].mean(axis=0))
             moved.update(L(j), gtsam.Point2(*points[mine[~half]].mean(axis=0)))
             yield "split", (self._assigned(state.assoc, mine[half], new_id), moved,
                             np.append(targets, new_id))
         positions = np.array([values.atPoint2(L(int(j))) for j in targets]).reshape(-1, 2)
-        for i in removal_candidates(positions, REMOVAL_RADIUS * sigma).tolist():
-            yield "removal", (state.assoc, values, np.delete(targets, i))
+        for i in removal_candidates(positions, REMOVAL_RADIUS * sigma)[:MAP_MOVES_PER_KIND]:
+            yield "removal", (state.assoc, values, np.delete(targets, int(i)))
 
     def _assigned(self, assoc: list[np.ndarray], flat: np.ndarray, j: int) -> list[np.ndarray]:
         """A copy of the per-step ``assoc`` with the observations at flat indices ``flat``

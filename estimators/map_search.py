@@ -4,13 +4,13 @@ Pure geometry on the observations' points in the world (each observation's h^-1 
 smoothed pose); the smoother re-associates, re-optimises and scores each move with the penalised
 objective (``estimators/map_objective.py``), and keeps the best one that lowers it.
 
-* removal: a landmark with another within ``radius`` (:func:`removal_candidates`); its
-  observations go to the landmarks left, or are dropped. Two estimates of one landmark
-  (duplicates) are near each other; an isolated landmark has nowhere to send them.
+* removal: a landmark with another within ``radius`` (:func:`removal_candidates`, the nearest
+  first); its observations go to the landmarks left, or are dropped. Two estimates of one
+  landmark (duplicates) are near each other; an isolated landmark has nowhere to send them.
 * split (:func:`split_in_two`): a landmark's observation points in two groups, by two-means
   started across the points' principal axis; both groups of at least ``min_size``. One estimate
   holding two landmarks that stand close together (a cluster's members merged) has points
-  spread along the line between them.
+  spread along the line between them; :func:`split_gain` ranks the splits.
 * birth (:func:`densest_cluster`): the largest group of dropped observations within ``radius``
   of one of them, at most one per step (one landmark is seen once per step), of at least
   ``min_size``: a landmark the map lacks leaves its observations without a factor.
@@ -23,11 +23,22 @@ from scipy.spatial import cKDTree
 
 
 def removal_candidates(positions: np.ndarray, radius: float) -> np.ndarray:
-    """Indices (k,) of the landmarks at ``positions`` (L, 2) with another within ``radius``."""
+    """Indices (k,) of the landmarks at ``positions`` (L, 2) with another within ``radius``,
+    the nearest pairs' first (by the distance to the nearest other)."""
     if len(positions) < 2:
         return np.zeros(0, dtype=int)
-    near = cKDTree(positions).query_ball_point(positions, radius, return_length=True)
-    return np.flatnonzero(np.asarray(near) > 1)
+    dist = cKDTree(positions).query(positions, k=2)[0][:, 1]
+    near = np.flatnonzero(dist <= radius)
+    return near[np.argsort(dist[near], kind="stable")]
+
+
+def split_gain(points: np.ndarray, label: np.ndarray) -> float:
+    """How much a split ``label`` (n,) explains of ``points`` (n, 2): the sum of squared
+    distances to one mean less those to the two groups' means (the splits a round scores are
+    those of largest gain)."""
+    one = float(np.sum((points - points.mean(axis=0)) ** 2))
+    two = sum(float(np.sum((points[g] - points[g].mean(axis=0)) ** 2)) for g in (label, ~label))
+    return one - two
 
 
 def split_in_two(points: np.ndarray, min_size: int, iterations: int = 20) -> np.ndarray | None:

@@ -86,6 +86,9 @@ def test_densest_cluster_keeps_one_point_per_step():
 def test_removal_candidates_have_a_neighbour():
     positions = np.array([[0.0, 0.0], [0.3, 0.0], [5.0, 5.0]])
     np.testing.assert_array_equal(removal_candidates(positions, 0.5), [0, 1])
+    # the nearest pairs first
+    four = np.array([[0.0, 0.0], [0.4, 0.0], [5.0, 5.0], [5.1, 5.0]])
+    np.testing.assert_array_equal(removal_candidates(four, 0.5), [2, 3, 0, 1])
     assert len(removal_candidates(positions[:1], 0.5)) == 0
 
 
