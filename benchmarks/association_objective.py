@@ -18,7 +18,7 @@ Levenberg-Marquardt optimum of its own factor graph. Per run the table gives:
 * J, the penalised objective (``estimators/map_objective.py``), which also charges ln N per
   landmark and the detection events' negative log-likelihood (``info["hypothesis_objectives"]``
   of the hypothesis the run keeps, before any map search; "-" for a configuration without
-  ``hypotheses``);
+  ``hypotheses``), and J after the map search (``map_search``; "-" without it);
 * the heading error at the steps with observations (RMS, after the rigid alignment of the ATE):
   the error that moves an observation's predicted bearing;
 * the accuracy of one nearest-neighbour pass from the run's own fixed point: every
@@ -133,12 +133,14 @@ def fixed_point(log: Log, params: EstimatorParams, oracle: bool, seed: int = 1
     kept = info.get("hypothesis")
     objectives = info.get("hypothesis_objectives") or []
     J = objectives[kept] if kept is not None and kept < len(objectives) else None
+    searched = (info.get("map_search") or {}).get("objective_after")
     return {
         "run": "oracle" if oracle else "own", "status": final.status,
         "ate": m["ate_rmse"], "accuracy": m["association_accuracy"],
         "landmarks": landmarks,
         "observation_factors": int(np.count_nonzero(assoc >= 0)), "dropped": dropped,
         "objective": error, "penalised": error + clutter, "J": J,
+        "J_searched": searched,
         "heading_rms": heading_rms_at_observations(log, final.trajectory),
         "nearest_pass": nearest_pass_accuracy(log, params, final.trajectory, final.landmarks,
                                               final.landmark_ids),
@@ -152,19 +154,20 @@ def _fmt(v: Any, spec: str) -> str:
 def markdown(rows: list[dict[str, Any]]) -> str:
     """Rows of :func:`fixed_point` (plus a "truth" row with only ``nearest_pass``) as Markdown."""
     out = ["| log | association | ATE [m] | accuracy | landmarks | obs factors | dropped | "
-           "objective | penalised | J | heading RMS at obs [rad] | nearest-neighbour pass |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "objective | penalised | J | J after the map search | heading RMS at obs [rad] | "
+           "nearest-neighbour pass |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if r.get("status", "ok") != "ok":
             out.append(f"| {r['log']} | {r['run']} | failed: {r['status']} |"
-                       + " |" * 9)
+                       + " |" * 10)
             continue
         out.append(
             f"| {r['log']} | {r['run']} | {_fmt(r.get('ate'), '.3f')} | "
             f"{_fmt(r.get('accuracy'), '.3f')} | {_fmt(r.get('landmarks'), 'd')} | "
             f"{_fmt(r.get('observation_factors'), 'd')} | {_fmt(r.get('dropped'), 'd')} | "
             f"{_fmt(r.get('objective'), '.1f')} | {_fmt(r.get('penalised'), '.1f')} | "
-            f"{_fmt(r.get('J'), '.1f')} | "
+            f"{_fmt(r.get('J'), '.1f')} | {_fmt(r.get('J_searched'), '.1f')} | "
             f"{_fmt(r.get('heading_rms'), '.4f')} | {_fmt(r.get('nearest_pass'), '.3f')} |")
     return "\n".join(out)
 

@@ -15,9 +15,9 @@ Variants (``--variants``, default nn-exclusive, nn-sequential, jcbb):
     gtsam-nn        the GTSAM smoother, nearest neighbour, mutual exclusion
     gtsam-jcbb      the GTSAM smoother, JCBB (likelihood ratio)
     gtsam-mrclam    the smoother's association settings of data/configs/mrclam.toml (criterion,
-                    confirmation, robust kernel, final re-association, its hypotheses) with the
-                    scenario's own noise: the multi-hypothesis smoother
-    gtsam-mrclam-1  the same without the hypotheses (its hypothesis 0 alone)
+                    confirmation, robust kernel, final re-association, its hypotheses, the map
+                    search) with the scenario's own noise: the multi-hypothesis smoother
+    gtsam-mrclam-1  the same without the hypotheses (its hypothesis 0 alone, no map search)
 
 Each table gives the mean over the seeds with the half-width of its 95 % Student-t interval
 (``comparisons.metrics.aggregate.mean_ci``), the per-seed accuracies, and for every variant
@@ -48,7 +48,7 @@ from comparisons.schema import read_toml  # noqa: E402
 
 # The fields of the shipped MRCLAM smoother that are association settings, not noise.
 MRCLAM_FIELDS = ("association", "jcbb_objective", "track_confirmation", "robust_kernel",
-                 "reassociate", "hypotheses")
+                 "reassociate", "hypotheses", "map_search")
 
 
 def shipped_smoother(hypotheses: bool = True) -> dict[str, Any]:
@@ -57,6 +57,7 @@ def shipped_smoother(hypotheses: bool = True) -> dict[str, Any]:
     out = {k: table[k] for k in MRCLAM_FIELDS if k in table}
     if not hypotheses:
         out.pop("hypotheses", None)
+        out.pop("map_search", None)
     return out
 
 

@@ -1651,6 +1651,8 @@ class GtsamSmoother(Estimator):
             self.failures.append(f"map search skipped: {_one_line(e)}")
             return
         rounds = self.params.max_reassociation_rounds
+        if not len(self._reported()):
+            return                  # no map to search from (and no birth without a fixed point)
         state = self._settle([ids.copy() for ids in self.assoc_history], start,
                              self._reported(), rounds)
         if state is None:

@@ -437,14 +437,15 @@ def test_real_default_sigmas_cover_the_residuals(real_log):
     assert 0.01 < outside < 0.06  # ~0.04 measured; robust-spread sigmas give ~0.20
 
 
-@pytest.mark.parametrize("robot, min_accuracy, max_ate", [(1, 0.67, 0.16), (2, 0.62, 0.11),
-                                                          (4, 0.76, 0.17)])
+@pytest.mark.parametrize("robot, min_accuracy, max_ate", [(1, 0.77, 0.14), (2, 0.78, 0.11),
+                                                          (4, 0.87, 0.165)])
 def test_shipped_smoother_on_each_robot(mrclam_path, robot, min_accuracy, max_ate):
-    """data/configs/mrclam.toml's GTSAM smoother (final re-association and hypotheses included)
-    keeps the figures data/configs/README.md gives for it (0.689 / 0.641 / 0.784 at 0.141 /
-    0.095 / 0.152 m), within a small margin; its own setting alone (hypothesis 0) gets 0.570 /
-    0.641 / 0.784 at 0.331 / 0.095 / 0.152 m, without the re-association 0.371 / 0.508 /
-    0.609."""
+    """data/configs/mrclam.toml's GTSAM smoother (final re-association, hypotheses and map
+    search included) keeps the figures data/configs/README.md gives for it (0.787 / 0.797 /
+    0.890 at 0.123 / 0.098 / 0.151 m), within a small margin; without the map search it gets
+    0.689 / 0.641 / 0.784 at 0.141 / 0.095 / 0.152 m, its own setting alone (hypothesis 0)
+    0.570 / 0.641 / 0.784 at 0.331 / 0.095 / 0.152 m, without the re-association 0.371 / 0.508
+    / 0.609."""
     from pathlib import Path
 
     from comparisons.config import build_params, load_config
@@ -455,9 +456,11 @@ def test_shipped_smoother_on_each_robot(mrclam_path, robot, min_accuracy, max_at
     cfg = load_config(Path(__file__).resolve().parents[1] / "data" / "configs" / "mrclam.toml")
     log = read_mrclam(mrclam_path, robot=robot)
     params = build_params(log, cfg, "gtsam")
-    assert params.reassociate and len(params.hypotheses) == 5
+    assert params.reassociate and len(params.hypotheses) == 5 and params.map_search
     trace = run_estimator(log, "gtsam", params, stream_rng(1, "gtsam"))
     m = evaluate(log, trace)
     assert trace.final.status == "ok" and trace.final.info["reassociation_rounds"] >= 1
     assert all(j is not None for j in trace.final.info["hypothesis_objectives"])
+    search = trace.final.info["map_search"]
+    assert search["objective_after"] < search["objective_before"]
     assert m["association_accuracy"] >= min_accuracy and m["ate_rmse"] <= max_ate
