@@ -8,7 +8,8 @@ smoother can do, and a filter cannot, is compare the candidates afterwards under
 With ``GtsamParams.hypotheses`` the estimator runs one
 :class:`estimators.gtsam_smoother.GtsamSmoother` for its own parameters (hypothesis 0) and one
 per alternative setting (hypothesis h, its fields replacing the own ones), on the same steps;
-each finishes as it would alone (revision, final re-association, batch solve), and ``finish``
+each finishes as it would alone (revision, final re-association, batch solve; not the map
+search), and ``finish``
 reports the one of lowest penalised objective J (``estimators/map_objective.py``): the batch
 error, a charge for each observation left without a factor (as a false detection), ln N per
 landmark and the detection events' negative log-likelihood. A hypothesis sets association
@@ -29,7 +30,8 @@ hypothesis costs what a smoother costs. Oracle runs (``correct_known``) use hypo
 the associations are given.
 
 ``info["hypothesis"]`` is the index kept (0 = the estimator's own settings, h = the h-th entry
-of ``hypotheses``), ``info["hypothesis_objectives"]`` every J (None for a failed one),
+of ``hypotheses``), ``info["hypothesis_objectives"]`` every J at its hypothesis' own fixed point,
+before any map search (None for a failed one; the search's J is in ``info["map_search"]``),
 ``info["hypothesis_labels"]`` their settings. A hypothesis whose finish fails is never kept
 unless every one fails (then hypothesis 0's result, with its status); an alternative that
 raises ends alone (``info["hypothesis_failures"]``), while hypothesis 0's errors are the
@@ -60,8 +62,9 @@ class MultiHypothesisSmoother(Estimator):
 
     def __init__(self, params: GtsamParams, rng: np.random.Generator) -> None:
         super().__init__(params, rng)
-        # The final marginals only for the hypothesis kept (add_final_covariances). The members
-        # share the generator: a GTSAM smoother draws nothing from it.
+        # The final marginals and the map search only for the hypothesis kept
+        # (add_final_covariances, search_map): each costs what one smoother's does. The
+        # members share the generator: a GTSAM smoother draws nothing from it.
         own = params.replace(hypotheses=[], final_covariances=False, map_search=False)
         self.labels = ["as given"] + [h.label() for h in params.hypotheses]
         settings = [own] + [own.replace(**h.overrides()) for h in params.hypotheses]
@@ -108,7 +111,14 @@ class MultiHypothesisSmoother(Estimator):
         best = min(ok, key=lambda h: scores[h]) if ok else 0
         final, member = finals[best], self.members[best]
         if self.params.map_search and final.status == "ok":
-            final = member.search_map()
+            searched = member.search_map()
+            if searched is not None and searched.status == "ok":
+                final = searched
+            else:       # nothing kept, or the batch solve after it failed: finish's stands
+                final = FinalEstimate(
+                    final.trajectory, final.trajectory_cov, final.landmark_ids,
+                    final.landmarks, final.landmark_covs, final.associations,
+                    status=final.status, info={**final.info, **member.map_search_entries()})
         if self.params.final_covariances:
             final = member.add_final_covariances(final)
         info: dict[str, Any] = dict(final.info)

@@ -153,7 +153,7 @@ Map search (``map_search = true``): in ``finish``, after the final re-associatio
 searched under the penalised objective J (``estimators/map_objective.py``: the batch error, the
 dropped observations priced as false detections, ln N per landmark, the detection events),
 which is what the association rules cannot weigh one step at a time: whether the map holds the
-right landmarks. From the current fixed point, each round scores every move
+right landmarks. From the current fixed point, each round scores the moves
 (``estimators/map_search.py``):
 
 * birth: the largest group of dropped observations within BIRTH_RADIUS range sigmas of one of
@@ -163,16 +163,20 @@ right landmarks. From the current fixed point, each round scores every move
 * removal: a landmark with another within REMOVAL_RADIUS range sigmas leaves the candidates;
 
 (the birth, and at most MAP_MOVES_PER_KIND splits, those that explain most of their points'
-spread, and removals, the nearest pairs first), each followed by MAP_TRIAL_ROUNDS rounds of (re-
-associate every observation with the candidates as in the final re-association (a), (b), re-
-optimise by Levenberg-Marquardt) and scored by J. The best move is settled to a fixed point (at
-most ``max_reassociation_rounds`` rounds) and kept when its J is below the current one; the search
-stops when no move lowers J or after ``max_map_moves`` moves, and the graph is rebuilt from the
-last fixed point. A removed landmark is left without observations and leaves the graph (gone); a
-new one is reported once it holds observations. Each move costs a few re-optimisations of the
-whole graph. ``info["map_search"]`` has the moves kept (births, splits, removals), J before and
-after and the time; the metrics ``born_landmarks``, ``split_landmarks``, ``removed_landmarks``
-count them. Oracle runs never search.
+spread, and as many removals, the nearest pairs first), each followed by MAP_TRIAL_ROUNDS rounds
+of (re-associate every observation with the candidates as in the final re-association (a), (b);
+re-optimise by Levenberg-Marquardt, at most REVISION_ITERATIONS iterations) and scored by J. The
+best move is settled to a fixed point (at most ``max_reassociation_rounds`` rounds) and kept when
+its J is below the current one; the search stops when no move lowers J or after ``max_map_moves``
+moves, and the graph is rebuilt from the last fixed point. The search needs ``reassociate`` (its
+start is the final re-association's fixed point, and its moves are settled the same way). A
+removed landmark is left without observations and leaves the graph (gone); a new one is a landmark
+like the others (reported once the landmark policy confirms it; J counts every landmark holding
+observations). A round costs up to 2 (2 MAP_MOVES_PER_KIND + 1) re-optimisations of the whole
+graph: on MRCLAM the search takes 50-150 s. A failure of GTSAM inside the search ends it with the
+last kept fixed point (recorded in ``info["failures"]``). ``info["map_search"]`` has the moves
+kept (births, splits, removals), J before and after and the time; the metrics ``born_landmarks``,
+``split_landmarks``, ``removed_landmarks`` count them. Oracle runs never search.
 
 Loop closure by map matching (``loop_closure = true``): after every ``loop_closure_every``
 steps of ``correct`` and once in ``finish`` (before any revision), the landmarks first observed
@@ -717,13 +721,26 @@ class GtsamSmoother(Estimator):
             self._search_map()
         return self._final()
 
-    def search_map(self) -> FinalEstimate:
+    def search_map(self) -> FinalEstimate | None:
         """After :meth:`finish` (with ``map_search = false``): the map search run on its fixed
-        point, and the final estimate again (the multi-hypothesis smoother searches from the
-        hypothesis it keeps only)."""
-        if not self.oracle_run and self.failed is None:
-            self._search_map()
+        point, and the final estimate again; None when the search kept no move (``finish``'s
+        estimate stands). The multi-hypothesis smoother searches from the hypothesis it keeps
+        only."""
+        if self.oracle_run or self.failed is not None:
+            return None
+        self._search_map()
+        info = self.map_search_info
+        if not info or not (info["births"] or info["splits"] or info["removals"]):
+            return None
         return self._final()
+
+    def map_search_entries(self) -> dict[str, Any]:
+        """The map search's entries of ``info``: "map_search" (None when it did not run) and
+        the moves it kept, "born_landmarks", "split_landmarks", "removed_landmarks"."""
+        info = self.map_search_info
+        return {"map_search": dict(info) if info else None,
+                "born_landmarks": info.get("births"), "split_landmarks": info.get("splits"),
+                "removed_landmarks": info.get("removals")}
 
     def _final(self) -> FinalEstimate:
         """The batch solve from the current graph and the final estimate (:meth:`finish`)."""
@@ -739,11 +756,8 @@ class GtsamSmoother(Estimator):
             "reassociation_rounds": self.reassociation_rounds,
             "loop_closures": self.loop_closures,
             "revised_associations": self._revised_count(assoc),
-            "map_search": dict(self.map_search_info) if self.map_search_info else None,
+            **self.map_search_entries(),
         }
-        for key, move in (("born_landmarks", "births"), ("split_landmarks", "splits"),
-                          ("removed_landmarks", "removals")):
-            info[key] = self.map_search_info.get(move)
         if self.failed is None:
             try:
                 initial = self.isam.calculateEstimate()
@@ -1652,10 +1666,11 @@ class GtsamSmoother(Estimator):
             return
         rounds = self.params.max_reassociation_rounds
         if not len(self._reported()):
-            return                  # no map to search from (and no birth without a fixed point)
+            return                  # a search starts from the reported map
         state = self._settle([ids.copy() for ids in self.assoc_history], start,
                              self._reported(), rounds)
         if state is None:
+            self.failures.append("map search skipped: its start could not be re-optimised")
             return
         before = state.objective.total
         first_id = next_id = len(self.tracks)
@@ -1670,7 +1685,10 @@ class GtsamSmoother(Estimator):
                 break
             kind, trial = best[1], best[2]
             settled = self._settle(*trial, rounds)
-            if settled is None or settled.objective.total >= state.objective.total:
+            if settled is None:
+                self.failures.append(f"map search: a {kind} could not be re-optimised")
+                break
+            if settled.objective.total >= state.objective.total:
                 break
             state = settled
             moves[kind] += 1
@@ -1681,16 +1699,29 @@ class GtsamSmoother(Estimator):
             "seconds": time.perf_counter() - t0}
         if not any(moves.values()):
             return
+        used = self._rebuild_from(state.assoc, state.values, "the map search")
+        if used is None:            # the graph is the one before the search: nothing was kept
+            self.map_search_info.update(births=0, splits=0, removals=0,
+                                        objective_after=before)
+            return
         grown = next_id - first_id
         self.tracks = np.concatenate([self.tracks, self.policy.started(grown)])
         self.pruned = np.append(self.pruned, np.zeros(grown, dtype=bool))
         self.gone = np.append(self.gone, np.zeros(grown, dtype=bool))
         self.alias = np.append(self.alias, np.arange(first_id, next_id))
-        used = self._rebuild_from(state.assoc, state.values, "the map search")
-        if used is None:
-            return
+        # the new landmarks' cached means and marginals until the cache below refreshes them
+        # (NaN marginals if it fails: the batch solve still runs from the sound graph)
+        self.lm_mean = np.concatenate(
+            [self.lm_mean, np.array([state.values.atPoint2(L(j)) if j in used else [np.nan] * 2
+                                     for j in range(first_id, next_id)]).reshape(-1, 2)])
+        self.lm_cov = np.concatenate([self.lm_cov, np.full((grown, 2, 2), np.nan)])
         # a removed landmark is left without observations: _adopt makes it gone
-        self._adopt(state.assoc, used, "the map search")
+        self._adopt(state.assoc, used, "the map search", refresh=False)
+        try:
+            self._cache(full=True)
+        except GTSAM_ERRORS as e:
+            self.failures.append(f"cache after the map search: {_one_line(e)}")
+            return
         if self.online:
             self.online[-1] = robot_pose(self.S, self.offset)
 
@@ -1717,9 +1748,16 @@ class GtsamSmoother(Estimator):
         values, targets = state.values, state.targets
         flat = np.concatenate(state.assoc)
         steps = self._obs_step()
-        sensor = np.array([[values.atPose2(X(s + 1)).x(), values.atPose2(X(s + 1)).y(),
-                            values.atPose2(X(s + 1)).theta()] for s in range(self.k)])
-        points = inverse_measurement(sensor[steps], self._z_flat(), 0.0)    # (N, 2)
+        z = self._z_flat()
+        if self.calib is None:
+            sensor = np.array([[values.atPose2(X(s + 1)).x(), values.atPose2(X(s + 1)).y(),
+                                values.atPose2(X(s + 1)).theta()] for s in range(self.k)])
+            points = inverse_measurement(sensor[steps], z, 0.0)                # (N, 2)
+        else:       # h_c^-1: the nominal inverse of the corrected observation
+            robot = np.array([robot_pose(values.atPose2(X(s + 1)), self.offset)
+                              for s in range(self.k)]).reshape(-1, 3)
+            c = values.atVector(CALIBRATION_KEY)
+            points = inverse_measurement(robot[steps], self.calib.corrected(z, c), self.offset)
         sigma = self.params.sensor.sigma_range
         refused = np.isin(steps, list(self.failed_steps))
         free = np.flatnonzero(self.usable_observations() & (flat < 0) & ~refused)

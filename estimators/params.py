@@ -347,8 +347,8 @@ class GtsamParams(EstimatorParams):
         unit; required with ``loop_closure``.
     loop_closure_false_alarms: a match is applied only when the expected number of matches
         with as many pairs by chance (``estimators/map_matching.py``) is at most this.
-    map_search: at the end, after any final re-association, remove, split and start
-        landmarks while that lowers the penalised objective (module docstring of
+    map_search: at the end, after the final re-association (``reassociate`` is required),
+        remove, split and start landmarks while that lowers the penalised objective (module docstring of
         ``estimators/gtsam_smoother.py``, "Map search"); oracle runs never search.
     max_map_moves: moves the map search keeps at most.
     hypotheses: alternative association settings (:class:`AssociationHypothesis`), each run
@@ -403,6 +403,16 @@ class GtsamParams(EstimatorParams):
             raise error_at("loop_closure_shift", "loop_closure needs loop_closure_shift, the "
                            "largest distance (log's length unit) a loop closure may move a "
                            "landmark")
+        return self
+
+    @model_validator(mode="after")
+    def _map_search_reassociates(self) -> GtsamParams:
+        # The search starts from the final re-association's fixed point and settles each move
+        # with its rounds: without it the start would be a different estimate than the one a
+        # run without the search reports.
+        if self.map_search and not self.reassociate:
+            raise error_at("map_search", "map_search needs reassociate = true (the search "
+                           "starts from the final re-association's fixed point)")
         return self
 
     @model_validator(mode="after")

@@ -173,9 +173,11 @@ LANDMARKS = np.array([[1500.0, 0.0], [0.0, 1500.0], [-1500.0, 0.0], [0.0, -1500.
 
 
 def synthetic_log(steps: int = 80, clutter_every: int = 0, seed: int = 0,
-                  sigma_range: float = 30.0, sigma_bearing: float = math.radians(3.0)) -> Log:
-    """A differential-drive robot on a circle of radius ~700 around six landmarks; noisy true
-    wheel travel, logged commanded travel; observations within 2500 (length units)."""
+                  sigma_range: float = 30.0, sigma_bearing: float = math.radians(3.0),
+                  landmarks: np.ndarray = LANDMARKS) -> Log:
+    """A differential-drive robot on a circle of radius ~700 around six landmarks (or
+    ``landmarks`` (L, 2)); noisy true wheel travel, logged commanded travel; observations within
+    2500 (length units)."""
     rng = np.random.default_rng(seed)
     motion = DifferentialDrive(155.0, 0.05, 0.1)
     sensor = RangeBearingSensor(OFFSET, sigma_range, sigma_bearing, -2.0, 2.0, 2500.0)
@@ -186,7 +188,7 @@ def synthetic_log(steps: int = 80, clutter_every: int = 0, seed: int = 0,
     for k in range(steps):
         x = motion.move(x, motion.sample_controls(controls[k], 1, rng)[0])
         poses.append(x)
-        z_hat = expected_measurement(x, LANDMARKS, OFFSET)
+        z_hat = expected_measurement(x, landmarks, OFFSET)
         seen = np.flatnonzero(sensor.in_field_of_view(z_hat))
         z = z_hat[seen] + rng.normal(0, [sigma_range, sigma_bearing], (len(seen), 2))
         ids = list(seen)
@@ -203,8 +205,8 @@ def synthetic_log(steps: int = 80, clutter_every: int = 0, seed: int = 0,
                obs_z=np.vstack(obs), motion=motion, sensor=sensor,
                start_pose=np.array([700.0, 0.0, math.pi / 2]),
                start_cov=np.diag([1e-4, 1e-4, 1e-8]), truth_xy=poses[:, :2],
-               truth_heading=poses[:, 2], truth_point="centre", landmarks=LANDMARKS,
-               landmark_ids=np.arange(len(LANDMARKS)), truth_ids=np.array(truth))
+               truth_heading=poses[:, 2], truth_point="centre", landmarks=landmarks,
+               landmark_ids=np.arange(len(landmarks)), truth_ids=np.array(truth))
 
 
 def drive(est, log: Log, oracle: bool = False, steps: int | None = None):

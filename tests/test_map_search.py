@@ -13,6 +13,7 @@ import pytest
 from test_gtsam_smoother import LANDMARKS, drive, synthetic_log, synthetic_params
 
 from comparisons.metrics.association import association_scores
+from comparisons.metrics.evaluate import evaluate
 from comparisons.runner import run_estimator
 from estimators.gtsam_smoother import GtsamSmoother
 from estimators.map_objective import (
@@ -37,6 +38,12 @@ def test_clutter_charge_is_the_poisson_likelihood_against_the_gaussian_normalise
     assert clutter_charge(1, 100, volume, SENSOR) > clutter_charge(200, 100, volume, SENSOR) / 200
 
 
+def test_clutter_charge_does_not_depend_on_the_length_unit():
+    in_m = clutter_charge(7, 300, 9.0 * 1.1, RangeBearingSensor(0.0, 0.18, 0.03))
+    in_mm = clutter_charge(7, 300, 9000.0 * 1.1, RangeBearingSensor(0.0, 180.0, 0.03))
+    assert math.isclose(in_m, in_mm)
+
+
 def test_measurement_volume_takes_the_largest_range_when_the_sensor_has_none():
     z = np.array([[3.0, 0.1], [7.5, -0.2]])
     assert math.isclose(measurement_volume(SENSOR, z), 7.5 * 2.0)
@@ -55,7 +62,8 @@ def test_objective_is_the_sum_of_its_terms():
     assert (got.dropped, got.landmarks) == (1, 1)
     assert math.isclose(got.landmark_charge, math.log(3))
     assert math.isclose(got.clutter, clutter_charge(1, 3, 5.0 * 2.0, SENSOR))
-    assert got.detection > 0                 # seen at 2 of its 3 chances
+    # seen at 2 of its 3 chances (the unusable observation is no detection): p = 2/3
+    assert math.isclose(got.detection, -(2 * math.log(2 / 3) + math.log(1 / 3)))
     assert math.isclose(got.total, 1.5 + got.clutter + got.landmark_charge + got.detection)
 
 
@@ -98,8 +106,8 @@ def log():
 
 
 def params(log, **overrides):
-    return synthetic_params(log, association="mahalanobis", reassociate=True,
-                            robust_kernel=1.345, **overrides)
+    return synthetic_params(log, **{"association": "mahalanobis", "reassociate": True,
+                                    "robust_kernel": 1.345, **overrides})
 
 
 def finished(log) -> GtsamSmoother:
@@ -115,13 +123,15 @@ def damage(est: GtsamSmoother, change) -> None:
     assoc = [ids.copy() for ids in est.assoc_history]
     change(assoc)
     values = est.isam.calculateEstimate()
-    grown = max(int(np.concatenate(assoc).max()) + 1 - len(est.tracks), 0)
+    first = len(est.tracks)
+    grown = max(int(np.concatenate(assoc).max()) + 1 - first, 0)
     est.tracks = np.concatenate([est.tracks, est.policy.started(grown)])
     est.pruned = np.append(est.pruned, np.zeros(grown, dtype=bool))
     est.gone = np.append(est.gone, np.zeros(grown, dtype=bool))
-    est.alias = np.append(est.alias, np.arange(len(est.alias), len(est.alias) + grown))
-    if grown:
-        values.insert(gtsam_point(len(est.tracks) - 1), values.atPoint2(gtsam_point(0)))
+    est.alias = np.append(est.alias, np.arange(first, first + grown))
+    seed = values.atPoint2(gtsam_point(int(est._reported()[0])))
+    for j in range(first, first + grown):       # new ids start on a landmark of the graph
+        values.insert(gtsam_point(j), seed)
     used = est._rebuild_from(assoc, values, "the test's damage")
     assert used is not None
     est._adopt(assoc, used, "the test's damage")
@@ -145,10 +155,11 @@ def observed_most(est: GtsamSmoother) -> int:
 def test_the_undamaged_map_is_a_fixed_point_or_better(log):
     est = finished(log)
     before = est.objective().total
-    final = est.search_map()
-    info = final.info["map_search"]
+    searched = est.search_map()
+    info = est.map_search_info
     assert info["objective_after"] <= info["objective_before"] + 1e-9
     assert math.isclose(info["objective_before"], before, rel_tol=1e-3)
+    final = est._final() if searched is None else searched
     assert est.objective().total <= info["objective_after"] + 1e-6
     assert len(final.landmark_ids) == len(LANDMARKS)
     assert accuracy(log, final) > 0.95
@@ -188,34 +199,60 @@ def test_a_removal_merges_a_duplicate_back(log):
     assert accuracy(log, final) >= good - 0.02
 
 
-def test_two_merged_landmarks_are_separated_again(log):
-    """Here the first re-association already sends the second landmark's observations out of
-    the merged one's gate (the two stand 2 km apart), so a birth or a split restores it."""
+@pytest.fixture(scope="module")
+def pair_log():
+    """The six landmarks and a seventh 300 (mm) from the first: inside its gate from afar."""
+    return synthetic_log(steps=120, clutter_every=5,
+                         landmarks=np.vstack([LANDMARKS, [[1500.0, 300.0]]]))
+
+
+def merged_pair(log) -> tuple[GtsamSmoother, int, int]:
+    """A finished smoother on ``log`` whose estimates of true landmarks 0 and 6 were merged
+    into the first: the second's observations go to it where a step does not see both, and are
+    dropped where it does (mutual exclusion). Returns (smoother, survivor, merged id)."""
     est = finished(log)
-    good = accuracy(log, est._final())
     flat = np.concatenate(est.assoc_history)
     truth = log.truth_ids
-    # two true landmarks rarely seen in the same step, merged into the first one's estimate:
-    # the second's observations go to the first where a step does not see both, and are
-    # dropped where it does (mutual exclusion)
-    seen = {int(t): set(log.obs_step[truth == t].tolist()) for t in np.unique(truth[truth >= 0])}
-    a_true, b_true = min(((p, q) for p in seen for q in seen if p < q),
-                         key=lambda pq: len(seen[pq[0]] & seen[pq[1]])
-                         - 0.01 * min(len(seen[pq[0]]), len(seen[pq[1]])))
-    a = int(np.bincount(flat[truth == a_true][flat[truth == a_true] >= 0]).argmax())
-    b = int(np.bincount(flat[truth == b_true][flat[truth == b_true] >= 0]).argmax())
+    a = int(np.bincount(flat[(truth == 0) & (flat >= 0)]).argmax())
+    b = int(np.bincount(flat[(truth == 6) & (flat >= 0)]).argmax())
+    assert a != b
 
     def merge(assoc):
         for ids in assoc:
             ids[ids == b] = -1 if np.any(ids == a) else a
     damage(est, merge)
     assert b not in est._reported()
-    assert accuracy(log, est._final()) < good - 0.1
+    return est, a, b
+
+
+def test_a_split_separates_two_merged_landmarks(pair_log):
+    est, a, _ = merged_pair(pair_log)
+    state = est._settle([ids.copy() for ids in est.assoc_history], est.isam.calculateEstimate(),
+                        est._reported(), 20)
+    new = len(est.tracks)
+    splits = [trial for kind, trial in est._map_moves(state, new)
+              if kind == "split" and np.any(np.concatenate(trial[0])[
+                  np.concatenate(state.assoc) == a] == new)]
+    assert len(splits) == 1                   # the merged landmark's split
+    got = est._settle(*splits[0], 20)
+    assert got.objective.total < state.objective.total - 100
+    flat = np.concatenate(got.assoc)
+    scores = association_scores(flat, pair_log.truth_ids, got.targets)
+    assert scores["association_accuracy"] > 0.98
+    # the two halves hold the two true landmarks
+    truth = pair_log.truth_ids
+    assert {int(np.bincount(truth[flat == j]).argmax()) for j in (a, new)} == {0, 6}
+
+
+def test_two_merged_landmarks_are_separated_again(pair_log):
+    est, _, _ = merged_pair(pair_log)
+    good = 1.0
+    assert accuracy(pair_log, est._final()) < good - 0.05
     final = est.search_map()
     info = final.info["map_search"]
-    assert info["splits"] + info["births"] >= 1
-    assert len(final.landmark_ids) == len(LANDMARKS)
-    assert accuracy(log, final) >= good - 0.02
+    assert info["splits"] + info["births"] >= 1    # a split or a birth from the drops
+    assert len(final.landmark_ids) == len(LANDMARKS) + 1
+    assert accuracy(pair_log, final) > 0.98
 
 
 def test_oracle_runs_never_search(log):
@@ -224,14 +261,31 @@ def test_oracle_runs_never_search(log):
     assert trace.final.info["map_search"] is None
 
 
-def test_the_multi_hypothesis_smoother_searches_the_kept_one(log):
-    hypotheses = [{"association": "likelihood"}]
+def test_the_multi_hypothesis_smoother_searches_the_kept_one():
+    """Hypotheses that end at different fixed points: the search starts from the kept one's,
+    and the hypotheses' own objectives are those of a run without the search."""
+    log = synthetic_log(clutter_every=3)
+    hypotheses = [{"association": "likelihood"}, {"track_confirmation": (2, 3)}]
     trace = run_estimator(log, "gtsam", params(log, map_search=True, hypotheses=hypotheses),
                           np.random.default_rng(0))
     plain = run_estimator(log, "gtsam", params(log, hypotheses=hypotheses),
                           np.random.default_rng(0))
-    info = trace.final.info
-    assert info["map_search"] is not None and plain.final.info["map_search"] is None
-    assert info["hypothesis"] == plain.final.info["hypothesis"]
-    assert info["map_search"]["objective_after"] <= min(
-        j for j in plain.final.info["hypothesis_objectives"] if j is not None) + 1e-6
+    info, without = trace.final.info, plain.final.info
+    objectives = without["hypothesis_objectives"]
+    assert len({round(j, 3) for j in objectives}) > 1, "the case needs distinct fixed points"
+    assert info["map_search"] is not None and without["map_search"] is None
+    np.testing.assert_allclose(info["hypothesis_objectives"], objectives, rtol=1e-9)
+    kept = info["hypothesis"]
+    assert kept == without["hypothesis"]
+    assert math.isclose(info["map_search"]["objective_before"], objectives[kept], rel_tol=1e-3)
+    assert info["map_search"]["objective_after"] <= objectives[kept] + 1e-6
+    metrics = evaluate(log, trace)
+    for key, move in (("born_landmarks", "births"), ("split_landmarks", "splits"),
+                      ("removed_landmarks", "removals")):
+        assert metrics[key] == info["map_search"][move]
+    assert evaluate(log, plain)["born_landmarks"] is None
+
+
+def test_map_search_needs_the_final_reassociation(log):
+    with pytest.raises(ValueError, match="reassociate"):
+        params(log, map_search=True, reassociate=False)
