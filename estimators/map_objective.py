@@ -8,8 +8,8 @@ For an association sequence with its batch optimum::
     J = E + C + ln(N) * n_landmarks + F
 
 * E: the graph's error at the optimum (GTSAM's 0.5 * sum of whitened squared errors, robust loss
-  included), the negative log-likelihood of the associated observations up to their Gaussian
-  normaliser;
+  included): the negative log-likelihood of the prior, the odometry (and the calibration's
+  prior) and the associated observations, each up to its Gaussian normaliser;
 * C (:func:`clutter_charge`): the usable observations left without a factor (n_dropped), read as
   false detections of a Poisson process of rate lambda per step, uniform over the measurement
   space of volume V (range extent x field-of-view width, :func:`measurement_volume`), at the

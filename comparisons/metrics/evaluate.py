@@ -81,8 +81,9 @@ from .trajectory import ate, rpe
 
 RPE_STEPS = 10
 # Counts an estimator reports in FinalEstimate.info, copied into the metrics (null elsewhere):
-# the observations whose association a smoother revised, the landmarks it merged, and the
-# association hypothesis a multi-hypothesis smoother kept.
+# the observations whose association a smoother revised, the landmarks it merged, its loop
+# closures, the association hypothesis a multi-hypothesis smoother kept, and the landmarks its
+# map search started, split and removed.
 ESTIMATOR_COUNTS = ("revised_associations", "merged_landmarks", "loop_closures", "hypothesis",
                     "born_landmarks", "split_landmarks", "removed_landmarks")
 MAP_GATE_SIGMAS = 1.5  # map gate = 1.5 range sigmas: 300 mm for the Lego robot's 200 mm
