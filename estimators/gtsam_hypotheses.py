@@ -11,12 +11,13 @@ per alternative setting (hypothesis h, its fields replacing the own ones), on th
 each finishes as it would alone (revision, final re-association, batch solve; not the map
 search), and ``finish`` reports the one of lowest penalised objective J
 (``estimators/map_objective.py``): the batch error, a charge for each observation left without a
-factor (as a false detection), ln N per landmark and the detection events' negative log-
-likelihood. A hypothesis sets association fields only (:class:`AssociationHypothesis`): every
-one shares the noise models, gates, prior and odometry, so the J of different hypotheses are the
-same function of their associations. Without the landmark and detection charges splitting a
-landmark into two always lowers J, and under clutter a map that keeps landmarks made of false
-detections wins (an extra landmark absorbs false detections for less than dropping them costs).
+factor (as a false detection), ln N per landmark and the detection events' negative
+log-likelihood. A hypothesis sets association fields only (:class:`AssociationHypothesis`):
+every one shares the noise models, gates, prior and odometry, so the J of different hypotheses
+are the same function of their associations. Without the landmark and detection charges
+splitting a landmark into two always lowers J, and under clutter a map that keeps landmarks made
+of false detections wins (an extra landmark absorbs false detections for less than dropping them
+costs).
 
 With ``map_search`` the kept hypothesis alone then searches its map
 (:meth:`estimators.gtsam_smoother.GtsamSmoother.search_map`), at the cost of one search.
