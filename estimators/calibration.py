@@ -340,13 +340,6 @@ class Calibration:
             H[j, :, r + 2 * j:r + 2 * j + 2] = Hm[j]
         return dz, H
 
-    def corrected(self, z: np.ndarray, c: np.ndarray) -> np.ndarray:
-        """z' = ((z_r - o_r) / s_r, z_b - o_b) (..., 2): what the nominal sensor would have
-        measured, for observations z (..., 2) at the calibration c."""
-        s, o, ob = self._sensor_values(c)
-        z = np.asarray(z, dtype=float)
-        return np.stack([(z[..., 0] - o) / s, z[..., 1] - ob], axis=-1)
-
     def inverse(self, pose: np.ndarray, z: np.ndarray, c: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The landmark m = h^-1(x, z') with z' = ((z_r - o_r) / s_r, z_b - o_b) (2,) and its

@@ -112,13 +112,15 @@ class MultiHypothesisSmoother(Estimator):
         final, member = finals[best], self.members[best]
         if self.params.map_search and final.status == "ok":
             searched = member.search_map()
-            if searched is not None and searched.status == "ok":
+            if searched is not None:     # the searched graph's estimate, with its own status
                 final = searched
-            else:       # nothing kept, or the batch solve after it failed: finish's stands
+            else:                        # no move kept: finish's estimate stands
                 final = FinalEstimate(
                     final.trajectory, final.trajectory_cov, final.landmark_ids,
                     final.landmarks, final.landmark_covs, final.associations,
-                    status=final.status, info={**final.info, **member.map_search_entries()})
+                    status=final.status,
+                    info={**final.info, **member.map_search_entries(),
+                          "failures": list(member.failures)})
         if self.params.final_covariances:
             final = member.add_final_covariances(final)
         info: dict[str, Any] = dict(final.info)

@@ -163,20 +163,23 @@ right landmarks. From the current fixed point, each round scores the moves
 * removal: a landmark with another within REMOVAL_RADIUS range sigmas leaves the candidates;
 
 (the birth, and at most MAP_MOVES_PER_KIND splits, those that explain most of their points'
-spread, and as many removals, the nearest pairs first), each followed by MAP_TRIAL_ROUNDS rounds
-of (re-associate every observation with the candidates as in the final re-association (a), (b);
-re-optimise by Levenberg-Marquardt, at most REVISION_ITERATIONS iterations) and scored by J. The
-best move is settled to a fixed point (at most ``max_reassociation_rounds`` rounds) and kept when
-its J is below the current one; the search stops when no move lowers J or after ``max_map_moves``
-moves, and the graph is rebuilt from the last fixed point. The search needs ``reassociate`` (its
-start is the final re-association's fixed point, and its moves are settled the same way). A
-removed landmark is left without observations and leaves the graph (gone); a new one is a landmark
-like the others (reported once the landmark policy confirms it; J counts every landmark holding
-observations). A round costs up to 2 (2 MAP_MOVES_PER_KIND + 1) re-optimisations of the whole
-graph: on MRCLAM the search takes 50-150 s. A failure of GTSAM inside the search ends it with the
-last kept fixed point (recorded in ``info["failures"]``). ``info["map_search"]`` has the moves
-kept (births, splits, removals), J before and after and the time; the metrics ``born_landmarks``,
-``split_landmarks``, ``removed_landmarks`` count them. Oracle runs never search.
+spread, and as many removals, the nearest pairs first), each followed by at most MAP_TRIAL_ROUNDS
+rounds of (re-associate every observation with the candidates as in the final re-association (a),
+(b); re-optimise by Levenberg-Marquardt, at most REVISION_ITERATIONS iterations) and scored by J.
+The move of lowest J is settled to a fixed point (at most ``max_reassociation_rounds`` rounds) and
+kept when its J is below the current one; the search stops when that move does not lower J, or
+after ``max_map_moves`` moves, and the graph is rebuilt from the last fixed point. The search
+needs ``reassociate`` (its start is the final re-association's fixed point, and its moves are
+settled the same way). A removed landmark is left without observations and leaves the graph
+(gone); a new one is a landmark like the others (reported once the landmark policy confirms it; J
+counts every landmark holding observations). A round costs up to MAP_TRIAL_ROUNDS (2
+MAP_MOVES_PER_KIND + 1) + ``max_reassociation_rounds`` re-optimisations of the whole graph: on
+MRCLAM the search takes 50-150 s. A move whose re-optimisation fails is not scored, and a failure
+while settling the best one ends the search there (both recorded in ``info["failures"]``); if the
+graph cannot be rebuilt at the end, the graph from before the search stays and no move counts.
+``info["map_search"]`` has the moves kept (births, splits, removals), J before and after and the
+time; the metrics ``born_landmarks``, ``split_landmarks``, ``removed_landmarks`` count those
+moves. Oracle runs never search.
 
 Loop closure by map matching (``loop_closure = true``): after every ``loop_closure_every``
 steps of ``correct`` and once in ``finish`` (before any revision), the landmarks first observed
@@ -1675,11 +1678,14 @@ class GtsamSmoother(Estimator):
         before = state.objective.total
         first_id = next_id = len(self.tracks)
         moves: dict[str, int] = {"birth": 0, "split": 0, "removal": 0}
+        failed_trials = 0
         for _ in range(self.params.max_map_moves):
             best: tuple[float, str, tuple[Any, ...]] | None = None
             for kind, trial in self._map_moves(state, next_id):
                 got = self._settle(*trial, MAP_TRIAL_ROUNDS)
-                if got is not None and (best is None or got.objective.total < best[0]):
+                if got is None:
+                    failed_trials += 1
+                elif best is None or got.objective.total < best[0]:
                     best = (got.objective.total, kind, trial)
             if best is None or best[0] >= state.objective.total:
                 break
@@ -1693,6 +1699,9 @@ class GtsamSmoother(Estimator):
             state = settled
             moves[kind] += 1
             next_id += kind != "removal"
+        if failed_trials:
+            self.failures.append(f"map search: {failed_trials} moves could not be "
+                                 "re-optimised and were not scored")
         self.map_search_info = {
             "births": moves["birth"], "splits": moves["split"], "removals": moves["removal"],
             "objective_before": before, "objective_after": state.objective.total,
@@ -1757,7 +1766,8 @@ class GtsamSmoother(Estimator):
             robot = np.array([robot_pose(values.atPose2(X(s + 1)), self.offset)
                               for s in range(self.k)]).reshape(-1, 3)
             c = values.atVector(CALIBRATION_KEY)
-            points = inverse_measurement(robot[steps], self.calib.corrected(z, c), self.offset)
+            points = inverse_measurement(robot[steps], self.calib.true_observations(z, c),
+                                         self.offset)
         sigma = self.params.sensor.sigma_range
         refused = np.isin(steps, list(self.failed_steps))
         free = np.flatnonzero(self.usable_observations() & (flat < 0) & ~refused)

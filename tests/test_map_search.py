@@ -289,3 +289,14 @@ def test_the_multi_hypothesis_smoother_searches_the_kept_one():
 def test_map_search_needs_the_final_reassociation(log):
     with pytest.raises(ValueError, match="reassociate"):
         params(log, map_search=True, reassociate=False)
+
+
+def test_the_search_runs_with_a_calibration(log):
+    """With ``calibrate`` the moves' points come through the calibrated inverse: the search runs
+    and never raises J."""
+    trace = run_estimator(log, "gtsam", params(log, map_search=True, calibrate=["range_scale"]),
+                          np.random.default_rng(0))
+    info = trace.final.info["map_search"]
+    assert trace.final.status == "ok" and info is not None
+    assert info["objective_after"] <= info["objective_before"] + 1e-9
+    assert "range_scale" in trace.final.info["calibration"]
