@@ -300,3 +300,15 @@ def test_the_search_runs_with_a_calibration(log):
     assert trace.final.status == "ok" and info is not None
     assert info["objective_after"] <= info["objective_before"] + 1e-9
     assert "range_scale" in trace.final.info["calibration"]
+
+
+def test_hypotheses_finish_without_the_search(log):
+    """Each hypothesis finishes as it would alone without the search; only the kept one
+    searches (its cost is one search, not one per hypothesis)."""
+    from estimators.gtsam_hypotheses import MultiHypothesisSmoother
+
+    multi = MultiHypothesisSmoother(params(log, map_search=True,
+                                           hypotheses=[{"association": "likelihood"}]),
+                                    np.random.default_rng(0))
+    assert multi.params.map_search
+    assert all(not m.params.map_search for m in multi.members)
