@@ -786,8 +786,7 @@ class GtsamSmoother(Estimator):
             status = f"batch solve failed, iSAM2 estimate kept: {_one_line(e)}"
         info["batch_seconds"] = time.perf_counter() - t0
 
-        T = self.k
-        traj = np.array([robot_pose(result.atPose2(X(k)), self.offset) for k in range(1, T + 1)])
+        traj = self._trajectory(result)
         lms = np.array([result.atPoint2(L(int(j))) for j in keep]).reshape(-1, 2)
         traj_cov: np.ndarray | None = None
         lm_cov = self.lm_cov[keep]
@@ -813,11 +812,14 @@ class GtsamSmoother(Estimator):
         flat = np.concatenate(assoc) if assoc else np.zeros(0, dtype=int)
         ids = np.unique(flat[flat >= 0])
         positions = np.array([values.atPoint2(L(int(j))) for j in ids]).reshape(-1, 2)
-        trajectory = np.array([robot_pose(values.atPose2(X(k)), self.offset)
-                               for k in range(1, self.k + 1)]).reshape(-1, 3)
         return penalised_objective(graph.error(values), flat, self.usable_observations(),
-                                   self._z_flat(), self._obs_step(), self.k, trajectory, ids,
-                                   positions, self.params.sensor)
+                                   self._z_flat(), self._obs_step(), self.k,
+                                   self._trajectory(values), ids, positions, self.params.sensor)
+
+    def _trajectory(self, values: gtsam.Values) -> np.ndarray:
+        """(T, 3) the robot-centre poses after steps 0..T-1 (X(1)..X(T)) in ``values``."""
+        return np.array([robot_pose(values.atPose2(X(k)), self.offset)
+                         for k in range(1, self.k + 1)]).reshape(-1, 3)
 
     def _z_flat(self) -> np.ndarray:
         """(N, 2) every observation so far, in order."""
@@ -1086,13 +1088,19 @@ class GtsamSmoother(Estimator):
         else:
             if not rebuilt:   # a rebuild holds the step's factors already
                 self.graph.push_back(graph)
-        self.tracks = np.concatenate([self.tracks, self.policy.started(len(new_ids))])
-        self.pruned = np.append(self.pruned, np.zeros(len(new_ids), dtype=bool))
-        self.gone = np.append(self.gone, np.zeros(len(new_ids), dtype=bool))
-        self.alias = np.append(self.alias, np.array(new_ids, dtype=int))
+        self._grow(len(new_ids))
         self.k = k
         self._record(z, out)
         self._refresh(S_pred, dS, odo_cov, step)
+
+    def _grow(self, n: int) -> None:
+        """The policy state and flags of ``n`` new landmarks, ids len(tracks) onwards: started,
+        neither pruned nor gone, each its own alias."""
+        first = len(self.tracks)
+        self.tracks = np.concatenate([self.tracks, self.policy.started(n)])
+        self.pruned = np.append(self.pruned, np.zeros(n, dtype=bool))
+        self.gone = np.append(self.gone, np.zeros(n, dtype=bool))
+        self.alias = np.append(self.alias, np.arange(first, first + n))
 
     def _observation_factor(self, key_x: int, key_l: int, z: np.ndarray
                             ) -> gtsam.NonlinearFactor:
@@ -1714,10 +1722,7 @@ class GtsamSmoother(Estimator):
                                         objective_after=before)
             return
         grown = next_id - first_id
-        self.tracks = np.concatenate([self.tracks, self.policy.started(grown)])
-        self.pruned = np.append(self.pruned, np.zeros(grown, dtype=bool))
-        self.gone = np.append(self.gone, np.zeros(grown, dtype=bool))
-        self.alias = np.append(self.alias, np.arange(first_id, next_id))
+        self._grow(grown)
         # the new landmarks' cached means and marginals until the cache below refreshes them
         # (NaN marginals if it fails: the batch solve still runs from the sound graph)
         self.lm_mean = np.concatenate(
@@ -1758,16 +1763,9 @@ class GtsamSmoother(Estimator):
         flat = np.concatenate(state.assoc)
         steps = self._obs_step()
         z = self._z_flat()
-        if self.calib is None:
-            sensor = np.array([[values.atPose2(X(s + 1)).x(), values.atPose2(X(s + 1)).y(),
-                                values.atPose2(X(s + 1)).theta()] for s in range(self.k)])
-            points = inverse_measurement(sensor[steps], z, 0.0)                # (N, 2)
-        else:       # h_c^-1: the nominal inverse of the corrected observation
-            robot = np.array([robot_pose(values.atPose2(X(s + 1)), self.offset)
-                              for s in range(self.k)]).reshape(-1, 3)
-            c = values.atVector(CALIBRATION_KEY)
-            points = inverse_measurement(robot[steps], self.calib.true_observations(z, c),
-                                         self.offset)
+        if self.calib is not None:  # h_c^-1: the nominal inverse of the corrected observation
+            z = self.calib.true_observations(z, values.atVector(CALIBRATION_KEY))
+        points = inverse_measurement(self._trajectory(values)[steps], z, self.offset)  # (N, 2)
         sigma = self.params.sensor.sigma_range
         refused = np.isin(steps, list(self.failed_steps))
         free = np.flatnonzero(self.usable_observations() & (flat < 0) & ~refused)

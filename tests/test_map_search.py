@@ -125,10 +125,7 @@ def damage(est: GtsamSmoother, change) -> None:
     values = est.isam.calculateEstimate()
     first = len(est.tracks)
     grown = max(int(np.concatenate(assoc).max()) + 1 - first, 0)
-    est.tracks = np.concatenate([est.tracks, est.policy.started(grown)])
-    est.pruned = np.append(est.pruned, np.zeros(grown, dtype=bool))
-    est.gone = np.append(est.gone, np.zeros(grown, dtype=bool))
-    est.alias = np.append(est.alias, np.arange(first, first + grown))
+    est._grow(grown)
     seed = values.atPoint2(gtsam_point(int(est._reported()[0])))
     for j in range(first, first + grown):       # new ids start on a landmark of the graph
         values.insert(gtsam_point(j), seed)
