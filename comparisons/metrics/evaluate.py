@@ -27,8 +27,8 @@ Keys (null where not defined; lengths in the log's unit):
     hypothesis          the association hypothesis the multi-hypothesis smoother kept (0: its
                         own settings, h: the h-th of ``hypotheses``); null for any other
     born_landmarks, split_landmarks, removed_landmarks   the GTSAM smoother's map search
-                        (``map_search``): landmarks started from dropped observations, split
-                        in two, removed; null without the search
+                        (``map_search``): the moves it kept (a birth from dropped observations,
+                        a split in two, a removal); null without the search
     calibration_<p>, calibration_<p>_sigma, calibration_<p>_nominal, calibration_<p>_true
                         per calibration parameter p an estimator estimates (``calibrate``):
                         its estimate, marginal sigma and nominal value, and the true value
@@ -82,8 +82,8 @@ from .trajectory import ate, rpe
 RPE_STEPS = 10
 # Counts an estimator reports in FinalEstimate.info, copied into the metrics (null elsewhere):
 # the observations whose association a smoother revised, the landmarks it merged, its loop
-# closures, the association hypothesis a multi-hypothesis smoother kept, and the landmarks its
-# map search started, split and removed.
+# closures, the association hypothesis a multi-hypothesis smoother kept, and the moves its map
+# search kept (births, splits, removals).
 ESTIMATOR_COUNTS = ("revised_associations", "merged_landmarks", "loop_closures", "hypothesis",
                     "born_landmarks", "split_landmarks", "removed_landmarks")
 MAP_GATE_SIGMAS = 1.5  # map gate = 1.5 range sigmas: 300 mm for the Lego robot's 200 mm
