@@ -160,7 +160,7 @@ def test_shipped_experiments_load():
     criteria = load_sweep(EXPERIMENTS / "association_criteria.toml")
     assert {t.line for t in criteria.trials()} == {
         "ekf-nn", "ekf", "ekf-jcbb", "gtsam", "gtsam-jcbb", "gtsam-jcbb-revise",
-        "fastslam-sequential-25", "fastslam-25"}
+        "gtsam-jcbb-search", "fastslam-sequential-25", "fastslam-25"}
 
 
 # ------------------------------------------------------------------ store
@@ -324,6 +324,9 @@ def test_in_process_sweep_failure_resume_and_report(tmp_path, monkeypatch):
     page = paths["html"].read_text()
     assert page.count("data:image/png;base64,") >= 2
     assert "src=\"http" not in page and "<script src" not in page and "<link" not in page
+    # no particle axis: the counts are the run configuration's, not an empty list
+    assert "FastSLAM particles as the run configuration gives them" in page
+    assert "FastSLAM particles []" not in page
     md = paths["summary"].read_text()
     assert "| short | ekf |" in md and "## Failed trials" in md and "no/such/log/folder" in md
     assert (out / "figures" / "short_clutter_rate.svg").is_file()

@@ -186,7 +186,9 @@ def build_sweep_report(folder: str | Path) -> dict[str, Path]:
             + (f"; diverged above ATE {lg['diverged_ate']:g}" if lg.get("diverged_ate") else "")
             + "</li>" for lg in meta["logs"]) + "</ul>"
             + f"<p>Seeds {_esc(meta.get('seeds'))}; estimators {_esc(meta.get('estimators'))}; "
-              f"FastSLAM particles {_esc(meta.get('particles'))}.</p>")
+              + (f"FastSLAM particles {_esc(meta['particles'])}" if meta.get("particles") else
+                 "FastSLAM particles as the run configuration gives them (the count ends each "
+                 "line's name)") + ".</p>")
     parts += [f"<p>{_esc(_legend_text())}</p>", "<h2>Overview (all cells)</h2>",
               _html_table(head, orow)]
     if found:
