@@ -160,7 +160,7 @@ def test_shipped_experiments_load():
     criteria = load_sweep(EXPERIMENTS / "association_criteria.toml")
     assert {t.line for t in criteria.trials()} == {
         "ekf-nn", "ekf", "ekf-jcbb", "gtsam", "gtsam-jcbb", "gtsam-jcbb-revise",
-        "gtsam-jcbb-search", "fastslam-sequential-25", "fastslam-25"}
+        "gtsam-jcbb-reassociate", "gtsam-jcbb-search", "fastslam-sequential-25", "fastslam-25"}
 
 
 # ------------------------------------------------------------------ store
