@@ -135,6 +135,13 @@ landmarks can only shrink):
 (b) a step's observations assigned under mutual exclusion
     (:func:`estimators.association.assign_exclusive`, Mahalanobis, the gate chi2(2,
     ``reassociate_probability``); None: no gate); one left without a landmark is dropped.
+    The gate is also bounded by the penalised objective's price of a drop
+    (``estimators/map_objective.py``, :func:`drop_price` at the round's drops, as a squared
+    distance by :func:`loss_bound` with the robust kernel): an observation goes to a landmark
+    only where its factor costs the objective less than leaving it as a false detection does.
+    Under heavy clutter drops are cheap and the bound is the tighter; where the log has few
+    false detections a drop costs about 10 and a Huber factor reaches that far beyond the gate
+    (MRCLAM: d^2 about 65 against the gate's 18.4), so the gate decides.
     Observations dropped online take part (the smoothed estimate may now explain them); those
     at zero range and those of steps GTSAM refused do not;
 (c) a round that changes an association rebuilds the graph and re-optimises it, as a revision
@@ -285,7 +292,13 @@ from .gtsam_frames import (
 from .jcbb import jcbb, null_density, pair_innovations
 from .landmarks import COUNTER, HITS, KEEP_ALL, OracleLandmarks, policy_of
 from .map_matching import match_maps
-from .map_objective import Objective, penalised_objective
+from .map_objective import (
+    Objective,
+    drop_price,
+    loss_bound,
+    measurement_volume,
+    penalised_objective,
+)
 from .map_search import densest_cluster, removal_candidates, split_gain, split_in_two
 from .models import (
     MotionModel,
@@ -1510,6 +1523,7 @@ class GtsamSmoother(Estimator):
         (:func:`estimators.association.assign_exclusive` decides each step apart)."""
         m = np.array([values.atPoint2(L(int(j))) for j in targets]).reshape(-1, 2)
         c = None if self.calib is None else values.atVector(CALIBRATION_KEY)
+        gate = min(self.reassociation_gate, self._drop_bound(assoc_in))
         assoc = [ids.copy() for ids in assoc_in]
         steps = [s for s, ids in enumerate(assoc) if len(ids) and s not in self.failed_steps]
         changed = 0
@@ -1528,14 +1542,24 @@ class GtsamSmoother(Estimator):
                 z_hat = self.calib.measure(pose[:, None, :], m[None], c)
             d2 = mahalanobis_squared(measurement_residual(z[:, :, None, :], z_hat[:, None]),
                                      self.Q)                                  # (B, n, T)
-            got = assign_exclusive(-0.5 * d2, d2, "mahalanobis", 1.0,
-                                   self.reassociation_gate).landmark
+            got = assign_exclusive(-0.5 * d2, d2, "mahalanobis", 1.0, gate).landmark
             for b, s in enumerate(block):
                 pick = got[b, :len(assoc[s])]
                 new = np.where(pick >= 0, targets[np.maximum(pick, 0)], NO_LANDMARK)
                 changed += int(np.count_nonzero(new != assoc[s]))
                 assoc[s] = new.astype(assoc[s].dtype)
         return assoc, changed
+
+    def _drop_bound(self, assoc: list[np.ndarray]) -> float:
+        """The squared distance beyond which an observation's factor costs the objective more
+        than its drop (final re-association (b)): the loss bound of the price of one more drop,
+        at the drops of the per-step associations ``assoc``."""
+        usable = self.usable_observations()
+        flat = np.concatenate(assoc) if assoc else np.zeros(0, dtype=int)
+        dropped = int(np.count_nonzero(usable & (flat < 0)))
+        volume = measurement_volume(self.params.sensor, self._z_flat()[usable])
+        return loss_bound(drop_price(dropped, self.k, volume, self.params.sensor),
+                          self.params.robust_kernel)
 
     def _merges(self, marg: gtsam.Marginals, mean: np.ndarray, cov: np.ndarray,
                 live: np.ndarray, assoc: list[np.ndarray]) -> list[tuple[int, int]]:

@@ -69,6 +69,26 @@ def clutter_charge(dropped: int, steps: int, volume: float, sensor: RangeBearing
     return dropped * (1.0 + math.log(max(steps, 1) * volume / dropped) - normaliser)
 
 
+def drop_price(dropped: int, steps: int, volume: float, sensor: RangeBearingSensor) -> float:
+    """What one more dropped observation adds to C: ``clutter_charge`` of ``dropped + 1`` less
+    that of ``dropped``. Against it stands the loss the observation's factor has in E: dropping
+    an observation lowers J (before the re-optimisation) exactly where its loss exceeds this."""
+    return (clutter_charge(dropped + 1, steps, volume, sensor)
+            - clutter_charge(dropped, steps, volume, sensor))
+
+
+def loss_bound(price: float, huber: float | None) -> float:
+    """The squared whitened distance d^2 at which an observation factor's loss reaches
+    ``price``: 0.5 d^2 = price for a Gaussian factor; with a Huber kernel of threshold k
+    (GTSAM's loss k |d| - k^2 / 2 beyond |d| = k), d = (price + k^2 / 2) / k there. A factor
+    within it costs E less than its drop costs C."""
+    if price <= 0.0:
+        return 0.0
+    if huber is None or price <= 0.5 * huber**2:
+        return 2.0 * price
+    return ((price + 0.5 * huber**2) / huber) ** 2
+
+
 def detection_charge(trajectory: np.ndarray, landmarks: np.ndarray, landmark_ids: np.ndarray,
                      obs_step: np.ndarray, associations: np.ndarray,
                      sensor: RangeBearingSensor) -> float:

@@ -333,7 +333,9 @@ class GtsamParams(EstimatorParams):
         ``estimators/gtsam_smoother.py``, "Final re-association"): the nearest reported
         landmark under mutual exclusion, then rebuild the graph and re-optimise, in rounds.
     reassociate_probability: p of the chi-square(2) gate of the final re-association, on
-        dz^T Q^-1 dz (None: no gate; a step's observations still take distinct landmarks).
+        dz^T Q^-1 dz (None: no chi-square gate; a step's observations still take distinct
+        landmarks). The objective's price of a drop bounds the gate as well (module docstring
+        of ``estimators/gtsam_smoother.py``, "Final re-association" (b)).
     max_reassociation_rounds: rounds of the final re-association at most; it stops earlier at
         a fixed point.
     loop_closure: close loops by map matching (module docstring of

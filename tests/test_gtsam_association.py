@@ -400,19 +400,25 @@ def test_without_reassociation_the_wrong_associations_stay():
 
 def test_reassociation_gate_drops_what_no_landmark_explains():
     """Clutter far from every landmark: each starts a tentative landmark online (seen once, never
-    confirmed), which is no candidate at the end; then the gate drops it, and without a gate an
-    observation that its step's others leave a landmark goes to its nearest one."""
+    confirmed), which is no candidate at the end; then the gate drops it. Without the chi-square
+    gate the objective's bound drops it too (its factor would cost more than its drop); without
+    either, an observation that its step's others leave a landmark goes to its nearest one."""
     log = synthetic_log(clutter_every=3)
     clutter = log.truth_ids == CLUTTER
     finals, ests = {}, {}
-    for p in (0.99, None):
+    for p in (0.99, None, "neither"):
         params = synthetic_params(log, association="mahalanobis", existence_counters=False,
                                   track_confirmation=(2, 4), reassociate=True,
-                                  reassociate_probability=p)
+                                  reassociate_probability=None if p == "neither" else p)
         ests[p] = gs.GtsamSmoother(params, np.random.default_rng(0))
+        if p == "neither":
+            ests[p]._drop_bound = lambda assoc: math.inf
         drive(ests[p], log)
         finals[p] = ests[p].finish()
-    gated, ungated = finals[0.99], finals[None]
+    gated, ungated = finals[0.99], finals["neither"]
+    bound = ests[None]._drop_bound(ests[None].assoc_history)
+    assert chi2_gate(0.99) < bound < math.inf
+    np.testing.assert_array_equal(finals[None].associations[clutter] < 0, True)
     # the policy state follows the moves: a landmark's hits are its associations after the
     # first (a clutter landmark that lost its one observation: -1)
     counts = np.bincount(gated.associations[gated.associations >= 0],
@@ -436,9 +442,10 @@ def test_reassociation_gate_drops_what_no_landmark_explains():
             > np.count_nonzero(gated.associations[clutter] >= 0))
 
 
-def test_reassociation_keeps_mutual_exclusion():
+def test_reassociation_keeps_mutual_exclusion(monkeypatch):
     """One detection logged twice in a step: the two never share a landmark. Inside the gate
-    only one keeps it; without a gate the other takes the nearest landmark left free."""
+    only one keeps it, and without the chi-square gate the objective's bound still drops the
+    other (the nearest landmark left free is far); without either, the other takes it."""
     log = synthetic_log()
     s, n = 20, int(log.obs_start[20])
     z = np.insert(log.obs_z, n, log.obs_z[n], axis=0)
@@ -446,13 +453,17 @@ def test_reassociation_keeps_mutual_exclusion():
     start = log.obs_start + (np.arange(len(log.obs_start)) > s)
     doubled = log.with_observations(start, z, truth)
     pairs = {}
-    for p in (0.9999, None):
+    for p in (0.9999, None, "neither"):
+        if p == "neither":
+            monkeypatch.setattr(gs.GtsamSmoother, "_drop_bound", lambda self, assoc: math.inf)
         params = synthetic_params(doubled, association="mahalanobis", existence_counters=False,
-                                  reassociate=True, reassociate_probability=p)
+                                  reassociate=True,
+                                  reassociate_probability=None if p == "neither" else p)
         final = run_estimator(doubled, "gtsam", params, np.random.default_rng(0)).final
         pairs[p] = final.associations[[n, n + 1]]
     assert np.count_nonzero(pairs[0.9999] >= 0) == 1
-    assert np.all(pairs[None] >= 0) and pairs[None][0] != pairs[None][1]
+    assert np.count_nonzero(pairs[None] >= 0) == 1
+    assert np.all(pairs["neither"] >= 0) and pairs["neither"][0] != pairs["neither"][1]
 
 
 def test_oracle_runs_are_not_reassociated(log):

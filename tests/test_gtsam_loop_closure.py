@@ -204,7 +204,7 @@ def test_loop_closure_parameters_are_checked():
 @pytest.mark.slow
 def test_shipped_smoother_on_victoria_park():
     """data/configs/victoria_park.toml's GTSAM smoother closes the park's loops and keeps the
-    figures data/configs/README.md gives for it (1.00 m / 0.916 with two closures; 10.1 m / 0.735
+    figures data/configs/README.md gives for it (1.00 m / 0.916 with two closures; 10.2 m / 0.735
     without loop closure), within a margin, inside the issue's targets (2 m, 0.80)."""
     from pathlib import Path
 

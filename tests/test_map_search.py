@@ -18,6 +18,8 @@ from comparisons.runner import run_estimator
 from estimators.gtsam_smoother import GtsamSmoother
 from estimators.map_objective import (
     clutter_charge,
+    drop_price,
+    loss_bound,
     measurement_volume,
     penalised_objective,
 )
@@ -42,6 +44,31 @@ def test_clutter_charge_does_not_depend_on_the_length_unit():
     in_m = clutter_charge(7, 300, 9.0 * 1.1, RangeBearingSensor(0.0, 0.18, 0.03))
     in_mm = clutter_charge(7, 300, 9000.0 * 1.1, RangeBearingSensor(0.0, 180.0, 0.03))
     assert math.isclose(in_m, in_mm)
+
+
+def test_drop_price_is_what_one_more_drop_adds():
+    volume = 10.0 * 2.0
+    for n in (0, 3, 400):
+        assert math.isclose(drop_price(n, 100, volume, SENSOR),
+                            clutter_charge(n + 1, 100, volume, SENSOR)
+                            - clutter_charge(n, 100, volume, SENSOR))
+    # dear where drops are rare, cheap in heavy clutter
+    assert drop_price(3, 100, volume, SENSOR) > drop_price(400, 100, volume, SENSOR)
+
+
+@pytest.mark.parametrize("huber", [None, 1.345, 3.0])
+@pytest.mark.parametrize("price", [0.3, 2.0, 10.0])
+def test_loss_bound_is_where_the_factor_loss_reaches_the_price(huber, price):
+    """Against GTSAM's own loss of a (robust) 2-d unit noise model at the bound's distance."""
+    import gtsam
+
+    unit = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+    model = unit if huber is None else gtsam.noiseModel.Robust.Create(
+        gtsam.noiseModel.mEstimator.Huber.Create(huber), unit)
+    d2 = loss_bound(price, huber)
+    assert math.isclose(model.loss(d2), price, rel_tol=1e-9)
+    assert model.loss(0.99 * d2) < price < model.loss(1.01 * d2)
+    assert loss_bound(0.0, huber) == 0.0
 
 
 def test_measurement_volume_takes_the_largest_range_when_the_sensor_has_none():
