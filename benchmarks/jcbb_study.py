@@ -18,6 +18,7 @@ Variants (``--variants``, default nn-exclusive, nn-sequential, jcbb):
                     confirmation, robust kernel, final re-association, its hypotheses, the map
                     search) with the scenario's own noise: the multi-hypothesis smoother
     gtsam-mrclam-1  the same without the hypotheses (its hypothesis 0 alone, no map search)
+    gtsam-mrclam-nosearch  the multi-hypothesis smoother without the map search
 
 Each table gives the mean over the seeds with the half-width of its 95 % Student-t interval
 (``comparisons.metrics.aggregate.mean_ci``), the per-seed accuracies, and for every variant
@@ -51,12 +52,14 @@ MRCLAM_FIELDS = ("association", "jcbb_objective", "track_confirmation", "robust_
                  "reassociate", "hypotheses", "map_search")
 
 
-def shipped_smoother(hypotheses: bool = True) -> dict[str, Any]:
-    """data/configs/mrclam.toml's [estimators.gtsam] association fields (MRCLAM_FIELDS)."""
+def shipped_smoother(hypotheses: bool = True, map_search: bool = True) -> dict[str, Any]:
+    """data/configs/mrclam.toml's [estimators.gtsam] association fields (MRCLAM_FIELDS);
+    without the hypotheses also without the map search."""
     table = read_toml(ROOT / "data" / "configs" / "mrclam.toml")["estimators"]["gtsam"]
     out = {k: table[k] for k in MRCLAM_FIELDS if k in table}
     if not hypotheses:
         out.pop("hypotheses", None)
+    if not (hypotheses and map_search):
         out.pop("map_search", None)
     return out
 
@@ -71,6 +74,7 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "gtsam-jcbb": ("gtsam", {"association": "jcbb"}),
     "gtsam-mrclam": ("gtsam", shipped_smoother()),
     "gtsam-mrclam-1": ("gtsam", shipped_smoother(hypotheses=False)),
+    "gtsam-mrclam-nosearch": ("gtsam", shipped_smoother(map_search=False)),
 }
 DEFAULT_VARIANTS = ("nn-exclusive", "nn-sequential", "jcbb")
 KEYS = ("association_accuracy", "ate_rmse", "false_new", "wrong_merges", "clutter_merged")

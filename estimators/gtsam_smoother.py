@@ -134,14 +134,16 @@ landmarks can only shrink):
     state follows the moved associations, as in a revision);
 (b) a step's observations assigned under mutual exclusion
     (:func:`estimators.association.assign_exclusive`, Mahalanobis, the gate chi2(2,
-    ``reassociate_probability``); None: no gate); one left without a landmark is dropped.
-    The gate is also bounded by the penalised objective's price of a drop
+    ``reassociate_probability``); None: no chi-square gate); one left without a landmark is
+    dropped. The gate is also bounded by the penalised objective's price of a drop
     (``estimators/map_objective.py``, :func:`drop_price` at the round's drops, as a squared
     distance by :func:`loss_bound` with the robust kernel): an observation goes to a landmark
     only where its factor costs the objective less than leaving it as a false detection does.
     Under heavy clutter drops are cheap and the bound is the tighter; where the log has few
     false detections a drop costs about 10 and a Huber factor reaches that far beyond the gate
-    (MRCLAM: d^2 about 65 against the gate's 18.4), so the gate decides.
+    (MRCLAM: d^2 about 65 against the gate's 18.4), so the gate decides. The round's drops
+    stand for the pass's own (a fixed point of the rounds has the drops its bound implies);
+    where clutter is so dense that a drop costs nothing, the chi-square gate alone decides.
     Observations dropped online take part (the smoothed estimate may now explain them); those
     at zero range and those of steps GTSAM refused do not;
 (c) a round that changes an association rebuilds the graph and re-optimises it, as a revision
@@ -1558,8 +1560,10 @@ class GtsamSmoother(Estimator):
         flat = np.concatenate(assoc) if assoc else np.zeros(0, dtype=int)
         dropped = int(np.count_nonzero(usable & (flat < 0)))
         volume = measurement_volume(self.params.sensor, self._z_flat()[usable])
-        return loss_bound(drop_price(dropped, self.k, volume, self.params.sensor),
-                          self.params.robust_kernel)
+        price = drop_price(dropped, self.k, volume, self.params.sensor)
+        # Clutter denser than an associated observation's Gaussian peak makes a drop free:
+        # the bound would then drop every observation, so there the chi-square gate decides.
+        return loss_bound(price, self.params.robust_kernel) if price > 0.0 else math.inf
 
     def _merges(self, marg: gtsam.Marginals, mean: np.ndarray, cov: np.ndarray,
                 live: np.ndarray, assoc: list[np.ndarray]) -> list[tuple[int, int]]:

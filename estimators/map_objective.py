@@ -72,7 +72,9 @@ def clutter_charge(dropped: int, steps: int, volume: float, sensor: RangeBearing
 def drop_price(dropped: int, steps: int, volume: float, sensor: RangeBearingSensor) -> float:
     """What one more dropped observation adds to C: ``clutter_charge`` of ``dropped + 1`` less
     that of ``dropped``. Against it stands the loss the observation's factor has in E: dropping
-    an observation lowers J (before the re-optimisation) exactly where its loss exceeds this."""
+    an observation lowers E + C (before the re-optimisation) where its loss exceeds this; F
+    (a detection may become a miss) and the landmark charge (a landmark may lose its last
+    observation) are left out."""
     return (clutter_charge(dropped + 1, steps, volume, sensor)
             - clutter_charge(dropped, steps, volume, sensor))
 

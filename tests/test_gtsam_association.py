@@ -4,6 +4,7 @@ revision of past associations (merging a landmark started twice)."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -440,6 +441,63 @@ def test_reassociation_gate_drops_what_no_landmark_explains():
             final.landmark_ids.tolist())
     assert (np.count_nonzero(ungated.associations[clutter] >= 0)
             > np.count_nonzero(gated.associations[clutter] >= 0))
+
+
+def test_reassociation_bound_tightens_a_finite_gate():
+    """With false detections in the log and Gaussian factors, a drop's price in the objective
+    puts the bound inside the chi-square 0.9999 gate: what the pass keeps lies inside the bound
+    (the objective's terms at the final drops, a fixed point of the rounds), and the bound
+    changes what is kept."""
+    from estimators.map_objective import drop_price, loss_bound, measurement_volume
+
+    # the data's noise 1.6 x the assumed one, so that true observations reach past the bound
+    log = synthetic_log(clutter_every=2, sigma_range=48.0, sigma_bearing=math.radians(4.8))
+    assumed = dataclasses.replace(log.sensor, sigma_range=30.0, sigma_bearing=math.radians(3.0))
+    log = dataclasses.replace(log, sensor=assumed)
+    finals, ests = {}, {}
+    for bounded in (True, False):
+        params = synthetic_params(log, association="mahalanobis", existence_counters=False,
+                                  track_confirmation=(2, 4), reassociate=True,
+                                  reassociate_probability=0.9999)
+        ests[bounded] = gs.GtsamSmoother(params, np.random.default_rng(0))
+        if not bounded:
+            ests[bounded]._drop_bound = lambda assoc: math.inf
+        drive(ests[bounded], log)
+        finals[bounded] = ests[bounded].finish()
+    est, final = ests[True], finals[True]
+    usable = est.usable_observations()
+    dropped = int(np.count_nonzero(usable & (final.associations < 0)))
+    bound = loss_bound(drop_price(dropped, log.num_steps,
+                                  measurement_volume(log.sensor, log.obs_z[usable]), log.sensor),
+                       None)
+    assert math.isclose(est._drop_bound(est.assoc_history), bound)
+    assert bound < chi2_gate(0.9999)
+    kept = np.flatnonzero(final.associations >= 0)
+    lm = dict(zip(final.landmark_ids.tolist(), final.landmarks, strict=True))
+    m = np.array([lm[int(j)] for j in final.associations[kept]])
+    z_hat = expected_measurement(final.trajectory[log.obs_step][kept], m, log.sensor.offset)
+    from estimators.models.measurement import measurement_residual
+    d2 = mahalanobis_squared(measurement_residual(log.obs_z[kept], z_hat), log.sensor.Q)
+    assert np.all(d2 <= bound + 1e-6)
+    # without the bound the pass keeps observations beyond it
+    other = finals[False]
+    kept_u = np.flatnonzero(other.associations >= 0)
+    lm_u = dict(zip(other.landmark_ids.tolist(), other.landmarks, strict=True))
+    m_u = np.array([lm_u[int(j)] for j in other.associations[kept_u]])
+    z_u = expected_measurement(other.trajectory[log.obs_step][kept_u], m_u, log.sensor.offset)
+    d2_u = mahalanobis_squared(measurement_residual(log.obs_z[kept_u], z_u), log.sensor.Q)
+    assert np.any(d2_u > bound) and len(kept_u) > len(kept)
+
+
+def test_a_free_drop_leaves_the_chi_square_gate_alone(monkeypatch):
+    """Clutter so dense that a drop costs nothing would drop every observation: there the bound
+    steps aside."""
+    log = synthetic_log(steps=20)
+    est = gs.GtsamSmoother(synthetic_params(log, reassociate=True), np.random.default_rng(0))
+    drive(est, log)
+    assert est._drop_bound(est.assoc_history) < math.inf
+    monkeypatch.setattr(gs, "drop_price", lambda *args: 0.0)
+    assert est._drop_bound(est.assoc_history) == math.inf
 
 
 def test_reassociation_keeps_mutual_exclusion(monkeypatch):
