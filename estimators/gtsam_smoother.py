@@ -296,6 +296,7 @@ from .landmarks import COUNTER, HITS, KEEP_ALL, OracleLandmarks, policy_of
 from .map_matching import match_maps
 from .map_objective import (
     Objective,
+    association_counts,
     drop_price,
     loss_bound,
     measurement_volume,
@@ -824,7 +825,7 @@ class GtsamSmoother(Estimator):
     def _objective_at(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                       assoc: list[np.ndarray]) -> Objective:
         """J of the per-step associations ``assoc`` whose graph is ``graph``, at ``values``."""
-        flat = np.concatenate(assoc) if assoc else np.zeros(0, dtype=int)
+        flat = _flat(assoc)
         ids = np.unique(flat[flat >= 0])
         positions = np.array([values.atPoint2(L(int(j))) for j in ids]).reshape(-1, 2)
         return penalised_objective(graph.error(values), flat, self.usable_observations(),
@@ -1557,8 +1558,7 @@ class GtsamSmoother(Estimator):
         than its drop (final re-association (b)): the loss bound of the price of one more drop,
         at the drops of the per-step associations ``assoc``."""
         usable = self.usable_observations()
-        flat = np.concatenate(assoc) if assoc else np.zeros(0, dtype=int)
-        dropped = int(np.count_nonzero(usable & (flat < 0)))
+        dropped, _ = association_counts(_flat(assoc), usable)    # the drops J charges
         volume = measurement_volume(self.params.sensor, self._z_flat()[usable])
         price = drop_price(dropped, self.k, volume, self.params.sensor)
         # Clutter denser than an associated observation's Gaussian peak makes a drop free:
@@ -1927,9 +1927,14 @@ def _seen_at(assoc: list[np.ndarray]) -> dict[int, set[int]]:
     return steps
 
 
+def _flat(assoc: list[np.ndarray]) -> np.ndarray:
+    """(N,) the per-step associations ``assoc`` as one sequence, in observation order."""
+    return np.concatenate(assoc) if assoc else np.zeros(0, dtype=int)
+
+
 def _counts(assoc: list[np.ndarray], M: int) -> np.ndarray:
     """(M,) the number of observations associated with each landmark."""
-    ids = np.concatenate(assoc) if assoc else np.zeros(0, dtype=int)
+    ids = _flat(assoc)
     return np.bincount(ids[ids >= 0], minlength=M)[:M]
 
 

@@ -328,6 +328,18 @@ def test_revision_parameters_are_checked():
 
 
 # --- final re-association --------------------------------------------------------------------
+def kept_distances(log, final) -> np.ndarray:
+    """dz^T Q^-1 dz of every observation ``final`` associates, against its landmark seen from
+    its step's smoothed pose."""
+    from estimators.models.measurement import measurement_residual
+
+    kept = np.flatnonzero(final.associations >= 0)
+    lm = dict(zip(final.landmark_ids.tolist(), final.landmarks, strict=True))
+    m = np.array([lm[int(j)] for j in final.associations[kept]])
+    z_hat = expected_measurement(final.trajectory[log.obs_step][kept], m, log.sensor.offset)
+    return mahalanobis_squared(measurement_residual(log.obs_z[kept], z_hat), log.sensor.Q)
+
+
 def corrupted_run(log, count: int = 8, **overrides):
     """A smoother driven through ``log`` whose graph then holds ``count`` wrong associations
     (each moved to another reported landmark that its step leaves free), as if ``correct`` had
@@ -427,14 +439,7 @@ def test_reassociation_gate_drops_what_no_landmark_explains():
     np.testing.assert_array_equal(ests[0.99].tracks[:, HITS], counts - 1)
     assert np.any(counts == 0)
     # every association the gated pass keeps lies inside the gate at the smoothed estimate
-    est_pose = gated.trajectory[log.obs_step]
-    lm = dict(zip(gated.landmark_ids.tolist(), gated.landmarks, strict=True))
-    kept = np.flatnonzero(gated.associations >= 0)
-    m = np.array([lm[int(j)] for j in gated.associations[kept]])
-    z_hat = expected_measurement(est_pose[kept], m, log.sensor.offset)
-    from estimators.models.measurement import measurement_residual
-    d2 = mahalanobis_squared(measurement_residual(log.obs_z[kept], z_hat), log.sensor.Q)
-    assert np.all(d2 <= chi2_gate(0.99) + 1e-9)
+    assert np.all(kept_distances(log, gated) <= chi2_gate(0.99) + 1e-9)
     assert np.count_nonzero(gated.associations[clutter] < 0) > 0.8 * np.count_nonzero(clutter)
     for final in (gated, ungated):   # only reported landmarks hold observations
         assert set(final.associations[final.associations >= 0].tolist()) <= set(
@@ -472,21 +477,11 @@ def test_reassociation_bound_tightens_a_finite_gate():
                        None)
     assert math.isclose(est._drop_bound(est.assoc_history), bound)
     assert bound < chi2_gate(0.9999)
-    kept = np.flatnonzero(final.associations >= 0)
-    lm = dict(zip(final.landmark_ids.tolist(), final.landmarks, strict=True))
-    m = np.array([lm[int(j)] for j in final.associations[kept]])
-    z_hat = expected_measurement(final.trajectory[log.obs_step][kept], m, log.sensor.offset)
-    from estimators.models.measurement import measurement_residual
-    d2 = mahalanobis_squared(measurement_residual(log.obs_z[kept], z_hat), log.sensor.Q)
+    d2 = kept_distances(log, final)
     assert np.all(d2 <= bound + 1e-6)
     # without the bound the pass keeps observations beyond it
-    other = finals[False]
-    kept_u = np.flatnonzero(other.associations >= 0)
-    lm_u = dict(zip(other.landmark_ids.tolist(), other.landmarks, strict=True))
-    m_u = np.array([lm_u[int(j)] for j in other.associations[kept_u]])
-    z_u = expected_measurement(other.trajectory[log.obs_step][kept_u], m_u, log.sensor.offset)
-    d2_u = mahalanobis_squared(measurement_residual(log.obs_z[kept_u], z_u), log.sensor.Q)
-    assert np.any(d2_u > bound) and len(kept_u) > len(kept)
+    d2_u = kept_distances(log, finals[False])
+    assert np.any(d2_u > bound) and len(d2_u) > len(d2)
 
 
 def test_a_free_drop_leaves_the_chi_square_gate_alone(monkeypatch):
