@@ -73,15 +73,15 @@ AXES: dict[str, dict[str, list[Any]]] = {
 
 # Candidates beyond the grids' products, per estimator: more particles, run for the grid's best
 # region only (FastSLAM: 3 000 at 2 x and 2.5 x the camera noise without confirmation, where
-# 1 000 beat 300; FastSLAM 2.0: 300 at its two best settings, then 1 000 at the better of
-# them); each costs 10-40 s per seed and log.
+# 1 000 beat 300; FastSLAM 2.0: 300 at its two best settings, then 1 000 and 3 000 at the
+# better of them); each costs 10-40 s per seed and log (FastSLAM 2.0 at 3 000: 1.5-2 minutes).
 EXTRA: dict[str, list[dict[str, Any]]] = {
     "fastslam": [{"sensor": s, "track_confirmation": None, "particles": 3000,
                   "resample_threshold": t} for s in ("x2", "x2.5") for t in (1.0, 0.5)],
     "fastslam2": [*({"sensor": s, "track_confirmation": None, "particles": 300,
                      "resample_threshold": 0.5} for s in ("x1.5", "x2")),
-                  {"sensor": "x2", "track_confirmation": None, "particles": 1000,
-                   "resample_threshold": 0.5}],
+                  *({"sensor": "x2", "track_confirmation": None, "particles": n,
+                     "resample_threshold": 0.5} for n in (1000, 3000))],
 }
 
 

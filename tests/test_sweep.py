@@ -23,7 +23,14 @@ from comparisons.sweep import (
     read_results,
     run_sweep,
 )
-from comparisons.sweep.analysis import curves, mean_ci, metric_value, overview
+from comparisons.sweep.analysis import (
+    curves,
+    mean_ci,
+    metric_value,
+    overview,
+    paired,
+    paired_findings,
+)
 from comparisons.sweep.progress import Progress
 from comparisons.sweep.trial import extras_summary
 
@@ -43,8 +50,11 @@ TINY = """
 [sweep]
 name = "tiny"
 seeds = 2
-estimators = ["deadreckoning", "ekf"]
+estimators = ["deadreckoning", "ekf", "ekf-nn"]
+compare = [["ekf", "ekf-nn"]]
 diverged_ate = 300.0
+[sweep.variants]
+ekf-nn = { estimator = "ekf", assignment = "sequential" }
 [[sweep.logs]]
 scenario = "short.toml"
 label = "short"
@@ -94,6 +104,11 @@ def minimal(**sweep: object) -> dict:
     (minimal(grid={"clutter_rate": [1, 1]}), "sweep.grid.clutter_rate"),
     (minimal(grid={"scenario.nonsense": [1]}), "sweep.grid.scenario.nonsense"),
     (minimal(logs=[{"scenario": "arena"}, {"scenario": "arena"}]), "sweep.logs[1].label"),
+    (minimal(compare=[["deadreckoning", "ekf"]]), "sweep.compare[0]"),
+    (minimal(compare=[["deadreckoning", "deadreckoning"]]), "sweep.compare[0]"),
+    (minimal(compare=[["deadreckoning"]]), "sweep.compare[0][1]"),
+    (minimal(estimators=["fastslam"], particles=[10], compare=[["fastslam", "fastslam-10"]]),
+     "sweep.compare[0]"),
 ])
 def test_bad_config_names_the_key(data, key):
     with pytest.raises(ConfigError) as err:
@@ -119,15 +134,17 @@ def test_bad_file_and_run_config(tmp_path):
 
 
 def test_expansion_ids_and_paired_logs(tmp_path):
-    text = TINY.replace('["deadreckoning", "ekf"]', '["fastslam", "ekf"]').replace(
+    text = TINY.replace('["deadreckoning", "ekf", "ekf-nn"]', '["fastslam", "ekf", "ekf-nn"]').replace(
         "diverged_ate = 300.0", "diverged_ate = 300.0\nparticles = [5, 7]")
     sweep = load_sweep(write_sweep(tmp_path, text))
     trials = sweep.trials()
-    # short: 2 clutter x 2 seeds x (fastslam 5, fastslam 7, ekf); missing: 1 x 2 x deadreckoning
-    assert len(trials) == 2 * 2 * 3 + 2
+    # short: 2 clutter x 2 seeds x (fastslam 5, fastslam 7, ekf, ekf-nn); missing: 1 x 2 x
+    # deadreckoning
+    assert len(trials) == 2 * 2 * 4 + 2
     ids = [t.trial_id for t in trials]
     assert len(set(ids)) == len(ids)
-    assert {t.line for t in trials} == {"fastslam-5", "fastslam-7", "ekf", "deadreckoning"}
+    assert {t.line for t in trials} == {"fastslam-5", "fastslam-7", "ekf", "ekf-nn",
+                                        "deadreckoning"}
     # stable: the same file gives the same ids; a relabel does not change them
     again = load_sweep(write_sweep(tmp_path, (tmp_path / "sweep.toml").read_text()
                                    .replace('label = "short"', 'label = "renamed"')))
@@ -157,6 +174,14 @@ def test_shipped_experiments_load():
     assert {"clutter_rate", "landmark_spacing", "noise_scale"} <= axes
     lines = {t.line for t in study.trials()}
     assert sum(ln.startswith("fastslam-") for ln in lines) >= 3
+    # the joint criteria next to each estimator's default association
+    assert {"ekf", "ekf-jcbb", "gtsam", "gtsam-jcbb", "gtsam-jcbb-revise", "gtsam-jcbb-search"} <= lines
+    by_label = {t.label: set() for t in study.trials()}
+    for t in study.trials():
+        by_label[t.label].add(t.line)
+    assert "gtsam-jcbb-search" not in by_label["mrclam"]
+    assert by_label["mrclam_tuned"] == {"deadreckoning", "fastslam-10", "fastslam-25",
+                                        "fastslam-100", "ekf", "gtsam"}
     criteria = load_sweep(EXPERIMENTS / "association_criteria.toml")
     assert {t.line for t in criteria.trials()} == {
         "ekf-nn", "ekf", "ekf-jcbb", "gtsam", "gtsam-jcbb", "gtsam-jcbb-revise",
@@ -259,6 +284,40 @@ def test_curves_fix_other_axes_at_the_easiest_value():
     assert len(ov) == 1 and ov[0].trials == 19 and ov[0].failed == 1
 
 
+def test_paired_differences_are_by_seed():
+    recs = []
+    for seed in range(4):
+        for c in (0.0, 2.0):
+            # a shared per-seed offset that pairing removes; b is better by 0.05 + 0.01 seed at
+            # clutter 2 and equal at 0 up to alternating noise
+            shared = 0.2 * seed
+            recs.append(_record("L", "a", seed, {"clutter_rate": c},
+                                association_accuracy=0.5 + shared, ate_rmse=1.0))
+            gain = (0.05 + 0.01 * seed) if c else 0.01 * (-1) ** seed
+            recs.append(_record("L", "b", seed, {"clutter_rate": c},
+                                association_accuracy=0.5 + shared + gain, ate_rmse=2.0))
+    recs.append(_record("L", "b", 9, {"clutter_rate": 0.0}, association_accuracy=0.0))  # no a
+    recs.append({**_record("L", "a", 3, {"clutter_rate": 2.0}), "status": "failed"})
+    cells = paired(recs, [("b", "a")])
+    acc = [c for c in cells if c.metric == "association_accuracy"]
+    assert [c.cell for c in acc] == [{"clutter_rate": 0.0}, {"clutter_rate": 2.0}]
+    assert [c.difference.n for c in acc] == [4, 4]  # seed 9 has no partner
+    d = np.array([0.05, 0.06, 0.07, 0.08])
+    hw = stats.t.ppf(0.975, 3) * d.std(ddof=1) / 2
+    assert acc[1].difference.mean == pytest.approx(0.065)
+    assert acc[1].difference.half_width == pytest.approx(hw)
+    assert acc[1].verdict == "higher"
+    assert acc[0].difference.mean == pytest.approx(0.0) and acc[0].verdict == (
+        "no difference resolved")
+    # unpaired, the shared offset (0 .. 0.6) hides the difference in the lines' own intervals
+    assert mean_ci([0.5 + 0.2 * s for s in range(4)]).half_width > 0.065
+    ate = [c for c in cells if c.metric == "ate_rmse"]
+    assert all(c.difference.mean == 1.0 and c.line_mean == 2.0 for c in ate)
+    text = paired_findings(cells)
+    assert text[0] == ("b against a, association accuracy on L: higher in 1 of 2 cells (1 with "
+                       "the interval above 0), lower in 0 (0 with it below 0)")  # 0 is neither
+
+
 def test_diverged_needs_truth_and_threshold():
     r = _record("L", "ekf", 0, {}, ate_rmse=None)
     assert metric_value(r, "diverged") == 1.0  # truth positions but no finite ATE
@@ -292,9 +351,9 @@ def test_in_process_sweep_failure_resume_and_report(tmp_path, monkeypatch):
     out = tmp_path / "S"
     buf = io.StringIO()
     first = run_sweep(sweep, out, workers=1, stream=buf, tty=False)
-    assert first.total == 10 and first.ran == 10 and first.failed == 2
+    assert first.total == 14 and first.ran == 14 and first.failed == 2
     records = read_results(out)
-    assert len(records) == 10 and len({r["trial_id"] for r in records}) == 10
+    assert len(records) == 14 and len({r["trial_id"] for r in records}) == 14
     failed = [r for r in records if r["status"] == "failed"]
     assert {r["label"] for r in failed} == {"missing"}
     assert all("no/such/log/folder" in r["error"] for r in failed)
@@ -312,8 +371,8 @@ def test_in_process_sweep_failure_resume_and_report(tmp_path, monkeypatch):
         assert n[2.0] > n[0.0]
     # resume: nothing is run twice
     again = run_sweep(sweep, out, workers=1, stream=io.StringIO(), tty=False)
-    assert again.ran == 0 and again.skipped == 10
-    assert len((out / "results.jsonl").read_text().splitlines()) == 10
+    assert again.ran == 0 and again.skipped == 14
+    assert len((out / "results.jsonl").read_text().splitlines()) == 14
     # another sweep may not write into this folder
     other = parse_sweep(minimal(name="other"))
     with pytest.raises(InputError, match="holds results of sweep 'tiny'"):
@@ -330,6 +389,11 @@ def test_in_process_sweep_failure_resume_and_report(tmp_path, monkeypatch):
     md = paths["summary"].read_text()
     assert "| short | ekf |" in md and "## Failed trials" in md and "no/such/log/folder" in md
     assert (out / "figures" / "short_clutter_rate.svg").is_file()
+    # the compare pair: seed by seed in both cells of the short log, with its figure
+    assert "### ekf against ekf-nn" in md and "| short | clutter_rate = 2 | assoc. accuracy | 2 |" in md
+    assert "ekf against ekf-nn, association accuracy on short: " in md
+    assert 'id="fig-paired_ekf_vs_ekf-nn"' in page
+    assert (out / "figures" / "paired_ekf_vs_ekf-nn.png").is_file()
     # rebuilt from results.jsonl alone
     for name in ("report.html", "summary.md", "sweep.json"):
         (out / name).unlink()

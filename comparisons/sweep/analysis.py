@@ -14,6 +14,7 @@ finite although the log has ground truth positions.
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from dataclasses import dataclass
 from typing import Any
@@ -222,4 +223,94 @@ def nees_curves(records: list[dict[str, Any]]) -> list[NeesCurve]:
             nees = np.array([[np.nan if v is None else v for v in s["nees"]] for s in runs])
             scored = np.array([s["nees_scored"] for s in runs], dtype=bool)
             out.append(NeesCurve(label, line, monte_carlo_consistency(nees, 3, scored=scored)))
+    return out
+
+
+PAIRED_METRICS: tuple[str, ...] = ("association_accuracy", "ate_rmse")
+
+
+@dataclass
+class PairedCell:
+    """One (log, grid cell) of a comparison of ``line`` against ``baseline``: the seeds where
+    both ran and ``metric`` is defined, the two means over those seeds and the mean of the
+    per-seed differences (line - baseline) with its 95 % t-interval. Pairing by seed removes the
+    variation the two share (the same simulated log, the same injected clutter), which is most
+    of it, so a difference can be resolved that the two lines' own intervals would hide."""
+
+    label: str
+    cell: dict[str, Any]
+    line: str
+    baseline: str
+    metric: str
+    line_mean: float
+    baseline_mean: float
+    difference: Stat
+
+    @property
+    def verdict(self) -> str:
+        """"higher" / "lower" where the interval excludes 0, "no difference resolved" else."""
+        iv = self.difference.interval
+        if iv is None:
+            return "no interval (n < 2)"
+        if iv[0] > 0:
+            return "higher"
+        if iv[1] < 0:
+            return "lower"
+        return "no difference resolved"
+
+
+def _cell_key(cell: dict[str, Any]) -> tuple:
+    return tuple(sorted((k, float(v)) for k, v in cell.items()))
+
+
+def paired(records: list[dict[str, Any]], pairs: list[tuple[str, str]] | tuple,
+           metrics: tuple[str, ...] = PAIRED_METRICS) -> list[PairedCell]:
+    """Per pair, metric, log and grid cell (cells in the order of their axis values), the
+    seed-by-seed comparison of the pair's line against its baseline (:class:`PairedCell`).
+    Cells where the two have no seed in common are left out."""
+    values: dict[tuple, dict[int, float]] = defaultdict(dict)
+    cells: dict[tuple[str, tuple], dict[str, Any]] = {}
+    labels: list[str] = []
+    for r in records:
+        cell = r.get("grid") or {}
+        key = (r["label"], _cell_key(cell))
+        cells.setdefault(key, cell)
+        if r["label"] not in labels:
+            labels.append(r["label"])
+        for metric in metrics:
+            v = metric_value(r, metric)
+            if v is not None and math.isfinite(v):
+                values[(*key, r["line"], metric)][r["seed"]] = v
+    out: list[PairedCell] = []
+    for line, baseline in pairs:
+        for metric in metrics:
+            for label in labels:
+                for key in sorted(k for k in cells if k[0] == label):
+                    a, b = values.get((*key, line, metric), {}), values.get(
+                        (*key, baseline, metric), {})
+                    seeds = sorted(set(a) & set(b))
+                    if not seeds:
+                        continue
+                    out.append(PairedCell(
+                        label, cells[key], line, baseline, metric,
+                        sum(a[s] for s in seeds) / len(seeds), sum(b[s] for s in seeds) / len(seeds),
+                        mean_ci([a[s] - b[s] for s in seeds])))
+    return out
+
+
+def paired_findings(cells: list[PairedCell]) -> list[str]:
+    """One sentence per pair, metric and log: in how many cells the line is higher or lower than
+    its baseline, and in how many of those the interval of the difference excludes 0."""
+    groups: dict[tuple[str, str, str, str], list[PairedCell]] = defaultdict(list)
+    for c in cells:
+        groups[(c.line, c.baseline, c.metric, c.label)].append(c)
+    out = []
+    for (line, baseline, metric, label), group in groups.items():
+        up = [c for c in group if c.difference.mean > 0]
+        down = [c for c in group if c.difference.mean < 0]
+        name = dict(CURVE_METRICS).get(metric, metric)
+        out.append(
+            f"{line} against {baseline}, {name} on {label}: higher in {len(up)} of {len(group)} "
+            f"cells ({sum(c.verdict == 'higher' for c in up)} with the interval above 0), lower "
+            f"in {len(down)} ({sum(c.verdict == 'lower' for c in down)} with it below 0)")
     return out

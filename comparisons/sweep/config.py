@@ -17,6 +17,10 @@ key or a bad value is a ConfigError naming it)::
     [sweep.grid]                      # the default grid of every log: lists of values
     clutter_rate = [0, 1, 2]
 
+    compare = [["ekf-jcbb", "ekf"]]   # pairs [line, baseline] the report compares seed by
+                                      # seed in every cell (lines as the report names them:
+                                      # "fastslam-25" for a particle count)
+
     [sweep.variants]                  # named settings of an estimator, each its own line:
     ekf-jcbb = { estimator = "ekf", association = "jcbb" }   # name them in `estimators`
 
@@ -279,6 +283,7 @@ class SweepTable(BaseModel):
     diverged_ate: Positive | None = DEFAULT_DIVERGED_ATE
     grid: Grids = {}  # type: ignore[assignment]
     variants: dict[Label, dict[str, Any]] = {}
+    compare: list[tuple[Label, Label]] = []
     logs: Annotated[list[LogEntry], Field(min_length=1)]
 
     @model_validator(mode="after")
@@ -374,6 +379,8 @@ class SweepConfig:
     logs: tuple[LogSpec, ...]
     # variant name -> (estimator, its parameter overrides), checked by the estimator's type
     variants: dict[str, tuple[str, dict[str, Any]]] = field(default_factory=dict)
+    # (line, baseline) pairs the report compares seed by seed (``analysis.paired``)
+    compare: tuple[tuple[str, str], ...] = ()
 
     def trials(self) -> list[Trial]:
         return expand_trials(self)
@@ -480,10 +487,21 @@ def parse_sweep(data: dict[str, Any], source: str = "<sweep>",
         fields = {k: v for k, v in table.items() if k != "estimator"}
         est = table["estimator"]
         variants[name] = (est, _variant_table(source, name, est, fields, run_configs))
-    return SweepConfig(name=sw.name.strip(), source=source, seeds=sw.seeds,
-                       estimators=sw.estimators, particles=tuple(particles), oracle=sw.oracle,
-                       diverged_ate=sw.diverged_ate, run_config=run_config, logs=tuple(logs),
-                       variants=variants)
+    config = SweepConfig(name=sw.name.strip(), source=source, seeds=sw.seeds,
+                         estimators=sw.estimators, particles=tuple(particles),
+                         oracle=sw.oracle, diverged_ate=sw.diverged_ate, run_config=run_config,
+                         logs=tuple(logs), variants=variants,
+                         compare=tuple((a, b) for a, b in sw.compare))
+    if config.compare:
+        lines = list(dict.fromkeys(t.line for t in config.trials()))
+        for i, pair in enumerate(config.compare):
+            unknown = [name for name in pair if name not in lines]
+            if unknown:
+                raise ConfigError(source, f"sweep.compare[{i}]", f"{unknown[0]!r} is not a line "
+                                  f"of this sweep; its lines: {', '.join(lines)}")
+            if pair[0] == pair[1]:
+                raise ConfigError(source, f"sweep.compare[{i}]", "compares a line with itself")
+    return config
 
 
 def _variant_table(source: str, name: str, estimator: str, fields: dict[str, Any],

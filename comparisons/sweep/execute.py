@@ -189,6 +189,7 @@ def _check_folder(out: Path, sweep: SweepConfig, trials: int) -> None:
                            "logs": [{"label": lg.label, **lg.identity(), "grid": lg.grid,
                                      "seeds": list(lg.seeds), "estimators": list(lg.estimators),
                                      "diverged_ate": lg.diverged_ate} for lg in sweep.logs],
+                           "compare": [list(pair) for pair in sweep.compare],
                            "run_config": sweep.run_config.to_dict()})
 
 

@@ -8,6 +8,9 @@
 * ``diverged``: the share of diverged runs per log and estimator line, over all cells.
 * ``<label>_nees``: for one simulated log, the pose NEES averaged over the seeds at the easiest
   cell, per step and line, with the two-sided 95 % bounds of chi2(3 R) / R.
+* ``paired_<line>_vs_<baseline>``: for one comparison of the sweep's ``compare``, the per-seed
+  difference line - baseline in every (log, cell), one panel per metric, with its 95 %
+  t-interval; filled where the interval excludes 0.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from matplotlib.figure import Figure
 
 from comparisons.plots import estimator_colors, save_figure
 
-from .analysis import AXIS_NAMES, CURVE_METRICS, Curve, NeesCurve, Overview
+from .analysis import AXIS_NAMES, CURVE_METRICS, Curve, NeesCurve, Overview, PairedCell
 
 
 def line_colors(lines: list[str]) -> dict[str, str]:
@@ -175,6 +178,47 @@ def nees_figure(label: str, nees: list[NeesCurve]) -> Figure:
     return fig
 
 
+def cell_text(cell: dict) -> str:
+    """A grid cell as ``key = value, ...`` (``-`` for a log with one cell)."""
+    return ", ".join(f"{k} = {v:g}" for k, v in cell.items()) or "-"
+
+
+# Metrics in the log's length unit, which differs between logs: drawn relative to the baseline.
+RELATIVE_METRICS = ("ate_rmse",)
+
+
+def paired_figure(cells: list[PairedCell]) -> Figure:
+    """The differences of one (line, baseline) pair: one row per (log, cell), one panel per
+    metric (a length relative to the baseline's mean); a filled marker where the 95 % interval
+    excludes 0."""
+    metrics = list(dict.fromkeys(c.metric for c in cells))
+    rows = list(dict.fromkeys((c.label, cell_text(c.cell)) for c in cells))
+    fig = Figure(figsize=(4.2 * len(metrics) + 2.6, 0.28 * len(rows) + 1.6), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(metrics), sharey=True))
+    names = dict(CURVE_METRICS)
+    for ax, metric in zip(axes, metrics, strict=True):
+        relative = metric in RELATIVE_METRICS
+        for c in (c for c in cells if c.metric == metric):
+            y = rows.index((c.label, cell_text(c.cell)))
+            d = c.difference
+            half = d.half_width if d.n > 1 and math.isfinite(d.half_width) else 0.0
+            # lengths differ in unit between logs: relative to the baseline's mean, in %
+            scale = 100.0 / c.baseline_mean if relative and c.baseline_mean > 0 else 1.0
+            excluded = c.verdict in ("higher", "lower")
+            ax.errorbar(d.mean * scale, y, xerr=half * scale, fmt="o", ms=5, color="#1f4e79",
+                        capsize=2, mfc="#1f4e79" if excluded else "white", lw=1.2)
+        ax.axvline(0.0, color="#555555", lw=0.8)
+        ax.set_title(names.get(metric, metric), fontsize=10)
+        ax.set_xlabel(f"{cells[0].line} - {cells[0].baseline}"
+                      + (" [% of the baseline's mean]" if relative else ""), fontsize=9)
+        ax.grid(True, axis="x", alpha=0.3)
+    axes[0].set_yticks(range(len(rows)), [f"{lb}: {ct}" for lb, ct in rows], fontsize=8)
+    axes[0].invert_yaxis()
+    fig.suptitle(f"{cells[0].line} against {cells[0].baseline}: paired by seed, mean "
+                 "difference with 95 % t-interval (filled: the interval excludes 0)", fontsize=11)
+    return fig
+
+
 def write_figures(curves: list[Curve], rows: list[Overview], out_dir: str | Path,
                   units: dict[str, str] | None = None, nees: list[NeesCurve] | None = None
                   ) -> list[tuple[str, Path, str]]:
@@ -202,4 +246,21 @@ def write_figures(curves: list[Curve], rows: list[Overview], out_dir: str | Path
         png, _ = save_figure(fig, out_dir, "diverged")
         written.append(("diverged", png, "Share of diverged runs (ATE above the log's "
                         "threshold, or no finite ATE) per estimator."))
+    return written
+
+
+def write_paired_figures(cells: list[PairedCell], out_dir: str | Path
+                         ) -> list[tuple[str, Path, str]]:
+    """One figure per compared pair (PNG + SVG) into ``out_dir``; returns (stem, png path,
+    caption), in the order of the pairs."""
+    by_pair: dict[tuple[str, str], list[PairedCell]] = {}
+    for c in cells:
+        by_pair.setdefault((c.line, c.baseline), []).append(c)
+    written = []
+    for (line, baseline), group in by_pair.items():
+        stem = safe_stem(f"paired_{line}_vs_{baseline}")
+        png, _ = save_figure(paired_figure(group), out_dir, stem)
+        written.append((stem, png, f"{line} against {baseline}, seed by seed in every cell: the "
+                        "mean difference with its 95 % t-interval (ATE relative to the "
+                        "baseline's mean)."))
     return written

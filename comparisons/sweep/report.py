@@ -1,6 +1,7 @@
 """The sweep report: ``DIR/report.html`` (one self-contained page: figures embedded as base64 PNG,
 inline stylesheet, no scripts) and ``DIR/summary.md``, both rebuilt from ``DIR/results.jsonl``
-alone (``DIR/sweep.json``, when present, only adds the sweep's name and source)."""
+alone (``DIR/sweep.json``, when present, adds the sweep's name, source and the pairs of its
+``compare`` list, whose seed-by-seed differences get a section of their own)."""
 
 from __future__ import annotations
 
@@ -17,12 +18,15 @@ from .analysis import (
     CURVE_METRICS,
     Curve,
     Overview,
+    PairedCell,
     curves,
     findings,
     nees_curves,
     overview,
+    paired,
+    paired_findings,
 )
-from .plots import write_figures
+from .plots import cell_text, write_figures, write_paired_figures
 from .store import RESULTS, is_sweep_folder, read_results
 
 REPORT_HTML = "report.html"
@@ -74,6 +78,27 @@ def curve_table(c: Curve) -> tuple[list[str], list[list[str]]]:
     return head, rows
 
 
+def paired_table(cells: list[PairedCell]) -> tuple[list[str], list[list[str]]]:
+    """One comparison's cells (:func:`analysis.paired`), one row per (log, cell) and metric."""
+    head = ["log", "cell", "metric", "n", cells[0].line, cells[0].baseline, "difference",
+            "95 % interval"]
+    rows = []
+    for c in cells:
+        iv = c.difference.interval
+        rows.append([c.label, cell_text(c.cell), SHORT.get(c.metric, c.metric),
+                     str(c.difference.n), f"{c.line_mean:.3g}", f"{c.baseline_mean:.3g}",
+                     c.difference.text(), "–" if iv is None else f"[{iv[0]:+.3g}, {iv[1]:+.3g}]"
+                     + (" excludes 0" if c.verdict in ("higher", "lower") else "")])
+    return head, rows
+
+
+def _by_pair(cells: list[PairedCell]) -> list[list[PairedCell]]:
+    groups: dict[tuple[str, str], list[PairedCell]] = {}
+    for c in cells:
+        groups.setdefault((c.line, c.baseline), []).append(c)
+    return list(groups.values())
+
+
 def overview_table(rows: list[Overview], units: dict[str, str]
                    ) -> tuple[list[str], list[list[str]]]:
     head = ["log", "estimator", "trials", "failed", "estimator status not ok"] + [
@@ -123,6 +148,20 @@ def _legend_text() -> str:
             "in the log's length unit. Curves hold the other grid axes at their easiest value.")
 
 
+_PAIRED_TEXT = ("For each pair of the sweep's compare list, in every log and grid cell: the mean "
+                "over the seeds both lines ran of the per-seed difference (line - baseline), with "
+                "its 95 % t-interval; 'excludes 0' marks a difference the seeds resolve. Both "
+                "lines see the same simulated log and injected clutter at a seed, so pairing "
+                "removes the variation they share.")
+
+
+def _figure_html(stem: str, png: Path, caption: str) -> str:
+    data = base64.b64encode(png.read_bytes()).decode("ascii")
+    return (f'<figure id="fig-{_esc(stem)}"><img alt="{_esc(stem)}" '
+            f'src="data:image/png;base64,{data}"><figcaption>{_esc(caption)} '
+            f"(SVG: {FIGURES_DIR}/{_esc(stem)}.svg)</figcaption></figure>")
+
+
 def build_sweep_report(folder: str | Path) -> dict[str, Path]:
     """Write ``report.html``, ``summary.md`` and ``figures/`` of the sweep in ``folder`` from its
     ``results.jsonl``; returns the paths ({"html", "summary"})."""
@@ -139,6 +178,10 @@ def build_sweep_report(folder: str | Path) -> dict[str, Path]:
     rows = overview(records)
     figs = write_figures(curve_list, rows, folder / FIGURES_DIR, units, nees_curves(records))
     found = findings(curve_list)
+    pairs = [tuple(p) for p in meta.get("compare", [])]
+    pair_cells = paired(records, pairs)
+    pair_found = paired_findings(pair_cells)
+    pair_figs = write_paired_figures(pair_cells, folder / FIGURES_DIR)
     failed = _failed(records)
     n_ok = sum(r.get("status") == "ok" for r in records)
     counts = (f"{len(records)} trials recorded ({n_ok} ran, {len(failed)} failed)"
@@ -152,6 +195,12 @@ def build_sweep_report(folder: str | Path) -> dict[str, Path]:
     md += [_legend_text(), "", "## Overview (all cells)", "", _md_table(head, orow), ""]
     if found:
         md += ["## Findings (easiest → hardest value)", ""] + [f"- {f}" for f in found] + [""]
+    if pair_cells:
+        md += ["## Paired comparisons (line - baseline, seed by seed)", "",
+               _PAIRED_TEXT, ""] + [f"- {f}" for f in pair_found] + [""]
+        for group in _by_pair(pair_cells):
+            h, r = paired_table(group)
+            md += [f"### {group[0].line} against {group[0].baseline}", "", _md_table(h, r), ""]
     for c in curve_list:
         h, r = curve_table(c)
         unit = units.get(c.label, "")
@@ -194,12 +243,17 @@ def build_sweep_report(folder: str | Path) -> dict[str, Path]:
     if found:
         parts.append("<h2>Findings (easiest → hardest value)</h2><ul>"
                      + "".join(f"<li>{_esc(f)}</li>" for f in found) + "</ul>")
+    if pair_cells:
+        parts.append("<h2>Paired comparisons (line - baseline, seed by seed)</h2>"
+                     f"<p>{_esc(_PAIRED_TEXT)}</p><ul>"
+                     + "".join(f"<li>{_esc(f)}</li>" for f in pair_found) + "</ul>")
+        for group, (stem, png, caption) in zip(_by_pair(pair_cells), pair_figs, strict=True):
+            h, r = paired_table(group)
+            parts.append(f"<h3>{_esc(group[0].line)} against {_esc(group[0].baseline)}</h3>"
+                         + _figure_html(stem, png, caption) + _html_table(h, r))
     parts.append("<h2>Robustness curves</h2>")
     for stem, png, caption in figs:
-        data = base64.b64encode(png.read_bytes()).decode("ascii")
-        parts.append(f'<figure id="fig-{_esc(stem)}"><img alt="{_esc(stem)}" '
-                     f'src="data:image/png;base64,{data}"><figcaption>{_esc(caption)} '
-                     f"(SVG: {FIGURES_DIR}/{_esc(stem)}.svg)</figcaption></figure>")
+        parts.append(_figure_html(stem, png, caption))
     for c in curve_list:
         h, r = curve_table(c)
         parts.append(f"<h2>{_esc(c.label)}: against {_esc(AXIS_NAMES.get(c.axis, c.axis))}</h2>"
