@@ -109,6 +109,11 @@ def minimal(**sweep: object) -> dict:
     (minimal(compare=[["deadreckoning"]]), "sweep.compare[0][1]"),
     (minimal(estimators=["fastslam"], particles=[10], compare=[["fastslam", "fastslam-10"]]),
      "sweep.compare[0]"),
+    (minimal(estimators=["deadreckoning", "ekf"],
+             compare=[["ekf", "deadreckoning"], ["ekf", "deadreckoning"]]), "sweep.compare[1]"),
+    (minimal(estimators=["deadreckoning"],
+             logs=[{"scenario": "arena"}, {"scenario": "clutter", "estimators": ["ekf"]}],
+             compare=[["ekf", "deadreckoning"]]), "sweep.compare[0]"),
 ])
 def test_bad_config_names_the_key(data, key):
     with pytest.raises(ConfigError) as err:
@@ -285,37 +290,65 @@ def test_curves_fix_other_axes_at_the_easiest_value():
 
 
 def test_paired_differences_are_by_seed():
+    rng = np.random.default_rng(3)
     recs = []
-    for seed in range(4):
-        for c in (0.0, 2.0):
+    for seed in (0, 1, 2, 4, 5):
+        for c in (2.0, 0.0):
             # a shared per-seed offset that pairing removes; b is better by 0.05 + 0.01 seed at
             # clutter 2 and equal at 0 up to alternating noise
             shared = 0.2 * seed
             recs.append(_record("L", "a", seed, {"clutter_rate": c},
-                                association_accuracy=0.5 + shared, ate_rmse=1.0))
+                                association_accuracy=0.1 + shared, ate_rmse=1.0 + seed))
             gain = (0.05 + 0.01 * seed) if c else 0.01 * (-1) ** seed
             recs.append(_record("L", "b", seed, {"clutter_rate": c},
-                                association_accuracy=0.5 + shared + gain, ate_rmse=2.0))
+                                association_accuracy=0.1 + shared + gain,
+                                ate_rmse=None if seed == 5 else 1.5 + seed))
     recs.append(_record("L", "b", 9, {"clutter_rate": 0.0}, association_accuracy=0.0))  # no a
-    recs.append({**_record("L", "a", 3, {"clutter_rate": 2.0}), "status": "failed"})
+    # a failed run's metrics are not used, whatever they hold
+    recs.append({**_record("L", "a", 4, {"clutter_rate": 2.0}, association_accuracy=-5.0),
+                 "trial_id": "failed", "status": "failed"})
+    recs = [recs[i] for i in rng.permutation(len(recs))]  # seeds meet by number, not position
     cells = paired(recs, [("b", "a")])
     acc = [c for c in cells if c.metric == "association_accuracy"]
     assert [c.cell for c in acc] == [{"clutter_rate": 0.0}, {"clutter_rate": 2.0}]
-    assert [c.difference.n for c in acc] == [4, 4]  # seed 9 has no partner
-    d = np.array([0.05, 0.06, 0.07, 0.08])
-    hw = stats.t.ppf(0.975, 3) * d.std(ddof=1) / 2
-    assert acc[1].difference.mean == pytest.approx(0.065)
+    assert [c.difference.n for c in acc] == [5, 5]
+    assert [c.unpaired for c in acc] == [1, 0]  # seed 9 has no partner
+    d = np.array([0.05, 0.06, 0.07, 0.09, 0.10])
+    hw = stats.t.ppf(0.975, 4) * d.std(ddof=1) / np.sqrt(5)
+    assert acc[1].difference.mean == pytest.approx(d.mean())
     assert acc[1].difference.half_width == pytest.approx(hw)
+    assert acc[1].line_mean == pytest.approx(0.1 + 0.2 * 12 / 5 + d.mean())
     assert acc[1].verdict == "higher"
-    assert acc[0].difference.mean == pytest.approx(0.0) and acc[0].verdict == (
-        "no difference resolved")
-    # unpaired, the shared offset (0 .. 0.6) hides the difference in the lines' own intervals
-    assert mean_ci([0.5 + 0.2 * s for s in range(4)]).half_width > 0.065
+    assert acc[0].difference.mean == pytest.approx(0.002)
+    assert acc[0].verdict == "no difference resolved"
+    # unpaired, the shared offset (0 .. 1) hides the difference in the lines' own intervals
+    assert mean_ci([0.1 + 0.2 * s for s in (0, 1, 2, 4, 5)]).half_width > d.mean()
     ate = [c for c in cells if c.metric == "ate_rmse"]
-    assert all(c.difference.mean == 1.0 and c.line_mean == 2.0 for c in ate)
+    # b's seed 5 has no ATE: the difference is over the other four, and the cell says so
+    assert all(c.difference.n == 4 and c.unpaired == 1 for c in ate)
+    assert all(c.difference.mean == pytest.approx(0.5) and not c.repeated for c in ate)
+    assert all(c.verdict == "higher" for c in ate)  # the same difference on every seed
     text = paired_findings(cells)
-    assert text[0] == ("b against a, association accuracy on L: higher in 1 of 2 cells (1 with "
-                       "the interval above 0), lower in 0 (0 with it below 0)")  # 0 is neither
+    assert text[0] == ("b against a, association accuracy on L: higher in 2 of 2 cells (1 with "
+                       "the interval above 0), lower in 0 (0 with it below 0)")
+
+
+def test_paired_seeds_that_repeat_one_run_count_once():
+    # deterministic lines on a log the seed does not change: five copies of one difference
+    recs = [_record("R", line, seed, {}, association_accuracy=0.5 + 0.01 * (line == "b"))
+            for seed in range(5) for line in ("a", "b")]
+    (cell,) = paired(recs, [("b", "a")], metrics=("association_accuracy",))
+    assert cell.repeated and cell.difference.n == 1 and cell.cell == {}
+    assert cell.difference.mean == pytest.approx(0.01)
+    assert cell.verdict == "no interval (n < 2)"
+    assert paired_findings([cell])[0].endswith("; 1 of one run, without an interval")
+
+
+def test_compare_does_not_change_trial_ids(tmp_path):
+    with_pairs = load_sweep(write_sweep(tmp_path, TINY))
+    without = load_sweep(write_sweep(tmp_path, TINY.replace('compare = [["ekf", "ekf-nn"]]\n', "")))
+    assert with_pairs.compare == (("ekf", "ekf-nn"),) and without.compare == ()
+    assert [t.trial_id for t in with_pairs.trials()] == [t.trial_id for t in without.trials()]
 
 
 def test_diverged_needs_truth_and_threshold():
@@ -394,14 +427,18 @@ def test_in_process_sweep_failure_resume_and_report(tmp_path, monkeypatch):
     assert "ekf against ekf-nn, association accuracy on short: " in md
     assert 'id="fig-paired_ekf_vs_ekf-nn"' in page
     assert (out / "figures" / "paired_ekf_vs_ekf-nn.png").is_file()
+    # rebuilt by `slam-compare report DIR`: the pairs come from sweep.json
+    from comparisons.cli import main as cli_main
+
+    (out / "summary.md").unlink()
+    assert cli_main(["report", str(out)]) == 0
+    assert "### ekf against ekf-nn" in (out / "summary.md").read_text()
     # rebuilt from results.jsonl alone
     for name in ("report.html", "summary.md", "sweep.json"):
         (out / name).unlink()
     build_sweep_report(out)
     assert (out / "report.html").is_file() and "| short | ekf |" in (out / "summary.md").read_text()
     # and by the command line's `slam-compare report DIR`
-    from comparisons.cli import main as cli_main
-
     (out / "report.html").unlink()
     assert cli_main(["report", str(out)]) == 0
     assert (out / "report.html").is_file()

@@ -10,12 +10,16 @@ mean over the seeds of the trials that ran (status "ok") and have the metric def
 
 A run counts as diverged when its ATE exceeds the log's ``diverged_ate`` threshold or is not
 finite although the log has ground truth positions.
+
+The sweep's ``compare`` pairs (line, baseline) are compared seed by seed in every (log, cell)
+(:func:`paired`): the mean of the per-seed differences with its t-interval.
 """
 
 from __future__ import annotations
 
 import math
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -227,6 +231,7 @@ def nees_curves(records: list[dict[str, Any]]) -> list[NeesCurve]:
 
 
 PAIRED_METRICS: tuple[str, ...] = ("association_accuracy", "ate_rmse")
+CellKey = tuple[tuple[str, float], ...]
 
 
 @dataclass
@@ -235,7 +240,14 @@ class PairedCell:
     both ran and ``metric`` is defined, the two means over those seeds and the mean of the
     per-seed differences (line - baseline) with its 95 % t-interval. Pairing by seed removes the
     variation the two share (the same simulated log, the same injected clutter), which is most
-    of it, so a difference can be resolved that the two lines' own intervals would hide."""
+    of it, so a difference can be resolved that the two lines' own intervals would hide.
+
+    ``unpaired``: seeds where one of the two has the metric and the other has not (a failed
+    run, a non-finite estimate); they are left out of the difference, so a line that breaks on
+    its hardest seeds is compared on the others only, and the report says how many.
+    ``repeated``: every seed gave both lines the same values (deterministic estimators on a log
+    the seed does not change: a real log without injected noise), so the seeds are copies of
+    one run and the difference counts once (n = 1, no interval)."""
 
     label: str
     cell: dict[str, Any]
@@ -245,10 +257,13 @@ class PairedCell:
     line_mean: float
     baseline_mean: float
     difference: Stat
+    unpaired: int = 0
+    repeated: bool = False
 
     @property
     def verdict(self) -> str:
-        """"higher" / "lower" where the interval excludes 0, "no difference resolved" else."""
+        """"higher" / "lower" where the interval excludes 0, "no difference resolved" where it
+        holds 0, "no interval (n < 2)" for a single run."""
         iv = self.difference.interval
         if iv is None:
             return "no interval (n < 2)"
@@ -259,21 +274,28 @@ class PairedCell:
         return "no difference resolved"
 
 
-def _cell_key(cell: dict[str, Any]) -> tuple:
+def cell_key(cell: dict[str, Any]) -> CellKey:
+    """A grid cell as a sortable key: its (axis, value) pairs by axis name."""
     return tuple(sorted((k, float(v)) for k, v in cell.items()))
 
 
-def paired(records: list[dict[str, Any]], pairs: list[tuple[str, str]] | tuple,
+def cell_text(cell: dict[str, Any]) -> str:
+    """A grid cell as ``key = value, ...`` (``-`` for a log with one cell)."""
+    return ", ".join(f"{k} = {v:g}" for k, v in cell.items()) or "-"
+
+
+def paired(records: list[dict[str, Any]], pairs: Sequence[tuple[str, str]],
            metrics: tuple[str, ...] = PAIRED_METRICS) -> list[PairedCell]:
-    """Per pair, metric, log and grid cell (cells in the order of their axis values), the
-    seed-by-seed comparison of the pair's line against its baseline (:class:`PairedCell`).
-    Cells where the two have no seed in common are left out."""
+    """Per pair, metric, log and grid cell, the seed-by-seed comparison of the pair's line
+    against its baseline (:class:`PairedCell`); the cells of a log sorted by their grid values
+    (axis by axis, in the order of the axes' names). Cells where the two have no seed in common
+    are left out."""
     values: dict[tuple, dict[int, float]] = defaultdict(dict)
-    cells: dict[tuple[str, tuple], dict[str, Any]] = {}
+    cells: dict[tuple[str, CellKey], dict[str, Any]] = {}
     labels: list[str] = []
     for r in records:
         cell = r.get("grid") or {}
-        key = (r["label"], _cell_key(cell))
+        key = (r["label"], cell_key(cell))
         cells.setdefault(key, cell)
         if r["label"] not in labels:
             labels.append(r["label"])
@@ -286,16 +308,27 @@ def paired(records: list[dict[str, Any]], pairs: list[tuple[str, str]] | tuple,
         for metric in metrics:
             for label in labels:
                 for key in sorted(k for k in cells if k[0] == label):
-                    a, b = values.get((*key, line, metric), {}), values.get(
-                        (*key, baseline, metric), {})
+                    a = values.get((*key, line, metric), {})
+                    b = values.get((*key, baseline, metric), {})
                     seeds = sorted(set(a) & set(b))
                     if not seeds:
                         continue
+                    repeated = len(seeds) > 1 and len({(a[s], b[s]) for s in seeds}) == 1
+                    diffs = [a[s] - b[s] for s in (seeds[:1] if repeated else seeds)]
                     out.append(PairedCell(
                         label, cells[key], line, baseline, metric,
-                        sum(a[s] for s in seeds) / len(seeds), sum(b[s] for s in seeds) / len(seeds),
-                        mean_ci([a[s] - b[s] for s in seeds])))
+                        sum(a[s] for s in seeds) / len(seeds),
+                        sum(b[s] for s in seeds) / len(seeds), mean_ci(diffs),
+                        unpaired=len(set(a) ^ set(b)), repeated=repeated))
     return out
+
+
+def by_pair(cells: list[PairedCell]) -> list[list[PairedCell]]:
+    """The cells of :func:`paired` grouped by (line, baseline), in the order of the pairs."""
+    groups: dict[tuple[str, str], list[PairedCell]] = {}
+    for c in cells:
+        groups.setdefault((c.line, c.baseline), []).append(c)
+    return list(groups.values())
 
 
 def paired_findings(cells: list[PairedCell]) -> list[str]:
@@ -309,8 +342,10 @@ def paired_findings(cells: list[PairedCell]) -> list[str]:
         up = [c for c in group if c.difference.mean > 0]
         down = [c for c in group if c.difference.mean < 0]
         name = dict(CURVE_METRICS).get(metric, metric)
+        single = sum(c.difference.n < 2 for c in group)
         out.append(
             f"{line} against {baseline}, {name} on {label}: higher in {len(up)} of {len(group)} "
             f"cells ({sum(c.verdict == 'higher' for c in up)} with the interval above 0), lower "
-            f"in {len(down)} ({sum(c.verdict == 'lower' for c in down)} with it below 0)")
+            f"in {len(down)} ({sum(c.verdict == 'lower' for c in down)} with it below 0)"
+            + (f"; {single} of one run, without an interval" if single else ""))
     return out

@@ -13,13 +13,13 @@ key or a bad value is a ConfigError naming it)::
                                       # relative to this file: noise constants, association...
     oracle = false                    # true: every estimator gets the true associations
     diverged_ate = 400.0              # a run with ATE above this (log unit) counts as diverged
+    compare = [["ekf-jcbb", "ekf"]]   # pairs [line, baseline] the report compares seed by
+                                      # seed in every cell (lines as the report names them:
+                                      # "fastslam-25" for a particle count); each pair must
+                                      # meet in at least one log
 
     [sweep.grid]                      # the default grid of every log: lists of values
     clutter_rate = [0, 1, 2]
-
-    compare = [["ekf-jcbb", "ekf"]]   # pairs [line, baseline] the report compares seed by
-                                      # seed in every cell (lines as the report names them:
-                                      # "fastslam-25" for a particle count)
 
     [sweep.variants]                  # named settings of an estimator, each its own line:
     ekf-jcbb = { estimator = "ekf", association = "jcbb" }   # name them in `estimators`
@@ -493,15 +493,29 @@ def parse_sweep(data: dict[str, Any], source: str = "<sweep>",
                          logs=tuple(logs), variants=variants,
                          compare=tuple((a, b) for a, b in sw.compare))
     if config.compare:
-        lines = list(dict.fromkeys(t.line for t in config.trials()))
-        for i, pair in enumerate(config.compare):
-            unknown = [name for name in pair if name not in lines]
-            if unknown:
-                raise ConfigError(source, f"sweep.compare[{i}]", f"{unknown[0]!r} is not a line "
-                                  f"of this sweep; its lines: {', '.join(lines)}")
-            if pair[0] == pair[1]:
-                raise ConfigError(source, f"sweep.compare[{i}]", "compares a line with itself")
+        _check_compare(config, source)
     return config
+
+
+def _check_compare(config: SweepConfig, source: str) -> None:
+    """Every pair of ``compare`` names two lines of the sweep that run in one log at least,
+    once."""
+    lines: dict[str, set[str]] = {}  # line -> the labels of the logs it runs in
+    for t in config.trials():
+        lines.setdefault(t.line, set()).add(t.label)
+    for i, pair in enumerate(config.compare):
+        where = f"sweep.compare[{i}]"
+        unknown = [name for name in pair if name not in lines]
+        if unknown:
+            raise ConfigError(source, where, f"{unknown[0]!r} is not a line of this sweep; its "
+                              f"lines: {', '.join(lines)}")
+        if pair[0] == pair[1]:
+            raise ConfigError(source, where, "compares a line with itself")
+        if pair in config.compare[:i]:
+            raise ConfigError(source, where, f"the pair {list(pair)} is listed twice")
+        if not lines[pair[0]] & lines[pair[1]]:
+            raise ConfigError(source, where, f"{pair[0]!r} and {pair[1]!r} never run in the "
+                              "same log")
 
 
 def _variant_table(source: str, name: str, estimator: str, fields: dict[str, Any],

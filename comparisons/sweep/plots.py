@@ -25,7 +25,16 @@ from matplotlib.figure import Figure
 
 from comparisons.plots import estimator_colors, save_figure
 
-from .analysis import AXIS_NAMES, CURVE_METRICS, Curve, NeesCurve, Overview, PairedCell
+from .analysis import (
+    AXIS_NAMES,
+    CURVE_METRICS,
+    Curve,
+    NeesCurve,
+    Overview,
+    PairedCell,
+    by_pair,
+    cell_text,
+)
 
 
 def line_colors(lines: list[str]) -> dict[str, str]:
@@ -178,11 +187,6 @@ def nees_figure(label: str, nees: list[NeesCurve]) -> Figure:
     return fig
 
 
-def cell_text(cell: dict) -> str:
-    """A grid cell as ``key = value, ...`` (``-`` for a log with one cell)."""
-    return ", ".join(f"{k} = {v:g}" for k, v in cell.items()) or "-"
-
-
 # Metrics in the log's length unit, which differs between logs: drawn relative to the baseline.
 RELATIVE_METRICS = ("ate_rmse",)
 
@@ -202,8 +206,9 @@ def paired_figure(cells: list[PairedCell]) -> Figure:
             y = rows.index((c.label, cell_text(c.cell)))
             d = c.difference
             half = d.half_width if d.n > 1 and math.isfinite(d.half_width) else 0.0
-            # lengths differ in unit between logs: relative to the baseline's mean, in %
-            scale = 100.0 / c.baseline_mean if relative and c.baseline_mean > 0 else 1.0
+            if relative and not c.baseline_mean > 0:
+                continue  # no relative difference to a zero baseline
+            scale = 100.0 / c.baseline_mean if relative else 1.0
             excluded = c.verdict in ("higher", "lower")
             ax.errorbar(d.mean * scale, y, xerr=half * scale, fmt="o", ms=5, color="#1f4e79",
                         capsize=2, mfc="#1f4e79" if excluded else "white", lw=1.2)
@@ -253,11 +258,9 @@ def write_paired_figures(cells: list[PairedCell], out_dir: str | Path
                          ) -> list[tuple[str, Path, str]]:
     """One figure per compared pair (PNG + SVG) into ``out_dir``; returns (stem, png path,
     caption), in the order of the pairs."""
-    by_pair: dict[tuple[str, str], list[PairedCell]] = {}
-    for c in cells:
-        by_pair.setdefault((c.line, c.baseline), []).append(c)
     written = []
-    for (line, baseline), group in by_pair.items():
+    for group in by_pair(cells):
+        line, baseline = group[0].line, group[0].baseline
         stem = safe_stem(f"paired_{line}_vs_{baseline}")
         png, _ = save_figure(paired_figure(group), out_dir, stem)
         written.append((stem, png, f"{line} against {baseline}, seed by seed in every cell: the "

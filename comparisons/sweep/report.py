@@ -19,6 +19,8 @@ from .analysis import (
     Curve,
     Overview,
     PairedCell,
+    by_pair,
+    cell_text,
     curves,
     findings,
     nees_curves,
@@ -26,7 +28,7 @@ from .analysis import (
     paired,
     paired_findings,
 )
-from .plots import cell_text, write_figures, write_paired_figures
+from .plots import write_figures, write_paired_figures
 from .store import RESULTS, is_sweep_folder, read_results
 
 REPORT_HTML = "report.html"
@@ -78,25 +80,26 @@ def curve_table(c: Curve) -> tuple[list[str], list[list[str]]]:
     return head, rows
 
 
-def paired_table(cells: list[PairedCell]) -> tuple[list[str], list[list[str]]]:
-    """One comparison's cells (:func:`analysis.paired`), one row per (log, cell) and metric."""
-    head = ["log", "cell", "metric", "n", cells[0].line, cells[0].baseline, "difference",
+def paired_table(cells: list[PairedCell], units: dict[str, str]
+                 ) -> tuple[list[str], list[list[str]]]:
+    """One comparison's cells (:func:`analysis.paired`), one row per (log, cell) and metric; ATE
+    in the log's unit."""
+    head = ["log", "cell", "metric", "seeds", cells[0].line, cells[0].baseline, "difference",
             "95 % interval"]
     rows = []
     for c in cells:
         iv = c.difference.interval
-        rows.append([c.label, cell_text(c.cell), SHORT.get(c.metric, c.metric),
-                     str(c.difference.n), f"{c.line_mean:.3g}", f"{c.baseline_mean:.3g}",
-                     c.difference.text(), "–" if iv is None else f"[{iv[0]:+.3g}, {iv[1]:+.3g}]"
+        metric = SHORT.get(c.metric, c.metric)
+        if c.metric == "ate_rmse" and c.label in units:
+            metric += f" [{units[c.label]}]"
+        seeds = "1 run (the seeds repeat it)" if c.repeated else str(c.difference.n)
+        if c.unpaired:
+            seeds += f" ({c.unpaired} unpaired left out)"
+        rows.append([c.label, cell_text(c.cell), metric, seeds, f"{c.line_mean:.3g}",
+                     f"{c.baseline_mean:.3g}", c.difference.text(),
+                     "–" if iv is None else f"[{iv[0]:+.3g}, {iv[1]:+.3g}]"
                      + (" excludes 0" if c.verdict in ("higher", "lower") else "")])
     return head, rows
-
-
-def _by_pair(cells: list[PairedCell]) -> list[list[PairedCell]]:
-    groups: dict[tuple[str, str], list[PairedCell]] = {}
-    for c in cells:
-        groups.setdefault((c.line, c.baseline), []).append(c)
-    return list(groups.values())
 
 
 def overview_table(rows: list[Overview], units: dict[str, str]
@@ -180,7 +183,10 @@ def build_sweep_report(folder: str | Path) -> dict[str, Path]:
     found = findings(curve_list)
     pairs = [tuple(p) for p in meta.get("compare", [])]
     pair_cells = paired(records, pairs)
-    pair_found = paired_findings(pair_cells)
+    met = {(c.line, c.baseline) for c in pair_cells}
+    pair_found = paired_findings(pair_cells) + [
+        f"{a} against {b}: no seed where both ran and have a metric, so no comparison"
+        for a, b in pairs if (a, b) not in met]
     pair_figs = write_paired_figures(pair_cells, folder / FIGURES_DIR)
     failed = _failed(records)
     n_ok = sum(r.get("status") == "ok" for r in records)
@@ -195,11 +201,11 @@ def build_sweep_report(folder: str | Path) -> dict[str, Path]:
     md += [_legend_text(), "", "## Overview (all cells)", "", _md_table(head, orow), ""]
     if found:
         md += ["## Findings (easiest → hardest value)", ""] + [f"- {f}" for f in found] + [""]
-    if pair_cells:
+    if pair_found:
         md += ["## Paired comparisons (line - baseline, seed by seed)", "",
                _PAIRED_TEXT, ""] + [f"- {f}" for f in pair_found] + [""]
-        for group in _by_pair(pair_cells):
-            h, r = paired_table(group)
+        for group in by_pair(pair_cells):
+            h, r = paired_table(group, units)
             md += [f"### {group[0].line} against {group[0].baseline}", "", _md_table(h, r), ""]
     for c in curve_list:
         h, r = curve_table(c)
@@ -243,12 +249,12 @@ def build_sweep_report(folder: str | Path) -> dict[str, Path]:
     if found:
         parts.append("<h2>Findings (easiest → hardest value)</h2><ul>"
                      + "".join(f"<li>{_esc(f)}</li>" for f in found) + "</ul>")
-    if pair_cells:
+    if pair_found:
         parts.append("<h2>Paired comparisons (line - baseline, seed by seed)</h2>"
                      f"<p>{_esc(_PAIRED_TEXT)}</p><ul>"
                      + "".join(f"<li>{_esc(f)}</li>" for f in pair_found) + "</ul>")
-        for group, (stem, png, caption) in zip(_by_pair(pair_cells), pair_figs, strict=True):
-            h, r = paired_table(group)
+        for group, (stem, png, caption) in zip(by_pair(pair_cells), pair_figs, strict=True):
+            h, r = paired_table(group, units)
             parts.append(f"<h3>{_esc(group[0].line)} against {_esc(group[0].baseline)}</h3>"
                          + _figure_html(stem, png, caption) + _html_table(h, r))
     parts.append("<h2>Robustness curves</h2>")
