@@ -249,7 +249,10 @@ graph holds GTSAM's own factors only, as described above.
 Failures. An update Cholesky cannot factor (a pivot lost to round-off on an ill-conditioned
 log, such as Victoria Park's long chains of tight headings under loose positions) is redone
 with QR on a fresh iSAM2 over every accepted factor, and the run keeps QR
-(``info["factorization"]``). An observation at zero range is dropped before it reaches the
+(``info["factorization"]``); so is a marginal Cholesky cannot take, after an update or after a
+revision, a re-association round or the map search has rebuilt the graph (a re-optimisation
+can put a landmark next to a pose that observes it, where the bearing is undefined: seen on
+`arena` at twice the assumed noise). An observation at zero range is dropped before it reaches the
 graph (:meth:`GtsamSmoother._degenerate`): QR would accept the indeterminate landmark it
 starts. Other GTSAM errors (RuntimeError from an indeterminate system, etc.) are caught and
 recorded with the step in ``info["failures"]``. A failed update is retried without that step's
@@ -1405,7 +1408,7 @@ class GtsamSmoother(Estimator):
         if not refresh:
             return
         try:
-            self._cache(full=True)
+            self._on_qr_if_needed(lambda: self._cache(full=True))
         except GTSAM_ERRORS as e:
             self.failed = f"failed after {what} at step {self.k - 1}: {_one_line(e)}"
             self.failures.append(self.failed)
@@ -1489,7 +1492,7 @@ class GtsamSmoother(Estimator):
         if not self.reassociation_rounds:
             return
         try:
-            self._cache(full=True)
+            self._on_qr_if_needed(lambda: self._cache(full=True))
         except GTSAM_ERRORS as e:   # the graph is sound: the batch solve goes on from it
             self.failures.append(f"cache after the final re-association: {_one_line(e)}")
             return
@@ -1760,7 +1763,7 @@ class GtsamSmoother(Estimator):
         # a removed landmark is left without observations: _adopt makes it gone
         self._adopt(state.assoc, used, "the map search", refresh=False)
         try:
-            self._cache(full=True)
+            self._on_qr_if_needed(lambda: self._cache(full=True))
         except GTSAM_ERRORS as e:
             self.failures.append(f"cache after the map search: {_one_line(e)}")
             return

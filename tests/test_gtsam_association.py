@@ -283,6 +283,35 @@ def test_revision_merges_a_landmark_started_twice():
     assert np.sqrt(np.mean(err ** 2)) < 60.0
 
 
+def test_a_revision_cholesky_cannot_take_goes_on_with_qr(monkeypatch):
+    """A revised graph whose marginals Cholesky cannot take (a landmark the re-optimisation put
+    next to a pose that observes it): the run goes on with QR, the revision kept, as after an
+    update that Cholesky cannot factor."""
+    from test_gtsam_smoother import Failing
+
+    log = synthetic_log()
+    _, reference = run_with_duplicates(log, revise=True, split_at=12, revise_every=5,
+                                       existence_counters=False)
+    real = gs.GtsamSmoother._rebuild_from
+    broken = []
+
+    def rebuild_then_fail(self, *args, **kwargs):
+        used = real(self, *args, **kwargs)
+        if used is not None and self.isam_params.getFactorization() == "CHOLESKY":
+            self.isam = Failing.making("marginalCovariance")(self.isam)
+            broken.append(len(self.assoc_history))
+        return used
+
+    monkeypatch.setattr(gs.GtsamSmoother, "_rebuild_from", rebuild_then_fail)
+    est, final = run_with_duplicates(log, revise=True, split_at=12, revise_every=5,
+                                     existence_counters=False)
+    assert len(broken) == 1                      # after it, the run is on QR
+    assert final.status == "ok" and not est.failures
+    assert final.info["factorization"] == "QR" and final.info["merged_landmarks"] >= 1
+    np.testing.assert_array_equal(final.associations, reference.associations)
+    np.testing.assert_allclose(final.trajectory, reference.trajectory, atol=1e-6)
+
+
 def test_revision_keeps_landmarks_seen_in_one_step_apart():
     """Two landmarks observed in the same step are never merged, however close: two true
     landmarks 60 apart (2 range sigmas) both observed at every step stay two."""
