@@ -252,7 +252,8 @@ with QR on a fresh iSAM2 over every accepted factor, and the run keeps QR
 (``info["factorization"]``); so is a marginal Cholesky cannot take, after an update or after a
 revision, a re-association round or the map search has rebuilt the graph (a re-optimisation
 can put a landmark next to a pose that observes it, where the bearing is undefined: seen on
-`arena` at twice the assumed noise). An observation at zero range is dropped before it reaches the
+`arena` at twice the assumed noise), and so are the batch marginals (:func:`marginals`; seen
+on `arena` under injected clutter). An observation at zero range is dropped before it reaches the
 graph (:meth:`GtsamSmoother._degenerate`): QR would accept the indeterminate landmark it
 starts. Other GTSAM errors (RuntimeError from an indeterminate system, etc.) are caught and
 recorded with the step in ``info["failures"]``. A failed update is retried without that step's
@@ -350,6 +351,23 @@ def _cholesky_gave_up(error: Exception) -> bool:
     """Whether GTSAM's error is the indeterminate-system one (a pivot Cholesky cannot take),
     the one a switch to QR can mend."""
     return isinstance(error, RuntimeError) and "ndeterminate" in str(error)
+
+
+def marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> Any:
+    """The marginals of ``graph`` linearised at ``values``: ``gtsam.Marginals`` (Cholesky), or
+    where Cholesky gives up (:func:`_cholesky_gave_up`) those of a QR iSAM2 over the same graph
+    at the same linearisation point, which answer ``marginalCovariance`` and
+    ``jointMarginalCovariance`` alike (the Python wrapper does not expose Marginals' own QR)."""
+    try:
+        return gtsam.Marginals(graph, values)
+    except GTSAM_ERRORS as e:
+        if not _cholesky_gave_up(e):
+            raise
+    params = gtsam.ISAM2Params()
+    params.setFactorization("QR")
+    isam = gtsam.ISAM2(params)
+    isam.update(graph, values)
+    return isam
 
 
 def odometry_jacobian(motion: MotionModel, control: np.ndarray, offset: float) -> np.ndarray:
@@ -879,7 +897,7 @@ class GtsamSmoother(Estimator):
         t1 = time.perf_counter()
         T = self.k
         try:
-            marg = gtsam.Marginals(self.graph, result)
+            marg = marginals(self.graph, result)
             traj_cov = np.empty((T, 3, 3))
             for k in range(1, T + 1):
                 J = sensor_tangent_to_robot_world(result.atPose2(X(k)).theta(), self.offset)
@@ -901,7 +919,7 @@ class GtsamSmoother(Estimator):
         c = np.asarray(values.atVector(CALIBRATION_KEY), dtype=float)
         try:
             if marg is None:
-                marg = gtsam.Marginals(self.graph, values)
+                marg = marginals(self.graph, values)
             cov = _sym(marg.marginalCovariance(CALIBRATION_KEY))
         except GTSAM_ERRORS as e:
             info["failures"].append(f"calibration marginal failed, iSAM2's kept: "
@@ -1360,7 +1378,7 @@ class GtsamSmoother(Estimator):
         cov = np.full((M, 2, 2), np.nan)
         try:
             values = self.isam.calculateEstimate()
-            marg = gtsam.Marginals(self.graph, values)
+            marg = marginals(self.graph, values)
             for j in live:
                 mean[j] = values.atPoint2(L(int(j)))
                 cov[j] = _sym(marg.marginalCovariance(L(int(j))))

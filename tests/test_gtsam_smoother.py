@@ -563,6 +563,28 @@ def test_cholesky_failure_goes_on_with_qr(log, monkeypatch):
     assert len(final.landmarks) == len(LANDMARKS)
 
 
+def test_batch_marginals_cholesky_cannot_take_come_from_qr(log, monkeypatch):
+    """Final marginals Cholesky cannot take (an ill-conditioned batch solution): those of a QR
+    iSAM2 at the same linearisation point, the same covariances, and the run stays "ok"."""
+    params = synthetic_params(log)
+    reference = run_estimator(log, "gtsam", params, np.random.default_rng(0)).final
+
+    def indeterminate(*args):
+        raise RuntimeError(INDETERMINATE)
+
+    monkeypatch.setattr(gtsam, "Marginals", indeterminate)
+    final = run_estimator(log, "gtsam", params, np.random.default_rng(0)).final
+    assert final.status == "ok" and reference.status == "ok"
+    np.testing.assert_allclose(final.trajectory_cov, reference.trajectory_cov, rtol=1e-6,
+                               atol=1e-12)
+    np.testing.assert_allclose(final.landmark_covs, reference.landmark_covs, rtol=1e-6,
+                               atol=1e-12)
+    # any other GTSAM error is not a Cholesky failure: it stays a failure
+    monkeypatch.setattr(gtsam, "Marginals", lambda *a: (_ for _ in ()).throw(RuntimeError("x")))
+    assert run_estimator(log, "gtsam", params, np.random.default_rng(0)).final.status.startswith(
+        "final marginals failed")
+
+
 def test_cholesky_failure_in_a_marginal_goes_on_with_qr(log):
     """The same for a joint marginal that Cholesky cannot take: the step's association uses
     the QR iSAM2's."""
