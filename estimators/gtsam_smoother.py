@@ -252,7 +252,7 @@ with QR on a fresh iSAM2 over every accepted factor, and the run keeps QR
 (``info["factorization"]``); so is a marginal Cholesky cannot take, after an update or after a
 revision, a re-association round or the map search has rebuilt the graph (a re-optimisation
 can put a landmark next to a pose that observes it, where the bearing is undefined: seen on
-`arena` at twice the assumed noise), and so are the batch marginals (:func:`marginals`; seen
+`arena` at twice the assumed noise), and so are the batch marginals (:class:`Marginals`; seen
 on `arena` under injected clutter). An observation at zero range is dropped before it reaches the
 graph (:meth:`GtsamSmoother._degenerate`): QR would accept the indeterminate landmark it
 starts. Other GTSAM errors (RuntimeError from an indeterminate system, etc.) are caught and
@@ -353,21 +353,43 @@ def _cholesky_gave_up(error: Exception) -> bool:
     return isinstance(error, RuntimeError) and "ndeterminate" in str(error)
 
 
-def marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> Any:
-    """The marginals of ``graph`` linearised at ``values``: ``gtsam.Marginals`` (Cholesky), or
-    where Cholesky gives up (:func:`_cholesky_gave_up`) those of a QR iSAM2 over the same graph
-    at the same linearisation point, which answer ``marginalCovariance`` and
-    ``jointMarginalCovariance`` alike (the Python wrapper does not expose Marginals' own QR)."""
-    try:
-        return gtsam.Marginals(graph, values)
-    except GTSAM_ERRORS as e:
-        if not _cholesky_gave_up(e):
-            raise
-    params = gtsam.ISAM2Params()
-    params.setFactorization("QR")
-    isam = gtsam.ISAM2(params)
-    isam.update(graph, values)
-    return isam
+class Marginals:
+    """The marginals of ``graph`` linearised at ``values``, as ``gtsam.Marginals`` answers them
+    (Cholesky); where Cholesky gives up (:func:`_cholesky_gave_up`), in the constructor or in a
+    query, that query and every later one is answered by a QR iSAM2 over the same graph at the
+    same linearisation point (the Python wrapper does not expose Marginals' own QR; the two
+    agree to round-off where both succeed)."""
+
+    def __init__(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+        self._graph, self._values = graph, values
+        self._qr: gtsam.ISAM2 | None = None
+        self._cholesky: gtsam.Marginals | None = None
+        try:
+            self._cholesky = gtsam.Marginals(graph, values)
+        except GTSAM_ERRORS as e:
+            if not _cholesky_gave_up(e):
+                raise
+
+    def _ask(self, method: str, *args: Any) -> Any:
+        if self._cholesky is not None:
+            try:
+                return getattr(self._cholesky, method)(*args)
+            except GTSAM_ERRORS as e:
+                if not _cholesky_gave_up(e):
+                    raise
+                self._cholesky = None
+        if self._qr is None:
+            params = gtsam.ISAM2Params()
+            params.setFactorization("QR")
+            self._qr = gtsam.ISAM2(params)
+            self._qr.update(self._graph, self._values)
+        return getattr(self._qr, method)(*args)
+
+    def marginalCovariance(self, key: int) -> np.ndarray:
+        return self._ask("marginalCovariance", key)
+
+    def jointMarginalCovariance(self, keys: list[int]) -> Any:
+        return self._ask("jointMarginalCovariance", keys)
 
 
 def odometry_jacobian(motion: MotionModel, control: np.ndarray, offset: float) -> np.ndarray:
@@ -897,7 +919,7 @@ class GtsamSmoother(Estimator):
         t1 = time.perf_counter()
         T = self.k
         try:
-            marg = marginals(self.graph, result)
+            marg = Marginals(self.graph, result)
             traj_cov = np.empty((T, 3, 3))
             for k in range(1, T + 1):
                 J = sensor_tangent_to_robot_world(result.atPose2(X(k)).theta(), self.offset)
@@ -919,7 +941,7 @@ class GtsamSmoother(Estimator):
         c = np.asarray(values.atVector(CALIBRATION_KEY), dtype=float)
         try:
             if marg is None:
-                marg = marginals(self.graph, values)
+                marg = Marginals(self.graph, values)
             cov = _sym(marg.marginalCovariance(CALIBRATION_KEY))
         except GTSAM_ERRORS as e:
             info["failures"].append(f"calibration marginal failed, iSAM2's kept: "
@@ -1378,7 +1400,7 @@ class GtsamSmoother(Estimator):
         cov = np.full((M, 2, 2), np.nan)
         try:
             values = self.isam.calculateEstimate()
-            marg = marginals(self.graph, values)
+            marg = Marginals(self.graph, values)
             for j in live:
                 mean[j] = values.atPoint2(L(int(j)))
                 cov[j] = _sym(marg.marginalCovariance(L(int(j))))

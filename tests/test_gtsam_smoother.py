@@ -563,13 +563,18 @@ def test_cholesky_failure_goes_on_with_qr(log, monkeypatch):
     assert len(final.landmarks) == len(LANDMARKS)
 
 
-def test_batch_marginals_cholesky_cannot_take_come_from_qr(log, monkeypatch):
-    """Final marginals Cholesky cannot take (an ill-conditioned batch solution): those of a QR
-    iSAM2 at the same linearisation point, the same covariances, and the run stays "ok"."""
+@pytest.mark.parametrize("where", ["constructor", "query"])
+def test_batch_marginals_cholesky_cannot_take_come_from_qr(log, monkeypatch, where):
+    """Final marginals Cholesky cannot take (an ill-conditioned batch solution), in
+    gtsam.Marginals' constructor or in a query: those of a QR iSAM2 at the same linearisation
+    point, the same covariances, and the run stays "ok"."""
     params = synthetic_params(log)
     reference = run_estimator(log, "gtsam", params, np.random.default_rng(0)).final
+    real = gtsam.Marginals
 
     def indeterminate(*args):
+        if where == "query":
+            return Failing.making("marginalCovariance")(real(*args))
         raise RuntimeError(INDETERMINATE)
 
     monkeypatch.setattr(gtsam, "Marginals", indeterminate)
