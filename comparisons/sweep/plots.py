@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib import colormaps
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 from comparisons.plots import estimator_colors, save_figure
 
@@ -217,6 +218,8 @@ def paired_figure(cells: list[PairedCell]) -> Figure:
         ax.set_xlabel(f"{cells[0].line} - {cells[0].baseline}"
                       + (" [% of the baseline's mean]" if relative else ""), fontsize=9)
         ax.grid(True, axis="x", alpha=0.3)
+        # at most 5 ticks: the labels of small differences are long
+        ax.xaxis.set_major_locator(MaxNLocator(nbins=5))
     axes[0].set_yticks(range(len(rows)), [f"{lb}: {ct}" for lb, ct in rows], fontsize=8)
     axes[0].invert_yaxis()
     fig.suptitle(f"{cells[0].line} against {cells[0].baseline}: paired by seed, mean "
