@@ -253,9 +253,10 @@ with QR on a fresh iSAM2 over every accepted factor, and the run keeps QR
 revision, a re-association round or the map search has rebuilt the graph (a re-optimisation
 can put a landmark next to a pose that observes it, where the bearing is undefined: seen on
 `arena` at twice the assumed noise), and so are the batch marginals (:class:`Marginals`; seen
-on `arena` under injected clutter). An observation at zero range is dropped before it reaches the
-graph (:meth:`GtsamSmoother._degenerate`): QR would accept the indeterminate landmark it
-starts. Other GTSAM errors (RuntimeError from an indeterminate system, etc.) are caught and
+on `arena` under injected clutter; ``info["marginals_factorization"]`` says which
+answered). An observation at zero range is dropped before it reaches the graph
+(:meth:`GtsamSmoother._degenerate`): QR would accept the indeterminate landmark it starts.
+Other GTSAM errors (RuntimeError from an indeterminate system, etc.) are caught and
 recorded with the step in ``info["failures"]``. A failed update is retried without that step's
 observation factors on a rebuilt iSAM2; if that fails too the run continues by dead reckoning
 and ``finish`` reports ``status = "failed at step k: ..."``. A failed batch solve falls back to
@@ -381,9 +382,15 @@ class Marginals:
         if self._qr is None:
             params = gtsam.ISAM2Params()
             params.setFactorization("QR")
-            self._qr = gtsam.ISAM2(params)
-            self._qr.update(self._graph, self._values)
+            qr = gtsam.ISAM2(params)
+            qr.update(self._graph, self._values)
+            self._qr = qr   # only once it holds the graph: a failed update is not asked again
         return getattr(self._qr, method)(*args)
+
+    @property
+    def factorization(self) -> str:
+        """"QR" once a query was answered by the QR iSAM2, else "CHOLESKY"."""
+        return "CHOLESKY" if self._qr is None else "QR"
 
     def marginalCovariance(self, key: int) -> np.ndarray:
         return self._ask("marginalCovariance", key)
@@ -849,7 +856,7 @@ class GtsamSmoother(Estimator):
         lms = np.array([result.atPoint2(L(int(j))) for j in keep]).reshape(-1, 2)
         traj_cov: np.ndarray | None = None
         lm_cov = self.lm_cov[keep]
-        marg: gtsam.Marginals | None = None
+        marg: Marginals | None = None
         self._batch_result = result
         if self.final_covariances:
             traj_cov, lm_cov, marg, status = self._final_marginals(result, keep, status, info)
@@ -912,7 +919,7 @@ class GtsamSmoother(Estimator):
 
     def _final_marginals(self, result: gtsam.Values, keep: np.ndarray, status: str,
                          info: dict[str, Any]
-                         ) -> tuple[np.ndarray | None, np.ndarray, gtsam.Marginals | None, str]:
+                         ) -> tuple[np.ndarray | None, np.ndarray, Marginals | None, str]:
         """(trajectory covariances (T, 3, 3), landmark covariances (M, 2, 2) of ``keep``, the
         marginals, status) at the batch solution; on a GTSAM failure no trajectory covariances,
         the cached landmark ones and the failure in the status (if it was "ok")."""
@@ -931,9 +938,11 @@ class GtsamSmoother(Estimator):
             if status == "ok":
                 status = f"final marginals failed: {_one_line(e)}"
         info["marginals_seconds"] = time.perf_counter() - t1
+        if marg is not None:
+            info["marginals_factorization"] = marg.factorization
         return traj_cov, lm_cov, marg, status
 
-    def _calibration_report(self, values: gtsam.Values, marg: gtsam.Marginals | None,
+    def _calibration_report(self, values: gtsam.Values, marg: Marginals | None,
                             info: dict[str, Any]) -> dict[str, dict[str, float]]:
         """The calibration in ``values`` (the batch solution) with its marginal covariance, from
         ``marg`` when the final marginals were computed; iSAM2's last marginal when GTSAM fails

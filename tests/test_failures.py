@@ -56,18 +56,35 @@ def test_failing_estimators_are_recorded_and_the_others_go_on(broken):
     assert len(failed["per_seed"]) == 1
 
 
-def test_cli_records_a_degraded_smoother_and_exits_0(tmp_path):
-    """The case of the issue: GTSAM under a 10^5 noise scale. The smoother goes on (QR where
-    Cholesky gives up) and ends without final marginals; its status says so, in metrics.json
-    and the report, beside the other estimators' metrics (an estimator that raises: the test
-    below)."""
+def test_smoother_under_a_huge_noise_scale_goes_on(tmp_path):
+    """GTSAM under a 10^5 noise scale: the smoother goes on (QR where Cholesky gives up, in
+    the updates and in the final marginals) and ends "ok" beside dead reckoning."""
     out = tmp_path / "o"
     code = main(["run", "--estimators", "deadreckoning,gtsam", "--noise-scale", "100000",
-                 "--out", str(out)])
+                 "--no-report", "--out", str(out)])
+    assert code == 0
+    metrics = json.loads((out / "metrics.json").read_text())["estimators"]
+    assert metrics["gtsam"]["status"] == "ok"
+    assert metrics["deadreckoning"]["ate_rmse"] is not None
+
+
+def test_cli_records_a_degraded_smoother_and_exits_0(tmp_path, monkeypatch):
+    """A smoother whose final marginals fail (a GTSAM error QR cannot mend) ends without them;
+    its status says so, in metrics.json and the report, beside the other estimators' metrics
+    (an estimator that raises: the test below)."""
+    import estimators.gtsam_smoother as gs
+
+    def broken_marginals(*args):
+        raise RuntimeError("injected failure of the marginals")
+
+    monkeypatch.setattr(gs, "Marginals", broken_marginals)
+    out = tmp_path / "o"
+    code = main(["run", "--estimators", "deadreckoning,gtsam", "--out", str(out)])
     assert code == 0
     metrics = json.loads((out / "metrics.json").read_text())["estimators"]
     status = metrics["gtsam"]["status"]
-    assert status != "ok" and "failed" in status
+    assert status.startswith("final marginals failed: injected failure")
+    assert metrics["gtsam"]["ate_rmse"] is not None
     assert metrics["deadreckoning"]["ate_rmse"] is not None
     assert status.split(":")[0] in (out / "report.html").read_text()
 

@@ -580,6 +580,8 @@ def test_batch_marginals_cholesky_cannot_take_come_from_qr(log, monkeypatch, whe
     monkeypatch.setattr(gtsam, "Marginals", indeterminate)
     final = run_estimator(log, "gtsam", params, np.random.default_rng(0)).final
     assert final.status == "ok" and reference.status == "ok"
+    assert final.info["marginals_factorization"] == "QR"
+    assert reference.info["marginals_factorization"] == "CHOLESKY"
     np.testing.assert_allclose(final.trajectory_cov, reference.trajectory_cov, rtol=1e-6,
                                atol=1e-12)
     np.testing.assert_allclose(final.landmark_covs, reference.landmark_covs, rtol=1e-6,
