@@ -1339,6 +1339,11 @@ class GtsamSmoother(Estimator):
         self.S, self.S_cov, self.lm_mean, self.lm_cov = S, S_cov, mean, cov
         self.c, self.xc_cov = c, xc_cov
 
+    def _cache_rebuilt(self) -> None:
+        """:meth:`_cache` with every landmark's marginal from iSAM2, after the graph was rebuilt
+        (revision, re-association, map search); on QR where Cholesky gives up on it."""
+        self._on_qr_if_needed(lambda: self._cache(full=True))
+
     def _first_marginals(self, lms: np.ndarray, S: gtsam.Pose2, S_cov: np.ndarray,
                          c: np.ndarray | None = None, xc_cov: np.ndarray | None = None
                          ) -> np.ndarray:
@@ -1457,7 +1462,7 @@ class GtsamSmoother(Estimator):
         if not refresh:
             return
         try:
-            self._on_qr_if_needed(lambda: self._cache(full=True))
+            self._cache_rebuilt()
         except GTSAM_ERRORS as e:
             self.failed = f"failed after {what} at step {self.k - 1}: {_one_line(e)}"
             self.failures.append(self.failed)
@@ -1541,7 +1546,7 @@ class GtsamSmoother(Estimator):
         if not self.reassociation_rounds:
             return
         try:
-            self._on_qr_if_needed(lambda: self._cache(full=True))
+            self._cache_rebuilt()
         except GTSAM_ERRORS as e:   # the graph is sound: the batch solve goes on from it
             self.failures.append(f"cache after the final re-association: {_one_line(e)}")
             return
@@ -1812,7 +1817,7 @@ class GtsamSmoother(Estimator):
         # a removed landmark is left without observations: _adopt makes it gone
         self._adopt(state.assoc, used, "the map search", refresh=False)
         try:
-            self._on_qr_if_needed(lambda: self._cache(full=True))
+            self._cache_rebuilt()
         except GTSAM_ERRORS as e:
             self.failures.append(f"cache after the map search: {_one_line(e)}")
             return
