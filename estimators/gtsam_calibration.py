@@ -48,6 +48,7 @@ from gtsam.symbol_shorthand import C, L, X
 
 from .calibration import Calibration
 from .gtsam_frames import ODOMETRY_FLOOR, body_to_world, mount
+from .gtsam_marginals import Marginals
 from .models import wrap_angle
 
 CALIBRATION_KEY = C(0)
@@ -265,7 +266,7 @@ def smooth_with_calibration(log: Any, calib: Calibration | None, start_pose: np.
     c, c_cov = c0, np.zeros((0, 0))
     if key_c is not None:
         c = np.asarray(result.atVector(key_c), dtype=float)
-        c_cov = gtsam.Marginals(graph, result).marginalCovariance(key_c)
+        c_cov = Marginals(graph, result).marginalCovariance(key_c)
     return CalibratedSmoothing(
         poses, {j: np.asarray(result.atPoint2(L(j)), dtype=float) for j in sorted(seen)}, c,
         c_cov, calib.report(c, c_cov), optimizer.iterations(), graph.error(result))

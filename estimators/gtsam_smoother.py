@@ -296,6 +296,7 @@ from .gtsam_frames import (
     sensor_pose,
     sensor_tangent_to_robot_world,
 )
+from .gtsam_marginals import GTSAM_ERRORS, Marginals, cholesky_gave_up
 from .jcbb import jcbb, null_density, pair_innovations
 from .landmarks import COUNTER, HITS, KEEP_ALL, OracleLandmarks, policy_of
 from .map_matching import match_maps
@@ -343,62 +344,6 @@ LOOP_SEPARATION = 3.0
 LOOP_YOUNG_MAX = 30         # young landmarks a loop-closure search takes at most (its cost)
 # Ranges at most this many sensor range sigmas are degenerate (:func:`degenerate_observations`).
 DEGENERATE_RANGE = 1e-9
-# Errors GTSAM raises through its Python bindings (indeterminate system -> RuntimeError, a key
-# missing from the Bayes tree -> IndexError, a bad value type -> ValueError).
-GTSAM_ERRORS = (RuntimeError, ValueError, IndexError)
-
-
-def _cholesky_gave_up(error: Exception) -> bool:
-    """Whether GTSAM's error is the indeterminate-system one (a pivot Cholesky cannot take),
-    the one a switch to QR can mend."""
-    return isinstance(error, RuntimeError) and "ndeterminate" in str(error)
-
-
-class Marginals:
-    """The marginals of ``graph`` linearised at ``values``, as ``gtsam.Marginals`` answers them
-    (Cholesky); where Cholesky gives up (:func:`_cholesky_gave_up`), in the constructor or in a
-    query, that query and every later one is answered by a QR iSAM2 over the same graph at the
-    same linearisation point (the Python wrapper does not expose Marginals' own QR; the two
-    agree to round-off where both succeed)."""
-
-    def __init__(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
-        self._graph, self._values = graph, values
-        self._qr: gtsam.ISAM2 | None = None
-        self._cholesky: gtsam.Marginals | None = None
-        try:
-            self._cholesky = gtsam.Marginals(graph, values)
-        except GTSAM_ERRORS as e:
-            if not _cholesky_gave_up(e):
-                raise
-
-    def _ask(self, method: str, *args: Any) -> Any:
-        if self._cholesky is not None:
-            try:
-                return getattr(self._cholesky, method)(*args)
-            except GTSAM_ERRORS as e:
-                if not _cholesky_gave_up(e):
-                    raise
-                self._cholesky = None
-        if self._qr is None:
-            params = gtsam.ISAM2Params()
-            params.setFactorization("QR")
-            qr = gtsam.ISAM2(params)
-            qr.update(self._graph, self._values)
-            self._qr = qr   # only once it holds the graph: a failed update is not asked again
-        return getattr(self._qr, method)(*args)
-
-    @property
-    def factorization(self) -> str:
-        """"QR" once a query was answered by the QR iSAM2, else "CHOLESKY"."""
-        return "CHOLESKY" if self._qr is None else "QR"
-
-    def marginalCovariance(self, key: int) -> np.ndarray:
-        return self._ask("marginalCovariance", key)
-
-    def jointMarginalCovariance(self, keys: list[int]) -> Any:
-        return self._ask("jointMarginalCovariance", keys)
-
-
 def odometry_jacobian(motion: MotionModel, control: np.ndarray, offset: float) -> np.ndarray:
     """J (3, k): d xi / d u, the control's effect on the sensor-pose increment dS = M^-1 dX M in
     the tangent space of the measured increment (the frame of GTSAM's Between noise)."""
@@ -1200,7 +1145,7 @@ class GtsamSmoother(Estimator):
         try:
             self.isam.update(graph, values, [], self._root_ordering(k, seen))
         except GTSAM_ERRORS as e:
-            if not _cholesky_gave_up(e) or not self._to_qr(graph, values, k):
+            if not cholesky_gave_up(e) or not self._to_qr(graph, values, k):
                 raise
             return True
         return False
@@ -1219,7 +1164,7 @@ class GtsamSmoother(Estimator):
         try:
             return query()
         except GTSAM_ERRORS as e:
-            if not _cholesky_gave_up(e) or not self._to_qr(gtsam.NonlinearFactorGraph(),
+            if not cholesky_gave_up(e) or not self._to_qr(gtsam.NonlinearFactorGraph(),
                                                            gtsam.Values(), self.k):
                 raise
             return query()

@@ -432,6 +432,29 @@ def test_batch_smoother_recovers_injected_calibration():
     assert ate_cal < 0.5 * ate_plain
 
 
+def test_batch_calibration_sigma_comes_from_qr_where_cholesky_gives_up(monkeypatch):
+    """The calibrated batch's marginals where Cholesky cannot take them (gtsam.Marginals
+    raises GTSAM's indeterminate-system error): the calibration's covariance from QR, the same
+    to round-off; any other GTSAM error is raised as it is."""
+    import gtsam
+
+    log = simulate_seeded(short_calibration_scenario(60), 1)
+    cal = Calibration.build(["range_scale", "bearing_offset"], log.motion, log.sensor)
+    ref = smooth_with_calibration(log, cal, log.start_pose, log.start_cov, log.truth_ids)
+
+    def indeterminate(*args):
+        raise RuntimeError("Indeterminate linear system detected (injected)")
+
+    monkeypatch.setattr(gtsam, "Marginals", indeterminate)
+    res = smooth_with_calibration(log, cal, log.start_pose, log.start_cov, log.truth_ids)
+    assert np.all(np.linalg.eigvalsh(res.c_cov) > 0)
+    np.testing.assert_allclose(res.c_cov, ref.c_cov, rtol=1e-6, atol=1e-15)
+    monkeypatch.setattr(gtsam, "Marginals",
+                        lambda *a: (_ for _ in ()).throw(RuntimeError("another error")))
+    with pytest.raises(RuntimeError, match="another error"):
+        smooth_with_calibration(log, cal, log.start_pose, log.start_cov, log.truth_ids)
+
+
 # --- the Lego log -------------------------------------------------------------------------
 @pytest.mark.parametrize("estimator, bound", [("ekf", 60.0), ("gtsam", 58.0)])
 def test_lego_calibration_config(lego_log, estimator, bound):
