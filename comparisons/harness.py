@@ -303,13 +303,16 @@ def _repeated_runs(log: Log, name: str, params: EstimatorParams, seeds: list[int
 
 def score(log: Log, trace: Trace, gate: float | None = None, *,
           nis_includes_pose: bool = True) -> dict[str, Any]:
-    """The metrics of one trace; a failed estimator gets its status and timings only, and a
-    metric that cannot be computed marks the run failed instead of ending the comparison.
+    """The metrics of one trace; a failed estimator gets its status and its cost per step
+    only (over the steps it ran: its run time and finish time are those of a shorter run, so
+    they are left out of the means over runs), and a metric that cannot be computed marks the
+    run failed instead of ending the comparison.
     nis_includes_pose: see :func:`comparisons.metrics.evaluate.evaluate`."""
+    if trace.failed:
+        return {"status": trace.final.status, "runtime_s": None,
+                "ms_per_step": trace.ms_per_step, "finish_s": None}
     timings = {"runtime_s": trace.runtime_s, "ms_per_step": trace.ms_per_step,
                "finish_s": trace.finish_seconds}
-    if trace.failed:
-        return {"status": trace.final.status, **timings}
     try:
         return evaluate(log, trace, gate=gate, nis_includes_pose=nis_includes_pose)
     except Exception as exc:  # a metric's bug must not cost the other estimators' results

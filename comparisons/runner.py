@@ -41,6 +41,7 @@ def run_estimator(log: Log, name: str, params: EstimatorParams, rng: np.random.G
     finish_seconds = 0.0
 
     k = -1
+    timed = 0   # steps whose predict, correct and estimate ran (and were timed)
     try:
         est = make_estimator(name, params, rng)
         for k in range(T):
@@ -54,6 +55,7 @@ def run_estimator(log: Log, name: str, params: EstimatorParams, rng: np.random.G
                 result = est.correct(z)
             snapshot: Estimate = est.estimate()
             seconds[k] = time.perf_counter() - t0
+            timed = k + 1
             if not (np.all(np.isfinite(snapshot.pose)) and np.all(np.isfinite(snapshot.pose_cov))):
                 raise FloatingPointError("non-finite pose estimate")
 
@@ -91,4 +93,4 @@ def run_estimator(log: Log, name: str, params: EstimatorParams, rng: np.random.G
                               np.zeros((0, 2, 2)), assoc.copy(),
                               status=failure_status(where, exc))
     return Trace(name, oracle, poses, covs, assoc, is_new, nis, extras, seconds, final,
-                 finish_seconds, maps, samples)
+                 finish_seconds, maps, samples, steps_timed=timed)

@@ -40,6 +40,8 @@ class Trace:
     maps: per step, the map estimate (only when recorded); samples: per step, up to
         MAX_RECORDED_SAMPLES poses that represent the belief (particles), or None.
     step_seconds (T,): wall time of predict + correct per step; runtime_s their sum.
+    steps_timed: how many steps ran to the end of their estimate (T unless the estimator failed
+        on the way; None: all of ``step_seconds``); ms_per_step is over those steps.
     final: what ``finish`` returned; finish_seconds the time it took (e.g. a batch solve).
     """
 
@@ -57,6 +59,7 @@ class Trace:
     maps: list[MapSnapshot] | None = None
     samples: list[np.ndarray | None] | None = None
     info: dict = field(default_factory=dict)
+    steps_timed: int | None = None
 
     @property
     def failed(self) -> bool:
@@ -69,4 +72,6 @@ class Trace:
 
     @property
     def ms_per_step(self) -> float:
-        return 1000.0 * self.runtime_s / max(len(self.step_seconds), 1)
+        # a failed run's later steps did not run: its cost per step is over those that did
+        steps = len(self.step_seconds) if self.steps_timed is None else self.steps_timed
+        return 1000.0 * self.runtime_s / max(steps, 1)

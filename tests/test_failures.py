@@ -56,6 +56,34 @@ def test_failing_estimators_are_recorded_and_the_others_go_on(broken):
     assert len(failed["per_seed"]) == 1
 
 
+def test_a_failed_run_costs_per_step_what_its_steps_cost(broken):
+    """A run that fails at step 5 of 300 is timed over the 5 steps it ran, and its run time
+    (that of a shorter run) stays out of the means."""
+    result = compare("arena", estimators=["exploding", "diverging"], seed=0)
+    exploding, diverging = result.traces["exploding"], result.traces["diverging"]
+    assert exploding.steps_timed == 5 and np.count_nonzero(exploding.step_seconds) == 5
+    assert diverging.steps_timed == 4   # its step 3 ran, then its estimate was not finite
+    for name, trace in result.traces.items():
+        m = result.metrics[name]
+        assert m["ms_per_step"] == pytest.approx(
+            1000 * trace.step_seconds.sum() / trace.steps_timed)
+        assert m["ms_per_step"] > 1000 * trace.step_seconds.sum() / len(trace.step_seconds)
+        assert m["runtime_s"] is None and m["finish_s"] is None
+
+
+def test_the_fastest_repeat_is_one_that_ran_to_the_end():
+    """``slam-compare bench`` keeps the fastest of its repeats; a run that failed early is a
+    shorter run, not a faster one."""
+    from types import SimpleNamespace
+
+    from comparisons.commands.bench import fastest
+
+    failed = SimpleNamespace(failed=True, ms_per_step=0.1)
+    slow, quick = (SimpleNamespace(failed=False, ms_per_step=v) for v in (2.0, 1.0))
+    assert fastest([failed, slow, quick]) is quick
+    assert fastest([failed]) is failed
+
+
 def test_smoother_under_a_huge_noise_scale_goes_on(tmp_path):
     """GTSAM under a 10^5 noise scale: the smoother goes on (QR where Cholesky gives up, in
     the updates and in the final marginals) and ends "ok" beside dead reckoning."""

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from comparisons.logs import FORMATS, Log
+from comparisons.trace import Trace
 
 # The issue's benchmark log: the real Lego log beside the checkout (relative to the working folder).
 DEFAULT_LOG = Path("../shared/data/lego_robot")
@@ -105,13 +106,22 @@ def plain_bench(log: Log, particles: int = PLAIN_PARTICLES, steps: int | None = 
             "us_per_particle_step": 1e6 * total / (cut.num_steps * int(particles))}
 
 
+def fastest(traces: list[Trace]) -> Trace:
+    """The fastest of repeated runs (machines vary from run to run), among those that ran to
+    the end where any did: a run that failed early is not the fast one, it is a shorter one
+    (its ms per step is over the steps it ran)."""
+    ok = [t for t in traces if not t.failed]
+    return min(ok or traces, key=lambda t: t.ms_per_step)
+
+
 def bench(log: Log, particles: list[int], repeat: int = 1, seed: int = 1,
           estimators: tuple[str, ...] = PARTICLE_ESTIMATORS,
           kernels: tuple[str, ...] = KERNELS, plain_us: float | None = None) -> list[dict]:
     """One row per particle estimator, kernel and count: estimator, kernel, particles,
-    ms_per_step, log_seconds, us_per_particle_step and speedup (plain_us over the row's
-    us_per_particle_step; None without plain_us). FastSLAM 1.0 runs once per kernel; the other
-    particle filters have the numpy path only."""
+    ms_per_step, log_seconds, us_per_particle_step, speedup (plain_us over the row's
+    us_per_particle_step; None without plain_us) and status. FastSLAM 1.0 runs once per
+    kernel; the other particle filters have the numpy path only. The fastest of the ``repeat``
+    runs counts (:func:`fastest`)."""
     from comparisons.config import RunConfig, build_params
     from comparisons.runner import run_estimator
 
@@ -121,15 +131,16 @@ def bench(log: Log, particles: list[int], repeat: int = 1, seed: int = 1,
             for P in particles:
                 extra = {"kernel": kernel} if name == "fastslam" else {}
                 params = build_params(log, RunConfig(), name, particles=int(P), **extra)
-                best = min(run_estimator(log, name, params,
-                                         np.random.default_rng(seed)).runtime_s
-                           for _ in range(max(repeat, 1)))
-                ms = 1000.0 * best / log.num_steps
+                best = fastest([run_estimator(log, name, params, np.random.default_rng(seed))
+                                for _ in range(max(repeat, 1))])
+                ms = best.ms_per_step
                 per = 1000.0 * ms / P
+                ok = not best.failed
                 rows.append({"estimator": name, "kernel": kernel, "particles": int(P),
-                             "ms_per_step": ms, "log_seconds": best,
+                             "ms_per_step": ms, "log_seconds": best.runtime_s if ok else None,
                              "us_per_particle_step": per,
-                             "speedup": None if plain_us is None else plain_us / per})
+                             "speedup": None if plain_us is None else plain_us / per,
+                             "status": best.final.status})
     return rows
 
 
@@ -146,9 +157,11 @@ def per_step_bench(log: Log, estimators: tuple[str, ...] = PER_STEP_ESTIMATORS,
         params = build_params(log, RunConfig(), name)
         traces = [run_estimator(log, name, params, stream_rng(seed, name))
                   for _ in range(max(repeat, 1))]
-        best = min(traces, key=lambda t: t.runtime_s)
-        rows.append({"estimator": name, "ms_per_step": 1000.0 * best.runtime_s / log.num_steps,
-                     "log_seconds": best.runtime_s, "finish_s": best.finish_seconds,
+        best = fastest(traces)
+        ok = not best.failed
+        rows.append({"estimator": name, "ms_per_step": best.ms_per_step,
+                     "log_seconds": best.runtime_s if ok else None,
+                     "finish_s": best.finish_seconds if ok else None,
                      "status": best.final.status})
     return rows
 
@@ -220,7 +233,7 @@ def format_table(rows: list[dict]) -> str:
                            ("particles", "particles", "d"),
                            ("ms_per_step", "ms/step", ".2f"), ("log_seconds", "log s", ".2f"),
                            ("us_per_particle_step", "us/particle-step", ".2f"),
-                           ("speedup", "x plain", ".0f")])
+                           ("speedup", "x plain", ".0f"), ("status", "status", "")])
 
 
 def format_plain(row: dict) -> str:

@@ -119,6 +119,7 @@ def save_run_data(out_dir: str | Path, log: Log, traces: Mapping[str, Trace],
         estimators.append({
             "name": name, "estimator": trace.estimator, "oracle": bool(trace.oracle),
             "finish_seconds": float(trace.finish_seconds), "extras": list(trace.extras),
+            "steps_timed": trace.steps_timed,
             "status": trace.final.status, "final_info": to_jsonable(trace.final.info),
             "info": to_jsonable(trace.info),
             "has_trajectory_cov": trace.final.trajectory_cov is not None,
@@ -208,4 +209,5 @@ def _trace_from(i: int, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> 
         **{f: arrays[f"{p}/{f}"] for f in _TRACE_ARRAYS},
         extras={k: arrays[f"{p}/extras/{k}"] for k in meta["extras"]},
         final=final, finish_seconds=float(meta["finish_seconds"]),
-        maps=None, samples=None, info=meta.get("info") or {})
+        maps=None, samples=None, info=meta.get("info") or {},
+        steps_timed=meta.get("steps_timed"))
