@@ -271,3 +271,22 @@ def test_sweep_report_shows_the_monte_carlo_nees_over_its_seeds(tmp_path):
     paths = build_sweep_report(tmp_path / "out")
     page = paths["html"].read_text()
     assert 'id="fig-short_nees"' in page and "chi2(3 R) / R" in page
+
+
+def test_sweep_monte_carlo_nees_keeps_a_run_that_failed_on_the_way():
+    """A seed whose estimator failed at step 2 takes part in the sweep's NEES test: from its
+    failure on its NEES is NaN, and those steps count as outside the band."""
+    from comparisons.sweep.analysis import nees_curves
+
+    def record(seed, nees, status="ok"):
+        return {"label": "S", "line": "ekf", "seed": seed, "grid": {}, "status": status,
+                "log": {"scenario_seed": seed},
+                "series": {"nees": nees, "nees_scored": [True] * len(nees)}}
+
+    good = [record(s, [3.0] * 5) for s in range(3)]
+    broken = record(3, [3.0, 3.0, None, None, None], status="failed")
+    (with_it,) = nees_curves([*good, broken])
+    (without,) = nees_curves(good)
+    assert int(with_it.test.runs.max()) == 4 and int(without.test.runs.max()) == 3
+    assert without.test.share_inside == 1.0
+    assert with_it.test.share_inside == pytest.approx(2 / 5)

@@ -333,15 +333,50 @@ def test_paired_differences_are_by_seed():
                        "the interval above 0), lower in 0 (0 with it below 0)")
 
 
+def _run(label, line, seed, estimator, varies, **metrics):
+    r = _record(label, line, seed, {}, **metrics)
+    return {**r, "estimator": estimator, "log": {**r["log"], "varies_with_seed": varies}}
+
+
 def test_paired_seeds_that_repeat_one_run_count_once():
     # deterministic lines on a log the seed does not change: five copies of one difference
-    recs = [_record("R", line, seed, {}, association_accuracy=0.5 + 0.01 * (line == "b"))
+    recs = [_run("R", line, seed, "ekf" if line == "a" else "gtsam", False,
+                 association_accuracy=0.5 + 0.01 * (line == "b"))
             for seed in range(5) for line in ("a", "b")]
     (cell,) = paired(recs, [("b", "a")], metrics=("association_accuracy",))
     assert cell.repeated and cell.difference.n == 1 and cell.cell == {}
     assert cell.difference.mean == pytest.approx(0.01)
     assert cell.verdict == "no interval (n < 2)"
     assert paired_findings([cell])[0].endswith("; 1 of one run, without an interval")
+
+
+def test_paired_seeds_are_copies_only_when_nothing_varies_with_them():
+    """Equal values on every seed are not copies where the log changes with the seed (a
+    simulated log) or an estimator draws random numbers: five samples, not one."""
+    for varies, estimator in ((True, "ekf"), (False, "fastslam")):
+        recs = [_run("S", line, seed, estimator if line == "b" else "ekf", varies,
+                     association_accuracy=1.0) for seed in range(5) for line in ("a", "b")]
+        (cell,) = paired(recs, [("b", "a")], metrics=("association_accuracy",))
+        assert not cell.repeated and cell.difference.n == 5
+        assert cell.verdict == "no difference resolved"
+    # a results file without varies_with_seed: the values decide, as they did
+    old = [_record("O", line, seed, {}, association_accuracy=1.0)
+           for seed in range(5) for line in ("a", "b")]
+    (cell,) = paired(old, [("b", "a")], metrics=("association_accuracy",))
+    assert cell.repeated
+
+
+def test_a_trial_s_log_varies_with_its_seed_when_simulated_or_perturbed():
+    from comparisons.harness import LogSpec
+    from comparisons.sweep.trial import varies_with_seed
+
+    assert not varies_with_seed(LogSpec(path="x"))
+    assert not varies_with_seed(LogSpec(path="x", perturb={"clutter_rate": 0.0,
+                                                           "detection_probability": 1.0}))
+    assert varies_with_seed(LogSpec(path="x", perturb={"clutter_rate": 2.0}))
+    assert varies_with_seed(LogSpec(path="x", perturb={"detection_probability": 0.8}))
+    assert varies_with_seed(LogSpec(path="x", perturb={"noise_scale": 1.5}))
+    assert varies_with_seed(LogSpec(scenario="arena", scenario_seed=3))
 
 
 def test_compare_does_not_change_trial_ids(tmp_path):
@@ -356,6 +391,18 @@ def test_diverged_needs_truth_and_threshold():
     assert metric_value(r, "diverged") == 1.0  # truth positions but no finite ATE
     assert metric_value({**r, "log": {"has_truth_positions": False}}, "diverged") is None
     assert metric_value({**r, "diverged_ate": None}, "diverged") is None
+
+
+def test_a_run_whose_estimator_failed_diverged():
+    """An estimator that failed on the way (a non-finite pose ends the run as a failure) counts
+    as diverged; a trial that failed before its estimator ran is not scored; neither has the
+    other metrics."""
+    ok = _record("L", "ekf", 0, {}, ate_rmse=3.0, association_accuracy=0.9)
+    failed = {**ok, "status": "failed", "metrics": {"status": "failed: at step 3: ..."}}
+    assert metric_value(ok, "diverged") == 0.0
+    assert metric_value(failed, "diverged") == 1.0
+    assert metric_value({**failed, "metrics": None}, "diverged") is None
+    assert metric_value(failed, "association_accuracy") is None
 
 
 def test_extras_summary_means_finite_values():

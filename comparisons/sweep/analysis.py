@@ -46,18 +46,24 @@ AXIS_NAMES = {"clutter_rate": "clutter rate (false detections per step)",
 
 
 def metric_value(record: dict[str, Any], key: str) -> float | None:
-    """One metric of a finished trial (None where not defined); ``diverged`` is 0 or 1."""
-    if record.get("status") != "ok":
-        return None
+    """One metric of a finished trial (None where not defined); ``diverged`` is 0 or 1.
+
+    A run diverged when its ATE is above the trial's ``diverged_ate``, when it has no finite
+    estimate, or when its estimator failed on the way (a non-finite pose ends a run as a
+    failure); a trial that failed before its estimator ran (no metrics) is not scored."""
     metrics = record.get("metrics") or {}
     if key == "diverged":
         threshold = record.get("diverged_ate")
         if threshold is None or not (record.get("log") or {}).get("has_truth_positions"):
             return None
+        if record.get("status") != "ok":
+            return None if record.get("metrics") is None else 1.0
         ate = metrics.get("ate_rmse")
         if ate is None:  # the log has truth positions: no ATE means a non-finite estimate
             return 1.0
         return float(ate > threshold)
+    if record.get("status") != "ok":
+        return None
     if key in metrics:
         v = metrics[key]
     else:
@@ -201,7 +207,9 @@ class NeesCurve:
 def nees_curves(records: list[dict[str, Any]]) -> list[NeesCurve]:
     """Per simulated log and line, the Monte Carlo NEES test over the seeds of the trials that
     ran at the cell where every axis takes its easiest value (the runs must have one length; a
-    log read from files is left out: its seeds share the log's noise)."""
+    log read from files is left out: its seeds share the log's noise). A run whose estimator
+    failed on the way takes part: its NEES is NaN from the failure on, which counts as outside
+    the band (``comparisons/metrics/monte_carlo.py``)."""
     import numpy as np
 
     from comparisons.metrics.monte_carlo import monte_carlo_consistency
@@ -216,7 +224,7 @@ def nees_curves(records: list[dict[str, Any]]) -> list[NeesCurve]:
             for k, v in (r.get("grid") or {}).items():
                 values[k].add(v)
         cell = {k: easiest(k, sorted(v)) for k, v in values.items()}
-        chosen = [r for r in recs if r.get("status") == "ok" and r.get("series")
+        chosen = [r for r in recs if r.get("series")
                   and (r.get("log") or {}).get("scenario_seed") is not None
                   and all((r.get("grid") or {}).get(k) == v for k, v in cell.items())]
         for line in line_order([r["line"] for r in chosen]):
@@ -245,9 +253,12 @@ class PairedCell:
     ``unpaired``: seeds where one of the two has the metric and the other has not (a failed
     run, a non-finite estimate); they are left out of the difference, so a line that breaks on
     its hardest seeds is compared on the others only, and the report says how many.
-    ``repeated``: every seed gave both lines the same values (deterministic estimators on a log
-    the seed does not change: a real log without injected noise), so the seeds are copies of
-    one run and the difference counts once (n = 1, no interval)."""
+    ``repeated``: the seeds are copies of one run, so the difference counts once (n = 1, no
+    interval): both estimators are deterministic and the log does not change with the seed (a
+    log read from files without injected noise: the trial's ``log.varies_with_seed`` is
+    false). Decided from what ran, not from the values: on simulated logs two lines can agree
+    on every seed (accuracy 1.0 each) and still be independent samples. (A results file
+    without ``varies_with_seed`` falls back to the values: every seed gave both the same.)"""
 
     label: str
     cell: dict[str, Any]
@@ -290,13 +301,22 @@ def paired(records: list[dict[str, Any]], pairs: Sequence[tuple[str, str]],
     against its baseline (:class:`PairedCell`); the cells of a log sorted by their grid values
     (axis by axis, in the order of the axes' names). Cells where the two have no seed in common
     are left out."""
+    from estimators import is_stochastic
+
     values: dict[tuple, dict[int, float]] = defaultdict(dict)
     cells: dict[tuple[str, CellKey], dict[str, Any]] = {}
     labels: list[str] = []
+    copies: dict[tuple, bool] = {}    # (label, cell, line): every seed runs the same thing
+    unknown: dict[tuple, bool] = {}   # (label, cell, line): a record without varies_with_seed
     for r in records:
         cell = r.get("grid") or {}
         key = (r["label"], cell_key(cell))
         cells.setdefault(key, cell)
+        varies = (r.get("log") or {}).get("varies_with_seed")
+        if varies is None and r.get("log") is not None:
+            unknown[(*key, r["line"])] = True
+        same = varies is False and not is_stochastic(r["estimator"])
+        copies[(*key, r["line"])] = copies.get((*key, r["line"]), True) and same
         if r["label"] not in labels:
             labels.append(r["label"])
         for metric in metrics:
@@ -313,7 +333,10 @@ def paired(records: list[dict[str, Any]], pairs: Sequence[tuple[str, str]],
                     seeds = sorted(set(a) & set(b))
                     if not seeds:
                         continue
-                    repeated = len(seeds) > 1 and len({(a[s], b[s]) for s in seeds}) == 1
+                    repeated = len(seeds) > 1 and copies.get((*key, line), False) and copies.get(
+                        (*key, baseline), False)
+                    if unknown.get((*key, line)) or unknown.get((*key, baseline)):
+                        repeated = len(seeds) > 1 and len({(a[s], b[s]) for s in seeds}) == 1
                     diffs = [a[s] - b[s] for s in (seeds[:1] if repeated else seeds)]
                     out.append(PairedCell(
                         label, cells[key], line, baseline, metric,

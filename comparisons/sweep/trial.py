@@ -58,6 +58,15 @@ def log_spec(params: dict[str, Any], cwd: str, run_config: RunConfig,
                    robot=int(spec.get("robot", 1)), perturb=perturb)
 
 
+def varies_with_seed(spec: LogSpec) -> bool:
+    """Whether the trial's log changes with its seed: a simulated log (scenario_seed = seed)
+    or injected noise, missed detections or clutter (drawn from the seed's stream)."""
+    p = spec.perturb or {}
+    return (spec.scenario is not None or float(p.get("clutter_rate", 0.0)) != 0.0
+            or float(p.get("detection_probability", 1.0)) != 1.0
+            or float(p.get("noise_scale", 1.0)) != 1.0)
+
+
 def _finite(v: Any) -> Any:
     if isinstance(v, dict):
         return {k: _finite(x) for k, x in v.items()}
@@ -115,6 +124,7 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
         info = {} if spec.scenario is None else {"scenario_seed": spec.scenario_seed}
         record["log"] = {"name": log.name, "steps": log.num_steps,
                          "observations": log.num_observations, "length_unit": log.length_unit,
+                         "varies_with_seed": varies_with_seed(spec),
                          "has_truth_associations": log.truth_ids is not None,
                          "has_truth_positions": log.truth_xy is not None, **info}
         name = params["estimator"]
