@@ -51,7 +51,12 @@ Step t:
       Sigma_x = (I - K H_x) Sigma_x (I - K H_x)^T + K S K^T, which also holds for the
       rank-deficient R_t of the differential drive), and the weight takes the factor
       N(z - z_hat; 0, L) with L at the current Sigma_x: the factors multiply to the joint
-      marginal likelihood of the step's pairs (chain rule, in any order). With
+      marginal likelihood of the step's pairs (chain rule, in any order) when they pair
+      distinct landmarks (mutual exclusion, the default). Where one landmark takes two of a
+      step's observations (``assignment = "sequential"``, or given associations that repeat a
+      landmark), each factor uses that landmark as it was at the step's start, so its error
+      counts as independent noise twice: the proposal is then a little too narrow and the
+      product is not the joint likelihood (the landmark's own update is exact). With
       ``outlier_probability``, a pair whose d^2 there exceeds the chi-square(2) quantile is
       refused (dropped: no pose update, no landmark update, no new landmark). An unpaired
       observation's factor is min_likelihood (the book's p0), as in 1.0.

@@ -66,8 +66,14 @@ NEG_LOG_2PI = float(-np.log(2.0 * np.pi))
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _wrap(a: float) -> float:
-    # wrap_angle's floor form, in its order: a - 2 pi floor((a + pi) / (2 pi))
-    return a - math.floor((a + np.pi) / TWO_PI) * TWO_PI
+    # wrap_angle's floor form, in its order: a - 2 pi floor((a + pi) / (2 pi)), with its turn
+    # back where rounding leaves [-pi, pi)
+    r = a - math.floor((a + np.pi) / TWO_PI) * TWO_PI
+    if r < -np.pi:
+        r += TWO_PI
+    if r >= np.pi:
+        r -= TWO_PI
+    return r
 
 
 @njit(cache=True, error_model="numpy", inline="always")

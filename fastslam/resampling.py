@@ -24,7 +24,10 @@ def effective_sample_size(weights: np.ndarray) -> float:
 
 def _cumulative(weights: np.ndarray) -> np.ndarray:
     c = np.cumsum(np.asarray(weights, dtype=float))
-    c[-1] = 1.0  # round-off: the last bin must catch every position < 1
+    # round-off: the last bin of positive weight must catch every position < 1 (the sum may
+    # fall short of 1 by an ulp); trailing zero weights share its value, and searchsorted
+    # (side "right") picks the first of equal entries, so they are never drawn
+    c[c >= c[-1]] = 1.0
     return c
 
 

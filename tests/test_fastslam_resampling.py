@@ -114,3 +114,14 @@ def test_effective_sample_size() -> None:
 def test_unknown_scheme_is_rejected() -> None:
     with pytest.raises(ValueError, match="unknown resampling"):
         resampler("wheel")
+
+
+def test_trailing_zero_weights_are_never_drawn():
+    """Weights that sum to one ulp short of 1 with zero weights at the end: a position in the
+    gap [sum w, 1) goes to the last particle of positive weight, not to a zero-weight one."""
+    w = np.array([0.1] * 10 + [0.0, 0.0])
+    assert np.cumsum(w)[-1] < 1.0
+    positions = np.array([0.0, 0.5, np.cumsum(w)[-1], np.nextafter(1.0, 0.0)])
+    assert indices_from_positions(w, positions).tolist() == [0, 5, 9, 9]
+    # a positive last weight keeps the last bin
+    assert indices_from_positions(np.array([0.5, 0.5]), np.array([0.99])).tolist() == [1]

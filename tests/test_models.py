@@ -40,6 +40,24 @@ def test_wrap_angle_range():
     assert np.allclose(np.cos(w), np.cos(a)) and np.allclose(np.sin(w), np.sin(a))
 
 
+def test_wrap_angle_stays_in_range_where_rounding_leaves_it():
+    """Angles whose floor quotient rounds onto an integer (pi - 1 ulp, odd multiples of pi):
+    the scalar path, the array path and FastSLAM's compiled kernel all give a value in
+    [-pi, pi), the same one, equal to the angle modulo 2 pi."""
+    from fastslam.kernel import _wrap
+
+    edge = [np.nextafter(np.pi, 0.0), -13 * np.pi, 13 * np.pi, np.nextafter(-np.pi, 0.0),
+            np.nextafter(-np.pi, -4.0), 1e6 * np.pi]
+    edge += [np.nextafter(np.pi, 0.0) + 2 * np.pi * k for k in range(-30, 31)]
+    arr = wrap_angle(np.array(edge))
+    for x, w in zip(edge, arr, strict=True):
+        scalar, compiled = float(wrap_angle(x)), float(_wrap(x))
+        assert -np.pi <= w < np.pi and scalar == w == compiled, (x, w, scalar, compiled)
+        assert np.sin(w) == pytest.approx(np.sin(x), abs=1e-9)
+        assert np.cos(w) == pytest.approx(np.cos(x), abs=1e-9)
+    assert float(wrap_angle(np.nextafter(np.pi, 0.0))) > 3.14   # pi - 1 ulp stays near pi
+
+
 def test_circular_mean_across_the_cut():
     assert circular_mean(np.array([np.pi - 0.1, -np.pi + 0.1])) == pytest.approx(-np.pi, abs=1e-12)
     assert circular_mean(np.array([0.1, 0.3]), np.array([3.0, 1.0])) == pytest.approx(
