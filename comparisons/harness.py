@@ -49,7 +49,7 @@ from .metrics.evaluate import evaluate
 from .resources import check_memory
 from .runner import run_estimator
 from .simulator.scenario import DEFAULT_SCENARIO
-from .trace import Trace, failure_status
+from .trace import IN_THE_METRICS, Trace, failure_status
 
 DEFAULT_ESTIMATORS = ("deadreckoning", "fastslam", "ekf", "gtsam")
 # Runs of a stochastic estimator per comparison unless told otherwise.
@@ -304,9 +304,10 @@ def _repeated_runs(log: Log, name: str, params: EstimatorParams, seeds: list[int
 def score(log: Log, trace: Trace, gate: float | None = None, *,
           nis_includes_pose: bool = True) -> dict[str, Any]:
     """The metrics of one trace; a failed estimator gets its status and its cost per step
-    only (over the steps it ran: its run time and finish time are those of a shorter run, so
-    they are left out of the means over runs), and a metric that cannot be computed marks the
-    run failed instead of ending the comparison.
+    only (over the steps it ran), its run and finish times left out of the means over runs (a
+    run that failed on the way is a shorter run, one that failed in ``finish`` has no finished
+    solve); a metric that cannot be computed marks the run failed instead of ending the
+    comparison.
     nis_includes_pose: see :func:`comparisons.metrics.evaluate.evaluate`."""
     if trace.failed:
         return {"status": trace.final.status, "runtime_s": None,
@@ -316,7 +317,7 @@ def score(log: Log, trace: Trace, gate: float | None = None, *,
     try:
         return evaluate(log, trace, gate=gate, nis_includes_pose=nis_includes_pose)
     except Exception as exc:  # a metric's bug must not cost the other estimators' results
-        return {"status": failure_status("in the metrics", exc), **timings}
+        return {"status": failure_status(IN_THE_METRICS, exc), **timings}
 
 
 def _as_config(config: RunConfig | str | Path | dict | None) -> RunConfig:

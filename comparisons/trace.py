@@ -17,6 +17,10 @@ MAX_RECORDED_SAMPLES = 100
 FAILED = "failed"
 
 
+# Where a failure of the metrics (not of the estimator) is recorded: ``failed: in the metrics: ...``
+IN_THE_METRICS = "in the metrics"
+
+
 def failure_status(where: str, error: BaseException | str) -> str:
     """``failed: <where>: <the error on one line>``, as recorded in ``metrics.json``."""
     text = error if isinstance(error, str) else f"{type(error).__name__}: {error}"

@@ -585,6 +585,7 @@ class GtsamSmoother(Estimator):
 
         active = np.flatnonzero(~self.pruned)
         pose = np.array([S_pred.x(), S_pred.y(), S_pred.theta()])
+        tracks = self.tracks.copy()   # the policy state before the step's events
         if len(active) and self.policy.needs_visibility:
             z_hat_all = (expected_measurement(pose, self.lm_mean[active], 0.0) if step is None
                          else self.calib.measure(step.x, self.lm_mean[active], self.c))
@@ -595,30 +596,17 @@ class GtsamSmoother(Estimator):
         dropped = self._degenerate(z)
         use = np.flatnonzero(~dropped)
         za = z[use]
-        if len(use) and len(active):
-            cand = active
-            if self.prefilter:
-                d2 = self._pregate_distances(za, pose, dS, odo_cov, active, step)   # (n, A)
-                passed = d2 <= self.pregate
-                out.extras["candidates"][use] = passed.sum(axis=1)
-                cand = active[np.any(passed, axis=0)]
-            else:
-                out.extras["candidates"][use] = len(active)
-            if len(cand):
-                joint = self.criterion == "jcbb"
-                dz, S, Sigma = self._innovations(za, pose, dS, odo_cov, cand, joint=joint,
-                                                 step=step)
-                d2 = mahalanobis_squared(dz, S)                  # (n, C)
-                choice, displaced = self._choose(za, pose, cand, dz, S, d2, Sigma, step)
-                dropped[use] |= displaced
-                for a, i in enumerate(use):
-                    if choice[a] == NEW_LANDMARK:
-                        continue
-                    if d2[a, choice[a]] > self.outlier_gate:     # refused as an outlier
-                        dropped[i] = True
-                        continue
-                    out.landmark_ids[i] = int(cand[choice[a]])
-                    out.nis[i] = float(d2[a, choice[a]])
+        lost = False   # the step's observations dropped by a GTSAM error
+        try:
+            if len(use) and len(active):
+                self._associate(za, use, pose, dS, odo_cov, active, step, out, dropped)
+        except GTSAM_ERRORS as e:   # a marginal GTSAM cannot give, also on QR: no association
+            self.failures.append(f"step {self.k}: the association's marginals: {_one_line(e)} "
+                                 "(its observations dropped)")
+            out.landmark_ids[:] = NO_LANDMARK
+            out.nis[:] = np.nan
+            dropped[:] = True
+            lost = True
         matched = out.landmark_ids >= 0
         self.policy.observed(self.tracks, out.landmark_ids[matched])
         # Every observation that matched none (and was not dropped) starts its own landmark.
@@ -626,6 +614,10 @@ class GtsamSmoother(Estimator):
         out.landmark_ids[new] = len(self.tracks) + np.arange(len(new))
         out.is_new[new] = True
         self._commit(z, out, S_pred, dS, odo_cov, step)
+        if lost or self.k - 1 in self.failed_steps:
+            # the step's observations were dropped (no association, or GTSAM refused their
+            # factors): the landmark policy counts neither its hits nor its misses
+            self.tracks = tracks
         self.pruned[active] |= self.policy.removed(self.tracks[active])
         every = self.params.revise_every
         if (self.params.revise and every is not None and self.failed is None
@@ -635,6 +627,37 @@ class GtsamSmoother(Estimator):
                 and len(self.assoc_history) % self.params.loop_closure_every == 0):
             self._close_loop()
         return out
+
+    def _associate(self, za: np.ndarray, use: np.ndarray, pose: np.ndarray, dS: gtsam.Pose2,
+                   odo_cov: np.ndarray, active: np.ndarray, step: _CalibratedStep | None,
+                   out: StepAssociations, dropped: np.ndarray) -> None:
+        """The step's association of observations ``za`` (those at indices ``use``) against the
+        ``active`` landmarks: pre-gate, exact innovations, the association rule, the outlier
+        gate; writes ``out`` (landmark ids, NIS, candidates) and ``dropped`` in place. Raises
+        GTSAM's error where a marginal cannot be had."""
+        cand = active
+        if self.prefilter:
+            d2 = self._pregate_distances(za, pose, dS, odo_cov, active, step)   # (n, A)
+            passed = d2 <= self.pregate
+            out.extras["candidates"][use] = passed.sum(axis=1)
+            cand = active[np.any(passed, axis=0)]
+        else:
+            out.extras["candidates"][use] = len(active)
+        if len(cand):
+            joint = self.criterion == "jcbb"
+            dz, S, Sigma = self._innovations(za, pose, dS, odo_cov, cand, joint=joint,
+                                             step=step)
+            d2 = mahalanobis_squared(dz, S)                  # (n, C)
+            choice, displaced = self._choose(za, pose, cand, dz, S, d2, Sigma, step)
+            dropped[use] |= displaced
+            for a, i in enumerate(use):
+                if choice[a] == NEW_LANDMARK:
+                    continue
+                if d2[a, choice[a]] > self.outlier_gate:     # refused as an outlier
+                    dropped[i] = True
+                    continue
+                out.landmark_ids[i] = int(cand[choice[a]])
+                out.nis[i] = float(d2[a, choice[a]])
 
     def _choose(self, z: np.ndarray, pose: np.ndarray, cand: np.ndarray, dz: np.ndarray,
                 S: np.ndarray, d2: np.ndarray, Sigma: np.ndarray | None,
@@ -1761,6 +1784,10 @@ class GtsamSmoother(Estimator):
         self.lm_cov = np.concatenate([self.lm_cov, np.full((grown, 2, 2), np.nan)])
         # a removed landmark is left without observations: _adopt makes it gone
         self._adopt(state.assoc, used, "the map search", refresh=False)
+        # _adopt counts every observation of a new landmark as a hit; online, the first one
+        # starts the landmark and is none (n observations, n - 1 hits): the same here
+        born = [j for j in range(first_id, next_id) if j in used]
+        self.tracks[born] -= self.policy.observed_delta
         try:
             self._cache_rebuilt()
         except GTSAM_ERRORS as e:

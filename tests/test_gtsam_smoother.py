@@ -630,9 +630,12 @@ def test_failed_step_is_dropped_and_the_run_goes_on(log, monkeypatch):
     z = log.observations(10)
     assert len(z)
     est.predict(log.controls[10])
+    tracks = est.tracks.copy()
     out = est.correct(z)
     assert (out.landmark_ids == -1).all()
     assert est.failures and est.failures[0].startswith("step 10:")
+    # the dropped observations are neither hits nor misses of the landmark policy
+    np.testing.assert_array_equal(est.tracks, tracks)
     for k in range(11, log.num_steps):
         est.predict(log.controls[k])
         est.correct(log.observations(k))
@@ -641,6 +644,41 @@ def test_failed_step_is_dropped_and_the_run_goes_on(log, monkeypatch):
     assert final.trajectory.shape == (log.num_steps, 3)
     assert len(final.landmarks) == len(LANDMARKS)
     assert "step 10:" in final.info["failures"][0]
+
+
+def test_a_marginal_gtsam_cannot_give_drops_the_step_and_the_run_goes_on(log, monkeypatch):
+    """A GTSAM error in the step's joint marginal that QR cannot mend (not the indeterminate
+    one): the step's observations are dropped and recorded, its odometry is kept, the landmark
+    policy counts nothing of it, and the run goes on to a sound finish."""
+    params = synthetic_params(log, track_confirmation=(2, 4))
+    est = gs.GtsamSmoother(params, np.random.default_rng(0))
+    drive(est, log, steps=10)
+    real, calls = est._joint_marginal, []
+
+    def fail_once(keys):
+        calls.append(list(keys))
+        if len(calls) == 1:
+            raise RuntimeError("some other GTSAM error (injected)")
+        return real(keys)
+
+    monkeypatch.setattr(est, "_joint_marginal", fail_once)
+    z = log.observations(10)
+    assert len(z)
+    est.predict(log.controls[10])
+    tracks = est.tracks.copy()
+    out = est.correct(z)
+    assert calls, "the step asked for its candidates' joint marginal"
+    assert (out.landmark_ids == -1).all() and not out.is_new.any()
+    assert est.failures == ["step 10: the association's marginals: some other "
+                            "GTSAM error (injected) (its observations dropped)"]
+    np.testing.assert_array_equal(est.tracks, tracks)
+    assert est.k == 11 and est.failed is None
+    for k in range(11, log.num_steps):
+        est.predict(log.controls[k])
+        est.correct(log.observations(k))
+    final = est.finish()
+    assert final.status == "ok" and final.trajectory.shape == (log.num_steps, 3)
+    assert len(final.landmarks) == len(LANDMARKS)
 
 
 def test_unrecoverable_failure_ends_with_a_status(log, monkeypatch):

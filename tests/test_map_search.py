@@ -16,6 +16,7 @@ from comparisons.metrics.association import association_scores
 from comparisons.metrics.evaluate import evaluate
 from comparisons.runner import run_estimator
 from estimators.gtsam_smoother import GtsamSmoother
+from estimators.landmarks import HITS
 from estimators.map_objective import (
     clutter_charge,
     drop_price,
@@ -203,6 +204,13 @@ def test_a_birth_restores_a_landmark_whose_observations_were_dropped(log):
     assert info["objective_after"] < info["objective_before"]
     assert len(final.landmark_ids) == len(LANDMARKS)
     assert accuracy(log, final) >= good - 0.02
+    # the policy state counts the born landmark's hits as an online one's: every observation
+    # but the first, which starts it
+    flat = np.concatenate(est.assoc_history)
+    counts = np.bincount(flat[flat >= 0], minlength=len(est.tracks))
+    live = np.flatnonzero(~est.gone)
+    assert live.max() >= len(est.tracks) - info["births"]   # a born landmark is among them
+    np.testing.assert_array_equal(est.tracks[live, HITS], counts[live] - 1)
 
 
 def test_a_removal_merges_a_duplicate_back(log):

@@ -359,6 +359,13 @@ def test_paired_seeds_are_copies_only_when_nothing_varies_with_them():
         (cell,) = paired(recs, [("b", "a")], metrics=("association_accuracy",))
         assert not cell.repeated and cell.difference.n == 5
         assert cell.verdict == "no difference resolved"
+    # a trial that died before its log (no "log") does not make copies independent
+    recs = [_run("R", line, seed, "ekf", False, association_accuracy=0.5 + 0.01 * (line == "b"))
+            for seed in range(5) for line in ("a", "b")]
+    recs.append({**_run("R", "b", 7, "ekf", False), "status": "failed", "log": None,
+                 "metrics": None})
+    (cell,) = paired(recs, [("b", "a")], metrics=("association_accuracy",))
+    assert cell.repeated and cell.difference.n == 1
     # a results file without varies_with_seed: the values decide, as they did
     old = [_record("O", line, seed, {}, association_accuracy=1.0)
            for seed in range(5) for line in ("a", "b")]
@@ -403,6 +410,11 @@ def test_a_run_whose_estimator_failed_diverged():
     assert metric_value(failed, "diverged") == 1.0
     assert metric_value({**failed, "metrics": None}, "diverged") is None
     assert metric_value(failed, "association_accuracy") is None
+    # a failure of the metrics, or of the trial after them, is not the estimator's
+    metrics_bug = {**failed, "metrics": {"status": "failed: in the metrics: KeyError: 'x'"}}
+    assert metric_value(metrics_bug, "diverged") is None
+    after = {**ok, "status": "failed", "error": "ValueError: in the extras"}
+    assert metric_value(after, "diverged") is None
 
 
 def test_extras_summary_means_finite_values():

@@ -4,9 +4,11 @@ estimators' milliseconds per step; with ``--clutter N``, every estimator's milli
 under heavy clutter.
 
 Each particle count runs the whole log ``--repeat`` times through ``comparisons.runner`` and
-reports the fastest run (``Trace.runtime_s``: predict + correct + estimate, the filter loop only)
-as ms per step, the whole-log time and microseconds per particle-step, for FastSLAM 1.0 with
-each of ``--kernels`` (the compiled numba kernel and the vectorised numpy path) and FastSLAM 2.0.
+reports the fastest run that ran to the end (``Trace.ms_per_step``: predict + correct +
+estimate, the filter loop only; a failed run only when every repeat failed, with its status and
+its ms over the steps it ran) as ms per step, the whole-log time and microseconds per
+particle-step, for FastSLAM 1.0 with each of ``--kernels`` (the compiled numba kernel and the
+vectorised numpy path) and FastSLAM 2.0.
 Before any timing, the numba kernel runs once on the log's first steps, so that its compilation
 (or the load of its on-disk cache) is not in the figures; the output gives that warm-up time
 apart.

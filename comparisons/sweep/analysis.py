@@ -4,12 +4,15 @@ For each log (``label``) and each grid axis that takes more than one value there
 metric against that axis holds the other axes at their easiest value (least clutter, least
 noise, detection probability and landmark spacing highest, see EASIEST), so a one-axis-at-a-time
 study reads directly and a full product still gives clean one-factor curves. Each point is the
-mean over the seeds of the trials that ran (status "ok") and have the metric defined, with the
+mean over the seeds of the trials that ran (status "ok") and have the metric defined (the share
+of diverged runs also counts the runs whose estimator failed), with the
 95 % confidence interval of the mean: mean +- t(0.975, n - 1) s / sqrt(n) (no band for n = 1;
 ``comparisons.metrics.aggregate.mean_ci``, the same as a run's repeated seeds).
 
-A run counts as diverged when its ATE exceeds the log's ``diverged_ate`` threshold or is not
-finite although the log has ground truth positions.
+A run counts as diverged when its ATE exceeds the log's ``diverged_ate`` threshold, when it is
+not finite although the log has ground truth positions, or when the estimator itself failed on
+the way (a non-finite pose ends a run as a failure; a failure of the metrics or of the trial's
+setup is not the estimator's and is not scored).
 
 The sweep's ``compare`` pairs (line, baseline) are compared seed by seed in every (log, cell)
 (:func:`paired`): the mean of the per-seed differences with its t-interval.
@@ -24,6 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from comparisons.metrics.aggregate import Stat, mean_ci
+from comparisons.trace import FAILED, IN_THE_METRICS
 from estimators import ESTIMATORS
 
 # Which end of an axis is easy: "min" (the smallest value) or "max".
@@ -45,19 +49,27 @@ AXIS_NAMES = {"clutter_rate": "clutter rate (false detections per step)",
               "landmark_count": "landmark count"}
 
 
+def estimator_failed(record: dict[str, Any]) -> bool:
+    """Whether the trial's estimator failed while it ran (its metrics record the estimator's
+    own failure status: at the start, at a step, at the end), as opposed to the metrics or the
+    trial around it."""
+    status = str((record.get("metrics") or {}).get("status") or "")
+    return status.startswith(FAILED) and not status.startswith(f"{FAILED}: {IN_THE_METRICS}")
+
+
 def metric_value(record: dict[str, Any], key: str) -> float | None:
     """One metric of a finished trial (None where not defined); ``diverged`` is 0 or 1.
 
     A run diverged when its ATE is above the trial's ``diverged_ate``, when it has no finite
-    estimate, or when its estimator failed on the way (a non-finite pose ends a run as a
-    failure); a trial that failed before its estimator ran (no metrics) is not scored."""
+    estimate, or when its estimator failed on the way (:func:`estimator_failed`); a trial that
+    failed otherwise (before its estimator ran, in the metrics, after them) is not scored."""
     metrics = record.get("metrics") or {}
     if key == "diverged":
         threshold = record.get("diverged_ate")
         if threshold is None or not (record.get("log") or {}).get("has_truth_positions"):
             return None
         if record.get("status") != "ok":
-            return None if record.get("metrics") is None else 1.0
+            return 1.0 if estimator_failed(record) else None
         ate = metrics.get("ate_rmse")
         if ate is None:  # the log has truth positions: no ATE means a non-finite estimate
             return 1.0
@@ -312,11 +324,12 @@ def paired(records: list[dict[str, Any]], pairs: Sequence[tuple[str, str]],
         cell = r.get("grid") or {}
         key = (r["label"], cell_key(cell))
         cells.setdefault(key, cell)
-        varies = (r.get("log") or {}).get("varies_with_seed")
-        if varies is None and r.get("log") is not None:
-            unknown[(*key, r["line"])] = True
-        same = varies is False and not is_stochastic(r["estimator"])
-        copies[(*key, r["line"])] = copies.get((*key, r["line"]), True) and same
+        if r.get("log") is not None:   # a trial that died before its log has no say
+            varies = r["log"].get("varies_with_seed")
+            if varies is None:
+                unknown[(*key, r["line"])] = True
+            same = varies is False and not is_stochastic(r["estimator"])
+            copies[(*key, r["line"])] = copies.get((*key, r["line"]), True) and same
         if r["label"] not in labels:
             labels.append(r["label"])
         for metric in metrics:

@@ -253,7 +253,8 @@ def write_figures(curves: list[Curve], rows: list[Overview], out_dir: str | Path
     if fig is not None:
         png, _ = save_figure(fig, out_dir, "diverged")
         written.append(("diverged", png, "Share of diverged runs (ATE above the log's "
-                        "threshold, or no finite ATE) per estimator."))
+                        "threshold, no finite ATE, or the estimator failed on the way) per "
+                        "estimator."))
     return written
 
 

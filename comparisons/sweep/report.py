@@ -147,7 +147,8 @@ def _legend_text() -> str:
     return ("Each value is the mean over seeds (± the half-width of the 95 % t-interval of the "
             "mean) of the trials that ran and where the metric is defined. 'diversity' is "
             "FastSLAM's mean number of distinct association choices among its particles per "
-            "observation; 'diverged' the share of runs with ATE above the log's threshold. ATE is "
+            "observation; 'diverged' the share of runs with ATE above the log's threshold, without a "
+            "finite estimate, or whose estimator failed on the way. ATE is "
             "in the log's length unit. Curves hold the other grid axes at their easiest value.")
 
 
