@@ -344,6 +344,11 @@ LOOP_SEPARATION = 3.0
 LOOP_YOUNG_MAX = 30         # young landmarks a loop-closure search takes at most (its cost)
 # Ranges at most this many sensor range sigmas are degenerate (:func:`degenerate_observations`).
 DEGENERATE_RANGE = 1e-9
+class MarginalError(RuntimeError):
+    """GTSAM could not give a joint marginal the association needs (with either factorisation);
+    a RuntimeError, so every handler of GTSAM's errors takes it too."""
+
+
 def odometry_jacobian(motion: MotionModel, control: np.ndarray, offset: float) -> np.ndarray:
     """J (3, k): d xi / d u, the control's effect on the sensor-pose increment dS = M^-1 dX M in
     the tangent space of the measured increment (the frame of GTSAM's Between noise)."""
@@ -600,8 +605,8 @@ class GtsamSmoother(Estimator):
         try:
             if len(use) and len(active):
                 self._associate(za, use, pose, dS, odo_cov, active, step, out, dropped)
-        except GTSAM_ERRORS as e:   # a marginal GTSAM cannot give, also on QR: no association
-            self.failures.append(f"step {self.k}: the association's marginals: {_one_line(e)} "
+        except MarginalError as e:   # GTSAM cannot give the candidates' marginal: no association
+            self.failures.append(f"step {self.k}: the association's marginals: {e} "
                                  "(its observations dropped)")
             out.landmark_ids[:] = NO_LANDMARK
             out.nis[:] = np.nan
@@ -634,7 +639,7 @@ class GtsamSmoother(Estimator):
         """The step's association of observations ``za`` (those at indices ``use``) against the
         ``active`` landmarks: pre-gate, exact innovations, the association rule, the outlier
         gate; writes ``out`` (landmark ids, NIS, candidates) and ``dropped`` in place. Raises
-        GTSAM's error where a marginal cannot be had."""
+        :class:`MarginalError` where GTSAM cannot give the candidates' marginal."""
         cand = active
         if self.prefilter:
             d2 = self._pregate_distances(za, pose, dS, odo_cov, active, step)   # (n, A)
@@ -1193,8 +1198,13 @@ class GtsamSmoother(Estimator):
             return query()
 
     def _joint_marginal(self, keys: list[int]) -> np.ndarray:
-        """iSAM2's joint marginal covariance of ``keys`` (:meth:`_on_qr_if_needed`)."""
-        return self._on_qr_if_needed(lambda: self.isam.jointMarginalCovariance(keys).fullMatrix())
+        """iSAM2's joint marginal covariance of ``keys`` (:meth:`_on_qr_if_needed`); raises
+        :class:`MarginalError` where GTSAM cannot give it, also on QR."""
+        try:
+            return self._on_qr_if_needed(
+                lambda: self.isam.jointMarginalCovariance(keys).fullMatrix())
+        except GTSAM_ERRORS as e:
+            raise MarginalError(_one_line(e)) from e
 
     def _root_ordering(self, k: int, seen: Sequence[int] = ()) -> gtsam.KeyGroupMap:
         """iSAM2's ordering constraint that eliminates pose X(k) (and the calibration) last and

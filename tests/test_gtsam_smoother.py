@@ -612,6 +612,24 @@ def test_cholesky_failure_in_a_marginal_goes_on_with_qr(log):
     np.testing.assert_allclose(out.nis, expected.nis, rtol=0.05)
 
 
+def step_ten(est, log: Log):
+    """Step 10 of ``log`` (which observes something) through ``est``: the landmark policy state
+    before it and the step's associations."""
+    z = log.observations(10)
+    assert len(z)
+    est.predict(log.controls[10])
+    tracks = est.tracks.copy()
+    return tracks, est.correct(z)
+
+
+def finish_from(est, log: Log, start: int):
+    """The rest of ``log`` from step ``start`` through ``est``, then its finish."""
+    for k in range(start, log.num_steps):
+        est.predict(log.controls[k])
+        est.correct(log.observations(k))
+    return est.finish()
+
+
 def test_failed_step_is_dropped_and_the_run_goes_on(log, monkeypatch):
     """An update that fails with either factorisation: the step's observations are dropped,
     the run goes on from a rebuilt iSAM2."""
@@ -627,19 +645,12 @@ def test_failed_step_is_dropped_and_the_run_goes_on(log, monkeypatch):
         return real(graph, values, k, seen)
 
     monkeypatch.setattr(est, "_update", fail_once)
-    z = log.observations(10)
-    assert len(z)
-    est.predict(log.controls[10])
-    tracks = est.tracks.copy()
-    out = est.correct(z)
+    tracks, out = step_ten(est, log)
     assert (out.landmark_ids == -1).all()
     assert est.failures and est.failures[0].startswith("step 10:")
     # the dropped observations are neither hits nor misses of the landmark policy
     np.testing.assert_array_equal(est.tracks, tracks)
-    for k in range(11, log.num_steps):
-        est.predict(log.controls[k])
-        est.correct(log.observations(k))
-    final = est.finish()
+    final = finish_from(est, log, 11)
     assert final.status == "ok"
     assert final.trajectory.shape == (log.num_steps, 3)
     assert len(final.landmarks) == len(LANDMARKS)
@@ -653,32 +664,50 @@ def test_a_marginal_gtsam_cannot_give_drops_the_step_and_the_run_goes_on(log, mo
     params = synthetic_params(log, track_confirmation=(2, 4))
     est = gs.GtsamSmoother(params, np.random.default_rng(0))
     drive(est, log, steps=10)
-    real, calls = est._joint_marginal, []
+    calls: list[list[int]] = []
 
-    def fail_once(keys):
-        calls.append(list(keys))
-        if len(calls) == 1:
-            raise RuntimeError("some other GTSAM error (injected)")
-        return real(keys)
+    class FailingOnce:
+        """The iSAM2 whose first joint marginal raises a GTSAM error that is not the
+        indeterminate one (QR cannot mend it)."""
 
-    monkeypatch.setattr(est, "_joint_marginal", fail_once)
-    z = log.observations(10)
-    assert len(z)
-    est.predict(log.controls[10])
-    tracks = est.tracks.copy()
-    out = est.correct(z)
+        def __init__(self, isam):
+            self._isam = isam
+
+        def __getattr__(self, name):
+            return getattr(self._isam, name)
+
+        def jointMarginalCovariance(self, keys):
+            calls.append(list(keys))
+            if len(calls) == 1:
+                raise RuntimeError("some other GTSAM error (injected)")
+            return self._isam.jointMarginalCovariance(keys)
+
+    est.isam = FailingOnce(est.isam)
+    tracks, out = step_ten(est, log)
     assert calls, "the step asked for its candidates' joint marginal"
     assert (out.landmark_ids == -1).all() and not out.is_new.any()
     assert est.failures == ["step 10: the association's marginals: some other "
                             "GTSAM error (injected) (its observations dropped)"]
     np.testing.assert_array_equal(est.tracks, tracks)
     assert est.k == 11 and est.failed is None
-    for k in range(11, log.num_steps):
-        est.predict(log.controls[k])
-        est.correct(log.observations(k))
-    final = est.finish()
+    final = finish_from(est, log, 11)
     assert final.status == "ok" and final.trajectory.shape == (log.num_steps, 3)
     assert len(final.landmarks) == len(LANDMARKS)
+
+
+def test_a_bug_in_the_association_is_not_taken_for_gtsam_s_error(log, monkeypatch):
+    """Only GTSAM's failure to give the marginal drops a step; any other error in the
+    association (a Python bug, an IndexError) is raised as it is."""
+    est = gs.GtsamSmoother(synthetic_params(log), np.random.default_rng(0))
+    drive(est, log, steps=10)
+
+    def broken(*args, **kwargs):
+        raise IndexError("a bug in the association rule")
+
+    monkeypatch.setattr(est, "_choose", broken)
+    with pytest.raises(IndexError, match="a bug"):
+        step_ten(est, log)
+    assert not est.failures
 
 
 def test_unrecoverable_failure_ends_with_a_status(log, monkeypatch):

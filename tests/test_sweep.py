@@ -415,6 +415,9 @@ def test_a_run_whose_estimator_failed_diverged():
     assert metric_value(metrics_bug, "diverged") is None
     after = {**ok, "status": "failed", "error": "ValueError: in the extras"}
     assert metric_value(after, "diverged") is None
+    # nor is one before the estimator ran: a parameter it refused, a start it could not take
+    for status in ("failed: at the start: ValueError: bad", "failed at the start pose prior: x"):
+        assert metric_value({**failed, "metrics": {"status": status}}, "diverged") is None
 
 
 def test_extras_summary_means_finite_values():

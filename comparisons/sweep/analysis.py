@@ -11,8 +11,8 @@ of diverged runs also counts the runs whose estimator failed), with the
 
 A run counts as diverged when its ATE exceeds the log's ``diverged_ate`` threshold, when it is
 not finite although the log has ground truth positions, or when the estimator itself failed on
-the way (a non-finite pose ends a run as a failure; a failure of the metrics or of the trial's
-setup is not the estimator's and is not scored).
+the way (a non-finite pose ends a run as a failure; a failure at the estimator's start, of the
+metrics or of the trial's setup is not a divergence and is not scored).
 
 The sweep's ``compare`` pairs (line, baseline) are compared seed by seed in every (log, cell)
 (:func:`paired`): the mean of the per-seed differences with its t-interval.
@@ -51,10 +51,12 @@ AXIS_NAMES = {"clutter_rate": "clutter rate (false detections per step)",
 
 def estimator_failed(record: dict[str, Any]) -> bool:
     """Whether the trial's estimator failed while it ran (its metrics record the estimator's
-    own failure status: at the start, at a step, at the end), as opposed to the metrics or the
+    own failure status at a step or at the end), as opposed to before it ran (at the start: a
+    parameter the estimator refused, a start it could not take), in the metrics, or in the
     trial around it."""
     status = str((record.get("metrics") or {}).get("status") or "")
-    return status.startswith(FAILED) and not status.startswith(f"{FAILED}: {IN_THE_METRICS}")
+    return (status.startswith(FAILED) and not status.startswith(f"{FAILED}: {IN_THE_METRICS}")
+            and "at the start" not in status)
 
 
 def metric_value(record: dict[str, Any], key: str) -> float | None:
