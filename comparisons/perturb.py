@@ -61,6 +61,14 @@ class PerturbSettings(BaseModel):
 PERTURB_KEYS = tuple(PerturbSettings.model_fields)
 
 
+def changes_the_log(settings: PerturbSettings | dict[str, float]) -> bool:
+    """Whether these perturbations change a log: any of them away from its default (no clutter,
+    every detection kept, the log's own noise); the keys a dict leaves out take the default."""
+    given = settings.model_dump() if isinstance(settings, PerturbSettings) else settings
+    return any(float(given.get(k, f.default)) != f.default
+               for k, f in PerturbSettings.model_fields.items())
+
+
 def clutter_range_limits(log: Log, range_limits: tuple[float, float] | None = None
                          ) -> tuple[float, float]:
     """(r_lo, r_hi) of the clutter's uniform range distribution (see the module docstring)."""
@@ -87,10 +95,10 @@ def perturb(log: Log, rng: np.random.Generator, clutter_rate: float = 0.0,
     settings = check(PerturbSettings, {"clutter_rate": clutter_rate,
                                        "detection_probability": detection_probability,
                                        "noise_scale": noise_scale}, SOURCE)
+    if not changes_the_log(settings):
+        return log
     clutter_rate, detection_probability = settings.clutter_rate, settings.detection_probability
     noise_scale = settings.noise_scale
-    if clutter_rate == 0 and detection_probability == 1 and noise_scale == 1:
-        return log
     T = log.num_steps
     steps = log.obs_step
     z = log.obs_z.copy()

@@ -18,7 +18,7 @@ import numpy as np
 
 from comparisons.config import RunConfig, parse_config
 from comparisons.harness import LogSpec, build_log, compare
-from comparisons.perturb import PERTURB_KEYS
+from comparisons.perturb import PERTURB_KEYS, changes_the_log
 
 # Metrics that measure the machine, not the estimate: they differ between runs of one trial.
 TIMING_KEYS = ("runtime_s", "ms_per_step", "finish_s")
@@ -61,10 +61,7 @@ def log_spec(params: dict[str, Any], cwd: str, run_config: RunConfig,
 def varies_with_seed(spec: LogSpec) -> bool:
     """Whether the trial's log changes with its seed: a simulated log (scenario_seed = seed)
     or injected noise, missed detections or clutter (drawn from the seed's stream)."""
-    p = spec.perturb or {}
-    return (spec.scenario is not None or float(p.get("clutter_rate", 0.0)) != 0.0
-            or float(p.get("detection_probability", 1.0)) != 1.0
-            or float(p.get("noise_scale", 1.0)) != 1.0)
+    return spec.scenario is not None or changes_the_log(spec.perturb or {})
 
 
 def _finite(v: Any) -> Any:
