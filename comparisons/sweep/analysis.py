@@ -320,18 +320,18 @@ def paired(records: list[dict[str, Any]], pairs: Sequence[tuple[str, str]],
     values: dict[tuple, dict[int, float]] = defaultdict(dict)
     cells: dict[tuple[str, CellKey], dict[str, Any]] = {}
     labels: list[str] = []
-    copies: dict[tuple, bool] = {}    # (label, cell, line): every seed runs the same thing
-    unknown: dict[tuple, bool] = {}   # (label, cell, line): a record without varies_with_seed
+    # (label, cell, line): whether every seed runs the same thing; None where a record does not
+    # say (a results file without varies_with_seed)
+    copies: dict[tuple, bool | None] = {}
     for r in records:
         cell = r.get("grid") or {}
         key = (r["label"], cell_key(cell))
         cells.setdefault(key, cell)
         if r.get("log") is not None:   # a trial that died before its log has no say
             varies = r["log"].get("varies_with_seed")
-            if varies is None:
-                unknown[(*key, r["line"])] = True
-            same = varies is False and not is_stochastic(r["estimator"])
-            copies[(*key, r["line"])] = copies.get((*key, r["line"]), True) and same
+            same = None if varies is None else not varies and not is_stochastic(r["estimator"])
+            before = copies.get((*key, r["line"]), True)
+            copies[(*key, r["line"])] = None if None in (before, same) else before and same
         if r["label"] not in labels:
             labels.append(r["label"])
         for metric in metrics:
@@ -348,10 +348,12 @@ def paired(records: list[dict[str, Any]], pairs: Sequence[tuple[str, str]],
                     seeds = sorted(set(a) & set(b))
                     if not seeds:
                         continue
-                    repeated = len(seeds) > 1 and copies.get((*key, line), False) and copies.get(
-                        (*key, baseline), False)
-                    if unknown.get((*key, line)) or unknown.get((*key, baseline)):
-                        repeated = len(seeds) > 1 and len({(a[s], b[s]) for s in seeds}) == 1
+                    both = [copies.get((*key, x), False) for x in (line, baseline)]
+                    if None in both:   # an older results file: the values decide
+                        repeated = len({(a[s], b[s]) for s in seeds}) == 1
+                    else:
+                        repeated = all(both)
+                    repeated = repeated and len(seeds) > 1
                     diffs = [a[s] - b[s] for s in (seeds[:1] if repeated else seeds)]
                     out.append(PairedCell(
                         label, cells[key], line, baseline, metric,
