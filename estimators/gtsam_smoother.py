@@ -590,12 +590,11 @@ class GtsamSmoother(Estimator):
 
         active = np.flatnonzero(~self.pruned)
         pose = np.array([S_pred.x(), S_pred.y(), S_pred.theta()])
-        tracks = self.tracks.copy()   # the policy state before the step's events
+        visible = None   # which active landmarks the step expects in view (at its start)
         if len(active) and self.policy.needs_visibility:
             z_hat_all = (expected_measurement(pose, self.lm_mean[active], 0.0) if step is None
                          else self.calib.measure(step.x, self.lm_mean[active], self.c))
-            self.policy.expected(self.tracks, self.params.sensor.in_field_of_view(z_hat_all),
-                                 where=active)
+            visible = self.params.sensor.in_field_of_view(z_hat_all)
         # displaced, refused or degenerate: no update, no new landmark; the degenerate ones
         # take no part in the association either
         dropped = self._degenerate(z)
@@ -613,16 +612,18 @@ class GtsamSmoother(Estimator):
             dropped[:] = True
             lost = True
         matched = out.landmark_ids >= 0
-        self.policy.observed(self.tracks, out.landmark_ids[matched])
+        hits = out.landmark_ids[matched]
         # Every observation that matched none (and was not dropped) starts its own landmark.
         new = np.flatnonzero(~matched & ~dropped)
         out.landmark_ids[new] = len(self.tracks) + np.arange(len(new))
         out.is_new[new] = True
         self._commit(z, out, S_pred, dS, odo_cov, step)
-        if lost or self.k - 1 in self.failed_steps:
-            # the step's observations were dropped (no association, or GTSAM refused their
-            # factors): the landmark policy counts neither its hits nor its misses
-            self.tracks = tracks
+        if not lost and self.k - 1 not in self.failed_steps:
+            # the landmark policy hears of a step once its observations are in the graph: of a
+            # dropped step (no association, or GTSAM refused its factors) neither hits nor misses
+            if visible is not None:
+                self.policy.expected(self.tracks, visible, where=active)
+            self.policy.observed(self.tracks, hits)
         self.pruned[active] |= self.policy.removed(self.tracks[active])
         every = self.params.revise_every
         if (self.params.revise and every is not None and self.failed is None
@@ -1425,11 +1426,14 @@ class GtsamSmoother(Estimator):
                refresh: bool = True) -> None:
         """Bookkeeping after the graph was rebuilt from ``assoc`` (:meth:`_rebuild_from`), whose
         landmarks are ``used``: the policy state follows the associations each landmark now
-        has, a landmark left without observations leaves (gone and pruned), and with
-        ``refresh`` the cached estimate follows the new graph (``what`` names the change in a
-        failure)."""
+        has (one that had none, started by the map search, counts its first observation as its
+        start, not as a hit, as a landmark started online does), a landmark left without
+        observations leaves (gone and pruned), and with ``refresh`` the cached estimate follows
+        the new graph (``what`` names the change in a failure)."""
         M = len(self.tracks)
-        delta = _counts(assoc, M) - _counts(self.assoc_history, M)
+        now, was = _counts(assoc, M), _counts(self.assoc_history, M)
+        delta = now - was
+        delta[(was == 0) & (now > 0)] -= 1   # a new landmark: its first observation starts it
         self.tracks[:, HITS] += delta
         self.tracks[:, COUNTER] += self.policy.HIT * delta
         empty = np.ones(M, dtype=bool)
@@ -1794,10 +1798,6 @@ class GtsamSmoother(Estimator):
         self.lm_cov = np.concatenate([self.lm_cov, np.full((grown, 2, 2), np.nan)])
         # a removed landmark is left without observations: _adopt makes it gone
         self._adopt(state.assoc, used, "the map search", refresh=False)
-        # _adopt counts every observation of a new landmark as a hit; online, the first one
-        # starts the landmark and is none (n observations, n - 1 hits): the same here
-        born = [j for j in range(first_id, next_id) if j in used]
-        self.tracks[born] -= self.policy.observed_delta
         try:
             self._cache_rebuilt()
         except GTSAM_ERRORS as e:
