@@ -303,17 +303,13 @@ def _repeated_runs(log: Log, name: str, params: EstimatorParams, seeds: list[int
 
 def score(log: Log, trace: Trace, gate: float | None = None, *,
           nis_includes_pose: bool = True) -> dict[str, Any]:
-    """The metrics of one trace; a failed estimator gets its status and its cost per step
-    only (over the steps it ran), its run and finish times left out of the means over runs (a
-    run that failed on the way is a shorter run, one that failed in ``finish`` has no finished
-    solve); a metric that cannot be computed marks the run failed instead of ending the
-    comparison.
+    """The metrics of one trace; a failed estimator gets its status and its timings only
+    (:attr:`Trace.timings`: its cost per step, no run or finish time), and a metric that cannot
+    be computed marks the run failed instead of ending the comparison.
     nis_includes_pose: see :func:`comparisons.metrics.evaluate.evaluate`."""
+    timings = trace.timings
     if trace.failed:
-        return {"status": trace.final.status, "runtime_s": None,
-                "ms_per_step": trace.ms_per_step, "finish_s": None}
-    timings = {"runtime_s": trace.runtime_s, "ms_per_step": trace.ms_per_step,
-               "finish_s": trace.finish_seconds}
+        return {"status": trace.final.status, **timings}
     try:
         return evaluate(log, trace, gate=gate, nis_includes_pose=nis_includes_pose)
     except Exception as exc:  # a metric's bug must not cost the other estimators' results

@@ -79,3 +79,13 @@ class Trace:
         # a failed run's later steps did not run: its cost per step is over those that did
         steps = len(self.step_seconds) if self.steps_timed is None else self.steps_timed
         return 1000.0 * self.runtime_s / max(steps, 1)
+
+    @property
+    def timings(self) -> dict[str, float | None]:
+        """``runtime_s``, ``ms_per_step`` and ``finish_s`` as the metrics record them: of a
+        failed run only its ms per step (over the steps it ran); its run and finish times are
+        None, since a run that failed on the way is a shorter run and one that failed in
+        ``finish`` has no finished solve."""
+        ok = not self.failed
+        return {"runtime_s": self.runtime_s if ok else None, "ms_per_step": self.ms_per_step,
+                "finish_s": self.finish_seconds if ok else None}

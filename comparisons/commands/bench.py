@@ -137,9 +137,8 @@ def bench(log: Log, particles: list[int], repeat: int = 1, seed: int = 1,
                                 for _ in range(max(repeat, 1))])
                 ms = best.ms_per_step
                 per = 1000.0 * ms / P
-                ok = not best.failed
                 rows.append({"estimator": name, "kernel": kernel, "particles": int(P),
-                             "ms_per_step": ms, "log_seconds": best.runtime_s if ok else None,
+                             "ms_per_step": ms, "log_seconds": best.timings["runtime_s"],
                              "us_per_particle_step": per,
                              "speedup": None if plain_us is None else plain_us / per,
                              "status": best.final.status})
@@ -160,10 +159,9 @@ def per_step_bench(log: Log, estimators: tuple[str, ...] = PER_STEP_ESTIMATORS,
         traces = [run_estimator(log, name, params, stream_rng(seed, name))
                   for _ in range(max(repeat, 1))]
         best = fastest(traces)
-        ok = not best.failed
-        rows.append({"estimator": name, "ms_per_step": best.ms_per_step,
-                     "log_seconds": best.runtime_s if ok else None,
-                     "finish_s": best.finish_seconds if ok else None,
+        t = best.timings
+        rows.append({"estimator": name, "ms_per_step": t["ms_per_step"],
+                     "log_seconds": t["runtime_s"], "finish_s": t["finish_s"],
                      "status": best.final.status})
     return rows
 

@@ -285,7 +285,5 @@ def evaluate(log: Log, trace: Trace, gate: float | None = None, *,
 
     out.update(calibration_metrics(final.info.get("calibration"), log.info))
 
-    out["runtime_s"] = trace.runtime_s
-    out["ms_per_step"] = trace.ms_per_step
-    out["finish_s"] = trace.finish_seconds
+    out.update(trace.timings)
     return out
