@@ -257,9 +257,7 @@ class FastSLAM(Estimator):
         if slots is None:
             lm, active, ids, tracks, U = ps.lm, ps.active, ps.ids, ps.tracks, ps.used
         else:
-            # np.take: C-ordered copies, the layout the kernels are compiled for
-            lm, active = np.take(ps.lm, slots, axis=2), np.take(ps.active, slots, axis=1)
-            ids, tracks = np.take(ps.ids, slots, axis=1), np.take(ps.tracks, slots, axis=1)
+            lm, active, ids, tracks = ps.gather(slots)
             U = len(slots)
         if self._scratch.size < P * U * kn.NS:
             self._scratch = np.empty(P * max(U, ps.capacity) * kn.NS)
@@ -296,25 +294,28 @@ class FastSLAM(Estimator):
                         "cov": post[i, 2:6, rows].reshape(-1, 2, 2).copy()})
 
         if slots is not None:  # the kernels wrote the landmarks and their policy state
-            ps.lm[:, :, slots] = lm
-            ps.tracks[:, slots] = tracks
+            ps.scatter(slots, lm, active, ids, tracks)
             self._grid.refresh(lm, active, slots)
 
         started = np.empty(n * P, dtype=np.int64)
-        while (count := kn.start_landmarks(sensor, ps.lm, ps.active, ps.ids, z, new,
-                                           self._obs_seen, self._q, started)) < 0:
+        if new.any():
+            ps.prepare_starts()  # the first free slots are those of the resampled particles
+        while (count := kn.start_landmarks(sensor, *ps.raw[:3], z, new, self._obs_seen,
+                                           self._q, started)) < 0:
             short = -count
             while short > 0:  # doubling, as ParticleSet.nth_free_slots grows
                 short -= ps.capacity
                 ps.grow()
         if count:
             f = started[:count]
-            new_slots = f % ps.capacity
-            ps.tracks.reshape(-1, STATE_SIZE)[f] = self.policy.started(count)
+            M = ps.capacity
+            rows, new_slots = f // M, f % M
+            all_lm, _, _, all_tracks = ps.raw
+            all_tracks[rows, new_slots] = self.policy.started(count)
             ps.used = max(ps.used, int(new_slots.max()) + 1)
             self._created += count
             if self._grid is not None:
-                e = ps.entries_at(f)
+                e = all_lm[:, rows, new_slots]
                 self._grid.add(e[0], e[1], new_slots, largest_eigenvalue(e[2], e[3], e[5]))
                 slots = np.union1d(slots, new_slots)
         return self._finish_step(z, chosen, new, nis, touched=slots)
@@ -563,16 +564,20 @@ class FastSLAM(Estimator):
         self._obs_seen += n
         if self.policy.needs_visibility and ps.used:
             U = ps.used
-            active = ps.active[:, :U]
             if touched is None:
-                gone = active & self.policy.removed(ps.tracks[:, :U])
-            else:
-                gone = np.zeros_like(active)
-                gone[:, touched] = active[:, touched] & self.policy.removed(ps.tracks[:, touched])
+                active, ids, tracks = ps.active, ps.ids, ps.tracks
+                gone = active[:, :U] & self.policy.removed(tracks[:, :U])
+            else:  # only the touched columns are current in a deferred set
+                _, active, ids, tracks = ps.raw
+                gone = np.zeros((P, U), dtype=bool)
+                gone[:, touched] = active[:, touched] & self.policy.removed(tracks[:, touched])
+            active = active[:, :U]
             if gone.any():  # most steps remove nothing
                 active &= ~gone
-                ps.ids[:, :U][gone] = -1
-            # New landmarks take the first free slot, so the used columns stay compact.
+                ids[:, :U][gone] = -1
+            # New landmarks take the first free slot, so the used columns stay compact. (In a
+            # deferred set a column may hold a landmark only in rows that no particle descends
+            # from: the high-water mark is then an upper bound, which is all it needs to be.)
             cols = np.flatnonzero(active.any(axis=0))
             ps.used = int(cols[-1]) + 1 if len(cols) else 0
         ps.normalise()
@@ -580,7 +585,7 @@ class FastSLAM(Estimator):
         # Highest weight; on a tie (e.g. a step without observations) keep the previous best.
         best = self._best if lw[self._best] >= lw.max() else int(np.argmax(lw))
         self._last_best = best
-        self._map = ps.landmarks_of(best, self.policy.reported(ps.tracks[best]))
+        self._map = ps.landmarks_of(best, self.policy.reported)
         w = ps.weights()
         choices, top_share = _diversity(np.where(new, NEW, chosen), w)
 
@@ -591,7 +596,9 @@ class FastSLAM(Estimator):
         threshold = self.params.resample_threshold
         if threshold >= 1.0 or effective_sample_size(w) / P < threshold:
             index = self._resample(w, self.rng)
-            ps.take(index, compiled=self._compiled)
+            # After a step that touched only the slots near the sensors, the landmarks' copy
+            # waits for the steps that touch them (fastslam/particles.py).
+            ps.take(index, compiled=self._compiled, defer=touched is not None)
             if self._oracle.shape[1]:
                 self._oracle = self._oracle[index]
             self._pending_parent = index

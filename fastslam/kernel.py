@@ -18,8 +18,9 @@ observations (the rule of ``estimators.association.choose_landmark``, and for a 
 observations contest a landmark :func:`exclusive_assignment`, the criterion of
 ``assign_exclusive``), updates the landmark EKFs, applies the "observed" event and the weight
 factors; :func:`start_landmarks` starts the new landmarks; :func:`take_particles` is
-resampling's gather; :func:`slot_cells` is the slot grid's refresh scan
-(``fastslam/slot_grid.py``). The landmark policy's numbers come from
+resampling's gather, :func:`gather_columns` and :func:`materialize_columns` its deferred
+gather of the slots a step touches (``fastslam/particles.py``); :func:`slot_cells` is the slot
+grid's refresh scan (``fastslam/slot_grid.py``). The landmark policy's numbers come from
 ``LandmarkPolicy.expected_delta`` and ``observed_delta``.
 
 Once the map is large, the caller passes :func:`score_planes` and :func:`correct_particles`
@@ -728,6 +729,99 @@ def take_particles(index: np.ndarray, used: int, stale: int, poses: np.ndarray, 
             ids_out[j, s] = -1
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _compose(history: np.ndarray, k: int, v: int, R: np.ndarray, nxt: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    # R from version k back to version v <= k: R <- h_(k-1)[R], ..., h_v[R]
+    while k > v:
+        k -= 1
+        h = history[k]
+        for j in range(R.shape[0]):
+            nxt[j] = h[R[j]]
+        R, nxt = nxt, R
+    return R, nxt
+
+
+@njit(cache=True, error_model="numpy")
+def gather_columns(history: np.ndarray, version: int, slots: np.ndarray, order: np.ndarray,
+                   stamp: np.ndarray, lm: np.ndarray, active: np.ndarray, ids: np.ndarray,
+                   tracks: np.ndarray, lm_out: np.ndarray, active_out: np.ndarray,
+                   ids_out: np.ndarray, tracks_out: np.ndarray) -> None:
+    """Deferred resampling's gather (``fastslam/particles.py``): column i of the outputs
+    (6, P, K), (P, K), (P, K), (P, K, 3) gets slot column slots[i] (K,) of the set as the
+    current particles hold it; ``order`` (K,) lists the i by their column's version ``stamp``,
+    newest first. Row j of a column at version v is its stored row R[j], R =
+    h_v[h_(v+1)[... h_(version-1)]] with h_k = history[k] (the ancestor indices of the
+    resampling from version k to k + 1): the ancestor at version v of particle j."""
+    P = active.shape[0]
+    R = np.arange(P)
+    nxt = np.empty(P, dtype=np.int64)
+    k = version
+    for i in order:
+        c = slots[i]
+        R, nxt = _compose(history, k, stamp[c], R, nxt)
+        k = min(k, stamp[c])
+        for e in range(6):
+            for j in range(P):
+                lm_out[e, j, i] = lm[e, R[j], c]
+        for j in range(P):
+            active_out[j, i] = active[R[j], c]
+            ids_out[j, i] = ids[R[j], c]
+            for e in range(tracks.shape[2]):
+                tracks_out[j, i, e] = tracks[R[j], c, e]
+
+
+@njit(cache=True, error_model="numpy")
+def materialize_columns(history: np.ndarray, version: int, cols: np.ndarray, stamp: np.ndarray,
+                        lm: np.ndarray, active: np.ndarray, ids: np.ndarray,
+                        tracks: np.ndarray) -> None:
+    """Deferred resampling's copy in place: the slot columns ``cols`` (K,), ordered by their
+    versions ``stamp`` (M,) newest first, brought to ``version`` (rows as in
+    :func:`gather_columns`); their stamps become ``version``."""
+    P = active.shape[0]
+    R = np.arange(P)
+    nxt = np.empty(P, dtype=np.int64)
+    fbuf = np.empty(P)
+    bbuf = np.empty(P, dtype=np.bool_)
+    ibuf = np.empty(P, dtype=np.int64)
+    k = version
+    for c in cols:
+        R, nxt = _compose(history, k, stamp[c], R, nxt)
+        k = min(k, stamp[c])
+        for e in range(6):
+            for j in range(P):
+                fbuf[j] = lm[e, R[j], c]
+            for j in range(P):
+                lm[e, j, c] = fbuf[j]
+        for j in range(P):
+            bbuf[j] = active[R[j], c]
+        for j in range(P):
+            active[j, c] = bbuf[j]
+        for j in range(P):
+            ibuf[j] = ids[R[j], c]
+        for j in range(P):
+            ids[j, c] = ibuf[j]
+        for e in range(tracks.shape[2]):
+            for j in range(P):
+                ibuf[j] = tracks[R[j], c, e]
+            for j in range(P):
+                tracks[j, c, e] = ibuf[j]
+        stamp[c] = version
+
+
+@njit(cache=True, error_model="numpy")
+def ancestor_rows(history: np.ndarray, version: int, p: int) -> np.ndarray:
+    """The ancestors of particle p of the current set at every version (version + 1,): entry v
+    is its row in a column at version v (see :func:`materialize_columns`)."""
+    rows = np.empty(version + 1, dtype=np.int64)
+    j = p
+    rows[version] = j
+    for k in range(version - 1, -1, -1):
+        j = history[k, j]
+        rows[k] = j
+    return rows
+
+
 _warm = False
 
 
@@ -768,4 +862,12 @@ def warm_up() -> None:
     take_particles(np.zeros(P, dtype=np.int64), U, M, np.zeros((P, 3)), lm, tracks, active, ids,
                    np.zeros((P, 3)), np.empty_like(lm), np.empty_like(tracks),
                    np.empty_like(active), np.empty_like(ids))
+    history = np.zeros((1, P), dtype=np.int64)
+    cols = np.arange(U, dtype=np.int64)
+    gather_columns(history, 1, cols, cols, np.zeros(M, dtype=np.int64), lm, active, ids,
+                   tracks, np.empty((6, P, U)), np.empty((P, U), dtype=np.bool_),
+                   np.empty((P, U), dtype=np.int64), np.empty((P, U, 3), dtype=np.int64))
+    materialize_columns(history, 1, cols, np.zeros(M, dtype=np.int64), lm, active, ids,
+                        tracks)
+    ancestor_rows(history, 1, 0)
     _warm = True

@@ -301,7 +301,8 @@ def test_warm_up_compiles_what_the_estimator_calls(lego: Log) -> None:
     """The warm-up (run when a FastSLAM with the numba kernel is built) passes the estimator's
     argument types: the run's steps then use the kernels it compiled, and compile none."""
     kn.warm_up()
-    kernels = (kn.score_planes, kn.correct_particles, kn.start_landmarks, kn.take_particles)
+    kernels = (kn.score_planes, kn.correct_particles, kn.start_landmarks, kn.take_particles,
+               kn.gather_columns, kn.materialize_columns, kn.ancestor_rows)
     before = [list(k.signatures) for k in kernels]
     assert all(len(s) >= 1 for s in before)
     short = lego.head(40)
