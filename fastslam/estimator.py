@@ -567,18 +567,19 @@ class FastSLAM(Estimator):
             if touched is None:
                 active, ids, tracks = ps.active, ps.ids, ps.tracks
                 gone = active[:, :U] & self.policy.removed(tracks[:, :U])
+                if gone.any():  # most steps remove nothing
+                    active[:, :U] &= ~gone
+                    ids[:, :U][gone] = -1
             else:  # only the touched columns are current in a deferred set
                 _, active, ids, tracks = ps.raw
-                gone = np.zeros((P, U), dtype=bool)
-                gone[:, touched] = active[:, touched] & self.policy.removed(tracks[:, touched])
-            active = active[:, :U]
-            if gone.any():  # most steps remove nothing
-                active &= ~gone
-                ids[:, :U][gone] = -1
+                gone = active[:, touched] & self.policy.removed(tracks[:, touched])
+                if gone.any():
+                    active[:, touched] &= ~gone
+                    ids[:, touched] = np.where(gone, -1, ids[:, touched])
             # New landmarks take the first free slot, so the used columns stay compact. (In a
             # deferred set a column may hold a landmark only in rows that no particle descends
             # from: the high-water mark is then an upper bound, which is all it needs to be.)
-            cols = np.flatnonzero(active.any(axis=0))
+            cols = np.flatnonzero(active[:, :U].any(axis=0))
             ps.used = int(cols[-1]) + 1 if len(cols) else 0
         ps.normalise()
         lw = ps.log_weights

@@ -18,9 +18,10 @@ observations (the rule of ``estimators.association.choose_landmark``, and for a 
 observations contest a landmark :func:`exclusive_assignment`, the criterion of
 ``assign_exclusive``), updates the landmark EKFs, applies the "observed" event and the weight
 factors; :func:`start_landmarks` starts the new landmarks; :func:`take_particles` is
-resampling's gather, :func:`gather_columns` and :func:`materialize_columns` its deferred
-gather of the slots a step touches (``fastslam/particles.py``); :func:`slot_cells` is the slot
-grid's refresh scan (``fastslam/slot_grid.py``). The landmark policy's numbers come from
+resampling's gather, :func:`gather_columns`, :func:`scatter_columns` and
+:func:`materialize_columns` its deferred gather of the slots a step touches
+(``fastslam/particles.py``); :func:`slot_cells` is the slot grid's refresh scan
+(``fastslam/slot_grid.py``). The landmark policy's numbers come from
 ``LandmarkPolicy.expected_delta`` and ``observed_delta``.
 
 Once the map is large, the caller passes :func:`score_planes` and :func:`correct_particles`
@@ -772,6 +773,25 @@ def gather_columns(history: np.ndarray, version: int, slots: np.ndarray, order: 
 
 
 @njit(cache=True, error_model="numpy")
+def scatter_columns(slots: np.ndarray, lm_in: np.ndarray, active_in: np.ndarray,
+                    ids_in: np.ndarray, tracks_in: np.ndarray, lm: np.ndarray,
+                    active: np.ndarray, ids: np.ndarray, tracks: np.ndarray) -> None:
+    """The inverse of :func:`gather_columns` for the current particles: column i of the
+    inputs (6, P, K), (P, K), (P, K), (P, K, 3) is stored at slot column slots[i] (K,)."""
+    for e in range(6):
+        for j in range(active.shape[0]):
+            for i in range(slots.shape[0]):
+                lm[e, j, slots[i]] = lm_in[e, j, i]
+    for j in range(active.shape[0]):
+        for i in range(slots.shape[0]):
+            c = slots[i]
+            active[j, c] = active_in[j, i]
+            ids[j, c] = ids_in[j, i]
+            for e in range(tracks.shape[2]):
+                tracks[j, c, e] = tracks_in[j, i, e]
+
+
+@njit(cache=True, error_model="numpy")
 def materialize_columns(history: np.ndarray, version: int, cols: np.ndarray, stamp: np.ndarray,
                         lm: np.ndarray, active: np.ndarray, ids: np.ndarray,
                         tracks: np.ndarray) -> None:
@@ -867,6 +887,8 @@ def warm_up() -> None:
     gather_columns(history, 1, cols, cols, np.zeros(M, dtype=np.int64), lm, active, ids,
                    tracks, np.empty((6, P, U)), np.empty((P, U), dtype=np.bool_),
                    np.empty((P, U), dtype=np.int64), np.empty((P, U, 3), dtype=np.int64))
+    scatter_columns(cols, lm[:, :, :U].copy(), active[:, :U].copy(), ids[:, :U].copy(),
+                    tracks[:, :U].copy(), lm, active, ids, tracks)
     materialize_columns(history, 1, cols, np.zeros(M, dtype=np.int64), lm, active, ids,
                         tracks)
     ancestor_rows(history, 1, 0)

@@ -183,12 +183,15 @@ class ParticleSet:
                 tracks: np.ndarray) -> None:
         """Store columns that :meth:`gather` gave (and a step changed) back at ``slots``; they
         are current."""
-        self._lm[:, :, slots] = lm
-        self._tracks[:, slots] = tracks
-        if self._version:
-            self._active[:, slots] = active
-            self._ids[:, slots] = ids
-            self._stamp[slots] = self._version
+        if not self._version:
+            self._lm[:, :, slots] = lm
+            self._tracks[:, slots] = tracks
+            return
+        from .kernel import scatter_columns  # numba loads only where it is used
+
+        scatter_columns(np.asarray(slots, dtype=np.int64), lm, active, ids, tracks, self._lm,
+                        self._active, self._ids, self._tracks)
+        self._stamp[slots] = self._version
 
     def prepare_starts(self) -> None:
         """Make ``raw`` right for starting landmarks at each particle's first free slots: the
