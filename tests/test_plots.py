@@ -33,6 +33,7 @@ from comparisons.plots import (
     plot_association_timeline,
     plot_map,
     plot_position_error,
+    plot_runtime,
     plot_trajectories,
     save_figure,
     transform_poses,
@@ -169,6 +170,29 @@ def test_every_figure_is_written_as_png_and_svg(run, tmp_path):
         assert png.stat().st_size > 5000
         root = ET.parse(svg).getroot()
         assert root.tag.endswith("svg")
+
+
+def test_run_times_are_the_metrics_means_over_the_runs(run):
+    """The bars show what the metrics table shows: the mean over an estimator's runs with its
+    interval; an estimator without run times in its metrics shows its trace's one run."""
+    _, traces = run
+    fs = traces["fastslam"]
+    metrics = {"fastslam": {"runtime_s": 3.0, "runtime_s_ci95": [2.5, 3.75], "finish_s": 0.5,
+                            "ms_per_step": 50.0, "per_seed": [{}] * 5},
+               "deadreckoning": {"runtime_s": None, "finish_s": None, "ms_per_step": 1.0}}
+    ax = plot_runtime(traces, metrics=metrics).axes[0]
+    bars = [(round(b.get_x() + b.get_width() / 2), b.get_y(), b.get_height())
+            for b in ax.patches if b.get_height() > 0 or b.get_y() > 0]
+    dr = traces["deadreckoning"]
+    assert (0, 0.0, pytest.approx(dr.runtime_s)) in bars
+    assert (1, 0.0, 3.0) in bars and (1, 3.0, 0.5) in bars
+    assert fs.runtime_s != 3.0
+    texts = [t.get_text() for t in ax.texts]
+    assert "50 ms/step\n(mean of 5 runs)" in texts
+    assert any(t.startswith(f"{dr.ms_per_step:.3g} ms/step\n(one run)") for t in texts)
+    lines = ax.containers[-1].lines[2]  # the error bar of the steps: 2.5 to 3.75
+    segments = lines[0].get_segments()  # only where there is an interval
+    assert len(segments) == 1 and np.allclose(segments[0], [[1, 2.5], [1, 3.75]])
 
 
 def test_saved_figures_are_reproducible(run, tmp_path):

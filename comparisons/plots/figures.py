@@ -336,25 +336,53 @@ def plot_association_diversity(log: Log, traces: Mapping[str, Trace],
     return fig
 
 
-def plot_runtime(traces: Mapping[str, Trace], colors: Mapping[str, str] | None = None) -> Figure:
+def plot_runtime(traces: Mapping[str, Trace], colors: Mapping[str, str] | None = None,
+                 metrics: Mapping[str, Mapping[str, Any]] | None = None) -> Figure:
     """Run time per estimator: the steps (predict + correct) and the final solve stacked, with the
-    milliseconds per step written on each bar."""
+    milliseconds per step written on each bar. ``metrics``: name -> the estimator's metrics
+    (``metrics.json``); where they hold its run times, the bars are their means over the runs
+    that ran to the end, with the 95 % interval of the steps' time, as in the metrics table;
+    else (and for a run that failed) the bar is the trace's one run."""
     colors = _colors(traces, colors)
     names = list(traces)
-    steps = np.array([traces[n].runtime_s for n in names])
-    finish = np.array([traces[n].finish_seconds for n in names])
+    steps, finish, ms, err, label = [], [], [], [], []
+    for n in names:
+        m = (metrics or {}).get(n) or {}
+        runs = len(m.get("per_seed") or ())
+        if m.get("runtime_s") is not None and m.get("finish_s") is not None:
+            steps.append(float(m["runtime_s"]))
+            finish.append(float(m["finish_s"]))
+            ms.append(float(m["ms_per_step"]))
+            lo, hi = m.get("runtime_s_ci95") or (steps[-1], steps[-1])
+            err.append((steps[-1] - lo, hi - steps[-1]))
+            label.append(f"mean of {runs} runs" if runs > 1 else "one run")
+        else:
+            t = traces[n]
+            steps.append(t.runtime_s)
+            finish.append(t.finish_seconds)
+            ms.append(t.ms_per_step)
+            err.append((0.0, 0.0))
+            label.append("failed" if t.failed else "one run")
+    steps_a, finish_a = np.array(steps), np.array(finish)
     fig = Figure(figsize=(max(4.5, 1.5 * len(names) + 2.0), 4.0), layout="constrained")
     ax = fig.add_subplot()
     x = np.arange(len(names))
-    ax.bar(x, steps, color=[colors[n] for n in names])
-    ax.bar(x, finish, bottom=steps, color=[colors[n] for n in names], alpha=0.45, hatch="//")
-    for i, n in enumerate(names):
-        ax.annotate(f"{traces[n].ms_per_step:.3g} ms/step", (x[i], steps[i] + finish[i]),
+    ax.bar(x, steps_a, color=[colors[n] for n in names])
+    ax.bar(x, finish_a, bottom=steps_a, color=[colors[n] for n in names], alpha=0.45,
+           hatch="//")
+    yerr = np.array(err).reshape(-1, 2).T
+    spread = yerr.any(axis=0)
+    if spread.any():
+        ax.errorbar(x[spread], steps_a[spread], yerr=yerr[:, spread], fmt="none",
+                    ecolor="#333333", capsize=3, lw=1)
+    top = steps_a + finish_a + yerr[1]
+    for i in range(len(names)):
+        ax.annotate(f"{ms[i]:.3g} ms/step\n({label[i]})", (x[i], top[i]),
                     ha="center", va="bottom", fontsize=8, xytext=(0, 2),
                     textcoords="offset points")
     ax.set_xticks(x, names)
     ax.set_ylabel("run time [s]")
-    ax.set_ylim(0.0, max(float(np.max(steps + finish, initial=0.0)) * 1.18, 1e-6))
+    ax.set_ylim(0.0, max(float(np.max(top, initial=0.0)) * 1.25, 1e-6))
     ax.grid(True, axis="y", alpha=0.3)
     ax.set_title("Run time per estimator")
     ax.legend(handles=[Patch(facecolor="#bbbbbb", label="steps (predict + correct)"),
@@ -436,11 +464,13 @@ FIGURES: tuple[tuple[str, str], ...] = (
 
 def make_figures(log: Log, traces: Mapping[str, Trace],
                  colors: Mapping[str, str] | None = None, *, gate: float | None = None,
-                 nis_traces: Mapping[str, Trace] | None = None) -> dict[str, Figure]:
+                 nis_traces: Mapping[str, Trace] | None = None,
+                 metrics: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Figure]:
     """All figures by stem (see FIGURES), skipping the ones with nothing to show (diversity).
 
     gate: the map gate of the GOSPA cut-off (default the metrics'); nis_traces: the traces whose
-    NIS includes the pose uncertainty (default all)."""
+    NIS includes the pose uncertainty (default all); metrics: name -> the estimator's metrics,
+    for the run times over all runs (``plot_runtime``)."""
     colors = _colors(traces, colors)
     figs: dict[str, Figure | None] = {
         "trajectories": plot_trajectories(log, traces, colors),
@@ -449,6 +479,6 @@ def make_figures(log: Log, traces: Mapping[str, Trace],
         "consistency": plot_consistency(log, traces, colors, nis_traces),
         "associations": plot_association_timeline(log, traces, colors),
         "association_diversity": plot_association_diversity(log, traces, colors),
-        "runtime": plot_runtime(traces, colors),
+        "runtime": plot_runtime(traces, colors, metrics),
     }
     return {k: v for k, v in figs.items() if v is not None}

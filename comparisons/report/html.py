@@ -397,7 +397,7 @@ def build_report(out_dir: str | Path, context: ReportContext) -> Path:
     figure_html = []
     figs = make_figures(log, traces, colors, gate=(context.config.get("config") or {}).get(
         "metrics", {}).get("map_gate"), nis_traces={
-            n: t for n, t in traces.items() if _nis_includes_pose(t.estimator)})
+            n: t for n, t in traces.items() if _nis_includes_pose(t.estimator)}, metrics=per)
     for stem, fig in figs.items():
         png, _ = save_figure(fig, out / FIGURES_DIR, stem)
         b64 = base64.b64encode(png.read_bytes()).decode("ascii")
