@@ -576,11 +576,8 @@ class FastSLAM(Estimator):
                 if gone.any():
                     active[:, touched] &= ~gone
                     ids[:, touched] = np.where(gone, -1, ids[:, touched])
-            # New landmarks take the first free slot, so the used columns stay compact. (In a
-            # deferred set a column may hold a landmark only in rows that no particle descends
-            # from: the high-water mark is then an upper bound, which is all it needs to be.)
-            cols = np.flatnonzero(active[:, :U].any(axis=0))
-            ps.used = int(cols[-1]) + 1 if len(cols) else 0
+            # New landmarks take the first free slot, so the used columns stay compact.
+            ps.shrink_used()
         ps.normalise()
         lw = ps.log_weights
         # Highest weight; on a tie (e.g. a step without observations) keep the previous best.

@@ -18,8 +18,8 @@ observations (the rule of ``estimators.association.choose_landmark``, and for a 
 observations contest a landmark :func:`exclusive_assignment`, the criterion of
 ``assign_exclusive``), updates the landmark EKFs, applies the "observed" event and the weight
 factors; :func:`start_landmarks` starts the new landmarks; :func:`take_particles` is
-resampling's gather, :func:`gather_columns`, :func:`scatter_columns` and
-:func:`materialize_columns` its deferred gather of the slots a step touches
+resampling's gather, :func:`gather_columns`, :func:`scatter_columns`, :func:`materialize_columns`
+and :func:`highest_used` its deferred gather of the slots a step touches
 (``fastslam/particles.py``); :func:`slot_cells` is the slot grid's refresh scan
 (``fastslam/slot_grid.py``). The landmark policy's numbers come from
 ``LandmarkPolicy.expected_delta`` and ``observed_delta``.
@@ -830,6 +830,29 @@ def materialize_columns(history: np.ndarray, version: int, cols: np.ndarray, sta
 
 
 @njit(cache=True, error_model="numpy")
+def highest_used(history: np.ndarray, version: int, stamp: np.ndarray, active: np.ndarray,
+                 used: int) -> int:
+    """One past the highest slot column below ``used`` where some particle of the current set
+    holds a landmark (0: none), with the columns' rows as in :func:`gather_columns`. Scans from
+    the top and stops at the first such column."""
+    P = active.shape[0]
+    R = np.arange(P)
+    nxt = np.empty(P, dtype=np.int64)
+    k = version
+    for c in range(used - 1, -1, -1):
+        v = stamp[c]
+        if v > k:  # a newer column than the last: compose again from the current set
+            R = np.arange(P)
+            k = version
+        R, nxt = _compose(history, k, v, R, nxt)
+        k = v
+        for j in range(P):
+            if active[R[j], c]:
+                return c + 1
+    return 0
+
+
+@njit(cache=True, error_model="numpy")
 def ancestor_rows(history: np.ndarray, version: int, p: int) -> np.ndarray:
     """The ancestors of particle p of the current set at every version (version + 1,): entry v
     is its row in a column at version v (see :func:`materialize_columns`)."""
@@ -892,4 +915,5 @@ def warm_up() -> None:
     materialize_columns(history, 1, cols, np.zeros(M, dtype=np.int64), lm, active, ids,
                         tracks)
     ancestor_rows(history, 1, 0)
+    highest_used(history, 1, np.zeros(M, dtype=np.int64), active, U)
     _warm = True

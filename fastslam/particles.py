@@ -144,7 +144,7 @@ class ParticleSet:
             return
         stale = self._stamp[:self.used] < self._version
         if slots is not None:
-            slots = np.asarray(slots, dtype=np.int64)
+            slots = np.unique(np.asarray(slots, dtype=np.int64))  # each column copied once
             slots = slots[slots < self.used]  # the columns above are empty in every row
             cols = slots[stale[slots]]
         else:
@@ -192,6 +192,22 @@ class ParticleSet:
         scatter_columns(np.asarray(slots, dtype=np.int64), lm, active, ids, tracks, self._lm,
                         self._active, self._ids, self._tracks)
         self._stamp[slots] = self._version
+
+    def shrink_used(self) -> None:
+        """Lower ``used`` to one past the highest column where some particle holds a landmark,
+        and empty the columns above it in every stored row (in a deferred set, rows that no
+        particle descends from may still hold landmarks there)."""
+        U = self.used
+        if self._version:
+            from .kernel import highest_used  # numba loads only where it is used
+
+            top = highest_used(self._history, self._version, self._stamp, self._active, U)
+            self._active[:, top:U] = False
+            self._ids[:, top:U] = -1
+        else:
+            cols = np.flatnonzero(self._active[:, :U].any(axis=0))
+            top = int(cols[-1]) + 1 if len(cols) else 0
+        self.used = top
 
     def prepare_starts(self) -> None:
         """Make ``raw`` right for starting landmarks at each particle's first free slots: the

@@ -107,14 +107,18 @@ def test_a_take_after_a_full_history_makes_every_column_current() -> None:
 
 def _run(log, params: FastSLAMParams) -> tuple:
     est = make_estimator("fastslam", params, np.random.default_rng(4))
-    deferred = 0
+    deferred, used = 0, []
     for k in range(log.num_steps):
         est.predict(log.controls[k])
         est.correct(log.observations(k))
         deferred = max(deferred, est.ps._version)
+        used.append(est.ps.used)
+    ps = est.ps
+    # the set's invariants: no id on an empty slot, no landmark from ``used`` on in any row
+    assert (ps.ids[~ps.active] == -1).all() and not ps.raw[1][:, ps.used:].any()
     f = est.finish()
     return deferred, (f.trajectory, f.associations, f.landmark_ids, f.landmarks,
-                      f.landmark_covs)
+                      f.landmark_covs, used)
 
 
 @pytest.mark.parametrize("scenario, steps, perturb", [
