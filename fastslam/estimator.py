@@ -97,6 +97,11 @@ ASSOCIATIONS = ("likelihood", "mahalanobis")
 # The compiled correction queries the slot grid (fastslam/slot_grid.py) once the map has this
 # many used slots; below it, scoring every slot costs less than the query.
 GRID_MIN_SLOTS = 64
+# ... and works on the slots the query returns when they are at most this share of the used
+# ones; above it, gathering them and storing them back costs more than scoring every slot in
+# place (Victoria Park, whose sensor sees about half of a map of 60-100 slots: at 1 000
+# particles the whole log takes twice as long on the grid's candidates).
+GRID_MAX_SHARE = 0.5
 # ... and builds it again, with cells of the step's radius, when the radius exceeds its cells
 # this many times.
 GRID_REBUILD_RATIO = 4.0
@@ -295,7 +300,18 @@ class FastSLAM(Estimator):
 
         if slots is not None:  # the kernels wrote the landmarks and their policy state
             ps.scatter(slots, lm, active, ids, tracks)
+        if slots is not None and n:
+            # the candidates listed in exactly the cells they now lie in (a step without
+            # observations moves no landmark)
             self._grid.refresh(lm, active, slots)
+        elif self._grid is not None and n:
+            # every slot scored, the grid kept: the landmarks the step moved listed in their
+            # new cells (elsewhere the listings stand: a slot still listed in a cell its
+            # landmarks left is one candidate more, until a step refreshes it)
+            moved = np.unique(updated[updated >= 0] % lm.shape[2])
+            if len(moved):
+                self._grid.refresh(np.ascontiguousarray(lm[:, :, moved]),
+                                   np.ascontiguousarray(active[:, moved]), moved)
 
         started = np.empty(n * P, dtype=np.int64)
         if new.any():
@@ -317,13 +333,15 @@ class FastSLAM(Estimator):
             if self._grid is not None:
                 e = all_lm[:, rows, new_slots]
                 self._grid.add(e[0], e[1], new_slots, largest_eigenvalue(e[2], e[3], e[5]))
-                slots = np.union1d(slots, new_slots)
+                if slots is not None:
+                    slots = np.union1d(slots, new_slots)
         return self._finish_step(z, chosen, new, nis, touched=slots)
 
     def _candidate_slots(self, z: np.ndarray, sensor: np.ndarray) -> np.ndarray | None:
         """The sorted slots whose landmarks this step can associate or count as expected, from
         the slot grid (``fastslam/slot_grid.py``); None for all used slots: a map of fewer
-        than GRID_MIN_SLOTS slots, or no finite positive radius."""
+        than GRID_MIN_SLOTS slots, no finite positive radius (the grid is dropped), or more
+        candidates than GRID_MAX_SHARE of the used slots (the grid is kept)."""
         ps = self.ps
         grid = self._grid
         radius = math.nan
@@ -343,9 +361,11 @@ class FastSLAM(Estimator):
             # cells of about the radius: a query meets a few cells, not hundreds
             grid = self._grid = SlotGrid(radius)
             grid.build(ps.lm, ps.active, ps.used, max_var)
-        return grid.query(float(sensor[0].min()) - radius, float(sensor[0].max()) + radius,
-                          float(sensor[1].min()) - radius, float(sensor[1].max()) + radius,
-                          ps.used)
+        slots = grid.query(float(sensor[0].min()) - radius, float(sensor[0].max()) + radius,
+                           float(sensor[1].min()) - radius, float(sensor[1].max()) + radius,
+                           ps.used)
+        # many candidates: every slot, with the grid kept (the step lists what it moves)
+        return None if len(slots) > GRID_MAX_SHARE * ps.used else slots
 
     def _plan(self, z: np.ndarray, cache: _StepCache) -> tuple[np.ndarray, np.ndarray] | None:
         """The step's associations decided before any update, or None to decide each

@@ -130,6 +130,7 @@ def test_compiled_fastslam_gives_the_same_numbers_with_and_without_deferral(
         monkeypatch: pytest.MonkeyPatch, scenario: str, steps: int, perturb: dict) -> None:
     if perturb:
         monkeypatch.setattr(fe, "GRID_MIN_SLOTS", 1)
+        monkeypatch.setattr(fe, "GRID_MAX_SHARE", 1.0)
     log = build_log(LogSpec(scenario=scenario, scenario_seed=2,
                             scenario_changes={"scenario.steps": steps}, perturb=perturb), 2)
     params = FastSLAMParams.from_log(log, particles=20)

@@ -73,8 +73,10 @@ def test_the_grid_gives_the_numpy_paths_numbers_on_a_large_map(query_sizes) -> N
 ])
 def test_the_grid_from_the_first_landmark_gives_the_numpy_paths_numbers(
         monkeypatch: pytest.MonkeyPatch, query_sizes, overrides: dict) -> None:
-    # the arena under heavy clutter: landmarks started and pruned in most steps
+    # the arena under heavy clutter: landmarks started and pruned in most steps; the grid's
+    # candidates used however many they are
     monkeypatch.setattr(fe, "GRID_MIN_SLOTS", 1)
+    monkeypatch.setattr(fe, "GRID_MAX_SHARE", 1.0)
     log = build_log(LogSpec(scenario="arena", scenario_seed=2,
                             scenario_changes={"scenario.steps": 60},
                             perturb={"clutter_rate": 5.0}), 2)
@@ -152,10 +154,21 @@ def test_no_landmark_beyond_the_radius_is_accepted(likelihood: bool) -> None:
 
 def test_the_estimators_grid_keeps_its_invariant_and_its_numbers(monkeypatch) -> None:
     # Grid on and off, bit for bit, on `large` under clutter; after every step of the grid run
-    # every active (particle, slot) landmark's slot is listed in the cell it lies in.
+    # every active (particle, slot) landmark's slot is listed in the cell it lies in. While
+    # the map is small the query returns more than GRID_MAX_SHARE of it: those steps score
+    # every slot and keep the grid.
     log = build_log(LogSpec(scenario="large", scenario_seed=3,
                             scenario_changes={"scenario.steps": 250},
                             perturb={"clutter_rate": 2.0}), 3)
+    paths = []
+    candidates = fe.FastSLAM._candidate_slots
+
+    def recording(self, z, sensor):
+        slots = candidates(self, z, sensor)
+        paths.append("kept" if slots is None and self._grid is not None else "other")
+        return slots
+
+    monkeypatch.setattr(fe.FastSLAM, "_candidate_slots", recording)
     runs = {}
     for label, smallest in (("grid", 1), ("full", 10**9)):
         monkeypatch.setattr(fe, "GRID_MIN_SLOTS", smallest)
@@ -171,7 +184,7 @@ def test_the_estimators_grid_keeps_its_invariant_and_its_numbers(monkeypatch) ->
             checked += _check_grid(grid, est.ps.lm, est.ps.active, f"step {k}")
         runs[label] = (est.finish(), checked)
     (a, checked), (b, _) = runs["grid"], runs["full"]
-    assert checked > 100_000
+    assert checked > 100_000 and paths.count("kept") > 10
     for name in ("trajectory", "associations", "landmark_ids", "landmarks", "landmark_covs"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
 
