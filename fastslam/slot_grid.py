@@ -12,10 +12,15 @@ for which some particle has, or had, an active landmark in slot s inside c: a su
 slots whose landmark lies in c in some particle now (the invariant). What keeps it:
 
 * a new landmark adds its slot to its cell (:meth:`add`);
-* after a step each candidate slot is listed in exactly the cells its landmarks now lie in
-  (:meth:`refresh`): the step holds that slot of every particle, so what it finds is exact,
-  and a slot no particle holds any more leaves the grid;
-* resampling and pruning only remove (particle, slot) landmarks, which keeps a superset.
+* after a step on the grid's candidates with observations, each candidate slot is listed in
+  exactly the cells its landmarks now lie in (:meth:`refresh`): the step holds that slot of
+  every particle, so what it finds is exact, and a slot no particle holds any more leaves the
+  grid;
+* after a step that scored every slot in place (the query returned more than
+  ``fastslam.estimator.GRID_MAX_SHARE`` of the map) only the slots whose landmarks it updated
+  are refreshed: the others did not move;
+* a step without observations moves no landmark; resampling and pruning only remove
+  (particle, slot) landmarks, which keeps a superset.
 
 Only the compiled correction builds a grid; an oracle step, which changes the landmarks in the
 numpy path, drops it, and it is built again from all slots when next needed (:meth:`build`).
