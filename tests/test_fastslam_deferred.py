@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_fastslam_kernel import assert_same_particles
 
 import fastslam.estimator as fe
 import fastslam.particles as fp
@@ -30,15 +31,6 @@ def _pair(rng: np.random.Generator, P: int, M: int, used: int
         ps.lm[...], ps.tracks[...], ps.active[...], ps.ids[...] = lm, tracks, active, ids
         ps.used = used
     return eager, deferred
-
-
-def _assert_same(eager: ParticleSet, deferred: ParticleSet) -> None:
-    np.testing.assert_array_equal(eager.poses, deferred.poses)
-    np.testing.assert_array_equal(eager.active, deferred.active)
-    np.testing.assert_array_equal(eager.ids, deferred.ids)
-    on = eager.active
-    np.testing.assert_array_equal(eager.lm[:, on], deferred.lm[:, on])
-    np.testing.assert_array_equal(eager.tracks[on], deferred.tracks[on])
 
 
 def _start_first_free(ps: ParticleSet, rows: np.ndarray, values: np.ndarray, lid: int) -> None:
@@ -90,7 +82,7 @@ def test_deferred_set_holds_what_the_eager_set_holds(seed: int) -> None:
         for a, b in zip(eager.landmarks_of(p, shown), deferred.landmarks_of(p, shown),
                         strict=True):
             np.testing.assert_array_equal(a, b)
-    _assert_same(eager, deferred)
+    assert_same_particles(eager, deferred)
     assert deferred._version == 0  # reading the arrays made every column current
 
 
@@ -102,7 +94,7 @@ def test_a_take_after_a_full_history_makes_every_column_current() -> None:
         eager.take(index)
         deferred.take(index, defer=True)
     assert deferred._version == 1  # brought up to date at HISTORY, then one take recorded
-    _assert_same(eager, deferred)
+    assert_same_particles(eager, deferred)
 
 
 def _run(log, params: FastSLAMParams) -> tuple:

@@ -259,6 +259,18 @@ def test_rectangular_lsap_is_scipys_for_either_shape() -> None:
         assert (np.delete(got, rows) == -1).all()
 
 
+def assert_same_particles(a, b) -> None:
+    """Two particle sets hold the same particles: poses, weights and every active landmark
+    (the contents of empty slots are meaningless)."""
+    np.testing.assert_array_equal(a.poses, b.poses)
+    np.testing.assert_array_equal(a.log_weights, b.log_weights)
+    np.testing.assert_array_equal(a.active, b.active)
+    np.testing.assert_array_equal(a.ids, b.ids)
+    on = a.active
+    np.testing.assert_array_equal(a.lm[:, on], b.lm[:, on])
+    np.testing.assert_array_equal(a.tracks[on], b.tracks[on])
+
+
 def test_compiled_take_equals_numpy_take_as_the_used_slots_shrink() -> None:
     """Resampling's compiled gather reuses the set's previous arrays: slots a particle of them
     still holds above the current high-water mark must come out empty."""
@@ -286,14 +298,7 @@ def test_compiled_take_equals_numpy_take_as_the_used_slots_shrink() -> None:
         index = rng.integers(0, P, P)
         sets[0].take(index)
         sets[1].take(index, compiled=True)
-        a, b = sets
-        np.testing.assert_array_equal(a.poses, b.poses)
-        np.testing.assert_array_equal(a.active, b.active)
-        np.testing.assert_array_equal(a.ids, b.ids)
-        on = a.active
-        np.testing.assert_array_equal(a.lm[:, on], b.lm[:, on])
-        np.testing.assert_array_equal(a.tracks[on], b.tracks[on])
-        np.testing.assert_array_equal(a.log_weights, b.log_weights)
+        assert_same_particles(*sets)
     assert sets[1]._spare is not None  # the compiled set alternates between two sets of arrays
 
 
