@@ -86,6 +86,39 @@ def test_deferred_set_holds_what_the_eager_set_holds(seed: int) -> None:
     assert deferred._version == 0  # reading the arrays made every column current
 
 
+def test_used_is_the_highest_column_a_particle_of_the_resampled_set_holds() -> None:
+    """Resamplings with few survivors and prunes of the touched columns: ``shrink_used`` gives
+    the eager set's ``used``, also where a column above it is still held by stored rows that
+    no particle descends from (counted: the case the exact rule is for), and empties the
+    columns above it in every stored row."""
+    overstated = 0
+    for seed in range(60):
+        rng = np.random.default_rng(seed)
+        P, M = int(rng.integers(2, 8)), 24
+        eager, deferred = _pair(rng, P, M, used=int(rng.integers(2, M)))
+        for _ in range(int(rng.integers(1, 40))):
+            index = rng.integers(0, P, P)
+            eager.take(index)
+            deferred.take(index, defer=True)
+            slots = np.flatnonzero(rng.random(eager.used) < 0.4)
+            lm, active, ids, tracks = eager.gather(slots)
+            deferred.gather(slots)
+            gone = active & (rng.random(active.shape) < 0.5)
+            active, ids = active & ~gone, np.where(gone, -1, ids)
+            for ps in (eager, deferred):
+                ps.scatter(slots, lm, active, ids, tracks)
+                ps.raw[1][:, slots], ps.raw[2][:, slots] = active, ids
+            held = np.flatnonzero(deferred.raw[1][:, :eager.used].any(axis=0))
+            eager.shrink_used()
+            deferred.shrink_used()
+            assert deferred.used == eager.used
+            overstated += (int(held[-1]) + 1 if len(held) else 0) != deferred.used
+            _, active, ids, _ = deferred.raw
+            assert not active[:, deferred.used:].any() and (ids[:, deferred.used:] == -1).all()
+        assert_same_particles(eager, deferred)
+    assert overstated > 10
+
+
 def test_a_take_after_a_full_history_makes_every_column_current() -> None:
     rng = np.random.default_rng(3)
     eager, deferred = _pair(rng, 5, 8, used=6)
@@ -105,9 +138,9 @@ def _run(log, params: FastSLAMParams) -> tuple:
         est.correct(log.observations(k))
         deferred = max(deferred, est.ps._version)
         used.append(est.ps.used)
+        assert not est.ps.raw[1][:, est.ps.used:].any()  # no landmark from used on, any row
     ps = est.ps
-    # the set's invariants: no id on an empty slot, no landmark from ``used`` on in any row
-    assert (ps.ids[~ps.active] == -1).all() and not ps.raw[1][:, ps.used:].any()
+    assert (ps.ids[~ps.active] == -1).all()  # no id on an empty slot
     f = est.finish()
     return deferred, (f.trajectory, f.associations, f.landmark_ids, f.landmarks,
                       f.landmark_covs, used)
