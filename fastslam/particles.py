@@ -21,15 +21,15 @@ The contents of inactive slots are meaningless (they are written before a slot i
 
 Deferred resampling (``take(index, defer=True)``, after a step of the compiled FastSLAM that
 touched only the slots near the sensors). Resampling copies the poses and records its ancestor
-indices; it does not copy the landmarks. Each slot column keeps
-the version (the number of resamplings) that its rows are indexed by, and is brought up to date,
-copying its entries through the composed ancestor indices, only when a step touches it
-(:meth:`make_current`, :meth:`prepare_starts`). A resampling then costs O(P), and a step what it
+indices; it does not copy the landmarks. Each slot column keeps the version (the number of
+resamplings) that its stored rows are indexed by, and is brought up to date, its entries copied
+through the composed ancestor indices, only when a step touches it (:meth:`gather` and
+:meth:`scatter`, :meth:`prepare_starts`). A resampling then costs O(P), and a step what it
 touches, whatever the size of the map. Reading ``lm``, ``active``, ``ids`` or ``tracks`` brings
-every column up to date first, so every other reader sees the resampled set; :attr:`raw`
-gives the arrays as they are, for a caller that has made the columns it touches current. The
-history is bounded: after HISTORY resamplings every column is brought up to date and the
-history starts again (a whole copy every HISTORY steps instead of every step).
+every column up to date first, so every other reader sees the resampled set; :attr:`raw` gives
+the arrays as stored, for a caller that has made the columns it touches current. The history is
+bounded: after HISTORY resamplings every column is brought up to date and the history starts
+again (a whole copy every HISTORY steps instead of every step).
 """
 
 from __future__ import annotations
