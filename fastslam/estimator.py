@@ -53,6 +53,9 @@ whole path and association sequence by walking back its ancestry (no path copyin
 ``params.kernel``: "numba" (default) runs the correction and resampling's gather in the compiled
 kernels of ``fastslam/kernel.py`` (:meth:`FastSLAM._correct_compiled`), "numpy" the vectorised
 path of this module, the kernels' reference: the same numbers to round-off, the same decisions.
+On a large map the compiled step works on the slots near the sensors only (the slot grid,
+``fastslam/slot_grid.py``), and the resampling after it defers the landmarks' copy to the steps
+that touch them (``fastslam/particles.py``).
 
 ``params.record_updates`` (default False) keeps every landmark EKF
 update (prior, pose, z, posterior) for :mod:`fastslam.validate` (``finish().info["updates"]``);
