@@ -18,8 +18,8 @@ observations (the rule of ``estimators.association.choose_landmark``, and for a 
 observations contest a landmark :func:`exclusive_assignment`, the criterion of
 ``assign_exclusive``), updates the landmark EKFs, applies the "observed" event and the weight
 factors; :func:`start_landmarks` starts the new landmarks; :func:`take_particles` is
-resampling's gather, :func:`gather_columns`, :func:`scatter_columns`, :func:`materialize_columns`
-and :func:`highest_used` its deferred gather of the slots a step touches
+resampling's gather, :func:`gather_columns`, :func:`scatter_columns` and :func:`highest_used`
+its deferred gather of the slots a step touches
 (``fastslam/particles.py``); :func:`slot_cells` is the slot grid's refresh scan
 (``fastslam/slot_grid.py``). The landmark policy's numbers come from
 ``LandmarkPolicy.expected_delta`` and ``observed_delta``.
@@ -792,44 +792,6 @@ def scatter_columns(slots: np.ndarray, lm_in: np.ndarray, active_in: np.ndarray,
 
 
 @njit(cache=True, error_model="numpy")
-def materialize_columns(history: np.ndarray, version: int, cols: np.ndarray, stamp: np.ndarray,
-                        lm: np.ndarray, active: np.ndarray, ids: np.ndarray,
-                        tracks: np.ndarray) -> None:
-    """Deferred resampling's copy in place: the slot columns ``cols`` (K,), ordered by their
-    versions ``stamp`` (M,) newest first, brought to ``version`` (rows as in
-    :func:`gather_columns`); their stamps become ``version``."""
-    P = active.shape[0]
-    R = np.arange(P)
-    nxt = np.empty(P, dtype=np.int64)
-    fbuf = np.empty(P)
-    bbuf = np.empty(P, dtype=np.bool_)
-    ibuf = np.empty(P, dtype=np.int64)
-    k = version
-    for c in cols:
-        R, nxt = _compose(history, k, stamp[c], R, nxt)
-        k = min(k, stamp[c])
-        for e in range(6):
-            for j in range(P):
-                fbuf[j] = lm[e, R[j], c]
-            for j in range(P):
-                lm[e, j, c] = fbuf[j]
-        for j in range(P):
-            bbuf[j] = active[R[j], c]
-        for j in range(P):
-            active[j, c] = bbuf[j]
-        for j in range(P):
-            ibuf[j] = ids[R[j], c]
-        for j in range(P):
-            ids[j, c] = ibuf[j]
-        for e in range(tracks.shape[2]):
-            for j in range(P):
-                ibuf[j] = tracks[R[j], c, e]
-            for j in range(P):
-                tracks[j, c, e] = ibuf[j]
-        stamp[c] = version
-
-
-@njit(cache=True, error_model="numpy")
 def highest_used(history: np.ndarray, version: int, stamp: np.ndarray, active: np.ndarray,
                  used: int) -> int:
     """One past the highest slot column below ``used`` where some particle of the current set
@@ -855,7 +817,7 @@ def highest_used(history: np.ndarray, version: int, stamp: np.ndarray, active: n
 @njit(cache=True, error_model="numpy")
 def ancestor_rows(history: np.ndarray, version: int, p: int) -> np.ndarray:
     """The ancestors of particle p of the current set at every version (version + 1,): entry v
-    is its row in a column at version v (see :func:`materialize_columns`)."""
+    is its row in a column at version v (see :func:`gather_columns`)."""
     rows = np.empty(version + 1, dtype=np.int64)
     j = p
     rows[version] = j
@@ -912,8 +874,6 @@ def warm_up() -> None:
                    np.empty((P, U), dtype=np.int64), np.empty((P, U, 3), dtype=np.int64))
     scatter_columns(cols, lm[:, :, :U].copy(), active[:, :U].copy(), ids[:, :U].copy(),
                     tracks[:, :U].copy(), lm, active, ids, tracks)
-    materialize_columns(history, 1, cols, np.zeros(M, dtype=np.int64), lm, active, ids,
-                        tracks)
     ancestor_rows(history, 1, 0)
     highest_used(history, 1, np.zeros(M, dtype=np.int64), active, U)
     _warm = True

@@ -150,12 +150,7 @@ class ParticleSet:
         else:
             cols = np.flatnonzero(stale)
         if len(cols):
-            from .kernel import materialize_columns  # numba loads only where it is used
-
-            # newest first: the composed ancestor indices grow by one resampling at a time
-            cols = cols[np.argsort(-self._stamp[cols], kind="stable")]
-            materialize_columns(self._history, self._version, cols, self._stamp, self._lm,
-                                self._active, self._ids, self._tracks)
+            self.scatter(cols, *self.gather(cols))
         if slots is None:  # every column is current: the history starts again
             self._stamp[:] = 0
             self._version = 0

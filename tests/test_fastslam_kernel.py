@@ -307,7 +307,7 @@ def test_warm_up_compiles_what_the_estimator_calls(lego: Log) -> None:
     argument types: the run's steps then use the kernels it compiled, and compile none."""
     kn.warm_up()
     kernels = (kn.score_planes, kn.correct_particles, kn.start_landmarks, kn.take_particles,
-               kn.gather_columns, kn.scatter_columns, kn.materialize_columns,
+               kn.gather_columns, kn.scatter_columns,
                kn.ancestor_rows)
     before = [list(k.signatures) for k in kernels]
     assert all(len(s) >= 1 for s in before)
