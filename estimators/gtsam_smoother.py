@@ -86,7 +86,10 @@ last, so the newest pose's marginal is the last block of the root's conditional,
 where otherwise it would cost a partial inverse of the root clique. Each step's update also
 constrains the landmarks that the step re-observed (up to ``ROOT_LANDMARKS``) to be eliminated
 just before the pose, into the root: they are most of the next step's candidates, and their
-joint marginal with the pose then comes from the root too. The order changes the cost of
+joint marginal with the pose then comes from the root too. The landmarks near the step's
+observations (pre-gate bound within ``ROOT_NEAR`` thresholds), which the next step will likely
+score though this one did not re-observe them, join them there while ``ROOT_SIZE`` leaves room
+(re-eliminated on request, ``extraReelimKeys``). The order changes the cost of
 elimination and recovery, not the solution beyond round-off. ``estimate`` reports these:
 for a landmark observed in the step, the marginal before the step's update, an upper bound
 (``finish`` computes the final ones).
@@ -328,6 +331,12 @@ REVISION_ITERATIONS = 20   # Levenberg-Marquardt iterations of a revision's re-o
 # --clutter 200``, about 200 re-observed per step) a root that dense costs more than the joint
 # marginals it saves (about 100 against 51-55 ms per step in the unconstrained order).
 ROOT_LANDMARKS = 32
+# The landmarks whose bound distance (the pre-gate's, :meth:`GtsamSmoother._pregate_distances`)
+# to some observation of the step is at most this many pre-gate thresholds are the next step's
+# likely candidates; they go into the root too, up to ROOT_SIZE landmarks in all
+# (`_root_ordering`).
+ROOT_NEAR = 4.0
+ROOT_SIZE = 64
 REASSOCIATION_BLOCK = 256   # steps the final re-association scores at once (bounds its memory)
 # The map search (module docstring, "Map search"): a move is ranked after this many rounds of
 # (re-associate, re-optimise), and the best one settled to a fixed point before it is kept.
@@ -601,9 +610,10 @@ class GtsamSmoother(Estimator):
         use = np.flatnonzero(~dropped)
         za = z[use]
         lost = False   # the step's observations dropped by a GTSAM error
+        near = np.zeros(0, dtype=int)   # the next step's likely candidates (_associate)
         try:
             if len(use) and len(active):
-                self._associate(za, use, pose, dS, odo_cov, active, step, out, dropped)
+                near = self._associate(za, use, pose, dS, odo_cov, active, step, out, dropped)
         except MarginalError as e:   # GTSAM cannot give the candidates' marginal: no association
             self.failures.append(f"step {self.k}: the association's marginals: {e} "
                                  "(its observations dropped)")
@@ -617,7 +627,7 @@ class GtsamSmoother(Estimator):
         new = np.flatnonzero(~matched & ~dropped)
         out.landmark_ids[new] = len(self.tracks) + np.arange(len(new))
         out.is_new[new] = True
-        self._commit(z, out, S_pred, dS, odo_cov, step)
+        self._commit(z, out, S_pred, dS, odo_cov, step, near)
         if not lost and self.k - 1 not in self.failed_steps:
             # the landmark policy hears of a step once its observations are in the graph: of a
             # dropped step (no association, or GTSAM refused its factors) neither hits nor misses
@@ -636,17 +646,24 @@ class GtsamSmoother(Estimator):
 
     def _associate(self, za: np.ndarray, use: np.ndarray, pose: np.ndarray, dS: gtsam.Pose2,
                    odo_cov: np.ndarray, active: np.ndarray, step: _CalibratedStep | None,
-                   out: StepAssociations, dropped: np.ndarray) -> None:
+                   out: StepAssociations, dropped: np.ndarray) -> np.ndarray:
         """The step's association of observations ``za`` (those at indices ``use``) against the
         ``active`` landmarks: pre-gate, exact innovations, the association rule, the outlier
-        gate; writes ``out`` (landmark ids, NIS, candidates) and ``dropped`` in place. Raises
-        :class:`MarginalError` where GTSAM cannot give the candidates' marginal."""
+        gate; writes ``out`` (landmark ids, NIS, candidates) and ``dropped`` in place. Returns
+        the landmarks within ``ROOT_NEAR`` pre-gate thresholds of an observation, nearest
+        first (none without the pre-gate): the next step's likely candidates, for
+        :meth:`_root_ordering`. Raises :class:`MarginalError` where GTSAM cannot give the
+        candidates' marginal."""
         cand = active
+        near = np.zeros(0, dtype=int)
         if self.prefilter:
             d2 = self._pregate_distances(za, pose, dS, odo_cov, active, step)   # (n, A)
             passed = d2 <= self.pregate
             out.extras["candidates"][use] = passed.sum(axis=1)
             cand = active[np.any(passed, axis=0)]
+            bound = d2.min(axis=0)                                              # (A,)
+            wide = np.flatnonzero(bound <= ROOT_NEAR * self.pregate)
+            near = active[wide[np.argsort(bound[wide], kind="stable")]]
         else:
             out.extras["candidates"][use] = len(active)
         if len(cand):
@@ -664,6 +681,7 @@ class GtsamSmoother(Estimator):
                     continue
                 out.landmark_ids[i] = int(cand[choice[a]])
                 out.nis[i] = float(d2[a, choice[a]])
+        return near
 
     def _choose(self, z: np.ndarray, pose: np.ndarray, cand: np.ndarray, dz: np.ndarray,
                 S: np.ndarray, d2: np.ndarray, Sigma: np.ndarray | None,
@@ -1073,13 +1091,14 @@ class GtsamSmoother(Estimator):
 
     def _commit(self, z: np.ndarray, out: StepAssociations, S_pred: gtsam.Pose2,
                 dS: gtsam.Pose2, odo_cov: np.ndarray,
-                step: _CalibratedStep | None = None) -> None:
+                step: _CalibratedStep | None = None, near: Sequence[int] = ()) -> None:
         """Add the odometry factor, the observation factors and new landmarks; one iSAM2 update;
         refresh the cached estimate and marginals. Recovers from GTSAM errors (docstring).
 
         out.landmark_ids: the landmark of each observation (-1: none); ids from
         ``len(self.tracks)`` on are new and start at h^-1 of their first observation (the
-        calibrated h_c^-1 with the current c when ``step`` is given)."""
+        calibrated h_c^-1 with the current c when ``step`` is given). near: landmarks (ids)
+        the next step will likely score, nearest first (:meth:`_root_ordering`)."""
         k = self.k + 1
         if step is None:
             odo = gtsam.BetweenFactorPose2(X(k - 1), X(k), dS,
@@ -1109,7 +1128,7 @@ class GtsamSmoother(Estimator):
         values.insert(X(k), S_pred)
         values.insert(new_lms)
         try:
-            rebuilt = self._update(graph, values, k, seen)
+            rebuilt = self._update(graph, values, k, seen, [L(int(j)) for j in near])
         except GTSAM_ERRORS as e:
             self.failures.append(f"step {k - 1}: {_one_line(e)} (its observations dropped)")
             out.landmark_ids[:] = NO_LANDMARK
@@ -1160,10 +1179,11 @@ class GtsamSmoother(Estimator):
         self.z_history.append(np.array(z, dtype=float).reshape(-1, 2))
 
     def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int,
-                seen: Sequence[int] = ()) -> bool:
+                seen: Sequence[int] = (), near: Sequence[int] = ()) -> bool:
         """One iSAM2 update under :meth:`_root_ordering`'s ordering constraint (``seen``: the
-        keys of the landmarks the step re-observed). Returns whether the step went into a
-        rebuilt iSAM2 (whose graph then holds it).
+        keys of the landmarks the step re-observed; ``near``: keys of landmarks the next step
+        will likely score, nearest first, re-eliminated into the root while room is left).
+        Returns whether the step went into a rebuilt iSAM2 (whose graph then holds it).
 
         Cholesky can meet a pivot it cannot take on an ill-conditioned log (a long chain of
         tight headings under loose positions: Victoria Park), in any elimination order. Then
@@ -1171,8 +1191,9 @@ class GtsamSmoother(Estimator):
         accepted factor plus this step's, and QR for every later update
         (``info["factorization"]``). Raises GTSAM's error when QR fails too, and any other
         error as it is."""
+        groups, extra = self._root_ordering(k, seen, near)
         try:
-            self.isam.update(graph, values, [], self._root_ordering(k, seen))
+            self.isam.update(graph, values, [], groups, None, extra)
         except GTSAM_ERRORS as e:
             if not cholesky_gave_up(e) or not self._to_qr(graph, values, k):
                 raise
@@ -1207,10 +1228,14 @@ class GtsamSmoother(Estimator):
         except GTSAM_ERRORS as e:
             raise MarginalError(_one_line(e)) from e
 
-    def _root_ordering(self, k: int, seen: Sequence[int] = ()) -> gtsam.KeyGroupMap:
+    def _root_ordering(self, k: int, seen: Sequence[int] = (), near: Sequence[int] = ()
+                       ) -> tuple[gtsam.KeyGroupMap, gtsam.KeyList]:
         """iSAM2's ordering constraint that eliminates pose X(k) (and the calibration) last and
         the landmarks ``seen`` (keys: those the step re-observed, which the update
-        re-eliminates) just before it, when there are at most ``ROOT_LANDMARKS`` of them.
+        re-eliminates) just before it, when there are at most ``ROOT_LANDMARKS`` of them; then,
+        up to ``ROOT_SIZE`` in all, the first of the landmarks ``near`` (keys, nearest
+        first), which the update must re-eliminate too: the returned extra keys, for
+        ``ISAM2.update``'s ``extraReelimKeys``.
 
         The newest pose's marginal, asked for after every update, then sits at the end of the
         Bayes tree's root and costs one small block instead of a partial inverse of the root
@@ -1223,9 +1248,28 @@ class GtsamSmoother(Estimator):
         ``large``, at the end, the joint marginal of the newest pose and the 15 landmarks seen
         in the last 5 steps took 20 ms that way and 1.2 ms in the root. A landmark the step
         started has one factor, to the newest pose: it is a leaf below the root already, and
-        constraining it would only widen the root."""
+        constraining it would only widen the root.
+
+        The next step's candidates that the step did not re-observe (on ``large``, the
+        landmarks of the previous row coming into view) would still sit deep in the tree, and
+        a joint marginal that holds one of them pays its path to the root: at the end of
+        ``large`` 13 ms per step with one or more such candidates, 1.1 ms with none. The
+        landmarks near the step's observations (``near``: within ``ROOT_NEAR`` pre-gate
+        thresholds) are most of them; re-eliminated into the root, they bring the joint
+        marginals over the last tenth of ``large`` from 26 to 5 ms per step, with the update's
+        time unchanged (10 ms)."""
         root = list(dict.fromkeys(seen))   # a landmark the oracle gave twice counts once
         root = root if len(root) <= ROOT_LANDMARKS else []
+        extra = gtsam.KeyList()
+        if root or not seen:
+            have = set(root)
+            for key in near:
+                if len(have) >= ROOT_SIZE:
+                    break
+                if key not in have:
+                    have.add(key)
+                    root.append(key)
+                    extra.push_back(key)
         groups = gtsam.KeyGroupMap()
         for key in root:
             groups.insert2(key, 1)
@@ -1235,7 +1279,7 @@ class GtsamSmoother(Estimator):
         groups.insert2(X(k), last)
         if self.calib is not None:
             groups.insert2(CALIBRATION_KEY, last)
-        return groups
+        return groups, extra
 
     def _rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                  k: int) -> bool:
@@ -1248,7 +1292,7 @@ class GtsamSmoother(Estimator):
             full.push_back(graph)
             init = self._accepted_values()
             init.insert(values)
-            isam.update(full, init, [], self._root_ordering(k))
+            isam.update(full, init, [], self._root_ordering(k)[0])
         except GTSAM_ERRORS as e:
             self.failures.append(f"rebuild failed: {_one_line(e)}")
             return False
@@ -1877,7 +1921,7 @@ class GtsamSmoother(Estimator):
         try:
             result = _optimise(graph, self._initial(values, used), REVISION_ITERATIONS)
             isam = gtsam.ISAM2(self.isam_params)
-            isam.update(graph, result, [], self._root_ordering(self.k))
+            isam.update(graph, result, [], self._root_ordering(self.k)[0])
         except GTSAM_ERRORS as e:
             self.failures.append(f"{what} after step {len(assoc) - 1} not applied: "
                                  f"{_one_line(e)}")

@@ -18,6 +18,7 @@ from finite_differences import numeric_jacobian
 from gtsam.symbol_shorthand import L, X
 
 import estimators.gtsam_smoother as gs
+from comparisons.harness import LogSpec, build_log
 from comparisons.logs.log import CLUTTER, Log
 from comparisons.runner import run_estimator
 from estimators import GtsamParams
@@ -337,36 +338,81 @@ def test_steps_without_observations_keep_the_ordering_valid(log):
 
 def test_the_step_s_landmarks_are_eliminated_with_the_newest_pose(log, monkeypatch):
     """The ordering constraint of a step: its re-observed landmarks in the group just before
-    the newest pose's, nothing else constrained; none past ROOT_LANDMARKS."""
+    the newest pose's, then the landmarks near its observations while ROOT_SIZE leaves room
+    (those also re-eliminated), nothing else constrained; none past ROOT_LANDMARKS."""
     est = gs.GtsamSmoother(synthetic_params(log), np.random.default_rng(0))
-    groups = est._root_ordering(4, [L(2), L(5)])
+    groups, extra = est._root_ordering(4, [L(2), L(5)])
     assert {key: groups.at(key) for key in (L(2), L(5), X(4))} == {L(2): 1, L(5): 1, X(4): 2}
-    assert groups.size() == 3
-    alone = est._root_ordering(4)
-    assert alone.size() == 1 and alone.at(X(4)) == 1
+    assert groups.size() == 3 and extra.size() == 0
+    alone, extra = est._root_ordering(4)
+    assert alone.size() == 1 and alone.at(X(4)) == 1 and extra.size() == 0
+    monkeypatch.setattr(gs, "ROOT_SIZE", 3)
+    groups, extra = est._root_ordering(4, [L(2), L(5)], [L(5), L(7), L(9)])
+    assert {key: groups.at(key) for key in (L(2), L(5), L(7), X(4))} == {
+        L(2): 1, L(5): 1, L(7): 1, X(4): 2}
+    assert groups.size() == 4 and list(extra) == [L(7)]
+    near_only, extra = est._root_ordering(4, [], [L(7), L(9)])
+    assert {key: near_only.at(key) for key in (L(7), L(9), X(4))} == {L(7): 1, L(9): 1, X(4): 2}
+    assert list(extra) == [L(7), L(9)]
     monkeypatch.setattr(gs, "ROOT_LANDMARKS", 1)
-    over = est._root_ordering(4, [L(2), L(5)])
-    assert over.size() == 1 and over.at(X(4)) == 1
+    over, extra = est._root_ordering(4, [L(2), L(5)], [L(7)])
+    assert over.size() == 1 and over.at(X(4)) == 1 and extra.size() == 0
 
 
-def test_a_step_constrains_the_landmarks_it_re_observed(log, monkeypatch):
-    """Each update is given the landmarks its step re-observed, not those it started."""
-    est = gs.GtsamSmoother(synthetic_params(log), np.random.default_rng(0))
-    calls: list[list[int]] = []
+@pytest.fixture(scope="module")
+def arena() -> Log:
+    """The simulated arena (scenario seed 1): landmarks near the observations that a step does
+    not re-observe, which the synthetic log, all of it in view, has none of."""
+    return build_log(LogSpec(scenario="arena", scenario_seed=1), 1)
 
-    def spy(g, v, k, seen=(), update=est._update):
-        calls.append(list(seen))
-        return update(g, v, k, seen)
+
+def test_a_step_constrains_the_landmarks_it_re_observed(arena, monkeypatch):
+    """Each update is given the landmarks its step re-observed, not those it started, and the
+    landmarks near its observations (the next step's likely candidates), nearest first."""
+    est = gs.GtsamSmoother(GtsamParams.from_log(arena), np.random.default_rng(0))
+    calls: list[tuple[list[int], list[int]]] = []
+    pregate: list[tuple[np.ndarray, np.ndarray]] = []   # (bound distances, the landmarks)
+
+    def spy(g, v, k, seen=(), near=(), update=est._update):
+        calls.append((list(seen), list(near)))
+        return update(g, v, k, seen, near)
+
+    def bound(*args, distances=est._pregate_distances):
+        pregate.append((distances(*args), args[4]))
+        return pregate[-1][0]
 
     monkeypatch.setattr(est, "_update", spy)
-    results = drive(est, log, steps=30)
-    several = 0
-    for r, seen in zip(results, calls, strict=True):
+    monkeypatch.setattr(est, "_pregate_distances", bound)
+    results = drive(est, arena, steps=60)
+    several = ahead = 0
+    for r, (seen, near) in zip(results, calls, strict=True):
         old = sorted({int(j) for j, new in zip(r.landmark_ids, r.is_new, strict=True)
                       if j >= 0 and not new})
         several += len(old) > 1
         assert sorted(seen) == [L(j) for j in old]
-    assert several > 5
+        assert not set(near) & {L(int(j)) for j in r.landmark_ids[r.is_new]}
+        ahead += bool(set(near) - set(seen))
+    assert several > 5 and ahead > 20
+    # the last step's near landmarks: those within ROOT_NEAR pre-gate thresholds, nearest first
+    d2, active = pregate[-1]
+    d = d2.min(axis=0)
+    within = np.flatnonzero(d <= gs.ROOT_NEAR * est.pregate)
+    nearest = active[within[np.argsort(d[within], kind="stable")]]
+    assert calls[-1][1] == [L(int(j)) for j in nearest]
+
+
+def test_the_near_landmarks_in_the_root_change_nothing_but_round_off(arena, monkeypatch):
+    """Which landmarks go into the root changes the cost of the marginals, not the estimate:
+    the same associations and, to round-off, the same trajectory without the near ones."""
+    runs = []
+    for near in (gs.ROOT_NEAR, 0.0):
+        monkeypatch.setattr(gs, "ROOT_NEAR", near)
+        est = gs.GtsamSmoother(GtsamParams.from_log(arena), np.random.default_rng(0))
+        ids = np.concatenate([r.landmark_ids for r in drive(est, arena, steps=120)])
+        runs.append((ids, est.finish()))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_allclose(runs[0][1].trajectory, runs[1][1].trajectory, atol=1e-6)
+    np.testing.assert_allclose(runs[0][1].landmarks, runs[1][1].landmarks, atol=1e-6)
 
 
 def test_clutter_is_pruned_not_reported(log):
@@ -638,11 +684,11 @@ def test_failed_step_is_dropped_and_the_run_goes_on(log, monkeypatch):
     drive(est, log, steps=10)
     real, failed = est._update, []
 
-    def fail_once(graph, values, k, seen=()):
+    def fail_once(graph, values, k, seen=(), near=()):
         if not failed:
             failed.append(k)
             raise RuntimeError(INDETERMINATE)
-        return real(graph, values, k, seen)
+        return real(graph, values, k, seen, near)
 
     monkeypatch.setattr(est, "_update", fail_once)
     tracks, out = step_ten(est, log)
