@@ -331,10 +331,13 @@ REVISION_ITERATIONS = 20   # Levenberg-Marquardt iterations of a revision's re-o
 # --clutter 200``, about 200 re-observed per step) a root that dense costs more than the joint
 # marginals it saves (about 100 against 51-55 ms per step in the unconstrained order).
 ROOT_LANDMARKS = 32
-# The landmarks whose bound distance (the pre-gate's, :meth:`GtsamSmoother._pregate_distances`)
-# to some observation of the step is at most this many pre-gate thresholds are the next step's
-# likely candidates; they go into the root too, up to ROOT_SIZE landmarks in all
-# (`_root_ordering`).
+# The landmarks whose squared bound distance (the pre-gate's,
+# :meth:`GtsamSmoother._pregate_distances`) to some observation of the step is at most this many
+# pre-gate thresholds are the next step's likely candidates; they go into the root too, up to
+# ROOT_SIZE landmarks in all (`_root_ordering`). Measured on ``large`` (ms per step over the
+# last tenth): 2 and 4 thresholds alike, 8 slower (its larger root costs the update more than
+# the marginals gain); 64 landmarks in all 27.6-28.9, 32 34.6-35.2 (more candidates left out of
+# the root), 96 36 (the update again).
 ROOT_NEAR = 4.0
 ROOT_SIZE = 64
 REASSOCIATION_BLOCK = 256   # steps the final re-association scores at once (bounds its memory)
@@ -1091,7 +1094,8 @@ class GtsamSmoother(Estimator):
 
     def _commit(self, z: np.ndarray, out: StepAssociations, S_pred: gtsam.Pose2,
                 dS: gtsam.Pose2, odo_cov: np.ndarray,
-                step: _CalibratedStep | None = None, near: Sequence[int] = ()) -> None:
+                step: _CalibratedStep | None = None,
+                near: Sequence[int] | np.ndarray = ()) -> None:
         """Add the odometry factor, the observation factors and new landmarks; one iSAM2 update;
         refresh the cached estimate and marginals. Recovers from GTSAM errors (docstring).
 
@@ -1191,6 +1195,8 @@ class GtsamSmoother(Estimator):
         accepted factor plus this step's, and QR for every later update
         (``info["factorization"]``). Raises GTSAM's error when QR fails too, and any other
         error as it is."""
+        # an unknown key in extraReelimKeys ends the process in GTSAM instead of raising
+        near = [key for key in near if self.isam.valueExists(key)]
         groups, extra = self._root_ordering(k, seen, near)
         try:
             self.isam.update(graph, values, [], groups, None, extra)
@@ -1254,10 +1260,14 @@ class GtsamSmoother(Estimator):
         landmarks of the previous row coming into view) would still sit deep in the tree, and
         a joint marginal that holds one of them pays its path to the root: at the end of
         ``large`` 13 ms per step with one or more such candidates, 1.1 ms with none. The
-        landmarks near the step's observations (``near``: within ``ROOT_NEAR`` pre-gate
-        thresholds) are most of them; re-eliminated into the root, they bring the joint
-        marginals over the last tenth of ``large`` from 26 to 5 ms per step, with the update's
-        time unchanged (10 ms)."""
+        landmarks near the step's observations (``near``: squared bound distance within
+        ``ROOT_NEAR`` pre-gate thresholds) are most of them; re-eliminated into the root, they
+        bring the joint marginals over the last tenth of ``large`` from 20-26 to 5-7 ms per
+        step, for 1-3 ms more in the update and in the cached estimate each.
+
+        Every key of ``near`` must be a variable of the iSAM2: GTSAM ends the process (no
+        exception) on an unknown key in ``extraReelimKeys``. :meth:`_update` keeps only those
+        that exist."""
         root = list(dict.fromkeys(seen))   # a landmark the oracle gave twice counts once
         root = root if len(root) <= ROOT_LANDMARKS else []
         extra = gtsam.KeyList()
@@ -1273,8 +1283,9 @@ class GtsamSmoother(Estimator):
         groups = gtsam.KeyGroupMap()
         for key in root:
             groups.insert2(key, 1)
-        # ccolamd needs group numbers below the count of re-eliminated variables: a step that
-        # observes nothing re-eliminates X(k-1) and X(k) alone
+        # ccolamd needs group numbers below the count of re-eliminated variables: with no
+        # landmark in the root (a step that re-observes none and has none near) the update
+        # re-eliminates X(k-1) and X(k) alone
         last = 2 if root else 1
         groups.insert2(X(k), last)
         if self.calib is not None:

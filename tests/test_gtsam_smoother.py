@@ -8,6 +8,7 @@ failure recovery on small synthetic logs built here; the Lego log when it is ava
 from __future__ import annotations
 
 import math
+import re
 
 import gtsam
 import numpy as np
@@ -399,6 +400,66 @@ def test_a_step_constrains_the_landmarks_it_re_observed(arena, monkeypatch):
     within = np.flatnonzero(d <= gs.ROOT_NEAR * est.pregate)
     nearest = active[within[np.argsort(d[within], kind="stable")]]
     assert calls[-1][1] == [L(int(j)) for j in nearest]
+
+
+def root_clique_keys(isam: gtsam.ISAM2, path) -> set[str]:
+    """The frontal variables of the Bayes tree's root clique, by name ("l5", "x100"), read from
+    ``ISAM2.saveGraph`` (Graphviz: one node per clique, labelled "frontals : separator")."""
+    isam.saveGraph(str(path))
+    dot = path.read_text()
+    labels = dict(re.findall(r'^(\d+)\[label="([^"]*)"', dot, re.M))
+    targets = set(re.findall(r"->\s*(\d+)", dot))
+    roots = [node for node in labels if node not in targets]
+    assert len(roots) == 1
+    return set(labels[roots[0]].split(":")[0].replace(",", " ").split())
+
+
+def test_the_near_landmarks_are_in_the_root_after_the_update(tmp_path, monkeypatch):
+    """The landmarks near a step's observations that it did not re-observe end in the Bayes
+    tree's root clique with the newest pose (left to iSAM2's own order, about half of them
+    would not, on ``large``)."""
+    log = build_log(LogSpec(scenario="large", scenario_seed=1,
+                            scenario_changes={"scenario.steps": 260}), 1)
+    est = gs.GtsamSmoother(GtsamParams.from_log(log), np.random.default_rng(0))
+    extras: list[list[int]] = []   # the keys the step's update re-eliminates on request
+
+    def spy(k, seen=(), near=(), ordering=est._root_ordering):
+        groups, extra = ordering(k, seen, near)
+        extras.append(list(extra))
+        return groups, extra
+
+    monkeypatch.setattr(est, "_root_ordering", spy)
+    checked = 0
+    for k in range(log.num_steps):
+        est.predict(log.controls[k])
+        extras.clear()
+        est.correct(log.observations(k))
+        if k < 200 or not extras or not extras[0]:
+            continue
+        want = {gtsam.DefaultKeyFormatter(key) for key in extras[0]}
+        root = root_clique_keys(est.isam, tmp_path / "tree.dot")
+        assert gtsam.DefaultKeyFormatter(X(est.k)) in root
+        assert want <= root, sorted(want - root)
+        checked += len(want)
+    assert checked > 200
+
+
+def test_an_unknown_near_key_is_left_out_of_the_update(arena):
+    """GTSAM ends the process on an unknown key in extraReelimKeys: the update keeps only the
+    near keys that are variables of the iSAM2."""
+    est = gs.GtsamSmoother(GtsamParams.from_log(arena), np.random.default_rng(0))
+    drive(est, arena, steps=10)
+    assert not est.isam.valueExists(L(9999)) and est.isam.valueExists(L(0))
+    asked: list[list[int]] = []
+
+    def spy(k, seen=(), near=(), ordering=est._root_ordering):
+        asked.append(list(near))
+        return ordering(k, seen, near)
+
+    est._root_ordering = spy
+    assert est._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), est.k, [],
+                       [L(9999), L(0)]) is False
+    assert asked == [[L(0)]] and not est.failures
 
 
 def test_the_near_landmarks_in_the_root_change_nothing_but_round_off(arena, monkeypatch):
