@@ -15,7 +15,7 @@ landmarks started, one line per estimator.
         [--steps 1400] [--out bench_large]
 
 EKF-SLAM's step is O(n^2) in its state: on the whole log it takes 15-30 s depending on the
-machine, GTSAM about 30 s (``--steps`` cuts the log).
+machine, GTSAM 22-25 s (``--steps`` cuts the log).
 """
 
 from __future__ import annotations
