@@ -542,6 +542,7 @@ class GtsamSmoother(Estimator):
         self.loop_closures = 0                      # map matches applied (loop closure)
         self.map_search_info: dict[str, Any] = {}   # the map search's moves and objective
         self.oracle_run = False
+        self.finishing = False   # in finish: no online step needs the cached estimate any more
         self.failures: list[str] = []
         self.failed: str | None = None
         self.online: list[np.ndarray] = []     # robot-centre online poses (dead-reckoning fallback)
@@ -775,6 +776,7 @@ class GtsamSmoother(Estimator):
                         keep.copy(), self.lm_mean[keep].copy(), self.lm_cov[keep].copy())
 
     def finish(self) -> FinalEstimate:
+        self.finishing = True
         if self.params.loop_closure and not self.oracle_run and self.failed is None:
             self._close_loop()
         if self.params.revise and not self.oracle_run and self.failed is None:
@@ -1484,7 +1486,9 @@ class GtsamSmoother(Estimator):
         has (one that had none, started by the map search, counts its first observation as its
         start, not as a hit, as a landmark started online does), a landmark left without
         observations leaves (gone and pruned), and with ``refresh`` the cached estimate follows
-        the new graph (``what`` names the change in a failure)."""
+        the new graph (``what`` names the change in a failure: during the run the smoother
+        then fails, since its next step needs that estimate; in :meth:`finish` the failure is
+        recorded and the batch solve goes on from the new graph, which is sound)."""
         M = len(self.tracks)
         now, was = _counts(assoc, M), _counts(self.assoc_history, M)
         delta = now - was
@@ -1501,6 +1505,9 @@ class GtsamSmoother(Estimator):
         try:
             self._cache_rebuilt()
         except GTSAM_ERRORS as e:
+            if self.finishing:
+                self.failures.append(f"cache after {what} at the end: {_one_line(e)}")
+                return
             self.failed = f"failed after {what} at step {self.k - 1}: {_one_line(e)}"
             self.failures.append(self.failed)
 

@@ -312,6 +312,36 @@ def test_a_revision_cholesky_cannot_take_goes_on_with_qr(monkeypatch):
     np.testing.assert_allclose(final.trajectory, reference.trajectory, atol=1e-6)
 
 
+def test_a_cache_failure_after_the_final_revision_does_not_fail_the_run(monkeypatch):
+    """After the revision in finish no step needs the cached estimate: where GTSAM cannot give
+    it, the failure is recorded and the batch solve runs from the revised graph, which gives
+    the same result as when the cache succeeds; during the run the same failure fails the
+    smoother (its next step needs the estimate)."""
+    log = synthetic_log()
+    split_at = log.num_steps - 6      # duplicates that only the revision in finish merges
+    _, reference = run_with_duplicates(log, revise=True, split_at=split_at, revise_every=1000,
+                                       existence_counters=False)
+    assert reference.info["merged_landmarks"] >= 1 and reference.status == "ok"
+    assert reference.info["revisions"] == 1
+
+    def refuse(self):
+        raise RuntimeError("no marginal (injected)")
+
+    monkeypatch.setattr(gs.GtsamSmoother, "_cache_rebuilt", refuse)
+    est, final = run_with_duplicates(log, revise=True, split_at=split_at, revise_every=1000,
+                                     existence_counters=False)
+    assert final.status == "ok" and est.failed is None
+    assert est.failures == ["cache after a revision at the end: no marginal (injected)"]
+    assert final.info["merged_landmarks"] == reference.info["merged_landmarks"]
+    np.testing.assert_array_equal(final.associations, reference.associations)
+    np.testing.assert_allclose(final.trajectory, reference.trajectory, atol=1e-6)
+    # a periodic revision's cache failure fails the smoother
+    est, final = run_with_duplicates(log, revise=True, split_at=12, revise_every=5,
+                                     existence_counters=False)
+    assert est.failed is not None and est.failed.startswith("failed after a revision at step")
+    assert final.status == est.failed
+
+
 def test_revision_keeps_landmarks_seen_in_one_step_apart():
     """Two landmarks observed in the same step are never merged, however close: two true
     landmarks 60 apart (2 range sigmas) both observed at every step stay two."""
