@@ -87,8 +87,8 @@ where otherwise it would cost a partial inverse of the root clique. Each step's 
 constrains the landmarks that the step re-observed (up to ``ROOT_LANDMARKS``) to be eliminated
 just before the pose, into the root: they are most of the next step's candidates, and their
 joint marginal with the pose then comes from the root too. The landmarks near the step's
-observations (pre-gate bound within ``ROOT_NEAR`` thresholds), which the next step will likely
-score though this one did not re-observe them, join them there while ``ROOT_SIZE`` leaves room
+observations (squared pre-gate bound within ``ROOT_NEAR`` thresholds), which the next step will
+likely score though this one did not re-observe them, join them there while ``ROOT_SIZE`` leaves room
 (re-eliminated on request, ``extraReelimKeys``). The order changes the cost of
 elimination and recovery, not the solution beyond round-off. ``estimate`` reports these:
 for a landmark observed in the step, the marginal before the step's update, an upper bound
