@@ -88,8 +88,8 @@ constrains the landmarks that the step re-observed (up to ``ROOT_LANDMARKS``) to
 just before the pose, into the root: they are most of the next step's candidates, and their
 joint marginal with the pose then comes from the root too. The landmarks near the step's
 observations (squared pre-gate bound within ``ROOT_NEAR`` thresholds), which the next step will
-likely score though this one did not re-observe them, join them there while ``ROOT_SIZE`` leaves room
-(re-eliminated on request, ``extraReelimKeys``). The order changes the cost of
+likely score though this one did not re-observe them, join them there while ``ROOT_SIZE``
+leaves room (re-eliminated on request, ``extraReelimKeys``). The order changes the cost of
 elimination and recovery, not the solution beyond round-off. ``estimate`` reports these:
 for a landmark observed in the step, the marginal before the step's update, an upper bound
 (``finish`` computes the final ones).
