@@ -88,6 +88,14 @@ PENDING_COLUMNS_PER_STATE = 8
 # in cache, where a pass per update costs less than reading the pending terms (measured on this
 # machine: the crossover is at 400-600 states).
 DEFER_MIN_STATE = 512
+# A covariance that changes size (landmarks appended or removed) is built in a spare buffer with
+# this much room over its entry count, and the old one's memory becomes the next spare: a new
+# n x n array each time cost a fresh allocation, whose page faults cost more than the copy
+# (measured at n = 3 800: 46 ms against 13 for the copy into a used buffer, 7 for its lower
+# triangle alone).
+SPARE_HEADROOM = 1.25
+# Rows per band of a lower-triangle copy (:func:`_copy_lower`).
+COPY_BAND = 256
 
 
 def _sym_take(P: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -96,16 +104,27 @@ def _sym_take(P: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     return P[np.maximum(rows, cols), np.minimum(rows, cols)]
 
 
-def _kept_lower(P: np.ndarray, keep: np.ndarray) -> np.ndarray:
+def _copy_lower(dst: np.ndarray, src: np.ndarray) -> None:
+    """dst[:n, :n] = src (n, n) on and below the diagonal (the bands' diagonal blocks whole),
+    in bands of ``COPY_BAND`` rows: half the memory traffic of a full copy."""
+    n = len(src)
+    for i0 in range(0, n, COPY_BAND):
+        i1 = min(n, i0 + COPY_BAND)
+        dst[i0:i1, :i1] = src[i0:i1, :i1]
+
+
+def _kept_lower(P: np.ndarray, keep: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """P[keep][:, keep] (m, m) of an (n, n) P whose lower triangle alone is current, for a
-    boolean ``keep`` (n,): the result's lower triangle is current, its upper one is not. It is
-    copied block by block over the runs of consecutive kept indices (a few when a few landmarks
-    are dropped), memory copies where a fancy index gathers entry by entry."""
+    boolean ``keep`` (n,), written into ``out`` (m, m) when given: the result's lower triangle
+    is current, its upper one is not. It is copied block by block over the runs of consecutive
+    kept indices (a few when a few landmarks are dropped), memory copies where a fancy index
+    gathers entry by entry."""
     kept = np.flatnonzero(keep)
     cut = np.flatnonzero(np.diff(kept) != 1) + 1
     starts, ends = kept[np.r_[0, cut]], kept[np.r_[cut - 1, len(kept) - 1]] + 1
     at = np.r_[0, np.cumsum(ends - starts)]
-    out = np.empty((len(kept), len(kept)))
+    if out is None:
+        out = np.empty((len(kept), len(kept)))
     for i in range(len(starts)):
         for j in range(i + 1):   # the blocks on and below the diagonal
             out[at[i]:at[i + 1], at[j]:at[j + 1]] = P[starts[i]:ends[i], starts[j]:ends[j]]
@@ -166,6 +185,25 @@ class SlamEKF(ExtendedKalmanFilter):
         if not hasattr(self, "_upper"):
             self._upper = None
             self._terms = np.zeros((2, 0, 0))
+
+    def scratch(self, n: int) -> np.ndarray:
+        """An (n, n) C-ordered matrix on the spare buffer (its contents undefined), in which the
+        next covariance of another size is built and then taken with :meth:`adopt`: the filter
+        keeps two buffers and swaps them instead of allocating an n x n array per change of
+        size (``SPARE_HEADROOM``)."""
+        spare = getattr(self, "_spare", None)
+        if spare is None or spare.size < n * n:
+            spare = self._spare = np.empty(int(SPARE_HEADROOM * n * n) + 1)
+        return spare[:n * n].reshape(n, n)
+
+    def adopt(self, x: np.ndarray, P: np.ndarray) -> None:
+        """:meth:`set_state` with P (n, n) a matrix from :meth:`scratch` whose lower triangle
+        alone is current; the old covariance's memory becomes the spare buffer (nothing else
+        may hold the old ``_P``: every reader gets copies, :meth:`take` and :meth:`columns`)."""
+        old = self._P
+        self.set_state(x, P, lower_only=True, copy=False)
+        # a view's memory is its base's (numpy keeps the owner, not the chain of views)
+        self._spare = old.base if old.base is not None and old.base.ndim == 1 else old.reshape(-1)
 
     def take(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """P[rows, cols] for broadcast index arrays, the pending updates included, without
@@ -625,7 +663,8 @@ class EKFSLAM(Estimator):
 
         the covariance that adding them one after the other gives (the new landmarks are
         correlated through the pose), built with one copy of P's lower triangle instead of k
-        copies of P (the upper one is mirrored when P is next read).
+        copies of P (the upper one is mirrored when P is next read), in the filter's spare
+        buffer (:meth:`SlamEKF.scratch`).
         """
         z = np.asarray(z, dtype=float).reshape(-1, 2)
         k = len(z)
@@ -653,12 +692,11 @@ class EKFSLAM(Estimator):
         for a in range(k):
             blk = slice(2 * a, 2 * a + 2)
             P_mm[blk, blk] += Jz[a] @ self.R @ Jz[a].T
-        P_new = np.empty((n + 2 * k, n + 2 * k))
-        P_new[:n, :n] = P
+        P_new = self.ekf.scratch(n + 2 * k)
+        _copy_lower(P_new, P)
         P_new[n:, :n] = P_mx
         P_new[n:, n:] = 0.5 * (P_mm + P_mm.T)
-        self.ekf.set_state(np.concatenate([x, np.asarray(m).reshape(-1)]), P_new,
-                           lower_only=True, copy=False)
+        self.ekf.adopt(np.concatenate([x, np.asarray(m).reshape(-1)]), P_new)
         lids = self.next_id + np.arange(k)
         self.next_id += k
         self.ids = np.append(self.ids, lids)
@@ -673,8 +711,8 @@ class EKFSLAM(Estimator):
         keep_slot = ~drop
         keep = np.concatenate([np.ones(self.r, dtype=bool), np.repeat(keep_slot, 2)])
         self.ekf.flush()
-        self.ekf.set_state(self.ekf.x[keep], _kept_lower(self.ekf._P, keep), lower_only=True,
-                           copy=False)
+        m = int(keep.sum())
+        self.ekf.adopt(self.ekf.x[keep], _kept_lower(self.ekf._P, keep, self.ekf.scratch(m)))
         self.ids = self.ids[keep_slot]
         self.tracks = self.tracks[keep_slot]
         self.removed += int(drop.sum())

@@ -184,6 +184,38 @@ def test_marginalising_a_landmark_keeps_the_rest_of_the_gaussian():
     assert est.ekf.P.shape == (7, 7)
 
 
+def test_changes_of_size_take_turns_on_two_buffers():
+    """Appending and removing landmarks builds each new covariance in the spare buffer (a new
+    one only when the spare is too small) and keeps the old one's memory as the next spare: two
+    buffers in turn, not an n x n allocation per change of size (the values: the tests around
+    this one)."""
+    angles = np.linspace(-np.pi, np.pi, 40, endpoint=False)
+    ring = 1000.0 * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    est = with_landmarks(EKFSLAM(make_params(), np.random.default_rng(0)), ring)
+    est.predict(np.array([30.0, 42.0]))
+    reused = 0
+
+    def change(step) -> None:
+        nonlocal reused
+        spare, old = est.ekf._spare, est.ekf._P.base
+        step()
+        n = len(est.ekf.x)
+        assert est.ekf._P.flags.c_contiguous and est.ekf._spare is old
+        if spare.size >= n * n:
+            assert est.ekf._P.base is spare
+            reused += 1
+
+    for a in range(6):
+        change(lambda a=a: est._add_landmark(np.array([800.0 + 50.0 * a, 0.2 * a - 0.5])))
+    est.tracks[:, COUNTER] = 1
+    est.tracks[3, COUNTER] = -1
+    x, P = est.ekf.x.copy(), est.ekf.P.copy()
+    change(est._prune)
+    keep = np.r_[0:9, 11:len(x)]
+    np.testing.assert_array_equal(est.ekf.P, P[np.ix_(keep, keep)])
+    assert reused >= 5
+
+
 def test_augmentation_covariance_is_the_linearised_inverse_measurement():
     est = with_landmarks(EKFSLAM(make_params(), np.random.default_rng(0)),
                          np.array([[900.0, 300.0]]))
