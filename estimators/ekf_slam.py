@@ -182,28 +182,34 @@ class SlamEKF(ExtendedKalmanFilter):
         self._P = np.ascontiguousarray(value, dtype=float)
         self._stale = False
         self._pending = 0
+        self._held = None   # the buffer of ours that _P lives on (adopt); a P given is not
         if not hasattr(self, "_upper"):
             self._upper = None
             self._terms = np.zeros((2, 0, 0))
+            self._spare = None
 
     def scratch(self, n: int) -> np.ndarray:
         """An (n, n) C-ordered matrix on the spare buffer (its contents undefined), in which the
         next covariance of another size is built and then taken with :meth:`adopt`: the filter
         keeps two buffers and swaps them instead of allocating an n x n array per change of
         size (``SPARE_HEADROOM``)."""
-        spare = getattr(self, "_spare", None)
+        spare = self._spare
         if spare is None or spare.size < n * n:
             spare = self._spare = np.empty(int(SPARE_HEADROOM * n * n) + 1)
         return spare[:n * n].reshape(n, n)
 
     def adopt(self, x: np.ndarray, P: np.ndarray) -> None:
-        """:meth:`set_state` with P (n, n) a matrix from :meth:`scratch` whose lower triangle
-        alone is current; the old covariance's memory becomes the spare buffer (nothing else
-        may hold the old ``_P``: every reader gets copies, :meth:`take` and :meth:`columns`)."""
-        old = self._P
+        """:meth:`set_state` with P (n, n) the matrix :meth:`scratch` returned, its lower
+        triangle alone current; the old covariance's buffer becomes the spare when it is one
+        that :meth:`scratch` allocated (a covariance given from outside, by the ``P`` setter or
+        at construction, is never written over). Nothing may hold the old ``_P`` across a
+        change of size: every reader gets copies (:meth:`take`, :meth:`columns`, ``P`` is
+        read afresh)."""
+        old, held, mine = self._P, self._held, self._spare
         self.set_state(x, P, lower_only=True, copy=False)
-        # a view's memory is its base's (numpy keeps the owner, not the chain of views)
-        self._spare = old.base if old.base is not None and old.base.ndim == 1 else old.reshape(-1)
+        self._held = mine
+        # numpy keeps the owner of a view's memory as its base, not the chain of views
+        self._spare = held if held is not None and old.base is held else None
 
     def take(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """P[rows, cols] for broadcast index arrays, the pending updates included, without
@@ -244,6 +250,7 @@ class SlamEKF(ExtendedKalmanFilter):
         out = dsyr2k(1.0, K, W, beta=1.0, c=self._P.T, trans=0, lower=0, overwrite_c=True)
         if not np.shares_memory(out, self._P):
             self._P = np.ascontiguousarray(out.T)
+            self._held = None
         self._pending = 0
         self._stale = True
 

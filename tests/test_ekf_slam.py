@@ -188,7 +188,7 @@ def test_changes_of_size_take_turns_on_two_buffers():
     """Appending and removing landmarks builds each new covariance in the spare buffer (a new
     one only when the spare is too small) and keeps the old one's memory as the next spare: two
     buffers in turn, not an n x n allocation per change of size (the values: the tests around
-    this one)."""
+    this one); a covariance given from outside is never reused."""
     angles = np.linspace(-np.pi, np.pi, 40, endpoint=False)
     ring = 1000.0 * np.stack([np.cos(angles), np.sin(angles)], axis=1)
     est = with_landmarks(EKFSLAM(make_params(), np.random.default_rng(0)), ring)
@@ -214,6 +214,17 @@ def test_changes_of_size_take_turns_on_two_buffers():
     keep = np.r_[0:9, 11:len(x)]
     np.testing.assert_array_equal(est.ekf.P, P[np.ix_(keep, keep)])
     assert reused >= 5
+    # a covariance given from outside stays its owner's: never a spare, never written over
+    given = est.ekf.P.copy()
+    est.ekf.P = given
+    assert est.ekf._P is given
+    kept = given.copy()
+    est.tracks[:, COUNTER] = 1
+    est.tracks[0, COUNTER] = -1
+    est._prune()                    # smaller: the given array's memory would be room enough
+    for a in range(4):
+        est._add_landmark(np.array([700.0 + 40.0 * a, 0.1 * a]))
+    np.testing.assert_array_equal(given, kept)
 
 
 def test_augmentation_covariance_is_the_linearised_inverse_measurement():
