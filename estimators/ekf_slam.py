@@ -89,12 +89,14 @@ PENDING_COLUMNS_PER_STATE = 8
 # machine: the crossover is at 400-600 states).
 DEFER_MIN_STATE = 512
 # A covariance that changes size (landmarks appended or removed) is built in a spare buffer with
-# this much room over its entry count, and the old one's memory becomes the next spare: a new
-# n x n array each time cost a fresh allocation, whose page faults cost more than the copy
-# (measured at n = 3 800: 46 ms against 13 for the copy into a used buffer, 7 for its lower
-# triangle alone).
+# this much room over its entry count, and the old one's memory becomes the next spare: a fresh
+# n x n array per change pays page faults that cost more than the copy itself (at n = 3 800:
+# 46 ms, against 13 for the copy into a used buffer and 7 for its lower triangle alone). With
+# 1.25 the state can grow by about 12 % before a buffer is allocated again; the price is memory,
+# two buffers of up to 1.25 n^2 entries each (290 MB at n = 3 800, where one n x n is 116 MB).
 SPARE_HEADROOM = 1.25
-# Rows per band of a lower-triangle copy (:func:`_copy_lower`).
+# Rows per band of a lower-triangle copy (:func:`_copy_lower`): bands this tall keep the copy's
+# slices few (15 at n = 3 800) while the diagonal blocks copied whole stay small.
 COPY_BAND = 256
 
 
@@ -180,6 +182,9 @@ class SlamEKF(ExtendedKalmanFilter):
     @P.setter
     def P(self, value: np.ndarray) -> None:
         self._P = np.ascontiguousarray(value, dtype=float)
+        spare = getattr(self, "_spare", None)
+        if spare is not None and np.may_share_memory(self._P, spare):
+            self._spare = None   # a P read earlier and given back: never build over it
         self._stale = False
         self._pending = 0
         self._held = None   # the buffer of ours that _P lives on (adopt); a P given is not

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -195,7 +196,7 @@ def test_changes_of_size_take_turns_on_two_buffers():
     est.predict(np.array([30.0, 42.0]))
     reused = 0
 
-    def change(step) -> None:
+    def change(step: Callable[[], object]) -> None:
         nonlocal reused
         spare, old = est.ekf._spare, est.ekf._P.base
         step()
@@ -225,6 +226,14 @@ def test_changes_of_size_take_turns_on_two_buffers():
     for a in range(4):
         est._add_landmark(np.array([700.0 + 40.0 * a, 0.1 * a]))
     np.testing.assert_array_equal(given, kept)
+    # a state saved without a copy and restored while its memory is the spare: the next
+    # change of size builds elsewhere, not over the covariance it reads
+    x_saved, saved = est.ekf.x.copy(), est.ekf.P
+    est._add_landmark(np.array([900.0, 0.3]))
+    assert np.may_share_memory(est.ekf._spare, saved)
+    est.ekf.set_state(x_saved, saved, copy=False)
+    assert est.ekf._P is saved
+    assert not np.may_share_memory(est.ekf.scratch(len(x_saved) - 2), saved)
 
 
 def test_augmentation_covariance_is_the_linearised_inverse_measurement():
