@@ -120,7 +120,7 @@ def _kept_lower(P: np.ndarray, keep: np.ndarray, out: np.ndarray | None = None) 
     boolean ``keep`` (n,), written into ``out`` (m, m) when given: the result's lower triangle
     is current, its upper one is not. It is copied block by block over the runs of consecutive
     kept indices (a few when a few landmarks are dropped), memory copies where a fancy index
-    gathers entry by entry."""
+    gathers entry by entry; a diagonal block by :func:`_copy_lower`, its lower triangle only."""
     kept = np.flatnonzero(keep)
     cut = np.flatnonzero(np.diff(kept) != 1) + 1
     starts, ends = kept[np.r_[0, cut]], kept[np.r_[cut - 1, len(kept) - 1]] + 1
@@ -128,8 +128,10 @@ def _kept_lower(P: np.ndarray, keep: np.ndarray, out: np.ndarray | None = None) 
     if out is None:
         out = np.empty((len(kept), len(kept)))
     for i in range(len(starts)):
-        for j in range(i + 1):   # the blocks on and below the diagonal
-            out[at[i]:at[i + 1], at[j]:at[j + 1]] = P[starts[i]:ends[i], starts[j]:ends[j]]
+        rows = slice(at[i], at[i + 1])
+        for j in range(i):   # the blocks below the diagonal
+            out[rows, at[j]:at[j + 1]] = P[starts[i]:ends[i], starts[j]:ends[j]]
+        _copy_lower(out[rows, rows], P[starts[i]:ends[i], starts[i]:ends[i]])
     return out
 
 
