@@ -1271,9 +1271,10 @@ class GtsamSmoother(Estimator):
         exception) on an unknown key in ``extraReelimKeys``. :meth:`_update` keeps only those
         that exist."""
         root = list(dict.fromkeys(seen))   # a landmark the oracle gave twice counts once
-        root = root if len(root) <= ROOT_LANDMARKS else []
         extra = gtsam.KeyList()
-        if root or not seen:
+        if len(root) > ROOT_LANDMARKS:
+            root = []
+        else:
             have = set(root)
             for key in near:
                 if len(have) >= ROOT_SIZE:
