@@ -55,13 +55,21 @@ H gains dh_c/dc (2, p) in c's columns. The landmarks start at index r = 3 + p.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from .association import NEW_LANDMARK, assign_exclusive, chi2_gate, choose_landmark
+from .association import (
+    NEW_LANDMARK,
+    assign_exclusive,
+    chi2_gate,
+    choose_landmark,
+    likelihood_contour,
+)
 from .base import Estimate, Estimator, FinalEstimate, StepAssociations
+from .blas import syrk_lower
 from .calibration import Calibration, calibration_of
 from .jcbb import jcbb, null_density, pair_innovations
 from .landmarks import KEEP_ALL, OracleLandmarks, policy_of
@@ -88,13 +96,13 @@ PENDING_COLUMNS_PER_STATE = 8
 # in cache, where a pass per update costs less than reading the pending terms (measured on this
 # machine: the crossover is at 400-600 states).
 DEFER_MIN_STATE = 512
-# A covariance that changes size (landmarks appended or removed) is built in a spare buffer with
-# this much room over its entry count, and the old one's memory becomes the next spare: a fresh
-# n x n array per change pays page faults that cost more than the copy itself (at n = 3 800:
-# 46 ms, against 13 for the copy into a used buffer and 7 for its lower triangle alone). With
-# 1.25 the state can grow by about 12 % before a buffer is allocated again; the price is memory,
-# two buffers of up to 1.25 n^2 entries each (290 MB at n = 3 800, where one n x n is 116 MB).
-SPARE_HEADROOM = 1.25
+# The covariance lives in the top-left n x n block of a larger buffer, with this much room over
+# n in each direction when the buffer is (re)allocated: appending landmarks then writes their new
+# rows only, O(n k), where a new n x n array per change pays page faults that cost more than the
+# copy itself (at n = 3 800: 46 ms, against 7 for a lower-triangle copy into memory in use).
+# With 1.12 the state grows by 12 % between two allocations (each one copy of the lower
+# triangle); the price is memory, 1.25 n^2 entries (145 MB at n = 3 800).
+CAPACITY_HEADROOM = 1.12
 # Rows per band of a lower-triangle copy (:func:`_copy_lower`): bands this tall keep the copy's
 # slices few (15 at n = 3 800) while the diagonal blocks copied whole stay small.
 COPY_BAND = 256
@@ -115,23 +123,13 @@ def _copy_lower(dst: np.ndarray, src: np.ndarray) -> None:
         dst[i0:i1, :i1] = src[i0:i1, :i1]
 
 
-def _kept_lower(P: np.ndarray, keep: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """P[keep][:, keep] (m, m) of an (n, n) P whose lower triangle alone is current, for a
-    boolean ``keep`` (n,), written into ``out`` (m, m) when given: the result's lower triangle
-    is current, its upper one is not. It is copied block by block over the runs of consecutive
-    kept indices (a few when a few landmarks are dropped), memory copies where a fancy index
-    gathers entry by entry; a diagonal block by :func:`_copy_lower`, its lower triangle only."""
-    kept = np.flatnonzero(keep)
-    cut = np.flatnonzero(np.diff(kept) != 1) + 1
-    starts, ends = kept[np.r_[0, cut]], kept[np.r_[cut - 1, len(kept) - 1]] + 1
-    at = np.r_[0, np.cumsum(ends - starts)]
-    if out is None:
-        out = np.empty((len(kept), len(kept)))
-    for i in range(len(starts)):
-        rows = slice(at[i], at[i + 1])
-        for j in range(i):   # the blocks below the diagonal
-            out[rows, at[j]:at[j + 1]] = P[starts[i]:ends[i], starts[j]:ends[j]]
-        _copy_lower(out[rows, rows], P[starts[i]:ends[i], starts[i]:ends[i]])
+def _lower_columns(P: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """P[:, cols] (n, len(cols)) of a symmetric P read from its lower triangle only."""
+    out = np.empty((len(P), len(cols)))
+    for k, c in enumerate(np.asarray(cols).tolist()):
+        # column c of the lower triangle: row c's start above the diagonal, column c below
+        out[:c, k] = P[c, :c]
+        out[c:, k] = P[c:, c]
     return out
 
 
@@ -141,20 +139,25 @@ class SlamEKF(ExtendedKalmanFilter):
 
     x is kept as a flat (n,) vector (filterpy's update then works in (n,) throughout).
 
-    P is a property over ``_P`` and the pending low-rank terms (setting P, or :meth:`set_state`,
-    replaces the covariance and discards them: flush first to keep them). Each update's covariance
-    change is the symmetric rank-4 term K W^T + W K^T (:meth:`update`); it is kept, not applied:
-    the step's m updates read the entries they need (a few columns) from ``_P`` plus the pending
-    terms, O(n m) each, and :meth:`flush` applies all of them in one BLAS syr2k (K, W: n x 2m)
-    on ``_P``'s lower triangle (also mid-step, once 2m reaches n / 8:
-    PENDING_COLUMNS_PER_STATE; below DEFER_MIN_STATE states every update is applied at once).
-    That is the same sum as m rank-4 passes (the same numbers up to round-off), but one pass
-    over the n x n matrix instead of m, at BLAS-3 speed: the pass, not the flops, is what an
-    update costs once n is large. Only the lower triangle of ``_P``
-    is kept current (the prediction and the flush write it); reading ``P`` flushes and mirrors
-    the lower triangle into the upper one (once, however many updates came before), so every
-    reader sees the full symmetric matrix. :meth:`take` and :meth:`columns` read entries with
-    neither.
+    The covariance is kept in the top-left n x n block ``_P`` of a buffer with room to grow
+    (``CAPACITY_HEADROOM``): :meth:`append` writes the new rows only and :meth:`remove` moves
+    the last entries into the removed ones' places, each O(n k) for k entries, never a copy of
+    the n x n matrix. ``P`` is a property over ``_P`` and the pending updates (setting P, or
+    :meth:`set_state`, copies the covariance given into a buffer of the filter's own and
+    discards pending updates: flush first to keep them).
+
+    Each update's covariance change is the rank-2 downdate -K S K^T = -G G^T, G = K L with
+    S = L L^T (:meth:`update`); it is kept, not applied: the step's m updates read the entries
+    they need (a few columns) from ``_P`` plus the pending columns of G, O(n m) each, and
+    :meth:`flush` applies all of them in one BLAS syrk on ``_P``'s lower triangle (also
+    mid-step, once the pending columns reach n / 8: PENDING_COLUMNS_PER_STATE; below
+    DEFER_MIN_STATE states every update is applied at once). That is the same sum as m rank-2
+    passes (the same numbers up to round-off), but one pass over the n x n matrix instead of m,
+    at BLAS-3 speed. Only the lower triangle of ``_P`` is kept current (the prediction, the
+    flush, :meth:`append` and :meth:`remove` write it); reading ``P`` flushes and mirrors the
+    lower triangle into the upper one (once, however many updates came before), so every reader
+    sees the full symmetric matrix. ``P`` is the filter's own memory, valid until the next
+    change of the state's size. :meth:`take` and :meth:`columns` read entries with neither.
     """
 
     @property
@@ -183,40 +186,69 @@ class SlamEKF(ExtendedKalmanFilter):
 
     @P.setter
     def P(self, value: np.ndarray) -> None:
-        self._P = np.ascontiguousarray(value, dtype=float)
-        spare = getattr(self, "_spare", None)
-        if spare is not None and np.may_share_memory(self._P, spare):
-            self._spare = None   # a P read earlier and given back: never build over it
+        value = np.asarray(value, dtype=float)
+        n = len(value)
+        self._buffer = np.empty((n, n))
+        self._buffer[:] = value
+        self._P = self._buffer
         self._stale = False
         self._pending = 0
-        self._held = None   # the buffer of ours that _P lives on (adopt); a P given is not
         if not hasattr(self, "_upper"):
             self._upper = None
-            self._terms = np.zeros((2, 0, 0))
-            self._spare = None
+            self._terms = np.zeros((0, 0))
 
-    def scratch(self, n: int) -> np.ndarray:
-        """An (n, n) C-ordered matrix on the spare buffer (its contents undefined), in which the
-        next covariance of another size is built and then taken with :meth:`adopt`: the filter
-        keeps two buffers and swaps them instead of allocating an n x n array per change of
-        size (``SPARE_HEADROOM``)."""
-        spare = self._spare
-        if spare is None or spare.size < n * n:
-            spare = self._spare = np.empty(int(SPARE_HEADROOM * n * n) + 1)
-        return spare[:n * n].reshape(n, n)
+    def _resize(self, n: int) -> None:
+        """``_P`` becomes the top-left (n, n) block of the buffer, which is reallocated with
+        ``CAPACITY_HEADROOM`` (the current lower triangle copied over) when it is too small; the
+        new entries are undefined."""
+        old = self._P
+        if len(self._buffer) < n:
+            self._buffer = np.empty((int(CAPACITY_HEADROOM * n) + 1,) * 2)
+            _copy_lower(self._buffer, old[:min(n, len(old)), :min(n, len(old))])
+        self._P = self._buffer[:n, :n]
+        self._resize_model(n)
 
-    def adopt(self, x: np.ndarray, P: np.ndarray) -> None:
-        """:meth:`set_state` with P (n, n) the matrix :meth:`scratch` returned, its lower
-        triangle alone current; the old covariance's buffer becomes the spare when it is one
-        that :meth:`scratch` allocated (a covariance given from outside, by the ``P`` setter or
-        at construction, is never written over). Nothing may hold the old ``_P`` across a
-        change of size: every reader gets copies (:meth:`take`, :meth:`columns`, ``P`` is
-        read afresh)."""
-        old, held, mine = self._P, self._held, self._spare
-        self.set_state(x, P, lower_only=True, copy=False)
-        self._held = mine
-        # numpy keeps the owner of a view's memory as its base, not the chain of views
-        self._spare = held if held is not None and old.base is held else None
+    def append(self, x_new: np.ndarray, rows: np.ndarray, block: np.ndarray) -> None:
+        """Append k entries x_new (k,) to the state, with P[n:, :n] = rows (k, n) and
+        P[n:, n:] = block (k, k) (symmetric; its lower triangle is used): O(n k). Pending
+        updates are flushed first."""
+        self.flush()
+        n, k = len(self.x), len(x_new)
+        self._resize(n + k)
+        self._P[n:, :n] = rows
+        self._P[n:, n:] = block
+        self._stale = True
+        self.x = np.concatenate([self.x, np.asarray(x_new, dtype=float)])
+        self.x_prior, self.x_post = self.x.copy(), self.x.copy()
+
+    def remove(self, drop: np.ndarray) -> np.ndarray:
+        """Remove the state entries ``drop`` (indices) and their rows and columns of P
+        (marginalise them out). The kept entries past the new size move into the places of
+        the removed ones before it, in order, so only their rows and columns are written,
+        O(n k); returns ``order`` (n - k,), the old index of each new entry. Pending updates are
+        flushed first."""
+        self.flush()
+        n = len(self.x)
+        keep = np.ones(n, dtype=bool)
+        keep[np.asarray(drop, dtype=int)] = False
+        m = int(keep.sum())
+        holes = np.flatnonzero(~keep[:m])
+        movers = m + np.flatnonzero(keep[m:])
+        order = np.arange(m)
+        order[holes] = movers
+        if len(holes):
+            # new P[:, hole] = old P[order, mover]: every column read before any is written
+            new = _lower_columns(self._P, movers)[order]
+            P = self._P
+            for j, b in enumerate(holes.tolist()):
+                P[b, :b] = new[:b, j]
+                P[b:m, b] = new[b:, j]
+        self.x = self.x[order]
+        self.x_prior, self.x_post = self.x.copy(), self.x.copy()
+        self._P = self._buffer[:m, :m]
+        self._stale = True
+        self._resize_model(m)
+        return order
 
     def take(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """P[rows, cols] for broadcast index arrays, the pending updates included, without
@@ -224,40 +256,25 @@ class SlamEKF(ExtendedKalmanFilter):
         rows, cols = np.asarray(rows), np.asarray(cols)
         out = _sym_take(self._P, rows, cols)
         if self._pending:
-            K, W = self._terms[:, :len(self._P), :self._pending]
-            out = out + (np.einsum("...k,...k->...", K[rows], W[cols])
-                         + np.einsum("...k,...k->...", W[rows], K[cols]))
+            G = self._terms[:self._pending, :len(self._P)].T
+            out = out - np.einsum("...k,...k->...", G[rows], G[cols])
         return out
 
     def columns(self, cols: np.ndarray) -> np.ndarray:
         """P[:, cols] (n, len(cols)), the pending updates included: O(n (len(cols) + m))."""
         cols = np.asarray(cols)
-        P = self._P
-        n = len(P)
-        out = np.empty((n, len(cols)))
-        for k, c in enumerate(cols.tolist()):
-            # column c of the lower triangle: row c's start above the diagonal, column c below
-            out[:c, k] = P[c, :c]
-            out[c:, k] = P[c:, c]
+        out = _lower_columns(self._P, cols)
         if self._pending:
-            K, W = self._terms[:, :n, :self._pending]
-            out += K @ W[cols].T + W @ K[cols].T
+            Gt = self._terms[:self._pending, :len(self._P)]
+            out -= Gt.T @ Gt[:, cols]
         return out
 
     def flush(self) -> None:
-        """Apply the pending update terms to ``_P``'s lower triangle: P += K W^T + W K^T with
-        the terms side by side, K and W (n, 2 m), one BLAS syr2k (the class docstring)."""
+        """Apply the pending updates to ``_P``'s lower triangle: P -= G G^T with the updates'
+        G side by side, (n, m), one BLAS syrk in place (:func:`estimators.blas.syrk_lower`)."""
         if not self._pending:
             return
-        from scipy.linalg.blas import dsyr2k
-
-        K, W = self._terms[:, :len(self._P), :self._pending]
-        # c = P^T is P's memory in Fortran order: syr2k updates c's upper triangle in place,
-        # which is P's lower one
-        out = dsyr2k(1.0, K, W, beta=1.0, c=self._P.T, trans=0, lower=0, overwrite_c=True)
-        if not np.shares_memory(out, self._P):
-            self._P = np.ascontiguousarray(out.T)
-            self._held = None
+        syrk_lower(self._P, self._terms[:self._pending, :len(self._P)].T, alpha=-1.0)
         self._pending = 0
         self._stale = True
 
@@ -304,40 +321,47 @@ class SlamEKF(ExtendedKalmanFilter):
 
     def update(self, z: np.ndarray, HJacobian: Any, Hx: Any, R: np.ndarray | None = None,
                args: tuple = (), hx_args: tuple = (), residual: Any = np.subtract) -> None:
-        """filterpy's EKF update (Joseph form) for an H (2, n) that is zero outside a few
-        columns c (the pose and one landmark):
-
-            P H^T = P[:, c] H_c^T (n, 2),  S = H_c (P H^T)[c] + R,  K = P H^T S^-1
-            P <- (I - K H) P (I - K H)^T + K R K^T
-               = P - K (P H^T)^T - (P H^T) K^T + K S K^T
-               = P + K W^T + W K^T,   W = K S / 2 - P H^T   (n, 2)
-
-        The last line is the Joseph form expanded (an identity for any K, so algebraically
-        filterpy's Joseph form; in round-off, with the optimal K it evaluates like the short
-        form P - K S K^T, so it does not keep Joseph's guard against an indefinite P), a
-        symmetric rank-4 term, kept pending until :meth:`flush` (the class docstring).
-        O(n m) per update with m pending updates (O(n^2) when it flushes) where filterpy's
-        products cost n^3; the same numbers up to round-off
-        (tests/test_ekf_slam.py compares it with filterpy's own update)."""
+        """filterpy's EKF update, for an H (2, n) that is zero outside a few columns c: the
+        columns found, then :meth:`update_columns`."""
         R = self.R if R is None else R
         H = HJacobian(self.x, *args)
         cols = np.flatnonzero(np.any(H != 0.0, axis=0))
-        Hc = H[:, cols]
+        self.update_columns(z, cols, H[:, cols], Hx(self.x, *hx_args), R, residual)
+
+    def update_columns(self, z: np.ndarray, cols: np.ndarray, Hc: np.ndarray,
+                       z_hat: np.ndarray, R: np.ndarray, residual: Any = np.subtract) -> None:
+        """filterpy's EKF update for H (2, n) zero outside the columns ``cols`` (the pose and
+        one landmark), given as Hc = H[:, cols] (2, c), with z_hat = h(x) (2,):
+
+            P H^T = P[:, c] H_c^T (n, 2),  S = H_c (P H^T)[c] + R,  K = P H^T S^-1
+            P <- (I - K H) P (I - K H)^T + K R K^T
+               = P - K S K^T = P - G G^T,   G = K L  (n, 2),  S = L L^T
+
+        The second line is filterpy's Joseph form, which with the optimal K equals the third
+        (in round-off the short form, so it does not keep Joseph's guard against an indefinite
+        P); G is kept pending until :meth:`flush` (the class docstring). O(n m) per update
+        with m pending columns (O(n^2) when it flushes) where filterpy's products cost n^3;
+        the same numbers up to round-off (tests/test_ekf_slam.py compares it with filterpy's
+        own update)."""
         PHT = self.columns(cols) @ Hc.T
         S = Hc @ PHT[cols] + R
-        self.S = 0.5 * (S + S.T)
-        self.SI = np.linalg.inv(self.S)
+        a, b, d = S[0, 0], 0.5 * (S[0, 1] + S[1, 0]), S[1, 1]
+        self.S = np.array([[a, b], [b, d]])
+        # S's inverse and Cholesky factor in closed form (2 x 2)
+        det = a * d - b * b
+        self.SI = np.array([[d, -b], [-b, a]]) / det
         self.K = PHT @ self.SI
-        self.y = residual(z, Hx(self.x, *hx_args))
+        self.y = residual(z, z_hat)
         self.x = self.x + self.K @ self.y
-        W = 0.5 * self.K @ self.S - PHT
+        root = math.sqrt(a)
+        L = np.array([[root, 0.0], [b / root, math.sqrt(det / a)]])
         n, m = len(self._P), self._pending
-        if self._terms.shape[1] < n or self._terms.shape[2] < m + 2:
-            grown = np.zeros((2, max(n, self._terms.shape[1]), max(16, 2 * (m + 2))))
-            grown[:, :self._terms.shape[1], :m] = self._terms[:, :, :m]
+        # G^T is kept by rows (2 m, n): an update writes two contiguous rows
+        if self._terms.shape[1] < n or self._terms.shape[0] < m + 2:
+            grown = np.zeros((max(16, 2 * (m + 2)), max(n, self._terms.shape[1])))
+            grown[:m, :self._terms.shape[1]] = self._terms[:m]
             self._terms = grown
-        self._terms[0, :n, m:m + 2] = self.K
-        self._terms[1, :n, m:m + 2] = W
+        self._terms[m:m + 2, :n] = L.T @ self.K.T
         self._pending = m + 2
         if n < DEFER_MIN_STATE or PENDING_COLUMNS_PER_STATE * self._pending >= n:
             self.flush()
@@ -356,30 +380,29 @@ class SlamEKF(ExtendedKalmanFilter):
             x[:POSE_DIM] = self.calibration.move(self.x[:POSE_DIM], u, c)
         self.x = x
 
-    def set_state(self, x: np.ndarray, P: np.ndarray, lower_only: bool = False,
-                  copy: bool = True) -> None:
+    def set_state(self, x: np.ndarray, P: np.ndarray, lower_only: bool = False) -> None:
         """Replace the state (n,) and covariance (n, n), with n free to differ from before;
         ``lower_only``: only P's lower triangle is given (the upper one is mirrored when P is
-        read); ``copy=False``: the filter takes P itself (a C-ordered float array nothing else
-        holds), not a copy.
-
-        THE one place where filterpy's size-dependent members are resized: filterpy fixes dim_x,
-        the identity _I, F, Q, K and the prior / posterior copies at construction; all of them
-        are rebuilt here for the new n. _I and F (identities) and Q (zero) are the top-left
-        n x n blocks of buffers grown by doubling, so a state that grows every few steps does
-        not allocate three n x n matrices each time; every prediction writes F's and Q's robot
-        block, the same block at every size, and nothing writes the rest. K and the posterior
-        copy are outputs that update overwrites; ``P_prior`` is not kept (:meth:`predict`).
-        """
+        read). P is copied into a buffer of the filter's own."""
         x = np.array(x, dtype=float).reshape(-1)
-        P = np.array(P, dtype=float) if copy else np.ascontiguousarray(P, dtype=float)
         n = len(x)
-        if P.shape != (n, n):
-            raise ValueError(f"P must be ({n}, {n}) for a state of {n}, got {P.shape}")
-        self.dim_x = n
+        if np.shape(P) != (n, n):
+            raise ValueError(f"P must be ({n}, {n}) for a state of {n}, got {np.shape(P)}")
         self.x = x
         self.P = P
         self._stale = lower_only
+        self.x_prior, self.x_post = x.copy(), x.copy()
+        self._resize_model(n)
+
+    def _resize_model(self, n: int) -> None:
+        """THE one place where filterpy's size-dependent members are resized: filterpy fixes
+        dim_x, the identity _I, F, Q, K and the prior / posterior copies at construction; all of
+        them are rebuilt here for the new n. _I and F (identities) and Q (zero) are the top-left
+        n x n blocks of buffers grown by doubling, so a state that grows every few steps does
+        not allocate three n x n matrices each time; every prediction writes F's and Q's robot
+        block, the same block at every size, and nothing writes the rest. K and the posterior
+        copy are outputs that update overwrites; ``P_prior`` is not kept (:meth:`predict`)."""
+        self.dim_x = n
         if getattr(self, "_identity", None) is None or len(self._identity) < n:
             size = max(2 * n, 8)
             self._identity = np.eye(size)
@@ -389,7 +412,6 @@ class SlamEKF(ExtendedKalmanFilter):
         self.F = self._f_buffer[:n, :n]
         self.Q = self._q_buffer[:n, :n]
         self.K = np.zeros((n, self.dim_z))
-        self.x_prior, self.x_post = x.copy(), x.copy()
         self.P_prior = None
 
 
@@ -409,6 +431,12 @@ class EKFSLAM(Estimator):
         self.R = params.sensor.Q
         self.criterion = params.association
         self.gate = chi2_gate(params.gate_probability, 2)
+        # the pre-gate's threshold: the largest squared distance that the association rule can
+        # accept (JCBB's individual compatibility is the chi-square gate)
+        if self.criterion == "likelihood":
+            self.pregate = likelihood_contour(params.min_likelihood, self.R)
+        else:
+            self.pregate = self.gate
         self.calib = calibration_of(params)
         # r: the robot block (pose, then the calibration), where the landmarks start
         self.r = POSE_DIM + (0 if self.calib is None else self.calib.dim)
@@ -493,6 +521,44 @@ class EKFSLAM(Estimator):
         dz = measurement_residual(np.asarray(z)[..., None, :], z_hat)
         return dz, S
 
+    def pregate_distances(self, z: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """Lower bounds (n, K) of dz^T S^-1 dz of observations z (n, 2) against the landmarks
+        in ``slots`` (K,), from the robot block and P's diagonal only:
+
+            S = [Hr Hm] P[(r, m), (r, m)] [Hr Hm]^T + R
+              <= 2 (Hr P_rr Hr^T + Hm P_mm Hm^T) + R      ((a + b)(a + b)^T <= 2 (a a^T + b b^T))
+              <= 2 (Hr P_rr Hr^T + t Hm Hm^T) + R = S_bound,
+
+        t = the stored diagonal's P_mm trace (at least P_mm's largest eigenvalue: pending
+        updates only lower the diagonal), so dz^T S_bound^-1 dz <= dz^T S^-1 dz. It skips what
+        makes :meth:`innovations` cost most per landmark, the robot-landmark blocks."""
+        x, r = self.ekf.x, self.r
+        slots = np.asarray(slots)
+        z_hat, Hr, Hm = self.measurement_blocks(x, self.landmark_means()[slots])
+        ar = np.arange(r)
+        P_rr = self.ekf.take(ar[:, None], ar[None, :])
+        diagonal = np.diagonal(self.ekf._P)
+        t = diagonal[r + 2 * slots] + diagonal[r + 2 * slots + 1]
+        S = 2.0 * (Hr @ P_rr @ np.swapaxes(Hr, -1, -2)
+                   + t[:, None, None] * (Hm @ np.swapaxes(Hm, -1, -2))) + self.R
+        dz = measurement_residual(np.asarray(z)[:, None, :], z_hat[None])
+        return mahalanobis_squared(dz, S[None])
+
+    def _prefiltered(self, z: np.ndarray, slots: np.ndarray,
+                     count: np.ndarray | None = None) -> np.ndarray:
+        """The landmarks of ``slots`` that some observation of z (n, 2) may be paired with:
+        those whose pre-gate bound (:meth:`pregate_distances`) is within the rule's largest
+        acceptable squared distance for some observation (all of them without ``prefilter``).
+        ``count`` (n,), if given, receives each observation's number of candidates."""
+        if not self.params.prefilter or len(slots) == 0 or len(z) == 0:
+            if count is not None:
+                count[:] = len(slots)
+            return slots
+        passed = self.pregate_distances(z, slots) <= self.pregate
+        if count is not None:
+            count[:] = passed.sum(axis=1)
+        return slots[np.any(passed, axis=0)]
+
     # --- the estimator interface ---------------------------------------------------------
     def predict(self, control: np.ndarray) -> None:
         control = np.asarray(control, dtype=float)
@@ -516,6 +582,7 @@ class EKFSLAM(Estimator):
         z = np.asarray(z, dtype=float).reshape(-1, 2)
         n = len(z)
         out = StepAssociations.none(n)
+        out.extras["candidates"] = np.zeros(n)
         # Diagnostics: the best candidate's log-likelihood and squared Mahalanobis distance, to
         # see how close true matches come to the threshold as S grows with the pose uncertainty.
         best_ll, best_d2 = np.full(n, np.nan), np.full(n, np.nan)
@@ -526,33 +593,36 @@ class EKFSLAM(Estimator):
         if self.params.assignment == "sequential" and self.criterion != "jcbb":
             for i in range(n):
                 choice = NEW_LANDMARK
-                if len(candidates):
-                    dz, S = self.innovations(z[i], candidates)
+                near = self._prefiltered(z[i:i + 1], candidates)
+                out.extras["candidates"][i] = len(near)
+                if len(near):
+                    dz, S = self.innovations(z[i], near)
                     ll, d2 = gaussian_log_likelihood(dz, S), mahalanobis_squared(dz, S)
                     best_ll[i], best_d2[i] = ll.max(), d2.min()
                     choice = int(choose_landmark(ll, d2, self.criterion,
                                                  self.params.min_likelihood, self.gate))
-                self._apply(z[i], i, NEW_LANDMARK if choice < 0 else int(candidates[choice]),
-                            out)
+                self._apply(z[i], i, NEW_LANDMARK if choice < 0 else int(near[choice]), out)
         else:
-            slots, dropped = self._joint_choice(z, candidates, best_ll, best_d2)
+            slots, dropped = self._joint_choice(z, candidates, best_ll, best_d2, out)
             for i in np.flatnonzero(~dropped & (slots != NEW_LANDMARK)):
                 self._apply(z[i], int(i), int(slots[i]), out)
             new = np.flatnonzero(~dropped & (slots == NEW_LANDMARK))
             out.landmark_ids[new] = self._add_landmarks(z[new])
             out.is_new[new] = True
         self._prune()
-        out.extras = {"best_log_likelihood": best_ll, "best_mahalanobis2": best_d2}
+        out.extras.update(best_log_likelihood=best_ll, best_mahalanobis2=best_d2)
         return out
 
     def _joint_choice(self, z: np.ndarray, candidates: np.ndarray, best_ll: np.ndarray,
-                      best_d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                      best_d2: np.ndarray, out: StepAssociations
+                      ) -> tuple[np.ndarray, np.ndarray]:
         """The step's observations decided together against the step's prior: the state slot of
         each (NEW_LANDMARK: start one) and whether it is dropped (module docstring)."""
-        n, K = len(z), len(candidates)
+        n = len(z)
         slots = np.full(n, NEW_LANDMARK, dtype=int)
         dropped = np.zeros(n, dtype=bool)
-        if n == 0 or K == 0:
+        candidates = self._prefiltered(z, candidates, out.extras["candidates"])
+        if n == 0 or len(candidates) == 0:
             return slots, dropped
         dz, S = self.innovations(z, candidates)                                  # (n, K, 2)
         ll = gaussian_log_likelihood(dz, S[None])                                # (n, K)
@@ -648,16 +718,13 @@ class EKFSLAM(Estimator):
             dz, S = self.innovations(z, np.array([slot]))
             if float(mahalanobis_squared(dz, S)[0]) > self.outlier_gate:
                 return None
-        # h and H at the prior from one evaluation of the model (filterpy asks for them
-        # separately, at the same x): what h_jacobian and hx give
+        # h and H's nonzero columns (the robot block and the landmark's two) at the prior from
+        # one evaluation of the model, where filterpy asks for h and the whole H separately
         x = self.ekf.x
-        cols = slice(self.r + 2 * slot, self.r + 2 * slot + 2)
-        z_hat, Hr, Hm = self.measurement_blocks(x, x[cols])
-        H = np.zeros((2, len(x)))
-        H[:, :self.r] = Hr
-        H[:, cols] = Hm
-        self.ekf.update(z, lambda _x: H, lambda _x: z_hat, R=self.R,
-                        residual=measurement_residual)
+        j = self.r + 2 * slot
+        z_hat, Hr, Hm = self.measurement_blocks(x, x[j:j + 2])
+        self.ekf.update_columns(z, np.r_[0:self.r, j, j + 1], np.concatenate([Hr, Hm], axis=1),
+                                z_hat, self.R, measurement_residual)
         self.ekf.x[2] = wrap_angle(self.ekf.x[2])
         y = self.ekf.y
         return float(y @ self.ekf.SI @ y)
@@ -676,20 +743,17 @@ class EKFSLAM(Estimator):
             P_a* = Jx_a P[:r, :]                                  (2, n)   with the old state
 
         the covariance that adding them one after the other gives (the new landmarks are
-        correlated through the pose), built with one copy of P's lower triangle instead of k
-        copies of P (the upper one is mirrored when P is next read), in the filter's spare
-        buffer (:meth:`SlamEKF.scratch`).
+        correlated through the pose), written as P's new rows in one append
+        (:meth:`SlamEKF.append`, O(n k); the upper triangle is mirrored when P is next read).
         """
         z = np.asarray(z, dtype=float).reshape(-1, 2)
         k = len(z)
         if k == 0:
             return np.zeros(0, dtype=int)
-        self.ekf.flush()
-        x, P = self.ekf.x, self.ekf._P       # the lower triangle is current (SlamEKF)
+        x = self.ekf.x
         pose = x[:POSE_DIM]
         off = self.sensor.offset
         r = self.r
-        n = len(x)
         if self.calib is None:
             m = inverse_measurement(pose, z, off)                          # (k, 2)
             Jx = inverse_jacobian_pose(pose, z, off)                       # (k, 2, 3)
@@ -706,11 +770,7 @@ class EKFSLAM(Estimator):
         for a in range(k):
             blk = slice(2 * a, 2 * a + 2)
             P_mm[blk, blk] += Jz[a] @ self.R @ Jz[a].T
-        P_new = self.ekf.scratch(n + 2 * k)
-        _copy_lower(P_new, P)
-        P_new[n:, :n] = P_mx
-        P_new[n:, n:] = 0.5 * (P_mm + P_mm.T)
-        self.ekf.adopt(np.concatenate([x, np.asarray(m).reshape(-1)]), P_new)
+        self.ekf.append(np.asarray(m).reshape(-1), P_mx, 0.5 * (P_mm + P_mm.T))
         lids = self.next_id + np.arange(k)
         self.next_id += k
         self.ids = np.append(self.ids, lids)
@@ -718,18 +778,17 @@ class EKFSLAM(Estimator):
         return lids
 
     def _prune(self) -> None:
-        """Remove landmarks whose existence counter fell below 0 (marginalise their rows/cols)."""
-        drop = self.policy.removed(self.tracks)
-        if not np.any(drop):
+        """Remove landmarks whose existence counter fell below 0 (marginalise their rows/cols).
+        The last landmarks take the removed ones' slots (:meth:`SlamEKF.remove`), so the slots
+        are not in the order of the ids."""
+        drop = np.flatnonzero(self.policy.removed(self.tracks))
+        if not len(drop):
             return
-        keep_slot = ~drop
-        keep = np.concatenate([np.ones(self.r, dtype=bool), np.repeat(keep_slot, 2)])
-        self.ekf.flush()
-        m = int(keep.sum())
-        self.ekf.adopt(self.ekf.x[keep], _kept_lower(self.ekf._P, keep, self.ekf.scratch(m)))
-        self.ids = self.ids[keep_slot]
-        self.tracks = self.tracks[keep_slot]
-        self.removed += int(drop.sum())
+        order = self.ekf.remove(self.r + (2 * drop[:, None] + np.arange(2)).ravel())
+        slots = (order[self.r::2] - self.r) // 2
+        self.ids = self.ids[slots]
+        self.tracks = self.tracks[slots]
+        self.removed += len(drop)
 
 
 __all__ = ["EKFSLAM", "SlamEKF"]

@@ -231,11 +231,14 @@ class EKFParams(EstimatorParams):
         against ``min_likelihood``, the density of an observation of none of the candidates:
         clutter or an unmapped landmark) or "pairings" (the most pairings, then the smallest
         joint NIS: Neira & Tardos' rule).
+    prefilter: skip landmarks that a cheap lower bound of the distance already rules out (the
+        same associations; the diagnostics then describe the candidates that pass).
     """
 
     association: JointAssociation = Field(default="likelihood", description="association")
     jcbb_max_nodes: Count = Field(default=10_000, le=10_000_000, description="JCBB node budget")
     jcbb_objective: JCBBObjective = Field(default="likelihood", description="what JCBB maximises")
+    prefilter: bool = Field(default=True, description="cheap candidate pre-gate")
 
 
 class FastSLAMParams(EstimatorParams):

@@ -13,7 +13,7 @@ from comparisons.logs.log import CLUTTER, Log
 from comparisons.metrics import align_rigid
 from estimators import EKFParams
 from estimators.association import NEW_LANDMARK, chi2_gate, choose_landmark
-from estimators.ekf_slam import EKFSLAM, SlamEKF, _kept_lower
+from estimators.ekf_slam import EKFSLAM, SlamEKF
 from estimators.landmarks import COUNTER
 from estimators.models import (
     DifferentialDrive,
@@ -185,55 +185,72 @@ def test_marginalising_a_landmark_keeps_the_rest_of_the_gaussian():
     assert est.ekf.P.shape == (7, 7)
 
 
-def test_changes_of_size_take_turns_on_two_buffers():
-    """Appending and removing landmarks builds each new covariance in the spare buffer (a new
-    one only when the spare is too small) and keeps the old one's memory as the next spare: two
-    buffers in turn, not an n x n allocation per change of size (the values: the tests around
-    this one); a covariance given from outside is never reused."""
+def test_changes_of_size_stay_in_one_buffer_with_room_to_grow():
+    """Appending and removing landmarks writes the covariance in place in the filter's buffer
+    (a new one only when the state outgrows it), removals move the last landmarks into the
+    removed ones' slots and leave the marginal of the rest (the values: the tests around this
+    one); a covariance given from outside is copied, never written."""
     angles = np.linspace(-np.pi, np.pi, 40, endpoint=False)
     ring = 1000.0 * np.stack([np.cos(angles), np.sin(angles)], axis=1)
     est = with_landmarks(EKFSLAM(make_params(), np.random.default_rng(0)), ring)
     est.predict(np.array([30.0, 42.0]))
-    reused = 0
-
-    def change(step: Callable[[], object]) -> None:
-        nonlocal reused
-        spare, old = est.ekf._spare, est.ekf._P.base
-        step()
-        n = len(est.ekf.x)
-        assert est.ekf._P.flags.c_contiguous and est.ekf._spare is old
-        if spare.size >= n * n:
-            assert est.ekf._P.base is spare
-            reused += 1
-
-    for a in range(6):
-        change(lambda a=a: est._add_landmark(np.array([800.0 + 50.0 * a, 0.2 * a - 0.5])))
+    buffers = [est.ekf._buffer]
+    for a in range(12):
+        est._add_landmark(np.array([800.0 + 50.0 * a, 0.2 * a - 0.5]))
+        if est.ekf._buffer is not buffers[-1]:
+            buffers.append(est.ekf._buffer)
+        assert est.ekf._P.base is est.ekf._buffer
+    # 83 to 107 states with 12 % room each time: two new buffers in twelve appends
+    assert len(buffers) == 3
     est.tracks[:, COUNTER] = 1
-    est.tracks[3, COUNTER] = -1
-    x, P = est.ekf.x.copy(), est.ekf.P.copy()
-    change(est._prune)
-    keep = np.r_[0:9, 11:len(x)]
-    np.testing.assert_array_equal(est.ekf.P, P[np.ix_(keep, keep)])
-    assert reused >= 5
-    # a covariance given from outside stays its owner's: never a spare, never written over
+    est.tracks[[3, 17, 50], COUNTER] = -1
+    x, P, ids = est.ekf.x.copy(), est.ekf.P.copy(), est.ids.copy()
+    buffer = est.ekf._buffer
+    est._prune()
+    assert est.ekf._buffer is buffer
+    # 49 landmarks are left: the kept ones past slot 48 (49 and 51) fill slots 3 and 17
+    slots = np.r_[0:3, 49, 4:17, 51, 18:49]
+    order = np.r_[0:3, (3 + 2 * slots[:, None] + np.arange(2)).ravel()]
+    np.testing.assert_array_equal(est.ids, ids[slots])
+    np.testing.assert_array_equal(est.ekf.x, x[order])
+    np.testing.assert_array_equal(est.ekf.P, P[np.ix_(order, order)])
+    # a covariance given from outside is copied: the filter's steps never write it
     given = est.ekf.P.copy()
-    est.ekf.P = given
-    assert est.ekf._P is given
     kept = given.copy()
+    est.ekf.P = given
+    assert not np.may_share_memory(est.ekf._P, given)
+    est.predict(np.array([30.0, 42.0]))
+    est._update(np.array([700.0, 0.3]), 0)
     est.tracks[:, COUNTER] = 1
     est.tracks[0, COUNTER] = -1
-    est._prune()                    # smaller: the given array's memory would be room enough
+    est._prune()
     for a in range(4):
         est._add_landmark(np.array([700.0 + 40.0 * a, 0.1 * a]))
     np.testing.assert_array_equal(given, kept)
-    # a state saved without a copy and restored while its memory is the spare: the next
-    # change of size builds elsewhere, not over the covariance it reads
-    x_saved, saved = est.ekf.x.copy(), est.ekf.P
-    est._add_landmark(np.array([900.0, 0.3]))
-    assert np.may_share_memory(est.ekf._spare, saved)
-    est.ekf.set_state(x_saved, saved, copy=False)
-    assert est.ekf._P is saved
-    assert not np.may_share_memory(est.ekf.scratch(len(x_saved) - 2), saved)
+
+
+def test_removing_state_entries_equals_the_marginal_in_the_returned_order():
+    """SlamEKF.remove against the fancy-indexed marginal, for random removals (the upper
+    triangle stale, as after a flush): the kept entries in ``order``, order's first entries
+    the unmoved ones."""
+    rng = np.random.default_rng(3)
+    for _ in range(60):
+        n = int(rng.integers(4, 40))
+        A = rng.standard_normal((n, n))
+        P = A @ A.T + n * np.eye(n)
+        x = rng.standard_normal(n)
+        ekf = SlamEKF(MOTION, x, P)
+        ekf._P[np.triu_indices(n, 1)] = np.nan           # a stale upper triangle is never read
+        ekf._stale = True
+        drop = rng.choice(n, size=int(rng.integers(1, n)), replace=False)
+        order = ekf.remove(drop)
+        kept = np.setdiff1d(np.arange(n), drop)
+        np.testing.assert_array_equal(np.sort(order), kept)
+        unmoved = kept[kept < len(kept)]
+        np.testing.assert_array_equal(order[unmoved], unmoved)
+        np.testing.assert_array_equal(ekf.x, x[order])
+        np.testing.assert_array_equal(ekf.P, P[np.ix_(order, order)])
+        assert ekf.dim_x == len(kept) == ekf.F.shape[0]
 
 
 def test_augmentation_covariance_is_the_linearised_inverse_measurement():
@@ -496,8 +513,11 @@ def test_a_steps_pending_updates_equal_filterpys_updates_one_after_the_other():
         est.ekf.update(z, est.h_jacobian, est.hx, **args)
         ExtendedKalmanFilter.update(ref, z, est.h_jacobian, est.hx, **args)
         assert est.ekf._pending == 2 * (k + 1)          # nothing applied to _P yet
-        np.testing.assert_allclose(est.ekf.x, ref.x, rtol=1e-12, atol=1e-9)
-        np.testing.assert_allclose(est.ekf.S, ref.S, rtol=1e-10)
+        # the short form's P and the Joseph form's differ in round-off, which S (range and
+        # bearing variances 4e4 and 0.15: round-off of 1e-9 in its small entries) carries into
+        # the next gains
+        np.testing.assert_allclose(est.ekf.x, ref.x, rtol=1e-10, atol=1e-9, err_msg=str(k))
+        np.testing.assert_allclose(est.ekf.S, ref.S, rtol=1e-10, atol=1e-9)
         rows = rng.integers(0, n, size=(9, 1))
         cols = rng.integers(0, n, size=(1, 4))
         np.testing.assert_allclose(est.ekf.take(rows, cols), ref.P[rows, cols],
@@ -537,20 +557,9 @@ def test_a_steps_pending_updates_equal_filterpys_updates_one_after_the_other():
             some = np.array([0, 2, 3 + 2 * slot, size - 1])
             np.testing.assert_allclose(other.ekf.columns(some), dense.P[:, some], rtol=1e-9,
                                        atol=1e-8)
-            np.testing.assert_allclose(other.ekf.x, dense.x, rtol=1e-12, atol=1e-9)
+            np.testing.assert_allclose(other.ekf.x, dense.x, rtol=1e-10, atol=1e-9)  # as above
         assert pending == expect, size
         np.testing.assert_allclose(other.ekf.P, dense.P, rtol=1e-9, atol=1e-8)
-
-
-def test_kept_block_of_a_lower_triangle_equals_the_fancy_index():
-    rng = np.random.default_rng(3)
-    for _ in range(100):
-        n = int(rng.integers(1, 40))
-        P = rng.standard_normal((n, n))
-        keep = rng.random(n) < 0.7
-        keep[int(rng.integers(n))] = True
-        out = _kept_lower(P, keep)
-        np.testing.assert_array_equal(np.tril(out), np.tril(P[np.ix_(keep, keep)]))
 
 
 @pytest.mark.parametrize("variant", [

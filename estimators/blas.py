@@ -1,0 +1,64 @@
+"""BLAS's symmetric rank-k update on a block of a larger matrix.
+
+scipy's Python wrapper of ``dsyrk`` accepts only a contiguous C matrix and copies any other
+(a view into a larger buffer, whose rows are further apart than its width). EKF-SLAM keeps its
+covariance in a buffer with room to grow (:class:`estimators.ekf_slam.SlamEKF`), so it calls
+the same BLAS routine that scipy exports for Cython (``scipy.linalg.cython_blas``) through
+ctypes, with the view's row stride as BLAS's leading dimension: the update is done in place,
+with no copy of the n x n matrix.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from functools import cache
+
+import numpy as np
+
+_double_p = ctypes.POINTER(ctypes.c_double)
+_int_p = ctypes.POINTER(ctypes.c_int)
+
+
+@cache
+def _dsyrk() -> ctypes._CFuncPtr:
+    """scipy's ``dsyrk`` (Fortran calling convention, every argument by reference)."""
+    import scipy.linalg.cython_blas as cython_blas
+
+    capsule = cython_blas.__pyx_capi__["dsyrk"]
+    get_name = ctypes.pythonapi.PyCapsule_GetName
+    get_name.restype, get_name.argtypes = ctypes.c_char_p, [ctypes.py_object]
+    get_pointer = ctypes.pythonapi.PyCapsule_GetPointer
+    get_pointer.restype = ctypes.c_void_p
+    get_pointer.argtypes = [ctypes.py_object, ctypes.c_char_p]
+    address = get_pointer(capsule, get_name(capsule))
+    # uplo, trans, n, k, alpha, a, lda, beta, c, ldc
+    signature = ctypes.CFUNCTYPE(None, ctypes.c_char_p, ctypes.c_char_p, _int_p, _int_p,
+                                 _double_p, _double_p, _int_p, _double_p, _double_p, _int_p)
+    return signature(address)
+
+
+def syrk_lower(C: np.ndarray, G: np.ndarray, alpha: float = 1.0) -> None:
+    """C += alpha G G^T on and below the diagonal of C, in place; the strict upper triangle
+    is not touched.
+
+    C (n, n): a C-ordered matrix or a block ``buffer[:n, :n]`` of one (rows a constant stride
+    apart, entries within a row adjacent). G (n, k), any layout (a Fortran-ordered copy is
+    passed to BLAS when it is not one, n k entries).
+    """
+    n, k = G.shape
+    if C.shape != (n, n) or C.dtype != np.float64 or C.strides[1] != C.itemsize:
+        raise ValueError(f"C must be a ({n}, {n}) float64 block with adjacent row entries, "
+                         f"got {C.shape} {C.dtype} with strides {C.strides}")
+    if n == 0 or k == 0:
+        return
+    G = np.asfortranarray(G, dtype=np.float64)
+    ldc = C.strides[0] // C.itemsize
+    # C's memory read in Fortran order is C^T with leading dimension ldc: BLAS's upper
+    # triangle of C^T is C's lower one
+    _dsyrk()(b"U", b"N", ctypes.byref(ctypes.c_int(n)), ctypes.byref(ctypes.c_int(k)),
+             ctypes.byref(ctypes.c_double(alpha)), G.ctypes.data_as(_double_p),
+             ctypes.byref(ctypes.c_int(max(n, 1))), ctypes.byref(ctypes.c_double(1.0)),
+             C.ctypes.data_as(_double_p), ctypes.byref(ctypes.c_int(ldc)))
+
+
+__all__ = ["syrk_lower"]
