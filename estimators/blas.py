@@ -31,9 +31,11 @@ def _dsyrk() -> ctypes._CFuncPtr:
     get_pointer.restype = ctypes.c_void_p
     get_pointer.argtypes = [ctypes.py_object, ctypes.c_char_p]
     address = get_pointer(capsule, get_name(capsule))
-    # uplo, trans, n, k, alpha, a, lda, beta, c, ldc
+    # uplo, trans, n, k, alpha, a, lda, beta, c, ldc; the arrays' addresses are passed as
+    # integers (their ``ctypes.data``), which costs a fraction of building ctypes pointers
+    p = ctypes.c_void_p
     signature = ctypes.CFUNCTYPE(None, ctypes.c_char_p, ctypes.c_char_p, _int_p, _int_p,
-                                 _double_p, _double_p, _int_p, _double_p, _double_p, _int_p)
+                                 _double_p, p, _int_p, _double_p, p, _int_p)
     return signature(address)
 
 
@@ -46,19 +48,18 @@ def syrk_lower(C: np.ndarray, G: np.ndarray, alpha: float = 1.0) -> None:
     passed to BLAS when it is not one, n k entries).
     """
     n, k = G.shape
-    if C.shape != (n, n) or C.dtype != np.float64 or C.strides[1] != C.itemsize:
+    if C.shape != (n, n) or C.dtype != np.float64 or (n > 1 and C.strides[1] != C.itemsize):
         raise ValueError(f"C must be a ({n}, {n}) float64 block with adjacent row entries, "
                          f"got {C.shape} {C.dtype} with strides {C.strides}")
     if n == 0 or k == 0:
         return
     G = np.asfortranarray(G, dtype=np.float64)
-    ldc = C.strides[0] // C.itemsize
+    ldc = C.strides[0] // C.itemsize if n > 1 else 1
     # C's memory read in Fortran order is C^T with leading dimension ldc: BLAS's upper
     # triangle of C^T is C's lower one
-    _dsyrk()(b"U", b"N", ctypes.byref(ctypes.c_int(n)), ctypes.byref(ctypes.c_int(k)),
-             ctypes.byref(ctypes.c_double(alpha)), G.ctypes.data_as(_double_p),
-             ctypes.byref(ctypes.c_int(max(n, 1))), ctypes.byref(ctypes.c_double(1.0)),
-             C.ctypes.data_as(_double_p), ctypes.byref(ctypes.c_int(ldc)))
+    n_, k_ = ctypes.c_int(n), ctypes.c_int(k)
+    _dsyrk()(b"U", b"N", n_, k_, ctypes.c_double(alpha), G.ctypes.data, n_,
+             ctypes.c_double(1.0), C.ctypes.data, ctypes.c_int(ldc))
 
 
 __all__ = ["syrk_lower"]

@@ -12,12 +12,14 @@ zeros, V = dg/du (3, k), M = control covariance (k, k). Landmarks do not move.
 Correction (filterpy ``update``), one observation z = (range, bearing) at a time: H (2, n) is zero
 except dh/dpose (2, 3) in columns 0-2 and dh/dlandmark (2, 2) in the landmark's two columns;
 R = sensor.Q (2, 2); the residual wraps the bearing. The covariance update is filterpy's Joseph
-form, P = (I - K H) P (I - K H)^T + K R K^T, written as the symmetric rank-4 update it equals
-algebraically (:meth:`SlamEKF.update`), so that P stays exactly symmetric. From 512 states on,
-a step's updates are applied one after the other in the state and in the entries each of them
-reads, and to the whole of P together, by one product of n x 2m factors (:meth:`SlamEKF.flush`,
-also before new landmarks are added or old ones pruned): the same sum, one pass over the n x n
-matrix instead of one per update.
+form, P = (I - K H) P (I - K H)^T + K R K^T, which with the optimal gain equals the symmetric
+rank-2 downdate P - G G^T, G = K L, S = L L^T (:meth:`SlamEKF.update_columns`), so that P stays
+exactly symmetric. From 512 states on, a step's updates are applied one after the other in the
+state and in the entries each of them reads, and to the whole of P together, by one BLAS syrk
+of the n x 2m factor (:meth:`SlamEKF.flush`, also before new landmarks are added or old ones
+removed): the same sum, one pass over the n x n matrix instead of one per update. P lives in a
+buffer with room to grow: new landmarks write their rows, a removal moves the last landmarks
+into the gaps (so the state's slots are not in the order of the ids).
 
 Association (one single sequence), against the landmarks that existed at the start of the step,
 with S = H P H^T + R (2, 2), which includes the pose uncertainty and the pose-landmark
@@ -35,6 +37,11 @@ correlation:
   compatible hypothesis of largest likelihood ratio against ``min_likelihood`` as the density of
   an observation of no mapped landmark; ``"pairings"``: the most pairings (Neira & Tardos). An
   observation that was individually compatible but left out of the joint hypothesis is dropped.
+
+Candidates pass a conservative pre-gate first (``prefilter``, :meth:`EKFSLAM.pregate_distances`):
+a lower bound of the squared distance from the robot block and P's diagonal alone, against the
+largest squared distance the rule can accept, so that the exact innovations are computed for
+the few landmarks near an observation and the associations are the same as without it.
 
 The chosen updates are then applied one after the other (each re-linearised at the current
 state), and the step's observations paired with no landmark start new ones, appended to the
@@ -87,15 +94,20 @@ from .models import (
 from .params import EKFParams
 
 POSE_DIM = 3
-# SlamEKF keeps at most n / 8 pending columns in each of K and W (n the state size): each update
-# reads all of them (2 n x 2m entries), and at that size they hold half as many entries as P's
-# lower triangle, which a flush passes over once. Under heavy clutter (hundreds of updates
+# SlamEKF keeps at most n / 8 pending columns of G (n the state size): each update reads all of
+# them (n x m entries), and at that size they hold a quarter as many entries as P's lower
+# triangle, which a flush passes over once. Under heavy clutter (hundreds of updates
 # per step in a small map) the reads would otherwise cost more than the passes they save.
 PENDING_COLUMNS_PER_STATE = 8
 # Below this state size every update is applied at once: P's lower triangle (about 1 MB) stays
 # in cache, where a pass per update costs less than reading the pending terms (measured on this
 # machine: the crossover is at 400-600 states).
 DEFER_MIN_STATE = 512
+# Below this many landmarks every one is a candidate: the pre-gate's bound costs about as much
+# per landmark as the exact innovation, and its fixed cost (some fifteen array operations) more
+# than it saves (measured on this machine: the exact scores cost 60 us + 1.4 us per landmark,
+# the bound 60 us + 0.65 us).
+PREGATE_MIN_LANDMARKS = 64
 # The covariance lives in the top-left n x n block of a larger buffer, with this much room over
 # n in each direction when the buffer is (re)allocated: appending landmarks then writes their new
 # rows only, O(n k), where a new n x n array per change pays page faults that cost more than the
@@ -124,12 +136,27 @@ def _copy_lower(dst: np.ndarray, src: np.ndarray) -> None:
 
 
 def _lower_columns(P: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """P[:, cols] (n, len(cols)) of a symmetric P read from its lower triangle only."""
-    out = np.empty((len(P), len(cols)))
-    for k, c in enumerate(np.asarray(cols).tolist()):
-        # column c of the lower triangle: row c's start above the diagonal, column c below
-        out[:c, k] = P[c, :c]
-        out[c:, k] = P[c:, c]
+    """P[:, cols] (n, len(cols)) of a symmetric P read from its lower triangle only. Runs of
+    consecutive columns (the robot block, a landmark's two) are read together: below the run,
+    as row segments of the run's width, one cache line per row where a column alone costs one
+    per entry."""
+    cols = np.asarray(cols, dtype=int).tolist()
+    n = len(P)
+    out = np.empty((n, len(cols)))
+    k0 = 0
+    for k in range(1, len(cols) + 1):
+        if k < len(cols) and cols[k] == cols[k - 1] + 1:
+            continue
+        c0, c1 = cols[k0], cols[k - 1] + 1                 # the run: columns c0 .. c1 - 1
+        # rows below the run: P[i, c0:c1] lies in the lower triangle
+        out[c1:, k0:k] = P[c1:, c0:c1]
+        # rows above it: column c's entries are row c's, left of the diagonal
+        out[:c0, k0:k] = P[c0:c1, :c0].T
+        # the run's own diagonal block, from its lower triangle
+        for i in range(c0, c1):
+            out[i, k0:k0 + i - c0 + 1] = P[i, c0:i + 1]
+            out[c0:i, k0 + i - c0] = P[i, c0:i]
+        k0 = k
     return out
 
 
@@ -267,6 +294,21 @@ class SlamEKF(ExtendedKalmanFilter):
         if self._pending:
             Gt = self._terms[:self._pending, :len(self._P)]
             out -= Gt.T @ Gt[:, cols]
+        return out
+
+    def diagonal_blocks(self, start: int, count: int) -> np.ndarray:
+        """The (count, 2, 2) diagonal blocks of P at rows and columns start + 2 a,
+        start + 2 a + 1, a = 0..count - 1, the pending updates included: O(count m), reading
+        the pending columns once."""
+        idx = start + 2 * np.arange(count)[:, None] + np.arange(2)
+        out = _sym_take(self._P, idx[:, :, None], idx[:, None, :])
+        if self._pending:
+            Gl = self._terms[:self._pending, start:start + 2 * count].reshape(-1, count, 2)
+            a, b = Gl[:, :, 0], Gl[:, :, 1]
+            ab = np.einsum("ka,ka->a", a, b)
+            out = out - np.stack([np.stack([np.einsum("ka,ka->a", a, a), ab], axis=-1),
+                                  np.stack([ab, np.einsum("ka,ka->a", b, b)], axis=-1)],
+                                 axis=-2)
         return out
 
     def flush(self) -> None:
@@ -471,8 +513,7 @@ class EKFSLAM(Estimator):
 
     def landmark_covs(self) -> np.ndarray:
         """(M, 2, 2) marginal landmark covariances."""
-        idx = self.r + 2 * np.arange(self.num_landmarks)[:, None] + np.arange(2)
-        return self.ekf.take(idx[:, :, None], idx[:, None, :])
+        return self.ekf.diagonal_blocks(self.r, self.num_landmarks)
 
     # --- measurement model on the full state (filterpy's HJacobian and Hx) -----------------
     def measurement_blocks(self, x: np.ndarray, lm: np.ndarray
@@ -521,9 +562,12 @@ class EKFSLAM(Estimator):
         dz = measurement_residual(np.asarray(z)[..., None, :], z_hat)
         return dz, S
 
-    def pregate_distances(self, z: np.ndarray, slots: np.ndarray) -> np.ndarray:
+    def pregate_distances(self, z: np.ndarray, slots: np.ndarray,
+                          blocks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                          ) -> np.ndarray:
         """Lower bounds (n, K) of dz^T S^-1 dz of observations z (n, 2) against the landmarks
-        in ``slots`` (K,), from the robot block and P's diagonal only:
+        in ``slots`` (K,), from the robot block and P's diagonal only (``blocks``: their
+        :meth:`measurement_blocks` at the current state, when already at hand):
 
             S = [Hr Hm] P[(r, m), (r, m)] [Hr Hm]^T + R
               <= 2 (Hr P_rr Hr^T + Hm P_mm Hm^T) + R      ((a + b)(a + b)^T <= 2 (a a^T + b b^T))
@@ -534,7 +578,9 @@ class EKFSLAM(Estimator):
         makes :meth:`innovations` cost most per landmark, the robot-landmark blocks."""
         x, r = self.ekf.x, self.r
         slots = np.asarray(slots)
-        z_hat, Hr, Hm = self.measurement_blocks(x, self.landmark_means()[slots])
+        if blocks is None:
+            blocks = self.measurement_blocks(x, self.landmark_means()[slots])
+        z_hat, Hr, Hm = blocks
         ar = np.arange(r)
         P_rr = self.ekf.take(ar[:, None], ar[None, :])
         diagonal = np.diagonal(self.ekf._P)
@@ -544,17 +590,20 @@ class EKFSLAM(Estimator):
         dz = measurement_residual(np.asarray(z)[:, None, :], z_hat[None])
         return mahalanobis_squared(dz, S[None])
 
-    def _prefiltered(self, z: np.ndarray, slots: np.ndarray,
-                     count: np.ndarray | None = None) -> np.ndarray:
+    def _prefiltered(self, z: np.ndarray, slots: np.ndarray, count: np.ndarray | None = None,
+                     blocks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                     ) -> np.ndarray:
         """The landmarks of ``slots`` that some observation of z (n, 2) may be paired with:
-        those whose pre-gate bound (:meth:`pregate_distances`) is within the rule's largest
-        acceptable squared distance for some observation (all of them without ``prefilter``).
-        ``count`` (n,), if given, receives each observation's number of candidates."""
-        if not self.params.prefilter or len(slots) == 0 or len(z) == 0:
+        those whose pre-gate bound (:meth:`pregate_distances`, given ``blocks``) is within the
+        rule's largest acceptable squared distance for some observation (all of them without
+        ``prefilter`` or below ``PREGATE_MIN_LANDMARKS``). ``count`` (n,), if given, receives
+        each observation's number of candidates."""
+        if (not self.params.prefilter or len(slots) < PREGATE_MIN_LANDMARKS
+                or len(z) == 0):
             if count is not None:
                 count[:] = len(slots)
             return slots
-        passed = self.pregate_distances(z, slots) <= self.pregate
+        passed = self.pregate_distances(z, slots, blocks) <= self.pregate
         if count is not None:
             count[:] = passed.sum(axis=1)
         return slots[np.any(passed, axis=0)]
@@ -587,10 +636,17 @@ class EKFSLAM(Estimator):
         # see how close true matches come to the threshold as S grows with the pose uncertainty.
         best_ll, best_d2 = np.full(n, np.nan), np.full(n, np.nan)
         candidates = np.arange(self.num_landmarks)   # the landmarks at the start of the step
+        sequential = self.params.assignment == "sequential" and self.criterion != "jcbb"
+        # every landmark's h and Jacobians at the step's prior: the visibility's and the joint
+        # choice's pre-gate (the sequential one scores each observation at its own state)
+        blocks = None
+        if len(candidates) and (self.policy.needs_visibility or (
+                self.params.prefilter and not sequential
+                and len(candidates) >= PREGATE_MIN_LANDMARKS)):
+            blocks = self.measurement_blocks(self.ekf.x, self.landmark_means())
         if self.policy.needs_visibility and len(candidates):
-            z_hat = self.measurement_blocks(self.ekf.x, self.landmark_means())[0]
-            self.policy.expected(self.tracks, self.sensor.in_field_of_view(z_hat))
-        if self.params.assignment == "sequential" and self.criterion != "jcbb":
+            self.policy.expected(self.tracks, self.sensor.in_field_of_view(blocks[0]))
+        if sequential:
             for i in range(n):
                 choice = NEW_LANDMARK
                 near = self._prefiltered(z[i:i + 1], candidates)
@@ -603,7 +659,7 @@ class EKFSLAM(Estimator):
                                                  self.params.min_likelihood, self.gate))
                 self._apply(z[i], i, NEW_LANDMARK if choice < 0 else int(near[choice]), out)
         else:
-            slots, dropped = self._joint_choice(z, candidates, best_ll, best_d2, out)
+            slots, dropped = self._joint_choice(z, candidates, best_ll, best_d2, out, blocks)
             for i in np.flatnonzero(~dropped & (slots != NEW_LANDMARK)):
                 self._apply(z[i], int(i), int(slots[i]), out)
             new = np.flatnonzero(~dropped & (slots == NEW_LANDMARK))
@@ -614,14 +670,16 @@ class EKFSLAM(Estimator):
         return out
 
     def _joint_choice(self, z: np.ndarray, candidates: np.ndarray, best_ll: np.ndarray,
-                      best_d2: np.ndarray, out: StepAssociations
+                      best_d2: np.ndarray, out: StepAssociations,
+                      blocks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
                       ) -> tuple[np.ndarray, np.ndarray]:
         """The step's observations decided together against the step's prior: the state slot of
-        each (NEW_LANDMARK: start one) and whether it is dropped (module docstring)."""
+        each (NEW_LANDMARK: start one) and whether it is dropped (module docstring); ``blocks``:
+        the candidates' :meth:`measurement_blocks`, when at hand."""
         n = len(z)
         slots = np.full(n, NEW_LANDMARK, dtype=int)
         dropped = np.zeros(n, dtype=bool)
-        candidates = self._prefiltered(z, candidates, out.extras["candidates"])
+        candidates = self._prefiltered(z, candidates, out.extras["candidates"], blocks)
         if n == 0 or len(candidates) == 0:
             return slots, dropped
         dz, S = self.innovations(z, candidates)                                  # (n, K, 2)
@@ -723,8 +781,9 @@ class EKFSLAM(Estimator):
         x = self.ekf.x
         j = self.r + 2 * slot
         z_hat, Hr, Hm = self.measurement_blocks(x, x[j:j + 2])
-        self.ekf.update_columns(z, np.r_[0:self.r, j, j + 1], np.concatenate([Hr, Hm], axis=1),
-                                z_hat, self.R, measurement_residual)
+        cols = np.array([*range(self.r), j, j + 1])
+        self.ekf.update_columns(z, cols, np.concatenate([Hr, Hm], axis=1), z_hat, self.R,
+                                measurement_residual)
         self.ekf.x[2] = wrap_angle(self.ekf.x[2])
         y = self.ekf.y
         return float(y @ self.ekf.SI @ y)

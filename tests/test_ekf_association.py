@@ -176,3 +176,69 @@ def test_jcbb_leaves_a_jointly_compatible_but_unlikely_pairing_out():
     assert out.landmark_ids.tolist() == [0, 1] and est.num_landmarks == 2
     # B moves only through its correlation with the pose and A, far less than when forced
     assert moved < 0.1 * moved_forced
+
+
+@pytest.mark.parametrize("calibrate", [[], ["range_scale", "range_offset", "bearing_offset"]])
+def test_pregate_distance_is_a_lower_bound_of_the_exact_one(monkeypatch, calibrate):
+    """The pre-gate's squared distance, from the robot block and P's diagonal, never exceeds
+    the exact dz^T S^-1 dz with the full joint covariance, on correlated states with pending
+    updates (forced on this small map), for observations near and far from each landmark."""
+    from estimators import ekf_slam
+
+    monkeypatch.setattr(ekf_slam, "DEFER_MIN_STATE", 0)
+    monkeypatch.setattr(ekf_slam, "PENDING_COLUMNS_PER_STATE", 1)
+    log = simulated_log(seed=4, clutter=0.5)
+    est = EKFSLAM(make_params(association="likelihood", calibrate=calibrate).replace(
+        motion=log.motion, sensor=log.sensor, start_pose=log.start_pose,
+        start_cov=log.start_cov), np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    checked = 0
+    for k in range(80):
+        est.predict(log.controls[k])
+        est.correct(log.observations(k))
+        if est.num_landmarks:
+            slots = np.arange(est.num_landmarks)
+            for slot in rng.choice(slots, size=min(2, len(slots)), replace=False):
+                lm = est.landmark_means()[slot]
+                est._update(est.measurement_blocks(est.ekf.x, lm[None])[0][0] + [20.0, 0.01],
+                            int(slot))                        # pending updates to read through
+            if not est.ekf._pending:
+                continue
+            z = np.column_stack([rng.uniform(200.0, 2500.0, 12), rng.uniform(-2.0, 2.0, 12)])
+            z[:4] = est.measurement_blocks(est.ekf.x, est.landmark_means()[:4])[0][:4]
+            bound = est.pregate_distances(z, slots)
+            dz, S = est.innovations(z, slots)
+            exact = mahalanobis_squared(dz, S[None])
+            assert np.all(bound <= exact * (1.0 + 1e-9) + 1e-12), k
+            checked += 1
+    assert checked > 30
+
+
+@pytest.mark.parametrize("variant", [
+    {"association": "likelihood"},
+    {"association": "mahalanobis"},
+    {"association": "jcbb"},
+    {"association": "likelihood", "assignment": "sequential"},
+    {"association": "likelihood", "calibrate": ["range_offset", "bearing_offset"]},
+])
+def test_the_pregate_keeps_the_associations_and_scores_fewer_candidates(variant):
+    """A cluttered run with and without the pre-gate: the same associations and numbers; with
+    it, fewer candidates per observation."""
+    import dataclasses
+
+    from comparisons.config import RunConfig, build_params
+    from comparisons.simulator import load_scenario, simulate_seeded
+
+    log = simulate_seeded(dataclasses.replace(load_scenario("clutter"), steps=150), 3)
+    params = build_params(log, RunConfig(), "ekf").replace(**variant)
+    runs = [run_estimator(log, "ekf", params.replace(prefilter=on), np.random.default_rng(0))
+            for on in (True, False)]
+    on, off = runs
+    assert on.final.status == off.final.status == "ok"
+    np.testing.assert_array_equal(on.associations, off.associations)
+    assert len(np.unique(on.associations[on.associations >= 0])) >= 6
+    np.testing.assert_array_equal(on.poses, off.poses)
+    np.testing.assert_array_equal(on.final.landmarks, off.final.landmarks)
+    scored = np.isfinite(on.extras["candidates"]) & (off.extras["candidates"] > 0)
+    assert np.mean(on.extras["candidates"][scored]) < 0.5 * np.mean(
+        off.extras["candidates"][scored])

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -603,3 +602,37 @@ def test_deferred_updates_give_the_run_of_updates_applied_one_by_one(monkeypatch
     np.testing.assert_allclose(deferred.final.landmarks, at_once.final.landmarks, rtol=0,
                                atol=1e-9)
     np.testing.assert_allclose(deferred.pose_covs, at_once.pose_covs, rtol=1e-9, atol=1e-12)
+
+
+def test_lower_columns_and_diagonal_blocks_read_the_lower_triangle_and_the_pending_terms(
+        monkeypatch):
+    """Columns (runs of consecutive ones and single ones) and the landmarks' diagonal blocks,
+    read from a stale upper triangle and pending updates, against the mirrored P."""
+    from estimators import ekf_slam
+    from estimators.ekf_slam import _lower_columns
+
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        n = int(rng.integers(1, 30))
+        A = rng.standard_normal((n, n))
+        S = A + A.T
+        stale = np.tril(S) + np.triu(np.full((n, n), np.nan), 1)
+        cols = np.unique(rng.integers(0, n, size=int(rng.integers(0, n + 1))))
+        np.testing.assert_array_equal(_lower_columns(stale, cols), S[:, cols])
+    monkeypatch.setattr(ekf_slam, "DEFER_MIN_STATE", 0)
+    monkeypatch.setattr(ekf_slam, "PENDING_COLUMNS_PER_STATE", 1)
+    angles = np.linspace(-np.pi, np.pi, 30, endpoint=False)
+    est = with_landmarks(EKFSLAM(make_params(), np.random.default_rng(0)),
+                         900.0 * np.stack([np.cos(angles), np.sin(angles)], axis=1))
+    est.predict(np.array([30.0, 42.0]))
+    for slot in (0, 3, 29, 3):
+        est._update(expected_measurement(est.pose, est.landmark_means()[slot], OFFSET) + 5.0,
+                    slot)
+    assert est.ekf._pending == 8
+    blocks = est.landmark_covs()
+    cols = est.ekf.columns(np.r_[0:3, 9, 10, 62])
+    P = est.ekf.P                                       # flushed and mirrored
+    idx = 3 + 2 * np.arange(30)[:, None] + np.arange(2)
+    np.testing.assert_allclose(blocks, P[idx[:, :, None], idx[:, None, :]], rtol=1e-12,
+                               atol=1e-9)
+    np.testing.assert_allclose(cols, P[:, np.r_[0:3, 9, 10, 62]], rtol=1e-12, atol=1e-9)
