@@ -14,8 +14,8 @@ landmarks started, one line per estimator.
     PYTHONPATH=. python benchmarks/map_scaling.py [--estimators deadreckoning,fastslam,ekf,gtsam]
         [--steps 1400] [--out bench_large]
 
-EKF-SLAM's step is O(n^2) in its state: on the whole log it takes 15-30 s depending on the
-machine, GTSAM 22-25 s (``--steps`` cuts the log).
+EKF-SLAM's step is O(n^2) in its state: on the whole log it takes 6-7 s on this machine, GTSAM
+22-25 s (``--steps`` cuts the log).
 """
 
 from __future__ import annotations
