@@ -40,6 +40,7 @@ from comparisons.config import RunConfig, build_params  # noqa: E402
 from comparisons.harness import LogSpec, build_log, stream_rng  # noqa: E402
 from comparisons.metrics.consistency import pose_nees  # noqa: E402
 from estimators import make_estimator  # noqa: E402
+from estimators.base import StepAssociations  # noqa: E402
 
 RULES = {"nn": {"association": "mahalanobis", "assignment": "exclusive"},
          "likelihood": {"association": "jcbb", "jcbb_objective": "likelihood"},
@@ -102,8 +103,10 @@ def main(argv: list[str] | None = None) -> int:
             truth_pairs.append(int(np.isin(truth[truth >= 0], slot_label).sum()))
             for r in rules:
                 est.params, est.criterion = rule_params[r], rule_params[r].association
+                step = StepAssociations.none(len(z))
+                step.extras["candidates"] = np.zeros(len(z))
                 slots, dropped = est._joint_choice(z, candidates, np.full(len(z), np.nan),
-                                                   np.full(len(z), np.nan))
+                                                   np.full(len(z), np.nan), step)
                 kinds = classify(slots, dropped, truth, slot_label)
                 counts[r].update(kinds)
                 counts[r]["pairings"] += int(np.sum((slots >= 0) & ~dropped))

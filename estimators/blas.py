@@ -25,11 +25,12 @@ def _dsyrk() -> ctypes._CFuncPtr:
     import scipy.linalg.cython_blas as cython_blas
 
     capsule = cython_blas.__pyx_capi__["dsyrk"]
-    get_name = ctypes.pythonapi.PyCapsule_GetName
-    get_name.restype, get_name.argtypes = ctypes.c_char_p, [ctypes.py_object]
-    get_pointer = ctypes.pythonapi.PyCapsule_GetPointer
-    get_pointer.restype = ctypes.c_void_p
-    get_pointer.argtypes = [ctypes.py_object, ctypes.c_char_p]
+    # prototypes of our own: setting argtypes on ctypes.pythonapi's would change them for
+    # every other user in the process
+    get_name = ctypes.PYFUNCTYPE(ctypes.c_char_p, ctypes.py_object)(
+        ("PyCapsule_GetName", ctypes.pythonapi))
+    get_pointer = ctypes.PYFUNCTYPE(ctypes.c_void_p, ctypes.py_object, ctypes.c_char_p)(
+        ("PyCapsule_GetPointer", ctypes.pythonapi))
     address = get_pointer(capsule, get_name(capsule))
     # uplo, trans, n, k, alpha, a, lda, beta, c, ldc; the arrays' addresses are passed as
     # integers (their ``ctypes.data``), which costs a fraction of building ctypes pointers
@@ -43,14 +44,21 @@ def syrk_lower(C: np.ndarray, G: np.ndarray, alpha: float = 1.0) -> None:
     """C += alpha G G^T on and below the diagonal of C, in place; the strict upper triangle
     is not touched.
 
-    C (n, n): a C-ordered matrix or a block ``buffer[:n, :n]`` of one (rows a constant stride
-    apart, entries within a row adjacent). G (n, k), any layout (a Fortran-ordered copy is
-    passed to BLAS when it is not one, n k entries).
+    C (n, n): a writeable C-ordered matrix or a block ``buffer[:n, :n]`` of one (rows a
+    constant stride of at least n entries apart, entries within a row adjacent).
+    G (n, k), any layout (a Fortran-ordered copy is passed to BLAS when it is not one,
+    n k entries).
     """
     n, k = G.shape
-    if C.shape != (n, n) or C.dtype != np.float64 or (n > 1 and C.strides[1] != C.itemsize):
-        raise ValueError(f"C must be a ({n}, {n}) float64 block with adjacent row entries, "
-                         f"got {C.shape} {C.dtype} with strides {C.strides}")
+    item = C.itemsize
+    rows_ok = n <= 1 or (C.strides[1] == item and C.strides[0] % item == 0
+                         and C.strides[0] >= n * item)
+    if C.shape != (n, n) or C.dtype != np.float64 or not rows_ok:
+        raise ValueError(f"C must be a ({n}, {n}) float64 block of rows a whole number of "
+                         f"entries apart with adjacent entries, got {C.shape} {C.dtype} with "
+                         f"strides {C.strides}")
+    if not C.flags.writeable:
+        raise ValueError("C is read-only")
     if n == 0 or k == 0:
         return
     G = np.asfortranarray(G, dtype=np.float64)

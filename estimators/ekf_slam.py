@@ -183,8 +183,9 @@ class SlamEKF(ExtendedKalmanFilter):
     at BLAS-3 speed. Only the lower triangle of ``_P`` is kept current (the prediction, the
     flush, :meth:`append` and :meth:`remove` write it); reading ``P`` flushes and mirrors the
     lower triangle into the upper one (once, however many updates came before), so every reader
-    sees the full symmetric matrix. ``P`` is the filter's own memory, valid until the next
-    change of the state's size. :meth:`take` and :meth:`columns` read entries with neither.
+    sees the full symmetric matrix. ``P`` is the filter's own memory, which the next steps
+    change in place (and only in its lower triangle): copy it to keep it. :meth:`take` and
+    :meth:`columns` read entries with neither.
     """
 
     @property
@@ -215,6 +216,8 @@ class SlamEKF(ExtendedKalmanFilter):
     def P(self, value: np.ndarray) -> None:
         value = np.asarray(value, dtype=float)
         n = len(value)
+        if value.shape != (n, n):
+            raise ValueError(f"P must be a square matrix, got shape {value.shape}")
         self._buffer = np.empty((n, n))
         self._buffer[:] = value
         self._P = self._buffer
@@ -302,7 +305,7 @@ class SlamEKF(ExtendedKalmanFilter):
         the pending columns once."""
         idx = start + 2 * np.arange(count)[:, None] + np.arange(2)
         out = _sym_take(self._P, idx[:, :, None], idx[:, None, :])
-        if self._pending:
+        if self._pending and count:
             Gl = self._terms[:self._pending, start:start + 2 * count].reshape(-1, count, 2)
             a, b = Gl[:, :, 0], Gl[:, :, 1]
             ab = np.einsum("ka,ka->a", a, b)
@@ -391,6 +394,8 @@ class SlamEKF(ExtendedKalmanFilter):
         self.S = np.array([[a, b], [b, d]])
         # S's inverse and Cholesky factor in closed form (2 x 2)
         det = a * d - b * b
+        if not (a > 0.0 and det > 0.0):
+            raise np.linalg.LinAlgError(f"innovation covariance S is not positive definite: {S}")
         self.SI = np.array([[d, -b], [-b, a]]) / det
         self.K = PHT @ self.SI
         self.y = residual(z, z_hat)
@@ -462,7 +467,8 @@ class EKFSLAM(Estimator):
 
     Parameters used: motion, sensor, start_pose, start_cov, association, min_likelihood,
     assignment, gate_probability, existence_counters, track_confirmation, outlier_probability,
-    jcbb_max_nodes, calibrate, calibration_sigmas (:class:`estimators.params.EKFParams`).
+    jcbb_max_nodes, calibrate, calibration_sigmas, prefilter
+    (:class:`estimators.params.EKFParams`).
     """
 
     name = "ekf"
@@ -473,12 +479,6 @@ class EKFSLAM(Estimator):
         self.R = params.sensor.Q
         self.criterion = params.association
         self.gate = chi2_gate(params.gate_probability, 2)
-        # the pre-gate's threshold: the largest squared distance that the association rule can
-        # accept (JCBB's individual compatibility is the chi-square gate)
-        if self.criterion == "likelihood":
-            self.pregate = likelihood_contour(params.min_likelihood, self.R)
-        else:
-            self.pregate = self.gate
         self.calib = calibration_of(params)
         # r: the robot block (pose, then the calibration), where the landmarks start
         self.r = POSE_DIM + (0 if self.calib is None else self.calib.dim)
@@ -603,7 +603,13 @@ class EKFSLAM(Estimator):
             if count is not None:
                 count[:] = len(slots)
             return slots
-        passed = self.pregate_distances(z, slots, blocks) <= self.pregate
+        # the largest squared distance that the association rule can accept (JCBB's individual
+        # compatibility is the chi-square gate)
+        if self.criterion == "likelihood":
+            threshold = likelihood_contour(self.params.min_likelihood, self.R)
+        else:
+            threshold = self.gate
+        passed = self.pregate_distances(z, slots, blocks) <= threshold
         if count is not None:
             count[:] = passed.sum(axis=1)
         return slots[np.any(passed, axis=0)]

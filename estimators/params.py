@@ -231,8 +231,11 @@ class EKFParams(EstimatorParams):
         against ``min_likelihood``, the density of an observation of none of the candidates:
         clutter or an unmapped landmark) or "pairings" (the most pairings, then the smallest
         joint NIS: Neira & Tardos' rule).
-    prefilter: skip landmarks that a cheap lower bound of the distance already rules out (the
-        same associations; the diagnostics then describe the candidates that pass).
+    prefilter: skip landmarks that a cheap lower bound of the distance already rules out (from 64
+        landmarks on; the same associations). The per-observation diagnostics
+        ``best_log_likelihood`` and ``best_mahalanobis2`` are then the best over the step's
+        candidates that pass (in "sequential" mode the observation's own; NaN where it has
+        none), and ``candidates`` counts each observation's.
     """
 
     association: JointAssociation = Field(default="likelihood", description="association")

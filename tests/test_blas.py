@@ -32,10 +32,16 @@ def test_syrk_lower_takes_g_in_any_layout_and_refuses_other_blocks():
     syrk_lower(C1, G)
     syrk_lower(C2, np.asfortranarray(G[:, ::-1]))       # the same columns, another layout
     np.testing.assert_allclose(C1, C2, rtol=1e-14)
-    with pytest.raises(ValueError, match="adjacent row entries"):
-        syrk_lower(np.zeros((6, 6)).T[:, :], G)          # rows adjacent, not their entries
+    with pytest.raises(ValueError, match="adjacent entries"):
+        syrk_lower(np.zeros((6, 6)).T, G)                 # rows adjacent, not their entries
     with pytest.raises(ValueError, match=r"\(6, 6\)"):
         syrk_lower(np.zeros((5, 5)), G)
     with pytest.raises(ValueError, match="float64"):
         syrk_lower(np.zeros((6, 6), dtype=np.float32), G)
+    with pytest.raises(ValueError, match="whole number"):
+        syrk_lower(np.zeros((6, 6))[::-1], G)            # rows in reverse: a negative stride
+    read_only = np.zeros((6, 6))
+    read_only.flags.writeable = False
+    with pytest.raises(ValueError, match="read-only"):
+        syrk_lower(read_only, G)
     syrk_lower(np.zeros((0, 0)), np.zeros((0, 3)))      # nothing to do

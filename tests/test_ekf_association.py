@@ -214,6 +214,26 @@ def test_pregate_distance_is_a_lower_bound_of_the_exact_one(monkeypatch, calibra
     assert checked > 30
 
 
+def test_pregate_bound_holds_where_the_pose_landmark_correlation_adds_to_s():
+    """A covariance whose pose-landmark correlation raises S (a SLAM run's mostly lowers it):
+    the bound with its factor 2 stays below the exact distance, the one without it would not."""
+    est = EKFSLAM(make_params(association="mahalanobis"), np.random.default_rng(0))
+    est._add_landmark(np.array([1000.0, 0.0]))
+    x = est.ekf.x.copy()
+    z_hat, Hr, Hm = est.measurement_blocks(x, est.landmark_means())
+    H = np.concatenate([Hr[0], Hm[0]], axis=1)                       # (2, 5)
+    v = 300.0 * np.linalg.pinv(H) @ np.array([1.0, 1e-3])          # H maps it onto range
+    P = np.outer(v, v) + 1e-6 * np.eye(5)
+    est.ekf.set_state(x, P)
+    z = z_hat + np.array([[400.0, 0.0]])
+    dz, S = est.innovations(z[0], np.array([0]))
+    exact = float(mahalanobis_squared(dz, S)[0])
+    bound = float(est.pregate_distances(z, np.array([0]))[0, 0])
+    without_2 = float(mahalanobis_squared(
+        dz[0], Hr[0] @ P[:3, :3] @ Hr[0].T + (P[3, 3] + P[4, 4]) * Hm[0] @ Hm[0].T + est.R))
+    assert bound <= exact < without_2
+
+
 @pytest.mark.parametrize("variant", [
     {"association": "likelihood"},
     {"association": "mahalanobis"},
@@ -221,14 +241,17 @@ def test_pregate_distance_is_a_lower_bound_of_the_exact_one(monkeypatch, calibra
     {"association": "likelihood", "assignment": "sequential"},
     {"association": "likelihood", "calibrate": ["range_offset", "bearing_offset"]},
 ])
-def test_the_pregate_keeps_the_associations_and_scores_fewer_candidates(variant):
-    """A cluttered run with and without the pre-gate: the same associations and numbers; with
-    it, fewer candidates per observation."""
+def test_the_pregate_keeps_the_associations_and_scores_fewer_candidates(monkeypatch, variant):
+    """A cluttered run with and without the pre-gate (forced on this map of about 25
+    landmarks): the same associations and numbers; with it, fewer candidates per
+    observation."""
     import dataclasses
 
     from comparisons.config import RunConfig, build_params
     from comparisons.simulator import load_scenario, simulate_seeded
+    from estimators import ekf_slam
 
+    monkeypatch.setattr(ekf_slam, "PREGATE_MIN_LANDMARKS", 0)
     log = simulate_seeded(dataclasses.replace(load_scenario("clutter"), steps=150), 3)
     params = build_params(log, RunConfig(), "ekf").replace(**variant)
     runs = [run_estimator(log, "ekf", params.replace(prefilter=on), np.random.default_rng(0))
