@@ -32,6 +32,11 @@ given as its list of acceptable pairings, where most pairings are not (heavy clu
   landmark). It lies inside the acceptance region of a mapped landmark, so a landmark started from
   it duplicates that landmark; it comes from clutter or a second detection near the landmark.
   The caller decides; both cases read NEW_LANDMARK in the returned indices.
+
+Before the exact scores, the filter and the smoother rule out landmarks by a conservative
+pre-gate (:func:`pregate_distances`, :func:`pregate_threshold`): a lower bound of the squared
+distance from the robot's and each landmark's own covariance, which the exact distance cannot
+beat, against the largest squared distance the rule accepts.
 """
 
 from __future__ import annotations
@@ -41,6 +46,8 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+
+from .models import mahalanobis_squared, measurement_residual
 
 CRITERIA = ("likelihood", "mahalanobis")
 ASSIGNMENT_MODES = ("sequential", "exclusive")
@@ -70,6 +77,31 @@ def likelihood_contour(min_likelihood: float, Q: np.ndarray) -> float:
     N(dz; 0, S) >= min_likelihood with dz^T S^-1 dz beyond it when S >= Q (det S >= det Q
     lowers the density)."""
     return -2.0 * math.log(2.0 * math.pi * math.sqrt(float(np.linalg.det(Q))) * min_likelihood)
+
+
+def pregate_threshold(criterion: str, min_likelihood: float, Q: np.ndarray,
+                      gate: float) -> float:
+    """The largest squared distance that the rule ``criterion`` can accept for an observation
+    of noise Q (2, 2): :func:`likelihood_contour` for "likelihood" (S >= Q), else ``gate``
+    (the chi-square gate, also JCBB's individual compatibility)."""
+    return likelihood_contour(min_likelihood, Q) if criterion == "likelihood" else gate
+
+
+def pregate_distances(z: np.ndarray, z_hat: np.ndarray, Hr: np.ndarray, P_rr: np.ndarray,
+                      Hm: np.ndarray, P_mm: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Lower bounds (n, A) of the squared distances dz^T S^-1 dz of observations z (n, 2)
+    against A landmarks, from the robot's covariance P_rr (r, r) and each landmark's P_mm
+    (A, 2, 2) alone, without their cross-covariance:
+
+        S = [Hr Hm] P[(r, m), (r, m)] [Hr Hm]^T + Q
+          <= 2 (Hr P_rr Hr^T + Hm P_mm Hm^T) + Q = S_bound     ((a + b)(a + b)^T <= 2 (a a^T + b b^T))
+
+    so that dz^T S_bound^-1 dz <= dz^T S^-1 dz; a P_mm no smaller than the landmark's marginal
+    keeps it a bound. z_hat (A, 2): the expected observations; Hr (A, 2, r) and Hm (A, 2, 2):
+    the measurement's Jacobians with respect to the robot block and the landmark."""
+    S = 2.0 * (Hr @ P_rr @ np.swapaxes(Hr, -1, -2) + Hm @ P_mm @ np.swapaxes(Hm, -1, -2)) + Q
+    dz = measurement_residual(np.asarray(z)[:, None, :], z_hat[None])
+    return mahalanobis_squared(dz, S[None])
 
 
 def choose_landmark(log_likelihood: np.ndarray, mahalanobis2: np.ndarray, criterion: str,

@@ -38,10 +38,11 @@ correlation:
   an observation of no mapped landmark; ``"pairings"``: the most pairings (Neira & Tardos). An
   observation that was individually compatible but left out of the joint hypothesis is dropped.
 
-Candidates pass a conservative pre-gate first (``prefilter``, :meth:`EKFSLAM.pregate_distances`):
-a lower bound of the squared distance from the robot block and P's diagonal alone, against the
-largest squared distance the rule can accept, so that the exact innovations are computed for
-the few landmarks near an observation and the associations are the same as without it.
+Candidates pass a conservative pre-gate first (``prefilter``, :meth:`EKFSLAM.pregate_distances`,
+the smoother's too: ``estimators/association.py``): a lower bound of the squared distance from
+the robot block and P's diagonal alone, against the largest squared distance the rule accepts,
+so that the exact innovations are computed for the few landmarks near an observation and the
+associations are the same as without it.
 
 The chosen updates are then applied one after the other (each re-linearised at the current
 state), and the step's observations paired with no landmark start new ones, appended to the
@@ -73,7 +74,8 @@ from .association import (
     assign_exclusive,
     chi2_gate,
     choose_landmark,
-    likelihood_contour,
+    pregate_distances,
+    pregate_threshold,
 )
 from .base import Estimate, Estimator, FinalEstimate, StepAssociations
 from .blas import syrk_lower
@@ -228,9 +230,9 @@ class SlamEKF(ExtendedKalmanFilter):
             self._terms = np.zeros((0, 0))
 
     def _resize(self, n: int) -> None:
-        """``_P`` becomes the top-left (n, n) block of the buffer, which is reallocated with
-        ``CAPACITY_HEADROOM`` (the current lower triangle copied over) when it is too small; the
-        new entries are undefined."""
+        """``_P`` becomes the top-left (n, n) block of the buffer (n larger or smaller than
+        before), which is reallocated with ``CAPACITY_HEADROOM`` (the current lower triangle
+        copied over) when it is too small; new entries are undefined."""
         old = self._P
         if len(self._buffer) < n:
             self._buffer = np.empty((int(CAPACITY_HEADROOM * n) + 1,) * 2)
@@ -275,9 +277,8 @@ class SlamEKF(ExtendedKalmanFilter):
                 P[b:m, b] = new[b:, j]
         self.x = self.x[order]
         self.x_prior, self.x_post = self.x.copy(), self.x.copy()
-        self._P = self._buffer[:m, :m]
+        self._resize(m)
         self._stale = True
-        self._resize_model(m)
         return order
 
     def take(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -566,16 +567,12 @@ class EKFSLAM(Estimator):
                           blocks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
                           ) -> np.ndarray:
         """Lower bounds (n, K) of dz^T S^-1 dz of observations z (n, 2) against the landmarks
-        in ``slots`` (K,), from the robot block and P's diagonal only (``blocks``: their
-        :meth:`measurement_blocks` at the current state, when already at hand):
-
-            S = [Hr Hm] P[(r, m), (r, m)] [Hr Hm]^T + R
-              <= 2 (Hr P_rr Hr^T + Hm P_mm Hm^T) + R      ((a + b)(a + b)^T <= 2 (a a^T + b b^T))
-              <= 2 (Hr P_rr Hr^T + t Hm Hm^T) + R = S_bound,
-
-        t = the stored diagonal's P_mm trace (at least P_mm's largest eigenvalue: pending
-        updates only lower the diagonal), so dz^T S_bound^-1 dz <= dz^T S^-1 dz. It skips what
-        makes :meth:`innovations` cost most per landmark, the robot-landmark blocks."""
+        in ``slots`` (K,): the shared pre-gate (:func:`estimators.association.pregate_distances`)
+        with the robot block P_rr and, for each landmark's P_mm, t I, t the trace of its block
+        of the stored diagonal (at least P_mm's largest eigenvalue: pending updates only lower
+        the diagonal). It skips what makes :meth:`innovations` cost most per landmark, the
+        robot-landmark blocks and the landmarks' off-diagonal entries. ``blocks``: the
+        landmarks' :meth:`measurement_blocks` at the current state, when already at hand."""
         x, r = self.ekf.x, self.r
         slots = np.asarray(slots)
         if blocks is None:
@@ -585,10 +582,7 @@ class EKFSLAM(Estimator):
         P_rr = self.ekf.take(ar[:, None], ar[None, :])
         diagonal = np.diagonal(self.ekf._P)
         t = diagonal[r + 2 * slots] + diagonal[r + 2 * slots + 1]
-        S = 2.0 * (Hr @ P_rr @ np.swapaxes(Hr, -1, -2)
-                   + t[:, None, None] * (Hm @ np.swapaxes(Hm, -1, -2))) + self.R
-        dz = measurement_residual(np.asarray(z)[:, None, :], z_hat[None])
-        return mahalanobis_squared(dz, S[None])
+        return pregate_distances(z, z_hat, Hr, P_rr, Hm, t[:, None, None] * np.eye(2), self.R)
 
     def _prefiltered(self, z: np.ndarray, slots: np.ndarray, count: np.ndarray | None = None,
                      blocks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -603,12 +597,9 @@ class EKFSLAM(Estimator):
             if count is not None:
                 count[:] = len(slots)
             return slots
-        # the largest squared distance that the association rule can accept (JCBB's individual
-        # compatibility is the chi-square gate)
-        if self.criterion == "likelihood":
-            threshold = likelihood_contour(self.params.min_likelihood, self.R)
-        else:
-            threshold = self.gate
+        # the rule is read now: the JCBB diagnostic swaps rules on one estimator
+        threshold = pregate_threshold(self.criterion, self.params.min_likelihood, self.R,
+                                      self.gate)
         passed = self.pregate_distances(z, slots, blocks) <= threshold
         if count is not None:
             count[:] = passed.sum(axis=1)

@@ -283,7 +283,8 @@ from .association import (
     assign_exclusive,
     chi2_gate,
     choose_landmark,
-    likelihood_contour,
+    pregate_distances,
+    pregate_threshold,
 )
 from .base import NO_LANDMARK, Estimate, Estimator, FinalEstimate, StepAssociations
 from .calibration import calibration_of
@@ -488,10 +489,8 @@ class GtsamSmoother(Estimator):
         self.reassociation_gate = (math.inf if params.reassociate_probability is None
                                    else chi2_gate(params.reassociate_probability))
         # Squared-distance bound of the pre-gate (module docstring).
-        if self.criterion == "likelihood":
-            self.pregate = likelihood_contour(params.min_likelihood, self.Q)
-        else:
-            self.pregate = self.gate
+        self.pregate = pregate_threshold(self.criterion, params.min_likelihood, self.Q,
+                                         self.gate)
         self.obs_noise = observation_noise(sensor.sigma_range, sensor.sigma_bearing,
                                            params.robust_kernel)
         # Self-calibration (module docstring): the calibration variable C(0) and the calibrated
@@ -1024,19 +1023,13 @@ class GtsamSmoother(Estimator):
             cal = self.calib
             m = self.lm_mean[lms]
             Hx, Hm, Hc = cal.measurement_jacobians(step.x, m, self.c)
-            Hr = np.concatenate([Hx, Hc], axis=-1)         # (A, 2, r)
-            S = 2.0 * (Hr @ step.robot_cov(self.xc_cov) @ np.swapaxes(Hr, 1, 2)
-                       + Hm @ self.lm_cov[lms] @ np.swapaxes(Hm, 1, 2)) + self.Q
-            dz = measurement_residual(z[:, None, :], cal.measure(step.x, m, self.c)[None])
-            return mahalanobis_squared(dz, S[None])
+            return pregate_distances(z, cal.measure(step.x, m, self.c),
+                                     np.concatenate([Hx, Hc], axis=-1),    # (A, 2, r)
+                                     step.robot_cov(self.xc_cov), Hm, self.lm_cov[lms], self.Q)
         _, P = self._predicted_pose_cov(dS, odo_cov)
         W = body_to_world(float(pose[2]))
-        Px = W @ P @ W.T                                   # (3, 3) world frame
         z_hat, Hx, Hm = measurement_with_jacobians(pose, self.lm_mean[lms], 0.0)  # (A, ...)
-        S = 2.0 * (Hx @ Px @ np.swapaxes(Hx, 1, 2)
-                   + Hm @ self.lm_cov[lms] @ np.swapaxes(Hm, 1, 2)) + self.Q
-        dz = measurement_residual(z[:, None, :], z_hat[None])
-        return mahalanobis_squared(dz, S[None])
+        return pregate_distances(z, z_hat, Hx, W @ P @ W.T, Hm, self.lm_cov[lms], self.Q)
 
     def _innovations(self, z: np.ndarray, pose: np.ndarray, dS: gtsam.Pose2,
                      odo_cov: np.ndarray, cand: np.ndarray, joint: bool = False,
