@@ -12,6 +12,8 @@ Variants (``--variants``, default nn-exclusive, nn-sequential, jcbb):
     nn-sequential   EKF-SLAM, nearest neighbour, one observation after the other
     jcbb            EKF-SLAM, JCBB with its default objective (the likelihood ratio)
     jcbb-pairings   EKF-SLAM, JCBB maximising the number of pairings (Neira & Tardos' rule)
+    jcbb-fewest     EKF-SLAM, JCBB (likelihood) deciding the observations with the fewest
+                    candidates first (``jcbb_order``)
     gtsam-nn        the GTSAM smoother, nearest neighbour, mutual exclusion
     gtsam-jcbb      the GTSAM smoother, JCBB (likelihood ratio)
     gtsam-mrclam    the smoother's association settings of data/configs/mrclam.toml (criterion,
@@ -70,6 +72,7 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "nn-sequential": ("ekf", {"association": "mahalanobis", "assignment": "sequential"}),
     "jcbb": ("ekf", {"association": "jcbb"}),
     "jcbb-pairings": ("ekf", {"association": "jcbb", "jcbb_objective": "pairings"}),
+    "jcbb-fewest": ("ekf", {"association": "jcbb", "jcbb_order": "fewest_candidates"}),
     "gtsam-nn": ("gtsam", {"association": "mahalanobis", "assignment": "exclusive"}),
     "gtsam-jcbb": ("gtsam", {"association": "jcbb"}),
     "gtsam-mrclam": ("gtsam", shipped_smoother()),

@@ -696,7 +696,8 @@ class EKFSLAM(Estimator):
                                      self.gate).landmark
             result = jcbb(nu, H, self.ekf.take(idx[:, None], idx[None, :]), self.R,
                           self.params.gate_probability, max_nodes=self.params.jcbb_max_nodes,
-                          initial=start, null_density=null_density(self.params))
+                          initial=start, null_density=null_density(self.params),
+                          order=self.params.jcbb_order)
             choice, displaced = result.landmark, result.displaced
         else:
             choice, displaced = assign_exclusive(ll, d2, self.criterion,

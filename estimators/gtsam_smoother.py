@@ -702,7 +702,7 @@ class GtsamSmoother(Estimator):
             else:
                 nu, H = self.calib.pair_innovations(step.x, self.lm_mean[cand], z, self.c)
             result = jcbb(nu, H, Sigma, self.Q, p.gate_probability, max_nodes=p.jcbb_max_nodes,
-                          null_density=null_density(p))
+                          null_density=null_density(p), order=p.jcbb_order)
             return result.landmark, result.displaced
         ll = gaussian_log_likelihood(dz, S)
         if p.assignment == "sequential":

@@ -64,6 +64,17 @@ compatible hypothesis that is a lower bound on the optimum (pairings: on its num
 pairings, and its D2_H is not necessarily the smallest among hypotheses with that many;
 likelihood: on Lambda_H). A jointly compatible ``initial`` hypothesis is the first incumbent, so
 a cut search returns one at least as good as it.
+
+Order. ``order = "given"`` decides the observations in the order they come;
+``"fewest_candidates"`` first those with the fewest individually compatible candidates (fail
+first: the few-way decisions near the root, the many-way ones deep in the tree, where the bound
+prunes them against a better incumbent). Uncut, each returns the optimum over the hypotheses
+that are jointly compatible at every prefix in its order (Neira & Tardos' recursion in that
+order: for a few hypotheses the two sets differ); under a budget the order decides what the
+search reaches. On ``dense`` with 1 false detection per step
+(EKF-SLAM, about 21 observations and 30 candidates per step) the budget of 10 000 nodes cuts
+the search in 290 of scenario seed 4's 499 steps in the given order, and in 83-215 of 499
+(17-43 %) on seeds 1-5 with the fewest candidates first (README, "Association").
 """
 
 from __future__ import annotations
@@ -81,6 +92,7 @@ from .models.measurement import (
 )
 
 DEFAULT_MAX_NODES = 10_000
+ORDERS = ("given", "fewest_candidates")
 POSE_DIM = 3
 _TWO_PI = 2.0 * np.pi
 
@@ -121,7 +133,8 @@ class JCBBResult:
 
 def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_probability: float,
          max_nodes: int = DEFAULT_MAX_NODES, allowed: np.ndarray | None = None,
-         initial: np.ndarray | None = None, null_density: float | None = None) -> JCBBResult:
+         initial: np.ndarray | None = None, null_density: float | None = None,
+         order: str = "given") -> JCBBResult:
     """Joint compatibility branch and bound over a step's observations (see the module note).
 
     nu (m, n, 2): innovation nu_ij = z_i - h_j(x) of observation i against landmark j, the
@@ -141,7 +154,12 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
     null_density: lambda > 0, the density (1 / measurement-space volume, e.g. 1 / (m rad)) of
         an observation that is none of the candidates (clutter or a landmark not yet mapped):
         the likelihood criterion (module note). None: the pairings criterion.
+    order: the order in which the search decides the observations (module note, "Order"):
+        "given" (as they come) or "fewest_candidates" (fewest individually compatible
+        candidates first).
     """
+    if order not in ORDERS:
+        raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
     nu = np.asarray(nu, dtype=float)
     if nu.ndim != 3 or nu.shape[-1] != 2:
         raise ValueError(f"nu must be (m, n, 2), got {nu.shape}")
@@ -184,17 +202,23 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
         gain = np.where(compatible.any(axis=1),
                         np.maximum(0.0, -np.log(_TWO_PI * np.sqrt(det_R)) - log_null), 0.0)
         most_gain = np.r_[np.cumsum(gain[::-1])[::-1], 0.0]
-    order = [sorted(np.flatnonzero(compatible[i]).tolist(), key=lambda j, i=i: rank[i, j])
-             for i in range(m)]
-
-    search = _Search(nu, H, HP, S, order, thresholds, max_nodes, d, log_null, most_gain)
+    perm = np.arange(m)
+    if order == "fewest_candidates":
+        # fail first: a stable sort keeps the given order among equally many candidates
+        perm = np.argsort(compatible.sum(axis=1), kind="stable")
+    candidates = [sorted(np.flatnonzero(compatible[i]).tolist(), key=lambda j, i=i: rank[i, j])
+                  for i in perm]
+    if most_gain is not None:
+        most_gain = np.r_[np.cumsum(gain[perm][::-1])[::-1], 0.0]
+    search = _Search(nu[perm], H[perm], HP[perm], S[perm], candidates, thresholds, max_nodes, d,
+                     log_null, most_gain)
     if initial is not None:
-        search.seed([(i, int(jj)) for i, jj in enumerate(initial)
-                     if jj >= 0 and compatible[i, jj]])
+        search.seed([(k, int(initial[i])) for k, i in enumerate(perm)
+                     if initial[i] >= 0 and compatible[i, initial[i]]])
     search.run()
     landmark = np.full(m, NEW_LANDMARK, dtype=int)
-    for i, j in search.best:
-        landmark[i] = j
+    for k, j in search.best:
+        landmark[perm[k]] = j
     if log_null is None:
         return JCBBResult(landmark, search.best_nis, float("nan"), search.nodes, search.cut,
                           compatible, "pairings")

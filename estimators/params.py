@@ -52,6 +52,7 @@ JointAssociation = Literal["likelihood", "mahalanobis", "jcbb"]
 # min_likelihood as the density of an observation that is none of the landmarks, or the number
 # of pairings (Neira & Tardos' rule, which has no such density).
 JCBBObjective = Literal["likelihood", "pairings"]
+JCBBOrder = Literal["given", "fewest_candidates"]
 Assignment = Literal["exclusive", "sequential"]
 Resampling = Literal["systematic", "multinomial", "stratified", "residual"]
 # FastSLAM 1.0's correction and resampling gather: numba's compiled per-particle loops
@@ -227,6 +228,9 @@ class EKFParams(EstimatorParams):
     association: also "jcbb": the joint compatibility branch and bound over a step's
         observations (``estimators/jcbb.py``), with the filter's full joint covariance.
     jcbb_max_nodes: the search's node budget (the best hypothesis so far is kept when hit).
+    jcbb_order: the order in which JCBB decides a step's observations, "given" or
+        "fewest_candidates" (``estimators/jcbb.py``, "Order"; under the node budget the
+        order decides what the search reaches).
     jcbb_objective: "likelihood" (the jointly compatible hypothesis of largest likelihood ratio
         against ``min_likelihood``, the density of an observation of none of the candidates:
         clutter or an unmapped landmark) or "pairings" (the most pairings, then the smallest
@@ -241,6 +245,7 @@ class EKFParams(EstimatorParams):
     association: JointAssociation = Field(default="likelihood", description="association")
     jcbb_max_nodes: Count = Field(default=10_000, le=10_000_000, description="JCBB node budget")
     jcbb_objective: JCBBObjective = Field(default="likelihood", description="what JCBB maximises")
+    jcbb_order: JCBBOrder = Field(default="given", description="JCBB's observation order")
     prefilter: bool = Field(default=True, description="cheap candidate pre-gate")
 
 
@@ -314,8 +319,8 @@ class AssociationHypothesis(BaseModel):
 class GtsamParams(EstimatorParams):
     """The GTSAM smoother (``estimators/gtsam_smoother.py`` explains each setting).
 
-    association, jcbb_max_nodes, jcbb_objective: as for EKF-SLAM ("jcbb" on the joint marginal
-        of the pose and the candidate landmarks).
+    association, jcbb_max_nodes, jcbb_objective, jcbb_order: as for EKF-SLAM ("jcbb" on the
+        joint marginal of the pose and the candidate landmarks).
     robust_kernel: Huber threshold, in sigmas of the whitened error, on the observation factors
         (None: plain Gaussian factors).
     odometry_floor: (f_xy, f_theta) added to the odometry sigmas, in the log's length unit and
@@ -368,6 +373,7 @@ class GtsamParams(EstimatorParams):
     association: JointAssociation = Field(default="likelihood", description="association")
     jcbb_max_nodes: Count = Field(default=10_000, le=10_000_000, description="JCBB node budget")
     jcbb_objective: JCBBObjective = Field(default="likelihood", description="what JCBB maximises")
+    jcbb_order: JCBBOrder = Field(default="given", description="JCBB's observation order")
     robust_kernel: Positive | None = Field(default=None, description="Huber threshold (sigmas)")
     odometry_floor: tuple[Positive, Positive] | None = Field(
         default=None, description="(f_xy, f_theta) odometry sigma floor")

@@ -69,11 +69,12 @@ def test_exclusive_choice_is_the_shared_rules_on_the_step_prior():
     assert checked > 10
 
 
+@pytest.mark.parametrize("order", ["given", "fewest_candidates"])
 @pytest.mark.parametrize("objective", ["likelihood", "pairings"])
-def test_jcbb_decisions_are_those_of_the_joint_test_on_the_full_covariance(objective):
+def test_jcbb_decisions_are_those_of_the_joint_test_on_the_full_covariance(objective, order):
     log = simulated_log(seed=7, clutter=0.5)
     params = make_params(association="jcbb", gate_probability=0.99,
-                         jcbb_objective=objective).replace(
+                         jcbb_objective=objective, jcbb_order=order).replace(
         motion=log.motion, sensor=log.sensor, start_pose=log.start_pose, start_cov=log.start_cov)
     est = EKFSLAM(params, np.random.default_rng(0))
     joint_steps = 0
@@ -89,7 +90,7 @@ def test_jcbb_decisions_are_those_of_the_joint_test_on_the_full_covariance(objec
                                      mahalanobis_squared(dz, S[None]), "mahalanobis",
                                      est.params.min_likelihood, est.gate).landmark
             expect = jcbb(nu, H, est.ekf.P[np.ix_(idx, idx)], est.R, 0.99, initial=start,
-                          null_density=null_density(params))
+                          null_density=null_density(params), order=order)
             ids_before = est.ids.copy()
             out = est.correct(z)
             for i, c in enumerate(expect.landmark):
@@ -265,3 +266,27 @@ def test_the_pregate_keeps_the_associations_and_scores_fewer_candidates(monkeypa
     scored = np.isfinite(on.extras["candidates"]) & (off.extras["candidates"] > 0)
     assert np.mean(on.extras["candidates"][scored]) < 0.5 * np.mean(
         off.extras["candidates"][scored])
+
+
+def test_jcbb_order_reaches_the_search(monkeypatch):
+    """``jcbb_order`` is the order the filter's JCBB call decides the observations in."""
+    import estimators.ekf_slam as ekf_module
+    seen = []
+    real = ekf_module.jcbb
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["order"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ekf_module, "jcbb", spy)
+    log = simulated_log(seed=7, clutter=0.5)
+    for order in ("fewest_candidates", "given"):
+        params = make_params(association="jcbb", jcbb_order=order).replace(
+            motion=log.motion, sensor=log.sensor, start_pose=log.start_pose,
+            start_cov=log.start_cov)
+        est = EKFSLAM(params, np.random.default_rng(0))
+        seen.clear()
+        for k in range(30):
+            est.predict(log.controls[k])
+            est.correct(log.observations(k))
+        assert seen and set(seen) == {order}

@@ -128,12 +128,14 @@ def test_sequential_run_follows_the_rule_at_every_step(log):
         assert np.all(out.landmark_ids[out.is_new] >= first)
 
 
+@pytest.mark.parametrize("order", ["given", "fewest_candidates"])
 @pytest.mark.parametrize("objective", ["likelihood", "pairings"])
-def test_jcbb_path_chooses_what_jcbb_chooses(log, objective):
+def test_jcbb_path_chooses_what_jcbb_chooses(log, objective, order):
     """association = "jcbb": the step's choice is jcbb on (nu, H) of the shared model and the
     world-frame joint marginal of (new pose, candidates), with the objective's null density;
     jointly incompatible or displaced observations are dropped."""
-    params = synthetic_params(log, association="jcbb", prefilter=False, jcbb_objective=objective)
+    params = synthetic_params(log, association="jcbb", prefilter=False, jcbb_objective=objective,
+                              jcbb_order=order)
     est = gs.GtsamSmoother(params, np.random.default_rng(0))
     drive(est, log, steps=30)
     est.predict(log.controls[30])
@@ -143,7 +145,8 @@ def test_jcbb_path_chooses_what_jcbb_chooses(log, objective):
     cand, _, _, Sigma, pose = scores_before_correct(est, z, joint=True)
     nu, H = pair_innovations(pose, est.lm_mean[cand], z, 0.0)
     result = jcbb(nu, H, Sigma, log.sensor.Q, params.gate_probability,
-                  max_nodes=params.jcbb_max_nodes, null_density=null_density(params))
+                  max_nodes=params.jcbb_max_nodes, null_density=null_density(params),
+                  order=order)
     assert result.objective == objective
     assert result.num_pairings >= 2 and result.displaced.any()
     n_before = len(est.tracks)
@@ -154,6 +157,21 @@ def test_jcbb_path_chooses_what_jcbb_chooses(log, objective):
     new = ~paired & ~result.displaced
     assert np.all(out.is_new == new)
     assert len(est.tracks) == n_before + int(new.sum())
+
+
+def test_jcbb_order_reaches_the_search(log, monkeypatch):
+    """``jcbb_order`` is the order the smoother's JCBB call decides the observations in."""
+    seen = []
+    real = gs.jcbb
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["order"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(gs, "jcbb", spy)
+    params = synthetic_params(log, association="jcbb", jcbb_order="fewest_candidates")
+    drive(gs.GtsamSmoother(params, np.random.default_rng(0)), log, steps=20)
+    assert seen and set(seen) == {"fewest_candidates"}
 
 
 def test_joint_covariance_is_the_batch_joint_marginal(log):

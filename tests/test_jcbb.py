@@ -301,3 +301,60 @@ def test_a_jointly_compatible_start_is_kept_or_beaten():
             seeded = jcbb(nu, H, P, R, 0.99, max_nodes=budget, initial=free.landmark)
             assert seeded.num_pairings == free.num_pairings
             assert seeded.nis == pytest.approx(free.nis, abs=1e-9)
+
+
+@pytest.mark.parametrize("objective", ["pairings", "likelihood"])
+def test_fewest_candidates_order_matches_brute_force_in_that_order(objective):
+    """order="fewest_candidates" decides the observations with the fewest individually
+    compatible candidates first: uncut, it returns the best hypothesis among those jointly
+    compatible at every prefix in that order (brute force on the problem with its observations
+    permuted so), mapped back to the given observations."""
+    rng = np.random.default_rng(77 + (objective == "likelihood"))
+    reordered = 0
+    for _ in range(60):
+        m, n = int(rng.integers(2, 6)), int(rng.integers(1, 7))
+        # fewer plausible pairings: observations with different numbers of candidates
+        nu, H, P, R = random_problem(rng, m, n, per_pair_H=bool(rng.integers(2)),
+                                     plausible=float(rng.uniform(0.1, 0.9)),
+                                     pose_scale=float(rng.choice([0.3, 1.0, 6.0])))
+        lam = (None if objective == "pairings" else
+               10.0 ** rng.uniform(-6.0, 0.0) / (2.0 * np.pi * np.sqrt(np.linalg.det(R[0]))))
+        got = jcbb(nu, H, P, R, PROB, null_density=lam, order="fewest_candidates")
+        assert not got.cut
+        perm = np.argsort(got.compatible.sum(axis=1), kind="stable")
+        reordered += bool((perm != np.arange(m)).any())
+        Hp = H[perm] if H.ndim == 4 else H
+        Rp = np.broadcast_to(R, (m, 2, 2))[perm]
+        if lam is None:
+            ranked = brute_force(nu[perm], Hp, P, Rp)
+            best_n, best_nis, best_a = ranked[0]
+            assert got.num_pairings == best_n
+            assert got.nis == pytest.approx(best_nis, rel=1e-9, abs=1e-9)
+            unique = len(ranked) == 1 or ranked[1][0] < best_n or ranked[1][1] - best_nis > 1e-7
+        else:
+            ranked = brute_force_likelihood(nu[perm], Hp, P, Rp, lam)
+            best, best_a = ranked[0]
+            assert got.log_likelihood_ratio == pytest.approx(best, rel=1e-9, abs=1e-9)
+            unique = len(ranked) == 1 or best - ranked[1][0] > 1e-7
+        if unique:
+            expected = np.full(m, NEW_LANDMARK)
+            expected[perm] = best_a
+            np.testing.assert_array_equal(got.landmark, expected)
+    assert reordered >= 20   # the order does differ from the given one on these problems
+    with pytest.raises(ValueError, match="order"):
+        jcbb(nu, H, P, R, PROB, order="random")
+
+
+def test_fewest_candidates_order_keeps_a_seeded_start():
+    """Seeded, the reordered search returns a hypothesis at least as good as the start, also
+    when the budget cuts it at once."""
+    rng = np.random.default_rng(12)
+    for _ in range(40):
+        m, n = int(rng.integers(2, 5)), int(rng.integers(2, 6))
+        nu, H, P, R = random_problem(rng, m, n)
+        free = jcbb(nu, H, P, R, PROB, order="fewest_candidates")
+        for budget in (1, 10_000):
+            seeded = jcbb(nu, H, P, R, PROB, max_nodes=budget, initial=free.landmark,
+                          order="fewest_candidates")
+            assert seeded.num_pairings == free.num_pairings
+            assert seeded.nis == pytest.approx(free.nis, abs=1e-9)
