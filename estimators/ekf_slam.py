@@ -468,7 +468,7 @@ class EKFSLAM(Estimator):
 
     Parameters used: motion, sensor, start_pose, start_cov, association, min_likelihood,
     assignment, gate_probability, existence_counters, track_confirmation, outlier_probability,
-    jcbb_max_nodes, calibrate, calibration_sigmas, prefilter
+    jcbb_max_nodes, jcbb_objective, jcbb_order, calibrate, calibration_sigmas, prefilter
     (:class:`estimators.params.EKFParams`).
     """
 

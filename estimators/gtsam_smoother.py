@@ -60,7 +60,8 @@ and the step's rule decides, with EKF-SLAM's semantics:
   joint covariance of (new pose, candidates) built from the same propagated joint marginal
   (pose rows and columns rotated by W), with the objective ``jcbb_objective``: "likelihood"
   (the default; ``min_likelihood`` the density of an observation of no candidate) or
-  "pairings" (estimators/jcbb.py); displaced or jointly incompatible observations are dropped.
+  "pairings" (estimators/jcbb.py), deciding the observations in the order ``jcbb_order``;
+  displaced or jointly incompatible observations are dropped.
 
 An observation paired with no landmark and not dropped starts a new one at h^-1(pose, z).
 ``outlier_probability`` refuses a pairing whose NIS dz^T S^-1 dz exceeds that chi-square(2)

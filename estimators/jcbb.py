@@ -201,17 +201,19 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
         det_R = R[:, 0, 0] * R[:, 1, 1] - R[:, 0, 1] * R[:, 1, 0]
         gain = np.where(compatible.any(axis=1),
                         np.maximum(0.0, -np.log(_TWO_PI * np.sqrt(det_R)) - log_null), 0.0)
-        most_gain = np.r_[np.cumsum(gain[::-1])[::-1], 0.0]
     perm = np.arange(m)
     if order == "fewest_candidates":
         # fail first: a stable sort keeps the given order among equally many candidates
         perm = np.argsort(compatible.sum(axis=1), kind="stable")
+        # the search reads observation k's rows as perm[k]'s (only these copies cost anything)
+        nu, H, HP, S = nu[perm], H[perm], HP[perm], S[perm]
+        if log_null is not None:
+            gain = gain[perm]
+    if log_null is not None:
+        most_gain = np.r_[np.cumsum(gain[::-1])[::-1], 0.0]
     candidates = [sorted(np.flatnonzero(compatible[i]).tolist(), key=lambda j, i=i: rank[i, j])
                   for i in perm]
-    if most_gain is not None:
-        most_gain = np.r_[np.cumsum(gain[perm][::-1])[::-1], 0.0]
-    search = _Search(nu[perm], H[perm], HP[perm], S[perm], candidates, thresholds, max_nodes, d,
-                     log_null, most_gain)
+    search = _Search(nu, H, HP, S, candidates, thresholds, max_nodes, d, log_null, most_gain)
     if initial is not None:
         search.seed([(k, int(initial[i])) for k, i in enumerate(perm)
                      if initial[i] >= 0 and compatible[i, initial[i]]])

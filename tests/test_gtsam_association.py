@@ -169,9 +169,11 @@ def test_jcbb_order_reaches_the_search(log, monkeypatch):
         return real(*args, **kwargs)
 
     monkeypatch.setattr(gs, "jcbb", spy)
-    params = synthetic_params(log, association="jcbb", jcbb_order="fewest_candidates")
-    drive(gs.GtsamSmoother(params, np.random.default_rng(0)), log, steps=20)
-    assert seen and set(seen) == {"fewest_candidates"}
+    for order in ("fewest_candidates", "given"):
+        params = synthetic_params(log, association="jcbb", jcbb_order=order)
+        seen.clear()
+        drive(gs.GtsamSmoother(params, np.random.default_rng(0)), log, steps=20)
+        assert seen and set(seen) == {order}
 
 
 def test_joint_covariance_is_the_batch_joint_marginal(log):

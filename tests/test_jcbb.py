@@ -345,16 +345,72 @@ def test_fewest_candidates_order_matches_brute_force_in_that_order(objective):
         jcbb(nu, H, P, R, PROB, order="random")
 
 
-def test_fewest_candidates_order_keeps_a_seeded_start():
+@pytest.mark.parametrize("objective", ["pairings", "likelihood"])
+def test_fewest_candidates_order_keeps_a_seeded_start(objective):
     """Seeded, the reordered search returns a hypothesis at least as good as the start, also
     when the budget cuts it at once."""
     rng = np.random.default_rng(12)
     for _ in range(40):
         m, n = int(rng.integers(2, 5)), int(rng.integers(2, 6))
         nu, H, P, R = random_problem(rng, m, n)
-        free = jcbb(nu, H, P, R, PROB, order="fewest_candidates")
+        lam = None if objective == "pairings" else 1e-3
+        free = jcbb(nu, H, P, R, PROB, null_density=lam, order="fewest_candidates")
         for budget in (1, 10_000):
             seeded = jcbb(nu, H, P, R, PROB, max_nodes=budget, initial=free.landmark,
-                          order="fewest_candidates")
+                          null_density=lam, order="fewest_candidates")
             assert seeded.num_pairings == free.num_pairings
             assert seeded.nis == pytest.approx(free.nis, abs=1e-9)
+            if lam is not None:
+                assert seeded.log_likelihood_ratio == pytest.approx(free.log_likelihood_ratio,
+                                                                    abs=1e-9)
+
+
+@pytest.mark.parametrize("objective", ["pairings", "likelihood"])
+def test_fewest_candidates_order_is_the_given_order_search_on_sorted_observations(objective):
+    """order="fewest_candidates" is exactly the given-order search on the observations sorted
+    by their number of individually compatible candidates (ascending, stable), mapped back:
+    the same hypothesis, NIS, nodes and cut, also under budgets that cut the search (where the
+    two orders reach different hypotheses)."""
+    rng = np.random.default_rng(91 + (objective == "likelihood"))
+    differed = 0
+    for _ in range(60):
+        m, n = int(rng.integers(2, 6)), int(rng.integers(1, 7))
+        nu, H, P, R = random_problem(rng, m, n, per_pair_H=bool(rng.integers(2)),
+                                     plausible=float(rng.uniform(0.1, 0.9)),
+                                     pose_scale=float(rng.choice([0.3, 1.0, 6.0])))
+        lam = (None if objective == "pairings" else
+               10.0 ** rng.uniform(-6.0, 0.0) / (2.0 * np.pi * np.sqrt(np.linalg.det(R[0]))))
+        start = jcbb(nu, H, P, R, PROB, null_density=lam).landmark
+        counts = jcbb(nu, H, P, R, PROB, max_nodes=1).compatible.sum(axis=1)
+        perm = np.argsort(counts, kind="stable")
+        Hp = H[perm] if H.ndim == 4 else H
+        Rp = np.broadcast_to(R, (m, 2, 2))[perm]
+        for budget in (1, 3, 10, 10_000):
+            for initial in (None, start):
+                got = jcbb(nu, H, P, R, PROB, max_nodes=budget, null_density=lam,
+                           initial=initial, order="fewest_candidates")
+                ref = jcbb(nu[perm], Hp, P, Rp, PROB, max_nodes=budget, null_density=lam,
+                           initial=None if initial is None else initial[perm], order="given")
+                np.testing.assert_array_equal(got.landmark[perm], ref.landmark)
+                assert (got.nodes, got.cut) == (ref.nodes, ref.cut)
+                assert got.nis == ref.nis
+                np.testing.assert_array_equal(got.compatible[perm], ref.compatible)
+                plain = jcbb(nu, H, P, R, PROB, max_nodes=budget, null_density=lam,
+                             initial=initial)
+                differed += bool((plain.landmark != got.landmark).any()
+                                 or plain.nodes != got.nodes)
+    assert differed >= 20   # the order changes the search on these problems
+
+
+def test_fewest_candidates_first():
+    """The observation with fewer candidates is decided first: with a budget of two nodes
+    (the root and one child) the search pairs only the first observation it decides."""
+    # observation 0 is compatible with landmarks 0 and 1, observation 1 with landmark 1 only
+    P = np.eye(7) * 1e-6
+    H = np.zeros((2, 2, 7))
+    H[0, :, 3:5] = H[1, :, 5:7] = np.eye(2)
+    R = np.eye(2)
+    nu = np.array([[[0.1, 0.0], [0.2, 0.0]], [[50.0, 0.0], [0.0, 0.1]]])
+    for order, first in (("given", 0), ("fewest_candidates", 1)):
+        got = jcbb(nu, H, P, R, PROB, max_nodes=2, order=order)
+        assert got.cut and got.num_pairings == 1 and got.landmark[first] != NEW_LANDMARK
