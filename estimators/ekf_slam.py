@@ -697,7 +697,9 @@ class EKFSLAM(Estimator):
             result = jcbb(nu, H, self.ekf.take(idx[:, None], idx[None, :]), self.R,
                           self.params.gate_probability, max_nodes=self.params.jcbb_max_nodes,
                           initial=start, null_density=null_density(self.params),
-                          order=self.params.jcbb_order)
+                          order=self.params.jcbb_order,
+                          landmark_columns=(self.r + 2 * np.arange(len(candidates))[:, None]
+                                            + np.arange(2)))
             choice, displaced = result.landmark, result.displaced
         else:
             choice, displaced = assign_exclusive(ll, d2, self.criterion,

@@ -702,8 +702,12 @@ class GtsamSmoother(Estimator):
                 nu, H = pair_innovations(pose, self.lm_mean[cand], z, 0.0)
             else:
                 nu, H = self.calib.pair_innovations(step.x, self.lm_mean[cand], z, self.c)
+            # the candidates' columns of Sigma, after the pose (and the calibration)
+            first = len(Sigma) - 2 * len(cand)
             result = jcbb(nu, H, Sigma, self.Q, p.gate_probability, max_nodes=p.jcbb_max_nodes,
-                          null_density=null_density(p), order=p.jcbb_order)
+                          null_density=null_density(p), order=p.jcbb_order,
+                          landmark_columns=first + 2 * np.arange(len(cand))[:, None]
+                          + np.arange(2))
             return result.landmark, result.displaced
         ll = gaussian_log_likelihood(dz, S)
         if p.assignment == "sequential":

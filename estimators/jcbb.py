@@ -48,7 +48,12 @@ Pairings: a branch is pruned when its pairings plus the observations left cannot
 pairings found, or can only equal them with a D2_H already no smaller than the best one's (D2_H
 never decreases as pairings are added). Likelihood: a branch is pruned when Lambda_H plus the
 most the observations left can add cannot exceed the best Lambda_H found; an observation i adds
-at most max(0, -ln(2 pi sqrt(det R_i)) - ln lambda), since every conditional S_c >= R_i. S_H is
+at most max(0, -ln(2 pi sqrt(det R_i)) - ln lambda), since every conditional S_c >= R_i. With
+``landmark_columns`` the floor is higher: no other pairing observes landmark j (mutual
+exclusion), so what the pairings before it tell about the state is at most the state without
+landmark j, exactly, and S_c >= H_m C_j H_m^T + R_i, C_j = ((P^-1)_jj)^-1 the covariance of
+landmark j given every other coordinate; observation i then adds at most the largest
+max(0, -ln(2 pi sqrt(det of that floor)) - ln lambda) over its candidates. S_H is
 never inverted: the search keeps L^-1 for the Cholesky factor S_H = L L^T of the current
 hypothesis and extends it by the 2x2 block of each new pairing, so a node costs
 O(|H| (|H| + d)), its D2_H grows by one 2-vector's squared norm and ln det S_H by
@@ -134,7 +139,7 @@ class JCBBResult:
 def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_probability: float,
          max_nodes: int = DEFAULT_MAX_NODES, allowed: np.ndarray | None = None,
          initial: np.ndarray | None = None, null_density: float | None = None,
-         order: str = "given") -> JCBBResult:
+         order: str = "given", landmark_columns: np.ndarray | None = None) -> JCBBResult:
     """Joint compatibility branch and bound over a step's observations (see the module note).
 
     nu (m, n, 2): innovation nu_ij = z_i - h_j(x) of observation i against landmark j, the
@@ -157,9 +162,18 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
     order: the order in which the search decides the observations (module note, "Order"):
         "given" (as they come) or "fewest_candidates" (fewest individually compatible
         candidates first).
+    landmark_columns (n, 2) int, optional: the state columns of landmark j, when every H_ij is
+        zero outside the pose (and calibration) columns and landmark j's own. The likelihood
+        objective's bound then uses each landmark's covariance given the rest of the state
+        (module note, "Method"): the same optimum, fewer nodes.
     """
     if order not in ORDERS:
         raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
+    if landmark_columns is not None:
+        landmark_columns = np.asarray(landmark_columns, dtype=int)
+        if landmark_columns.ndim != 2 or landmark_columns.shape[1] != 2:
+            raise ValueError("landmark_columns must be (n, 2) column indices, got shape "
+                             f"{landmark_columns.shape}")
     nu = np.asarray(nu, dtype=float)
     if nu.ndim != 3 or nu.shape[-1] != 2:
         raise ValueError(f"nu must be (m, n, 2), got {nu.shape}")
@@ -201,6 +215,10 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
         det_R = R[:, 0, 0] * R[:, 1, 1] - R[:, 0, 1] * R[:, 1, 0]
         gain = np.where(compatible.any(axis=1),
                         np.maximum(0.0, -np.log(_TWO_PI * np.sqrt(det_R)) - log_null), 0.0)
+        if landmark_columns is not None and compatible.any():
+            tight = _landmark_floor_gain(H, P, R, compatible, landmark_columns, log_null)
+            if tight is not None:
+                gain = np.minimum(gain, tight)
     perm = np.arange(m)
     if order == "fewest_candidates":
         # fail first: a stable sort keeps the given order among equally many candidates
@@ -226,6 +244,32 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
                           compatible, "pairings")
     return JCBBResult(landmark, search.best_nis, search.best_score, search.nodes, search.cut,
                       compatible, "likelihood")
+
+
+def _landmark_floor_gain(H, P, R, compatible, columns, log_null):
+    """(m,) the most observation i can add to Lambda_H when each candidate j's H_ij is zero
+    outside the pose block and j's own columns ``columns[j]``: no other pairing observes
+    landmark j, so every conditional S_c of (i, j) is at least H_m C_j H_m^T + R_i, with
+    C_j = ((P^-1)_jj)^-1 the covariance of landmark j given every other coordinate. None when
+    P is not positive definite."""
+    try:
+        L = np.linalg.cholesky(P)
+    except np.linalg.LinAlgError:
+        return None
+    Li = np.linalg.solve(L, np.eye(len(P)))
+    info = Li.T @ Li                                              # P^-1
+    cols = np.asarray(columns, dtype=int)                         # (n, 2)
+    blocks = info[cols[:, :, None], cols[:, None, :]]             # (n, 2, 2)
+    C = np.linalg.inv(blocks)                                     # (n, 2, 2)
+    n = len(cols)
+    Hm = np.take_along_axis(H, np.broadcast_to(cols[None, :, None, :],
+                                               (H.shape[0], n, 2, 2)), axis=-1)  # (m, n, 2, 2)
+    S = Hm @ C[None] @ np.swapaxes(Hm, -1, -2) + R[:, None]
+    det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        g = -np.log(_TWO_PI * np.sqrt(det)) - log_null
+    g = np.where(compatible, g, -np.inf).max(axis=1)
+    return np.where(compatible.any(axis=1), np.maximum(0.0, g), 0.0)
 
 
 @lru_cache(maxsize=256)

@@ -414,3 +414,33 @@ def test_fewest_candidates_first():
     for order, first in (("given", 0), ("fewest_candidates", 1)):
         got = jcbb(nu, H, P, R, PROB, max_nodes=2, order=order)
         assert got.cut and got.num_pairings == 1 and got.landmark[first] != NEW_LANDMARK
+
+
+@pytest.mark.parametrize("order", ["given", "fewest_candidates"])
+def test_landmark_floor_bound_keeps_the_optimum_and_prunes_more(order):
+    """``landmark_columns`` tightens the likelihood objective's bound with each landmark's
+    covariance given the rest of the state: the same optimum as brute force, in no more nodes
+    than the bound from R alone, and fewer on some problems (landmarks as uncertain as the pose)."""
+    rng = np.random.default_rng(303 + (order == "given"))
+    fewer = 0
+    for _ in range(120):
+        m, n = int(rng.integers(1, 6)), int(rng.integers(1, 7))
+        # the landmarks' own uncertainty the larger part of S: the floor near S itself
+        nu, H, P, R = random_problem(rng, m, n, per_pair_H=bool(rng.integers(2)),
+                                     landmark_scale=float(rng.choice([1.0, 3.0])),
+                                     pose_scale=float(rng.choice([0.1, 0.3, 1.0])))
+        lam = 10.0 ** rng.uniform(-6.0, 0.0) / (2.0 * np.pi * np.sqrt(np.linalg.det(R[0])))
+        columns = 3 + 2 * np.arange(n)[:, None] + np.arange(2)
+        tight = jcbb(nu, H, P, R, PROB, null_density=lam, order=order, landmark_columns=columns)
+        loose = jcbb(nu, H, P, R, PROB, null_density=lam, order=order)
+        assert not tight.cut and tight.nodes <= loose.nodes
+        fewer += tight.nodes < loose.nodes
+        assert tight.log_likelihood_ratio == pytest.approx(loose.log_likelihood_ratio,
+                                                           rel=1e-12, abs=1e-12)
+        np.testing.assert_array_equal(tight.landmark, loose.landmark)
+        if order == "given":
+            best = brute_force_likelihood(nu, H, P, R, lam)[0][0]
+            assert tight.log_likelihood_ratio == pytest.approx(best, rel=1e-9, abs=1e-9)
+    assert fewer >= 10
+    with pytest.raises(ValueError, match="landmark_columns"):
+        jcbb(nu, H, P, R, PROB, null_density=lam, landmark_columns=columns[:, :1])
