@@ -77,9 +77,9 @@ prunes them against a better incumbent). Uncut, each returns the optimum over th
 that are jointly compatible at every prefix in its order (Neira & Tardos' recursion in that
 order: for a few hypotheses the two sets differ); under a budget the order decides what the
 search reaches. On ``dense`` with 1 false detection per step
-(EKF-SLAM, about 21 observations and 30 candidates per step) the budget of 10 000 nodes cuts
-the search in 290 of scenario seed 4's 499 steps in the given order, and in 83-215 of 499
-(17-43 %) on seeds 1-5 with the fewest candidates first (README, "Association").
+(EKF-SLAM, about 21 observations and 30 candidate landmarks per step, the landmark floor in
+the bound) the budget of 10 000 nodes cuts the search in 133-294 of 499 steps on scenario seeds
+1-5 in the given order and in 71-197 with the fewest candidates first (README, "Association").
 """
 
 from __future__ import annotations
