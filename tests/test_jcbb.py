@@ -303,6 +303,19 @@ def test_a_jointly_compatible_start_is_kept_or_beaten():
             assert seeded.nis == pytest.approx(free.nis, abs=1e-9)
 
 
+def mixed_problem(rng: np.random.Generator, objective: str):
+    """A random problem (m, nu, H, P, R, null density or None) whose observations have
+    different numbers of candidates (fewer plausible pairings, pose uncertainties from small
+    to large), so that ordering them by that number changes the order."""
+    m, n = int(rng.integers(2, 6)), int(rng.integers(1, 7))
+    nu, H, P, R = random_problem(rng, m, n, per_pair_H=bool(rng.integers(2)),
+                                 plausible=float(rng.uniform(0.1, 0.9)),
+                                 pose_scale=float(rng.choice([0.3, 1.0, 6.0])))
+    lam = (None if objective == "pairings" else
+           10.0 ** rng.uniform(-6.0, 0.0) / (2.0 * np.pi * np.sqrt(np.linalg.det(R[0]))))
+    return m, nu, H, P, R, lam
+
+
 @pytest.mark.parametrize("objective", ["pairings", "likelihood"])
 def test_fewest_candidates_order_matches_brute_force_in_that_order(objective):
     """order="fewest_candidates" decides the observations with the fewest individually
@@ -312,13 +325,7 @@ def test_fewest_candidates_order_matches_brute_force_in_that_order(objective):
     rng = np.random.default_rng(77 + (objective == "likelihood"))
     reordered = 0
     for _ in range(60):
-        m, n = int(rng.integers(2, 6)), int(rng.integers(1, 7))
-        # fewer plausible pairings: observations with different numbers of candidates
-        nu, H, P, R = random_problem(rng, m, n, per_pair_H=bool(rng.integers(2)),
-                                     plausible=float(rng.uniform(0.1, 0.9)),
-                                     pose_scale=float(rng.choice([0.3, 1.0, 6.0])))
-        lam = (None if objective == "pairings" else
-               10.0 ** rng.uniform(-6.0, 0.0) / (2.0 * np.pi * np.sqrt(np.linalg.det(R[0]))))
+        m, nu, H, P, R, lam = mixed_problem(rng, objective)
         got = jcbb(nu, H, P, R, PROB, null_density=lam, order="fewest_candidates")
         assert not got.cut
         perm = np.argsort(got.compatible.sum(axis=1), kind="stable")
@@ -374,12 +381,7 @@ def test_fewest_candidates_order_is_the_given_order_search_on_sorted_observation
     rng = np.random.default_rng(91 + (objective == "likelihood"))
     differed = 0
     for _ in range(60):
-        m, n = int(rng.integers(2, 6)), int(rng.integers(1, 7))
-        nu, H, P, R = random_problem(rng, m, n, per_pair_H=bool(rng.integers(2)),
-                                     plausible=float(rng.uniform(0.1, 0.9)),
-                                     pose_scale=float(rng.choice([0.3, 1.0, 6.0])))
-        lam = (None if objective == "pairings" else
-               10.0 ** rng.uniform(-6.0, 0.0) / (2.0 * np.pi * np.sqrt(np.linalg.det(R[0]))))
+        m, nu, H, P, R, lam = mixed_problem(rng, objective)
         start = jcbb(nu, H, P, R, PROB, null_density=lam).landmark
         counts = jcbb(nu, H, P, R, PROB, max_nodes=1).compatible.sum(axis=1)
         perm = np.argsort(counts, kind="stable")
