@@ -171,9 +171,9 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
         raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
     if landmark_columns is not None:
         landmark_columns = np.asarray(landmark_columns, dtype=int)
-        if landmark_columns.ndim != 2 or landmark_columns.shape[1] != 2:
-            raise ValueError("landmark_columns must be (n, 2) column indices, got shape "
-                             f"{landmark_columns.shape}")
+        if landmark_columns.shape != (nu.shape[1], 2):
+            raise ValueError(f"landmark_columns must be (n, 2) = ({nu.shape[1]}, 2) column "
+                             f"indices, got shape {landmark_columns.shape}")
     nu = np.asarray(nu, dtype=float)
     if nu.ndim != 3 or nu.shape[-1] != 2:
         raise ValueError(f"nu must be (m, n, 2), got {nu.shape}")
@@ -216,9 +216,12 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
         gain = np.where(compatible.any(axis=1),
                         np.maximum(0.0, -np.log(_TWO_PI * np.sqrt(det_R)) - log_null), 0.0)
         if landmark_columns is not None and compatible.any():
+            _check_landmark_columns(H, landmark_columns)
             tight = _landmark_floor_gain(H, P, R, compatible, landmark_columns, log_null)
             if tight is not None:
-                gain = np.minimum(gain, tight)
+                # a margin for C_j's round-off, so that the floor never prunes a near-tie
+                tight = tight + 1e-9 * (1.0 + np.abs(tight))
+                gain = np.where(np.isfinite(tight), np.minimum(gain, tight), gain)
     perm = np.arange(m)
     if order == "fewest_candidates":
         # fail first: a stable sort keeps the given order among equally many candidates
@@ -244,6 +247,20 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
                           compatible, "pairings")
     return JCBBResult(landmark, search.best_nis, search.best_score, search.nodes, search.cut,
                       compatible, "likelihood")
+
+
+def _check_landmark_columns(H: np.ndarray, columns: np.ndarray) -> None:
+    """Refuse ``landmark_columns`` (n, 2) that are outside the state or that another
+    candidate's H reads: the floor holds only when landmark j's columns are its own."""
+    n, d = H.shape[-3], H.shape[-1]
+    if columns.min(initial=0) < 0 or columns.max(initial=0) >= d:
+        raise ValueError(f"landmark_columns must be in [0, {d}), got {columns.min()} .. "
+                         f"{columns.max()}")
+    read = np.abs(H[..., columns.ravel()]).reshape(*H.shape[:-1], n, 2).sum(axis=(-3, -1))
+    read[..., np.arange(n), np.arange(n)] = 0.0            # (.., n, n): H_l on j's columns
+    if np.any(read > 0.0):
+        raise ValueError("landmark_columns: some candidate's H is nonzero in another "
+                         "candidate's columns")
 
 
 def _landmark_floor_gain(H, P, R, compatible, columns, log_null):

@@ -446,3 +446,27 @@ def test_landmark_floor_bound_keeps_the_optimum_and_prunes_more(order):
     assert fewer >= 10
     with pytest.raises(ValueError, match="landmark_columns"):
         jcbb(nu, H, P, R, PROB, null_density=lam, landmark_columns=columns[:, :1])
+
+
+def test_landmark_floor_bound_is_attained():
+    """A case where the first pairing's conditional S is exactly the floor (no pose part in H,
+    P block-diagonal): the optimum [0, 1] beats the incumbent [0, 2] by 1e-6 / 2 only, so a
+    floor too high by any factor prunes the optimum."""
+    n, d = 3, 9
+    P = np.diag([0.04] * 3 + [0.5] * 6)
+    H = np.zeros((n, 2, d))
+    for j in range(n):
+        H[j, :, 3 + 2 * j:5 + 2 * j] = np.eye(2)
+    R = 0.1 * np.eye(2)
+    nu = np.full((2, n, 2), 5.0)          # everything else far outside the gate
+    nu[0, 0] = 0.0
+    nu[1, 1] = 0.0                        # (1, 1): a gain exactly its floor's
+    nu[1, 2] = [1e-3, 0.0]                # (1, 2): 1e-6 / 2 less
+    cols = 3 + 2 * np.arange(n)[:, None] + np.arange(2)
+    got = jcbb(nu, H, P, R, PROB, null_density=1e-3, initial=np.array([0, 2]),
+               landmark_columns=cols)
+    assert got.landmark.tolist() == [0, 1]
+    # columns another candidate's H reads, outside the state, or too few: refused
+    for bad in (cols[::-1], cols + 20, cols[:2]):
+        with pytest.raises(ValueError, match="landmark_columns"):
+            jcbb(nu, H, P, R, PROB, null_density=1e-3, landmark_columns=bad)
