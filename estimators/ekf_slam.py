@@ -80,7 +80,7 @@ from .association import (
 from .base import Estimate, Estimator, FinalEstimate, StepAssociations
 from .blas import syrk_lower
 from .calibration import Calibration, calibration_of
-from .jcbb import jcbb, null_density, pair_innovations
+from .jcbb import jcbb, null_density, pair_columns, pair_innovations
 from .landmarks import KEEP_ALL, OracleLandmarks, policy_of
 from .models import (
     MotionModel,
@@ -698,8 +698,7 @@ class EKFSLAM(Estimator):
                           self.params.gate_probability, max_nodes=self.params.jcbb_max_nodes,
                           initial=start, null_density=null_density(self.params),
                           order=self.params.jcbb_order,
-                          landmark_columns=(self.r + 2 * np.arange(len(candidates))[:, None]
-                                            + np.arange(2)))
+                          landmark_columns=pair_columns(self.r, len(candidates)))
             choice, displaced = result.landmark, result.displaced
         else:
             choice, displaced = assign_exclusive(ll, d2, self.criterion,

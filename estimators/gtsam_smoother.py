@@ -302,7 +302,7 @@ from .gtsam_frames import (
     sensor_tangent_to_robot_world,
 )
 from .gtsam_marginals import GTSAM_ERRORS, Marginals, cholesky_gave_up
-from .jcbb import jcbb, null_density, pair_innovations
+from .jcbb import jcbb, null_density, pair_columns, pair_innovations
 from .landmarks import COUNTER, HITS, KEEP_ALL, OracleLandmarks, policy_of
 from .map_matching import match_maps
 from .map_objective import (
@@ -702,12 +702,10 @@ class GtsamSmoother(Estimator):
                 nu, H = pair_innovations(pose, self.lm_mean[cand], z, 0.0)
             else:
                 nu, H = self.calib.pair_innovations(step.x, self.lm_mean[cand], z, self.c)
-            # the candidates' columns of Sigma, after the pose (and the calibration)
-            first = len(Sigma) - 2 * len(cand)
+            # the candidates' columns of Sigma follow the pose (and the calibration)
             result = jcbb(nu, H, Sigma, self.Q, p.gate_probability, max_nodes=p.jcbb_max_nodes,
                           null_density=null_density(p), order=p.jcbb_order,
-                          landmark_columns=first + 2 * np.arange(len(cand))[:, None]
-                          + np.arange(2))
+                          landmark_columns=pair_columns(len(Sigma) - 2 * len(cand), len(cand)))
             return result.landmark, result.displaced
         ll = gaussian_log_likelihood(dz, S)
         if p.assignment == "sequential":

@@ -169,14 +169,14 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
     """
     if order not in ORDERS:
         raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
+    nu = np.asarray(nu, dtype=float)
+    if nu.ndim != 3 or nu.shape[-1] != 2:
+        raise ValueError(f"nu must be (m, n, 2), got {nu.shape}")
     if landmark_columns is not None:
         landmark_columns = np.asarray(landmark_columns, dtype=int)
         if landmark_columns.shape != (nu.shape[1], 2):
             raise ValueError(f"landmark_columns must be (n, 2) = ({nu.shape[1]}, 2) column "
                              f"indices, got shape {landmark_columns.shape}")
-    nu = np.asarray(nu, dtype=float)
-    if nu.ndim != 3 or nu.shape[-1] != 2:
-        raise ValueError(f"nu must be (m, n, 2), got {nu.shape}")
     m, n = nu.shape[:2]
     P = np.asarray(P, dtype=float)
     d = P.shape[0]
@@ -437,6 +437,12 @@ def null_density(params: Any) -> float | None:
     and ``min_likelihood``, estimators/params.py): min_likelihood for the likelihood objective,
     None for the pairings objective."""
     return params.min_likelihood if params.jcbb_objective == "likelihood" else None
+
+
+def pair_columns(first: int, n: int) -> np.ndarray:
+    """(n, 2) the state columns of the n candidates in the layout of :func:`pair_innovations`
+    (the robot block's ``first`` columns, then two per candidate): ``landmark_columns``."""
+    return first + 2 * np.arange(n)[:, None] + np.arange(2)
 
 
 def pair_innovations(pose: np.ndarray, landmarks: np.ndarray, z: np.ndarray, offset: float
