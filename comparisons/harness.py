@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from estimators import ESTIMATORS, EstimatorParams, is_stochastic, nis_includes_pose
+from estimators import ESTIMATORS, EstimatorParams, is_stochastic, nis_includes_pose, params_class
 
 from .config import RunConfig, build_params
 from .errors import ConfigError
@@ -237,6 +237,12 @@ def compare(log: Log | str | Path | LogSpec, estimators: list[str] | None = None
             raise ConfigError("estimators", n, f"unknown estimator; known: {', '.join(ESTIMATORS)}")
     if oracle and log.truth_ids is None:
         raise ConfigError("--oracle", "oracle", f"log {log.name!r} has no ground-truth associations")
+    # A field no estimator has is a typo, not a setting for another estimator: refused, where
+    # build_params would pass it over for every one.
+    fields = {f for n in ESTIMATORS for f in params_class(n).model_fields}
+    for key in params:
+        if key not in fields:
+            raise ConfigError("<parameters>", key, "no estimator has this parameter")
     if progress is None:
         progress = sys.stderr.isatty()
     built = {name: build_params(log, cfg, name, **params) for name in names}

@@ -114,6 +114,19 @@ def test_python_api_checks_its_configuration():
         compare("arena", estimators=["gtsam"], config={"estimators": {"gtsam": {"robust_kernel": -1}}})
     with pytest.raises(ConfigError, match="unknown estimator"):
         compare("arena", estimators=["magic"])
+    # a misspelt field is refused, not passed over as another estimator's
+    with pytest.raises(ConfigError, match="min_likelihod: no estimator has this parameter"):
+        compare("arena", estimators=["ekf"], min_likelihod=3.0)
+
+
+def test_python_api_applies_a_field_to_the_estimators_that_have_it():
+    from comparisons import compare
+    from comparisons.harness import LogSpec, build_log
+
+    log = build_log(LogSpec(scenario="arena"), 0).head(5)
+    result = compare(log, estimators=["deadreckoning", "fastslam"], seed=0, particles=7, seeds=1)
+    assert result.params["fastslam"].particles == 7
+    assert not hasattr(result.params["deadreckoning"], "particles")
 
 
 def test_sweep_variant_is_its_estimator_with_the_variant_fields(tmp_path):
