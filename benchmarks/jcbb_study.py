@@ -22,18 +22,24 @@ Variants (``--variants``, default nn-exclusive, nn-sequential, jcbb):
     gtsam-mrclam-1  the same without the hypotheses (its hypothesis 0 alone, no map search)
     gtsam-mrclam-nosearch  the multi-hypothesis smoother without the map search
 
+``--set KEY=VALUE ...`` adds estimator parameters to every variant (VALUE as JSON: 3.04, true,
+"given"; the variant's own fields are overridden), e.g. ``--set min_likelihood=3.04``: on
+``dense`` (sigmas 0.1 m, 3 deg) ten times the density every log gets by default,
+0.01 / (2 pi sigma_range sigma_bearing) = 0.304 per m rad (``estimators/params.py``).
+
 Each table gives the mean over the seeds with the half-width of its 95 % Student-t interval
 (``comparisons.metrics.aggregate.mean_ci``), the per-seed accuracies, and for every variant
 after the first its paired difference in accuracy from the first (the same logs, so the
 per-seed differences carry the comparison), also with its 95 % interval.
 
     PYTHONPATH=. python benchmarks/jcbb_study.py [--cells dense+1,arena+0] [--seeds 5]
-        [--variants nn-exclusive,nn-sequential,jcbb]
+        [--variants nn-exclusive,nn-sequential,jcbb] [--set KEY=VALUE ...]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -45,6 +51,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(ROOT))
 
+from comparisons.errors import ConfigError  # noqa: E402
 from comparisons.harness import LogSpec, build_log, compare  # noqa: E402
 from comparisons.metrics.aggregate import mean_ci  # noqa: E402
 from comparisons.schema import read_toml  # noqa: E402
@@ -89,9 +96,25 @@ def parse_cell(cell: str) -> tuple[str, float]:
     return scenario, float(clutter or 0.0)
 
 
-def run_cell(cell: str, seeds: list[int], variants: list[str]
-             ) -> tuple[dict[str, list[dict]], str]:
-    """The metrics of every variant on every seed of one cell, and the logs' length unit."""
+def parse_settings(items: list[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` items -> {KEY: VALUE}, VALUE read as JSON where it is JSON (3.04, true,
+    "x"), as the text otherwise."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"expected KEY=VALUE, got {item!r}")
+        try:
+            out[key.strip()] = json.loads(text)
+        except json.JSONDecodeError:
+            out[key.strip()] = text
+    return out
+
+
+def run_cell(cell: str, seeds: list[int], variants: list[str],
+             settings: dict[str, Any] | None = None) -> tuple[dict[str, list[dict]], str]:
+    """The metrics of every variant on every seed of one cell, and the logs' length unit;
+    ``settings`` are added to every variant's parameters."""
     scenario, clutter = parse_cell(cell)
     out: dict[str, list[dict]] = {v: [] for v in variants}
     for s in seeds:
@@ -100,7 +123,8 @@ def run_cell(cell: str, seeds: list[int], variants: list[str]
         log = build_log(spec, s)
         for v in variants:
             name, overrides = VARIANTS[v]
-            m = compare(log, [name], None, s, progress=False, seeds=1, **overrides).metrics[name]
+            m = compare(log, [name], None, s, progress=False, seeds=1,
+                        **{**overrides, **(settings or {})}).metrics[name]
             out[v].append(m)
             print(f"  {cell} seed {s} {v}: accuracy {m['association_accuracy']:.3f}, "
                   f"ATE {m['ate_rmse']:.4g}, {m['ms_per_step']:.1f} ms/step",
@@ -143,7 +167,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=5, help="scenario (and estimator) seeds 1 .. this")
     p.add_argument("--variants", default=",".join(DEFAULT_VARIANTS),
                    help=f"comma-separated, from: {', '.join(VARIANTS)}")
+    p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", dest="settings",
+                   help="estimator parameters added to every variant (VALUE as JSON)")
     args = p.parse_args(argv)
+    try:
+        settings = parse_settings(args.settings)
+    except ValueError as exc:
+        p.error(str(exc))
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     for v in variants:
         if v not in VARIANTS:
@@ -151,7 +181,11 @@ def main(argv: list[str] | None = None) -> int:
     seeds = list(range(1, args.seeds + 1))
     t0 = time.perf_counter()
     for cell in args.cells.split(","):
-        print(table(cell, *run_cell(cell, seeds, variants)), flush=True)
+        try:
+            results = run_cell(cell, seeds, variants, settings)
+        except ConfigError as exc:   # a --set key or value the estimator refuses
+            p.exit(2, f"{p.prog}: error: {exc}\n")
+        print(table(cell, *results), flush=True)
     print(f"\n({time.perf_counter() - t0:.0f} s)")
     return 0
 
