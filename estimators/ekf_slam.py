@@ -31,9 +31,10 @@ correlation:
 * ``assignment = "exclusive"``: the step's observations scored together against the step's
   prior and assigned under mutual exclusion (:func:`estimators.association.assign_exclusive`);
   an observation whose acceptable landmarks all went to others is dropped;
-* ``association = "jcbb"``: joint compatibility branch and bound (:func:`estimators.jcbb.jcbb`)
-  on the joint innovation of the step's pairings with the full joint covariance, seeded with the
-  choice under mutual exclusion. ``jcbb_objective = "likelihood"`` (the default): the jointly
+* ``association = "jcbb"``: joint compatibility branch and bound
+  (:func:`estimators.jcbb.estimator_jcbb`, as the GTSAM smoother runs it) on the joint
+  innovation of the step's pairings with the full joint covariance, seeded with the choice
+  under mutual exclusion. ``jcbb_objective = "likelihood"`` (the default): the jointly
   compatible hypothesis of largest likelihood ratio against ``min_likelihood`` as the density of
   an observation of no mapped landmark; ``"pairings"``: the most pairings (Neira & Tardos). An
   observation that was individually compatible but left out of the joint hypothesis is dropped.
@@ -80,7 +81,7 @@ from .association import (
 from .base import Estimate, Estimator, FinalEstimate, StepAssociations
 from .blas import syrk_lower
 from .calibration import Calibration, calibration_of
-from .jcbb import jcbb, null_density, pair_columns, pair_innovations
+from .jcbb import estimator_jcbb, pair_innovations
 from .landmarks import KEEP_ALL, OracleLandmarks, policy_of
 from .models import (
     MotionModel,
@@ -691,14 +692,8 @@ class EKFSLAM(Estimator):
                 nu, H = self.calib.pair_innovations(self.pose, self.landmark_means()[candidates],
                                                     z, self.ekf.x[POSE_DIM:self.r])
             idx = np.r_[0:self.r, (self.r + 2 * candidates[:, None] + np.arange(2)).ravel()]
-            # the choice under mutual exclusion is the incumbent the joint search must beat
-            start = assign_exclusive(ll, d2, "mahalanobis", self.params.min_likelihood,
-                                     self.gate).landmark
-            result = jcbb(nu, H, self.ekf.take(idx[:, None], idx[None, :]), self.R,
-                          self.params.gate_probability, max_nodes=self.params.jcbb_max_nodes,
-                          initial=start, null_density=null_density(self.params),
-                          order=self.params.jcbb_order,
-                          landmark_columns=pair_columns(self.r, len(candidates)))
+            result = estimator_jcbb(nu, H, self.ekf.take(idx[:, None], idx[None, :]), self.R,
+                                    self.params, ll, d2, self.gate, self.r)
             choice, displaced = result.landmark, result.displaced
         else:
             choice, displaced = assign_exclusive(ll, d2, self.criterion,

@@ -55,7 +55,8 @@ and the step's rule decides, with EKF-SLAM's semantics:
 * ``assignment = "exclusive"`` (the default): the step's observations together on the same
   (n, C) scores, :func:`estimators.association.assign_exclusive` (no landmark taken twice);
   a *displaced* observation (its acceptable landmarks all went to others) is dropped;
-* ``association = "jcbb"``: :func:`estimators.jcbb.jcbb` with nu, H of the shared model
+* ``association = "jcbb"``: :func:`estimators.jcbb.estimator_jcbb`, as EKF-SLAM runs it
+  (seeded with the choice under mutual exclusion), with nu, H of the shared model
   (:func:`estimators.jcbb.pair_innovations`) and P = Sigma (3 + 2C, 3 + 2C), the world-frame
   joint covariance of (new pose, candidates) built from the same propagated joint marginal
   (pose rows and columns rotated by W), with the objective ``jcbb_objective``: "likelihood"
@@ -302,7 +303,7 @@ from .gtsam_frames import (
     sensor_tangent_to_robot_world,
 )
 from .gtsam_marginals import GTSAM_ERRORS, Marginals, cholesky_gave_up
-from .jcbb import jcbb, null_density, pair_columns, pair_innovations
+from .jcbb import estimator_jcbb, pair_innovations
 from .landmarks import COUNTER, HITS, KEEP_ALL, OracleLandmarks, policy_of
 from .map_matching import match_maps
 from .map_objective import (
@@ -697,17 +698,16 @@ class GtsamSmoother(Estimator):
         the world-frame joint covariance of (new sensor pose, candidates), needed by "jcbb"
         (with a calibration (r + 2C, r + 2C): of (new robot-centre pose, c, candidates))."""
         p = self.params
+        ll = gaussian_log_likelihood(dz, S)
         if self.criterion == "jcbb":
             if step is None:
                 nu, H = pair_innovations(pose, self.lm_mean[cand], z, 0.0)
             else:
                 nu, H = self.calib.pair_innovations(step.x, self.lm_mean[cand], z, self.c)
             # the candidates' columns of Sigma follow the pose (and the calibration)
-            result = jcbb(nu, H, Sigma, self.Q, p.gate_probability, max_nodes=p.jcbb_max_nodes,
-                          null_density=null_density(p), order=p.jcbb_order,
-                          landmark_columns=pair_columns(len(Sigma) - 2 * len(cand), len(cand)))
+            result = estimator_jcbb(nu, H, Sigma, self.Q, p, ll, d2, self.gate,
+                                    len(Sigma) - 2 * len(cand))
             return result.landmark, result.displaced
-        ll = gaussian_log_likelihood(dz, S)
         if p.assignment == "sequential":
             return (choose_landmark(ll, d2, self.criterion, p.min_likelihood, self.gate),
                     np.zeros(len(z), dtype=bool))

@@ -67,8 +67,9 @@ hypothesis extended by one observation, paired or null; the root counts). When t
 the search stops and returns the best hypothesis found so far with ``cut=True``: a jointly
 compatible hypothesis that is a lower bound on the optimum (pairings: on its number of
 pairings, and its D2_H is not necessarily the smallest among hypotheses with that many;
-likelihood: on Lambda_H). A jointly compatible ``initial`` hypothesis is the first incumbent, so
-a cut search returns one at least as good as it.
+likelihood: on Lambda_H). An ``initial`` hypothesis is the first incumbent, its pairings taken
+in the search's order and each left out where it would break the joint compatibility, so a cut
+search returns one at least as good as that part of it.
 
 Order. ``order = "given"`` decides the observations in the order they come;
 ``"fewest_candidates"`` first those with the fewest individually compatible candidates (fail
@@ -90,7 +91,7 @@ from typing import Any
 
 import numpy as np
 
-from .association import NEW_LANDMARK, chi2_gate
+from .association import NEW_LANDMARK, assign_exclusive, chi2_gate
 from .models.measurement import (
     measurement_residual,
     measurement_with_jacobians,
@@ -153,9 +154,10 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
     allowed (m, n) bool, optional: pairings that may be considered at all (e.g. landmarks in the
         field of view); others count as incompatible.
     initial (m,) int, optional: a hypothesis to start from (landmark index or -1 per
-        observation, for example the per-observation choice under mutual exclusion). Where it
-        is jointly compatible it is the incumbent the search must beat, so that the bound prunes
-        from the first node on and a search cut by the budget returns at least it.
+        observation, for example the per-observation choice under mutual exclusion). Its
+        pairings that keep it jointly compatible, in the search's order (module note,
+        "Budget"), are the incumbent the search must beat, so that the bound prunes from the
+        first node on and a search cut by the budget returns at least them.
     null_density: lambda > 0, the density (1 / measurement-space volume, e.g. 1 / (m rad)) of
         an observation that is none of the candidates (clutter or a landmark not yet mapped):
         the likelihood criterion (module note). None: the pairings criterion.
@@ -327,18 +329,22 @@ class _Search:
         self._visit(0, 0.0, 0.0)
 
     def seed(self, pairs: list[tuple[int, int]]) -> None:
-        """Take ``pairs`` (in observation order, distinct landmarks) as the incumbent when they
-        are jointly compatible at every prefix, as a hypothesis of the search would be, and
-        better than the empty hypothesis."""
+        """Take ``pairs`` (in observation order, distinct landmarks) as the incumbent, each in
+        turn where it keeps the hypothesis jointly compatible and left unpaired where it would
+        not: a hypothesis of the search (jointly compatible at every prefix), kept when it is
+        better than the empty one. One pairing that breaks the joint test costs the incumbent
+        that pairing, not the others."""
+        kept: list[tuple[int, int]] = []
         nis = score = 0.0
-        for k, (i, j) in enumerate(pairs):
-            grown = self._extend(k, i, j, nis)
+        for i, j in pairs:
+            grown = self._extend(len(kept), i, j, nis)
             if grown is None:
-                return
+                continue
             nis, gain = grown
             score += gain
-        if self._better(len(pairs), nis, score):
-            self.best, self.best_nis, self.best_score = list(pairs), nis, score
+            kept.append((i, j))
+        if self._better(len(kept), nis, score):
+            self.best, self.best_nis, self.best_score = kept, nis, score
 
     def _better(self, k: int, nis: float, score: float) -> bool:
         """Is the hypothesis (k pairings, D2_H = nis, Lambda_H = score) better than the best?"""
@@ -437,6 +443,27 @@ def null_density(params: Any) -> float | None:
     and ``min_likelihood``, estimators/params.py): min_likelihood for the likelihood objective,
     None for the pairings objective."""
     return params.min_likelihood if params.jcbb_objective == "likelihood" else None
+
+
+def estimator_jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, params: Any,
+                   log_likelihood: np.ndarray, mahalanobis2: np.ndarray, gate: float,
+                   first: int) -> JCBBResult:
+    """:func:`jcbb` as EKF-SLAM and the GTSAM smoother run it (``association = "jcbb"``).
+
+    nu, H, P, R: as for :func:`jcbb`, in the layout of :func:`pair_innovations` with the
+        candidates' columns from ``first`` on (the landmark floor's ``landmark_columns``).
+    params: the estimator's parameters (gate_probability, jcbb_max_nodes, jcbb_objective with
+        min_likelihood, jcbb_order; estimators/params.py).
+    log_likelihood, mahalanobis2 (m, n): each pairing's individual score, and gate the
+        chi-square gate: the choice under mutual exclusion (nearest neighbour, Mahalanobis,
+        :func:`estimators.association.assign_exclusive`) is the incumbent the search starts
+        from, so that a search the budget cuts returns no less than it.
+    """
+    start = assign_exclusive(log_likelihood, mahalanobis2, "mahalanobis", params.min_likelihood,
+                             gate).landmark
+    return jcbb(nu, H, P, R, params.gate_probability, max_nodes=params.jcbb_max_nodes,
+                initial=start, null_density=null_density(params), order=params.jcbb_order,
+                landmark_columns=pair_columns(first, nu.shape[1]))
 
 
 def pair_columns(first: int, n: int) -> np.ndarray:

@@ -269,16 +269,18 @@ def test_the_pregate_keeps_the_associations_and_scores_fewer_candidates(monkeypa
 
 
 def test_jcbb_order_reaches_the_search(monkeypatch):
-    """``jcbb_order`` is the order the filter's JCBB call decides the observations in."""
-    import estimators.ekf_slam as ekf_module
+    """``jcbb_order`` is the order the filter's JCBB call decides the observations in, and the
+    call starts from the choice under mutual exclusion (``estimators.jcbb.estimator_jcbb``)."""
+    import estimators.jcbb as jcbb_module
     seen = []
-    real = ekf_module.jcbb
+    real = jcbb_module.jcbb
 
     def spy(*args, **kwargs):
+        assert kwargs["initial"] is not None
         seen.append(kwargs["order"])
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(ekf_module, "jcbb", spy)
+    monkeypatch.setattr(jcbb_module, "jcbb", spy)
     log = simulated_log(seed=7, clutter=0.5)
     for order in ("fewest_candidates", "given"):
         params = make_params(association="jcbb", jcbb_order=order).replace(

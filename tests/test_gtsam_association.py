@@ -160,15 +160,19 @@ def test_jcbb_path_chooses_what_jcbb_chooses(log, objective, order):
 
 
 def test_jcbb_order_reaches_the_search(log, monkeypatch):
-    """``jcbb_order`` is the order the smoother's JCBB call decides the observations in."""
+    """``jcbb_order`` is the order the smoother's JCBB call decides the observations in, and
+    the call starts from the choice under mutual exclusion, as EKF-SLAM's does
+    (``estimators.jcbb.estimator_jcbb``)."""
+    import estimators.jcbb as jcbb_module
     seen = []
-    real = gs.jcbb
+    real = jcbb_module.jcbb
 
     def spy(*args, **kwargs):
+        assert kwargs["initial"] is not None
         seen.append(kwargs["order"])
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(gs, "jcbb", spy)
+    monkeypatch.setattr(jcbb_module, "jcbb", spy)
     for order in ("fewest_candidates", "given"):
         params = synthetic_params(log, association="jcbb", jcbb_order=order)
         seen.clear()

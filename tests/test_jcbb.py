@@ -217,6 +217,27 @@ def test_jcbb_rejects_individually_compatible_but_jointly_incompatible_pairings(
     np.testing.assert_array_equal(got.displaced, [False, False])
 
 
+def test_a_start_keeps_its_pairings_that_stay_jointly_compatible():
+    """A start whose second pairing breaks the joint test (bearing innovations of opposite sign
+    under a heading error) keeps its first and third pairings: the incumbent of a search cut at
+    once, a hypothesis of the search (jointly compatible at every prefix)."""
+    pose = np.array([0.0, 0.0, 0.0])
+    landmarks = np.array([[100.0, 50.0], [100.0, -50.0], [100.0, 0.0]])
+    P = np.diag([1.0, 1.0, 0.05 ** 2] + [1.0] * 6)
+    R = np.diag([1.0, np.radians(0.5) ** 2])
+    z = expected_measurement(pose, landmarks, 0.0) + np.array([[0.0, 0.08], [0.0, -0.08],
+                                                               [0.0, 0.08]])
+    nu, H = pair_innovations(pose, landmarks, z, 0.0)
+    start = np.array([0, 1, 2])
+    for null in (None, 1e-3):
+        got = jcbb(nu, H, P, R, PROB, max_nodes=1, initial=start, null_density=null)
+        assert got.cut and got.compatible[1, 1]
+        np.testing.assert_array_equal(got.landmark, [0, NEW_LANDMARK, 2])
+        Hb, Rb = np.broadcast_to(H, (3, *H.shape)), np.broadcast_to(R, (3, 2, 2))
+        assert got.nis == pytest.approx(joint_nis([(0, 0), (2, 2)], nu, Hb, P, Rb), rel=1e-9)
+        assert (2, pytest.approx(got.nis), (0, NEW_LANDMARK, 2)) in brute_force(nu, H, P, R)
+
+
 def test_node_budget_returns_a_compatible_lower_bound():
     # everything compatible with everything, more observations than landmarks: the search has
     # to rule out many hypotheses before it knows that five pairings are the most
