@@ -47,13 +47,15 @@ individual NIS (likelihood: their individual ln N(nu_ij; 0, S_ij)), the null pai
 Pairings: a branch is pruned when its pairings plus the observations left cannot exceed the best
 pairings found, or can only equal them with a D2_H already no smaller than the best one's (D2_H
 never decreases as pairings are added). Likelihood: a branch is pruned when Lambda_H plus the
-most the observations left can add cannot exceed the best Lambda_H found; an observation i adds
-at most max(0, -ln(2 pi sqrt(det R_i)) - ln lambda), since every conditional S_c >= R_i. With
-``landmark_columns`` the floor is higher: no other pairing observes landmark j (mutual
+most the observations left can add cannot exceed the best Lambda_H found. A pairing (i, j) adds
+at most g_ij = max(0, -ln(2 pi sqrt(det R_i)) - ln lambda), since every conditional S_c >= R_i.
+With ``landmark_columns`` the floor is higher: no other pairing observes landmark j (mutual
 exclusion), so what the pairings before it tell about the state is at most the state without
 landmark j, exactly, and S_c >= H_m C_j H_m^T + R_i, C_j = ((P^-1)_jj)^-1 the covariance of
-landmark j given every other coordinate; observation i then adds at most the largest
-max(0, -ln(2 pi sqrt(det of that floor)) - ln lambda) over its candidates. S_H is
+landmark j given every other coordinate, so g_ij = max(0, -ln(2 pi sqrt(det of that floor)) -
+ln lambda). The observations left, each paired with a distinct landmark or with none, add at
+most the heaviest matching of their g_ij (one assignment problem per suffix of the order,
+solved once per call), which is no more than the sum of each one's largest g_ij. S_H is
 never inverted: the search keeps L^-1 for the Cholesky factor S_H = L L^T of the current
 hypothesis and extends it by the 2x2 block of each new pairing, so a node costs
 O(|H| (|H| + d)), its D2_H grows by one 2-vector's squared norm and ln det S_H by
@@ -90,6 +92,7 @@ from functools import lru_cache
 from typing import Any
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from .association import NEW_LANDMARK, assign_exclusive, chi2_gate
 from .models.measurement import (
@@ -212,11 +215,11 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
         log_null = float(np.log(null_density))
         with np.errstate(invalid="ignore"):
             rank = 0.5 * d2 + 0.5 * np.log(det)   # -ln N(nu_ij; 0, S_ij) up to a constant
-        # S_c >= R_i for every conditional S_c of observation i (module note), so its gain is
-        # at most -ln(2 pi sqrt(det R_i)) - ln lambda, and 0 when it stays unpaired
+        # S_c >= R_i for every conditional S_c of observation i (module note), so a pairing
+        # (i, j) adds at most -ln(2 pi sqrt(det R_i)) - ln lambda, and 0 when i stays unpaired
         det_R = R[:, 0, 0] * R[:, 1, 1] - R[:, 0, 1] * R[:, 1, 0]
-        gain = np.where(compatible.any(axis=1),
-                        np.maximum(0.0, -np.log(_TWO_PI * np.sqrt(det_R)) - log_null), 0.0)
+        per_R = np.maximum(0.0, -np.log(_TWO_PI * np.sqrt(det_R)) - log_null)
+        gain = np.where(compatible, per_R[:, None], 0.0)                 # (m, n)
         if landmark_columns is not None and compatible.any():
             _check_landmark_columns(H, landmark_columns)
             tight = _landmark_floor_gain(H, P, R, compatible, landmark_columns, log_null)
@@ -233,7 +236,7 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
         if log_null is not None:
             gain = gain[perm]
     if log_null is not None:
-        most_gain = np.r_[np.cumsum(gain[::-1])[::-1], 0.0]
+        most_gain = _suffix_matchings(gain)
     candidates = [sorted(np.flatnonzero(compatible[i]).tolist(), key=lambda j, i=i: rank[i, j])
                   for i in perm]
     search = _Search(nu, H, HP, S, candidates, thresholds, max_nodes, d, log_null, most_gain)
@@ -265,12 +268,32 @@ def _check_landmark_columns(H: np.ndarray, columns: np.ndarray) -> None:
                          "candidate's columns")
 
 
+def _suffix_matchings(gain: np.ndarray) -> np.ndarray:
+    """(m + 1,) the bound of the likelihood search: entry k is the most observations k .. m-1
+    (in the search's order) can add to Lambda_H, the heaviest matching of those rows of
+    ``gain`` (m, n) (each pairing's largest gain, >= 0; 0 where incompatible) with distinct
+    landmarks (mutual exclusion: two observations never gain from one landmark); the last is 0.
+    It is never above the sum of each row's largest gain, the bound without the exclusion."""
+    m = len(gain)
+    out = np.zeros(m + 1)
+    for k in range(m - 1, -1, -1):
+        rows = gain[k:]
+        live = rows.any(axis=0)
+        if not live.any():
+            continue
+        sub = rows[:, live]
+        r, c = linear_sum_assignment(sub, maximize=True)
+        out[k] = float(sub[r, c].sum())
+    return out
+
+
 def _landmark_floor_gain(H, P, R, compatible, columns, log_null):
-    """(m,) the most observation i can add to Lambda_H when each candidate j's H_ij is zero
-    outside the pose block and j's own columns ``columns[j]``: no other pairing observes
-    landmark j, so every conditional S_c of (i, j) is at least H_m C_j H_m^T + R_i, with
-    C_j = ((P^-1)_jj)^-1 the covariance of landmark j given every other coordinate. None when
-    P is not positive definite."""
+    """(m, n) the most the pairing (i, j) can add to Lambda_H (0 where incompatible) when each
+    candidate j's H_ij is zero outside the pose block and j's own columns ``columns[j]``: no
+    other pairing observes landmark j, so every conditional S_c of (i, j) is at least
+    H_m C_j H_m^T + R_i, with C_j = ((P^-1)_jj)^-1 the covariance of landmark j given every
+    other coordinate (NaN where that floor is not a covariance). None when P is not positive
+    definite."""
     try:
         L = np.linalg.cholesky(P)
     except np.linalg.LinAlgError:
@@ -287,8 +310,7 @@ def _landmark_floor_gain(H, P, R, compatible, columns, log_null):
     det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
     with np.errstate(invalid="ignore", divide="ignore"):
         g = -np.log(_TWO_PI * np.sqrt(det)) - log_null
-    g = np.where(compatible, g, -np.inf).max(axis=1)
-    return np.where(compatible.any(axis=1), np.maximum(0.0, g), 0.0)
+    return np.where(compatible, np.maximum(0.0, g), 0.0)
 
 
 @lru_cache(maxsize=256)

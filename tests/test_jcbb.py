@@ -9,7 +9,7 @@ import pytest
 from finite_differences import numeric_jacobian
 
 from estimators.association import NEW_LANDMARK, chi2_gate, choose_landmark
-from estimators.jcbb import JCBBResult, jcbb, pair_innovations
+from estimators.jcbb import JCBBResult, _suffix_matchings, jcbb, pair_innovations
 from estimators.models import (
     expected_measurement,
     gaussian_log_likelihood,
@@ -491,3 +491,26 @@ def test_landmark_floor_bound_is_attained():
     for bad in (cols[::-1], cols + 20, cols[:2]):
         with pytest.raises(ValueError, match="landmark_columns"):
             jcbb(nu, H, P, R, PROB, null_density=1e-3, landmark_columns=bad)
+
+
+def test_the_bound_is_the_heaviest_matching_of_each_suffix():
+    """The likelihood search's bound for observations k .. m-1 is the heaviest matching of
+    their pairing gains with distinct landmarks (enumerated here), never above the sum of
+    each observation's largest gain; two observations whose one candidate is the same landmark
+    bound at one gain, not two."""
+    rng = np.random.default_rng(5)
+    for _ in range(60):
+        m, n = int(rng.integers(1, 5)), int(rng.integers(1, 5))
+        gain = np.where(rng.random((m, n)) < 0.6, rng.exponential(2.0, (m, n)), 0.0)
+        got = _suffix_matchings(gain)
+        assert got.shape == (m + 1,) and got[m] == 0.0
+        for k in range(m):
+            best = 0.0
+            for choice in itertools.product(range(-1, n), repeat=m - k):
+                used = [j for j in choice if j >= 0]
+                if len(used) == len(set(used)):
+                    best = max(best, sum(gain[k + a, j] for a, j in enumerate(choice) if j >= 0))
+            assert got[k] == pytest.approx(best, abs=1e-12)
+            assert got[k] <= gain[k:].max(axis=1).sum() + 1e-12
+    np.testing.assert_allclose(_suffix_matchings(np.array([[3.0, 0.0], [2.0, 0.0]])),
+                               [3.0, 2.0, 0.0])
