@@ -55,6 +55,7 @@ from comparisons.errors import ConfigError  # noqa: E402
 from comparisons.harness import LogSpec, build_log, compare  # noqa: E402
 from comparisons.metrics.aggregate import mean_ci  # noqa: E402
 from comparisons.schema import read_toml  # noqa: E402
+from estimators import params_class  # noqa: E402
 
 # The fields of the shipped MRCLAM smoother that are association settings, not noise.
 MRCLAM_FIELDS = ("association", "jcbb_objective", "track_confirmation", "robust_kernel",
@@ -98,16 +99,20 @@ def parse_cell(cell: str) -> tuple[str, float]:
 
 def parse_settings(items: list[str]) -> dict[str, Any]:
     """``KEY=VALUE`` items -> {KEY: VALUE}, VALUE read as JSON where it is JSON (3.04, true,
-    "x"), as the text otherwise."""
+    "x"), as the text otherwise. null is refused: an override of None means "not given" to
+    the harness, so it would change nothing."""
     out: dict[str, Any] = {}
     for item in items:
         key, sep, text = item.partition("=")
         if not sep or not key.strip():
             raise ValueError(f"expected KEY=VALUE, got {item!r}")
         try:
-            out[key.strip()] = json.loads(text)
+            value = json.loads(text)
         except json.JSONDecodeError:
-            out[key.strip()] = text
+            value = text
+        if value is None:
+            raise ValueError(f"{key.strip()}: null would leave the parameter as it is")
+        out[key.strip()] = value
     return out
 
 
@@ -178,6 +183,9 @@ def main(argv: list[str] | None = None) -> int:
     for v in variants:
         if v not in VARIANTS:
             p.error(f"unknown variant {v!r}; known: {', '.join(VARIANTS)}")
+    for key in settings:   # a key none of the variants' estimators has would change nothing
+        if not any(key in params_class(VARIANTS[v][0]).model_fields for v in variants):
+            p.error(f"--set {key}: none of the variants' estimators has this parameter")
     seeds = list(range(1, args.seeds + 1))
     t0 = time.perf_counter()
     for cell in args.cells.split(","):

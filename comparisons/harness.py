@@ -229,6 +229,12 @@ def compare(log: Log | str | Path | LogSpec, estimators: list[str] | None = None
     docstring, "Uncalibrated twins"); nothing changes for one that calibrates nothing.
     """
     cfg = _as_config(config)
+    # A field no estimator has is a typo, not a setting for another estimator: refused (before
+    # any work), where build_params would pass it over for every one.
+    fields = {f for n in ESTIMATORS for f in params_class(n).model_fields}
+    for key in params:
+        if key not in fields:
+            raise ConfigError("<parameters>", key, "no estimator has this parameter")
     if not isinstance(log, Log):
         log = build_log(_as_spec(log, cfg), seed)
     names = list(estimators) if estimators is not None else available_estimators()
@@ -237,12 +243,6 @@ def compare(log: Log | str | Path | LogSpec, estimators: list[str] | None = None
             raise ConfigError("estimators", n, f"unknown estimator; known: {', '.join(ESTIMATORS)}")
     if oracle and log.truth_ids is None:
         raise ConfigError("--oracle", "oracle", f"log {log.name!r} has no ground-truth associations")
-    # A field no estimator has is a typo, not a setting for another estimator: refused, where
-    # build_params would pass it over for every one.
-    fields = {f for n in ESTIMATORS for f in params_class(n).model_fields}
-    for key in params:
-        if key not in fields:
-            raise ConfigError("<parameters>", key, "no estimator has this parameter")
     if progress is None:
         progress = sys.stderr.isatty()
     built = {name: build_params(log, cfg, name, **params) for name in names}

@@ -160,7 +160,8 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
         observation, for example the per-observation choice under mutual exclusion). Its
         pairings that keep it jointly compatible, in the search's order (module note,
         "Budget"), are the incumbent the search must beat, so that the bound prunes from the
-        first node on and a search cut by the budget returns at least them.
+        first node on and a search cut by the budget returns a hypothesis at least as good as
+        they are.
     null_density: lambda > 0, the density (1 / measurement-space volume, e.g. 1 / (m rad)) of
         an observation that is none of the candidates (clutter or a landmark not yet mapped):
         the likelihood criterion (module note). None: the pairings criterion.
@@ -351,20 +352,24 @@ class _Search:
         self._visit(0, 0.0, 0.0)
 
     def seed(self, pairs: list[tuple[int, int]]) -> None:
-        """Take ``pairs`` (in observation order, distinct landmarks) as the incumbent, each in
-        turn where it keeps the hypothesis jointly compatible and left unpaired where it would
-        not: a hypothesis of the search (jointly compatible at every prefix), kept when it is
-        better than the empty one. One pairing that breaks the joint test costs the incumbent
+        """Take ``pairs`` (in observation order) as the incumbent, each in turn where it keeps
+        the hypothesis jointly compatible and its landmark is not taken yet, and left unpaired
+        where not: a hypothesis of the search (jointly compatible at every prefix), kept when it
+        is better than the empty one. One pairing that breaks the joint test costs the incumbent
         that pairing, not the others."""
         kept: list[tuple[int, int]] = []
+        used: set[int] = set()
         nis = score = 0.0
         for i, j in pairs:
+            if j in used:            # a landmark taken twice: no hypothesis of the search
+                continue
             grown = self._extend(len(kept), i, j, nis)
             if grown is None:
                 continue
             nis, gain = grown
             score += gain
             kept.append((i, j))
+            used.add(j)
         if self._better(len(kept), nis, score):
             self.best, self.best_nis, self.best_score = kept, nis, score
 
@@ -478,8 +483,9 @@ def estimator_jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, 
         min_likelihood, jcbb_order; estimators/params.py).
     log_likelihood, mahalanobis2 (m, n): each pairing's individual score, and gate the
         chi-square gate: the choice under mutual exclusion (nearest neighbour, Mahalanobis,
-        :func:`estimators.association.assign_exclusive`) is the incumbent the search starts
-        from, so that a search the budget cuts returns no less than it.
+        :func:`estimators.association.assign_exclusive`) is where the search starts: its
+        pairings that keep the joint test are the first incumbent (:func:`jcbb`, ``initial``),
+        so that a search the budget cuts returns a hypothesis at least as good as they are.
     """
     start = assign_exclusive(log_likelihood, mahalanobis2, "mahalanobis", params.min_likelihood,
                              gate).landmark
