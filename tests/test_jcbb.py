@@ -236,6 +236,9 @@ def test_a_start_keeps_its_pairings_that_stay_jointly_compatible():
         Hb, Rb = np.broadcast_to(H, (3, *H.shape)), np.broadcast_to(R, (3, 2, 2))
         assert got.nis == pytest.approx(joint_nis([(0, 0), (2, 2)], nu, Hb, P, Rb), rel=1e-9)
         assert (2, pytest.approx(got.nis), (0, NEW_LANDMARK, 2)) in brute_force(nu, H, P, R)
+    # a start that takes one landmark twice keeps its first pairing with it
+    got = jcbb(nu[[0, 0]], H, P, R, PROB, max_nodes=1, initial=np.array([0, 0]))
+    np.testing.assert_array_equal(got.landmark, [0, NEW_LANDMARK])
 
 
 def test_node_budget_returns_a_compatible_lower_bound():
