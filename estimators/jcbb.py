@@ -79,10 +79,10 @@ first: the few-way decisions near the root, the many-way ones deep in the tree, 
 prunes them against a better incumbent). Uncut, each returns the optimum over the hypotheses
 that are jointly compatible at every prefix in its order (Neira & Tardos' recursion in that
 order: for a few hypotheses the two sets differ); under a budget the order decides what the
-search reaches. On ``dense`` with 1 false detection per step
-(EKF-SLAM, about 21 observations and 30 candidate landmarks per step, the landmark floor in
-the bound) the budget of 10 000 nodes cuts the search in 133-294 of 499 steps on scenario seeds
-1-5 in the given order and in 71-197 with the fewest candidates first (README, "Association").
+search reaches. On ``dense`` with 1 false detection per step (EKF-SLAM, about 21 observations
+and 30 candidate landmarks per step, the landmark floor and the matching in the bound) the
+budget of 10 000 nodes cuts the search in 100-252 of 499 steps on scenario seeds 1-5 in the
+given order and in 66-205 with the fewest candidates first (README, "Association").
 """
 
 from __future__ import annotations
