@@ -38,3 +38,20 @@ def lego_log(lego_path):
     from comparisons.logs.lego import read_lego
 
     return read_lego(lego_path)
+
+
+@pytest.fixture
+def jcbb_calls(monkeypatch):
+    """The keyword arguments of every :func:`estimators.jcbb.jcbb` call made while the test runs
+    (the estimators reach it through ``estimators.jcbb.estimator_jcbb``), in call order."""
+    import estimators.jcbb as jcbb_module
+
+    calls: list[dict] = []
+    real = jcbb_module.jcbb
+
+    def spy(*args, **kwargs):
+        calls.append(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(jcbb_module, "jcbb", spy)
+    return calls

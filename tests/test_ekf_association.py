@@ -268,27 +268,18 @@ def test_the_pregate_keeps_the_associations_and_scores_fewer_candidates(monkeypa
         off.extras["candidates"][scored])
 
 
-def test_jcbb_order_reaches_the_search(monkeypatch):
+def test_jcbb_order_reaches_the_search(jcbb_calls):
     """``jcbb_order`` is the order the filter's JCBB call decides the observations in, and the
     call starts from the choice under mutual exclusion (``estimators.jcbb.estimator_jcbb``)."""
-    import estimators.jcbb as jcbb_module
-    seen = []
-    real = jcbb_module.jcbb
-
-    def spy(*args, **kwargs):
-        assert kwargs["initial"] is not None
-        seen.append(kwargs["order"])
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(jcbb_module, "jcbb", spy)
     log = simulated_log(seed=7, clutter=0.5)
     for order in ("fewest_candidates", "given"):
         params = make_params(association="jcbb", jcbb_order=order).replace(
             motion=log.motion, sensor=log.sensor, start_pose=log.start_pose,
             start_cov=log.start_cov)
         est = EKFSLAM(params, np.random.default_rng(0))
-        seen.clear()
+        jcbb_calls.clear()
         for k in range(30):
             est.predict(log.controls[k])
             est.correct(log.observations(k))
-        assert seen and set(seen) == {order}
+        assert jcbb_calls and {c["order"] for c in jcbb_calls} == {order}
+        assert all(c["initial"] is not None for c in jcbb_calls)

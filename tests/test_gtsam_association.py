@@ -159,25 +159,16 @@ def test_jcbb_path_chooses_what_jcbb_chooses(log, objective, order):
     assert len(est.tracks) == n_before + int(new.sum())
 
 
-def test_jcbb_order_reaches_the_search(log, monkeypatch):
+def test_jcbb_order_reaches_the_search(log, jcbb_calls):
     """``jcbb_order`` is the order the smoother's JCBB call decides the observations in, and
     the call starts from the choice under mutual exclusion, as EKF-SLAM's does
     (``estimators.jcbb.estimator_jcbb``)."""
-    import estimators.jcbb as jcbb_module
-    seen = []
-    real = jcbb_module.jcbb
-
-    def spy(*args, **kwargs):
-        assert kwargs["initial"] is not None
-        seen.append(kwargs["order"])
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(jcbb_module, "jcbb", spy)
     for order in ("fewest_candidates", "given"):
         params = synthetic_params(log, association="jcbb", jcbb_order=order)
-        seen.clear()
+        jcbb_calls.clear()
         drive(gs.GtsamSmoother(params, np.random.default_rng(0)), log, steps=20)
-        assert seen and set(seen) == {order}
+        assert jcbb_calls and {c["order"] for c in jcbb_calls} == {order}
+        assert all(c["initial"] is not None for c in jcbb_calls)
 
 
 def test_joint_covariance_is_the_batch_joint_marginal(log):
