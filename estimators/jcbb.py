@@ -201,6 +201,7 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
 
     HP = H @ P                                                    # ([m,] n, 2, d)
     S = HP @ np.swapaxes(H, -1, -2) + R[:, None]                  # (m, n, 2, 2)
+    H_given = H                                                   # ([m,] n, 2, d)
     H, HP = np.broadcast_to(H, (m, n, 2, d)), np.broadcast_to(HP, (m, n, 2, d))
     det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
     x, y = nu[..., 0], nu[..., 1]
@@ -222,8 +223,9 @@ def jcbb(nu: np.ndarray, H: np.ndarray, P: np.ndarray, R: np.ndarray, gate_proba
         per_R = np.maximum(0.0, -np.log(_TWO_PI * np.sqrt(det_R)) - log_null)
         gain = np.where(compatible, per_R[:, None], 0.0)                 # (m, n)
         if landmark_columns is not None and compatible.any():
-            _check_landmark_columns(H, landmark_columns)
-            tight = _landmark_floor_gain(H, P, R, compatible, landmark_columns, log_null)
+            # on H as given: (n, 2, d) when it is the same for every observation
+            _check_landmark_columns(H_given, landmark_columns)
+            tight = _landmark_floor_gain(H_given, P, R, compatible, landmark_columns, log_null)
             if tight is not None:
                 # a margin for C_j's round-off, so that the floor never prunes a near-tie
                 tight = tight + 1e-9 * (1.0 + np.abs(tight))
@@ -289,9 +291,10 @@ def _suffix_matchings(gain: np.ndarray) -> np.ndarray:
 
 
 def _landmark_floor_gain(H, P, R, compatible, columns, log_null):
-    """(m, n) the most the pairing (i, j) can add to Lambda_H (0 where incompatible) when each
-    candidate j's H_ij is zero outside the pose block and j's own columns ``columns[j]``: no
-    other pairing observes landmark j, so every conditional S_c of (i, j) is at least
+    """(m, n) the most the pairing (i, j) can add to Lambda_H (0 where incompatible), for
+    H ([m,] n, 2, d), P (d, d), R (m, 2, 2), compatible (m, n), when each candidate j's H_ij
+    is zero outside the pose block and j's own columns ``columns[j]`` ((n, 2)): no other
+    pairing observes landmark j, so every conditional S_c of (i, j) is at least
     H_m C_j H_m^T + R_i, with C_j = ((P^-1)_jj)^-1 the covariance of landmark j given every
     other coordinate (NaN where that floor is not a covariance). None when P is not positive
     definite."""
@@ -305,9 +308,9 @@ def _landmark_floor_gain(H, P, R, compatible, columns, log_null):
     blocks = info[cols[:, :, None], cols[:, None, :]]             # (n, 2, 2)
     C = np.linalg.inv(blocks)                                     # (n, 2, 2)
     n = len(cols)
-    Hm = np.take_along_axis(H, np.broadcast_to(cols[None, :, None, :],
-                                               (H.shape[0], n, 2, 2)), axis=-1)  # (m, n, 2, 2)
-    S = Hm @ C[None] @ np.swapaxes(Hm, -1, -2) + R[:, None]
+    # H_ij's two columns of landmark j, ([m,] n, 2, 2)
+    Hm = H[..., np.arange(n)[:, None, None], np.arange(2)[None, :, None], cols[:, None, :]]
+    S = Hm @ C @ np.swapaxes(Hm, -1, -2) + R[:, None]                 # (m, n, 2, 2)
     det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
     with np.errstate(invalid="ignore", divide="ignore"):
         g = -np.log(_TWO_PI * np.sqrt(det)) - log_null
