@@ -67,15 +67,17 @@ def available_estimators(names: tuple[str, ...] = DEFAULT_ESTIMATORS) -> list[st
     return [n for n in names if n in ESTIMATORS]
 
 
-def parse_estimators(text: str | None) -> list[str]:
+def parse_estimators(text: str | None, option: str = "--estimators") -> list[str]:
+    """Comma-separated registry names (``DEFAULT_ESTIMATORS`` for None), checked; a
+    ConfigError names ``option``."""
     if text is None:
         return available_estimators()
     names = [n.strip() for n in text.split(",") if n.strip()]
     for n in names:
         if n not in ESTIMATORS:
-            raise ConfigError("--estimators", n, f"unknown estimator; known: {', '.join(ESTIMATORS)}")
+            raise ConfigError(option, n, f"unknown estimator; known: {', '.join(ESTIMATORS)}")
     if not names:
-        raise ConfigError("--estimators", "<empty>", "name at least one estimator")
+        raise ConfigError(option, "<empty>", "name at least one estimator")
     return names
 
 

@@ -12,11 +12,12 @@ Rules:
 
 * :func:`prepare_output` is the check alone (``output_folder`` calls it on entry, so a bad
   ``--out`` fails before any work starts). The target may be missing (it is created, with its
-  parents), an empty folder, or a folder that holds an earlier slam-compare run, recognised by
-  the marker file :data:`MARKER` that every run writes. Anything else is an :class:`OutputError`
-  (one line naming the option, exit status 2, nothing touched): a path that names a file, a
-  non-empty folder that holds anything else (never deleted), a location where no folder can be
-  created (``/proc/x``, a parent that is a file, no permission).
+  parents), an empty folder, or a folder that holds an earlier result of the same command,
+  recognised by the marker file :data:`MARKER` that every command writes with its name.
+  Anything else is an :class:`OutputError` (one line naming the option, exit status 2, nothing
+  touched): a path that names a file, a folder another command wrote (``run --out`` on a
+  simulated log), a non-empty folder that holds anything else (never deleted), a location
+  where no folder can be created (``/proc/x``, a parent that is a file, no permission).
 * The run writes into a fresh temporary folder ``.<name>.slam-compare-tmp-*`` beside the target
   (same file system, so moving it into place is a rename). When the ``with`` body completes, the
   marker is written and the temporary folder takes the target's place: a missing or empty target
@@ -48,27 +49,45 @@ from pathlib import Path
 
 from .errors import OutputError
 
-__all__ = ["MARKER", "OutputError", "is_run_folder", "output_folder", "prepare_output"]
+__all__ = ["MARKER", "OutputError", "is_run_folder", "marker_command", "output_folder",
+           "prepare_output"]
 
 MARKER = ".slam-compare-run"
 TMP_INFIX = ".slam-compare-tmp-"
 OLD_INFIX = ".slam-compare-old-"
 
 
-def is_run_folder(path: str | Path) -> bool:
-    """True if ``path`` is a folder written by a slam-compare run (it holds :data:`MARKER`)."""
-    return (Path(path) / MARKER).is_file()
+def marker_command(path: str | Path) -> str | None:
+    """The command recorded in the marker of a folder a slam-compare command wrote ("run",
+    "simulate"), "" for a marker that names none (unreadable), None without a marker."""
+    marker = Path(path) / MARKER
+    if not marker.is_file():
+        return None
+    try:
+        command = json.loads(marker.read_text(encoding="utf-8")).get("command")
+    except (OSError, ValueError, AttributeError):
+        return ""
+    return command if isinstance(command, str) else ""
+
+
+def is_run_folder(path: str | Path, command: str | None = None) -> bool:
+    """True if ``path`` is a folder written by a slam-compare command (it holds
+    :data:`MARKER`), by ``command`` when that is given."""
+    recorded = marker_command(path)
+    return recorded is not None and (command is None or recorded == command)
 
 
 def _state(target: Path, holds: Callable[[Path], bool] = is_run_folder) -> str:
-    """"missing", "empty", "run" (an earlier run: ``holds(target)``), "foreign" (a non-empty
-    folder) or "file"."""
+    """"missing", "empty", "run" (an earlier run: ``holds(target)``), "other" (a folder another
+    slam-compare command wrote), "foreign" (any other non-empty folder) or "file"."""
     if not os.path.lexists(target):
         return "missing"
     if not target.is_dir():
         return "file"
     if holds(target):
         return "run"
+    if is_run_folder(target):
+        return "other"
     try:
         empty = not any(os.scandir(target))
     except OSError:
@@ -83,14 +102,16 @@ def _nearest_existing(path: Path) -> Path:
     return Path(path.anchor or ".")
 
 
-def prepare_output(path: str | Path, option: str = "--out", *,
-                   holds: Callable[[Path], bool] = is_run_folder,
-                   holds_what: str = f"slam-compare run (no {MARKER} file)") -> Path:
+def prepare_output(path: str | Path, option: str = "--out", *, command: str = "run",
+                   holds: Callable[[Path], bool] | None = None,
+                   holds_what: str | None = None) -> Path:
     """The absolute target folder of ``path``, checked (module docstring); raises OutputError.
 
     holds: recognises a folder of the command's own earlier results, which is accepted (the
-    default: a run's folder, by its marker; a sweep passes its results folder); holds_what
-    names such a folder in the message about a foreign one.
+    default: a folder whose marker names ``command``; a sweep passes its results folder);
+    holds_what names such a folder in the message about a foreign one. A folder that another
+    slam-compare command wrote (a simulated log given to ``run --out``) is refused: replacing
+    it would delete what that command wrote.
     Creates nothing that stays: whether a folder can be created is tried with a temporary
     folder in the nearest existing ancestor, which is removed again."""
     if path is None or str(path) == "":
@@ -99,9 +120,17 @@ def prepare_output(path: str | Path, option: str = "--out", *,
     target = Path(os.path.abspath(target))
     if target.is_symlink() and target.is_dir():
         target = target.resolve()
+    if holds is None:
+        holds = _holds(command)
+    if holds_what is None:
+        holds_what = f"slam-compare {command} (no {MARKER} file)"
     state = _state(target, holds)
     if state == "file":
         raise OutputError(option, path, "is a file, not a folder")
+    if state == "other":
+        raise OutputError(option, path, f"holds the output of 'slam-compare "
+                          f"{marker_command(target) or '?'}', which a {command} does not "
+                          "replace; choose another folder")
     if state == "foreign":
         raise OutputError(option, path, f"is a non-empty folder that holds no {holds_what}; "
                           "choose another folder or empty it")
@@ -114,6 +143,11 @@ def prepare_output(path: str | Path, option: str = "--out", *,
         raise OutputError(option, path, f"cannot be created ({exc.strerror or exc})") from None
     os.rmdir(probe)
     return target
+
+
+def _holds(command: str) -> Callable[[Path], bool]:
+    """Recognises a folder that ``command`` wrote (by its marker)."""
+    return lambda path: is_run_folder(path, command)
 
 
 def _umask() -> int:
@@ -165,9 +199,9 @@ def _sigint_held() -> Iterator[None]:
                 raise KeyboardInterrupt
 
 
-def _move_into_place(tmp: Path, target: Path, option: str) -> None:
-    state = _state(target)
-    if state in ("file", "foreign"):
+def _move_into_place(tmp: Path, target: Path, option: str, command: str) -> None:
+    state = _state(target, _holds(command))
+    if state in ("file", "foreign", "other"):
         raise OutputError(option, target, f"changed during the run into a {state} that is not "
                           f"replaced; this run's results are in {tmp}")
     if state in ("missing", "empty"):
@@ -188,7 +222,7 @@ def output_folder(path: str | Path, option: str = "--out", *, command: str = "ru
                   ) -> Iterator[Path]:
     """Yield a fresh empty folder to write a run into; move it to ``path`` when the body
     completes (module docstring). ``command`` is recorded in the marker file."""
-    target = prepare_output(path, option)
+    target = prepare_output(path, option, command=command)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}{TMP_INFIX}", dir=target.parent))
     os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it 0700; a result folder is an ordinary one
@@ -200,7 +234,7 @@ def output_folder(path: str | Path, option: str = "--out", *, command: str = "ru
         (tmp / MARKER).write_text(json.dumps(marker) + "\n", encoding="utf-8")
         with _sigint_held():
             try:
-                _move_into_place(tmp, target, option)
+                _move_into_place(tmp, target, option, command)
             except OutputError:
                 keep_tmp = True
                 raise

@@ -75,10 +75,12 @@ class Trace:
         return float(self.step_seconds.sum())
 
     @property
-    def ms_per_step(self) -> float:
+    def ms_per_step(self) -> float | None:
+        """Milliseconds per step of the step loop; None when no step was timed (a run that
+        failed at its first step has no cost per step)."""
         # a failed run's later steps did not run: its cost per step is over those that did
         steps = len(self.step_seconds) if self.steps_timed is None else self.steps_timed
-        return 1000.0 * self.runtime_s / max(steps, 1)
+        return 1000.0 * self.runtime_s / steps if steps > 0 else None
 
     @property
     def timings(self) -> dict[str, float | None]:

@@ -773,7 +773,7 @@ class GtsamSmoother(Estimator):
     def estimate(self) -> Estimate:
         theta = self.S.theta()
         J = sensor_tangent_to_robot_world(theta, self.offset)
-        keep = self._reported()
+        keep = self._reported_cached()
         return Estimate(robot_pose(self.S, self.offset), _sym(J @ self.S_cov @ J.T),
                         keep.copy(), self.lm_mean[keep].copy(), self.lm_cov[keep].copy())
 
@@ -832,6 +832,7 @@ class GtsamSmoother(Estimator):
             except GTSAM_ERRORS as e:
                 self.failed = f"failed at the end: {_one_line(e)}"
         if self.failed is not None:      # the online (partly dead-reckoned) estimate
+            keep = self._reported_cached()
             if self.calib is not None:
                 info["calibration"] = self.calib.report(self.c, self.xc_cov[3:, 3:])
             return FinalEstimate(np.array(self.online).reshape(-1, 3), None, keep,
@@ -973,6 +974,12 @@ class GtsamSmoother(Estimator):
     def _reported(self) -> np.ndarray:
         """Ids of the landmarks in the map: not pruned and not tentative."""
         return np.flatnonzero(~self.pruned & self.policy.reported(self.tracks))
+
+    def _reported_cached(self) -> np.ndarray:
+        """:meth:`_reported` with a cached mean: a step whose estimate could not be cached
+        (the smoother then fails, :attr:`failed`) leaves its new landmarks without one."""
+        keep = self._reported()
+        return keep[keep < len(self.lm_mean)]
 
     def _predicted_pose_cov(self, dS: gtsam.Pose2, odo_cov: np.ndarray) -> tuple[np.ndarray,
                                                                                  np.ndarray]:

@@ -84,6 +84,30 @@ def test_the_fastest_repeat_is_one_that_ran_to_the_end():
     assert fastest([failed]) is failed
 
 
+class Failing(DeadReckoning):
+    """Dead reckoning that raises at its first step."""
+
+    def predict(self, control: np.ndarray) -> None:
+        raise RuntimeError("at once")
+
+
+def test_a_run_that_failed_at_its_first_step_has_no_cost_per_step(monkeypatch):
+    monkeypatch.setitem(REGISTRY, "failing",
+                        Entry(f"{__name__}:Failing", DeadReckoningParams, "test"))
+    result = compare("arena", estimators=["failing", "deadreckoning"], seed=0)
+    assert result.traces["failing"].steps_timed == 0
+    assert result.metrics["failing"]["ms_per_step"] is None
+    assert result.metrics["deadreckoning"]["ms_per_step"] > 0
+
+
+def test_a_smoother_that_gtsam_refuses_at_once_reports_gtsam_s_reason():
+    """Sensor sigmas of 1e-9 (the smallest the schema takes) make GTSAM's first system
+    indeterminate; the status names that, not an error of the smoother's own bookkeeping."""
+    cfg = {"estimators": {"gtsam": {"sensor": {"sigma_range": 1e-9, "sigma_bearing": 1e-9}}}}
+    status = compare("arena", ["gtsam"], cfg, seed=0).metrics["gtsam"]["status"]
+    assert status.startswith("failed at step 0: Indeterminate linear system"), status
+
+
 def test_smoother_under_a_huge_noise_scale_goes_on(tmp_path):
     """GTSAM under a 10^5 noise scale: the smoother goes on (QR where Cholesky gives up, in
     the updates and in the final marginals) and ends "ok" beside dead reckoning."""

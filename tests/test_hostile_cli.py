@@ -113,6 +113,66 @@ def test_the_unedited_small_log_runs(tmp_path, capsys):
     assert rc == 0, err
 
 
+def test_a_log_without_observations_runs(tmp_path, capsys):
+    """A valid log whose steps saw nothing (``counts.observations = 0``): every estimator runs,
+    the association ceiling, which no observation defines, prints as "–"."""
+    import dataclasses
+
+    from comparisons.harness import LogSpec, build_log
+
+    log = build_log(LogSpec(scenario="arena", scenario_changes={"scenario.steps": 3}), 0)
+    blind = dataclasses.replace(log, obs_start=np.zeros(log.num_steps + 1, dtype=int),
+                                obs_z=np.zeros((0, 2)), truth_ids=np.zeros(0, dtype=int))
+    folder = write_native(blind, tmp_path / "blind")
+    capsys.readouterr()
+    rc = main(["run", "--log", str(folder), "--estimators", "deadreckoning,ekf,gtsam",
+               "--out", str(tmp_path / "out")])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "nearest neighbour –, the estimators' rule –" in out
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())["estimators"]
+    assert {m["status"] for m in metrics.values()} == {"ok"}
+
+
+def test_scenario_seed_for_a_log_is_refused(tmp_path, capsys):
+    rc, err = cli(capsys, "run", "--log", str(small_log(tmp_path / "log")), "--scenario-seed",
+                  "5", "--estimators", "deadreckoning", "--out", str(tmp_path / "out"))
+    assert rc == 2 and len(err) == 1, err
+    assert "run: --scenario-seed: seeds the scenario a run simulates (--scenario)" in err[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_help_names_the_default_estimators(capsys):
+    from comparisons.harness import DEFAULT_ESTIMATORS
+
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"(default: {','.join(DEFAULT_ESTIMATORS)};" in text
+
+
+def test_bench_per_step_names_its_own_option(capsys):
+    rc, err = cli(capsys, "bench", "--per-step", "nope")
+    assert rc == 2 and len(err) == 1 and "--per-step: nope: unknown estimator" in err[0], err
+
+
+@pytest.mark.parametrize("change, hint", [(1, False), (-1, True)], ids=["long", "short"])
+def test_a_line_with_the_wrong_field_count(tmp_path, capsys, change, hint):
+    """Only a line with too few fields is suggested to be cut short."""
+    folder = small_log(tmp_path / "log")
+    path = folder / "observations.txt"
+    lines = path.read_text().splitlines()
+    row = next(i for i, line in enumerate(lines) if not line.startswith("#"))
+    tokens = lines[row].split()
+    n = len(tokens)
+    lines[row] = " ".join([*tokens, "1"][:n + change])
+    path.write_text("\n".join(lines) + "\n")
+    rc, err = run_log(capsys, folder, tmp_path)
+    assert rc == 2 and len(err) == 1, err
+    assert f"observations.txt:{row + 1}: expected {n} fields, got {n + change}" in err[0]
+    assert ("truncated line?" in err[0]) == hint
+
+
 # ------------------------------------------------------------------ --robot
 
 def robot_run(capsys, tmp_path: Path, *argv: str) -> tuple[int, list[str]]:
@@ -225,7 +285,7 @@ def tree(folder: Path) -> dict[str, bytes]:
 @pytest.mark.parametrize("kind, words", [
     ("file", "is a file, not a folder"),
     ("foreign", f"is a non-empty folder that holds no sweep results (no {RESULTS} file)"),
-    ("run folder", f"is a non-empty folder that holds no sweep results (no {RESULTS} file)"),
+    ("run folder", "holds the output of 'slam-compare run', which a sweep does not replace"),
     ("proc", "cannot be created"),
 ])
 def test_sweep_out_that_is_no_sweep_folder_is_refused_before_any_trial(tmp_path, capsys,
@@ -243,7 +303,7 @@ def test_sweep_out_that_is_no_sweep_folder_is_refused_before_any_trial(tmp_path,
         (out / "thesis.tex").write_text("keep me")
     elif kind == "run folder":
         out.mkdir()
-        (out / MARKER).write_text("{}")
+        (out / MARKER).write_text('{"tool": "slam-compare", "command": "run"}\n')
         (out / "metrics.json").write_text("{}")
     before = (tree(out) if out.is_dir() else out.read_bytes()) if kind != "proc" else None
     rc, err = cli(capsys, "sweep", str(write_sweep(tmp_path)), "--out", str(out),

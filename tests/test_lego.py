@@ -162,7 +162,8 @@ def test_cli_prints_one_line_and_exits_2(tmp_path, case):
     path, line = corrupt(folder, case)
     out = tmp_path / "out"
     out.mkdir()
-    (out / ".slam-compare-run").write_text("{}\n")   # an earlier run's folder
+    # an earlier run's folder
+    (out / ".slam-compare-run").write_text('{"tool": "slam-compare", "command": "run"}\n')
     (out / "metrics.json").write_text("{\"earlier\": true}\n")
     proc = subprocess.run([sys.executable, "-m", "comparisons.cli", "run", "--log", str(folder),
                            "--format", "lego", "--estimators", "deadreckoning", "--out", str(out)],

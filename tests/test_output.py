@@ -224,3 +224,59 @@ def test_simulate_bad_seed_is_one_line(tmp_path, capsys, seed):
     assert rc == 2 and len(err) == 1, err
     assert "simulate: --seed: must be" in err[0] and f"got {seed}" in err[0]
     assert not (tmp_path / "log").exists()
+
+
+# ------------------------------------------------- a folder another command wrote is kept
+
+def test_a_folder_another_command_wrote_is_refused_and_untouched(tmp_path):
+    target = tmp_path / "out"
+    with output_folder(target, command="simulate") as tmp:
+        (tmp / "steps.txt").write_text("the log")
+    before = tree(target)
+    with pytest.raises(OutputError, match="holds the output of 'slam-compare simulate', "
+                       "which a run does not replace"):
+        prepare_output(target, "--out")
+    with pytest.raises(OutputError, match="holds the output of 'slam-compare simulate'"):
+        write_run(target, {"metrics.json": "{}"})
+    assert tree(target) == before
+    # the command that wrote it replaces it
+    with output_folder(target, command="simulate") as tmp:
+        (tmp / "steps.txt").write_text("the next log")
+    assert (target / "steps.txt").read_text() == "the next log"
+
+
+def test_a_marker_without_a_command_is_not_replaced(tmp_path):
+    target = tmp_path / "out"
+    target.mkdir()
+    (target / MARKER).write_text("not json")
+    with pytest.raises(OutputError, match="holds the output of 'slam-compare \\?'"):
+        prepare_output(target)
+
+
+def run_cli(capsys, *argv: str) -> tuple[int, list[str]]:
+    rc = main(["run", "--estimators", "deadreckoning", "--seeds", "1", "--no-report", *argv])
+    return rc, capsys.readouterr().err.strip().splitlines()
+
+
+def test_run_and_simulate_never_replace_each_others_folders(tmp_path, capsys):
+    log, run = tmp_path / "log", tmp_path / "run"
+    assert simulate(capsys, "--seed", "1", "--out", str(log))[0] == 0
+    assert run_cli(capsys, "--out", str(run))[0] == 0
+    logs, runs = tree(log), tree(run)
+    rc, err = run_cli(capsys, "--log", str(log), "--out", str(log))
+    assert rc == 2 and len(err) == 1 and "holds the output of 'slam-compare simulate'" in err[0]
+    rc, err = simulate(capsys, "--seed", "2", "--out", str(run))
+    assert rc == 2 and len(err) == 1 and "holds the output of 'slam-compare run'" in err[0]
+    assert tree(log) == logs and tree(run) == runs
+
+
+def test_run_refuses_an_out_folder_that_holds_its_log(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert run_cli(capsys, "--out", str(run))[0] == 0
+    log = run / "log"
+    assert simulate(capsys, "--seed", "1", "--out", str(log))[0] == 0
+    before = tree(run)
+    rc, err = run_cli(capsys, "--log", str(log), "--out", str(run))
+    assert rc == 2 and len(err) == 1, err
+    assert f"--out {run}: holds the log given by --log ({log})" in err[0]
+    assert tree(run) == before

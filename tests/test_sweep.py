@@ -506,6 +506,27 @@ def test_in_process_sweep_failure_resume_and_report(tmp_path, monkeypatch):
     assert (out / "report.html").is_file()
 
 
+def test_a_changed_sweep_file_reports_its_own_trials_and_thresholds(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    body = TINY.split("[[sweep.logs]]\npath")[0]          # the short log alone: 3 x 2 x 2 trials
+    out = tmp_path / "S"
+    run_sweep(load_sweep(write_sweep(tmp_path, body)), out, workers=1, stream=io.StringIO(),
+              tty=False)
+    assert len(read_results(out)) == 12
+    # one seed fewer and a threshold below every ATE: nothing reruns, nothing is deleted ...
+    changed = body.replace("seeds = 2", "seeds = 1").replace("diverged_ate = 300.0",
+                                                              "diverged_ate = 1e-6")
+    again = run_sweep(load_sweep(write_sweep(tmp_path, changed)), out, workers=1,
+                      stream=io.StringIO(), tty=False)
+    assert again.ran == 0 and again.total == 6 and len(read_results(out)) == 12
+    # ... and the report is the new file's: its 6 trials, every ATE above its threshold
+    md = build_sweep_report(out)["summary"].read_text()
+    assert ("6 trials recorded (6 ran, 0 failed) of 6 in the sweep; 6 more in results.jsonl "
+            "belong to an earlier version of the sweep file and are left out") in md
+    assert "| short | ekf | 2 | 0 | 0 |" in md and "| 1.00 (2/2) |" in md
+    assert "| 0.00 (" not in md
+
+
 def test_trial_ids_do_not_depend_on_the_working_directory(tmp_path, monkeypatch):
     path = write_sweep(tmp_path, TINY)
     monkeypatch.chdir(tmp_path)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from pathlib import Path
 
@@ -113,7 +114,7 @@ def fastest(traces: list[Trace]) -> Trace:
     the end where any did: a run that failed early is not the fast one, it is a shorter one
     (its ms per step is over the steps it ran)."""
     ok = [t for t in traces if not t.failed]
-    return min(ok or traces, key=lambda t: t.ms_per_step)
+    return min(ok or traces, key=lambda t: math.inf if t.ms_per_step is None else t.ms_per_step)
 
 
 def bench(log: Log, particles: list[int], repeat: int = 1, seed: int = 1,
@@ -136,11 +137,12 @@ def bench(log: Log, particles: list[int], repeat: int = 1, seed: int = 1,
                 best = fastest([run_estimator(log, name, params, np.random.default_rng(seed))
                                 for _ in range(max(repeat, 1))])
                 ms = best.ms_per_step
-                per = 1000.0 * ms / P
+                per = None if ms is None else 1000.0 * ms / P
                 rows.append({"estimator": name, "kernel": kernel, "particles": int(P),
                              "ms_per_step": ms, "log_seconds": best.timings["runtime_s"],
                              "us_per_particle_step": per,
-                             "speedup": None if plain_us is None else plain_us / per,
+                             "speedup": None if plain_us is None or per is None
+                             else plain_us / per,
                              "status": best.final.status})
     return rows
 
@@ -334,7 +336,7 @@ def parse_per_step(names: list[str]) -> list[str]:
     from comparisons.harness import parse_estimators
     from estimators import uses_particles
 
-    out = parse_estimators(",".join(names)) if names else []
+    out = parse_estimators(",".join(names), "--per-step") if names else []
     for name in out:
         if uses_particles(name):
             raise ConfigError("bench", "--per-step", f"{name} has particles: the particle "

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Any
 
-from comparisons.errors import ConfigError
+from comparisons.errors import ConfigError, OutputError
 from comparisons.logs import FORMATS, Log
+
+# The simulated log's seed when --scenario-seed is not given.
+DEFAULT_SCENARIO_SEED = 1
 
 TABLE_COLUMNS = [("ate_rmse", "ATE"), ("ate_rmse_online", "ATE online"), ("landmarks", "lm"),
                  ("spurious", "spur"), ("map_gospa", "map GOSPA"), ("map_rmse", "map RMSE"),
@@ -21,11 +25,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--log", type=Path, help="log folder, iSAM file or victoria-park; "
                      "default: the simulated 'arena' scenario")
     src.add_argument("--scenario", help="simulate this scenario (name or TOML file) instead")
-    p.add_argument("--scenario-seed", type=int, default=1, help="seed of the simulated log")
+    p.add_argument("--scenario-seed", type=int, default=None,
+                   help=f"seed of the simulated log (default {DEFAULT_SCENARIO_SEED})")
     p.add_argument("--format", choices=FORMATS, help="force the log format")
     p.add_argument("--robot", type=int, help="MRCLAM robot number (default 1; only for an MRCLAM "
                    "log)")
-    p.add_argument("--estimators", help="comma-separated names (default: all available)")
+    # the default set is comparisons.harness.DEFAULT_ESTIMATORS (not imported here: the CLI
+    # starts fast; tests/test_cli.py holds the two together)
+    p.add_argument("--estimators", help="comma-separated names (default: "
+                   "deadreckoning,fastslam,ekf,gtsam; fastslam2 on request)")
     p.add_argument("--particles", type=int, help="FastSLAM particle count")
     p.add_argument("--seed", type=int, default=0, help="seed of the estimators' randomness")
     p.add_argument("--seeds", type=int, help="runs of each estimator that draws random numbers, "
@@ -57,14 +65,22 @@ def log_spec(args: argparse.Namespace, cfg_perturb: dict) -> Any:
         if value is not None:
             settings[key] = value
     if args.log is not None:
+        if args.scenario_seed is not None:
+            raise ConfigError("run", "--scenario-seed", "seeds the scenario a run simulates "
+                              f"(--scenario); --log {args.log} is read as it was written")
         check_robot(args.log, args.format, args.robot)
         robot = 1 if args.robot is None else args.robot
         return LogSpec(path=str(args.log), format=args.format, robot=robot, perturb=settings)
     if args.robot is not None:
         raise ConfigError("run", "--robot", "only an MRCLAM log (--log) has robots; the "
                           "simulated scenario has one")
-    return LogSpec(scenario=args.scenario or DEFAULT_SCENARIO, scenario_seed=args.scenario_seed,
-                   perturb=settings)
+    return LogSpec(scenario=args.scenario or DEFAULT_SCENARIO,
+                   scenario_seed=scenario_seed(args), perturb=settings)
+
+
+def scenario_seed(args: argparse.Namespace) -> int:
+    """--scenario-seed, or its default."""
+    return DEFAULT_SCENARIO_SEED if args.scenario_seed is None else args.scenario_seed
 
 
 def check_robot(path: Path, format: str | None, robot: int | None) -> None:
@@ -129,6 +145,7 @@ def main(args: argparse.Namespace) -> int:
     from comparisons.run_output import write_run
 
     prepare_output(args.out, "--out")   # before any work: a bad folder is refused at once
+    refuse_out_over_log(args.out, args.log)
     cfg = load_config(args.config)
     estimators = parse_estimators(args.estimators)
     log = build_log(log_spec(args, cfg.perturb), args.seed)
@@ -138,8 +155,11 @@ def main(args: argparse.Namespace) -> int:
     print(f"log {log.name}: {log.num_steps} steps, {log.num_observations} observations")
     ceiling = log_ceiling(log)
     if ceiling is not None:
-        print(f"association ceiling (true pose and map): nearest neighbour "
-              f"{ceiling['nearest']:.3f}, the estimators' rule {ceiling['likelihood']:.3f}")
+        # a share is None when no observation could be scored (a log without observations)
+        nearest, rule = (("–" if ceiling[k] is None else f"{ceiling[k]:.3f}")
+                         for k in ("nearest", "likelihood"))
+        print(f"association ceiling (true pose and map): nearest neighbour {nearest}, "
+              f"the estimators' rule {rule}")
     print(format_table(result.metrics, log.length_unit))
     print("mean ± half-width of the 95 % t-interval over the runs (estimator seeds "
           f"{args.seed}, {args.seed + 1}, ...)")
@@ -154,7 +174,7 @@ def main(args: argparse.Namespace) -> int:
                   command=sys.argv[1:], oracle=args.oracle,
                   log=str(args.log) if args.log else None,
                   scenario=None if args.log else (args.scenario or DEFAULT_SCENARIO),
-                  scenario_seed=None if args.log else args.scenario_seed)
+                  scenario_seed=None if args.log else scenario_seed(args))
     print(f"wrote {out / 'metrics.json'}")
     if not args.no_report:
         print(f"wrote {out / 'report.html'}")
@@ -164,6 +184,18 @@ def main(args: argparse.Namespace) -> int:
         print(f"slam-compare: {name} without calibration {status}", file=sys.stderr)
     # Exit 0 when at least one estimator finished: the others' results are there to read.
     return 1 if len(result.failures) == len(result.metrics) else 0
+
+
+def refuse_out_over_log(out: str | Path, log: str | Path | None) -> None:
+    """OutputError when the output folder ``out`` is the ``--log`` folder or holds it:
+    replacing the folder with the run's results would delete the log."""
+    if log is None or not Path(log).exists():
+        return
+    target = Path(os.path.abspath(Path(out).expanduser())).resolve()
+    source = Path(os.path.abspath(Path(log).expanduser())).resolve()
+    if source == target or target in source.parents:
+        raise OutputError("--out", out, f"holds the log given by --log ({log}); writing the "
+                          "results there would delete it: choose another folder")
 
 
 def log_ceiling(log: Log) -> dict | None:

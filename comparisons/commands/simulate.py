@@ -37,7 +37,8 @@ def main(args: argparse.Namespace) -> int:
     if not args.out:
         raise InputError("simulate: --out DIR is required")
     seed = args.seed  # checked by the CLI against its schema type (commands/options.py)
-    prepare_output(args.out, "--out")  # before the scenario is read or anything simulated
+    # before the scenario is read or anything simulated
+    prepare_output(args.out, "--out", command="simulate")
     scenario = load_scenario(args.scenario)
     t0 = time.perf_counter()
     log = simulate_seeded(scenario, seed)

@@ -44,7 +44,7 @@ from estimators.models import RangeBearingSensor
 from estimators.models.motion import MotionSpec
 
 from .log import CLUTTER, UNKNOWN, Log
-from .textio import read_lines, read_text
+from .textio import field_count_error, read_lines, read_text
 
 FORMAT_NAME = "slam-compare-log"
 FORMAT_VERSION = 1
@@ -301,8 +301,7 @@ def _parse_table(path: Path, kinds: str) -> tuple[list[np.ndarray], list[int]]:
             continue
         tokens = line.split()
         if len(tokens) != n:
-            raise LogFormatError(
-                path, f"expected {n} fields, got {len(tokens)} (truncated line?)", line_no)
+            raise field_count_error(path, n, len(tokens), line_no)
         for col, kind, tok in zip(columns, kinds, tokens, strict=True):
             if kind == "i":
                 try:

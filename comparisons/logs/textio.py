@@ -120,6 +120,12 @@ def check_bounds(path: Path, values: np.ndarray, lines: Sequence[int], what: str
                              f"[{plain(low)}, {plain(high)}]{reason}", lines[i])
 
 
+def field_count_error(path: Path, expected: int, got: int, line_no: int) -> LogFormatError:
+    """A line with the wrong number of fields; too few suggest a line cut short."""
+    hint = " (truncated line?)" if got < expected else ""
+    return LogFormatError(path, f"expected {expected} fields, got {got}{hint}", line_no)
+
+
 def read_table(path: Path, num_fields: int | None = None, *, tag: str | None = None,
                min_fields: int | None = None, comment: str = "#") -> tuple[np.ndarray, list[int]]:
     """Read a numeric table. Returns (rows as a list of float lists or a 2-D array, line numbers).
@@ -139,8 +145,7 @@ def read_table(path: Path, num_fields: int | None = None, *, tag: str | None = N
                 raise LogFormatError(path, f"expected a {tag!r} record, got {tokens[0]!r}", line_no)
             tokens = tokens[1:]
         if num_fields is not None and len(tokens) != num_fields:
-            raise LogFormatError(
-                path, f"expected {num_fields} fields, got {len(tokens)} (truncated line?)", line_no)
+            raise field_count_error(path, num_fields, len(tokens), line_no)
         if min_fields is not None and len(tokens) < min_fields:
             raise LogFormatError(
                 path, f"expected at least {min_fields} fields, got {len(tokens)}", line_no)

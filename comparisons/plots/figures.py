@@ -352,7 +352,7 @@ def plot_runtime(traces: Mapping[str, Trace], colors: Mapping[str, str] | None =
         if m.get("runtime_s") is not None and m.get("finish_s") is not None:
             steps.append(float(m["runtime_s"]))
             finish.append(float(m["finish_s"]))
-            ms.append(float(m["ms_per_step"]))
+            ms.append(None if m.get("ms_per_step") is None else float(m["ms_per_step"]))
             lo, hi = m.get("runtime_s_ci95") or (steps[-1], steps[-1])
             err.append((steps[-1] - lo, hi - steps[-1]))
             label.append(f"mean of {runs} runs" if runs > 1 else "one run")
@@ -377,7 +377,8 @@ def plot_runtime(traces: Mapping[str, Trace], colors: Mapping[str, str] | None =
                     ecolor="#333333", capsize=3, lw=1)
     top = steps_a + finish_a + yerr[1]
     for i in range(len(names)):
-        ax.annotate(f"{ms[i]:.3g} ms/step\n({label[i]})", (x[i], top[i]),
+        cost = "no step timed" if ms[i] is None else f"{ms[i]:.3g} ms/step"
+        ax.annotate(f"{cost}\n({label[i]})", (x[i], top[i]),
                     ha="center", va="bottom", fontsize=8, xytext=(0, 2),
                     textcoords="offset points")
     ax.set_xticks(x, names)

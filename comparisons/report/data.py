@@ -163,8 +163,8 @@ def load_run_data(out_dir: str | Path) -> ReportContext:
     json_path, npz_path = out / DATA_JSON, out / DATA_NPZ
     for p in (json_path, npz_path):
         if not p.is_file():
-            raise InputError(f"{out}: no saved report data ({p.name} missing); "
-                             f"run `slam-compare run --out {out}` first")
+            raise InputError(f"{out}: no saved report data ({p.name} missing); a run saves "
+                             f"it unless told --no-report: `slam-compare run --out {out}`")
     try:
         doc = json.loads(json_path.read_text(encoding="utf-8"))
         if not isinstance(doc, dict) or doc.get("format") != FORMAT:

@@ -171,7 +171,7 @@ def _run_dask(jobs: list[dict[str, Any]], address: str, workers: int
             cluster.close()
 
 
-def _check_folder(out: Path, sweep: SweepConfig, trials: int) -> None:
+def _check_folder(out: Path, sweep: SweepConfig, trials: list[Any]) -> None:
     meta_path = out / SWEEP_JSON
     if meta_path.exists():
         import json
@@ -183,7 +183,10 @@ def _check_folder(out: Path, sweep: SweepConfig, trials: int) -> None:
         if meta.get("name") not in (None, sweep.name):
             raise InputError(f"{out}: holds results of sweep {meta.get('name')!r}, not "
                              f"{sweep.name!r}; choose another --out")
-    write_json(meta_path, {"name": sweep.name, "source": sweep.source, "trials": trials,
+    # trial_ids: the report shows these trials only, with the thresholds below, whatever else
+    # results.jsonl holds from earlier versions of the sweep file
+    write_json(meta_path, {"name": sweep.name, "source": sweep.source, "trials": len(trials),
+                           "trial_ids": sorted(t.trial_id for t in trials),
                            "seeds": list(sweep.seeds), "estimators": list(sweep.estimators),
                            "particles": list(sweep.particles), "oracle": sweep.oracle,
                            "logs": [{"label": lg.label, **lg.identity(), "grid": lg.grid,
@@ -205,7 +208,7 @@ def run_sweep(sweep: SweepConfig, out: str | Path, *, workers: int | None = None
     out = Path(out)
     # Before any trial: a file, a foreign folder or an uncreatable path is refused (one line);
     # a sweep's own results folder is resumed in place.
-    prepare_output(out, option, holds=is_sweep_folder,
+    prepare_output(out, option, command="sweep", holds=is_sweep_folder,
                    holds_what=f"sweep results (no {RESULTS} file)")
     workers = workers or os.cpu_count() or 1
     if workers < 1:
@@ -213,7 +216,7 @@ def run_sweep(sweep: SweepConfig, out: str | Path, *, workers: int | None = None
     trials = sweep.trials()
     stream = stream if stream is not None else sys.stderr
     with ResultStore(out) as store:
-        _check_folder(out, sweep, len(trials))
+        _check_folder(out, sweep, trials)
         scan = scan_results(out)
         warning = scan.warning(store.path)
         if warning is not None:

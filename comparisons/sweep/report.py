@@ -1,7 +1,9 @@
 """The sweep report: ``DIR/report.html`` (one self-contained page: figures embedded as base64 PNG,
 inline stylesheet, no scripts) and ``DIR/summary.md``, both rebuilt from ``DIR/results.jsonl``
 alone (``DIR/sweep.json``, when present, adds the sweep's name, source and the pairs of its
-``compare`` list, whose seed-by-seed differences get a section of their own)."""
+``compare`` list, whose seed-by-seed differences get a section of their own, and says which of
+the recorded trials are the current sweep file's and with which divergence thresholds:
+:func:`current_records`)."""
 
 from __future__ import annotations
 
@@ -47,6 +49,26 @@ def _meta(folder: Path) -> dict[str, Any]:
         return json.loads((folder / SWEEP_JSON).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return {}
+
+
+def current_records(records: list[dict[str, Any]], meta: dict[str, Any]
+                    ) -> tuple[list[dict[str, Any]], int]:
+    """The records of the sweep as ``sweep.json`` describes it now, and how many others
+    ``results.jsonl`` holds. A folder resumed with a changed sweep file keeps the trials of the
+    earlier file (nothing written is lost), but the report is the current file's: only its
+    trials (``trial_ids``), each with its log's current ``diverged_ate`` (a threshold changes
+    no run, so a changed one reruns nothing). Without ``trial_ids`` (a folder written before
+    sweep.json listed them) every record is the sweep's."""
+    wanted = meta.get("trial_ids")
+    if not isinstance(wanted, list):
+        return records, 0
+    wanted_set = set(wanted)
+    kept = [r for r in records if r.get("trial_id") in wanted_set]
+    thresholds = {lg.get("label"): lg.get("diverged_ate") for lg in meta.get("logs") or []
+                  if isinstance(lg, dict)}
+    kept = [{**r, "diverged_ate": thresholds[r.get("label")]}
+            if r.get("label") in thresholds else r for r in kept]
+    return kept, len(records) - len(kept)
 
 
 def _units(records: list[dict[str, Any]]) -> dict[str, str]:
@@ -174,8 +196,8 @@ def build_sweep_report(folder: str | Path) -> dict[str, Path]:
         from comparisons.errors import InputError
 
         raise InputError(f"{folder}: not a sweep folder (no {RESULTS})")
-    records = read_results(folder)
     meta = _meta(folder)
+    records, others = current_records(read_results(folder), meta)
     name = meta.get("name", folder.name)
     units = _units(records)
     curve_list = curves(records)
@@ -192,7 +214,9 @@ def build_sweep_report(folder: str | Path) -> dict[str, Path]:
     failed = _failed(records)
     n_ok = sum(r.get("status") == "ok" for r in records)
     counts = (f"{len(records)} trials recorded ({n_ok} ran, {len(failed)} failed)"
-              + (f" of {meta['trials']} in the sweep" if "trials" in meta else ""))
+              + (f" of {meta['trials']} in the sweep" if "trials" in meta else "")
+              + (f"; {others} more in {RESULTS} belong to an earlier version of the sweep file "
+                 "and are left out" if others else ""))
     head, orow = overview_table(rows, units)
 
     # ---- summary.md
