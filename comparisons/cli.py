@@ -7,8 +7,11 @@ Bad input (an :class:`InputError`) is printed as one line on stderr with exit st
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import os
 import sys
+from typing import Any, TextIO
 
 from .errors import InputError
 
@@ -36,9 +39,50 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _PipeTolerantStdout:
+    """sys.stdout that, once its reader has gone (``slam-compare run | head``), drops what is
+    printed instead of raising BrokenPipeError: the command goes on and writes its results."""
+
+    def __init__(self, stream: TextIO) -> None:
+        self._stream = stream
+
+    def write(self, text: str) -> int:
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:
+            self._detach()
+            return len(text)
+
+    def flush(self) -> None:
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            self._detach()
+
+    def _detach(self) -> None:
+        # later writes, and the interpreter's flush at exit, go to /dev/null
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(devnull, self._stream.fileno())
+        os.close(devnull)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._stream, name)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    stdout = sys.stdout
+    if not isinstance(stdout, _PipeTolerantStdout):
+        sys.stdout = _PipeTolerantStdout(stdout)  # type: ignore[assignment]
+    try:
+        return _run(args)
+    finally:
+        sys.stdout = stdout
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         from .commands.options import check_options
 

@@ -334,3 +334,25 @@ def test_run_sweep_names_the_option_it_is_given(tmp_path):
         run_sweep(parse_sweep(SWEEP), tmp_path / "f", workers=1, stream=io.StringIO(),
                   tty=False, option="out")
     assert issubclass(OutputError, InputError)
+
+
+def test_a_reader_that_stops_early_does_not_stop_the_run(tmp_path):
+    """``slam-compare run | head -1``: the run goes on after its reader has gone and writes
+    its results; nothing on stderr."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "comparisons.cli", "run", "--estimators",
+                             "deadreckoning", "--seeds", "1", "--no-report", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            cwd=Path(__file__).resolve().parents[1],
+                            # each print reaches the pipe at once: the later ones meet it closed
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    assert proc.stdout is not None and proc.stderr is not None
+    assert proc.stdout.readline().startswith(b"log arena:")
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=300) == 0, err
+    assert err == ""
+    assert (out / "metrics.json").is_file()
