@@ -31,7 +31,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-import sys
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -229,6 +228,8 @@ def compare(log: Log | str | Path | LogSpec, estimators: list[str] | None = None
     record_maps: keep the maps and particles of each estimator's first run (for the report).
     uncalibrated: also run each estimator that calibrates without its calibration (the module
     docstring, "Uncalibrated twins"); nothing changes for one that calibrates nothing.
+    progress: on stderr, a bar per run (True), nothing (False), or a bar on a terminal and
+    plain lines for a run longer than 10 s elsewhere (None; :mod:`comparisons.progress`).
     """
     cfg = _as_config(config)
     # A field no estimator has is a typo, not a setting for another estimator: refused (before
@@ -245,8 +246,6 @@ def compare(log: Log | str | Path | LogSpec, estimators: list[str] | None = None
             raise ConfigError("estimators", n, f"unknown estimator; known: {', '.join(ESTIMATORS)}")
     if oracle and log.truth_ids is None:
         raise ConfigError("--oracle", "oracle", f"log {log.name!r} has no ground-truth associations")
-    if progress is None:
-        progress = sys.stderr.isatty()
     built = {name: build_params(log, cfg, name, **params) for name in names}
     check_memory(log, built)
     plan = {name: estimator_seeds(name, seed, seeds) for name in names}
@@ -280,25 +279,27 @@ def uncalibrated_params(params: EstimatorParams) -> EstimatorParams | None:
 
 
 def _repeated_runs(log: Log, name: str, params: EstimatorParams, seeds: list[int], label: str, *,
-                   oracle: bool, record_maps: bool, progress: bool, gate: float | None
+                   oracle: bool, record_maps: bool, progress: bool | None, gate: float | None
                    ) -> tuple[list[Trace], dict[str, Any]]:
     """Estimator ``name`` with ``params`` once per estimator seed (the stream (seed, name)):
     the traces in seed order and the metrics aggregated over them with ``per_seed``.
-    record_maps applies to the first run; label names the runs' progress bars."""
+    record_maps applies to the first run; label names the runs' progress. progress: a bar per
+    run (True), none (False), or a bar on a terminal and plain lines for a long run elsewhere
+    (None; :mod:`comparisons.progress`)."""
+    from .progress import RunProgress
+
     traces: list[Trace] = []
     per_seed = []
     for r, s in enumerate(seeds):
         bar = None
-        if progress:
-            from tqdm import tqdm
-
+        if progress is not False:
             text = label if len(seeds) == 1 else f"{label} {r + 1}/{len(seeds)}"
-            bar = tqdm(total=log.num_steps, desc=f"{text:>13}", unit="step", leave=True,
-                       file=sys.stderr)
+            bar = RunProgress(text, log.num_steps, tty=progress)
         try:
             trace = run_estimator(log, name, params, stream_rng(s, name), oracle=oracle,
                                   record_maps=record_maps and r == 0,
-                                  on_step=(lambda _k, b=bar: b.update()) if bar else None)
+                                  on_step=(lambda _k, b=bar: b.step()) if bar else None,
+                                  on_finish=bar.finishing if bar else None)
         finally:
             if bar is not None:
                 bar.close()

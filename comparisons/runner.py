@@ -20,11 +20,13 @@ from .trace import MAX_RECORDED_SAMPLES, MapSnapshot, Trace, failure_status
 
 def run_estimator(log: Log, name: str, params: EstimatorParams, rng: np.random.Generator, *,
                   oracle: bool = False, record_maps: bool = False,
-                  on_step: Callable[[int], None] | None = None) -> Trace:
+                  on_step: Callable[[int], None] | None = None,
+                  on_finish: Callable[[], None] | None = None) -> Trace:
     """Drive estimator ``name`` through every step of ``log``.
 
     oracle: give the estimator the log's true associations (``correct_known``); the log must have
         them. record_maps: keep a map snapshot and the belief's samples at every step.
+    on_step(k) after step k; on_finish() before the estimator's ``finish`` (progress).
     """
     if oracle and log.truth_ids is None:
         raise ValueError(f"log {log.name!r} has no ground-truth associations for an oracle run")
@@ -77,6 +79,8 @@ def run_estimator(log: Log, name: str, params: EstimatorParams, rng: np.random.G
                 on_step(k)
 
         k = T
+        if on_finish is not None:
+            on_finish()
         t0 = time.perf_counter()
         final = est.finish()
         finish_seconds = time.perf_counter() - t0

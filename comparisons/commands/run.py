@@ -149,17 +149,18 @@ def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     estimators = parse_estimators(args.estimators)
     log = build_log(log_spec(args, cfg.perturb), args.seed)
-    result = compare(log, estimators, cfg, args.seed, oracle=args.oracle,
-                     record_maps=not args.no_report, seeds=args.seeds,
-                     uncalibrated=not args.no_uncalibrated, particles=args.particles)
-    print(f"log {log.name}: {log.num_steps} steps, {log.num_observations} observations")
+    print(f"log {log.name}: {log.num_steps} steps, {log.num_observations} observations",
+          flush=True)
     ceiling = log_ceiling(log)
     if ceiling is not None:
         # a share is None when no observation could be scored (a log without observations)
         nearest, rule = (("–" if ceiling[k] is None else f"{ceiling[k]:.3f}")
                          for k in ("nearest", "likelihood"))
         print(f"association ceiling (true pose and map): nearest neighbour {nearest}, "
-              f"the estimators' rule {rule}")
+              f"the estimators' rule {rule}", flush=True)
+    result = compare(log, estimators, cfg, args.seed, oracle=args.oracle,
+                     record_maps=not args.no_report, seeds=args.seeds,
+                     uncalibrated=not args.no_uncalibrated, particles=args.particles)
     print(format_table(result.metrics, log.length_unit))
     print("mean ± half-width of the 95 % t-interval over the runs (estimator seeds "
           f"{args.seed}, {args.seed + 1}, ...)")

@@ -10,14 +10,7 @@ import sys
 import time
 from typing import Any, TextIO
 
-
-def format_seconds(seconds: float | None) -> str:
-    if seconds is None:
-        return "?"
-    seconds = round(seconds)
-    h, rest = divmod(seconds, 3600)
-    m, s = divmod(rest, 60)
-    return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
+from comparisons.progress import format_seconds
 
 
 class Progress:
