@@ -28,7 +28,12 @@ def test_lego_log_reads_278_steps(lego_log):
     assert len(lego_log.landmarks) == 6
     # 76 steps without wheel motion, as the issue states for this log
     assert int(np.sum(np.all(lego_log.controls == 0, axis=1))) == 76
-    assert np.allclose(lego_log.start_pose, [1850.0, 1897.0, np.radians(213.0)])
+    # the lecture's start pose (1850, 1897, 213 deg) is the scanner's: the robot centre starts
+    # 30 mm behind it, and its scanner point is the reference's first position
+    x, y, heading = lego_log.start_pose
+    assert heading == pytest.approx(np.radians(213.0))
+    assert np.allclose([x + 30.0 * np.cos(heading), y + 30.0 * np.sin(heading)], [1850.0, 1897.0])
+    assert np.allclose(lego_log.truth_xy[0], [1850.0, 1897.0])
 
 
 def test_dead_reckoning_ate_matches_lecture(lego_log):

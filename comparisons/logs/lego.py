@@ -51,7 +51,12 @@ FILES = (MOTORS, SCAN, REFERENCE, LANDMARKS)
 TICKS_TO_MM = 0.349
 WHEEL_GAUGE = 155.0
 SCANNER_OFFSET = 30.0
-START_POSE = (1850.0, 1897.0, math.radians(213.0))
+# The lecture's start pose is the scanner's (shared/data/README.md); the robot centre, whose pose
+# the estimators carry, starts SCANNER_OFFSET behind it along the heading (START_POSE).
+START_SCANNER_POSE = (1850.0, 1897.0, math.radians(213.0))
+START_POSE = (START_SCANNER_POSE[0] - SCANNER_OFFSET * math.cos(START_SCANNER_POSE[2]),
+              START_SCANNER_POSE[1] - SCANNER_OFFSET * math.sin(START_SCANNER_POSE[2]),
+              START_SCANNER_POSE[2])
 SIGMA_RANGE = 200.0
 SIGMA_BEARING = math.radians(15.0)
 MIN_LIKELIHOOD = 0.001
