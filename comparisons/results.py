@@ -78,9 +78,14 @@ def _finite_or_null(value: Any) -> Any:
     return value
 
 
+def json_text(data: Any, **kwargs: Any) -> str:
+    """``data`` as strict JSON text, as the result files have it: NaN and infinities as null
+    (the report shows configurations in the same form as config.json)."""
+    return json.dumps(_finite_or_null(to_jsonable(data)), allow_nan=False, **kwargs)
+
+
 def write_json(path: Path, data: Any) -> None:
-    atomic_write_text(path, json.dumps(_finite_or_null(to_jsonable(data)), indent=2,
-                                       allow_nan=False) + "\n")
+    atomic_write_text(path, json_text(data, indent=2) + "\n")
 
 
 def tum_lines(timestamps: np.ndarray, xy: np.ndarray, heading: np.ndarray | None) -> str:

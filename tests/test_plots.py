@@ -259,6 +259,51 @@ def test_map_plot_has_one_panel_per_mapping_estimator(run, tmp_path):
     save_figure(fig, tmp_path, "map")  # shared axes must still lay out and draw
 
 
+def _extent(fig, artist):
+    fig.canvas.draw()   # Agg, for the artists' extents in pixels
+    return artist.get_window_extent()
+
+
+def test_legends_cover_no_data(run):
+    """The trajectory, position-error and map legends sit outside the axes (a landmark, a
+    trajectory, a curve's peak under a legend box is hidden); every ellipse lies inside the
+    map panel's view."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    log, traces = run
+    for fig in (plot_trajectories(log, traces), plot_position_error(log, traces)):
+        FigureCanvasAgg(fig)
+        ax = fig.axes[0]
+        legend = ax.get_legend()
+        assert legend is not None and not _extent(fig, legend).overlaps(_extent(fig, ax))
+    fig = plot_map(log, traces)
+    FigureCanvasAgg(fig)
+    ax = next(a for a in fig.axes if a.axison)
+    assert ax.get_legend() is None and len(fig.legends) == 1
+    assert not _extent(fig, fig.legends[0]).overlaps(_extent(fig, ax))
+    coll = next(c for c in ax.collections if isinstance(c, EllipseCollection))
+    centres, r = coll.get_offsets(), coll.get_widths() / 2.0     # r: the semi-major axes
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    assert np.all(centres[:, 0] - r >= x0) and np.all(centres[:, 0] + r <= x1)
+    assert np.all(centres[:, 1] - r >= y0) and np.all(centres[:, 1] + r <= y1)
+
+
+def test_figures_of_repeated_runs_say_they_draw_the_first(run):
+    from comparisons.plots.figures import first_run_note
+
+    log, traces = run
+    metrics = {"fastslam": {"per_seed": [{"seed": 3}, {"seed": 4}]},
+               "deadreckoning": {"per_seed": [{"seed": 3}]}}
+    note = first_run_note(metrics)
+    assert note == ("drawn: each estimator's first run (fastslam seed 3 of 2 runs); the tables "
+                    "give the mean over the runs")
+    figs = make_figures(log, traces, metrics=metrics)
+    for stem, fig in figs.items():
+        assert (note in [t.get_text() for t in fig.texts]) == (stem != "runtime"), stem
+    assert first_run_note({"ekf": {"per_seed": [{"seed": 0}]}}) == ""
+    assert not any(fig.texts for fig in make_figures(log, traces).values())
+
+
 def test_ellipse_axes_match_an_explicit_covariance():
     angle = 0.7
     R = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])

@@ -110,6 +110,22 @@ def test_embedded_step_data_is_strict_json(built):
     assert len(payload["view"]["steps"]) == 60
 
 
+def test_the_report_writes_configurations_as_the_json_files_do(run, tmp_path):
+    """An infinite value (a sensor of unlimited range, as the Lego log's) is null, as in
+    config.json and metrics.json, not JavaScript's Infinity."""
+    import dataclasses
+
+    log, traces = run
+    log = dataclasses.replace(log, sensor=dataclasses.replace(log.sensor, max_range=math.inf))
+    page = write_report(tmp_path, log, traces, metrics_for(traces),
+                        {**CONFIG, "limit": math.inf}).read_text(encoding="utf-8")
+    run_section = page[page.index('<section id="run">'):]
+    run_section = run_section[:run_section.index("</section>")]
+    assert "&quot;max_range&quot;: null" in run_section       # the sensor row
+    assert "&quot;limit&quot;: null" in run_section           # the effective configuration
+    assert "Infinity" not in run_section and "NaN" not in run_section
+
+
 def test_summary_markdown_has_the_table(built, run):
     out, _ = built
     _, traces = run

@@ -15,7 +15,7 @@ from comparisons.config import parse_config
 from comparisons.harness import build_params, compare, score, stream_rng
 from comparisons.metrics.aggregate import PER_SEED, UNCALIBRATED
 from comparisons.report import build_report, load_run_data
-from comparisons.report.html import format_metric, uncalibrated_table
+from comparisons.report.html import calibration_table, format_metric, uncalibrated_table
 from comparisons.runner import run_estimator
 from comparisons.simulator import load_scenario, simulate_seeded
 
@@ -77,7 +77,12 @@ def test_the_report_shows_each_calibrating_estimator_with_and_without(written):
     # the twin is no column of the metrics table, and "also run without calibration" is said
     assert UNCALIBRATED not in _section(text, '<section id="metrics">')
     assert "also run without calibration" in _section(text, '<section id="run">')
-    assert "With and without calibration" in (out / "summary.md").read_text()
+    summary = (out / "summary.md").read_text()
+    assert "With and without calibration" in summary
+    # the estimates too, as the report's Calibration table gives them
+    _, rows = calibration_table(load_run_data(out))
+    assert rows and all("| " + " | ".join(row) + " |" in summary for row in rows)
+    assert any(row[:2] == ["ekf", "range_scale"] for row in rows)
     # rebuilt from the saved results, with no estimator run
     context = load_run_data(out)
     assert uncalibrated_table(context) is not None

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 from matplotlib.collections import EllipseCollection
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
 from ..logs.log import CLUTTER, UNKNOWN, Log
@@ -42,6 +43,12 @@ def _legend(ax: Any, **kwargs: Any) -> None:
         ax.legend(**kwargs)
 
 
+def _legend_outside(ax: Any, **kwargs: Any) -> None:
+    """The legend right of the axes, where it covers no data (a trajectory, a landmark, a
+    curve's peak); the constrained layout makes room for it."""
+    _legend(ax, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, **kwargs)
+
+
 def _unit(log: Log) -> str:
     return log.length_unit or "length unit"
 
@@ -68,6 +75,11 @@ def _ellipses(ax, centres: np.ndarray, covs: np.ndarray, color: str, **kw) -> No
     ax.add_collection(EllipseCollection(
         2.0 * major, 2.0 * minor, np.degrees(angle), units="xy", offsets=centres,
         offset_transform=ax.transData, facecolors="none", edgecolors=color, **kw))
+    # a collection in data units does not widen the view: each ellipse's bounding square does
+    finite = np.isfinite(major) & np.all(np.isfinite(centres), axis=1)
+    r = major[finite, None]
+    ax.update_datalim(np.vstack([centres[finite] - r, centres[finite] + r]))
+    ax.autoscale_view()
 
 
 def _xy_axes(ax, log: Log, aligned: bool, adjustable: str = "datalim") -> None:
@@ -85,7 +97,7 @@ def plot_trajectories(log: Log, traces: Mapping[str, Trace],
     """Each estimator's final trajectory (solid) and online estimates (dashed, where they differ)
     over the ground truth and the true landmarks, all aligned to the ground truth."""
     colors = _colors(traces, colors)
-    fig = Figure(figsize=(8.0, 6.5), layout="constrained")
+    fig = Figure(figsize=(10.0, 6.5), layout="constrained")
     ax = fig.add_subplot()
     _draw_truth(ax, log)
     for name, trace in traces.items():
@@ -104,7 +116,7 @@ def plot_trajectories(log: Log, traces: Mapping[str, Trace],
                 label="start", zorder=6)
     _xy_axes(ax, log, has_truth_positions(log))
     ax.set_title(f"Trajectories of the {log.truth_point} over the reference ({log.name})")
-    _legend(ax, fontsize=8, loc="best", framealpha=0.85)
+    _legend_outside(ax, fontsize=8)
     return fig
 
 
@@ -129,12 +141,12 @@ def plot_map(log: Log, traces: Mapping[str, Trace],
         c = colors[name]
         _draw_truth(ax, log, alpha=0.25)
         ax.plot(view.final_xy[:, 0], view.final_xy[:, 1], color=c, lw=0.8, alpha=0.5,
-                label=f"{name} path")
+                label="the estimator's path")
         lm = view.final_tf.apply(np.asarray(trace.final.landmarks, dtype=float).reshape(-1, 2))
         covs = view.final_tf.apply_covariance(
             np.asarray(trace.final.landmark_covs, dtype=float).reshape(-1, 2, 2))
         _ellipses(ax, lm, covs, c, linewidths=1.0)
-        ax.scatter(lm[:, 0], lm[:, 1], s=14, color=c, label=f"{len(lm)} landmarks (2σ)", zorder=4)
+        ax.scatter(lm[:, 0], lm[:, 1], s=14, color=c, zorder=4)
         _xy_axes(ax, log, view.aligned, "box" if n > 1 else "datalim")
         status = "" if trace.final.status == "ok" else f" [{trace.final.status}]"
         title = f"{name}: final map{status}"
@@ -142,10 +154,17 @@ def plot_map(log: Log, traces: Mapping[str, Trace],
             g = map_gospa(lm, log.landmarks, c=gate)
             title += (f"\nGOSPA {g.total:.4g} {_unit(log)} (localisation "
                       f"{g.localisation ** 0.5:.4g}, missed {g.missed}, false {g.false})")
-        ax.set_title(title, fontsize=10)
-        _legend(ax, fontsize=7, loc="best", framealpha=0.85)
+        ax.set_title(f"{title}\n{len(lm)} landmarks", fontsize=10)
+    # one legend for every panel, above them, where it covers no landmark or ellipse
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    handles.append(Line2D([], [], color="#555555", marker="o", ms=4, ls="none"))
+    labels.append("its landmarks, with 2-sigma ellipses (in the estimator's colour)")
+    fig.legend(handles, labels, loc="outside upper center", ncol=len(labels), fontsize=8)
     for ax in list(axes.flat)[n:]:
         ax.set_axis_off()
+    if n > 1:
+        for ax in list(axes.flat)[:n]:
+            ax.label_outer()    # shared axes: the labels and ticks of the outer panels alone
     return fig
 
 
@@ -156,7 +175,7 @@ def plot_position_error(log: Log, traces: Mapping[str, Trace],
     if not has_truth_positions(log):
         return message_figure("Position error", "the log has no ground-truth positions")
     colors = _colors(traces, colors)
-    fig = Figure(figsize=(9.0, 4.5), layout="constrained")
+    fig = Figure(figsize=(11.0, 4.5), layout="constrained")
     ax = fig.add_subplot()
     T = len(log.truth_xy)
     for name, trace in traces.items():
@@ -176,7 +195,7 @@ def plot_position_error(log: Log, traces: Mapping[str, Trace],
     ax.set_ylim(bottom=0.0)
     ax.grid(True, alpha=0.3)
     ax.set_title(f"Position error of the {log.truth_point} (aligned to the ground truth)")
-    _legend(ax, fontsize=8, loc="upper left", ncol=2, framealpha=0.85)
+    _legend_outside(ax, fontsize=8)
     return fig
 
 
@@ -403,7 +422,7 @@ def plot_consistency(log: Log, traces: Mapping[str, Trace],
     (default: all)."""
     colors = _colors(traces, colors)
     nis_traces = traces if nis_traces is None else nis_traces
-    fig = Figure(figsize=(9.0, 6.4), layout="constrained")
+    fig = Figure(figsize=(11.0, 6.4), layout="constrained")
     ax_nees, ax_nis = fig.subplots(2, 1, sharex=True)
     T = log.num_steps
     steps = np.arange(T)
@@ -420,7 +439,7 @@ def plot_consistency(log: Log, traces: Mapping[str, Trace],
             ax_nees.fill_between(steps, band.lower, band.upper, color="#000000", alpha=0.12,
                                  lw=0, label="95 % band of chi2(3)")
         ax_nees.set_yscale("log")
-        _legend(ax_nees, fontsize=8, loc="upper left", framealpha=0.85)
+        _legend_outside(ax_nees, fontsize=8)
     else:
         ax_nees.text(0.5, 0.5, "the log has no true poses with headings: no NEES",
                      ha="center", va="center", transform=ax_nees.transAxes, color="#777777")
@@ -441,7 +460,7 @@ def plot_consistency(log: Log, traces: Mapping[str, Trace],
             ax_nis.plot(steps, test.upper / d, color=colors[name], lw=0.6, ls=":")
     if drawn:
         ax_nis.set_yscale("log")
-        _legend(ax_nis, fontsize=8, loc="upper left", framealpha=0.85)
+        _legend_outside(ax_nis, fontsize=8)
     else:
         ax_nis.text(0.5, 0.5, "no estimator's NIS includes the pose uncertainty",
                     ha="center", va="center", transform=ax_nis.transAxes, color="#777777")
@@ -482,4 +501,29 @@ def make_figures(log: Log, traces: Mapping[str, Trace],
         "association_diversity": plot_association_diversity(log, traces, colors),
         "runtime": plot_runtime(traces, colors, metrics),
     }
+    note = first_run_note(metrics)
+    if note:
+        for stem, fig in figs.items():
+            if fig is not None and stem != "runtime":   # the run times are over all runs
+                _footnote(fig, note)
     return {k: v for k, v in figs.items() if v is not None}
+
+
+def first_run_note(metrics: Mapping[str, Mapping[str, Any]] | None) -> str:
+    """What the figures of a comparison with repeated runs show: each estimator's first run;
+    "" when every estimator ran once."""
+    repeated = []
+    for name, m in (metrics or {}).items():
+        runs = m.get("per_seed") or ()
+        if len(runs) > 1:
+            repeated.append(f"{name} seed {runs[0].get('seed')} of {len(runs)} runs")
+    if not repeated:
+        return ""
+    return ("drawn: each estimator's first run (" + ", ".join(repeated)
+            + "); the tables give the mean over the runs")
+
+
+def _footnote(fig: Figure, text: str) -> None:
+    """``text`` in small print under the figure, in room the layout keeps free for it."""
+    fig.get_layout_engine().set(rect=(0.0, 0.035, 1.0, 0.965))
+    fig.text(0.995, 0.004, text, ha="right", va="bottom", fontsize=7, color="#555555")

@@ -18,7 +18,7 @@ from ..metrics.aggregate import CI_SUFFIX, PER_SEED, UNCALIBRATED
 from ..metrics.difficulty import ceiling_summary
 from ..metrics.evaluate import CALIBRATION_PREFIX
 from ..plots import FIGURES, estimator_colors, make_figures, save_figure
-from ..results import to_jsonable
+from ..results import json_text
 from .assets import CSS, JS
 from .data import ReportContext, software_versions
 from .stepview import step_view_data
@@ -278,7 +278,7 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
         if isinstance(v, dict):
             out.extend(_flatten(v, key + "."))
         elif isinstance(v, list):
-            out.append((key, json.dumps(v)))
+            out.append((key, json_text(v)))
         else:
             out.append((key, v))
     return out
@@ -292,6 +292,7 @@ def run_rows(context: ReportContext) -> list[tuple[str, Any]]:
         ("log", log.name),
         ("source", log.info.get("path") or log.info.get("format")),
         ("scenario", scenario),
+        ("scenario seed", cfg.get("scenario_seed")),
         ("steps", log.num_steps),
         ("observations", log.num_observations),
         ("length unit", log.length_unit),
@@ -306,8 +307,8 @@ def run_rows(context: ReportContext) -> list[tuple[str, Any]]:
         ("estimator seeds", ", ".join(f"{n}: {', '.join(map(str, v))}"
                                       for n, v in (cfg.get("estimator_seeds") or {}).items())
          or None),
-        ("motion model", json.dumps(log.motion.to_dict())),
-        ("sensor", json.dumps(to_jsonable(log.sensor.to_dict()))),
+        ("motion model", json_text(log.motion.to_dict())),
+        ("sensor", json_text(log.sensor.to_dict())),
     ]
     return [(k, v) for k, v in rows if v is not None]
 
@@ -465,7 +466,7 @@ shown.</p>
 <h2>What was run</h2>
 {_kv_table(run_rows(context))}
 <details><summary>Effective configuration</summary>
-<pre id="config">{_esc(json.dumps(context.config, indent=2, sort_keys=True))}</pre></details>
+<pre id="config">{_esc(json_text(context.config, indent=2, sort_keys=True))}</pre></details>
 <h3>Software</h3>
 {_kv_table(list(versions.items()), "kv versions")}
 </section>
@@ -525,6 +526,13 @@ def summary_markdown(context: ReportContext, versions: dict[str, str] | None = N
     lines.append("| " + " | ".join(cell(h) for h in headers) + " |")
     lines.append("|---" + "|---:" * (len(headers) - 1) + "|")
     lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
+    estimates = calibration_table(context)
+    if estimates is not None:
+        c_headers, c_rows = estimates
+        lines += ["", "Calibration (estimate, marginal sigma, nominal, true where simulated):",
+                  "", "| " + " | ".join(cell(h) for h in c_headers) + " |",
+                  "|---" * len(c_headers) + "|"]
+        lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in c_rows]
     twins = uncalibrated_table(context)
     if twins is not None:
         t_headers, t_rows = twins
