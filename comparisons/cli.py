@@ -60,7 +60,8 @@ class _PipeTolerantStdout:
             self._detach()
 
     def _detach(self) -> None:
-        # later writes, and the interpreter's flush at exit, go to /dev/null
+        # once the reader has gone, later writes and the interpreter's flush at exit go to
+        # /dev/null
         devnull = os.open(os.devnull, os.O_WRONLY)
         with contextlib.suppress(OSError, ValueError):
             os.dup2(devnull, self._stream.fileno())
@@ -74,12 +75,18 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     stdout = sys.stdout
-    if not isinstance(stdout, _PipeTolerantStdout):
+    # None: Python's stdout when file descriptor 1 is closed (print then writes nothing)
+    wrapped = stdout is not None and not isinstance(stdout, _PipeTolerantStdout)
+    if wrapped:
         sys.stdout = _PipeTolerantStdout(stdout)  # type: ignore[assignment]
     try:
         return _run(args)
     finally:
-        sys.stdout = stdout
+        if wrapped:
+            # what is still buffered goes out through the wrapper, which drops it if the
+            # reader has gone: the interpreter's own flush at exit would raise
+            sys.stdout.flush()
+            sys.stdout = stdout
 
 
 def _run(args: argparse.Namespace) -> int:

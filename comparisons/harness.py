@@ -295,6 +295,7 @@ def _repeated_runs(log: Log, name: str, params: EstimatorParams, seeds: list[int
         if progress is not False:
             text = label if len(seeds) == 1 else f"{label} {r + 1}/{len(seeds)}"
             bar = RunProgress(text, log.num_steps, tty=progress)
+        trace: Trace | None = None
         try:
             trace = run_estimator(log, name, params, stream_rng(s, name), oracle=oracle,
                                   record_maps=record_maps and r == 0,
@@ -302,7 +303,7 @@ def _repeated_runs(log: Log, name: str, params: EstimatorParams, seeds: list[int
                                   on_finish=bar.finishing if bar else None)
         finally:
             if bar is not None:
-                bar.close()
+                bar.close("interrupted" if trace is None else trace.final.status)
         traces.append(trace)
         per_seed.append(score(log, trace, gate, nis_includes_pose=nis_includes_pose(name)))
     metrics = aggregate_runs(per_seed)

@@ -123,13 +123,15 @@ def prepare_output(path: str | Path, option: str = "--out", *, command: str = "r
     if holds is None:
         holds = _holds(command)
     if holds_what is None:
-        holds_what = f"slam-compare {command} (no {MARKER} file)"
+        holds_what = f"earlier output of 'slam-compare {command}' (no {MARKER} file)"
     state = _state(target, holds)
     if state == "file":
         raise OutputError(option, path, "is a file, not a folder")
     if state == "other":
-        raise OutputError(option, path, f"holds the output of 'slam-compare "
-                          f"{marker_command(target) or '?'}', which a {command} does not "
+        other = marker_command(target)
+        what = (f"the output of 'slam-compare {other}'" if other else
+                f"a {MARKER} file that names no command")
+        raise OutputError(option, path, f"holds {what}, which 'slam-compare {command}' does not "
                           "replace; choose another folder")
     if state == "foreign":
         raise OutputError(option, path, f"is a non-empty folder that holds no {holds_what}; "
@@ -202,7 +204,9 @@ def _sigint_held() -> Iterator[None]:
 def _move_into_place(tmp: Path, target: Path, option: str, command: str) -> None:
     state = _state(target, _holds(command))
     if state in ("file", "foreign", "other"):
-        raise OutputError(option, target, f"changed during the run into a {state} that is not "
+        what = {"file": "a file", "foreign": "a folder of something else",
+                "other": "another command's output"}[state]
+        raise OutputError(option, target, f"changed during the run into {what}, which is not "
                           f"replaced; this run's results are in {tmp}")
     if state in ("missing", "empty"):
         target.parent.mkdir(parents=True, exist_ok=True)

@@ -115,7 +115,7 @@ def test_the_unedited_small_log_runs(tmp_path, capsys):
 
 def test_a_log_without_observations_runs(tmp_path, capsys):
     """A valid log whose steps saw nothing (``counts.observations = 0``): every estimator runs,
-    the association ceiling, which no observation defines, prints as "–"."""
+    the association ceiling, which no observation defines, prints as "-"."""
     import dataclasses
 
     from comparisons.harness import LogSpec, build_log
@@ -129,7 +129,7 @@ def test_a_log_without_observations_runs(tmp_path, capsys):
                "--out", str(tmp_path / "out")])
     out = capsys.readouterr().out
     assert rc == 0
-    assert "nearest neighbour –, the estimators' rule –" in out
+    assert "nearest neighbour -, the estimators' rule -" in out
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())["estimators"]
     assert {m["status"] for m in metrics.values()} == {"ok"}
 
@@ -143,7 +143,10 @@ def test_scenario_seed_for_a_log_is_refused(tmp_path, capsys):
 
 
 def test_the_help_names_the_default_estimators(capsys):
-    from comparisons.harness import DEFAULT_ESTIMATORS
+    from comparisons.commands.run import DEFAULT_SCENARIO_SEED
+    from comparisons.harness import DEFAULT_ESTIMATORS, LogSpec
+
+    assert LogSpec(scenario="arena").scenario_seed == DEFAULT_SCENARIO_SEED
 
     with pytest.raises(SystemExit):
         main(["run", "--help"])
@@ -285,7 +288,7 @@ def tree(folder: Path) -> dict[str, bytes]:
 @pytest.mark.parametrize("kind, words", [
     ("file", "is a file, not a folder"),
     ("foreign", f"is a non-empty folder that holds no sweep results (no {RESULTS} file)"),
-    ("run folder", "holds the output of 'slam-compare run', which a sweep does not replace"),
+    ("run folder", "holds the output of 'slam-compare run', which 'slam-compare sweep' does not replace"),
     ("proc", "cannot be created"),
 ])
 def test_sweep_out_that_is_no_sweep_folder_is_refused_before_any_trial(tmp_path, capsys,
@@ -336,9 +339,10 @@ def test_run_sweep_names_the_option_it_is_given(tmp_path):
     assert issubclass(OutputError, InputError)
 
 
-def test_a_reader_that_stops_early_does_not_stop_the_run(tmp_path):
+@pytest.mark.parametrize("lines", [1, 2])
+def test_a_reader_that_stops_early_does_not_stop_the_run(tmp_path, lines):
     """``slam-compare run | head -1``: the run goes on after its reader has gone and writes
-    its results; nothing on stderr."""
+    its results; nothing on stderr, also from the flush of what was still buffered."""
     import subprocess
     import sys
 
@@ -347,12 +351,29 @@ def test_a_reader_that_stops_early_does_not_stop_the_run(tmp_path):
                              "deadreckoning", "--seeds", "1", "--no-report", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             cwd=Path(__file__).resolve().parents[1],
-                            # each print reaches the pipe at once: the later ones meet it closed
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            # buffered, as for a user: the first line comes at once (flushed),
+                            # the rest when the run ends, seconds after the pipe closed
+                            env={k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"})
     assert proc.stdout is not None and proc.stderr is not None
-    assert proc.stdout.readline().startswith(b"log arena:")
+    # the lines a run flushes before its estimators run: the log, the association ceiling
+    first = [proc.stdout.readline() for _ in range(lines)]
+    assert first[0].startswith(b"log arena:")
     proc.stdout.close()
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=300) == 0, err
     assert err == ""
     assert (out / "metrics.json").is_file()
+
+
+def test_a_closed_stdout_is_no_error(tmp_path):
+    """``slam-compare simulate ... >&-``: Python's stdout is None, and print writes nothing."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "log"
+    proc = subprocess.run([sys.executable, "-c", "import sys; from comparisons.cli import main; "
+                           f"sys.stdout = None; sys.exit(main(['simulate', '--out', {str(out)!r}]))"],
+                          capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    assert (out / "manifest.toml").is_file()

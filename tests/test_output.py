@@ -234,7 +234,7 @@ def test_a_folder_another_command_wrote_is_refused_and_untouched(tmp_path):
         (tmp / "steps.txt").write_text("the log")
     before = tree(target)
     with pytest.raises(OutputError, match="holds the output of 'slam-compare simulate', "
-                       "which a run does not replace"):
+                       "which 'slam-compare run' does not replace"):
         prepare_output(target, "--out")
     with pytest.raises(OutputError, match="holds the output of 'slam-compare simulate'"):
         write_run(target, {"metrics.json": "{}"})
@@ -249,7 +249,7 @@ def test_a_marker_without_a_command_is_not_replaced(tmp_path):
     target = tmp_path / "out"
     target.mkdir()
     (target / MARKER).write_text("not json")
-    with pytest.raises(OutputError, match="holds the output of 'slam-compare \\?'"):
+    with pytest.raises(OutputError, match=r"holds a \.slam-compare-run file that names no command"):
         prepare_output(target)
 
 

@@ -256,6 +256,11 @@ def test_map_plot_has_one_panel_per_mapping_estimator(run, tmp_path):
         assert title.splitlines()[1] == (
             f"GOSPA {m['map_gospa']:.4g} mm (localisation {m['map_gospa_localisation']:.4g}, "
             f"missed {m['map_gospa_missed']}, false {m['map_gospa_false']})")
+    # shared axes: an x label under the lowest panel of each column (the top right one has
+    # none below it), a y label in the first column
+    panels = [ax for ax in fig.axes if ax.axison]
+    assert [ax.get_xlabel() for ax in panels] == ["", "x [mm]", "x [mm]"]
+    assert [ax.get_ylabel() for ax in panels] == ["y [mm]", "", "y [mm]"]
     save_figure(fig, tmp_path, "map")  # shared axes must still lay out and draw
 
 
@@ -276,11 +281,13 @@ def test_legends_cover_no_data(run):
         ax = fig.axes[0]
         legend = ax.get_legend()
         assert legend is not None and not _extent(fig, legend).overlaps(_extent(fig, ax))
-    fig = plot_map(log, traces)
+    fig = plot_map(log, traces)             # one panel: the narrowest map figure
     FigureCanvasAgg(fig)
     ax = next(a for a in fig.axes if a.axison)
     assert ax.get_legend() is None and len(fig.legends) == 1
-    assert not _extent(fig, fig.legends[0]).overlaps(_extent(fig, ax))
+    legend = _extent(fig, fig.legends[0])
+    assert not legend.overlaps(_extent(fig, ax))
+    assert fig.bbox.x0 <= legend.x0 and legend.x1 <= fig.bbox.x1   # and not cut off
     coll = next(c for c in ax.collections if isinstance(c, EllipseCollection))
     centres, r = coll.get_offsets(), coll.get_widths() / 2.0     # r: the semi-major axes
     (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
@@ -295,8 +302,8 @@ def test_figures_of_repeated_runs_say_they_draw_the_first(run):
     metrics = {"fastslam": {"per_seed": [{"seed": 3}, {"seed": 4}]},
                "deadreckoning": {"per_seed": [{"seed": 3}]}}
     note = first_run_note(metrics)
-    assert note == ("drawn: each estimator's first run (fastslam seed 3 of 2 runs); the tables "
-                    "give the mean over the runs")
+    assert note == ("drawn: each estimator's first run (fastslam: seed 3, the first of 2 runs); "
+                    "the tables give the mean over the runs")
     figs = make_figures(log, traces, metrics=metrics)
     for stem, fig in figs.items():
         assert (note in [t.get_text() for t in fig.texts]) == (stem != "runtime"), stem

@@ -31,6 +31,40 @@ def test_a_long_run_off_a_terminal_prints_plain_lines():
     assert lines[4] == "gtsam: done in 0:00" and len(lines) == 5
 
 
+def test_a_long_final_solve_off_a_terminal_says_so_while_it_runs():
+    """The steps took no time, the final solve does: a line from the timer while it runs."""
+    import time
+
+    stream = io.StringIO()
+    progress = RunProgress("gtsam", 2, stream=stream, tty=False, interval=0.05)
+    progress.step()
+    progress.step()
+    progress.finishing()
+    time.sleep(0.3)
+    progress.close()
+    lines = stream.getvalue().splitlines()
+    assert any(line.startswith("gtsam: final solve, 0:00 so far") for line in lines), lines
+    assert lines[-1] == "gtsam: done in 0:00"
+
+
+def test_a_failed_run_is_not_done_and_a_dead_stream_silences_the_progress():
+    stream = io.StringIO()
+    progress = RunProgress("ekf", 5, stream=stream, tty=False, interval=0.0)
+    progress.step()
+    progress.close("failed at step 1: boom")
+    assert stream.getvalue().splitlines()[-1] == (
+        "ekf: stopped after 1 steps and 0:00: failed at step 1: boom")
+
+    class Gone(io.StringIO):
+        def write(self, text: str) -> int:
+            raise BrokenPipeError(32, "Broken pipe")
+
+    quiet = RunProgress("ekf", 5, stream=Gone(), tty=False, interval=0.0)
+    quiet.step()         # no error: the run goes on
+    quiet.close()
+    assert quiet.silent
+
+
 def test_a_terminal_gets_a_bar_that_names_the_final_solve():
     stream = io.StringIO()
     drive(RunProgress("gtsam", 4, stream=stream, tty=True), 4)

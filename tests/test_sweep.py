@@ -514,8 +514,9 @@ def test_a_changed_sweep_file_reports_its_own_trials_and_thresholds(tmp_path, mo
               tty=False)
     assert len(read_results(out)) == 12
     # one seed fewer and a threshold below every ATE: nothing reruns, nothing is deleted ...
-    changed = body.replace("seeds = 2", "seeds = 1").replace("diverged_ate = 300.0",
-                                                              "diverged_ate = 1e-6")
+    changed = body.replace("seeds = 2", "seeds = 1").replace(
+        "diverged_ate = 300.0", "diverged_ate = 1e-6").replace('label = "short"',
+                                                                'label = "brief"')
     again = run_sweep(load_sweep(write_sweep(tmp_path, changed)), out, workers=1,
                       stream=io.StringIO(), tty=False)
     assert again.ran == 0 and again.total == 6 and len(read_results(out)) == 12
@@ -523,7 +524,8 @@ def test_a_changed_sweep_file_reports_its_own_trials_and_thresholds(tmp_path, mo
     md = build_sweep_report(out)["summary"].read_text()
     assert ("6 trials recorded (6 ran, 0 failed) of 6 in the sweep; 6 more in results.jsonl "
             "belong to an earlier version of the sweep file and are left out") in md
-    assert "| short | ekf | 2 | 0 | 0 |" in md and "| 1.00 (2/2) |" in md
+    assert "| brief | ekf | 2 | 0 | 0 |" in md and "| 1.00 (2/2) |" in md
+    assert "| short |" not in md      # a label is no part of a trial's id: the new one shows
     assert "| 0.00 (" not in md
 
 

@@ -200,12 +200,11 @@ def clutter_bench(clutter: float, steps: int = CLUTTER_STEPS,
                                      "budget")
 
         trace = run_estimator(log, name, params, stream_rng(seed, name), on_step=on_step)
-        steps_run = max(done[0], 1)
         status = trace.final.status
         if done[0] < log.num_steps:
             status = f"stopped after {done[0]} of {log.num_steps} steps ({budget_s:g} s budget)"
         rows.append({"estimator": name, "steps": done[0],
-                     "ms_per_step": 1000.0 * trace.runtime_s / steps_run,
+                     "ms_per_step": trace.ms_per_step,
                      "max_step_ms": 1000.0 * float(np.max(trace.step_seconds)),
                      "finish_s": trace.finish_seconds,
                      "landmarks": len(trace.final.landmark_ids),

@@ -11,7 +11,8 @@ from typing import Any
 from comparisons.errors import ConfigError, OutputError
 from comparisons.logs import FORMATS, Log
 
-# The simulated log's seed when --scenario-seed is not given.
+# The simulated log's seed when --scenario-seed is not given: LogSpec's default (not imported
+# here: the CLI starts fast; tests/test_hostile_cli.py holds the two together).
 DEFAULT_SCENARIO_SEED = 1
 
 TABLE_COLUMNS = [("ate_rmse", "ATE"), ("ate_rmse_online", "ATE online"), ("landmarks", "lm"),
@@ -31,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", type=int, help="MRCLAM robot number (default 1; only for an MRCLAM "
                    "log)")
     # the default set is comparisons.harness.DEFAULT_ESTIMATORS (not imported here: the CLI
-    # starts fast; tests/test_cli.py holds the two together)
+    # starts fast; tests/test_hostile_cli.py holds the two together)
     p.add_argument("--estimators", help="comma-separated names (default: "
                    "deadreckoning,fastslam,ekf,gtsam; fastslam2 on request)")
     p.add_argument("--particles", type=int, help="FastSLAM particle count")
@@ -154,7 +155,7 @@ def main(args: argparse.Namespace) -> int:
     ceiling = log_ceiling(log)
     if ceiling is not None:
         # a share is None when no observation could be scored (a log without observations)
-        nearest, rule = (("–" if ceiling[k] is None else f"{ceiling[k]:.3f}")
+        nearest, rule = (("-" if ceiling[k] is None else f"{ceiling[k]:.3f}")
                          for k in ("nearest", "likelihood"))
         print(f"association ceiling (true pose and map): nearest neighbour {nearest}, "
               f"the estimators' rule {rule}", flush=True)
@@ -192,8 +193,9 @@ def refuse_out_over_log(out: str | Path, log: str | Path | None) -> None:
     replacing the folder with the run's results would delete the log."""
     if log is None or not Path(log).exists():
         return
+    # the log as the reader opens it; the folder as prepare_output makes it absolute
     target = Path(os.path.abspath(Path(out).expanduser())).resolve()
-    source = Path(os.path.abspath(Path(log).expanduser())).resolve()
+    source = Path(log).resolve()
     if source == target or target in source.parents:
         raise OutputError("--out", out, f"holds the log given by --log ({log}); writing the "
                           "results there would delete it: choose another folder")

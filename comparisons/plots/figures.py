@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 from matplotlib.collections import EllipseCollection
 from matplotlib.figure import Figure
+from matplotlib.layout_engine import ConstrainedLayoutEngine
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
@@ -120,6 +121,9 @@ def plot_trajectories(log: Log, traces: Mapping[str, Trace],
     return fig
 
 
+PATH_LABEL = "the estimator's path"
+
+
 def plot_map(log: Log, traces: Mapping[str, Trace],
              colors: Mapping[str, str] | None = None, gate: float | None = None) -> Figure:
     """Each estimator's final map (one panel per estimator that has one): landmarks with their
@@ -141,7 +145,7 @@ def plot_map(log: Log, traces: Mapping[str, Trace],
         c = colors[name]
         _draw_truth(ax, log, alpha=0.25)
         ax.plot(view.final_xy[:, 0], view.final_xy[:, 1], color=c, lw=0.8, alpha=0.5,
-                label="the estimator's path")
+                label=PATH_LABEL)
         lm = view.final_tf.apply(np.asarray(trace.final.landmarks, dtype=float).reshape(-1, 2))
         covs = view.final_tf.apply_covariance(
             np.asarray(trace.final.landmark_covs, dtype=float).reshape(-1, 2, 2))
@@ -155,16 +159,25 @@ def plot_map(log: Log, traces: Mapping[str, Trace],
             title += (f"\nGOSPA {g.total:.4g} {_unit(log)} (localisation "
                       f"{g.localisation ** 0.5:.4g}, missed {g.missed}, false {g.false})")
         ax.set_title(f"{title}\n{len(lm)} landmarks", fontsize=10)
-    # one legend for every panel, above them, where it covers no landmark or ellipse
+    # one legend for every panel, above them, where it covers no landmark or ellipse; the
+    # estimator's own artists in grey (each panel has its colour)
     handles, labels = axes.flat[0].get_legend_handles_labels()
-    handles.append(Line2D([], [], color="#555555", marker="o", ms=4, ls="none"))
-    labels.append("its landmarks, with 2-sigma ellipses (in the estimator's colour)")
-    fig.legend(handles, labels, loc="outside upper center", ncol=len(labels), fontsize=8)
+    handles = [Line2D([], [], color="#888888", lw=0.8) if label == PATH_LABEL else h
+               for h, label in zip(handles, labels, strict=True)]
+    handles.append(Line2D([], [], color="#888888", marker="o", ms=4, ls="none"))
+    labels.append("its landmarks (2-sigma ellipses)")
+    fig.legend(handles, labels, loc="outside upper center", fontsize=8,
+               ncol=len(labels) if n > 1 else 2)
     for ax in list(axes.flat)[n:]:
         ax.set_axis_off()
-    if n > 1:
-        for ax in list(axes.flat)[:n]:
-            ax.label_outer()    # shared axes: the labels and ticks of the outer panels alone
+    # shared axes: x labels and ticks on the lowest panel of each column, y on the first column
+    for i, ax in enumerate(list(axes.flat)[:n]):
+        if i + cols < n:
+            ax.set_xlabel("")
+            ax.tick_params(labelbottom=False)
+        if i % cols:
+            ax.set_ylabel("")
+            ax.tick_params(labelleft=False)
     return fig
 
 
@@ -504,7 +517,8 @@ def make_figures(log: Log, traces: Mapping[str, Trace],
     note = first_run_note(metrics)
     if note:
         for stem, fig in figs.items():
-            if fig is not None and stem != "runtime":   # the run times are over all runs
+            # the run times are over all runs; a message figure draws no run
+            if fig is not None and stem != "runtime" and any(a.axison for a in fig.axes):
                 _footnote(fig, note)
     return {k: v for k, v in figs.items() if v is not None}
 
@@ -516,14 +530,17 @@ def first_run_note(metrics: Mapping[str, Mapping[str, Any]] | None) -> str:
     for name, m in (metrics or {}).items():
         runs = m.get("per_seed") or ()
         if len(runs) > 1:
-            repeated.append(f"{name} seed {runs[0].get('seed')} of {len(runs)} runs")
+            repeated.append(f"{name}: seed {runs[0].get('seed')}, the first of {len(runs)} runs")
     if not repeated:
         return ""
-    return ("drawn: each estimator's first run (" + ", ".join(repeated)
+    return ("drawn: each estimator's first run (" + "; ".join(repeated)
             + "); the tables give the mean over the runs")
 
 
 def _footnote(fig: Figure, text: str) -> None:
-    """``text`` in small print under the figure, in room the layout keeps free for it."""
-    fig.get_layout_engine().set(rect=(0.0, 0.035, 1.0, 0.965))
+    """``text`` in small print under the figure, in room the constrained layout keeps free for
+    it (every figure here has that layout; another one gets the text over its bottom edge)."""
+    engine = fig.get_layout_engine()
+    if isinstance(engine, ConstrainedLayoutEngine):
+        engine.set(rect=(0.0, 0.035, 1.0, 0.965))
     fig.text(0.995, 0.004, text, ha="right", va="bottom", fontsize=7, color="#555555")

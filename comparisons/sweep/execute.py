@@ -183,10 +183,13 @@ def _check_folder(out: Path, sweep: SweepConfig, trials: list[Any]) -> None:
         if meta.get("name") not in (None, sweep.name):
             raise InputError(f"{out}: holds results of sweep {meta.get('name')!r}, not "
                              f"{sweep.name!r}; choose another --out")
-    # trial_ids: the report shows these trials only, with the thresholds below, whatever else
-    # results.jsonl holds from earlier versions of the sweep file
+    # current_trials: the report shows these trials only, each under its label and line and
+    # with its threshold as this file gives them, whatever else results.jsonl holds from
+    # earlier versions of the sweep file (a label or a threshold is not part of a trial's id)
+    current = {t.trial_id: {"label": t.label, "line": t.line, "diverged_ate": t.diverged_ate}
+               for t in trials}
     write_json(meta_path, {"name": sweep.name, "source": sweep.source, "trials": len(trials),
-                           "trial_ids": sorted(t.trial_id for t in trials),
+                           "current_trials": dict(sorted(current.items())),
                            "seeds": list(sweep.seeds), "estimators": list(sweep.estimators),
                            "particles": list(sweep.particles), "oracle": sweep.oracle,
                            "logs": [{"label": lg.label, **lg.identity(), "grid": lg.grid,

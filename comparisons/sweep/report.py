@@ -2,8 +2,8 @@
 inline stylesheet, no scripts) and ``DIR/summary.md``, both rebuilt from ``DIR/results.jsonl``
 alone (``DIR/sweep.json``, when present, adds the sweep's name, source and the pairs of its
 ``compare`` list, whose seed-by-seed differences get a section of their own, and says which of
-the recorded trials are the current sweep file's and with which divergence thresholds:
-:func:`current_records`)."""
+the recorded trials are the current sweep file's, under which labels and with which
+divergence thresholds: :func:`current_records`)."""
 
 from __future__ import annotations
 
@@ -56,18 +56,19 @@ def current_records(records: list[dict[str, Any]], meta: dict[str, Any]
     """The records of the sweep as ``sweep.json`` describes it now, and how many others
     ``results.jsonl`` holds. A folder resumed with a changed sweep file keeps the trials of the
     earlier file (nothing written is lost), but the report is the current file's: only its
-    trials (``trial_ids``), each with its log's current ``diverged_ate`` (a threshold changes
-    no run, so a changed one reruns nothing). Without ``trial_ids`` (a folder written before
-    sweep.json listed them) every record is the sweep's."""
-    wanted = meta.get("trial_ids")
-    if not isinstance(wanted, list):
+    trials (``current_trials``), each under its current label and line and with its current
+    ``diverged_ate`` (none of them changes a run, so a changed one reruns nothing). Without
+    ``current_trials`` (a folder written before sweep.json listed them) every record is the
+    sweep's."""
+    current = meta.get("current_trials")
+    if not isinstance(current, dict):
         return records, 0
-    wanted_set = set(wanted)
-    kept = [r for r in records if r.get("trial_id") in wanted_set]
-    thresholds = {lg.get("label"): lg.get("diverged_ate") for lg in meta.get("logs") or []
-                  if isinstance(lg, dict)}
-    kept = [{**r, "diverged_ate": thresholds[r.get("label")]}
-            if r.get("label") in thresholds else r for r in kept]
+    kept = []
+    for r in records:
+        now = current.get(r.get("trial_id"))
+        if isinstance(now, dict):
+            kept.append({**r, **{k: now[k] for k in ("label", "line", "diverged_ate")
+                                  if k in now}})
     return kept, len(records) - len(kept)
 
 
@@ -215,8 +216,8 @@ def build_sweep_report(folder: str | Path) -> dict[str, Path]:
     n_ok = sum(r.get("status") == "ok" for r in records)
     counts = (f"{len(records)} trials recorded ({n_ok} ran, {len(failed)} failed)"
               + (f" of {meta['trials']} in the sweep" if "trials" in meta else "")
-              + (f"; {others} more in {RESULTS} belong to an earlier version of the sweep file "
-                 "and are left out" if others else ""))
+              + (f"; {others} more in {RESULTS} {'belongs' if others == 1 else 'belong'} to "
+                 "an earlier version of the sweep file and are left out" if others else ""))
     head, orow = overview_table(rows, units)
 
     # ---- summary.md
