@@ -113,10 +113,14 @@ def test_bench_command_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture
     assert all(r["ms_per_step"] > 0 for r in rows)
     plain = got["plain"]
     assert (plain["particles"], plain["steps"]) == (3, 20) and plain["us_per_particle_step"] > 0
-    # each row's factor is the plain figure over its own, both measured in this run
+    # each FastSLAM 1.0 row's factor is the plain figure over its own, both measured in this
+    # run; FastSLAM 2.0 is another filter than the plain one, and gets none
     for r in rows:
-        assert r["speedup"] == pytest.approx(plain["us_per_particle_step"]
-                                             / r["us_per_particle_step"])
+        if r["estimator"] == "fastslam":
+            assert r["speedup"] == pytest.approx(plain["us_per_particle_step"]
+                                                 / r["us_per_particle_step"])
+        else:
+            assert r["speedup"] is None
     assert got["warm_up_s"] > 0
     assert [r["estimator"] for r in got["per_step"]] == ["ekf"]
     assert got["per_step"][0]["ms_per_step"] > 0 and got["per_step"][0]["status"] == "ok"

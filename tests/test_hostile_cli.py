@@ -377,3 +377,13 @@ def test_a_closed_stdout_is_no_error(tmp_path):
                           cwd=Path(__file__).resolve().parents[1])
     assert proc.returncode == 0 and proc.stderr == "", proc.stderr
     assert (out / "manifest.toml").is_file()
+
+
+def test_report_out_for_a_sweep_is_refused(tmp_path, capsys):
+    """A sweep's report is rebuilt in its own folder: an --out would be ignored."""
+    folder = tmp_path / "sweep"
+    folder.mkdir()
+    (folder / RESULTS).write_text("")
+    rc, err = cli(capsys, "report", str(folder), "--out", str(tmp_path / "elsewhere"))
+    assert rc == 2 and len(err) == 1 and "a sweep's report is rebuilt in its own folder" in err[0]
+    assert not (tmp_path / "elsewhere").exists()

@@ -128,15 +128,24 @@ def test_detection_and_read_log(tmp_path):
         read_log(other, format="isam")
 
 
-def test_cli_run_report_names_the_reference(tmp_path):
+def test_cli_run_report_names_the_reference(tmp_path, capsys):
+    """The reference is called what it is wherever the run speaks of its truth: the console,
+    the report's head, legends and captions, summary.md."""
     from comparisons.cli import main
 
     path = write(tmp_path, LINES)
     out = tmp_path / "out"
     assert main(["run", "--log", str(path), "--estimators", "deadreckoning", "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert f"no ground truth: the reference is a {REFERENCE_TEXT}" in said
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["log"]["reference"] == REFERENCE_TEXT
-    assert html.escape(REFERENCE_TEXT) in (out / "report.html").read_text()
+    page = (out / "report.html").read_text()
+    assert html.escape(REFERENCE_TEXT) in page and 'id="reference-note"' in page
+    assert "reference in black (stars: reference landmarks)" in page
+    assert "no ground truth: its reference is a" in (out / "summary.md").read_text()
+    log = read_log(path)
+    assert (log.truth_name, log.truth_landmarks_name) == ("reference", "reference landmarks")
 
 
 def test_cli_bad_file_exit_2(tmp_path, capsys):

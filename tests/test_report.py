@@ -266,7 +266,8 @@ def test_report_command_rebuilds_into_dir(built, tmp_path, capsys):
     out, path = built
     args = argparse.Namespace(results=out, out=tmp_path)
     assert report_command.main(args) == 0
-    assert capsys.readouterr().out.strip() == str(tmp_path / "report.html")
+    assert capsys.readouterr().out.strip() == (f"wrote {tmp_path / 'report.html'} and "
+                                               f"{tmp_path / 'summary.md'}")
     assert (tmp_path / "report.html").read_bytes() == path.read_bytes()
 
 

@@ -122,7 +122,8 @@ def bench(log: Log, particles: list[int], repeat: int = 1, seed: int = 1,
           kernels: tuple[str, ...] = KERNELS, plain_us: float | None = None) -> list[dict]:
     """One row per particle estimator, kernel and count: estimator, kernel, particles,
     ms_per_step, log_seconds, us_per_particle_step, speedup (plain_us over the row's
-    us_per_particle_step; None without plain_us) and status. FastSLAM 1.0 runs once per
+    us_per_particle_step, for FastSLAM 1.0, the filter the plain implementation is; None
+    without plain_us and for another filter) and status. FastSLAM 1.0 runs once per
     kernel; the other particle filters have the numpy path only. The fastest of the ``repeat``
     runs counts (:func:`fastest`)."""
     from comparisons.config import RunConfig, build_params
@@ -142,7 +143,7 @@ def bench(log: Log, particles: list[int], repeat: int = 1, seed: int = 1,
                              "ms_per_step": ms, "log_seconds": best.timings["runtime_s"],
                              "us_per_particle_step": per,
                              "speedup": None if plain_us is None or per is None
-                             else plain_us / per,
+                             or name != "fastslam" else plain_us / per,
                              "status": best.final.status})
     return rows
 

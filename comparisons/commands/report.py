@@ -19,9 +19,15 @@ def main(args: argparse.Namespace) -> int:
     from ..sweep import build_sweep_report, is_sweep_folder
 
     if is_sweep_folder(args.results):  # a sweep folder: rebuilt from results.jsonl, in place
-        print(build_sweep_report(args.results)["html"])
+        if args.out is not None:
+            from ..errors import InputError
+
+            raise InputError(f"report: --out: a sweep's report is rebuilt in its own folder "
+                             f"({args.results}); leave --out out")
+        paths = build_sweep_report(args.results)
+        print(f"wrote {paths['html']} and {paths['summary']}")
         return 0
     context = load_run_data(args.results)
     path = build_report(args.out or args.results, context)
-    print(path)
+    print(f"wrote {path} and {path.parent / 'summary.md'}")
     return 0

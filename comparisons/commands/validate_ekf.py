@@ -28,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="log folder (default: the simulated arena scenario)")
     p.add_argument("--format", choices=FORMATS, help="force the log format")
     p.add_argument("--particles", type=int, default=25, help="FastSLAM particles (default 25)")
-    p.add_argument("--seed", type=int, default=1, help="seed of FastSLAM's randomness")
+    p.add_argument("--seed", type=int, default=1, help="seed of FastSLAM's randomness (default 1)")
 
 
 def main(args: argparse.Namespace) -> int:

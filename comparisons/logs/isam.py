@@ -97,6 +97,7 @@ import hashlib
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -669,6 +670,10 @@ def reference(f: IsamFile) -> tuple[Reference, bool]:
     ref = _load(path) if path.is_file() else None
     if ref is not None and len(ref.poses) == len(f.pose_ids):
         return ref, True
+    # progress on long work: the solve takes a minute on Victoria Park and says nothing itself
+    print(f"{f.path.name}: computing the reference (a batch solve with the file's associations, "
+          f"once per file; about a minute for Victoria Park), to be cached in {path}",
+          file=sys.stderr, flush=True)
     ref = compute_reference(f)
     with contextlib.suppress(OSError):  # an unwritable cache costs time, not correctness
         _save(path, ref)

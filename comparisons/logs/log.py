@@ -89,6 +89,18 @@ class Log:
         return np.repeat(np.arange(self.num_steps), np.diff(self.obs_start))
 
     @property
+    def truth_name(self) -> str:
+        """What the log's truth is called in figures and reports: "reference" where it is a
+        computed reference in place of a measurement (``info["reference"]`` says which, e.g.
+        Victoria Park's known-association optimum), else "ground truth"."""
+        return "reference" if self.info.get("reference") else "ground truth"
+
+    @property
+    def truth_landmarks_name(self) -> str:
+        """The true landmarks' name, as :attr:`truth_name`."""
+        return "reference landmarks" if self.info.get("reference") else "true landmarks"
+
+    @property
     def has_truth_heading(self) -> bool:
         return self.truth_heading is not None and bool(np.any(np.isfinite(self.truth_heading)))
 

@@ -61,11 +61,11 @@ def _colors(traces: Mapping[str, Trace], colors: Mapping[str, str] | None) -> di
 def _draw_truth(ax, log: Log, *, path: bool = True, alpha: float = 1.0) -> None:
     if path and has_truth_positions(log):
         ax.plot(log.truth_xy[:, 0], log.truth_xy[:, 1], color=TRUTH_COLOR, lw=1.6, alpha=alpha,
-                label=f"ground truth ({log.truth_point})", zorder=2)
+                label=f"{log.truth_name} ({log.truth_point})", zorder=2)
     if log.landmarks is not None and len(log.landmarks):
         ax.scatter(log.landmarks[:, 0], log.landmarks[:, 1], marker="*", s=140,
                    facecolor="none", edgecolor=TRUTH_COLOR, linewidth=1.2,
-                   label="true landmarks", zorder=5)
+                   label=log.truth_landmarks_name, zorder=5)
 
 
 def _ellipses(ax, centres: np.ndarray, covs: np.ndarray, color: str, **kw) -> None:
@@ -207,7 +207,7 @@ def plot_position_error(log: Log, traces: Mapping[str, Trace],
     ax.set_ylabel(f"position error [{_unit(log)}]")
     ax.set_ylim(bottom=0.0)
     ax.grid(True, alpha=0.3)
-    ax.set_title(f"Position error of the {log.truth_point} (aligned to the ground truth)")
+    ax.set_title(f"Position error of the {log.truth_point} (aligned to the {log.truth_name})")
     _legend_outside(ax, fontsize=8)
     return fig
 

@@ -297,7 +297,7 @@ def run_rows(context: ReportContext) -> list[tuple[str, Any]]:
         ("observations", log.num_observations),
         ("length unit", log.length_unit),
         ("ground truth point", log.truth_point),
-        ("ground truth", log.info.get("reference")),  # a reference in place of truth, if any
+        ("reference in place of ground truth", log.info.get("reference")),
         ("true landmarks", None if log.landmarks is None else len(log.landmarks)),
         ("true associations", log.truth_ids is not None),
         ("estimators", ", ".join(context.traces)),
@@ -330,7 +330,8 @@ def difficulty_html(context: ReportContext) -> str:
         return ('<p class="muted" id="ceiling">The log has no true associations with true poses: '
                 "no association ceiling.</p>")
     per = per_estimator_metrics(context.metrics)
-    rows = [("nearest neighbour (Mahalanobis, no gate), true pose and map", ceiling["nearest"]),
+    given = "reference" if context.log.info.get("reference") else "true"
+    rows = [(f"nearest neighbour (Mahalanobis, no gate), {given} pose and map", ceiling["nearest"]),
             ("maximum likelihood with the estimators' min_likelihood", ceiling["likelihood"]),
             (f"chi-square gate {ceiling['gate_probability']:g}", ceiling["gated"]),
             ("ambiguous (more than one landmark in the gate)", ceiling["ambiguous"]),
@@ -424,6 +425,10 @@ def build_report(out_dir: str | Path, context: ReportContext) -> Path:
     title = f"slam-compare report: {log.name}"
     calibration = calibration_html(context)
     calibration_link = '<a href="#calibration">Calibration</a>' if calibration else ""
+    reference_note = ""
+    if reference_text(log):
+        reference_note = f'\n<p id="reference-note"><b>{_esc(reference_text(log))}</b></p>'
+
 
     page = f"""<!DOCTYPE html>
 <html lang="en">
@@ -436,8 +441,8 @@ def build_report(out_dir: str | Path, context: ReportContext) -> Path:
 <body>
 <h1>{_esc(title)}</h1>
 <p class="muted">{_esc(len(traces))} estimators on {_esc(log.num_steps)} steps,
-lengths in {unit}. Everything drawn over the reference is aligned to the ground truth with the
-same rigid alignment as the metrics.</p>
+lengths in {unit}. Everything drawn over the {_esc(log.truth_name)} is aligned to it with the
+same rigid alignment as the metrics.</p>{reference_note}
 <nav><a href="#difficulty">Difficulty</a><a href="#metrics">Metrics</a>{calibration_link}
 <a href="#run">Run</a><a href="#validation">Validation</a>
 <a href="#step-view">Step through</a><a href="#figures">Figures</a></nav>
@@ -480,7 +485,7 @@ shown.</p>
 <section id="step-view">
 <h2>Step through</h2>
 <p class="muted">Online estimates at each step: pose (triangle, dashed 2σ ellipse), particles
-(dots), landmarks with 2σ ellipses; ground truth in black (stars: true landmarks).
+(dots), landmarks with 2σ ellipses; {_esc(log.truth_name)} in black (stars: {_esc(log.truth_landmarks_name)}).
 {_esc("; ".join(view_notes))}</p>
 <div id="step-controls"><button type="button" id="step-play">Play</button>
 <input type="range" id="step-slider" min="0" max="0" value="0" step="1"
@@ -507,6 +512,17 @@ several runs are means over them.</p>
     return report
 
 
+def reference_text(log: Any) -> str:
+    """What a log's reference is and what the metrics mean against it, for a log whose truth
+    is a computed reference (``info["reference"]``); "" for measured ground truth."""
+    what = log.info.get("reference")
+    if not what:
+        return ""
+    return (f"This log has no ground truth: its reference is a {what}. ATE is the distance to "
+            "that reference, and association accuracy the agreement with the file's own "
+            "associations.")
+
+
 def summary_markdown(context: ReportContext, versions: dict[str, str] | None = None) -> str:
     """The metrics table (and what was run) in Markdown."""
     log = context.log
@@ -523,6 +539,8 @@ def summary_markdown(context: ReportContext, versions: dict[str, str] | None = N
     if scenario:
         what += f"; scenario `{scenario}`"
     lines += [what + ".", ""]
+    if reference_text(log):
+        lines += [reference_text(log), ""]
     lines.append("| " + " | ".join(cell(h) for h in headers) + " |")
     lines.append("|---" + "|---:" * (len(headers) - 1) + "|")
     lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]

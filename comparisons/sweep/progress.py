@@ -41,6 +41,8 @@ class Progress:
         return self.total - self.done
 
     def eta(self) -> float | None:
+        if self.remaining == 0:
+            return 0.0
         if self.session_done == 0:
             return None
         return (time.monotonic() - self.start) / self.session_done * self.remaining
