@@ -1,7 +1,9 @@
 """The ``slam-compare`` command line. Each subcommand lives in ``comparisons/commands/<name>.py``
 with ``add_arguments(parser)`` and ``main(args) -> int``.
 
-Bad input (an :class:`InputError`) is printed as one line on stderr with exit status 2.
+Bad input (an :class:`InputError`) is printed as one line on stderr with exit status 2. Ctrl-C
+and SIGTERM end a command with one line and exit status 130 and 143, after the same clean-up
+(an unfinished output folder removed, a sweep's workers stopped, its records whole).
 """
 
 from __future__ import annotations
@@ -10,7 +12,9 @@ import argparse
 import contextlib
 import importlib
 import os
+import signal
 import sys
+import threading
 from typing import Any, TextIO
 
 from .errors import InputError
@@ -71,9 +75,30 @@ class _PipeTolerantStdout:
         return getattr(self._stream, name)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill``, ``timeout``), raised where Ctrl-C's KeyboardInterrupt is: what cleans
+    up after an interrupt (an output folder's temporary folder, a sweep's worker pool) cleans
+    up after a termination too."""
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # in the main thread only (signal's rule); the sweep's workers are spawned, without it
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
+    try:
+        return _with_stdout(args)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
+
+def _with_stdout(args: argparse.Namespace) -> int:
     stdout = sys.stdout
     # None: Python's stdout when file descriptor 1 is closed (print then writes nothing)
     wrapped = stdout is not None and not isinstance(stdout, _PipeTolerantStdout)
@@ -98,6 +123,9 @@ def _run(args: argparse.Namespace) -> int:
     except InputError as exc:
         print(f"slam-compare: error: {exc}", file=sys.stderr)
         return 2
+    except Terminated:
+        print("slam-compare: terminated", file=sys.stderr)
+        return 143   # 128 + SIGTERM, the shell's status of a terminated command
     except KeyboardInterrupt:
         print("slam-compare: interrupted", file=sys.stderr)
         return 130

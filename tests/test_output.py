@@ -280,3 +280,46 @@ def test_run_refuses_an_out_folder_that_holds_its_log(tmp_path, capsys):
     assert rc == 2 and len(err) == 1, err
     assert f"--out {run}: holds the log given by --log ({log})" in err[0]
     assert tree(run) == before
+
+
+# A run whose writing stops half-way: it prints its temporary folder, then waits.
+CHILD_RUN = """
+import sys, time
+import comparisons.run_output as run_output
+
+def slow(tmp, *args, **kwargs):
+    (tmp / "metrics.json").write_text("partial")
+    print("TMP", tmp, flush=True)
+    time.sleep(60)
+
+run_output.write_run = slow
+from comparisons.cli import main
+sys.exit(main(["run", "--estimators", "deadreckoning", "--seeds", "1", "--no-report",
+               "--out", sys.argv[1]]))
+"""
+
+
+def test_sigterm_while_a_run_writes_leaves_the_previous_run_and_says_so(tmp_path):
+    """``kill`` / ``timeout`` on ``slam-compare run`` while it writes: one line, exit 143, the
+    earlier run intact and the temporary folder removed (the clean-up of Ctrl-C)."""
+    target = tmp_path / "out"
+    write_run(target, {"metrics.json": "complete"})
+    before = tree(target)
+    proc = subprocess.Popen([sys.executable, "-c", CHILD_RUN, str(target)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = ""
+        while not line.startswith("TMP "):
+            line = proc.stdout.readline()
+            assert line, proc.stderr.read()
+        tmp = Path(line[4:].strip())
+        assert (tmp / "metrics.json").read_text() == "partial"
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, err
+    assert err.strip().splitlines() == ["slam-compare: terminated"]
+    assert tree(target) == before
+    assert beside(target) == [] and not tmp.exists()

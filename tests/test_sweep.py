@@ -400,6 +400,17 @@ def test_diverged_needs_truth_and_threshold():
     assert metric_value({**r, "diverged_ate": None}, "diverged") is None
 
 
+def test_the_diverged_figure_counts_every_bar():
+    """A share of 0 draws no bar: each bar says its count, so an empty panel reads as "none"."""
+    from comparisons.sweep.analysis import overview
+    from comparisons.sweep.plots import diverged_figure
+
+    recs = [_record("L", "ekf", s, {}, ate_rmse=a) for s, a in enumerate((1.0, 20.0, 2.0))]
+    recs += [_record("L", "gtsam", s, {}, ate_rmse=1.0) for s in range(3)]
+    ax = diverged_figure(overview(recs)).axes[0]
+    assert sorted(t.get_text() for t in ax.texts) == ["0/3", "1/3"]
+
+
 def test_a_run_whose_estimator_failed_diverged():
     """An estimator that failed on the way (a non-finite pose ends the run as a failure) counts
     as diverged; a trial that failed before its estimator ran is not scored; neither has the

@@ -139,20 +139,28 @@ def diverged_figure(rows: list[Overview]) -> Figure | None:
     ax = fig.add_subplot()
     width = 0.8 / max(len(lines), 1)
     for j, line in enumerate(lines):
-        xs, ys = [], []
+        xs, ys, counts = [], [], []
         for i, label in enumerate(labels):
             match = [r for r in rows if r.label == label and r.line == line]
             if match:
+                stat = match[0].stats["diverged"]
                 xs.append(i + (j - (len(lines) - 1) / 2) * width)
-                ys.append(match[0].stats["diverged"].mean)
+                ys.append(stat.mean)
+                counts.append(f"{round(stat.mean * stat.n)}/{stat.n}")
         ax.bar(xs, ys, width=width * 0.95, color=colors[line], hatch=styles[line][2],
                edgecolor="white", label=line)
+        # the count on every bar: a share of 0 draws no bar, and says so
+        for x, y, text in zip(xs, ys, counts, strict=True):
+            ax.annotate(text, (x, y), xytext=(0, 2), textcoords="offset points", ha="center",
+                        va="bottom", fontsize=7)
     ax.set_xticks(range(len(labels)), labels)
-    ax.set_ylim(0, 1.05)
-    ax.set_ylabel("share of runs with ATE above the threshold")
-    ax.set_title("Diverged runs per log and estimator (all cells and seeds)", fontsize=11)
+    ax.set_ylim(0, 1.12)
+    ax.set_ylabel("share of runs diverged")
+    ax.set_title("Diverged runs per log and estimator, all cells and seeds\n(ATE above the "
+                 "log's threshold, no finite estimate, or the estimator failed)", fontsize=10)
     ax.grid(True, axis="y", alpha=0.3)
-    fig.legend(loc="outside right upper", fontsize=9)
+    # under the axes: right of them it would cover the end of a title wider than they are
+    fig.legend(loc="outside lower center", fontsize=9, ncol=min(len(lines), 4))
     return fig
 
 
