@@ -157,23 +157,35 @@ with output_folder(sys.argv[1]) as tmp:
 """
 
 
-def test_real_sigint_during_writing_leaves_the_previous_run(tmp_path):
-    target = tmp_path / "out"
-    write_run(target, {"metrics.json": "complete"})
-    before = tree(target)
-    # the child starts with SIGINT's default disposition (Python then raises KeyboardInterrupt),
-    # also where pytest runs in the background, which ignores SIGINT
-    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(target)], cwd=REPO,
+def signalled_while_writing(child: str, target: Path, sig: int, prefix: str = ""
+                            ) -> tuple[subprocess.Popen, Path, str]:
+    """Run ``child`` (a script given ``target``) until it prints ``prefix`` and the temporary
+    folder it writes into, check the partial file there, send ``sig``; (process, the temporary
+    folder, stderr). The child starts with SIGINT's default disposition (Python then raises
+    KeyboardInterrupt), also where pytest runs in the background, which ignores SIGINT."""
+    proc = subprocess.Popen([sys.executable, "-c", child, str(target)], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
-        tmp = Path(proc.stdout.readline().strip())  # the child is now inside the with body
+        line = ""
+        while not line.startswith(prefix) or not line.strip():
+            line = proc.stdout.readline()
+            assert line, proc.stderr.read()
+        tmp = Path(line[len(prefix):].strip())    # the child is now inside the with body
         assert (tmp / "metrics.json").read_text() == "partial"
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
+    return proc, tmp, err
+
+
+def test_real_sigint_during_writing_leaves_the_previous_run(tmp_path):
+    target = tmp_path / "out"
+    write_run(target, {"metrics.json": "complete"})
+    before = tree(target)
+    proc, tmp, err = signalled_while_writing(CHILD, target, signal.SIGINT)
     assert proc.returncode != 0 and "KeyboardInterrupt" in err
     assert tree(target) == before
     assert beside(target) == [] and not tmp.exists()
@@ -305,20 +317,7 @@ def test_sigterm_while_a_run_writes_leaves_the_previous_run_and_says_so(tmp_path
     target = tmp_path / "out"
     write_run(target, {"metrics.json": "complete"})
     before = tree(target)
-    proc = subprocess.Popen([sys.executable, "-c", CHILD_RUN, str(target)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        line = ""
-        while not line.startswith("TMP "):
-            line = proc.stdout.readline()
-            assert line, proc.stderr.read()
-        tmp = Path(line[4:].strip())
-        assert (tmp / "metrics.json").read_text() == "partial"
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    proc, tmp, err = signalled_while_writing(CHILD_RUN, target, signal.SIGTERM, "TMP ")
     assert proc.returncode == 143, err
     assert err.strip().splitlines() == ["slam-compare: terminated"]
     assert tree(target) == before
