@@ -152,16 +152,15 @@ def main(args: argparse.Namespace) -> int:
     log = build_log(log_spec(args, cfg.perturb), args.seed)
     print(f"log {log.name}: {log.num_steps} steps, {log.num_observations} observations",
           flush=True)
-    if log.info.get("reference"):
-        print(f"no ground truth: the reference is a {log.info['reference']}", flush=True)
+    if log.reference:
+        print(f"no ground truth: the reference is a {log.reference}", flush=True)
     ceiling = log_ceiling(log)
     if ceiling is not None:
         # a share is None when no observation could be scored (a log without observations)
         nearest, rule = (("-" if ceiling[k] is None else f"{ceiling[k]:.3f}")
                          for k in ("nearest", "likelihood"))
-        given = "reference" if log.info.get("reference") else "true"
-        print(f"association ceiling ({given} pose and map): nearest neighbour {nearest}, "
-              f"the estimators' rule {rule}", flush=True)
+        print(f"association ceiling ({log.truth_adjective} pose and map): nearest neighbour "
+              f"{nearest}, the estimators' rule {rule}", flush=True)
     result = compare(log, estimators, cfg, args.seed, oracle=args.oracle,
                      record_maps=not args.no_report, seeds=args.seeds,
                      uncalibrated=not args.no_uncalibrated, particles=args.particles)

@@ -89,16 +89,36 @@ class Log:
         return np.repeat(np.arange(self.num_steps), np.diff(self.obs_start))
 
     @property
+    def reference(self) -> str:
+        """What the log's truth is where it is a computed reference in place of a measurement
+        (``info["reference"]``, e.g. Victoria Park's known-association optimum); "" for a
+        measured ground truth. The names below follow it."""
+        return str(self.info.get("reference") or "")
+
+    @property
+    def truth_adjective(self) -> str:
+        """"reference" or "true": the truth's pose and map in figures, tables and the console."""
+        return "reference" if self.reference else "true"
+
+    @property
     def truth_name(self) -> str:
-        """What the log's truth is called in figures and reports: "reference" where it is a
-        computed reference in place of a measurement (``info["reference"]`` says which, e.g.
-        Victoria Park's known-association optimum), else "ground truth"."""
-        return "reference" if self.info.get("reference") else "ground truth"
+        """What the log's truth is called: "reference" or "ground truth"."""
+        return "reference" if self.reference else "ground truth"
 
     @property
     def truth_landmarks_name(self) -> str:
-        """The true landmarks' name, as :attr:`truth_name`."""
-        return "reference landmarks" if self.info.get("reference") else "true landmarks"
+        """The true landmarks' name: "reference landmarks" or "true landmarks"."""
+        return f"{self.truth_adjective} landmarks"
+
+    @property
+    def reference_note(self) -> str:
+        """For a log with a :attr:`reference`, what it is and what the metrics mean against it
+        (the report and summary.md say it); "" for a measured ground truth."""
+        if not self.reference:
+            return ""
+        return (f"This log has no ground truth: its reference is a {self.reference}. ATE is the "
+                "distance to that reference, and association accuracy the agreement with the "
+                "file's own associations.")
 
     @property
     def has_truth_heading(self) -> bool:

@@ -297,7 +297,7 @@ def run_rows(context: ReportContext) -> list[tuple[str, Any]]:
         ("observations", log.num_observations),
         ("length unit", log.length_unit),
         ("ground truth point", log.truth_point),
-        ("reference in place of ground truth", log.info.get("reference")),
+        ("reference in place of ground truth", log.reference or None),
         ("true landmarks", None if log.landmarks is None else len(log.landmarks)),
         ("true associations", log.truth_ids is not None),
         ("estimators", ", ".join(context.traces)),
@@ -330,7 +330,7 @@ def difficulty_html(context: ReportContext) -> str:
         return ('<p class="muted" id="ceiling">The log has no true associations with true poses: '
                 "no association ceiling.</p>")
     per = per_estimator_metrics(context.metrics)
-    given = "reference" if context.log.info.get("reference") else "true"
+    given = context.log.truth_adjective
     rows = [(f"nearest neighbour (Mahalanobis, no gate), {given} pose and map", ceiling["nearest"]),
             ("maximum likelihood with the estimators' min_likelihood", ceiling["likelihood"]),
             (f"chi-square gate {ceiling['gate_probability']:g}", ceiling["gated"]),
@@ -425,10 +425,8 @@ def build_report(out_dir: str | Path, context: ReportContext) -> Path:
     title = f"slam-compare report: {log.name}"
     calibration = calibration_html(context)
     calibration_link = '<a href="#calibration">Calibration</a>' if calibration else ""
-    reference_note = ""
-    if reference_text(log):
-        reference_note = f'\n<p id="reference-note"><b>{_esc(reference_text(log))}</b></p>'
-
+    reference_note = (f'\n<p id="reference-note"><b>{_esc(log.reference_note)}</b></p>'
+                      if log.reference_note else "")
 
     page = f"""<!DOCTYPE html>
 <html lang="en">
@@ -512,17 +510,6 @@ several runs are means over them.</p>
     return report
 
 
-def reference_text(log: Any) -> str:
-    """What a log's reference is and what the metrics mean against it, for a log whose truth
-    is a computed reference (``info["reference"]``); "" for measured ground truth."""
-    what = log.info.get("reference")
-    if not what:
-        return ""
-    return (f"This log has no ground truth: its reference is a {what}. ATE is the distance to "
-            "that reference, and association accuracy the agreement with the file's own "
-            "associations.")
-
-
 def summary_markdown(context: ReportContext, versions: dict[str, str] | None = None) -> str:
     """The metrics table (and what was run) in Markdown."""
     log = context.log
@@ -539,8 +526,8 @@ def summary_markdown(context: ReportContext, versions: dict[str, str] | None = N
     if scenario:
         what += f"; scenario `{scenario}`"
     lines += [what + ".", ""]
-    if reference_text(log):
-        lines += [reference_text(log), ""]
+    if log.reference_note:
+        lines += [log.reference_note, ""]
     lines.append("| " + " | ".join(cell(h) for h in headers) + " |")
     lines.append("|---" + "|---:" * (len(headers) - 1) + "|")
     lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
